@@ -1,0 +1,104 @@
+"""`python -m dataset …`: the store's command line. Logic lives in the importable modules."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from dataset import amt_import, snapshot, sql
+from dataset.cli_common import add_store_argument, open_store, print_table
+from dataset.store import ChecksumError, StoreLockedError
+
+
+def _import_amt(args) -> int:
+    store = open_store(args)
+    try:
+        report = amt_import.import_amt(args.dir, store, strict=args.strict)
+    except amt_import.ImportRefused as exc:
+        print(exc.report.summary(), file=sys.stderr)
+        return 2
+    print(report.summary())
+    return 0
+
+
+def _snapshot(args) -> int:
+    store = open_store(args)
+    if args.action == "create":
+        m = snapshot.create(store, args.version, note=args.note, tie_rule=args.tie_rule,
+                            seed=args.seed, parent=args.parent, class_name=args.class_name)
+        print(f"created snapshot {m['version']} (parent {m['parent']}): "
+              f"{m['counts']['objects_by_class']}, {m['counts']['responses']} responses, "
+              f"{m['blobs']['count']} blobs")
+    elif args.action == "list":
+        import pandas as pd
+        rows = [{"version": m["version"], "parent": m["parent"], "created_at": m["created_at"],
+                 "objects": sum(m["counts"]["objects_by_class"].values()),
+                 "responses": m["counts"]["responses"], "tie_rule": m["rules"]["tie_rule"],
+                 "note": m["note"]} for m in snapshot.list_versions(store)]
+        print_table(pd.DataFrame(rows))
+    elif args.action == "show":
+        print(json.dumps(snapshot.load(args.version, store).manifest, indent=2))
+    elif args.action == "diff":
+        print(json.dumps(snapshot.diff(store, args.version, args.other), indent=2))
+    return 0
+
+
+def _sql(args) -> int:
+    store = open_store(args)
+    try:
+        df = sql.run_sql(store, args.query)
+    except sql.WriteRefused as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    print_table(df, "csv" if args.csv else "json" if args.json else "table")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m dataset", description=__doc__)
+    add_store_argument(p)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("import-amt", help="import AMT-format annotation CSVs from a folder")
+    s.add_argument("dir")
+    s.add_argument("--strict", action="store_true", help="refuse the whole import on any bad row")
+    s.set_defaults(func=_import_amt)
+
+    s = sub.add_parser("snapshot", help="create, list, show or diff immutable snapshots")
+    s.add_argument("action", choices=["create", "list", "show", "diff"])
+    s.add_argument("version", nargs="?")
+    s.add_argument("other", nargs="?", help="second version for diff")
+    s.add_argument("--note", default="")
+    s.add_argument("--tie-rule", default="random", choices=["random", "drop"])
+    s.add_argument("--seed", type=int, default=0, help="seed of the random tie rule and splits")
+    s.add_argument("--parent", default=None, help="parent version (default: the newest)")
+    s.add_argument("--class", dest="class_name", default=None, help="freeze one class only")
+    s.set_defaults(func=_snapshot)
+
+    s = sub.add_parser("sql", help="read-only SQL over the store and snapshots (v3.ratings)")
+    s.add_argument("query")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--csv", action="store_true")
+    g.add_argument("--json", action="store_true")
+    s.set_defaults(func=_sql)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "snapshot":
+        needs = {"create": 1, "show": 1, "diff": 2, "list": 0}[args.action]
+        given = sum(x is not None for x in (args.version, args.other))
+        if given != needs:
+            parser.error(f"snapshot {args.action} takes {needs} version name(s)")
+    try:
+        return args.func(args)
+    except (snapshot.SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
+            KeyError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

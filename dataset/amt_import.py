@@ -1,0 +1,294 @@
+"""Import crowd annotations in the public AMT format of Cohen et al. (2019).
+
+Files are `<prefix>_<split>.csv` without a header, rows
+`object_id, attr_1, ..., attr_6, description`. Worker ids were not released, so each row becomes a
+*response* (six ratings and one sentence) by the anonymous annotator `amt:anonymous`; the response
+id is a hash of the row's content and its occurrence number, which makes re-importing the same
+files a no-op. The whole import is one transaction: a failure leaves the store as it was.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import re
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+from dataset.schema import class_for_prefix, load_schema
+from dataset.store import Store, atomic_write_bytes
+
+AMT_ANNOTATOR = "amt:anonymous"
+SPLIT_ORDER = ("train", "dev", "test")
+FILE_RE = re.compile(r"^(?P<prefix>[A-Za-z0-9]+)_(?P<split>[A-Za-z0-9]+)\.csv$")
+N_COLUMNS = 8
+EXPECTED_ROWS_PER_OBJECT = 10
+
+
+@dataclass
+class BadRow:
+    file: str
+    line: int
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.line}: {self.reason}"
+
+
+@dataclass
+class ImportReport:
+    files: list[str] = field(default_factory=list)
+    rows_read: int = 0
+    rows_valid: int = 0
+    responses_new: int = 0
+    objects_new: int = 0
+    objects_by_class: dict[str, int] = field(default_factory=dict)
+    rows_by_class: dict[str, int] = field(default_factory=dict)
+    bad_rows: list[BadRow] = field(default_factory=list)
+    odd_row_counts: list[tuple[str, str, int]] = field(default_factory=list)  # class, id, rows
+    strict_refused: bool = False
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        lines = [f"read {self.rows_read} rows from {len(self.files)} files in {self.seconds:.1f}s"]
+        for cls in sorted(self.objects_by_class):
+            lines.append(f"  {cls:<9} {self.objects_by_class[cls]:>6} objects "
+                         f"{self.rows_by_class[cls]:>7} annotation rows")
+        if self.strict_refused:
+            lines.append(f"REFUSED (--strict): {len(self.bad_rows)} bad rows; nothing was written")
+        else:
+            lines.append(f"new: {self.objects_new} objects, {self.responses_new} responses "
+                         f"(already present rows are skipped)")
+        if self.bad_rows:
+            lines.append(f"{len(self.bad_rows)} bad rows rejected:")
+            lines += [f"  {b}" for b in self.bad_rows[:50]]
+            if len(self.bad_rows) > 50:
+                lines.append(f"  … and {len(self.bad_rows) - 50} more (see the JSON report)")
+        if self.odd_row_counts:
+            lines.append(f"{len(self.odd_row_counts)} objects without exactly "
+                         f"{EXPECTED_ROWS_PER_OBJECT} rows (imported):")
+            lines += [f"  {c} {o}: {n} rows" for c, o, n in self.odd_row_counts]
+        return "\n".join(lines)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+class ImportRefused(RuntimeError):
+    def __init__(self, report: ImportReport):
+        super().__init__(report.summary())
+        self.report = report
+
+
+@dataclass
+class _Row:
+    file: str
+    line: int
+    cls: str
+    split: str
+    object_id: str
+    ratings: list[int]
+    text: str
+
+
+def _parse_file(path: Path, cls: str, split: str, report: ImportReport) -> list[_Row]:
+    rows = []
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        while True:
+            try:
+                fields = next(reader)
+            except StopIteration:
+                break
+            except csv.Error as exc:
+                report.bad_rows.append(BadRow(path.name, reader.line_num, f"unreadable CSV: {exc}"))
+                continue
+            line = reader.line_num
+            report.rows_read += 1
+            if len(fields) != N_COLUMNS:
+                report.bad_rows.append(BadRow(path.name, line,
+                    f"expected {N_COLUMNS} columns (object_id, attr_1..attr_6, description), "
+                    f"got {len(fields)}"))
+                continue
+            object_id = fields[0].strip()
+            if not object_id:
+                report.bad_rows.append(BadRow(path.name, line, "empty object_id"))
+                continue
+            ratings, problem = [], None
+            for i, raw in enumerate(fields[1:7], start=1):
+                raw = raw.strip()
+                if not re.fullmatch(r"[+-]?\d+", raw):
+                    problem = f"attr_{i} = {raw!r} is not an integer rating 1-5"
+                    break
+                value = int(raw)
+                if not 1 <= value <= 5:
+                    problem = f"attr_{i} = {value} is outside the rating scale 1-5"
+                    break
+                ratings.append(value)
+            if problem:
+                report.bad_rows.append(BadRow(path.name, line, problem))
+                continue
+            text = fields[7].strip()
+            if not text:
+                report.bad_rows.append(BadRow(path.name, line, "empty description"))
+                continue
+            rows.append(_Row(path.name, line, cls, split, object_id, ratings, text))
+    return rows
+
+
+def _collect(directory: Path, report: ImportReport) -> list[_Row]:
+    files = sorted(p for p in directory.iterdir() if p.suffix == ".csv")
+    if not files:
+        raise FileNotFoundError(f"{directory}: no <prefix>_<split>.csv files found")
+    schema = load_schema()
+    prefixes = sorted(c.amt_file_prefix for c in schema.values())
+    rows: list[_Row] = []
+    # Process train before dev before test so conflicts are reported against the earlier split.
+    def order(p: Path):
+        m = FILE_RE.match(p.name)
+        split = m["split"] if m else ""
+        return (SPLIT_ORDER.index(split) if split in SPLIT_ORDER else 9, p.name)
+    for path in sorted(files, key=order):
+        m = FILE_RE.match(path.name)
+        if not m or m["split"] not in SPLIT_ORDER:
+            report.bad_rows.append(BadRow(path.name, 0,
+                f"file name must be <prefix>_<split>.csv with split one of {SPLIT_ORDER}"))
+            continue
+        cls = class_for_prefix(m["prefix"])
+        report.files.append(path.name)
+        if cls is None:
+            with open(path, newline="", encoding="utf-8") as f:
+                n = sum(1 for _ in csv.reader(f))
+            report.rows_read += n
+            report.bad_rows += [BadRow(path.name, i, f"unknown class prefix {m['prefix']!r}; "
+                                       f"expected one of {prefixes}") for i in range(1, n + 1)]
+            continue
+        rows += _parse_file(path, cls.name, m["split"], report)
+    return rows
+
+
+def _reject_conflicts(rows: list[_Row], existing: dict[str, tuple[str, str, str]],
+                      report: ImportReport) -> list[_Row]:
+    """An object must keep one class and one split; later rows that disagree are rejected."""
+    first: dict[str, _Row] = {}
+    kept = []
+    for r in rows:
+        if r.object_id in existing:
+            cls, split, origin = existing[r.object_id]
+            if cls != r.cls or (origin == "given" and split != r.split):
+                report.bad_rows.append(BadRow(r.file, r.line,
+                    f"object {r.object_id} is already stored as {cls}/{split}; "
+                    f"an object id cannot appear in two splits or classes"))
+                continue
+        f = first.setdefault(r.object_id, r)
+        if f.cls != r.cls or f.split != r.split:
+            report.bad_rows.append(BadRow(r.file, r.line,
+                f"object {r.object_id} appears in two splits: {f.split} ({f.file}:{f.line}) "
+                f"and {r.split}"))
+            continue
+        kept.append(r)
+    return kept
+
+
+def _response_ids(rows: list[_Row]) -> list[str]:
+    seen: Counter = Counter()
+    ids = []
+    for r in rows:
+        key = "\x1f".join([r.cls, r.object_id, *map(str, r.ratings), r.text])
+        seen[key] += 1
+        ids.append(hashlib.sha1(f"{key}\x1f{seen[key]}".encode()).hexdigest()[:20])
+    return ids
+
+
+def import_amt(directory: str | Path, store: Store, strict: bool = False) -> ImportReport:
+    """Import every `<prefix>_<split>.csv` in `directory`; raise ImportRefused under `strict`."""
+    import time
+    t0 = time.perf_counter()
+    directory = Path(directory)
+    report = ImportReport()
+    rows = _collect(directory, report)
+    store.ensure_schema()
+    existing = {oid: (c, s, o) for oid, c, s, o in store.df(
+        "SELECT o.object_id, o.class, s.split, s.origin FROM objects o "
+        "LEFT JOIN splits s USING (object_id)").itertuples(index=False)}
+    rows = _reject_conflicts(rows, existing, report)
+    report.bad_rows.sort(key=lambda b: (b.file, b.line))
+    report.rows_valid = len(rows)
+
+    per_object = Counter((r.cls, r.object_id) for r in rows)
+    objects_by_class, rows_by_class = Counter(), Counter()
+    for (cls, _), n in per_object.items():
+        objects_by_class[cls] += 1
+        rows_by_class[cls] += n
+    report.objects_by_class = dict(objects_by_class)
+    report.rows_by_class = dict(rows_by_class)
+    report.odd_row_counts = sorted((c, o, n) for (c, o), n in per_object.items()
+                                   if n != EXPECTED_ROWS_PER_OBJECT)
+    if strict and report.bad_rows:
+        report.strict_refused = True
+        report.seconds = time.perf_counter() - t0
+        raise ImportRefused(report)
+
+    now = datetime.now(timezone.utc).replace(tzinfo=None)
+    rids = _response_ids(rows)
+    responses = pd.DataFrame({
+        "response_id": rids,
+        "object_id": [r.object_id for r in rows],
+        "text": [r.text for r in rows],
+        "batch": [f"amt:{r.file}" for r in rows],
+    })
+    attr_cols = [f"attr_{i}" for i in range(1, 7)]
+    ratings_wide = pd.DataFrame([r.ratings for r in rows], columns=attr_cols)
+    ratings_wide["response_id"] = rids
+    ratings_wide["object_id"] = responses["object_id"]
+    ratings_wide["class"] = [r.cls for r in rows]
+    ratings_wide["batch"] = responses["batch"]
+    schema = load_schema()
+    long = ratings_wide.melt(id_vars=["response_id", "object_id", "class", "batch"],
+                             value_vars=attr_cols, var_name="column", value_name="value")
+    names = {(c, a.column): a.name for c, oc in schema.items() for a in oc.attributes}
+    long["attribute"] = [names[(c, col)] for c, col in zip(long["class"], long["column"])]
+    objects = pd.DataFrame(
+        [(o, c, s, str(directory / f)) for o, c, s, f in
+         {(r.object_id, r.cls, r.split, r.file) for r in rows}],
+        columns=["object_id", "class", "split", "source_path"]).drop_duplicates("object_id")
+
+    with store.write() as con:
+        con.register("new_objects", objects)
+        con.register("new_responses", responses)
+        con.register("new_ratings", long)
+        before_obj = con.execute("SELECT count(*) FROM objects").fetchone()[0]
+        before_resp = con.execute("SELECT count(*) FROM sentences").fetchone()[0]
+        con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role, note) VALUES "
+                    "(?, 'annotator', 'anonymous AMT worker; worker ids were not released')",
+                    [AMT_ANNOTATOR])
+        con.execute("""
+            INSERT OR IGNORE INTO objects (object_id, class, source, source_path, status,
+                                           status_reason, status_by, status_at)
+            SELECT object_id, class, 'amt', source_path, 'accepted',
+                   'annotated object; no mesh attached yet', 'import-amt', ?
+            FROM new_objects""", [now])
+        con.execute("""
+            INSERT OR REPLACE INTO splits (object_id, split, origin)
+            SELECT object_id, split, 'given' FROM new_objects""")
+        con.execute("""
+            INSERT OR IGNORE INTO sentences (response_id, object_id, annotator_id, text,
+                                             submitted_at, batch)
+            SELECT response_id, object_id, ?, text, ?, batch FROM new_responses""",
+                    [AMT_ANNOTATOR, now])
+        con.execute("""
+            INSERT OR IGNORE INTO ratings (response_id, object_id, annotator_id, attribute, value,
+                                           submitted_at, batch)
+            SELECT response_id, object_id, ?, attribute, value, ?, batch FROM new_ratings""",
+                    [AMT_ANNOTATOR, now])
+        report.objects_new = con.execute("SELECT count(*) FROM objects").fetchone()[0] - before_obj
+        report.responses_new = (con.execute("SELECT count(*) FROM sentences").fetchone()[0]
+                                - before_resp)
+    report.seconds = time.perf_counter() - t0
+    stamp = now.strftime("%Y%m%dT%H%M%S%f")
+    atomic_write_bytes(store.reports_dir / f"import-amt-{stamp}.json", report.to_json().encode())
+    return report

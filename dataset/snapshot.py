@@ -1,0 +1,291 @@
+"""Immutable, versioned snapshots: what training and evaluation read, and nothing else.
+
+A snapshot freezes the accepted objects with their ratings, sentences, binarized labels,
+agreement statistics, splits and (when present) voxel and render references into Parquet files
+plus `manifest.json` (row counts, SHA-256 of every file, parent, creation time, rules, code
+version). It is written into a hidden temporary folder and appears by one atomic rename, so a
+crash never leaves a visible half version; an existing version is never overwritten. Loading
+re-hashes every file and fails loudly on a mismatch. Voxels and depth images stay in the store's
+content-addressed blobs; the snapshot lists their digests and every read re-verifies them.
+
+The agreement statistics and binarized labels come from `annotation`: a snapshot is the stage
+after annotation, even though its command lives with the other store commands.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from functools import cached_property
+from pathlib import Path
+
+import pandas as pd
+
+from annotation.agreement import agreement_table, object_stats
+from annotation.binarize import TIE_RULES, binarize
+from dataset.splits import assign_missing
+from dataset.store import ChecksumError, Store, sha256_bytes, sha256_file
+
+VERSION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+MANIFEST = "manifest.json"
+FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety test
+
+# Each frozen table and the query that reads it from the live store; `obj` is the accepted set.
+TABLE_QUERIES = {
+    "objects": "SELECT object_id, class, source, source_path, mesh_checksum, "
+               "CAST(params AS VARCHAR) AS params, CAST(true_scores AS VARCHAR) AS true_scores "
+               "FROM objects WHERE status = 'accepted' {cls} ORDER BY object_id",
+    "splits": "SELECT s.object_id, s.split, s.origin FROM splits s JOIN obj USING (object_id) "
+              "ORDER BY object_id",
+    "ratings": "SELECT r.response_id, r.object_id, r.annotator_id, r.attribute, r.value, "
+               "r.submitted_at, r.batch FROM ratings r JOIN obj USING (object_id) "
+               "ORDER BY response_id, attribute",
+    "sentences": "SELECT t.response_id, t.object_id, t.annotator_id, t.text, t.submitted_at, "
+                 "t.batch FROM sentences t JOIN obj USING (object_id) ORDER BY response_id",
+    "voxels": "SELECT v.object_id, v.mesh_checksum, v.resolution, v.blob, v.occupied "
+              "FROM voxels v JOIN obj o USING (object_id) "
+              "WHERE v.mesh_checksum = o.mesh_checksum ORDER BY object_id, resolution",
+    "renders": "SELECT r.object_id, r.mesh_checksum, r.kind, r.config_hash, r.n_views, r.width, "
+               "r.height, r.blob FROM renders r JOIN obj o USING (object_id) "
+               "WHERE r.mesh_checksum = o.mesh_checksum ORDER BY object_id, kind",
+    "views": "SELECT v.* FROM views v JOIN obj USING (object_id) "
+             "ORDER BY object_id, view_index",
+}
+BLOB_TABLES = ("voxels", "renders")
+
+
+class SnapshotError(RuntimeError):
+    pass
+
+
+def _code_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        v = version("grounding-beo")
+    except PackageNotFoundError:
+        v = "unknown"
+    try:
+        here = Path(__file__).resolve().parent
+        sha = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty"],
+                             capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        sha = ""
+    return f"{v}+{sha}" if sha else v
+
+
+def _check_version_name(version: str) -> None:
+    if not VERSION_RE.match(version):
+        raise SnapshotError(f"invalid snapshot version {version!r}: use letters, digits, '.', '_' "
+                            f"or '-', starting with a letter or digit (e.g. v3, demo-v1)")
+
+
+def _remove_stale_tmp(snapshots_dir: Path) -> None:
+    """Temporary folders of writers that died (SIGKILL, power loss) are garbage."""
+    for tmp in snapshots_dir.glob(".tmp-*"):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        alive = pid.isdigit() and _pid_alive(int(pid))
+        if not alive:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # a leftover of ours from an earlier failed attempt
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def list_versions(store: Store) -> list[dict]:
+    """Published versions (folders with a manifest), oldest first."""
+    if not store.snapshots_dir.exists():
+        return []
+    out = []
+    for d in store.snapshots_dir.iterdir():
+        if d.name.startswith(".") or not (d / MANIFEST).exists():
+            continue
+        m = json.loads((d / MANIFEST).read_text())
+        out.append(m)
+    return sorted(out, key=lambda m: (m["created_at"], m["version"]))
+
+
+def create(store: Store, version: str, note: str = "", tie_rule: str = "random", seed: int = 0,
+           parent: str | None = None, class_name: str | None = None) -> dict:
+    """Freeze the accepted part of the store as `version`; returns the manifest."""
+    _check_version_name(version)
+    if tie_rule not in TIE_RULES:
+        raise SnapshotError(f"--tie-rule must be one of {TIE_RULES}, got {tie_rule!r}")
+    final = store.snapshots_dir / version
+    existing = {m["version"] for m in list_versions(store)}
+    if final.exists() or version in existing:
+        raise SnapshotError(f"snapshot {version!r} already exists in {store.snapshots_dir}; "
+                            f"versions are immutable — choose a new name")
+    if parent is None and existing:
+        parent = list_versions(store)[-1]["version"]
+    elif parent is not None and parent not in existing:
+        raise SnapshotError(f"parent snapshot {parent!r} does not exist")
+
+    assign_missing(store, seed=seed)  # every frozen object needs a split
+    tables = _read_tables(store, class_name)
+    if tables["objects"].empty:
+        raise SnapshotError("no accepted objects to snapshot (curate or import some first)")
+    stats_input = tables["ratings"].merge(tables["objects"][["object_id", "class"]], on="object_id")
+    tables["object_stats"] = object_stats(stats_input)
+    tables["agreement"] = agreement_table(stats_input)
+    tables["labels"] = binarize(tables["object_stats"], tie_rule=tie_rule, seed=seed)
+
+    store.snapshots_dir.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(store.snapshots_dir)
+    tmp = store.snapshots_dir / f".tmp-{version}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    fault_sleep = float(os.environ.get(FAULT_SLEEP_ENV, "0") or 0)
+    files = {}
+    try:
+        for name, df in tables.items():
+            path = tmp / f"{name}.parquet"
+            df.to_parquet(path, index=False)
+            with open(path, "rb") as f:
+                os.fsync(f.fileno())
+            files[f"{name}.parquet"] = {"rows": int(len(df)), "sha256": sha256_file(path),
+                                        "bytes": path.stat().st_size}
+            if fault_sleep:
+                time.sleep(fault_sleep)
+        blobs = sorted({b for t in BLOB_TABLES for b in tables[t]["blob"]})
+        missing = [b for b in blobs if not store.blob_path(b).exists()]
+        if missing:
+            raise SnapshotError(f"{len(missing)} referenced blobs are missing from the store, "
+                                f"e.g. {missing[0]}")
+        objs = tables["objects"]
+        manifest = {
+            "version": version,
+            "parent": parent,
+            "created_at": datetime.now(timezone.utc).isoformat(timespec="microseconds"),
+            "note": note,
+            "code_version": _code_version(),
+            "rules": {"tie_rule": tie_rule, "tie_seed": seed, "binarize": "label = mean > 3",
+                      "status": "accepted", "class": class_name},
+            "counts": {
+                "objects_by_class": objs["class"].value_counts().sort_index().to_dict(),
+                "responses": int(len(tables["sentences"])),
+                "ratings": int(len(tables["ratings"])),
+            },
+            "files": files,
+            "blobs": {"count": len(blobs),
+                      "sha256_of_list": sha256_bytes("\n".join(blobs).encode())},
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, default=str))
+        _fsync_dir(tmp)
+        os.rename(tmp, final)  # the atomic step: before it nothing is visible, after it all is
+        _fsync_dir(store.snapshots_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    with store.write() as con:
+        con.execute("INSERT OR REPLACE INTO snapshots VALUES (?, ?, ?, ?)",
+                    [version, parent, manifest["created_at"], json.dumps(manifest, default=str)])
+    return manifest
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _read_tables(store: Store, class_name: str | None) -> dict[str, pd.DataFrame]:
+    cls = "AND class = ?" if class_name else ""
+    params = [class_name] if class_name else []
+    with store.read() as con:
+        con.execute("BEGIN TRANSACTION")  # one consistent view of every table
+        out = {"objects": con.execute(TABLE_QUERIES["objects"].format(cls=cls), params).df()}
+        con.register("obj", out["objects"])
+        for name, sql in TABLE_QUERIES.items():
+            if name != "objects":
+                out[name] = con.execute(sql).df()
+        con.execute("COMMIT")
+    return out
+
+
+@dataclass
+class Snapshot:
+    """A verified, read-only snapshot; tables load lazily as DataFrames."""
+    version: str
+    path: Path
+    manifest: dict
+    store: Store
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def table(self, name: str) -> pd.DataFrame:
+        if name not in self._cache:
+            file = f"{name}.parquet"
+            if file not in self.manifest["files"]:
+                raise KeyError(f"snapshot {self.version} has no table {name!r}; it has "
+                               f"{sorted(f.removesuffix('.parquet') for f in self.manifest['files'])}")
+            self._cache[name] = pd.read_parquet(self.path / file)
+        return self._cache[name].copy()
+
+    @property
+    def tables(self) -> list[str]:
+        return sorted(f.removesuffix(".parquet") for f in self.manifest["files"])
+
+    def blob(self, digest: str) -> bytes:
+        return self.store.get_blob(digest, verify=True)
+
+    @cached_property
+    def labels_wide(self) -> pd.DataFrame:
+        """object × attribute matrix of binarized labels (NaN where a tie was dropped)."""
+        return self.table("labels").pivot(index="object_id", columns="attribute", values="label")
+
+
+def load(version: str, store: Store | None = None) -> Snapshot:
+    """Open a snapshot after checking every file against the manifest's SHA-256."""
+    store = store or Store()
+    _check_version_name(version)
+    path = store.snapshots_dir / version
+    if not (path / MANIFEST).exists():
+        have = [m["version"] for m in list_versions(store)]
+        raise SnapshotError(f"snapshot {version!r} not found in {store.snapshots_dir}; "
+                            f"available: {have or 'none'}")
+    manifest = json.loads((path / MANIFEST).read_text())
+    for file, meta in manifest["files"].items():
+        f = path / file
+        if not f.exists():
+            raise ChecksumError(f"snapshot {version}: file {f} is missing")
+        digest = sha256_file(f)
+        if digest != meta["sha256"]:
+            raise ChecksumError(f"snapshot {version}: checksum mismatch in {f} "
+                                f"(expected sha256 {meta['sha256']}, found {digest}); "
+                                f"the snapshot was modified or corrupted")
+    return Snapshot(version, path, manifest, store)
+
+
+def diff(store: Store, old: str, new: str) -> dict:
+    """Objects and annotations added or removed between two versions."""
+    a, b = load(old, store), load(new, store)
+    out = {}
+    for name, key in (("objects", ["object_id"]), ("sentences", ["response_id"]),
+                      ("ratings", ["response_id", "attribute"])):
+        ka = set(map(tuple, a.table(name)[key].to_numpy()))
+        kb = set(map(tuple, b.table(name)[key].to_numpy()))
+        out[name] = {"added": len(kb - ka), "removed": len(ka - kb)}
+    la = a.table("labels").set_index(["object_id", "attribute"])["label"]
+    lb = b.table("labels").set_index(["object_id", "attribute"])["label"]
+    common = la.index.intersection(lb.index)
+    out["labels_changed"] = int((la[common] != lb[common]).sum())
+    oa, ob = set(a.table("objects")["object_id"]), set(b.table("objects")["object_id"])
+    out["objects_added_ids"] = sorted(ob - oa)[:20]
+    out["objects_removed_ids"] = sorted(oa - ob)[:20]
+    return out

@@ -1,0 +1,40 @@
+"""Shared fixtures. Reference data comes from ../shared (never copied into the repository)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+AMT_DIR = SHARED / "amt"
+FIXTURE_V2 = SHARED / "fixtures" / "shapenet" / "v2"
+
+
+def require_shared(path: Path = SHARED) -> Path:
+    if not path.exists():
+        pytest.skip(f"reference data {path} is absent (it lives beside the checkout in ../shared; "
+                    f"CI always has it)")
+    return path
+
+
+@pytest.fixture
+def store(tmp_path):
+    from dataset.store import Store
+    return Store(tmp_path / "store")
+
+
+def run_cli(module: str, *args: str, store=None, env=None, check=False, timeout=300):
+    """Run `python -m module args…` the way a user would, returning the CompletedProcess."""
+    full_env = {**os.environ, **(env or {})}
+    if store is not None:
+        full_env["GBEO_STORE"] = str(store.root)
+    proc = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=full_env,
+                          capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{module} {args} failed ({proc.returncode}):\n{proc.stdout}\n"
+                             f"{proc.stderr}")
+    return proc
