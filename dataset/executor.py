@@ -1,0 +1,145 @@
+"""One interface for running per-item work: a local process pool by default, Ray for clusters.
+
+Workers only compute; they never touch the store. Results stream back to the calling process,
+which writes them in small committed batches, so stopping a job (Ctrl-C, a crash, a killed node)
+loses only the items in flight, and a rerun skips what is already stored.
+"""
+from __future__ import annotations
+
+import os
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+from tqdm import tqdm
+
+
+@dataclass
+class Outcome:
+    key: Any
+    result: Any = None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def _call(fn: Callable, key: Any, arg: Any) -> Outcome:
+    try:
+        return Outcome(key, fn(arg))
+    except Exception as exc:  # a bad item is reported, the job goes on
+        return Outcome(key, error=f"{type(exc).__name__}: {exc}")
+
+
+class LocalExecutor:
+    """A process pool (or in-process when workers == 1, which is easiest to debug)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None, max_in_flight: int | None = None):
+        self.workers = workers or max(1, min(os.cpu_count() or 1, 8))
+        self.max_in_flight = max_in_flight or self.workers * 4
+
+    def map(self, fn: Callable, items: Iterable[tuple[Any, Any]], total: int | None = None,
+            desc: str = "") -> Iterator[Outcome]:
+        bar = tqdm(total=total, desc=desc, unit="item", disable=None)
+        try:
+            if self.workers == 1:
+                for key, arg in items:
+                    yield _call(fn, key, arg)
+                    bar.update()
+                return
+            with ProcessPoolExecutor(self.workers) as pool:
+                pending = set()
+                it = iter(items)
+                exhausted = False
+                while pending or not exhausted:
+                    while not exhausted and len(pending) < self.max_in_flight:
+                        try:
+                            key, arg = next(it)
+                        except StopIteration:
+                            exhausted = True
+                            break
+                        pending.add(pool.submit(_call, fn, key, arg))
+                    if not pending:
+                        break
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        yield f.result()
+                        bar.update()
+        finally:
+            bar.close()
+
+
+class RayExecutor:
+    """Ray tasks; `address=None` starts (or joins) a local Ray, e.g. `ray.init(num_cpus=2)`."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None,
+                 max_in_flight: int = 64):
+        try:
+            import ray
+        except ImportError as exc:
+            raise RuntimeError("the Ray executor needs the optional extra: "
+                               "pip install -e '.[distributed]'") from exc
+        self.ray = ray
+        if not ray.is_initialized():
+            kwargs = {"address": address} if address else {"num_cpus": num_cpus}
+            ray.init(include_dashboard=False, ignore_reinit_error=True,
+                     log_to_driver=False, **kwargs)
+        self.max_in_flight = max_in_flight
+        self._remote = ray.remote(_call)
+
+    def map(self, fn: Callable, items: Iterable[tuple[Any, Any]], total: int | None = None,
+            desc: str = "") -> Iterator[Outcome]:
+        ray = self.ray
+        fn_ref = ray.put(fn)
+        bar = tqdm(total=total, desc=desc, unit="item", disable=None)
+        pending: list = []
+        keys: dict = {}
+        it = iter(items)
+        exhausted = False
+        try:
+            while pending or not exhausted:
+                while not exhausted and len(pending) < self.max_in_flight:
+                    try:
+                        key, arg = next(it)
+                    except StopIteration:
+                        exhausted = True
+                        break
+                    ref = self._remote.remote(fn_ref, key, arg)
+                    keys[ref] = key
+                    pending.append(ref)
+                if not pending:
+                    break
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    key = keys.pop(ref)
+                    try:
+                        yield ray.get(ref)
+                    except Exception:  # the worker itself died
+                        yield Outcome(key, error=f"ray task failed: {traceback.format_exc(limit=1)}")
+                    bar.update()
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            bar.close()
+
+
+def make_executor(name: str = "local", workers: int | None = None,
+                  ray_address: str | None = None) -> LocalExecutor | RayExecutor:
+    if name == "local":
+        return LocalExecutor(workers)
+    if name == "ray":
+        return RayExecutor(ray_address, num_cpus=workers)
+    raise ValueError(f"unknown executor {name!r}; expected 'local' or 'ray'")
+
+
+def add_executor_arguments(parser) -> None:
+    parser.add_argument("--executor", choices=["local", "ray"], default="local",
+                        help="local process pool (default) or Ray")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes / Ray CPUs")
+    parser.add_argument("--ray-address", default=None, help="Ray cluster address (ray://…)")
