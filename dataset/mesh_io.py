@@ -1,0 +1,465 @@
+"""Find mesh files, load them defensively, and encode them for content-addressed storage.
+
+Loading policy (why it is not just ``trimesh.load``):
+
+* trimesh is called with ``process=False``. Its default processing merges vertices within a
+  tolerance and (with validation) drops degenerate and duplicate faces and faces touching NaN
+  vertices — that would hide exactly what curation must report, and change geometry silently.
+* With ``process=False`` trimesh splits OBJ vertices per (position, normal, uv) corner and per
+  group/material, so every hard edge or group border becomes a seam. We undo that by welding
+  corners whose positions are *bit-identical* (no tolerance): geometry, face order and face count
+  are untouched, only indexing changes. Vertices are the referenced positions, in order of first
+  use; ``-0.0`` is stored as ``0.0``. STL soups get their connectivity back the same way.
+* trimesh returns empty or partial geometry for many broken files without complaint, so the result
+  is verified: finite 3-D coordinates, in-range faces, and — where the format declares counts
+  (OBJ face statements, OFF and PLY headers, binary STL size) — no fewer faces than declared.
+* Scenes (OBJ groups, glTF nodes) are flattened into one mesh in world coordinates.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import warnings
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from trimesh.resolvers import FilePathResolver
+
+from dataset.schema import class_for_synset, class_names, get_class
+
+log = logging.getLogger(__name__)
+
+# Extension -> trimesh file type. Kept explicit: these are the formats we test and verify.
+MESH_SUFFIXES = {".obj": "obj", ".off": "off", ".ply": "ply", ".stl": "stl",
+                 ".glb": "glb", ".gltf": "gltf"}
+DEFAULT_MAX_BYTES = 200 * 2**20
+LAYOUTS = ("shapenet", "files")
+_SYNSET = re.compile(r"^\d{8}$")
+_TEXT_FORMATS = {"obj", "off", "gltf"}
+# Leading bytes of common non-mesh files, to say what a misnamed file really is.
+_MAGIC = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
+          (b"PK\x03\x04", "a ZIP archive"), (b"%PDF", "a PDF document"),
+          (b"\x1f\x8b", "a gzip archive"), (b"glTF", "a GLB file"), (b"ply\n", "a PLY file"),
+          (b"ply\r\n", "a PLY file"))
+_MAGIC_FORMAT = {"a GLB file": "glb", "a PLY file": "ply"}
+
+
+class MeshLoadError(Exception):
+    """A file that cannot become a mesh; ``str()`` names the file and the reason."""
+
+    def __init__(self, path: Path | str, reason: str):
+        super().__init__(f"{path}: {reason}")
+        self.path = Path(path)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class MeshSource:
+    """One mesh file to import. ``layout`` is "shapenet_v1", "shapenet_v2" or "files"."""
+
+    object_id: str
+    class_name: str
+    path: Path
+    layout: str
+
+
+@dataclass(frozen=True)
+class LoadedMesh:
+    vertices: np.ndarray  # float64 (V, 3), finite, unique positions
+    faces: np.ndarray  # int64 (F, 3), indices into vertices
+    path: Path  # the source file as given (not symlink-resolved)
+    file_type: str
+
+
+SkipHandler = Callable[[Path, str], None]
+
+
+def _log_skip(path: Path, reason: str) -> None:
+    log.warning("skipped %s: %s", path, reason)
+
+
+# ---------------------------------------------------------------------------------- discovery
+
+def discover(root: Path, layout: str, class_name: str | None = None, *,
+             on_skip: SkipHandler | None = None) -> Iterator[MeshSource]:
+    """Yield the meshes under ``root`` in a stable (sorted) order.
+
+    Bad arguments raise ``ValueError``/``KeyError`` now, not at the first ``next()``. Things found
+    but not importable (unknown synsets, model folders without a model file, symlinked folders)
+    go to ``on_skip(path, reason)`` (default: a logged warning) so one bad entry never stops a scan.
+    For "shapenet", ``class_name`` optionally restricts to that class's synset.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"{root}: import root is not a directory")
+    skip = on_skip or _log_skip
+    if layout == "shapenet":
+        return _discover_shapenet(root, class_name, skip)
+    if layout == "files":
+        if class_name is None:
+            raise ValueError(f"{root}: layout 'files' needs class_name (loose files carry no "
+                             f"class); expected one of {class_names()}")
+        get_class(class_name)
+        return _discover_files(root, class_name, skip)
+    raise ValueError(f"{root}: unknown layout {layout!r}; expected one of {list(LAYOUTS)}")
+
+
+def _discover_shapenet(root: Path, class_name: str | None,
+                       skip: SkipHandler) -> Iterator[MeshSource]:
+    want = get_class(class_name).shapenet_synset if class_name else None
+    if _SYNSET.match(root.name):
+        synset_dirs = [root]
+        if want and root.name != want:
+            raise ValueError(f"{root}: synset folder {root.name} is not class {class_name!r} "
+                             f"(synset {want})")
+    else:
+        synset_dirs = sorted(d for d in root.iterdir() if d.is_dir() and _SYNSET.match(d.name))
+        if not synset_dirs:
+            raise ValueError(
+                f"{root}: no ShapeNet synset folders (8-digit names such as 02691156); expected "
+                "<synset>/<model_id>/model.obj (v1) or <synset>/<model_id>/models/"
+                "model_normalized.obj (v2), with root the folder holding the synsets or a synset")
+    return _walk_synsets(synset_dirs, want, skip)
+
+
+def _walk_synsets(synset_dirs: list[Path], want: str | None,
+                  skip: SkipHandler) -> Iterator[MeshSource]:
+    for synset_dir in synset_dirs:
+        if want and synset_dir.name != want:
+            continue
+        cls = class_for_synset(synset_dir.name)
+        if cls is None:
+            skip(synset_dir, f"unknown synset {synset_dir.name}: no class in the schema has it "
+                             f"(classes: {class_names()})")
+            continue
+        for model_dir in sorted(p for p in synset_dir.iterdir() if p.is_dir()):
+            v2 = model_dir / "models" / "model_normalized.obj"
+            v1 = model_dir / "model.obj"
+            # A symlink counts as present even if broken: load_mesh then says what is wrong.
+            if v2.is_file() or v2.is_symlink():
+                yield MeshSource(model_dir.name, cls.name, v2, "shapenet_v2")
+            elif v1.is_file() or v1.is_symlink():
+                yield MeshSource(model_dir.name, cls.name, v1, "shapenet_v1")
+            else:
+                skip(model_dir, "model folder has neither model.obj (ShapeNet v1) nor "
+                                "models/model_normalized.obj (ShapeNet v2)")
+
+
+def _discover_files(root: Path, class_name: str, skip: SkipHandler) -> Iterator[MeshSource]:
+    found: list[Path] = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        here = Path(dirpath)
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for d in dirnames:
+            if (here / d).is_symlink():
+                skip(here / d, "symlinked folder not followed")
+        found += [here / f for f in sorted(filenames)
+                  if not f.startswith(".") and Path(f).suffix.lower() in MESH_SUFFIXES]
+    # The id is the path relative to root without its extension: stable as files are added
+    # elsewhere, and just the stem for a flat folder. Only same-folder same-stem files
+    # (chair.obj + chair.ply) keep their extension to stay distinct.
+    stems = [p.relative_to(root).with_suffix("").as_posix() for p in found]
+    clashes = {s for s, n in Counter(stems).items() if n > 1}
+    for path, stem in zip(found, stems):
+        object_id = path.relative_to(root).as_posix() if stem in clashes else stem
+        yield MeshSource(object_id, class_name, path, "files")
+
+
+# ------------------------------------------------------------------------------------ loading
+
+class _RootedResolver(FilePathResolver):
+    """Serve a mesh's side files (glTF buffers) only from inside the import root, within budget."""
+
+    def __init__(self, source: Path, root: Path, budget: int):
+        super().__init__(str(source))
+        self.root, self.budget, self.problems = root, budget, []
+
+    def absolute(self, name: str) -> Path:
+        path = (Path(self.parent) / name.strip()).resolve()
+        if not path.is_relative_to(self.root):
+            self.problems.append(f"references '{name}', which resolves outside the import root "
+                                 f"{self.root}")
+            raise ValueError(self.problems[-1])
+        return path
+
+    def get(self, name: str) -> bytes:
+        path = self.absolute(name)
+        size = path.stat().st_size
+        if size > self.budget:
+            self.problems.append(f"referenced file '{name}' pushes the total over the size limit")
+            raise ValueError(self.problems[-1])
+        self.budget -= size
+        return path.read_bytes()
+
+    def namespaced(self, namespace: str) -> _RootedResolver:
+        child = _RootedResolver(Path(self.parent) / namespace, self.root, self.budget)
+        child.problems = self.problems
+        return child
+
+
+def load_mesh(path: Path, root: Path, max_bytes: int = DEFAULT_MAX_BYTES) -> LoadedMesh:
+    """Load one file as a single triangle mesh, or raise ``MeshLoadError`` saying why not.
+
+    ``path`` may be relative to ``root``. It must resolve (symlinks followed) inside ``root``,
+    and files over ``max_bytes`` are refused before anything is read.
+    """
+    root_r = Path(root).resolve()
+    given = Path(path) if Path(path).is_absolute() else Path(root) / path
+    resolved = given.resolve()
+    if not resolved.is_relative_to(root_r):
+        raise MeshLoadError(given, f"resolves to {resolved}, outside the import root {root_r}")
+    if not resolved.exists():
+        raise MeshLoadError(given, "broken symbolic link" if given.is_symlink()
+                            else "file does not exist")
+    if not resolved.is_file():
+        raise MeshLoadError(given, "not a regular file")
+    file_type = MESH_SUFFIXES.get(resolved.suffix.lower())
+    if file_type is None:
+        raise MeshLoadError(given, f"unsupported extension '{resolved.suffix}'; expected one of "
+                                   f"{sorted(MESH_SUFFIXES)}")
+    size = resolved.stat().st_size
+    if size == 0:
+        raise MeshLoadError(given, "empty file (0 bytes)")
+    if size > max_bytes:
+        raise MeshLoadError(given, f"file is {size:,} bytes ({size / 2**20:.1f} MiB), over the "
+                                   f"limit of {max_bytes:,} bytes (max_bytes); not loaded")
+    with open(resolved, "rb") as f:
+        data = f.read(max_bytes + 1)  # the file may have grown since stat()
+    if len(data) > max_bytes:
+        raise MeshLoadError(given, f"file grew past the {max_bytes}-byte limit while being read")
+    try:
+        vertices, faces = _parse(data, file_type, resolved, root_r, max_bytes - len(data))
+    except _Bad as e:
+        raise MeshLoadError(given, str(e)) from None
+    return LoadedMesh(vertices, faces, given, file_type)
+
+
+class _Bad(Exception):
+    """Internal: a reason a file is not a usable mesh (wrapped into MeshLoadError)."""
+
+
+def _parse(data: bytes, file_type: str, resolved: Path, root: Path,
+           budget: int) -> tuple[np.ndarray, np.ndarray]:
+    _precheck(data, file_type)
+    resolver = _RootedResolver(resolved.parent, root, budget)
+    kwargs = {"skip_materials": True} if file_type == "obj" else {}
+    name = file_type.upper()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            scene = trimesh.load_scene(io.BytesIO(data), file_type=file_type, resolver=resolver,
+                                       process=False, **kwargs)
+    except Exception as e:  # trimesh raises many types for bad input
+        if resolver.problems:
+            raise _Bad(resolver.problems[0]) from None
+        detail = str(e) or "no details"
+        if isinstance(e, IndexError):
+            detail = f"a face refers to a vertex that does not exist ({detail})"
+        raise _Bad(f"could not be read as {name} ({type(e).__name__}: {detail}); "
+                   "the file is truncated, corrupt or not a mesh") from None
+    if resolver.problems:
+        raise _Bad(resolver.problems[0])
+    meshes = [g for g in scene.geometry.values() if isinstance(g, trimesh.Trimesh)]
+    for g in meshes:
+        if g.vertices.ndim != 2 or g.vertices.shape[1] != 3:
+            raise _Bad(f"vertices have {g.vertices.shape[1:]} coordinates, expected 3 "
+                       "(truncated or malformed vertex data)")
+        bad = int((~np.isfinite(g.vertices)).any(axis=1).sum())
+        if bad:
+            raise _Bad(f"{bad} of {len(g.vertices)} vertices have NaN or infinite coordinates")
+    _verify_counts(data, file_type, meshes)
+    corners = _world_corners(scene)
+    if len(corners) == 0:
+        other = sorted({type(g).__name__ for g in scene.geometry.values()} - {"Trimesh"})
+        raise _Bad(f"no triangle faces found (only {', '.join(other)})" if other else
+                   f"no vertices or faces found; not a {name} mesh or nothing in it")
+    if not np.isfinite(corners).all():
+        raise _Bad("scene transforms produce NaN or infinite coordinates")
+    return _weld(corners)
+
+
+def _precheck(data: bytes, file_type: str) -> None:
+    """Catch misnamed and truncated files that trimesh would read as empty or partial."""
+    head = data[:65536]
+    what = next((w for magic, w in _MAGIC if data.startswith(magic)), None)
+    if what and _MAGIC_FORMAT.get(what) != file_type:
+        raise _Bad(f"content is {what}, not {file_type.upper()} mesh data")
+    if file_type in _TEXT_FORMATS and b"\0" in head:
+        raise _Bad(f"contains binary data, but {file_type.upper()} is a text format")
+    if file_type == "obj":
+        if not re.search(rb"(?m)^[ \t]*(v|f)[ \t]", data):
+            raise _Bad("no vertex ('v') or face ('f') statements; not an OBJ file")
+        _check_obj_complete(data)
+    if file_type == "gltf":
+        try:
+            doc = json.loads(data)
+        except ValueError as e:
+            raise _Bad(f"not valid glTF JSON ({e}); truncated or not a glTF file") from None
+        if not isinstance(doc, dict) or "asset" not in doc:
+            raise _Bad("JSON without a glTF 'asset' entry; not a glTF file")
+    if file_type == "stl":
+        count = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
+        if count >= 0 and len(data) == 84 + 50 * count:
+            return  # a consistent binary STL
+        if not data.lstrip().startswith(b"solid"):
+            raise _Bad(f"not an STL file: as binary STL it declares {max(count, 0)} triangles "
+                       f"({84 + 50 * max(count, 0)} bytes) but has {len(data)} bytes, and it "
+                       "does not start with 'solid' (ASCII STL); truncated or not an STL")
+        if b"endsolid" not in data[-4096:]:
+            raise _Bad("ASCII STL does not end with 'endsolid': the file is truncated")
+
+
+_OBJ_REF = rb"-?\d+(/-?\d+(/-?\d+)?|//-?\d+)?"  # v, v/vt, v/vt/vn or v//vn
+_OBJ_LAST_LINE = {  # statement -> pattern of its arguments, for the unterminated last line
+    b"v": rb"(\S+\s+){2,6}\S+", b"vn": rb"\S+\s+\S+\s+\S+", b"vt": rb"\S+(\s+\S+){0,2}",
+    b"f": rb"%s(\s+%s){2,}" % (_OBJ_REF, _OBJ_REF), b"l": rb"-?\d+(/-?\d*)?(\s+-?\d+(/-?\d*)?)+",
+}
+# assimp (which wrote ShapeNet v2) announces each mesh: "# Mesh 'name' with 24 faces".
+_ASSIMP_MESH = re.compile(rb"(?m)^# Mesh '[^'\n]*' with (\d+) faces")
+
+
+def _count_lines(keyword: bytes, data: bytes) -> int:
+    """Statements starting with ``keyword`` (a regex), without building a list of matches."""
+    return sum(1 for _ in re.finditer(rb"(?m)^[ \t]*%s[ \t]" % keyword, data))
+
+
+def _check_obj_complete(data: bytes) -> None:
+    """Detect an OBJ cut short; a cut exactly at a line end is undetectable in general."""
+    declared = sum(int(n) for n in _ASSIMP_MESH.findall(data))
+    if declared:
+        written = _count_lines(rb"[flp]", data)
+        if written < declared:
+            raise _Bad(f"only {written} of the {declared} faces its 'Mesh ... with N faces' "
+                       "comments announce are present: the file is truncated")
+    if data.endswith((b"\n", b"\r")):
+        return
+    last = data.rsplit(b"\n", 1)[-1].strip()
+    keyword, *args = re.split(rb"\s+", last, maxsplit=1)
+    pattern = _OBJ_LAST_LINE.get(keyword)
+    if pattern is not None and not re.fullmatch(pattern, b"".join(args)):
+        raise _Bad(f"the last line {last[:60]!r} is an incomplete statement with no line end: "
+                   "the file is truncated")
+
+
+def _verify_counts(data: bytes, file_type: str, meshes: list[trimesh.Trimesh]) -> None:
+    """Compare what trimesh returned against counts the file itself declares."""
+    got = sum(len(m.faces) for m in meshes)  # polygons become >= 1 triangle each
+    declared = None
+    if file_type == "obj":
+        declared = _count_lines(rb"f", data)
+        label = "face statements"
+    elif file_type in ("off", "ply"):
+        declared = _header_faces(data, file_type)
+        label = "faces declared in the header"
+    if declared is not None and got < declared:
+        raise _Bad(f"only {got} triangles read from {declared} {label}: the file is truncated "
+                   "or has malformed face records")
+
+
+def _header_faces(data: bytes, file_type: str) -> int | None:
+    head = data[:65536]
+    if file_type == "ply":
+        m = re.search(rb"(?m)^element face (\d+)", head.split(b"end_header")[0])
+        return int(m.group(1)) if m else None
+    tokens = re.sub(rb"#[^\n]*", b"", head).split()
+    if len(tokens) >= 4 and tokens[0].endswith(b"OFF"):
+        try:
+            return int(tokens[2])
+        except ValueError:
+            return None
+    return None
+
+
+def _world_corners(scene: trimesh.Scene) -> np.ndarray:
+    """Triangle corner positions, (3F, 3), of every mesh instance in world coordinates."""
+    parts = []
+    for node in scene.graph.nodes_geometry:
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry.get(geom_name)
+        if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
+            if geom.faces.min() < 0 or geom.faces.max() >= len(geom.vertices):
+                raise _Bad("a face refers to a vertex that does not exist")
+            points = trimesh.transform_points(geom.vertices, transform)
+            parts.append(points[geom.faces].reshape(-1, 3))
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
+def weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices at bit-identical positions and drop unreferenced ones; faces unchanged.
+
+    Geometry-preserving, unlike a tolerance merge: only the indexing changes.
+    """
+    return _weld(np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
+                 .reshape(-1, 3))
+
+
+def _weld(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge bit-identical corner positions; vertices keep their order of first use."""
+    corners = np.ascontiguousarray(corners, dtype="<f8") + 0.0  # -0.0 -> 0.0
+    keys = corners.view(np.dtype((np.void, 24))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return corners[first[order]], rank[inverse.ravel()].reshape(-1, 3).astype(np.int64)
+
+
+# -------------------------------------------------------------------------- identity & storage
+
+_PACK_VERSION = 1
+
+
+def _canonical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"expected vertices (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integers, got {f.dtype}")
+    return (np.ascontiguousarray(v, dtype="<f8") + 0.0, np.ascontiguousarray(f, dtype="<i8"))
+
+
+def mesh_checksum(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """sha256 hex of the mesh exactly as stored: shapes, float64 vertices, int64 faces, all LE.
+
+    ``pack_mesh`` is lossless, so a mesh and its unpacked copy have the same checksum.
+    """
+    v, f = _canonical(vertices, faces)
+    h = hashlib.sha256(b"mesh-v1")
+    h.update(np.array([*v.shape, *f.shape], dtype="<i8").tobytes())
+    h.update(v.tobytes())
+    h.update(f.tobytes())
+    return h.hexdigest()
+
+
+def pack_mesh(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """Compressed npz bytes; float64/int64 are kept so the checksum survives a round trip."""
+    v, f = _canonical(vertices, faces)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, version=np.array(_PACK_VERSION), vertices=v, faces=f)
+    return buf.getvalue()
+
+
+def unpack_mesh(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of ``pack_mesh``; raises ``ValueError`` on bytes that are not a packed mesh."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            version, v, f = int(z["version"]), z["vertices"], z["faces"]
+    except Exception as e:
+        raise ValueError(f"not a packed mesh ({type(e).__name__}: {e})") from None
+    if version != _PACK_VERSION:
+        raise ValueError(f"packed mesh version {version}, expected {_PACK_VERSION}")
+    if v.dtype != np.float64 or f.dtype != np.int64:
+        raise ValueError(f"packed mesh has dtypes {v.dtype}/{f.dtype}, expected float64/int64")
+    v, f = _canonical(v, f)
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError("packed mesh has face indices outside its vertex array")
+    return v, f
