@@ -43,6 +43,37 @@ def _snapshot(args) -> int:
     return 0
 
 
+def _import_meshes(args) -> int:
+    from dataset.executor import make_executor
+    from dataset.ingest import import_meshes
+    store = open_store(args)
+    report = import_meshes(store, args.path, args.layout, args.class_name,
+                           max_bytes=int(args.max_mb * 2**20),
+                           executor=make_executor(args.executor, args.workers, args.ray_address),
+                           up=args.up, front=args.front)
+    print(report.summary())
+    return 0
+
+
+def _curate(args) -> int:
+    from dataset import curate_cli
+    store = open_store(args)
+    if args.accept or args.reject:
+        ids = args.accept or args.reject
+        status = "accepted" if args.accept else "rejected"
+        n = curate_cli.decide(store, ids, status, args.curator, args.reason)
+        print(f"{status} {n} objects as {args.curator}")
+        return 0
+    if args.list == "flagged":
+        print_table(curate_cli.flagged_checks(store, args.class_name))
+    else:
+        cls = "WHERE class = ?" if args.class_name else ""
+        print_table(store.df(f"SELECT class, status, count(*) AS objects FROM objects {cls} "
+                             f"GROUP BY ALL ORDER BY ALL",
+                             [args.class_name] if args.class_name else []))
+    return 0
+
+
 def _sql(args) -> int:
     store = open_store(args)
     try:
@@ -75,6 +106,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--class", dest="class_name", default=None, help="freeze one class only")
     s.set_defaults(func=_snapshot)
 
+    from dataset.executor import add_executor_arguments
+    s = sub.add_parser("import-meshes", help="ingest ShapeNet folders or loose mesh files")
+    s.add_argument("path")
+    s.add_argument("--layout", choices=["shapenet", "files"], required=True)
+    s.add_argument("--class", dest="class_name", default=None,
+                   help="class of loose files (required for --layout files); filter for shapenet")
+    s.add_argument("--max-mb", type=float, default=200.0, help="refuse larger files unread")
+    s.add_argument("--up", default="+y", help="up axis of loose files (default +y)")
+    s.add_argument("--front", default="-z", help="front axis of loose files (default -z)")
+    add_executor_arguments(s)
+    s.set_defaults(func=_import_meshes)
+
+    s = sub.add_parser("curate", help="list automatic check results, accept or reject objects")
+    s.add_argument("--list", choices=["flagged", "status"], default="status")
+    s.add_argument("--class", dest="class_name", default=None)
+    s.add_argument("--accept", nargs="+", metavar="OBJECT_ID")
+    s.add_argument("--reject", nargs="+", metavar="OBJECT_ID")
+    s.add_argument("--reason", default="")
+    s.add_argument("--curator", default="cli-curator")
+    s.set_defaults(func=_curate)
+
     s = sub.add_parser("sql", help="read-only SQL over the store and snapshots (v3.ratings)")
     s.add_argument("query")
     g = s.add_mutually_exclusive_group()
@@ -95,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (snapshot.SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
-            KeyError, ValueError) as exc:
+            KeyError, ValueError, PermissionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
 

@@ -41,7 +41,8 @@ CREATE TABLE IF NOT EXISTS objects (
     status_at     TIMESTAMP,
     created_at    TIMESTAMP NOT NULL DEFAULT current_timestamp,
     params        JSON,                      -- generator parameters (generated objects only)
-    true_scores   JSON                       -- ground-truth 1-5 scores (generated objects only)
+    true_scores   JSON,                      -- ground-truth 1-5 scores (generated objects only)
+    source_file_sha256 VARCHAR               -- bytes of the ingested file, to skip it on rerun
 );
 CREATE TABLE IF NOT EXISTS annotators (
     annotator_id VARCHAR PRIMARY KEY,
@@ -83,6 +84,7 @@ CREATE TABLE IF NOT EXISTS meshes (
     n_vertices  INTEGER NOT NULL,
     n_faces     INTEGER NOT NULL,
     blob        VARCHAR NOT NULL,
+    features    JSON,                        -- source-unit shape features for class outliers
     created_at  TIMESTAMP NOT NULL DEFAULT current_timestamp
 );
 CREATE TABLE IF NOT EXISTS curation_checks (

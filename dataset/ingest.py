@@ -1,0 +1,265 @@
+"""Mesh ingest: files → checked, canonical, normalized meshes stored once by content hash.
+
+Workers load, check and normalize; the calling process writes results in small transactions,
+so an interrupted import keeps what it finished and a rerun skips files whose bytes it has
+already ingested. A file that cannot become a mesh gets a per-file error in the report and
+nothing of it is stored.
+
+Status policy: the automatic checks only propose. An object whose blocking checks all pass is
+`accepted` by `auto-curation`; otherwise it is `pending` for a curator. `non_watertight` is
+informational (the voxelizer handles triangle soups, and most ShapeNet models are soups). A
+curator's decision on a mesh is kept when the same mesh is ingested again.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from dataset.curation import CurationConfig, class_outliers, run_checks, shape_features
+from dataset.executor import LocalExecutor
+from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
+from dataset.geometry.normalize import normalize
+from dataset.mesh_io import (DEFAULT_MAX_BYTES, MeshLoadError, discover, load_mesh,
+                             mesh_checksum, pack_mesh)
+from dataset.store import Store, atomic_write_bytes, sha256_file
+
+AUTO = "auto-curation"
+INFORMATIONAL_CHECKS = {"non_watertight"}
+AUTO_DECIDERS = (AUTO, "import-amt", "build-demo", "build-amt-proxy")
+
+
+@dataclass
+class MeshImportReport:
+    root: str
+    layout: str
+    found: int = 0
+    ingested: int = 0
+    unchanged: int = 0
+    attached_to_annotated: int = 0
+    replaced_proxy: int = 0
+    flagged: int = 0
+    errors: list[tuple[str, str]] = field(default_factory=list)  # (path, reason)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        lines = [f"{self.found} mesh files under {self.root} ({self.layout}) in "
+                 f"{self.seconds:.1f}s: {self.ingested} ingested, {self.unchanged} unchanged, "
+                 f"{self.attached_to_annotated} attached to annotated objects, "
+                 f"{self.replaced_proxy} replaced proxies, {self.flagged} flagged for curation"]
+        if self.errors:
+            lines.append(f"{len(self.errors)} files refused:")
+            lines += [f"  {p}: {r}" for p, r in self.errors]
+        if self.skipped:
+            lines.append(f"{len(self.skipped)} paths skipped:")
+            lines += [f"  {p}: {r}" for p, r in self.skipped[:50]]
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class IngestTask:
+    object_id: str
+    class_name: str
+    path: str
+    root: str
+    rotation: tuple
+    max_bytes: int
+    curation: CurationConfig
+
+
+def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray,
+                 curation: CurationConfig = CurationConfig()) -> dict:
+    """Check the source geometry, then rotate into the canonical frame and normalize."""
+    checks = run_checks(vertices, faces, curation)
+    features = shape_features(vertices)
+    canonical = np.asarray(vertices, dtype=np.float64) @ np.asarray(rotation).T
+    normalized, transform = normalize(canonical)
+    faces = np.asarray(faces, dtype=np.int64)
+    return {
+        "checksum": mesh_checksum(normalized, faces),
+        "packed": pack_mesh(normalized, faces),
+        "n_vertices": int(len(normalized)), "n_faces": int(len(faces)),
+        "checks": [asdict(c) for c in checks],
+        "features": {k: (list(v) if isinstance(v, tuple) else v) for k, v in features.items()},
+        "transform": transform.tolist(),
+    }
+
+
+def _ingest_one(task: IngestTask) -> dict:
+    mesh = load_mesh(Path(task.path), Path(task.root), max_bytes=task.max_bytes)
+    return prepare_mesh(mesh.vertices, mesh.faces, np.array(task.rotation), task.curation)
+
+
+def _status_for(checks: list[dict]) -> tuple[str, str]:
+    blocking = [c for c in checks if c["flagged"] and c["name"] not in INFORMATIONAL_CHECKS]
+    if blocking:
+        return "pending", "flagged: " + "; ".join(c["reason"] for c in blocking)
+    return "accepted", "all automatic checks passed"
+
+
+def store_prepared(con, object_id: str, class_name: str, source: str, source_path: str,
+                   prepared: dict, blob: str, now: datetime, source_file_sha256: str | None = None,
+                   params: dict | None = None, true_scores: dict | None = None) -> str:
+    """Write one prepared mesh and its checks; returns what happened to the object."""
+    con.execute("INSERT OR IGNORE INTO meshes (checksum, n_vertices, n_faces, blob, features) "
+                "VALUES (?, ?, ?, ?, ?)", [prepared["checksum"], prepared["n_vertices"],
+                                           prepared["n_faces"], blob,
+                                           json.dumps(prepared["features"])])
+    row = con.execute("SELECT source, mesh_checksum, status, status_by FROM objects "
+                      "WHERE object_id = ?", [object_id]).fetchone()
+    status, reason = _status_for(prepared["checks"])
+    outcome = "new"
+    if row is None:
+        con.execute("""INSERT INTO objects (object_id, class, source, source_path, mesh_checksum,
+                       status, status_reason, status_by, status_at, params, true_scores,
+                       source_file_sha256) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)""",
+                    [object_id, class_name, source, source_path, prepared["checksum"], status,
+                     reason, AUTO, now, json.dumps(params) if params is not None else None,
+                     json.dumps(true_scores) if true_scores is not None else None,
+                     source_file_sha256])
+    else:
+        old_source, old_checksum, old_status, old_by = row
+        if old_checksum == prepared["checksum"]:
+            outcome = "unchanged"
+        elif old_source == "proxy" and source != "proxy":
+            outcome = "replaced_proxy"
+        elif old_checksum is None:
+            outcome = "attached"
+        keep_decision = old_checksum == prepared["checksum"] and old_by not in AUTO_DECIDERS
+        if keep_decision:
+            status, reason, by = old_status, None, old_by
+        else:
+            by = AUTO
+        con.execute("""UPDATE objects SET source = ?, source_path = ?, mesh_checksum = ?,
+                       source_file_sha256 = ?,
+                       status = ?, status_reason = coalesce(?, status_reason), status_by = ?,
+                       status_at = CASE WHEN ? THEN status_at ELSE ? END,
+                       params = coalesce(?, params), true_scores = coalesce(?, true_scores)
+                       WHERE object_id = ?""",
+                    [source, source_path, prepared["checksum"], source_file_sha256, status,
+                     reason, by, keep_decision, now,
+                     json.dumps(params) if params is not None else None,
+                     json.dumps(true_scores) if true_scores is not None else None, object_id])
+    con.execute("DELETE FROM curation_checks WHERE object_id = ? AND check_name NOT IN "
+                "('aspect_outlier', 'scale_outlier')", [object_id])
+    con.executemany("INSERT INTO curation_checks (object_id, mesh_checksum, check_name, score, "
+                    "threshold, flagged, reason) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    [[object_id, prepared["checksum"], c["name"], _finite(c["score"]),
+                      _finite(c["threshold"]), c["flagged"], c["reason"]]
+                     for c in prepared["checks"]])
+    return outcome
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def update_class_outliers(store: Store, classes: list[str]) -> int:
+    """Robust z-scores of aspect ratio and scale within each class; returns objects flagged."""
+    flagged = 0
+    with store.write() as con:
+        for cls in classes:
+            rows = con.execute("SELECT o.object_id, o.mesh_checksum, m.features FROM objects o "
+                               "JOIN meshes m ON m.checksum = o.mesh_checksum WHERE o.class = ?",
+                               [cls]).fetchall()
+            feats = {oid: json.loads(f) for oid, _, f in rows if f}
+            results = class_outliers(feats)
+            checksum = {oid: c for oid, c, _ in rows}
+            for oid, checks in results.items():
+                con.execute("DELETE FROM curation_checks WHERE object_id = ? AND check_name IN "
+                            "('aspect_outlier', 'scale_outlier')", [oid])
+                for c in checks:
+                    con.execute("INSERT INTO curation_checks (object_id, mesh_checksum, "
+                                "check_name, score, threshold, flagged, reason) "
+                                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                                [oid, checksum[oid], c.name, _finite(c.score),
+                                 _finite(c.threshold), c.flagged, c.reason])
+                bad = [c for c in checks if c.flagged]
+                if bad:
+                    flagged += 1
+                    con.execute("UPDATE objects SET status = 'pending', status_by = ?, "
+                                "status_reason = ? WHERE object_id = ? AND status_by = ?",
+                                [AUTO, "flagged: " + "; ".join(c.reason for c in bad), oid, AUTO])
+    return flagged
+
+
+def import_meshes(store: Store, root: str | Path, layout: str, class_name: str | None = None,
+                  max_bytes: int = DEFAULT_MAX_BYTES, executor=None, up: str = "+y",
+                  front: str = "-z", curation: CurationConfig = CurationConfig(),
+                  batch_size: int = 32) -> MeshImportReport:
+    """Ingest every mesh under `root`. Loose files default to ShapeNet's axes (+Y up, -Z front)."""
+    t0 = time.perf_counter()
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"{root}: no such folder")
+    if layout not in ("shapenet", "files"):
+        raise ValueError(f"--layout must be 'shapenet' or 'files', got {layout!r}")
+    report = MeshImportReport(str(root), layout)
+    skip = lambda p, r: report.skipped.append((str(p), r))  # noqa: E731
+    sources = list(discover(root, layout, class_name, on_skip=skip))
+    report.found = len(sources)
+    rotation = SOURCE_ROTATIONS["shapenet"] if layout == "shapenet" else axes_matrix(up, front)
+    source = "shapenet" if layout == "shapenet" else "files"
+    store.ensure_schema()
+    known = dict(store.df("SELECT source_path, source_file_sha256 FROM objects "
+                          "WHERE source_file_sha256 IS NOT NULL").values)
+    tasks, file_sha = [], {}
+    for s in sources:
+        try:
+            digest = sha256_file(s.path)
+        except OSError as exc:
+            report.errors.append((str(s.path), f"cannot read: {exc}"))
+            continue
+        if known.get(str(s.path)) == digest:
+            report.unchanged += 1
+            continue
+        file_sha[s.object_id] = digest
+        tasks.append(IngestTask(s.object_id, s.class_name, str(s.path), str(root),
+                                tuple(map(tuple, rotation)), max_bytes, curation))
+    executor = executor or LocalExecutor()
+    by_key = {t.object_id: t for t in tasks}
+    batch: list = []
+
+    def flush():
+        if not batch:
+            return
+        now = datetime.now(timezone.utc).replace(tzinfo=None)
+        blobs = [store.put_blob(r["packed"]) for _, r in batch]  # blobs first: rows point at them
+        with store.write() as con:
+            for (task, r), blob in zip(batch, blobs):
+                outcome = store_prepared(con, task.object_id, task.class_name, source, task.path,
+                                         r, blob, now, file_sha[task.object_id])
+                report.ingested += outcome != "unchanged"
+                report.unchanged += outcome == "unchanged"
+                report.attached_to_annotated += outcome == "attached"
+                report.replaced_proxy += outcome == "replaced_proxy"
+                report.flagged += _status_for(r["checks"])[0] == "pending"
+        batch.clear()
+
+    items = ((t.object_id, t) for t in tasks)
+    for out in executor.map(_ingest_one, items, total=len(tasks), desc="import meshes"):
+        task = by_key[out.key]
+        if not out.ok:
+            prefix = f"MeshLoadError: {task.path}: "
+            reason = out.error[len(prefix):] if out.error.startswith(prefix) else out.error
+            report.errors.append((task.path, reason))
+            continue
+        batch.append((task, out.result))
+        if len(batch) >= batch_size:
+            flush()
+    flush()
+    classes = sorted({t.class_name for t in tasks})
+    if classes:
+        report.flagged += update_class_outliers(store, classes)
+    report.errors.sort()
+    report.seconds = time.perf_counter() - t0
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%f")
+    atomic_write_bytes(store.reports_dir / f"import-meshes-{stamp}.json",
+                       json.dumps(asdict(report), indent=2).encode())
+    return report

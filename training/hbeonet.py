@@ -1,0 +1,294 @@
+"""HBEONet: one depth image -> the object's BEO coefficients (Burchfiel & Konidaris 2018).
+
+The target for a view is the projection of the object's *full* voxel grid onto its class's BEO
+subspace, so every view of an object regresses to the same point: the embedding the language
+grounding uses is viewpoint invariant even though each image shows only part of the object.
+
+Training is a plain loop (nanoGPT style): Adam on the MSE of per-coefficient standardised
+targets, early stopping on dev MSE, best weights kept. Standardisation lives in the model's
+buffers, so ``model(x)`` and :func:`predict` answer in BEO coefficient units and a checkpoint
+is self-contained. An optional auxiliary head regresses the viewpoint (sin/cos azimuth,
+elevation); knowing where the camera was is what lets the network "fill in" the unseen side.
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from training.preprocess import N_CHANNELS, preprocess_depth
+
+FORMAT = "hbeonet/1"
+
+
+@dataclass
+class HBEONetConfig:
+    # input (also the preprocessing, so query time matches training time)
+    image_size: int = 64
+    margin: float = 0.05
+    depth_scale: float = 0.5
+    # architecture
+    conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # one conv-BN-ReLU-maxpool stage each
+    fc_sizes: tuple[int, ...] = (512, 256)
+    dropout: float = 0.2
+    # optimisation
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    batch_size: int = 64
+    max_epochs: int = 100
+    patience: int = 10  # epochs without a dev improvement before stopping
+    view_loss_weight: float = 0.0  # > 0 adds the viewpoint head and its auxiliary loss
+    # system
+    seed: int = 0
+    device: str = "auto"  # "auto" -> cuda when available, else cpu
+    num_threads: int = 0  # torch CPU threads during fit; 0 leaves torch's setting alone
+    checkpoint_path: str | None = None
+    progress: bool = True  # tqdm bar per epoch
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" \
+        else torch.device(device)
+
+
+def encode_views(views: np.ndarray) -> np.ndarray:
+    """(N, 2) azimuth, elevation in degrees (the store's ``views`` table) -> (N, 3) targets.
+
+    sin/cos because azimuth wraps around (359 deg is next to 0 deg); elevation in radians.
+    """
+    v = np.radians(np.asarray(views, dtype=np.float64))
+    if v.ndim != 2 or v.shape[1] != 2:
+        raise ValueError(f"views must be (N, 2) azimuth, elevation in degrees, got {v.shape}")
+    return np.stack([np.sin(v[:, 0]), np.cos(v[:, 0]), v[:, 1]], axis=1).astype(np.float32)
+
+
+class HBEONet(nn.Module):
+    """Conv-BN-ReLU-maxpool stages, then fully connected layers, then k coefficients."""
+
+    def __init__(self, config: HBEONetConfig, n_outputs: int):
+        super().__init__()
+        c = config
+        if c.image_size % 2 ** len(c.conv_widths):
+            raise ValueError(f"image_size {c.image_size} must be divisible by "
+                             f"2**{len(c.conv_widths)} (one 2x pool per conv stage)")
+        self.config, self.n_outputs = c, int(n_outputs)
+        layers, width = [], N_CHANNELS
+        for w in c.conv_widths:
+            layers += [nn.Conv2d(width, w, 3, padding=1, bias=False), nn.BatchNorm2d(w),
+                       nn.ReLU(inplace=True), nn.MaxPool2d(2)]
+            width = w
+        self.conv = nn.Sequential(*layers)
+        # flatten (not global pooling): where the surface is in the crop *is* the shape
+        width *= (c.image_size // 2 ** len(c.conv_widths)) ** 2
+        fc = []
+        for f in c.fc_sizes:
+            fc += [nn.Linear(width, f), nn.ReLU(inplace=True), nn.Dropout(c.dropout)]
+            width = f
+        self.fc = nn.Sequential(*fc)
+        self.coef_head = nn.Linear(width, self.n_outputs)
+        self.view_head = nn.Linear(width, 3) if c.view_loss_weight > 0 else None
+        self.register_buffer("target_mean", torch.zeros(self.n_outputs))
+        self.register_buffer("target_std", torch.ones(self.n_outputs))
+
+    def forward_standardized(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Standardised coefficients (what the loss sees) and the viewpoint head's output."""
+        h = self.fc(self.conv(x).flatten(1))
+        return self.coef_head(h), (self.view_head(h) if self.view_head is not None else None)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_standardized(x)[0] * self.target_std + self.target_mean
+
+
+def _as_input(images: np.ndarray, config: HBEONetConfig) -> torch.Tensor:
+    """Raw depth (H, W) / (N, H, W) is preprocessed; an (N, 2, S, S) array is taken as is."""
+    a = np.asarray(images)
+    if a.ndim == 4:
+        want = (N_CHANNELS, config.image_size, config.image_size)
+        if a.shape[1:] != want:
+            raise ValueError(f"preprocessed images must be (N, {', '.join(map(str, want))}), "
+                             f"got {a.shape}")
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+    return torch.from_numpy(preprocess_depth(a, config.image_size, config.margin,
+                                             config.depth_scale))
+
+
+@contextlib.contextmanager
+def _reproducible(config: HBEONetConfig):
+    """Seed everything and ask for deterministic kernels, restoring global torch state after."""
+    saved = (torch.are_deterministic_algorithms_enabled(),
+             torch.is_deterministic_algorithms_warn_only_enabled(),
+             torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic,
+             torch.get_num_threads())
+    try:
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = False, True
+        if config.num_threads > 0:
+            torch.set_num_threads(config.num_threads)
+        yield
+    finally:
+        torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = saved[2:4]
+        torch.set_num_threads(saved[4])
+
+
+@torch.no_grad()
+def _dev_loss(model: HBEONet, x: torch.Tensor, z: torch.Tensor, batch_size: int) -> float:
+    model.eval()
+    total = 0.0
+    for i in range(0, len(x), batch_size):
+        pred, _ = model.forward_standardized(x[i:i + batch_size])
+        total += F.mse_loss(pred, z[i:i + batch_size], reduction="sum").item()
+    return total / z.numel()
+
+
+def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: np.ndarray,
+                dev_images: np.ndarray | None = None, dev_targets: np.ndarray | None = None,
+                train_views: np.ndarray | None = None, dev_views: np.ndarray | None = None,
+                log: Callable[[str], None] | None = print, meta: dict | None = None,
+                ) -> tuple[HBEONet, dict]:
+    """Train HBEONet; returns the model with the best dev weights restored, and the history.
+
+    Images are raw depth (preprocessed here) or already preprocessed (N, 2, S, S); targets are
+    (N, k) BEO coefficients; views are (N, 2) azimuth/elevation in degrees, needed iff
+    ``config.view_loss_weight > 0`` (``dev_views`` is accepted for symmetry; early stopping
+    watches the coefficient MSE only, the quantity the embedding is for). Without a dev set
+    training runs ``max_epochs`` and keeps the last weights. ``meta`` goes into checkpoints.
+    """
+    c, log = config, (log or (lambda _: None))
+    device = resolve_device(c.device)
+    y_tr = np.asarray(train_targets, dtype=np.float32)
+    if y_tr.ndim != 2:
+        raise ValueError(f"train_targets must be (N, k), got {y_tr.shape}")
+    use_views = c.view_loss_weight > 0
+    if use_views and train_views is None:
+        raise ValueError("view_loss_weight > 0 needs train_views (N, 2)")
+    has_dev = dev_images is not None and dev_targets is not None
+
+    with _reproducible(c):
+        # The preprocessed set is 32 KiB per 64x64 image, so it lives on the device whole.
+        x_tr = _as_input(train_images, c).to(device)
+        if len(x_tr) != len(y_tr):
+            raise ValueError(f"{len(x_tr)} train images but {len(y_tr)} targets")
+        mean, std = y_tr.mean(axis=0), y_tr.std(axis=0)
+        std = np.where(std > 1e-8, std, 1.0).astype(np.float32)
+        z_tr = torch.from_numpy((y_tr - mean) / std).to(device)
+        v_tr = torch.from_numpy(encode_views(train_views)).to(device) if use_views else None
+        if has_dev:
+            x_dev = _as_input(dev_images, c).to(device)
+            y_dev = np.asarray(dev_targets, dtype=np.float32)
+            if y_dev.shape != (len(x_dev), y_tr.shape[1]):
+                raise ValueError(f"dev_targets must be ({len(x_dev)}, {y_tr.shape[1]}), "
+                                 f"got {y_dev.shape}")
+            z_dev = torch.from_numpy((y_dev - mean) / std).to(device)
+
+        model = HBEONet(c, y_tr.shape[1]).to(device)
+        model.target_mean.copy_(torch.from_numpy(mean))
+        model.target_std.copy_(torch.from_numpy(std))
+        opt = torch.optim.Adam(model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        gen = torch.Generator().manual_seed(c.seed)  # shuffling independent of other RNG use
+        n = len(x_tr)
+        history = {"train_loss": [], "dev_loss": [], "seconds": [], "best_epoch": -1,
+                   "best_dev_loss": math.inf, "stopped_early": False}
+        best_state, bad_epochs = None, 0
+
+        for epoch in range(c.max_epochs):
+            t0 = time.perf_counter()
+            model.train()
+            perm = torch.randperm(n, generator=gen).to(device)
+            total = 0.0
+            for i in tqdm(range(0, n, c.batch_size), desc=f"epoch {epoch}", leave=False,
+                          disable=not c.progress):
+                idx = perm[i:i + c.batch_size]
+                pred, view = model.forward_standardized(x_tr[idx])
+                loss = F.mse_loss(pred, z_tr[idx])
+                if use_views:
+                    loss = loss + c.view_loss_weight * F.mse_loss(view, v_tr[idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.item() * len(idx)
+            history["train_loss"].append(total / n)
+            dev = _dev_loss(model, x_dev, z_dev, 4 * c.batch_size) if has_dev else math.nan
+            history["dev_loss"].append(dev)
+            history["seconds"].append(time.perf_counter() - t0)
+            log(f"epoch {epoch}: train {total / n:.4f}  dev {dev:.4f}  "
+                f"({history['seconds'][-1]:.1f}s)")
+
+            if not has_dev:
+                continue
+            if dev < history["best_dev_loss"]:
+                history["best_epoch"], history["best_dev_loss"], bad_epochs = epoch, dev, 0
+                best_state = copy.deepcopy(model.state_dict())
+                if c.checkpoint_path:
+                    save_model(c.checkpoint_path, model, {**(meta or {}), "epoch": epoch,
+                                                          "dev_loss": dev})
+            else:
+                bad_epochs += 1
+                if bad_epochs >= c.patience:
+                    history["stopped_early"] = True
+                    log(f"early stop at epoch {epoch}: no dev improvement for {c.patience} "
+                        f"epochs (best {history['best_dev_loss']:.4f} at epoch "
+                        f"{history['best_epoch']})")
+                    break
+
+        if best_state is not None:
+            model.load_state_dict(best_state)
+        elif c.checkpoint_path:
+            save_model(c.checkpoint_path, model, {**(meta or {}), "epoch": epoch})
+    model.eval()
+    return model, history
+
+
+@torch.no_grad()
+def predict(model: HBEONet, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
+    """(N, k) BEO coefficients for raw depth images or preprocessed (N, 2, S, S) inputs."""
+    x = _as_input(images, model.config)
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    out = [model(x[i:i + batch_size].to(device)).cpu() for i in range(0, len(x), batch_size)]
+    model.train(was_training)
+    return torch.cat(out).numpy() if out else np.zeros((0, model.n_outputs), np.float32)
+
+
+def save_model(path: str | os.PathLike, model: HBEONet, meta: dict | None = None) -> None:
+    """Self-contained checkpoint: weights, target mean/std, config and caller's ``meta``.
+
+    Written to a temporary file and renamed, so a reader never sees half a checkpoint.
+    ``meta`` must hold plain Python values (str, numbers, lists, dicts) for safe loading.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": FORMAT, "config": asdict(model.config), "n_outputs": model.n_outputs,
+               "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+               "target_mean": model.target_mean.cpu().tolist(),
+               "target_std": model.target_std.cpu().tolist(), "meta": dict(meta or {})}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(path: str | os.PathLike, device: str = "auto") -> tuple[HBEONet, dict]:
+    """Rebuild a saved HBEONet (eval mode, on ``device``) and return it with its meta."""
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not an {FORMAT} checkpoint (format={payload.get('format')})")
+    known = {f.name for f in fields(HBEONetConfig)}
+    cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()
+           if k in known}
+    model = HBEONet(HBEONetConfig(**cfg), payload["n_outputs"])
+    model.load_state_dict(payload["state_dict"])
+    return model.to(resolve_device(device)).eval(), payload["meta"]
