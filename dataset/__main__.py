@@ -74,6 +74,29 @@ def _curate(args) -> int:
     return 0
 
 
+def _process(args) -> int:
+    """voxelize / render: resumable jobs over every stored mesh lacking that output."""
+    from dataset import jobs
+    from dataset.executor import make_executor
+    store = open_store(args)
+    ex = make_executor(args.executor, args.workers, args.ray_address)
+    if args.command == "voxelize":
+        stats = jobs.voxelize_all(store, args.resolution, ex, args.class_name)
+    else:
+        cfg = jobs.RenderConfig(n_views=args.views, width=args.size, height=args.size,
+                                roll_jitter_deg=args.roll, seed=args.seed)
+        stats = jobs.render_all(store, cfg, ex, args.class_name)
+        if args.turntable:
+            shaded = jobs.render_shaded_all(store, jobs.ShadedConfig(k=args.turntable), ex,
+                                            args.class_name)
+            stats["errors"] += shaded["errors"]
+    print(f"{args.command}: {stats['done']} of {stats['todo']} objects done, "
+          f"{len(stats['errors'])} errors")
+    for oid, err in stats["errors"]:
+        print(f"  {oid}: {err}")
+    return 1 if stats["errors"] else 0
+
+
 def _sql(args) -> int:
     store = open_store(args)
     try:
@@ -126,6 +149,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--reason", default="")
     s.add_argument("--curator", default="cli-curator")
     s.set_defaults(func=_curate)
+
+    s = sub.add_parser("voxelize", help="solid occupancy grids for stored meshes (resumable)")
+    s.add_argument("--resolution", type=int, default=64)
+    s.add_argument("--class", dest="class_name", default=None)
+    add_executor_arguments(s)
+    s.set_defaults(func=_process)
+
+    s = sub.add_parser("render", help="depth views and shaded turntables (resumable)")
+    s.add_argument("--views", type=int, default=24, help="depth views per object")
+    s.add_argument("--size", type=int, default=128, help="image width and height")
+    s.add_argument("--roll", type=float, default=0.0, help="max random roll in degrees")
+    s.add_argument("--turntable", type=int, default=12, help="shaded views (0: none)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--class", dest="class_name", default=None)
+    add_executor_arguments(s)
+    s.set_defaults(func=_process)
 
     s = sub.add_parser("sql", help="read-only SQL over the store and snapshots (v3.ratings)")
     s.add_argument("query")

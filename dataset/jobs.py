@@ -1,0 +1,190 @@
+"""Resumable per-object jobs over stored meshes: voxel grids, depth views, shaded turntables.
+
+An item is done when the store holds its output for the object's *current* mesh checksum and
+the same configuration, so a rerun skips finished objects by content hash and redoes only those
+whose mesh changed (e.g. a proxy replaced by a real ShapeNet model). Workers receive the packed
+mesh bytes, so they need no access to the store (a Ray cluster needs no shared disk).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from dataset.executor import LocalExecutor
+from dataset.geometry.render import (camera_arrays, render_depth, render_shaded, sample_views,
+                                     view_label)
+from dataset.geometry.voxelize import pack, voxelize
+from dataset.mesh_io import unpack_mesh
+from dataset.store import Store
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Depth views per object. Depth is z-depth in unit-cube units; background is 0.0."""
+    n_views: int = 24
+    width: int = 128
+    height: int = 128
+    fov_deg: float = 34.0  # at the nearest distance the unit cube's half-diagonal still fits
+    elevation_range: tuple[float, float] = (-10.0, 60.0)
+    distance: tuple[float, float] | float = (2.2, 2.8)
+    roll_jitter_deg: float = 0.0
+    jitter: float = 0.5
+    seed: int = 0
+
+    def config_hash(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class ShadedConfig:
+    """A turntable for people: K Lambert-shaded views, starting at the front."""
+    k: int = 12
+    size: int = 192
+    elevation_deg: float = 20.0
+
+    def config_hash(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _seed_for(object_id: str, seed: int) -> int:
+    return int.from_bytes(hashlib.sha256(f"{seed}\x1f{object_id}".encode()).digest()[:8], "little")
+
+
+def npz_bytes(**arrays: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def load_npz(data: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(data)) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _voxel_work(arg: tuple[bytes, int]) -> tuple[bytes, int]:
+    packed_mesh, resolution = arg
+    v, f = unpack_mesh(packed_mesh)
+    vox = voxelize(v, f, resolution)
+    return pack(vox), int(vox.sum())
+
+
+def _depth_work(arg: tuple[bytes, str, RenderConfig]) -> tuple[bytes, dict]:
+    packed_mesh, object_id, cfg = arg
+    v, f = unpack_mesh(packed_mesh)
+    cams = sample_views(cfg.n_views, seed=_seed_for(object_id, cfg.seed),
+                        elevation_range=cfg.elevation_range, distance=cfg.distance,
+                        roll_jitter_deg=cfg.roll_jitter_deg, jitter=cfg.jitter,
+                        width=cfg.width, height=cfg.height, fov_deg=cfg.fov_deg)
+    depth = render_depth(v, f, cams).astype(np.float16)
+    cam = camera_arrays(cams)
+    return npz_bytes(depth=depth, **cam), {k: cam[k].tolist() for k in
+                                           ("azimuth_deg", "elevation_deg", "distance", "roll_deg")}
+
+
+def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
+    packed_mesh, cfg = arg
+    v, f = unpack_mesh(packed_mesh)
+    return npz_bytes(images=render_shaded(v, f, k=cfg.k, size=cfg.size,
+                                          elevation_deg=cfg.elevation_deg))
+
+
+def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,
+          object_ids: list[str] | None) -> list[tuple[str, str, str]]:
+    if kind == "voxels":
+        done = ("SELECT 1 FROM voxels x WHERE x.object_id = o.object_id AND "
+                "x.mesh_checksum = o.mesh_checksum AND x.resolution = ?")
+    else:
+        done = ("SELECT 1 FROM renders x WHERE x.object_id = o.object_id AND "
+                f"x.mesh_checksum = o.mesh_checksum AND x.kind = '{kind}' AND x.config_hash = ?")
+    where = ["o.mesh_checksum IS NOT NULL", "o.status <> 'rejected'", f"NOT EXISTS ({done})"]
+    params: list = [config_hash]
+    if class_name:
+        where.append("o.class = ?")
+        params.append(class_name)
+    rows = store.df(f"SELECT o.object_id, o.mesh_checksum, m.blob FROM objects o JOIN meshes m "
+                    f"ON m.checksum = o.mesh_checksum WHERE {' AND '.join(where)} "
+                    f"ORDER BY o.object_id", params)
+    if object_ids is not None:
+        rows = rows[rows["object_id"].isin(set(object_ids))]
+    return list(rows.itertuples(index=False, name=None))
+
+
+def _run(store: Store, todo, make_arg, work, write, executor, desc: str,
+         batch_size: int = 16) -> dict:
+    executor = executor or LocalExecutor()
+    meta = {oid: checksum for oid, checksum, _ in todo}
+    items = ((oid, make_arg(oid, store.get_blob(blob))) for oid, _, blob in todo)
+    stats = {"todo": len(todo), "done": 0, "errors": []}
+    batch = []
+
+    def flush():
+        if batch:
+            with store.write() as con:
+                for oid, result in batch:
+                    write(con, oid, meta[oid], result)
+            stats["done"] += len(batch)
+            batch.clear()
+
+    for out in executor.map(work, items, total=len(todo), desc=desc):
+        if out.ok:
+            batch.append((out.key, out.result))
+            if len(batch) >= batch_size:
+                flush()
+        else:
+            stats["errors"].append((out.key, out.error))
+    flush()
+    return stats
+
+
+def voxelize_all(store: Store, resolution: int = 64, executor=None, class_name: str | None = None,
+                 object_ids: list[str] | None = None) -> dict:
+    """Solid occupancy grids for every object whose current mesh has none at `resolution`."""
+    todo = _todo(store, "voxels", resolution, class_name, object_ids)
+
+    def write(con, oid, checksum, result):
+        packed, occupied = result
+        blob = store.put_blob(packed)
+        con.execute("INSERT OR REPLACE INTO voxels VALUES (?, ?, ?, ?, ?)",
+                    [oid, checksum, resolution, blob, occupied])
+
+    return _run(store, todo, lambda oid, m: (m, resolution), _voxel_work, write, executor,
+                f"voxelize {resolution}³")
+
+
+def render_all(store: Store, config: RenderConfig = RenderConfig(), executor=None,
+               class_name: str | None = None, object_ids: list[str] | None = None) -> dict:
+    """Depth views (with intrinsics, poses and view labels) for objects lacking them."""
+    h = config.config_hash()
+    todo = _todo(store, "depth", h, class_name, object_ids)
+
+    def write(con, oid, checksum, result):
+        data, cams = result
+        blob = store.put_blob(data)
+        con.execute("INSERT OR REPLACE INTO renders VALUES (?, ?, 'depth', ?, ?, ?, ?, ?)",
+                    [oid, checksum, h, config.n_views, config.width, config.height, blob])
+        con.execute("DELETE FROM views WHERE object_id = ?", [oid])
+        con.executemany("INSERT INTO views VALUES (?, ?, ?, ?, ?, ?, ?)", [
+            [oid, i, az, el, d, r, view_label(az)] for i, (az, el, d, r) in enumerate(zip(
+                cams["azimuth_deg"], cams["elevation_deg"], cams["distance"], cams["roll_deg"]))])
+
+    return _run(store, todo, lambda oid, m: (m, oid, config), _depth_work, write, executor,
+                "depth views")
+
+
+def render_shaded_all(store: Store, config: ShadedConfig = ShadedConfig(), executor=None,
+                      class_name: str | None = None, object_ids: list[str] | None = None) -> dict:
+    """Shaded turntables for the annotation app."""
+    h = config.config_hash()
+    todo = _todo(store, "shaded", h, class_name, object_ids)
+
+    def write(con, oid, checksum, data):
+        blob = store.put_blob(data)
+        con.execute("INSERT OR REPLACE INTO renders VALUES (?, ?, 'shaded', ?, ?, ?, ?, ?)",
+                    [oid, checksum, h, config.k, config.size, config.size, blob])
+
+    return _run(store, todo, lambda oid, m: (m, config), _shaded_work, write, executor,
+                "shaded turntables")

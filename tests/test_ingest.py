@@ -1,0 +1,124 @@
+"""Mesh ingest into the store: ShapeNet and loose-file layouts, re-ingest, bad files."""
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import AMT_DIR, FIXTURE_V2, require_shared, run_cli
+from dataset.amt_import import import_amt
+from dataset.executor import LocalExecutor
+from dataset.ingest import import_meshes
+from dataset.mesh_io import unpack_mesh
+
+SYNSET, MODEL = "02691156", "a0d3a490ee1b74762a4947824596dce3"
+ONE = LocalExecutor(1)
+
+
+@pytest.fixture
+def shapenet_tree(tmp_path):
+    require_shared(FIXTURE_V2)
+    root = tmp_path / "ShapeNetCore.v2"
+    shutil.copytree(FIXTURE_V2, root)
+    return root
+
+
+def test_shapenet_layout(store, shapenet_tree):
+    report = import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    assert (report.found, report.ingested, report.errors) == (1, 1, [])
+    row = store.df("SELECT * FROM objects").iloc[0]
+    assert (row.object_id, row["class"], row.source) == (MODEL, "airplane", "shapenet")
+    assert row.status == "accepted" and row.source_path.endswith("model_normalized.obj")
+    blob = store.df("SELECT blob FROM meshes").iloc[0, 0]
+    v, f = unpack_mesh(store.get_blob(blob))
+    extent = v.max(0) - v.min(0)
+    assert np.allclose((v.max(0) + v.min(0)) / 2, 0, atol=1e-9)
+    # ShapeNet's extents are 0.856 (x, wingspan), 0.127 (y, up), 0.501 (z, length); in the
+    # canonical frame the fuselage runs along x, the wings along y, and up is z.
+    assert np.allclose(extent, [0.501 / 0.8562, 1.0, 0.1266 / 0.8562], atol=0.01)
+    checks = store.df("SELECT check_name, flagged FROM curation_checks")
+    assert set(checks[checks.flagged].check_name) == {"non_watertight"}
+
+
+def test_reingest_is_idempotent(store, shapenet_tree):
+    import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    before = {t: store.df(f"SELECT count(*) FROM {t}").iloc[0, 0]
+              for t in ("objects", "meshes", "curation_checks")}
+    blobs = sorted(p.name for p in store.blobs_dir.rglob("*") if p.is_file())
+    report = import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    assert report.unchanged == 1 and report.ingested == 0
+    after = {t: store.df(f"SELECT count(*) FROM {t}").iloc[0, 0] for t in before}
+    assert before == after
+    assert blobs == sorted(p.name for p in store.blobs_dir.rglob("*") if p.is_file())
+
+
+def test_files_layout_and_same_mesh_stored_once(store, shapenet_tree, tmp_path):
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    src = shapenet_tree / SYNSET / MODEL / "models" / "model_normalized.obj"
+    shutil.copy(src, loose / "plane_a.obj")
+    report = import_meshes(store, loose, "files", class_name="airplane", executor=ONE)
+    assert report.ingested == 1
+    import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    objs = store.df("SELECT object_id, source, mesh_checksum FROM objects ORDER BY 1")
+    assert list(objs.object_id) == [MODEL, "plane_a"]
+    assert objs.mesh_checksum.nunique() == 1  # same content, one mesh row and one blob
+    assert store.df("SELECT count(*) FROM meshes").iloc[0, 0] == 1
+
+
+def test_mesh_attaches_to_annotated_object(store, shapenet_tree):
+    require_shared(AMT_DIR)
+    tmp_amt = shapenet_tree.parent / "amt"
+    tmp_amt.mkdir()
+    rows = [l for l in (AMT_DIR / "plane_train.csv").read_text().splitlines() if l.startswith(MODEL)]
+    (tmp_amt / "plane_train.csv").write_text("\n".join(rows) + "\n")
+    import_amt(tmp_amt, store)
+    report = import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    assert report.attached_to_annotated == 1
+    assert store.df("SELECT count(*) FROM objects").iloc[0, 0] == 1
+    row = store.df("SELECT source, mesh_checksum FROM objects").iloc[0]
+    assert row.source == "shapenet" and row.mesh_checksum
+    assert store.df("SELECT count(*) FROM sentences").iloc[0, 0] == 10
+
+
+def test_bad_files_reported_and_rest_imported(store, tmp_path):
+    root = tmp_path / "meshes"
+    root.mkdir()
+    trimesh.creation.box().export(root / "good.obj")
+    good = (root / "good.obj").read_text()
+    (root / "truncated.obj").write_text(good[: len(good) // 2])
+    (root / "empty.obj").write_bytes(b"")
+    (root / "notamesh.stl").write_text("hello, I am a shopping list\n")
+    (root / "nan.obj").write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\n"
+                                  "f 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    (root / "huge.ply").write_bytes(b"ply\n" + b"0" * 3_000_000)
+    outside = tmp_path / "outside.obj"
+    trimesh.creation.icosphere().export(outside)
+    os.symlink(outside, root / "escape.obj")
+    report = import_meshes(store, root, "files", class_name="couch", max_bytes=2_000_000,
+                           executor=ONE)
+    reasons = {os.path.basename(p): r for p, r in report.errors}
+    assert set(reasons) == {"truncated.obj", "empty.obj", "notamesh.stl", "nan.obj", "huge.ply",
+                            "escape.obj"}, report.summary()
+    assert "empty" in reasons["empty.obj"]
+    assert "larger than" in reasons["huge.ply"] or "limit" in reasons["huge.ply"]
+    assert "outside" in reasons["escape.obj"]
+    assert "NaN" in reasons["nan.obj"] or "finite" in reasons["nan.obj"]
+    assert list(store.df("SELECT object_id FROM objects").object_id) == ["good"]
+    assert store.df("SELECT count(*) FROM meshes").iloc[0, 0] == 1
+    assert "6 files refused" in report.summary()
+
+
+def test_cli_import_and_curate_listing(store, shapenet_tree):
+    proc = run_cli("dataset", "import-meshes", str(shapenet_tree), "--layout", "shapenet",
+                   "--workers", "1", store=store, check=True)
+    assert "1 ingested" in proc.stdout
+    out = run_cli("dataset", "curate", "--list", "flagged", "--class", "airplane", store=store,
+                  check=True).stdout
+    assert "non_watertight" in out and MODEL in out
+    bad = run_cli("dataset", "import-meshes", str(shapenet_tree), "--layout", "files",
+                  store=store)
+    assert bad.returncode != 0 and "class" in bad.stderr
