@@ -1,0 +1,1 @@
+"""Generated demo data: synthetic shapes and simulated crowd annotations for them."""
