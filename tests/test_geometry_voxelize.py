@@ -1,0 +1,126 @@
+import numpy as np
+import pytest
+import trimesh
+
+from dataset.geometry.voxelize import iou, pack, surface_voxels, unpack, voxelize
+
+R = 64
+H = 1.0 / R
+CENTRES = -0.5 + (np.arange(R) + 0.5) * H
+
+
+def _centre_grid() -> np.ndarray:
+    return np.stack(np.meshgrid(CENTRES, CENTRES, CENTRES, indexing="ij"), axis=-1)
+
+
+def _soup(mesh: trimesh.Trimesh, shrink: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Every face its own piece, shuffled, optionally shrunk toward its centroid (gaps)."""
+    tri = mesh.triangles.copy()
+    if shrink:
+        c = tri.mean(axis=1, keepdims=True)
+        tri = c + (tri - c) * (1.0 - shrink)
+    tri = tri[np.random.default_rng(seed).permutation(len(tri))]
+    return tri.reshape(-1, 3), np.arange(len(tri) * 3).reshape(-1, 3)
+
+
+def test_sphere_is_solid_and_tight():
+    r = 0.4
+    s = trimesh.creation.icosphere(subdivisions=4, radius=r)
+    vox = voxelize(s.vertices, s.faces, R)
+    assert vox.shape == (R, R, R) and vox.dtype == bool
+    dist = np.linalg.norm(_centre_grid(), axis=-1)
+    inscribed = r * np.cos(np.radians(5))  # the icosphere's faces dip slightly inside r
+    assert vox[dist < inscribed - H].all()  # no holes inside
+    assert not vox[dist > r + H * np.sqrt(3) / 2].any()  # nothing beyond the shell
+    expected = 4 / 3 * np.pi * r**3 / H**3
+    assert 0.95 * expected < vox.sum() < 1.25 * expected
+
+
+def test_box_fills_whole_cube_up_to_the_border():
+    b = trimesh.creation.box(extents=(1.0, 1.0, 1.0))  # faces exactly on ±0.5
+    assert voxelize(b.vertices, b.faces, R).all()
+
+
+def test_box_index_order_is_xyz():
+    b = trimesh.creation.box(extents=(0.5, 0.25, 0.125))
+    vox = voxelize(b.vertices, b.faces, R)
+    ext = [np.flatnonzero(vox.any(axis=tuple(j for j in range(3) if j != a))).size for a in range(3)]
+    # 0.5 / H = 32 voxels; a face exactly on a voxel boundary may add one layer.
+    assert [32 <= ext[0] <= 33, 16 <= ext[1] <= 17, 8 <= ext[2] <= 9] == [True] * 3
+
+
+def test_triangle_soup_with_gaps_matches_connected_mesh():
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.35)
+    ref = voxelize(s.vertices, s.faces, R)
+    v, f = _soup(s)
+    assert np.array_equal(voxelize(v, f, R), ref)
+    # Cracks far smaller than a voxel (as in ShapeNet soups) must not let the outside in.
+    v, f = _soup(s, shrink=0.02)
+    assert iou(voxelize(v, f, R), ref) > 0.97
+    # Parity-based inside tests fail on overlapping pieces; flood fill does not.
+    doubled = voxelize(np.concatenate([s.vertices, s.vertices * 0.9]),
+                       np.concatenate([s.faces, s.faces + len(s.vertices)]), R)
+    assert np.array_equal(doubled, ref)
+
+
+def test_open_mesh_with_small_hole_still_filled():
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.4)
+    keep = np.ones(len(s.faces), bool)
+    keep[:3] = False  # a hole much smaller than a voxel
+    assert not trimesh.Trimesh(s.vertices, s.faces[keep]).is_watertight
+    ref = voxelize(s.vertices, s.faces, R)
+    assert np.array_equal(voxelize(s.vertices, s.faces[keep], R), ref)
+
+
+def test_thin_sheet_survives():
+    # A single square sheet (zero thickness) still occupies one voxel layer.
+    v = np.array([[-0.3, -0.3, 0.01], [0.3, -0.3, 0.01], [0.3, 0.3, 0.01], [-0.3, 0.3, 0.01]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    vox = voxelize(v, f, R)
+    layers = np.flatnonzero(vox.any(axis=(0, 1)))
+    assert layers.tolist() == [int((0.01 + 0.5) * R)]
+    assert np.array_equal(vox, surface_voxels(v, f, R))
+
+
+def test_empty_and_invalid_input():
+    assert not voxelize(np.zeros((0, 3)), np.zeros((0, 3), int), 16).any()
+    with pytest.raises(ValueError):
+        voxelize(np.zeros((3, 2)), np.zeros((1, 3), int))
+    with pytest.raises(ValueError, match="NaN"):
+        voxelize(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
+
+
+def test_pack_roundtrip():
+    rng = np.random.default_rng(3)
+    vox = rng.random((R, R, R)) < 0.3
+    data = pack(vox)
+    assert isinstance(data, bytes) and len(data) == R**3 // 8
+    assert np.array_equal(unpack(data, R), vox)
+    odd = rng.random((5, 5, 5)) < 0.5
+    assert np.array_equal(unpack(pack(odd), 5), odd)
+    with pytest.raises(ValueError, match="not a packed"):
+        unpack(data[:-1], R)
+
+
+def test_iou():
+    a = np.zeros((4, 4, 4), bool); a[:2] = True
+    b = np.zeros((4, 4, 4), bool); b[1:3] = True
+    assert iou(a, b) == pytest.approx(1 / 3)
+    assert iou(a, a) == 1.0
+    assert iou(np.zeros_like(a), np.zeros_like(a)) == 1.0
+
+
+def test_fill_matches_scipy_fill_holes():
+    from scipy import ndimage
+
+    from dataset.geometry.voxelize import fill_enclosed
+
+    rng = np.random.default_rng(5)
+    cavities = 0
+    for _ in range(3):
+        shell = ndimage.binary_dilation(rng.random((24, 24, 24)) < 0.02, iterations=2)
+        shell ^= ndimage.binary_erosion(shell)  # hollow blobs with cavities
+        ref = ndimage.binary_fill_holes(shell)
+        cavities += int((ref & ~shell).sum())
+        assert np.array_equal(fill_enclosed(shell), ref)
+    assert cavities > 0
