@@ -4,11 +4,11 @@
 
 (a) 64^3 solid voxelization, ours vs trimesh ``voxelized(pitch).fill()``
     (goal: >= 20x faster);
-(b) depth images/s end to end (``render_views_to_file``: BVH build, rays, cast,
-    float16 .npz written to a temp dir) vs a bare ``cast_rays`` of prepared
-    full-image rays on a prebuilt scene (goal: >= 0.8x). The end-to-end path only
-    casts rays inside each view's projected bounding box; the "no-cull" column
-    is the same pipeline casting every pixel, i.e. the pure pipeline overhead.
+(b) depth images/s end to end through the store (``dataset render``: mesh blob read,
+    BVH build, rays, cast, float16 .npz blob written, rows committed) vs a bare
+    ``cast_rays`` of prepared full-image rays on prebuilt scenes of the same views
+    (goal: >= 0.8x). The pipeline only casts rays inside each view's projected
+    bounding box of the mesh (same pixels, same depths; tested).
 Timings are medians of interleaved repeats, because the CPU is shared.
 """
 
@@ -19,6 +19,7 @@ import statistics
 import sys
 import tempfile
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +28,8 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dataset.geometry import normalize, render_views_to_file, sample_views, to_canonical, voxelize  # noqa: E402
-from dataset.geometry.render import build_scene, camera_arrays, camera_rays, cast_depth, save_npz  # noqa: E402
+from dataset.geometry import normalize, sample_views, to_canonical, voxelize  # noqa: E402
+from dataset.geometry.render import build_scene, camera_rays  # noqa: E402
 
 FIXTURE = (Path(__file__).resolve().parents[1].parent / "shared" / "fixtures/shapenet/v2/02691156"
            / "a0d3a490ee1b74762a4947824596dce3/models/model_normalized.obj")
@@ -89,44 +90,57 @@ def bench_voxels(data, repeats: int) -> None:
           "   (goal >= 20x)")
 
 
-def _write_uncull(v, f, cams, path) -> None:
-    """render_views_to_file without projected-box culling: every pixel gets a ray."""
-    depth = cast_depth(build_scene(v, f), cams, None, np.float16)
-    save_npz(path, {"depth": depth, **camera_arrays(cams)})
+def _store_with(data, root: Path):
+    """A scratch store holding the benchmark meshes as ordinary objects."""
+    from dataset.ingest import prepare_mesh, store_prepared
+    from dataset.store import Store
+    store = Store(root)
+    now = datetime.now(timezone.utc).replace(tzinfo=None)
+    with store.write() as con:
+        for k, (v, f) in enumerate(data.values()):
+            prepared = prepare_mesh(v, f, np.eye(3))
+            store_prepared(con, f"bench{k}", "couch", "files", "-", prepared,
+                           store.put_blob(prepared["packed"]), now)
+    return store
 
 
 def bench_depth(data, views: int, size: int, repeats: int) -> None:
-    print(f"\n(b) depth rendering, {views} views of {size}x{size} per object")
-    print(f"{'mesh':26s} {'bare img/s':>11s} {'e2e img/s':>10s} {'ratio':>6s} "
-          f"{'no-cull img/s':>14s} {'ratio':>6s} {'KiB/obj':>8s}")
-    tot_bare = tot_e2e = tot_full = 0.0
+    """The real job (`dataset render`: blob read, BVH, rays, cast, npz, blob write, rows)."""
+    from dataset.executor import LocalExecutor
+    from dataset.jobs import RenderConfig, _seed_for, render_all
+    cfg = RenderConfig(n_views=views, width=size, height=size)
+    print(f"\n(b) depth rendering, {views} views of {size}x{size} per object, {len(data)} objects")
     with tempfile.TemporaryDirectory() as tmp:
-        for k, (name, (v, f)) in enumerate(data.items()):
-            cams = sample_views(views, seed=k, width=size, height=size)
+        store = _store_with(data, Path(tmp) / "store")
+        scenes = []
+        for k, (v, f) in enumerate(data.values()):
+            ids = store.df("SELECT object_id FROM objects WHERE object_id = ?", [f"bench{k}"])
+            cams = sample_views(views, seed=_seed_for(ids.iloc[0, 0], cfg.seed),
+                                elevation_range=cfg.elevation_range, distance=cfg.distance,
+                                jitter=cfg.jitter, width=size, height=size, fov_deg=cfg.fov_deg)
             scene = build_scene(v, f)
             rays = o3d.core.Tensor.from_numpy(camera_rays(cams))
             scene.cast_rays(rays)  # builds the BVH, so "bare" is the cast alone
-            out = Path(tmp) / f"obj{k}.npz"
-            bare, e2e, full = [], [], []
-            for _ in range(repeats):
-                bare.append(_time(lambda: scene.cast_rays(rays)))
-                e2e.append(_time(lambda: render_views_to_file(v, f, cams, out)))
-                full.append(_time(lambda: _write_uncull(v, f, cams, Path(tmp) / "full.npz")))
-            b, e, u = statistics.median(bare), statistics.median(e2e), statistics.median(full)
-            tot_bare += b
-            tot_e2e += e
-            tot_full += u
-            print(f"{name:26s} {views / b:11.1f} {views / e:10.1f} {b / e:6.2f} {views / u:14.1f} {b / u:6.2f} "
-                  f"{out.stat().st_size / 1024:8.1f}")
-    n = views * len(data)
-    print(f"{'all objects':26s} {n / tot_bare:11.1f} {n / tot_e2e:10.1f} {tot_bare / tot_e2e:6.2f} "
-          f"{n / tot_full:14.1f} {tot_bare / tot_full:6.2f}   (goal >= 0.8)")
+            scenes.append((scene, rays))
+        bare, e2e = [], []
+        for _ in range(repeats):
+            bare.append(_time(lambda: [s.cast_rays(r) for s, r in scenes]))
+            with store.write() as con:
+                con.execute("DELETE FROM renders")
+            e2e.append(_time(lambda: render_all(store, cfg, LocalExecutor(1))))
+        b, e = statistics.median(bare), statistics.median(e2e)
+        n = views * len(data)
+        kib = store.df("SELECT blob FROM renders").blob.map(
+            lambda d: store.blob_path(d).stat().st_size).mean() / 1024
+    print(f"bare cast_rays      {n / b:9.1f} img/s")
+    print(f"end to end (store)  {n / e:9.1f} img/s   ratio {b / e:.2f}   (goal >= 0.8)   "
+          f"{kib:.0f} KiB per object")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views", type=int, default=20)
-    ap.add_argument("--size", type=int, default=224)
+    ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     data = meshes()

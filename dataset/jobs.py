@@ -8,15 +8,14 @@ mesh bytes, so they need no access to the store (a Ray cluster needs no shared d
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from dataset.executor import LocalExecutor
-from dataset.geometry.render import (camera_arrays, render_depth, render_shaded, sample_views,
-                                     view_label)
+from dataset.geometry.render import (camera_arrays, load_npz, npz_bytes, render_depth,
+                                     render_shaded, sample_views, view_label)
 from dataset.geometry.voxelize import pack, voxelize
 from dataset.mesh_io import unpack_mesh
 from dataset.store import Store
@@ -54,17 +53,6 @@ def _seed_for(object_id: str, seed: int) -> int:
     return int.from_bytes(hashlib.sha256(f"{seed}\x1f{object_id}".encode()).digest()[:8], "little")
 
 
-def npz_bytes(**arrays: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
-
-
-def load_npz(data: bytes) -> dict[str, np.ndarray]:
-    with np.load(io.BytesIO(data)) as z:
-        return {k: z[k] for k in z.files}
-
-
 def _voxel_work(arg: tuple[bytes, int]) -> tuple[bytes, int]:
     packed_mesh, resolution = arg
     v, f = unpack_mesh(packed_mesh)
@@ -81,15 +69,15 @@ def _depth_work(arg: tuple[bytes, str, RenderConfig]) -> tuple[bytes, dict]:
                         width=cfg.width, height=cfg.height, fov_deg=cfg.fov_deg)
     depth = render_depth(v, f, cams).astype(np.float16)
     cam = camera_arrays(cams)
-    return npz_bytes(depth=depth, **cam), {k: cam[k].tolist() for k in
+    return npz_bytes({"depth": depth, **cam}), {k: cam[k].tolist() for k in
                                            ("azimuth_deg", "elevation_deg", "distance", "roll_deg")}
 
 
 def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
     packed_mesh, cfg = arg
     v, f = unpack_mesh(packed_mesh)
-    return npz_bytes(images=render_shaded(v, f, k=cfg.k, size=cfg.size,
-                                          elevation_deg=cfg.elevation_deg))
+    return npz_bytes({"images": render_shaded(v, f, k=cfg.k, size=cfg.size,
+                                              elevation_deg=cfg.elevation_deg)})
 
 
 def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,

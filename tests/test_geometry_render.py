@@ -6,10 +6,11 @@ import trimesh
 
 from dataset.geometry.render import (
     Camera,
-    load_views,
+    camera_arrays,
+    load_npz,
+    npz_bytes,
     render_depth,
     render_shaded,
-    render_views_to_file,
     sample_views,
     view_label,
 )
@@ -124,16 +125,14 @@ def test_sample_views_cover_the_sphere_band():
     assert sample_views(40, seed=8) != sample_views(40, seed=7)
 
 
-def test_render_views_to_file_roundtrip(tmp_path):
+def test_npz_blob_roundtrip():
     cams = sample_views(4, seed=2, width=32, height=32)
-    path = render_views_to_file(BOX.vertices, BOX.faces, cams, tmp_path / "obj.npz")
-    data = load_views(path)
     ref = render_depth(BOX.vertices, BOX.faces, cams)
+    data = load_npz(npz_bytes({"depth": ref.astype(np.float16), **camera_arrays(cams)}))
     np.testing.assert_allclose(data["depth"], ref, rtol=1e-3)
     assert data["intrinsics"].shape == (4, 3, 3) and data["extrinsics"].shape == (4, 4, 4)
     np.testing.assert_allclose(data["azimuth_deg"], [c.azimuth_deg for c in cams], rtol=1e-6)
     np.testing.assert_allclose(data["extrinsics"][2], cams[2].extrinsic(), atol=1e-6)
-    assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_render_shaded_turntable():

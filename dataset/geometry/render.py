@@ -18,6 +18,7 @@ Conventions (shared with the voxel grids, see ``frames``):
 
 from __future__ import annotations
 
+import io
 import math
 import zipfile
 from dataclasses import dataclass
@@ -283,48 +284,25 @@ def camera_arrays(cameras: list[Camera]) -> dict[str, np.ndarray]:
     }
 
 
-def save_npz(path: str | Path, arrays: dict[str, np.ndarray], compresslevel: int = 1) -> Path:
-    """Write a deflate-compressed .npz (what ``np.savez_compressed`` writes) atomically.
+def npz_bytes(arrays: dict[str, np.ndarray], compresslevel: int = 1) -> bytes:
+    """A deflate-compressed .npz (what ``np.savez_compressed`` writes) as bytes, for blobs.
 
-    ``np.savez_compressed`` fixes zlib level 6; depth maps are mostly flat
-    background, so level 1 is ~30% faster for ~30% more bytes, which keeps
-    writing well below the cost of the ray cast. The file appears under its
-    final name only once complete.
+    ``np.savez_compressed`` fixes zlib level 6; depth maps are mostly flat background, so
+    level 1 is ~30% faster for ~30% more bytes, which keeps storage well below the cost of
+    the ray cast.
     """
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compresslevel) as zf:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=compresslevel) as zf:
         for key, arr in arrays.items():
             with zf.open(key + ".npy", "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
-    tmp.replace(path)
-    return path
+    return buf.getvalue()
 
 
-def render_views_to_file(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    cameras: list[Camera],
-    path: str | Path,
-    dtype: npt.DTypeLike = np.float16,
-    compresslevel: int = 1,
-) -> Path:
-    """Render all views of one object and write them as one compressed .npz.
-
-    Keys: ``depth`` (N, H, W) in ``dtype`` (float16: ~1e-3 relative precision,
-    half the bytes) plus the arrays of ``camera_arrays``. Read back with
-    ``load_views`` or plain ``np.load``.
-    """
-    depth = cast_depth(build_scene(vertices, faces), cameras, _bounds(vertices), dtype)
-    return save_npz(path, {"depth": depth, **camera_arrays(cameras)}, compresslevel)
-
-
-def load_views(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a file written by ``render_views_to_file`` (depth back as float32)."""
-    with np.load(path) as data:
-        out = {k: data[k] for k in data.files}
-    out["depth"] = out["depth"].astype(np.float32)
-    return out
+def load_npz(data: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(data)) as z:
+        return {k: z[k] for k in z.files}
 
 
 def render_shaded(
