@@ -97,6 +97,39 @@ def _process(args) -> int:
     return 1 if stats["errors"] else 0
 
 
+def _build_demo(args) -> int:
+    from dataset.demo import build_demo
+    from dataset.executor import make_executor
+    result = build_demo(open_store(args), args.preset,
+                        make_executor(args.executor, args.workers, args.ray_address))
+    print(f"build-demo ({args.preset}): {result['total_seconds']}s "
+          f"({', '.join(f'{k} {v}s' for k, v in result['seconds'].items())}); "
+          f"{result['new_responses']} new responses; {len(result['errors'])} errors")
+    for key, err in result["errors"]:
+        print(f"  {key}: {err}")
+    return 1 if result["errors"] else 0
+
+
+def _build_amt_proxy(args) -> int:
+    from dataset.demo import build_amt_proxy
+    from dataset.executor import make_executor
+    result = build_amt_proxy(open_store(args), args.dir,
+                             make_executor(args.executor, args.workers, args.ray_address),
+                             strict=args.strict)
+    print(result["import"].summary())
+    print(f"{result['proxies']} proxy meshes in {result['seconds']}s; "
+          f"{len(result['errors'])} errors")
+    for key, err in result["errors"][:20]:
+        print(f"  {key}: {err}")
+    return 1 if result["errors"] else 0
+
+
+def _gallery(args) -> int:
+    from dataset.gallery import gallery
+    print(gallery(open_store(args), args.class_name, args.n, args.out))
+    return 0
+
+
 def _sql(args) -> int:
     store = open_store(args)
     try:
@@ -165,6 +198,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--class", dest="class_name", default=None)
     add_executor_arguments(s)
     s.set_defaults(func=_process)
+
+    from dataset.demo import PRESETS
+    s = sub.add_parser("build-demo", help="the embedded default: procedural objects → demo-v1")
+    s.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    add_executor_arguments(s)
+    s.set_defaults(func=_build_demo)
+
+    s = sub.add_parser("build-amt-proxy", help="real annotations paired with proxy shapes")
+    s.add_argument("dir")
+    s.add_argument("--strict", action="store_true")
+    add_executor_arguments(s)
+    s.set_defaults(func=_build_amt_proxy)
+
+    s = sub.add_parser("gallery", help="PNG grid of shaded renders with attribute scores")
+    s.add_argument("--class", dest="class_name", required=True)
+    s.add_argument("--n", type=int, default=24)
+    s.add_argument("--out", default=None, help="PNG path (default STORE/gallery/CLASS.png)")
+    s.set_defaults(func=_gallery)
 
     s = sub.add_parser("sql", help="read-only SQL over the store and snapshots (v3.ratings)")
     s.add_argument("query")

@@ -24,6 +24,7 @@ from datetime import datetime, timezone
 from functools import cached_property
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from annotation.agreement import agreement_table, object_stats
@@ -243,6 +244,43 @@ class Snapshot:
 
     def blob(self, digest: str) -> bytes:
         return self.store.get_blob(digest, verify=True)
+
+    def voxels(self, object_ids: list[str] | None = None,
+               resolution: int | None = None) -> tuple[list[str], np.ndarray]:
+        """(ids, bool (N, R, R, R)) occupancy grids, each blob verified against its digest."""
+        from dataset.geometry.voxelize import unpack
+        t = self.table("voxels")
+        if resolution is None:
+            if t.empty:
+                raise SnapshotError(f"snapshot {self.version} has no voxel grids")
+            resolution = int(t["resolution"].max())
+        t = t[t["resolution"] == resolution].set_index("object_id")
+        ids = list(t.index) if object_ids is None else list(object_ids)
+        missing = [o for o in ids if o not in t.index]
+        if missing:
+            raise SnapshotError(f"snapshot {self.version}: no {resolution}³ voxels for "
+                                f"{len(missing)} objects, e.g. {missing[0]}")
+        grids = np.stack([unpack(self.blob(t.at[o, "blob"]), resolution) for o in ids]) \
+            if ids else np.zeros((0,) + (resolution,) * 3, bool)
+        return ids, grids
+
+    def depth_views(self, object_id: str) -> dict[str, np.ndarray]:
+        """All depth views of one object (float32, background 0) with their camera arrays."""
+        from dataset.jobs import load_npz
+        t = self._renders_by_object()
+        try:
+            blob = t.loc[(object_id, "depth"), "blob"]
+        except KeyError:
+            raise SnapshotError(f"snapshot {self.version}: no depth views for {object_id}") from None
+        out = load_npz(self.blob(blob))
+        out["depth"] = out["depth"].astype(np.float32)
+        return out
+
+    def _renders_by_object(self) -> pd.DataFrame:
+        if "_renders_index" not in self._cache:
+            self._cache["_renders_index"] = (self.table("renders")
+                                             .set_index(["object_id", "kind"]).sort_index())
+        return self._cache["_renders_index"]
 
     @cached_property
     def labels_wide(self) -> pd.DataFrame:

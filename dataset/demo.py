@@ -1,0 +1,216 @@
+"""The embedded default data set, and AMT-proxy shapes for the real crowd annotations.
+
+`build_demo` goes from nothing to the snapshot `demo-v1`: procedural meshes whose parameters
+carry the six attributes, curation checks, voxels, depth views, shaded turntables, simulated
+annotators (ids kept), splits and agreement. Every step is resumable: rerunning skips objects
+already generated, annotated, voxelized or rendered.
+
+`build_amt_proxy` pairs the paper's real ratings and sentences with generated shapes whose
+attribute-linked parameters follow each object's mean human ratings, so the realistic benchmark
+has geometry that carries the same attributes. A real ShapeNet mesh imported later for the same
+id replaces the proxy (see `dataset.ingest`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dataset import jobs, snapshot
+from dataset.amt_import import import_amt
+from dataset.executor import LocalExecutor
+from dataset.ingest import prepare_mesh, store_prepared, update_class_outliers
+from dataset.schema import class_names, get_class
+from dataset.splits import assign_missing
+from dataset.store import Store
+from dataset.synthetic.annotators import WorkerPool, object_rng, simulate_annotations
+from dataset.synthetic.shapes import generate, generate_from_scores
+
+DEMO_VERSION = "demo-v1"
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    objects_per_class: dict
+    resolution: int
+    render: jobs.RenderConfig
+    turntable: int
+    annotators_per_object: int = 10
+    seed: int = 0
+
+
+PRESETS = {
+    # for the test suite: seconds
+    "tiny": DemoPreset({"couch": 8, "car": 8, "airplane": 8}, 32,
+                       jobs.RenderConfig(n_views=8, width=64, height=64), 4),
+    # the README's main job: minutes on 2 cores
+    "default": DemoPreset({"couch": 120, "car": 120, "airplane": 120}, 64,
+                          jobs.RenderConfig(n_views=20, width=128, height=128), 12),
+    # the paper's scale, for machines that can afford it
+    "paper": DemoPreset({"couch": 1250, "car": 3405, "airplane": 4044}, 64,
+                        jobs.RenderConfig(n_views=600, width=128, height=128), 12),
+}
+
+
+def _generated_work(arg: tuple[str, int]) -> dict:
+    class_name, seed = arg
+    shape = generate(class_name, seed)
+    return _prepared(shape)
+
+
+def _proxy_work(arg: tuple[str, dict, int]) -> dict:
+    class_name, targets, seed = arg
+    return _prepared(generate_from_scores(class_name, targets, seed))
+
+
+def _prepared(shape) -> dict:
+    m = shape.mesh
+    prepared = prepare_mesh(np.asarray(m.vertices), np.asarray(m.faces), np.eye(3))
+    prepared["params"] = shape.params
+    prepared["scores"] = shape.scores
+    return prepared
+
+
+def _write_meshes(store: Store, outcomes, classes: dict[str, str], source: str) -> list:
+    """Store prepared meshes in small transactions; returns the errors."""
+    errors, batch = [], []
+
+    def flush():
+        if not batch:
+            return
+        now = datetime.now(timezone.utc).replace(tzinfo=None)
+        blobs = [store.put_blob(r["packed"]) for _, r in batch]
+        with store.write() as con:
+            for (oid, r), blob in zip(batch, blobs):
+                store_prepared(con, oid, classes[oid], source, f"{source}:{oid}", r, blob, now,
+                               params=r["params"], true_scores=r["scores"])
+        batch.clear()
+
+    for out in outcomes:
+        if out.ok:
+            batch.append((out.key, out.result))
+            if len(batch) >= 32:
+                flush()
+        else:
+            errors.append((out.key, out.error))
+    flush()
+    return errors
+
+
+def demo_object_id(class_name: str, index: int) -> str:
+    return f"demo-{class_name}-{index:05d}"
+
+
+def generate_objects(store: Store, preset: DemoPreset, executor=None) -> list:
+    store.ensure_schema()
+    have = set(store.df("SELECT object_id FROM objects WHERE mesh_checksum IS NOT NULL")
+               ["object_id"])
+    todo = [(demo_object_id(c, i), c, preset.seed * 1_000_003 + i)
+            for c, n in preset.objects_per_class.items() for i in range(n)]
+    todo = [t for t in todo if t[0] not in have]
+    classes = {oid: c for oid, c, _ in todo}
+    executor = executor or LocalExecutor()
+    outs = executor.map(_generated_work, ((oid, (c, s)) for oid, c, s in todo),
+                        total=len(todo), desc="generate shapes")
+    return _write_meshes(store, outs, classes, "procedural")
+
+
+def simulate_crowd(store: Store, preset: DemoPreset) -> int:
+    """Ten simulated workers per generated object that has no responses yet."""
+    rows = store.df("SELECT object_id, class, CAST(true_scores AS VARCHAR) AS s FROM objects "
+                    "WHERE source = 'procedural' AND true_scores IS NOT NULL AND object_id NOT IN "
+                    "(SELECT DISTINCT object_id FROM sentences) ORDER BY object_id")
+    if rows.empty:
+        return 0
+    pool = WorkerPool(seed=preset.seed)
+    now = datetime.now(timezone.utc).replace(tzinfo=None)
+    ratings, sentences, workers = [], [], set()
+    for oid, cls, s in rows.itertuples(index=False):
+        anns = simulate_annotations(cls, json.loads(s), pool, n=preset.annotators_per_object,
+                                    rng=object_rng(preset.seed, oid))
+        for k, a in enumerate(anns):
+            rid = hashlib.sha1(f"{oid}\x1f{a.worker_id}\x1f{k}".encode()).hexdigest()[:20]
+            workers.add(a.worker_id)
+            sentences.append((rid, oid, a.worker_id, a.description, now, "simulated"))
+            ratings += [(rid, oid, a.worker_id, attr, int(v), now, "simulated")
+                        for attr, v in a.ratings.items()]
+    with store.write() as con:
+        con.executemany("INSERT OR IGNORE INTO annotators (annotator_id, role, note) VALUES "
+                        "(?, 'annotator', 'simulated worker')", [[w] for w in sorted(workers)])
+        con.register("new_sent", pd.DataFrame(sentences, columns=[
+            "response_id", "object_id", "annotator_id", "text", "submitted_at", "batch"]))
+        con.register("new_rat", pd.DataFrame(ratings, columns=[
+            "response_id", "object_id", "annotator_id", "attribute", "value", "submitted_at",
+            "batch"]))
+        con.execute("INSERT OR IGNORE INTO sentences BY NAME SELECT * FROM new_sent")
+        con.execute("INSERT OR IGNORE INTO ratings BY NAME SELECT * FROM new_rat")
+    return len(sentences)
+
+
+def build_demo(store: Store, preset: str | DemoPreset = "default", executor=None,
+               version: str = DEMO_VERSION, log=print) -> dict:
+    """From nothing to the snapshot `version`; returns timings and counts."""
+    from annotation.agreement import compute_and_store  # agreement is the annotation stage
+    p = PRESETS[preset] if isinstance(preset, str) else preset
+    executor = executor or LocalExecutor()
+    t = {"start": time.perf_counter()}
+    errors = generate_objects(store, p, executor)
+    update_class_outliers(store, sorted(p.objects_per_class))
+    t["meshes"] = time.perf_counter()
+    responses = simulate_crowd(store, p)
+    t["annotations"] = time.perf_counter()
+    for step, fn in (("voxels", lambda: jobs.voxelize_all(store, p.resolution, executor)),
+                     ("renders", lambda: jobs.render_all(store, p.render, executor)),
+                     ("turntables", lambda: jobs.render_shaded_all(
+                         store, jobs.ShadedConfig(k=p.turntable), executor))):
+        errors += fn()["errors"]
+        t[step] = time.perf_counter()
+    assign_missing(store, seed=p.seed)
+    compute_and_store(store)
+    existing = {m["version"] for m in snapshot.list_versions(store)}
+    if version in existing:
+        log(f"snapshot {version} already exists; left as it is")
+    else:
+        snapshot.create(store, version, note="embedded default (procedural demo)",
+                        seed=p.seed)
+    t["snapshot"] = time.perf_counter()
+    steps = ["meshes", "annotations", "voxels", "renders", "turntables", "snapshot"]
+    times, prev = {}, t["start"]
+    for s in steps:
+        times[s] = round(t[s] - prev, 2)
+        prev = t[s]
+    return {"seconds": times, "total_seconds": round(prev - t["start"], 1),
+            "new_responses": responses, "errors": errors}
+
+
+def build_amt_proxy(store: Store, directory: str | Path, executor=None, strict: bool = False,
+                    seed: int = 0) -> dict:
+    """Import real annotations and give every annotated object without a real mesh a proxy."""
+    t0 = time.perf_counter()
+    report = import_amt(directory, store, strict=strict)
+    means = store.df("""
+        SELECT r.object_id, o.class, r.attribute, avg(r.value) AS mean
+        FROM ratings r JOIN objects o USING (object_id)
+        WHERE o.mesh_checksum IS NULL AND r.batch LIKE 'amt:%'
+        GROUP BY ALL ORDER BY ALL""")
+    targets: dict[str, dict] = {}
+    classes: dict[str, str] = {}
+    for oid, cls, attr, m in means.itertuples(index=False):
+        targets.setdefault(oid, {})[attr] = float(m)
+        classes[oid] = cls
+    executor = executor or LocalExecutor()
+    seeds = {oid: int(hashlib.sha256(f"{seed}\x1f{oid}".encode()).hexdigest()[:8], 16)
+             for oid in targets}
+    outs = executor.map(_proxy_work, ((oid, (classes[oid], tg, seeds[oid]))
+                                      for oid, tg in targets.items()),
+                        total=len(targets), desc="proxy shapes")
+    errors = _write_meshes(store, outs, classes, "proxy")
+    update_class_outliers(store, sorted(set(classes.values())))
+    return {"import": report, "proxies": len(targets) - len(errors), "errors": errors,
+            "seconds": round(time.perf_counter() - t0, 1)}
