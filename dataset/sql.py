@@ -1,7 +1,8 @@
 """Read-only SQL over the live store and every snapshot.
 
 Live tables are reachable by their plain names (`objects`, `ratings`, …); snapshot tables as
-`<version>.<table>` (quote versions that are not plain identifiers: `"demo-v1".labels`). Only
+`<version>.<table>` (quote versions that are not plain identifiers: `"demo-v1".labels`); result
+tables of training and evaluation runs as `results.<table>` (e.g. `results.beo_metrics`). Only
 statements that read are run: DuckDB's own parser classifies each statement, so writes hidden in
 odd spellings are refused too, and the store is attached read-only as a second line of defence.
 """
@@ -57,7 +58,27 @@ def connect(store: Store) -> duckdb.DuckDBPyConnection:
             table = file.removesuffix(".parquet")
             p = str(store.snapshots_dir / m["version"] / file).replace("'", "''")
             con.execute(f"CREATE VIEW \"{v}\".main.\"{table}\" AS SELECT * FROM read_parquet('{p}')")
+    _attach_tables(con, store)
     return con
+
+
+def _attach_tables(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+    """Published result tables: every `tables/<schema>/<name>/*.parquet` as `<schema>.<name>`.
+
+    Later stages (training, evaluation) append one Parquet file per run; the store only knows
+    the folder convention, not who writes there.
+    """
+    root = store.root / "tables"
+    if not root.exists():
+        return
+    for schema in sorted(p for p in root.iterdir() if p.is_dir()):
+        name = schema.name.replace('"', '""')
+        con.execute(f"ATTACH ':memory:' AS \"{name}\"")
+        for table in sorted(p for p in schema.iterdir() if p.is_dir() and any(p.glob("*.parquet"))):
+            glob = str(table / "*.parquet").replace("'", "''")
+            tname = table.name.replace('"', '""')
+            con.execute(f"CREATE VIEW \"{name}\".main.\"{tname}\" AS "
+                        f"SELECT * FROM read_parquet('{glob}', union_by_name = true)")
 
 
 def run_sql(store: Store, sql: str) -> pd.DataFrame:

@@ -1,0 +1,74 @@
+"""Arrays for one class of a snapshot: voxel vectors, depth views, view labels, splits.
+
+Training reads snapshots only (never the live store), so a model is always traceable to the
+exact, hash-verified data it saw.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from dataset.snapshot import Snapshot
+
+
+@dataclass
+class ClassData:
+    class_name: str
+    object_ids: list[str]
+    split: np.ndarray          # (N,) train/dev/test
+    voxels: np.ndarray         # (N, R, R, R) bool
+    view_object: np.ndarray    # (M,) index into object_ids
+    view_label: np.ndarray     # (M,) front / front-side / side / side-rear / rear
+    view_angles: np.ndarray    # (M, 2) azimuth, elevation in degrees
+    depth: np.ndarray          # (M, H, W) float32, background 0
+
+    @property
+    def resolution(self) -> int:
+        return self.voxels.shape[1]
+
+    def X(self) -> np.ndarray:
+        """Voxel vectors as float32 rows, as the BEO subspace sees them."""
+        return self.voxels.reshape(len(self.voxels), -1).astype(np.float32)
+
+    def objects_in(self, split: str) -> np.ndarray:
+        return np.flatnonzero(self.split == split)
+
+    def views_of(self, split: str, labels: tuple[str, ...] | None = None) -> np.ndarray:
+        keep = np.isin(self.view_object, self.objects_in(split))
+        if labels is not None:
+            keep &= np.isin(self.view_label, labels)
+        return np.flatnonzero(keep)
+
+
+def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) -> ClassData:
+    objects = snap.table("objects")
+    objects = objects[objects["class"] == class_name]
+    with_vox = set(snap.table("voxels")["object_id"])
+    renders = snap.table("renders")
+    with_depth = set(renders[renders["kind"] == "depth"]["object_id"])
+    ids = sorted(set(objects["object_id"]) & with_vox & with_depth)
+    if not ids:
+        raise ValueError(f"snapshot {snap.version} has no {class_name} objects with both voxels "
+                         f"and depth views; run the voxelize/render jobs before snapshotting")
+    splits = snap.table("splits").set_index("object_id")["split"]
+    _, voxels = snap.voxels(ids)
+    views = snap.table("views").set_index(["object_id", "view_index"]).sort_index()
+    depth, vobj, vlab, vang = [], [], [], []
+    for i, oid in enumerate(ids):
+        d = snap.depth_views(oid)["depth"]
+        v = views.loc[oid]
+        n = len(d) if max_views is None else min(max_views, len(d))
+        depth.append(d[:n])
+        vobj += [i] * n
+        vlab += list(v["view_label"].to_numpy()[:n])
+        vang.append(v[["azimuth", "elevation"]].to_numpy()[:n])
+    return ClassData(class_name, ids, splits.loc[ids].to_numpy(), voxels, np.array(vobj),
+                     np.array(vlab), np.concatenate(vang).astype(np.float32),
+                     np.concatenate(depth))
+
+
+def metrics_frame(rows: list[dict]) -> pd.DataFrame:
+    return pd.DataFrame(rows, columns=["run_id", "snapshot", "class", "model", "condition",
+                                       "method", "metric", "value", "n"])
