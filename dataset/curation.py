@@ -260,14 +260,15 @@ def _feature_vector(feat: Mapping | Sequence) -> np.ndarray:
 
 
 def class_outliers(features: Mapping[str, Mapping | Sequence], z_threshold: float = 5.0, *,
-                   min_objects: int = 8,
+                   min_objects: int = 30,
                    min_mad: float = 0.01) -> dict[str, list[CheckResult]]:
     """Flag objects whose shape is far from their class's: [aspect_outlier, scale_outlier] each.
 
     The default threshold (robust z > 5 rather than the textbook 3.5) is because classes are
     multi-modal: gliders and airliners, sectionals and loveseats are all normal airplanes and
     couches, and 3.5 flagged 8% of plausible generated airplanes; broken ShapeNet models (wrong
-    units, a stray part far away) sit far beyond 5.
+    units, a stray part far away) sit far beyond 5. Below `min_objects` (30) a class's median
+    and MAD are too unstable to call anything an outlier (8 plausible couches gave z = 12).
 
     ``features`` maps object id to ``shape_features`` output or a tuple (ratio, ..., scale);
     pass one class at a time. Objects with NaN features are reported but never flagged here

@@ -38,3 +38,14 @@ def run_cli(module: str, *args: str, store=None, env=None, check=False, timeout=
         raise AssertionError(f"{module} {args} failed ({proc.returncode}):\n{proc.stdout}\n"
                              f"{proc.stderr}")
     return proc
+
+
+@pytest.fixture(scope="session")
+def tiny_demo(tmp_path_factory):
+    """The embedded default at the `tiny` preset, built once per test session (read-only use)."""
+    from dataset.demo import build_demo
+    from dataset.executor import LocalExecutor
+    from dataset.store import Store
+    store = Store(tmp_path_factory.mktemp("tiny-demo") / "store")
+    result = build_demo(store, "tiny", LocalExecutor(2))
+    return store, result

@@ -184,12 +184,12 @@ def test_class_outliers_skip_unusable_and_small_classes():
     assert "features unavailable" in result["broken"][0].reason
     few = class_outliers(dict(list(_airplanes().items())[:5]) | {"x": (0.01, 0.01, 999.0)})
     assert not any(r.flagged for rs in few.values() for r in rs)
-    assert "8 needed" in few["x"][0].reason
+    assert "30 needed" in few["x"][0].reason
     assert class_outliers({}) == {}
 
 
 def test_identical_scales_do_not_make_rounding_an_outlier():
-    feats = {f"m{i}": (0.5, 0.2, 1.0) for i in range(20)}  # ShapeNet v2: every diagonal is 1
+    feats = {f"m{i}": (0.5, 0.2, 1.0) for i in range(40)}  # ShapeNet v2: every diagonal is 1
     feats["rounded"] = (0.5, 0.2, 1.0 + 1e-6)
     feats["unnormalized"] = (0.5, 0.2, 1.5)
     hits = {oid for oid, rs in class_outliers(feats).items() for r in rs if r.flagged}
