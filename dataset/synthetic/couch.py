@@ -10,7 +10,7 @@ as its own bump from above, which is what makes "seats" countable on a 128 px de
 Parameter -> score mapping (1 = first label, 5 = last):
 
 * straight_bent: layout "straight": 1 + bend_t (bend_t scales an arc of up to 40 degrees;
-  a single seat is always straight);
+  fewer than three seats are always straight, an L needs three and a U five);
   "L": 2 + 2 * bend_t (bend_t lengthens the return and its chaise end); "U": 4 + bend_t.
 * seats: n_seats cushions, plus -0.45..+0.45 for narrow..wide cushions (seat_width 0.4..0.85 m
   about 0.62 m per person), capped at 5 ("5+").
@@ -68,7 +68,7 @@ def _sample_layout(rng: np.random.Generator, n: int) -> str:
     r = rng.random()
     if n >= 5 and r < 0.3:
         return "U"
-    if n >= 2 and r < 0.45:
+    if n >= 3 and r < 0.45:
         return "L"
     return "straight"
 
@@ -121,7 +121,7 @@ def params_from_scores(targets: Mapping[str, float], rng: np.random.Generator) -
 def _feasible_layout(layout: str, n: int) -> str:
     if layout == "U" and n < 5:
         layout = "L"
-    if layout == "L" and n < 2:
+    if layout == "L" and n < 3:
         layout = "straight"
     return layout
 
@@ -239,7 +239,9 @@ def _layout(p: Mapping[str, Any], d: _Dims) -> tuple[list[_Module], list[_Arm]]:
     depth = d.depth
     remaining = n - (1 if layout == "L" else 2)
     if layout == "L":
-        n_ret = int(np.clip(round(0.2 * remaining + 0.6 * remaining * t), 1, remaining))
+        # The longer run is the main one and faces +X, so "front view" means the same
+        # for every sectional.
+        n_ret = int(np.clip(round(0.2 * remaining + 0.6 * remaining * t), 1, remaining // 2))
         rets = [n_ret]
     else:
         # A U keeps at least one main seat between its returns.
