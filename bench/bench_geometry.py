@@ -41,7 +41,7 @@ def _soup(mesh: trimesh.Trimesh, seed: int = 0) -> trimesh.Trimesh:
 
 
 def meshes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Normalized test meshes: the real fixture plus primitives, soups and booleans."""
+    """Normalized test meshes: the real fixture, generated objects, primitives, soups, booleans."""
     out: dict[str, trimesh.Trimesh] = {}
     if FIXTURE.exists():
         m = trimesh.load(FIXTURE, force="mesh", process=False)
@@ -59,6 +59,9 @@ def meshes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     out["box union (manifold)"] = trimesh.boolean.union(boxes, engine="manifold")
     out["torus"] = trimesh.creation.torus(major_radius=1.0, minor_radius=0.3)
     out["icosphere s5 soup"] = _soup(trimesh.creation.icosphere(subdivisions=5))
+    from dataset.synthetic.shapes import generate  # the embedded default's own meshes
+    for cls in ("couch", "car", "airplane"):
+        out[f"procedural {cls}"] = generate(cls, 0).mesh
     result = {}
     for name, m in out.items():
         v, _ = normalize(np.asarray(m.vertices))
