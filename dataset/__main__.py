@@ -236,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"snapshot {args.action} takes {needs} version name(s)")
     try:
         return args.func(args)
+    except BrokenPipeError:  # e.g. `… | head`
+        sys.stderr.close()
+        return 0
     except (snapshot.SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
             KeyError, ValueError, PermissionError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -33,6 +33,35 @@ def _call(fn: Callable, key: Any, arg: Any) -> Outcome:
         return Outcome(key, error=f"{type(exc).__name__}: {exc}")
 
 
+def _bounded(items: Iterable[tuple[Any, Any]], submit: Callable, wait_some: Callable,
+             max_in_flight: int, cancel: Callable = lambda handle: None
+             ) -> Iterator[tuple[Any, Any]]:
+    """Keep at most `max_in_flight` tasks submitted; yield (key, finished handle) as they end.
+
+    Bounding what is in flight keeps memory flat on huge jobs and means an interrupted job
+    loses only those tasks.
+    """
+    pending: dict = {}
+    it = iter(items)
+    exhausted = False
+    try:
+        while pending or not exhausted:
+            while not exhausted and len(pending) < max_in_flight:
+                try:
+                    key, arg = next(it)
+                except StopIteration:
+                    exhausted = True
+                    break
+                pending[submit(key, arg)] = key
+            if not pending:
+                break
+            for handle in wait_some(list(pending)):
+                yield pending.pop(handle), handle
+    finally:  # stopped early (Ctrl-C, an error downstream): drop what is still in flight
+        for handle in pending:
+            cancel(handle)
+
+
 class LocalExecutor:
     """A process pool (or in-process when workers == 1, which is easiest to debug)."""
 
@@ -44,33 +73,19 @@ class LocalExecutor:
 
     def map(self, fn: Callable, items: Iterable[tuple[Any, Any]], total: int | None = None,
             desc: str = "") -> Iterator[Outcome]:
-        bar = tqdm(total=total, desc=desc, unit="item", disable=None)
-        try:
+        with tqdm(total=total, desc=desc, unit="item", disable=None) as bar:
             if self.workers == 1:
                 for key, arg in items:
                     yield _call(fn, key, arg)
                     bar.update()
                 return
             with ProcessPoolExecutor(self.workers) as pool:
-                pending = set()
-                it = iter(items)
-                exhausted = False
-                while pending or not exhausted:
-                    while not exhausted and len(pending) < self.max_in_flight:
-                        try:
-                            key, arg = next(it)
-                        except StopIteration:
-                            exhausted = True
-                            break
-                        pending.add(pool.submit(_call, fn, key, arg))
-                    if not pending:
-                        break
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in done:
-                        yield f.result()
-                        bar.update()
-        finally:
-            bar.close()
+                submit = lambda key, arg: pool.submit(_call, fn, key, arg)  # noqa: E731
+                wait_some = lambda fs: wait(fs, return_when=FIRST_COMPLETED)[0]  # noqa: E731
+                for _, future in _bounded(items, submit, wait_some, self.max_in_flight,
+                                          cancel=lambda f: f.cancel()):
+                    yield future.result()
+                    bar.update()
 
 
 class RayExecutor:
@@ -97,36 +112,16 @@ class RayExecutor:
             desc: str = "") -> Iterator[Outcome]:
         ray = self.ray
         fn_ref = ray.put(fn)
-        bar = tqdm(total=total, desc=desc, unit="item", disable=None)
-        pending: list = []
-        keys: dict = {}
-        it = iter(items)
-        exhausted = False
-        try:
-            while pending or not exhausted:
-                while not exhausted and len(pending) < self.max_in_flight:
-                    try:
-                        key, arg = next(it)
-                    except StopIteration:
-                        exhausted = True
-                        break
-                    ref = self._remote.remote(fn_ref, key, arg)
-                    keys[ref] = key
-                    pending.append(ref)
-                if not pending:
-                    break
-                done, pending = ray.wait(pending, num_returns=1)
-                for ref in done:
-                    key = keys.pop(ref)
-                    try:
-                        yield ray.get(ref)
-                    except Exception:  # the worker itself died
-                        yield Outcome(key, error=f"ray task failed: {traceback.format_exc(limit=1)}")
-                    bar.update()
-        finally:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            bar.close()
+        submit = lambda key, arg: self._remote.remote(fn_ref, key, arg)  # noqa: E731
+        wait_some = lambda refs: ray.wait(refs, num_returns=1)[0]  # noqa: E731
+        with tqdm(total=total, desc=desc, unit="item", disable=None) as bar:
+            for key, ref in _bounded(items, submit, wait_some, self.max_in_flight,
+                                     cancel=lambda r: ray.cancel(r, force=True)):
+                try:
+                    yield ray.get(ref)
+                except Exception:  # the worker itself died
+                    yield Outcome(key, error=f"ray task failed: {traceback.format_exc(limit=1)}")
+                bar.update()
 
 
 def make_executor(name: str = "local", workers: int | None = None,

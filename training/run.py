@@ -56,7 +56,7 @@ class RunConfig:
     view_transfer: bool = True
     seed: int = 0
     hbeonet: HBEONetConfig = field(default_factory=lambda: HBEONetConfig(
-        max_epochs=40, patience=6, batch_size=64, progress=True))
+        max_epochs=25, patience=5, batch_size=64, progress=True))
 
 
 def fit_subspace(cfg: RunConfig, data: ClassData) -> VBPCA:
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--class", dest="classes", action="append", default=[])
     p.add_argument("--components", type=int, default=300)
     p.add_argument("--arch", choices=sorted(ARCHS), default="small")
-    p.add_argument("--max-epochs", type=int, default=40)
+    p.add_argument("--max-epochs", type=int, default=25)
     p.add_argument("--max-views", type=int, default=None)
     p.add_argument("--no-view-transfer", action="store_true")
     p.add_argument("--seed", type=int, default=0)
