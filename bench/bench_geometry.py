@@ -107,8 +107,12 @@ def _store_with(data, root: Path):
     return store
 
 
-def bench_depth(data, views: int, size: int, repeats: int) -> None:
-    """The real job (`dataset render`: blob read, BVH, rays, cast, npz, blob write, rows)."""
+def bench_depth(data, views: int, size: int, repeats: int, copies: int = 4) -> None:
+    """The real job (`dataset render`: blob read, BVH, rays, cast, npz, blob write, rows).
+
+    Each mesh appears `copies` times (as distinct objects with their own views) so the job has
+    a realistic size and its fixed costs (opening the database twice) are not the story."""
+    data = {f"{name} #{c}": vf for c in range(copies) for name, vf in data.items()}
     from dataset.executor import LocalExecutor
     from dataset.jobs import RenderConfig, _seed_for, render_all
     cfg = RenderConfig(n_views=views, width=size, height=size)

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import pandas as pd
 
 from dataset.executor import LocalExecutor
 from dataset.geometry.render import (camera_arrays, load_npz, npz_bytes, render_depth,
@@ -114,6 +116,7 @@ def _run(store: Store, todo, make_arg, work, write, executor, desc: str,
             with store.write() as con:
                 for oid, result in batch:
                     write(con, oid, meta[oid], result)
+                os.sync()  # the batch's blobs are on disk before the rows pointing at them
             stats["done"] += len(batch)
             batch.clear()
 
@@ -135,7 +138,7 @@ def voxelize_all(store: Store, resolution: int = 64, executor=None, class_name: 
 
     def write(con, oid, checksum, result):
         packed, occupied = result
-        blob = store.put_blob(packed)
+        blob = store.put_blob(packed, sync=False)
         con.execute("INSERT OR REPLACE INTO voxels VALUES (?, ?, ?, ?, ?)",
                     [oid, checksum, resolution, blob, occupied])
 
@@ -151,13 +154,17 @@ def render_all(store: Store, config: RenderConfig = RenderConfig(), executor=Non
 
     def write(con, oid, checksum, result):
         data, cams = result
-        blob = store.put_blob(data)
+        blob = store.put_blob(data, sync=False)
         con.execute("INSERT OR REPLACE INTO renders VALUES (?, ?, 'depth', ?, ?, ?, ?, ?)",
                     [oid, checksum, h, config.n_views, config.width, config.height, blob])
         con.execute("DELETE FROM views WHERE object_id = ?", [oid])
-        con.executemany("INSERT INTO views VALUES (?, ?, ?, ?, ?, ?, ?)", [
-            [oid, i, az, el, d, r, view_label(az)] for i, (az, el, d, r) in enumerate(zip(
-                cams["azimuth_deg"], cams["elevation_deg"], cams["distance"], cams["roll_deg"]))])
+        views = pd.DataFrame({"object_id": oid, "view_index": range(len(cams["azimuth_deg"])),
+                              "azimuth": cams["azimuth_deg"], "elevation": cams["elevation_deg"],
+                              "distance": cams["distance"], "roll": cams["roll_deg"],
+                              "view_label": [view_label(a) for a in cams["azimuth_deg"]]})
+        con.register("new_views", views)
+        con.execute("INSERT INTO views BY NAME SELECT * FROM new_views")
+        con.unregister("new_views")
 
     return _run(store, todo, lambda oid, m: (m, oid, config), _depth_work, write, executor,
                 "depth views")
@@ -170,7 +177,7 @@ def render_shaded_all(store: Store, config: ShadedConfig = ShadedConfig(), execu
     todo = _todo(store, "shaded", h, class_name, object_ids)
 
     def write(con, oid, checksum, data):
-        blob = store.put_blob(data)
+        blob = store.put_blob(data, sync=False)
         con.execute("INSERT OR REPLACE INTO renders VALUES (?, ?, 'shaded', ?, ?, ?, ?, ?)",
                     [oid, checksum, h, config.k, config.size, config.size, blob])
 

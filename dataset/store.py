@@ -178,15 +178,18 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
+def atomic_write_bytes(path: Path, data: bytes, sync: bool = True) -> None:
+    """Write via a temporary file and rename, so a crash never leaves a half-written file.
+
+    `sync=False` skips the per-file fsync for callers that sync a whole batch at once."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -290,12 +293,14 @@ class Store:
     def blob_path(self, digest: str) -> Path:
         return self.blobs_dir / digest[:2] / digest
 
-    def put_blob(self, data: bytes) -> str:
-        """Store bytes under their SHA-256 (idempotent) and return the digest."""
+    def put_blob(self, data: bytes, sync: bool = True) -> str:
+        """Store bytes under their SHA-256 (idempotent) and return the digest.
+
+        With `sync=False` the caller must `os.sync()` before committing rows that point at it."""
         digest = sha256_bytes(data)
         path = self.blob_path(digest)
         if not path.exists():
-            atomic_write_bytes(path, data)
+            atomic_write_bytes(path, data, sync=sync)
         return digest
 
     def get_blob(self, digest: str, verify: bool = False) -> bytes:

@@ -4,7 +4,7 @@ The target for a view is the projection of the object's *full* voxel grid onto i
 subspace, so every view of an object regresses to the same point: the embedding the language
 grounding uses is viewpoint invariant even though each image shows only part of the object.
 
-Training is a plain loop (nanoGPT style): Adam on the MSE of per-coefficient standardised
+Training is a plain loop (nanoGPT style): Adam on the MSE of centred, uniformly scaled
 targets, early stopping on dev MSE, best weights kept. Standardisation lives in the model's
 buffers, so ``model(x)`` and :func:`predict` answer in BEO coefficient units and a checkpoint
 is self-contained. An optional auxiliary head regresses the viewpoint (sin/cos azimuth,
@@ -182,8 +182,12 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
         x_tr = _as_input(train_images, c).to(device)
         if len(x_tr) != len(y_tr):
             raise ValueError(f"{len(x_tr)} train images but {len(y_tr)} targets")
-        mean, std = y_tr.mean(axis=0), y_tr.std(axis=0)
-        std = np.where(std > 1e-8, std, 1.0).astype(np.float32)
+        # One scale for every coefficient, not one each: W' is orthonormal, so the squared error
+        # in coefficient units *is* the squared voxel reconstruction error, and per-coefficient
+        # scaling would make the network spend itself on the near-noise trailing components.
+        mean = y_tr.mean(axis=0)
+        scale = float(np.sqrt(y_tr.var(axis=0).mean()))
+        std = np.full(y_tr.shape[1], scale if scale > 1e-8 else 1.0, dtype=np.float32)
         z_tr = torch.from_numpy((y_tr - mean) / std).to(device)
         v_tr = torch.from_numpy(encode_views(train_views)).to(device) if use_views else None
         if has_dev:

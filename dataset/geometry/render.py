@@ -61,8 +61,16 @@ class Camera:
         """4x4 world→camera transform (OpenCV axes: x right, y down, z forward).
 
         The image's right axis is built from the azimuth alone, so the pose stays
-        well defined straight above or below the object (elevation ±90).
+        well defined straight above or below the object (elevation ±90). Cached per
+        camera (rays, culling and storage all ask for it); a fresh copy is returned.
         """
+        cached = self.__dict__.get("_pose")
+        if cached is None:
+            cached = self._pose()
+            object.__setattr__(self, "_pose", cached)
+        return cached.copy()
+
+    def _pose(self) -> np.ndarray:
         a, e, r = (math.radians(x) for x in (self.azimuth_deg, self.elevation_deg, self.roll_deg))
         forward = -np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
         right = np.array([-math.sin(a), math.cos(a), 0.0])
