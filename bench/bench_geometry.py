@@ -129,19 +129,24 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 4) -> N
             rays = o3d.core.Tensor.from_numpy(camera_rays(cams))
             scene.cast_rays(rays)  # builds the BVH, so "bare" is the cast alone
             scenes.append((scene, rays))
-        bare, e2e = [], []
+        executors = {"in-process": LocalExecutor(1), "process pool (default)": LocalExecutor()}
+        bare, e2e = [], {k: [] for k in executors}
         for _ in range(repeats):
             bare.append(_time(lambda: [s.cast_rays(r) for s, r in scenes]))
-            with store.write() as con:
-                con.execute("DELETE FROM renders")
-            e2e.append(_time(lambda: render_all(store, cfg, LocalExecutor(1))))
-        b, e = statistics.median(bare), statistics.median(e2e)
+            for name, ex in executors.items():
+                with store.write() as con:
+                    con.execute("DELETE FROM renders")
+                e2e[name].append(_time(lambda: render_all(store, cfg, ex)))
+        b = statistics.median(bare)
         n = views * len(data)
         kib = store.df("SELECT blob FROM renders").blob.map(
             lambda d: store.blob_path(d).stat().st_size).mean() / 1024
-    print(f"bare cast_rays      {n / b:9.1f} img/s")
-    print(f"end to end (store)  {n / e:9.1f} img/s   ratio {b / e:.2f}   (goal >= 0.8)   "
-          f"{kib:.0f} KiB per object")
+    print(f"{'bare cast_rays (Embree, all cores)':40s} {n / b:9.1f} img/s")
+    for name, times in e2e.items():
+        e = statistics.median(times)
+        print(f"{'end to end through the store, ' + name:40s} {n / e:9.1f} img/s   "
+              f"ratio {b / e:.2f}   (goal >= 0.8)")
+    print(f"{kib:.0f} KiB per object (float16 depth + cameras, deflate level 1)")
 
 
 def main() -> None:

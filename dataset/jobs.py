@@ -103,27 +103,47 @@ def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | Non
     return list(rows.itertuples(index=False, name=None))
 
 
-def _run(store: Store, todo, make_arg, work, write, executor, desc: str,
+def _insert(con, table: str, rows: list[dict], replace_objects: bool = False) -> None:
+    """One statement per table per batch: row-at-a-time inserts cost more than the rendering."""
+    if not rows:
+        return
+    frame = pd.DataFrame(rows)
+    con.register("batch_rows", frame)
+    if replace_objects:
+        con.execute(f"DELETE FROM {table} WHERE object_id IN "
+                    f"(SELECT DISTINCT object_id FROM batch_rows)")
+    con.execute(f"INSERT OR REPLACE INTO {table} BY NAME SELECT * FROM batch_rows")
+    con.unregister("batch_rows")
+
+
+def _run(store: Store, todo, make_arg, work, rows_for, executor, desc: str,
          batch_size: int = 16) -> dict:
+    """Stream `work` over `todo`; `rows_for(oid, checksum, result)` stores blobs and returns
+    {table: [row, …]} which are committed a batch at a time."""
     executor = executor or LocalExecutor()
     meta = {oid: checksum for oid, checksum, _ in todo}
     items = ((oid, make_arg(oid, store.get_blob(blob))) for oid, _, blob in todo)
     stats = {"todo": len(todo), "done": 0, "errors": []}
-    batch = []
+    batch: dict[str, list] = {}
+    pending = 0
 
     def flush():
-        if batch:
+        nonlocal pending
+        if pending:
+            os.sync()  # the batch's blobs are on disk before the rows pointing at them
             with store.write() as con:
-                for oid, result in batch:
-                    write(con, oid, meta[oid], result)
-                os.sync()  # the batch's blobs are on disk before the rows pointing at them
-            stats["done"] += len(batch)
+                for table, rows in batch.items():
+                    _insert(con, table, rows, replace_objects=(table == "views"))
+            stats["done"] += pending
             batch.clear()
+            pending = 0
 
     for out in executor.map(work, items, total=len(todo), desc=desc):
         if out.ok:
-            batch.append((out.key, out.result))
-            if len(batch) >= batch_size:
+            for table, rows in rows_for(out.key, meta[out.key], out.result).items():
+                batch.setdefault(table, []).extend(rows)
+            pending += 1
+            if pending >= batch_size:
                 flush()
         else:
             stats["errors"].append((out.key, out.error))
@@ -136,13 +156,12 @@ def voxelize_all(store: Store, resolution: int = 64, executor=None, class_name: 
     """Solid occupancy grids for every object whose current mesh has none at `resolution`."""
     todo = _todo(store, "voxels", resolution, class_name, object_ids)
 
-    def write(con, oid, checksum, result):
+    def rows_for(oid, checksum, result):
         packed, occupied = result
-        blob = store.put_blob(packed, sync=False)
-        con.execute("INSERT OR REPLACE INTO voxels VALUES (?, ?, ?, ?, ?)",
-                    [oid, checksum, resolution, blob, occupied])
+        return {"voxels": [dict(object_id=oid, mesh_checksum=checksum, resolution=resolution,
+                                blob=store.put_blob(packed, sync=False), occupied=occupied)]}
 
-    return _run(store, todo, lambda oid, m: (m, resolution), _voxel_work, write, executor,
+    return _run(store, todo, lambda oid, m: (m, resolution), _voxel_work, rows_for, executor,
                 f"voxelize {resolution}³")
 
 
@@ -152,21 +171,18 @@ def render_all(store: Store, config: RenderConfig = RenderConfig(), executor=Non
     h = config.config_hash()
     todo = _todo(store, "depth", h, class_name, object_ids)
 
-    def write(con, oid, checksum, result):
+    def rows_for(oid, checksum, result):
         data, cams = result
-        blob = store.put_blob(data, sync=False)
-        con.execute("INSERT OR REPLACE INTO renders VALUES (?, ?, 'depth', ?, ?, ?, ?, ?)",
-                    [oid, checksum, h, config.n_views, config.width, config.height, blob])
-        con.execute("DELETE FROM views WHERE object_id = ?", [oid])
-        views = pd.DataFrame({"object_id": oid, "view_index": range(len(cams["azimuth_deg"])),
-                              "azimuth": cams["azimuth_deg"], "elevation": cams["elevation_deg"],
-                              "distance": cams["distance"], "roll": cams["roll_deg"],
-                              "view_label": [view_label(a) for a in cams["azimuth_deg"]]})
-        con.register("new_views", views)
-        con.execute("INSERT INTO views BY NAME SELECT * FROM new_views")
-        con.unregister("new_views")
+        render = dict(object_id=oid, mesh_checksum=checksum, kind="depth", config_hash=h,
+                      n_views=config.n_views, width=config.width, height=config.height,
+                      blob=store.put_blob(data, sync=False))
+        views = [dict(object_id=oid, view_index=i, azimuth=az, elevation=el, distance=d,
+                      roll=r, view_label=view_label(az))
+                 for i, (az, el, d, r) in enumerate(zip(cams["azimuth_deg"], cams["elevation_deg"],
+                                                        cams["distance"], cams["roll_deg"]))]
+        return {"renders": [render], "views": views}
 
-    return _run(store, todo, lambda oid, m: (m, oid, config), _depth_work, write, executor,
+    return _run(store, todo, lambda oid, m: (m, oid, config), _depth_work, rows_for, executor,
                 "depth views")
 
 
@@ -176,10 +192,10 @@ def render_shaded_all(store: Store, config: ShadedConfig = ShadedConfig(), execu
     h = config.config_hash()
     todo = _todo(store, "shaded", h, class_name, object_ids)
 
-    def write(con, oid, checksum, data):
-        blob = store.put_blob(data, sync=False)
-        con.execute("INSERT OR REPLACE INTO renders VALUES (?, ?, 'shaded', ?, ?, ?, ?, ?)",
-                    [oid, checksum, h, config.k, config.size, config.size, blob])
+    def rows_for(oid, checksum, data):
+        return {"renders": [dict(object_id=oid, mesh_checksum=checksum, kind="shaded",
+                                 config_hash=h, n_views=config.k, width=config.size,
+                                 height=config.size, blob=store.put_blob(data, sync=False))]}
 
-    return _run(store, todo, lambda oid, m: (m, config), _shaded_work, write, executor,
+    return _run(store, todo, lambda oid, m: (m, config), _shaded_work, rows_for, executor,
                 "shaded turntables")

@@ -18,6 +18,7 @@ Conventions (shared with the voxel grids, see ``frames``):
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import zipfile
@@ -183,21 +184,30 @@ def _ray_affine(cam: Camera) -> np.ndarray:
     return affine.astype(np.float32)
 
 
-def _pixels(u0: int, u1: int, v0: int, v1: int) -> np.ndarray:
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(w: int, h: int) -> np.ndarray:
+    """(h, w, 4) homogeneous pixel centres (u + 0.5, v + 0.5, 1, 1), built once per size."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32) + 0.5, np.arange(h, dtype=np.float32) + 0.5)
+    ones = np.ones_like(u)
+    grid = np.stack([u, v, ones, ones], axis=-1)
+    grid.flags.writeable = False
+    return grid
+
+
+def _pixels(u0: int, u1: int, v0: int, v1: int, w: int, h: int) -> np.ndarray:
     """Homogeneous pixel centres (rows v0..v1, columns u0..u1) as an (n, 4) array."""
-    u, v = np.meshgrid(np.arange(u0, u1, dtype=np.float32) + 0.5, np.arange(v0, v1, dtype=np.float32) + 0.5)
-    ones = np.ones(u.size, np.float32)
-    return np.stack([u.ravel(), v.ravel(), ones, ones], axis=1)
+    return _pixel_grid(w, h)[v0:v1, u0:u1].reshape(-1, 4)
 
 
 def _rays(cameras: list[Camera], rects: list[tuple[int, int, int, int]]) -> np.ndarray:
     """(sum of rect areas, 6) float32 rays for each camera's pixel rectangle, in order."""
     counts = [(u1 - u0) * (v1 - v0) for u0, u1, v0, v1 in rects]
     rays = np.empty((sum(counts), 6), dtype=np.float32)
+    w, h = _image_size(cameras)
     start = 0
     with _BLAS.limit(limits=1, user_api="blas"):
         for cam, rect, n in zip(cameras, rects, counts):
-            np.dot(_pixels(*rect), _ray_affine(cam), out=rays[start:start + n])
+            np.dot(_pixels(*rect, w, h), _ray_affine(cam), out=rays[start:start + n])
             start += n
     return rays
 
@@ -208,24 +218,32 @@ def camera_rays(cameras: list[Camera]) -> np.ndarray:
     return _rays(cameras, [(0, w, 0, h)] * len(cameras)).reshape(len(cameras), h, w, 6)
 
 
-def _visible_rect(cam: Camera, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, int, int]:
-    """Pixel box (u0, u1, v0, v1), half-open, outside which no ray can meet the box [lo, hi].
+def _visible_rects(cameras: list[Camera], lo: np.ndarray,
+                   hi: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Per camera, the pixel box (u0, u1, v0, v1), half-open, outside which no ray can meet
+    the box [lo, hi].
 
     The box's 8 corners project to a convex region that contains the object's
     image; pixels whose centre lies outside its bounding rectangle (plus one
-    pixel of slack for rounding) are background and need no ray.
+    pixel of slack for rounding) are background and need no ray. All cameras at once.
     """
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    pose = cam.extrinsic()
-    pc = corners @ pose[:3, :3].T + pose[:3, 3]
-    if (pc[:, 2] <= 1e-6).any():  # box reaches behind the camera: no safe bound
-        return 0, cam.width, 0, cam.height
-    uv = (pc @ cam.intrinsics().T)[:, :2] / pc[:, 2:3]
-    u0 = int(np.clip(np.floor(uv[:, 0].min() - 0.5) - 1, 0, cam.width))
-    u1 = int(np.clip(np.ceil(uv[:, 0].max() - 0.5) + 2, 0, cam.width))
-    v0 = int(np.clip(np.floor(uv[:, 1].min() - 0.5) - 1, 0, cam.height))
-    v1 = int(np.clip(np.ceil(uv[:, 1].max() - 0.5) + 2, 0, cam.height))
-    return u0, max(u0, u1), v0, max(v0, v1)
+    poses = np.stack([c.extrinsic() for c in cameras])
+    ks = np.stack([c.intrinsics() for c in cameras])
+    pc = np.einsum("nij,cj->nci", poses[:, :3, :3], corners) + poses[:, None, :3, 3]
+    rects = []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.einsum("nij,ncj->nci", ks, pc)[..., :2] / pc[..., 2:3]
+    for cam, p, q in zip(cameras, pc, uv):
+        if (p[:, 2] <= 1e-6).any():  # box reaches behind the camera: no safe bound
+            rects.append((0, cam.width, 0, cam.height))
+            continue
+        u0 = int(np.clip(np.floor(q[:, 0].min() - 0.5) - 1, 0, cam.width))
+        u1 = int(np.clip(np.ceil(q[:, 0].max() - 0.5) + 2, 0, cam.width))
+        v0 = int(np.clip(np.floor(q[:, 1].min() - 0.5) - 1, 0, cam.height))
+        v1 = int(np.clip(np.ceil(q[:, 1].max() - 0.5) + 2, 0, cam.height))
+        rects.append((u0, max(u0, u1), v0, max(v0, v1)))
+    return rects
 
 
 def _cast(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray) -> dict[str, np.ndarray]:
@@ -250,7 +268,7 @@ def cast_depth(
         rects = [(0, w, 0, h)] * len(cameras)
     else:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
-        rects = [_visible_rect(c, lo, hi) for c in cameras]
+        rects = _visible_rects(cameras, lo, hi)
     counts = [(u1 - u0) * (v1 - v0) for u0, u1, v0, v1 in rects]
     out = np.zeros((len(cameras), h, w), dtype=dtype)
     if sum(counts) == 0:
