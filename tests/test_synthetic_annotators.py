@@ -270,3 +270,14 @@ def test_lexicon_covers_the_schema():
         for attr, levels in D._LEXICON[c].items():
             assert set(levels) == {1, 2, 3, 4, 5}, (c, attr)
             assert all(any(slot != "noun" for slot, _ in levels[k]) for k in levels), (c, attr)
+
+
+@pytest.mark.parametrize("cls", ["couch", "car", "airplane"])
+def test_agreement_on_the_generators_own_scores(cls):
+    """The demo's annotators rate generated shapes, whose score spread differs from the prior."""
+    from dataset.synthetic.shapes import _clean_params, class_rng, family, scores_for
+    fam = family(cls)
+    scores = [scores_for(cls, _clean_params(fam.sample_params(class_rng(cls, i))))
+              for i in range(120)]
+    alphas = simulated_agreement(cls, scores, WorkerPool(seed=0), seed=0)
+    assert all(0.25 <= a <= 0.85 for a in alphas.values()), alphas

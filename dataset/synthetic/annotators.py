@@ -27,8 +27,11 @@ from dataset.synthetic.descriptions import (
 # outside, so every attribute stays learnable and 200-object samples stay inside 0.3..0.8).
 # The count questions are the least ambiguous, as in the real data, where a worker's rating
 # sits within about 0.5 of the object's mean.
+# couch straight_bent: the generated couches, like real ones, are mostly straight, and that
+# narrow spread lowers alpha; 1.00 puts it near the real 0.37 for both the generators' scores
+# and TRUE_SCORE_PRIOR.
 PERCEPTION_NOISE: dict[str, dict[str, float]] = {
-    "couch": {"straight_bent": 1.18, "seats": 0.37, "arms": 0.72, "plush_understuffed": 0.88,
+    "couch": {"straight_bent": 1.00, "seats": 0.37, "arms": 0.72, "plush_understuffed": 0.88,
               "short_long": 0.74, "simple_ornate": 0.85},
     "car": {"long_short": 0.78, "curvy_boxy": 0.79, "fast_slow": 0.69, "emergency": 0.81,
             "luxury_economy": 0.96, "seats": 0.42},
