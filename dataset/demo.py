@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -26,7 +26,6 @@ from dataset import jobs, snapshot
 from dataset.amt_import import import_amt
 from dataset.executor import LocalExecutor
 from dataset.ingest import prepare_mesh, store_prepared, update_class_outliers
-from dataset.schema import class_names, get_class
 from dataset.splits import assign_missing
 from dataset.store import Store
 from dataset.synthetic.annotators import WorkerPool, object_rng, simulate_annotations

@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from dataset.executor import LocalExecutor
-from dataset.geometry.render import (camera_arrays, load_npz, npz_bytes, render_depth,
+from dataset.geometry.render import (camera_arrays, npz_bytes, render_depth,
                                      render_shaded, sample_views, view_label)
 from dataset.geometry.voxelize import pack, voxelize
 from dataset.mesh_io import unpack_mesh

@@ -266,7 +266,7 @@ class Snapshot:
 
     def depth_views(self, object_id: str) -> dict[str, np.ndarray]:
         """All depth views of one object (float32, background 0) with their camera arrays."""
-        from dataset.jobs import load_npz
+        from dataset.geometry.render import load_npz
         t = self._renders_by_object()
         try:
             blob = t.loc[(object_id, "depth"), "blob"]

@@ -1,7 +1,6 @@
 """AMT import: the real annotation set, and every kind of bad row."""
 from __future__ import annotations
 
-import shutil
 
 import pytest
 

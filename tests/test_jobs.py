@@ -7,7 +7,8 @@ import trimesh
 
 from dataset.executor import LocalExecutor, RayExecutor
 from dataset.ingest import import_meshes
-from dataset.jobs import RenderConfig, load_npz, render_all, voxelize_all
+from dataset.geometry.render import load_npz
+from dataset.jobs import RenderConfig, render_all, voxelize_all
 from dataset.geometry.voxelize import unpack
 
 CFG = RenderConfig(n_views=6, width=32, height=32)

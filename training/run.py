@@ -81,9 +81,9 @@ def run_class(cfg: RunConfig, snap, data: ClassData, run_id: str, log=print) -> 
     rows = []
     def record(model, condition, method, metric, values):
         values = np.atleast_1d(values)
-        rows.append(dict(run_id=run_id, snapshot=snap.version, class_=data.class_name,
-                         model=model, condition=condition, method=method, metric=metric,
-                         value=float(np.mean(values)), n=int(values.size)))
+        rows.append({"run_id": run_id, "snapshot": snap.version, "class": data.class_name,
+                     "model": model, "condition": condition, "method": method, "metric": metric,
+                     "value": float(np.mean(values)), "n": int(values.size)})
     X = data.X()
     test, train = data.objects_in("test"), data.objects_in("train")
     if len(test) == 0 or len(train) < 2:
@@ -141,8 +141,6 @@ def run_class(cfg: RunConfig, snap, data: ClassData, run_id: str, log=print) -> 
                 record("hbeonet", f"{condition}:{label}", "nearest-neighbour", "iou", iou_nn[sel])
     (out / "run.json").write_text(json.dumps({"snapshot": snap.version, "run_id": run_id,
                                               "config": asdict(cfg)}, indent=2, default=str))
-    for r in rows:
-        r["class"] = r.pop("class_")
     return rows
 
 
