@@ -357,3 +357,12 @@ def test_airplane_engines_and_propeller_from_mesh(shapes):
     assert {b for _, b in props} == {True, False}
     assert _accuracy(engines) >= 0.9
     assert _accuracy(props) >= 0.9
+
+
+@pytest.mark.parametrize("cls", CLASSES)
+def test_generated_meshes_pass_the_curation_checks(cls):
+    from dataset.curation import run_checks
+    for seed in range(150):
+        m = generate(cls, seed).mesh
+        flagged = [c.reason for c in run_checks(m.vertices, m.faces) if c.flagged]
+        assert not flagged, (seed, flagged)

@@ -102,17 +102,24 @@ def scores_for(class_name: str, params: Mapping[str, Any]) -> dict[str, float]:
 
 
 def _finish(class_name: str, seed: int, params: dict[str, Any]) -> GeneratedShape:
-    """Build; in the rare case a union leaves slivers the repair cannot remove, scale the float
+    """Build; in the rare case a union leaves slivers the repair cannot remove, or two parts
+    touch in a single point or edge (coincident vertices: non-manifold), scale the float
     params by 0.3% per attempt and rebuild, so every generated object is clean. Scores are
     computed from the params finally built, so the ground truth stays exact; deterministic."""
     for attempt in range(4):
         mesh = build(class_name, params)
-        if mesh.is_watertight and mesh.nondegenerate_faces(height=DEGENERATE_HEIGHT).all():
+        if _clean(mesh):
             break
         params = _clean_params({k: (v * (1.0 + 0.003 * (attempt + 1))
                                     if isinstance(v, float) else v)
                                 for k, v in params.items()})
     return GeneratedShape(class_name, int(seed), params, scores_for(class_name, params), mesh)
+
+
+def _clean(mesh: trimesh.Trimesh) -> bool:
+    """What the curation checks ask of a mesh: closed, no slivers, no coincident vertices."""
+    return (mesh.is_watertight and mesh.nondegenerate_faces(height=DEGENERATE_HEIGHT).all()
+            and len(np.unique(mesh.vertices, axis=0)) == len(mesh.vertices))
 
 
 def _clean_params(params: Mapping[str, Any]) -> dict[str, Any]:
