@@ -5,6 +5,8 @@ import argparse
 import json
 import sys
 
+import duckdb
+
 from dataset import amt_import, snapshot, sql
 from dataset.cli_common import add_store_argument, open_store, print_table
 from dataset.store import ChecksumError, StoreLockedError
@@ -137,6 +139,9 @@ def _sql(args) -> int:
     except sql.WriteRefused as exc:
         print(exc, file=sys.stderr)
         return 2
+    except duckdb.Error as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print_table(df, "csv" if args.csv else "json" if args.json else "table")
     return 0
 

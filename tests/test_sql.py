@@ -58,3 +58,11 @@ def test_drop_refused_and_table_still_there(filled):
     proc = run_cli("dataset", "sql", "DROP TABLE ratings", store=filled)
     assert proc.returncode == 2 and "refused" in proc.stderr and "DROP" in proc.stderr
     assert run_sql(filled, "SELECT count(*) AS n FROM ratings")["n"][0] == before == 360
+
+
+def test_bad_query_is_a_clear_error(filled):
+    proc = run_cli("dataset", "sql", "SELECT * FROM nope", store=filled)
+    assert proc.returncode == 1 and "nope does not exist" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    proc = run_cli("dataset", "sql", "SELEC 1", store=filled)
+    assert proc.returncode == 1 and "does not parse" in proc.stderr

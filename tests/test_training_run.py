@@ -75,3 +75,16 @@ def test_cli_end_to_end_and_sql(tiny_demo, tmp_path):
     assert list(df.method) == ["hbeonet", "nearest-neighbour", "vbpca"]
     bad = run_cli("training.run", "--snapshot", "v404", store=store)
     assert bad.returncode == 1 and "not found" in bad.stderr
+
+
+def test_snapshot_without_voxels_is_refused_clearly(tmp_path):
+    from conftest import run_cli
+    from dataset.amt_import import import_amt
+    from dataset.store import Store
+    from test_snapshot import _make_amt
+    store = Store(tmp_path / "store")
+    import_amt(_make_amt(tmp_path / "amt"), store)
+    snapshot.create(store, "v1")
+    proc = run_cli("training.run", "--snapshot", "v1", store=store)
+    assert proc.returncode == 1 and "no car objects with both voxels and depth views" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -170,7 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     run_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
     rows = []
     for cls in classes:
-        rows += run_class(cfg, snap, load_class(snap, cls, cfg.max_views), run_id)
+        try:
+            rows += run_class(cfg, snap, load_class(snap, cls, cfg.max_views), run_id)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     df = metrics_frame(rows)
     path = store.root / "tables" / "results" / "beo_metrics" / f"{run_id}.parquet"
     path.parent.mkdir(parents=True, exist_ok=True)
