@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -117,18 +118,21 @@ def _insert(con, table: str, rows: list[dict], replace_objects: bool = False) ->
 
 
 def _run(store: Store, todo, make_arg, work, rows_for, executor, desc: str,
-         batch_size: int = 16) -> dict:
+         batch_size: int = 64, batch_seconds: float = 2.0) -> dict:
     """Stream `work` over `todo`; `rows_for(oid, checksum, result)` stores blobs and returns
-    {table: [row, …]} which are committed a batch at a time."""
+    {table: [row, …]}, committed every `batch_size` objects or `batch_seconds`, whichever comes
+    first: few enough transactions to stay cheap, few enough results at risk in a crash."""
     executor = executor or LocalExecutor()
     meta = {oid: checksum for oid, checksum, _ in todo}
     items = ((oid, make_arg(oid, store.get_blob(blob))) for oid, _, blob in todo)
     stats = {"todo": len(todo), "done": 0, "errors": []}
     batch: dict[str, list] = {}
     pending = 0
+    last = time.monotonic()
 
     def flush():
-        nonlocal pending
+        nonlocal pending, last
+        last = time.monotonic()
         if pending:
             os.sync()  # the batch's blobs are on disk before the rows pointing at them
             with store.write() as con:
@@ -143,7 +147,7 @@ def _run(store: Store, todo, make_arg, work, rows_for, executor, desc: str,
             for table, rows in rows_for(out.key, meta[out.key], out.result).items():
                 batch.setdefault(table, []).extend(rows)
             pending += 1
-            if pending >= batch_size:
+            if pending >= batch_size or time.monotonic() - last >= batch_seconds:
                 flush()
         else:
             stats["errors"].append((out.key, out.error))

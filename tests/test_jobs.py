@@ -68,7 +68,7 @@ def test_interrupted_job_keeps_finished_items(meshes_store):
 
     with pytest.raises(Stop):
         voxelize_all(meshes_store, 32, Dies(1), )
-    # batch size 16 means nothing was committed yet: every item is redone, none duplicated
+    # a batch of up to 64 objects (or 2 s) means nothing was committed yet: every item is redone, none duplicated
     assert voxelize_all(meshes_store, 32, LocalExecutor(1))["done"] == 3
     assert meshes_store.df("SELECT count(*) FROM voxels").iloc[0, 0] == 3
 
