@@ -30,7 +30,7 @@ from dataset.store import Store, atomic_write_bytes, sha256_file
 
 AUTO = "auto-curation"
 INFORMATIONAL_CHECKS = {"non_watertight"}
-AUTO_DECIDERS = (AUTO, "import-amt", "build-demo", "build-amt-proxy")
+AUTO_DECIDERS = (AUTO, "import-amt")  # decisions a new mesh may overturn
 
 
 @dataclass

@@ -122,3 +122,25 @@ def test_cli_import_and_curate_listing(store, shapenet_tree):
     bad = run_cli("dataset", "import-meshes", str(shapenet_tree), "--layout", "files",
                   store=store)
     assert bad.returncode != 0 and "class" in bad.stderr
+
+
+def test_curator_decisions(store, shapenet_tree):
+    from dataset.curate_cli import decide
+    import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    with pytest.raises(ValueError, match="needs a reason"):
+        decide(store, [MODEL], "rejected", "alice")
+    with pytest.raises(KeyError, match="unknown object ids"):
+        decide(store, ["nope"], "accepted", "alice")
+    assert decide(store, [MODEL], "rejected", "alice", "wing missing") == 1
+    row = store.df("SELECT status, status_reason, status_by FROM objects").iloc[0]
+    assert tuple(row) == ("rejected", "wing missing", "alice")
+    # the same file again is skipped and the curator's decision stands
+    import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
+    assert store.df("SELECT status FROM objects").iloc[0, 0] == "rejected"
+    with store.write() as con:
+        con.execute("INSERT INTO annotators (annotator_id, role) VALUES ('bob', 'annotator')")
+    with pytest.raises(PermissionError, match="not a curator"):
+        decide(store, [MODEL], "accepted", "bob")
+    out = run_cli("dataset", "curate", "--accept", MODEL, "--curator", "alice", store=store,
+                  check=True).stdout
+    assert "accepted 1 objects as alice" in out
