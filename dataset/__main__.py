@@ -94,9 +94,14 @@ def _process(args) -> int:
             stats["errors"] += shaded["errors"]
     print(f"{args.command}: {stats['done']} of {stats['todo']} objects done, "
           f"{len(stats['errors'])} errors")
-    for oid, err in stats["errors"]:
-        print(f"  {oid}: {err}")
-    return 1 if stats["errors"] else 0
+    return _report_errors(stats["errors"])
+
+
+def _report_errors(errors: list[tuple[str, str]], limit: int | None = None) -> int:
+    """Print per-item failures of a job; the exit code says whether there were any."""
+    for key, err in errors[:limit]:
+        print(f"  {key}: {err}")
+    return 1 if errors else 0
 
 
 def _build_demo(args) -> int:
@@ -107,9 +112,7 @@ def _build_demo(args) -> int:
     print(f"build-demo ({args.preset}): {result['total_seconds']}s "
           f"({', '.join(f'{k} {v}s' for k, v in result['seconds'].items())}); "
           f"{result['new_responses']} new responses; {len(result['errors'])} errors")
-    for key, err in result["errors"]:
-        print(f"  {key}: {err}")
-    return 1 if result["errors"] else 0
+    return _report_errors(result["errors"])
 
 
 def _build_amt_proxy(args) -> int:
@@ -121,9 +124,7 @@ def _build_amt_proxy(args) -> int:
     print(result["import"].summary())
     print(f"{result['proxies']} proxy meshes in {result['seconds']}s; "
           f"{len(result['errors'])} errors")
-    for key, err in result["errors"][:20]:
-        print(f"  {key}: {err}")
-    return 1 if result["errors"] else 0
+    return _report_errors(result["errors"], limit=20)
 
 
 def _gallery(args) -> int:
