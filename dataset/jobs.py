@@ -19,7 +19,7 @@ import pandas as pd
 from dataset.executor import LocalExecutor
 from dataset.geometry.render import (camera_arrays, npz_bytes, render_depth,
                                      render_shaded, sample_views, view_label)
-from dataset.geometry.voxelize import pack, voxelize
+from dataset.geometry.voxelize import VOXEL_METHOD, pack, voxelize
 from dataset.mesh_io import unpack_mesh
 from dataset.store import Store
 
@@ -87,7 +87,8 @@ def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | Non
           object_ids: list[str] | None) -> list[tuple[str, str, str]]:
     if kind == "voxels":
         done = ("SELECT 1 FROM voxels x WHERE x.object_id = o.object_id AND "
-                "x.mesh_checksum = o.mesh_checksum AND x.resolution = ?")
+                f"x.mesh_checksum = o.mesh_checksum AND x.method = '{VOXEL_METHOD}' "
+                "AND x.resolution = ?")
     else:
         done = ("SELECT 1 FROM renders x WHERE x.object_id = o.object_id AND "
                 f"x.mesh_checksum = o.mesh_checksum AND x.kind = '{kind}' AND x.config_hash = ?")
@@ -163,7 +164,8 @@ def voxelize_all(store: Store, resolution: int = 64, executor=None, class_name: 
     def rows_for(oid, checksum, result):
         packed, occupied = result
         return {"voxels": [dict(object_id=oid, mesh_checksum=checksum, resolution=resolution,
-                                blob=store.put_blob(packed, sync=False), occupied=occupied)]}
+                                blob=store.put_blob(packed, sync=False), occupied=occupied,
+                                method=VOXEL_METHOD)]}
 
     return _run(store, todo, lambda oid, m: (m, resolution), _voxel_work, rows_for, executor,
                 f"voxelize {resolution}³")

@@ -104,8 +104,10 @@ CREATE TABLE IF NOT EXISTS voxels (
     resolution    INTEGER NOT NULL,
     blob          VARCHAR NOT NULL,
     occupied      INTEGER NOT NULL,
+    method        VARCHAR,                   -- voxelizer version; other versions are recomputed
     PRIMARY KEY (object_id, resolution)
 );
+ALTER TABLE voxels ADD COLUMN IF NOT EXISTS method VARCHAR;
 CREATE TABLE IF NOT EXISTS renders (
     object_id     VARCHAR NOT NULL,
     mesh_checksum VARCHAR NOT NULL,

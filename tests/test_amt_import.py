@@ -83,7 +83,7 @@ def test_bad_rows_are_rejected_with_file_and_line(tmp_path, bad_line, reason):
     bad = report.bad_rows[0]
     assert (bad.file, bad.line) == ("car_train.csv", 11)
     assert reason in bad.reason
-    assert f"car_train.csv:11: " in report.summary()
+    assert "car_train.csv:11: " in report.summary()
     # the good rows went in, the bad one did not
     assert store.df("SELECT count(*) FROM sentences").iloc[0, 0] == 10
     assert store.df("SELECT count(*) FROM objects WHERE object_id = 'carB'").iloc[0, 0] == 0

@@ -1,7 +1,9 @@
 import numpy as np
+import open3d as o3d
 import pytest
 import trimesh
 
+from dataset.geometry.render import build_scene
 from dataset.geometry.voxelize import iou, pack, surface_voxels, unpack, voxelize
 
 R = 64
@@ -124,3 +126,23 @@ def test_fill_matches_scipy_fill_holes():
         cavities += int((ref & ~shell).sum())
         assert np.array_equal(fill_enclosed(shell), ref)
     assert cavities > 0
+
+
+@pytest.mark.parametrize("cls", ["couch", "car", "airplane"])
+def test_generated_meshes_are_solid_not_hollow(cls):
+    """Every voxel whose centre is inside is solid; a leak would leave only the shell.
+
+    (The earlier triangle/box-overlap shell let the flood into 2 of 40 generated cars, car 8 among them.)
+    """
+    from dataset.geometry.normalize import normalize
+    from dataset.synthetic.shapes import generate
+
+    for seed in ([8, 9] if cls == "car" else [0, 1]):
+        m = generate(cls, seed).mesh
+        v, _ = normalize(np.asarray(m.vertices))
+        vox = voxelize(v, m.faces, R)
+        assert m.is_watertight  # so ray parity (Open3D's occupancy) is a valid inside test here
+        centres = o3d.core.Tensor(_centre_grid().reshape(-1, 3).astype(np.float32))
+        inside = build_scene(v, m.faces).compute_occupancy(centres).numpy().reshape(vox.shape) > 0.5
+        assert inside.sum() > 1000
+        assert vox[inside].all(), f"{cls} seed {seed}: {(inside & ~vox).sum()} inside voxels left empty"

@@ -73,7 +73,7 @@ def test_mesh_attaches_to_annotated_object(store, shapenet_tree):
     require_shared(AMT_DIR)
     tmp_amt = shapenet_tree.parent / "amt"
     tmp_amt.mkdir()
-    rows = [l for l in (AMT_DIR / "plane_train.csv").read_text().splitlines() if l.startswith(MODEL)]
+    rows = [ln for ln in (AMT_DIR / "plane_train.csv").read_text().splitlines() if ln.startswith(MODEL)]
     (tmp_amt / "plane_train.csv").write_text("\n".join(rows) + "\n")
     import_amt(tmp_amt, store)
     report = import_meshes(store, shapenet_tree, "shapenet", executor=ONE)

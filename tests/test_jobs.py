@@ -9,7 +9,7 @@ from dataset.executor import LocalExecutor, RayExecutor
 from dataset.ingest import import_meshes
 from dataset.geometry.render import load_npz
 from dataset.jobs import RenderConfig, render_all, voxelize_all
-from dataset.geometry.voxelize import unpack
+from dataset.geometry.voxelize import VOXEL_METHOD, unpack
 
 CFG = RenderConfig(n_views=6, width=32, height=32)
 
@@ -51,6 +51,11 @@ def test_rerun_skips_finished_and_redoes_changed(meshes_store):
     with meshes_store.write() as con:
         con.execute("UPDATE voxels SET mesh_checksum = 'stale' WHERE object_id = 'shape1'")
     assert voxelize_all(meshes_store, 32, LocalExecutor(1))["todo"] == 1
+    # grids from an older voxelizer (a store made before `method` existed has NULL) are redone
+    with meshes_store.write() as con:
+        con.execute("UPDATE voxels SET method = NULL WHERE object_id = 'shape2'")
+    assert voxelize_all(meshes_store, 32, LocalExecutor(1))["todo"] == 1
+    assert meshes_store.df("SELECT DISTINCT method FROM voxels").method.tolist() == [VOXEL_METHOD]
     views = meshes_store.df("SELECT object_id, count(*) AS n FROM views GROUP BY 1")
     assert set(views.n) == {4}
 

@@ -23,7 +23,7 @@ def filled(tmp_path):
 def test_cli_group_by_counts(filled):
     out = run_cli("dataset", "sql", "SELECT class, count(*) AS n FROM objects GROUP BY class "
                   "ORDER BY class", store=filled, check=True).stdout
-    lines = [l.split() for l in out.strip().splitlines()]
+    lines = [ln.split() for ln in out.strip().splitlines()]
     assert lines == [["class", "n"], ["car", "12"], ["couch", "6"]]
 
 

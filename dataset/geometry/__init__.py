@@ -2,7 +2,7 @@
 voxel occupancy, binvox import and depth/shaded rendering. No I/O beyond files
 the caller names, no database."""
 
-from .binvox import Binvox, binvox_to_canonical, read_binvox
+from .binvox import Binvox, binvox_in_frame, binvox_to_canonical, read_binvox
 from .frames import SOURCE_ROTATIONS, axes_matrix, to_canonical
 from .normalize import apply_transform, normalize
 from .render import (
@@ -27,6 +27,7 @@ __all__ = [
     "SOURCE_ROTATIONS",
     "apply_transform",
     "axes_matrix",
+    "binvox_in_frame",
     "binvox_to_canonical",
     "fill_enclosed",
     "iou",

@@ -156,6 +156,8 @@ def build_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.Rayca
     f = np.asarray(faces, dtype=np.uint32)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"expected (N, 3) vertices and (M, 3) faces, got {v.shape}, {f.shape}")
+    if f.size and int(f.max()) >= len(v):
+        raise ValueError(f"face index {int(f.max())} out of range for {len(v)} vertices")
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(np.ascontiguousarray(f)))
     return scene
