@@ -146,7 +146,7 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 4) -> N
         e = statistics.median(times)
         print(f"{'end to end through the store, ' + name:40s} {n / e:9.1f} img/s   "
               f"ratio {b / e:.2f}   (goal >= 0.8)")
-    print(f"{kib:.0f} KiB per object (float16 depth + cameras, deflate level 1)")
+    print(f"{kib:.0f} KiB per object (float16 depth + cameras, zstd level 1)")
 
 
 def main() -> None:

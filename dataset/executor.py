@@ -26,6 +26,22 @@ class Outcome:
         return self.error is None
 
 
+THREADS_ENV = "GBEO_WORKER_THREADS"
+
+
+def worker_threads() -> int:
+    """Threads one work item may use: 0 (all cores) in-process, a share of them in a worker.
+
+    Native code (Embree's BVH builds and ray casts) takes every core by default; two pool
+    workers doing that on two cores spend their time preempting each other.
+    """
+    return int(os.environ.get(THREADS_ENV, "0"))
+
+
+def _set_worker_threads(n: int) -> None:
+    os.environ[THREADS_ENV] = str(max(1, n))
+
+
 def _call(fn: Callable, key: Any, arg: Any) -> Outcome:
     try:
         return Outcome(key, fn(arg))
@@ -79,13 +95,20 @@ class LocalExecutor:
                     yield _call(fn, key, arg)
                     bar.update()
                 return
-            with ProcessPoolExecutor(self.workers) as pool:
+            share = (os.cpu_count() or 1) // self.workers
+            with ProcessPoolExecutor(self.workers, initializer=_set_worker_threads,
+                                     initargs=(share,)) as pool:
                 submit = lambda key, arg: pool.submit(_call, fn, key, arg)  # noqa: E731
                 wait_some = lambda fs: wait(fs, return_when=FIRST_COMPLETED)[0]  # noqa: E731
                 for _, future in _bounded(items, submit, wait_some, self.max_in_flight,
                                           cancel=lambda f: f.cancel()):
                     yield future.result()
                     bar.update()
+
+
+def _ray_call(fn: Callable, key: Any, arg: Any) -> Outcome:
+    _set_worker_threads(1)
+    return _call(fn, key, arg)
 
 
 class RayExecutor:
@@ -106,7 +129,7 @@ class RayExecutor:
             ray.init(include_dashboard=False, ignore_reinit_error=True,
                      log_to_driver=False, **kwargs)
         self.max_in_flight = max_in_flight
-        self._remote = ray.remote(_call)
+        self._remote = ray.remote(_ray_call)  # a Ray task holds one CPU
 
     def map(self, fn: Callable, items: Iterable[tuple[Any, Any]], total: int | None = None,
             desc: str = "") -> Iterator[Outcome]:

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from dataset.executor import LocalExecutor
+from dataset.executor import LocalExecutor, worker_threads
 from dataset.geometry.render import (camera_arrays, npz_bytes, render_depth,
                                      render_shaded, sample_views, view_label)
 from dataset.geometry.voxelize import VOXEL_METHOD, pack, voxelize
@@ -59,7 +59,7 @@ def _seed_for(object_id: str, seed: int) -> int:
 def _voxel_work(arg: tuple[bytes, int]) -> tuple[bytes, int]:
     packed_mesh, resolution = arg
     v, f = unpack_mesh(packed_mesh)
-    vox = voxelize(v, f, resolution)
+    vox = voxelize(v, f, resolution, nthreads=worker_threads())
     return pack(vox), int(vox.sum())
 
 
@@ -70,7 +70,7 @@ def _depth_work(arg: tuple[bytes, str, RenderConfig]) -> tuple[bytes, dict]:
                         elevation_range=cfg.elevation_range, distance=cfg.distance,
                         roll_jitter_deg=cfg.roll_jitter_deg, jitter=cfg.jitter,
                         width=cfg.width, height=cfg.height, fov_deg=cfg.fov_deg)
-    depth = render_depth(v, f, cams).astype(np.float16)
+    depth = render_depth(v, f, cams, dtype=np.float16, nthreads=worker_threads())
     cam = camera_arrays(cams)
     return npz_bytes({"depth": depth, **cam}), {k: cam[k].tolist() for k in
                                            ("azimuth_deg", "elevation_deg", "distance", "roll_deg")}
@@ -80,7 +80,7 @@ def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
     packed_mesh, cfg = arg
     v, f = unpack_mesh(packed_mesh)
     return npz_bytes({"images": render_shaded(v, f, k=cfg.k, size=cfg.size,
-                                              elevation_deg=cfg.elevation_deg)})
+                                              elevation_deg=cfg.elevation_deg, nthreads=worker_threads())})
 
 
 def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,

@@ -33,6 +33,7 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import FilePathResolver
 
+from dataset.geometry.render import load_npz, npz_bytes
 from dataset.schema import class_for_synset, class_names, get_class
 
 log = logging.getLogger(__name__)
@@ -441,18 +442,17 @@ def mesh_checksum(vertices: np.ndarray, faces: np.ndarray) -> str:
 
 
 def pack_mesh(vertices: np.ndarray, faces: np.ndarray) -> bytes:
-    """Compressed npz bytes; float64/int64 are kept so the checksum survives a round trip."""
+    """A zstd-compressed npz (see ``npz_bytes``); float64/int64 are kept so the checksum
+    survives a round trip."""
     v, f = _canonical(vertices, faces)
-    buf = io.BytesIO()
-    np.savez_compressed(buf, version=np.array(_PACK_VERSION), vertices=v, faces=f)
-    return buf.getvalue()
+    return npz_bytes({"version": np.array(_PACK_VERSION), "vertices": v, "faces": f})
 
 
 def unpack_mesh(data: bytes) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of ``pack_mesh``; raises ``ValueError`` on bytes that are not a packed mesh."""
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            version, v, f = int(z["version"]), z["vertices"], z["faces"]
+        z = load_npz(data)  # also reads the deflated npz blobs written before zstd
+        version, v, f = int(z["version"]), z["vertices"], z["faces"]
     except Exception as e:
         raise ValueError(f"not a packed mesh ({type(e).__name__}: {e})") from None
     if version != _PACK_VERSION:

@@ -372,3 +372,15 @@ def test_max_bytes_counts_from_the_file_not_the_link(tmp_path):
     assert "limit" in load_error(tmp_path / "link.stl", tmp_path, max_bytes=1000)
     shutil.copy(target, tmp_path / "copy.stl")
     assert load_mesh(tmp_path / "copy.stl", tmp_path).faces.shape == (1280, 3)
+
+
+def test_meshes_packed_before_zstd_still_unpack():
+    import io
+
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    f = np.array([[0, 1, 2]], dtype=np.int64)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, version=np.array(1), vertices=v, faces=f)  # the earlier blob format
+    v2, f2 = unpack_mesh(buf.getvalue())
+    assert np.array_equal(v2, v) and np.array_equal(f2, f)
+    assert pack_mesh(v, f)[:4] == b"\x28\xb5\x2f\xfd"  # new blobs are zstd frames

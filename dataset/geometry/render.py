@@ -21,12 +21,12 @@ from __future__ import annotations
 import functools
 import io
 import math
-import zipfile
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 import open3d as o3d
+import zstandard
 from threadpoolctl import ThreadpoolController
 
 _GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
@@ -49,39 +49,46 @@ class Camera:
 
     def intrinsics(self) -> np.ndarray:
         """3x3 K with square pixels and the principal point at the image centre."""
-        f = (self.width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
-        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+        return camera_matrices([self])[1][0]
 
     def position(self) -> np.ndarray:
         """Camera centre in world coordinates."""
-        a, e = math.radians(self.azimuth_deg), math.radians(self.elevation_deg)
-        return self.distance * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+        return camera_matrices([self])[2][0]
 
     def extrinsic(self) -> np.ndarray:
         """4x4 world→camera transform (OpenCV axes: x right, y down, z forward).
 
         The image's right axis is built from the azimuth alone, so the pose stays
-        well defined straight above or below the object (elevation ±90). Cached per
-        camera (rays, culling and storage all ask for it); a fresh copy is returned.
+        well defined straight above or below the object (elevation ±90).
         """
-        cached = self.__dict__.get("_pose")
-        if cached is None:
-            cached = self._pose()
-            object.__setattr__(self, "_pose", cached)
-        return cached.copy()
+        return camera_matrices([self])[0][0]
 
-    def _pose(self) -> np.ndarray:
-        a, e, r = (math.radians(x) for x in (self.azimuth_deg, self.elevation_deg, self.roll_deg))
-        forward = -np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
-        right = np.array([-math.sin(a), math.cos(a), 0.0])
-        down = np.cross(forward, right)
-        # Roll: turn the image axes about the optical axis.
-        right, down = math.cos(r) * right + math.sin(r) * down, -math.sin(r) * right + math.cos(r) * down
-        rot = np.stack([right, down, forward])
-        pose = np.eye(4)
-        pose[:3, :3] = rot
-        pose[:3, 3] = -rot @ self.position()
-        return pose
+
+def camera_matrices(cameras: list[Camera]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 4, 4) extrinsics, (N, 3, 3) intrinsics and (N, 3) centres, for all cameras at once.
+
+    One vectorized pass: per-camera numpy calls cost more than the rays of a small image.
+    """
+    az, el, dist, roll, w, h, fov = (np.array(x, dtype=np.float64) for x in zip(*(
+        (c.azimuth_deg, c.elevation_deg, c.distance, c.roll_deg, c.width, c.height, c.fov_deg)
+        for c in cameras)))
+    a, e, r = np.radians(az), np.radians(el), np.radians(roll)
+    out = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+    forward = -out
+    right = np.stack([-np.sin(a), np.cos(a), np.zeros_like(a)], axis=-1)
+    down = np.cross(forward, right)
+    cr, sr = np.cos(r)[:, None], np.sin(r)[:, None]
+    right, down = cr * right + sr * down, -sr * right + cr * down  # roll about the optical axis
+    rot = np.stack([right, down, forward], axis=1)
+    centre = dist[:, None] * out
+    pose = np.zeros((len(cameras), 4, 4))
+    pose[:, :3, :3] = rot
+    pose[:, :3, 3] = -np.einsum("nij,nj->ni", rot, centre)
+    pose[:, 3, 3] = 1.0
+    f = (w / 2.0) / np.tan(np.radians(fov) / 2.0)
+    k = np.zeros((len(cameras), 3, 3))
+    k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2], k[:, 2, 2] = f, f, w / 2.0, h / 2.0, 1.0
+    return pose, k, centre
 
 
 def sample_views(
@@ -150,15 +157,19 @@ def view_label(azimuth_deg: float) -> str:
     return "rear"
 
 
-def build_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
-    """BVH over the mesh; built once and reused for every view of an object."""
+def build_scene(vertices: np.ndarray, faces: np.ndarray, nthreads: int = 0) -> o3d.t.geometry.RaycastingScene:
+    """BVH over the mesh; built once and reused for every view of an object.
+
+    ``nthreads`` (here and in the casts below): 0 uses every core, which is right in one
+    process; a pool of workers should split the cores instead of each taking them all.
+    """
     v = np.asarray(vertices, dtype=np.float32)
     f = np.asarray(faces, dtype=np.uint32)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"expected (N, 3) vertices and (M, 3) faces, got {v.shape}, {f.shape}")
     if f.size and int(f.max()) >= len(v):
         raise ValueError(f"face index {int(f.max())} out of range for {len(v)} vertices")
-    scene = o3d.t.geometry.RaycastingScene()
+    scene = o3d.t.geometry.RaycastingScene(nthreads=int(nthreads))
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(np.ascontiguousarray(f)))
     return scene
 
@@ -172,16 +183,17 @@ def _image_size(cameras: list[Camera]) -> tuple[int, int]:
     return sizes.pop()
 
 
-def _ray_affine(cam: Camera) -> np.ndarray:
-    """(4, 6) map from (u + 0.5, v + 0.5, 1, 1) to a ray [origin, direction].
+def _ray_affines(cameras: list[Camera]) -> np.ndarray:
+    """(N, 4, 6) maps from (u + 0.5, v + 0.5, 1, 1) to a ray [origin, direction].
 
     direction = R^T K^-1 [u, v, 1] (unit camera-z, so t_hit is z-depth); the 4th
     input picks up the camera centre as origin. Generating rays as one matrix
     product per view is several times faster than Open3D's ``create_rays_pinhole``.
     """
-    affine = np.zeros((4, 6))
-    affine[:3, 3:] = (cam.extrinsic()[:3, :3].T @ np.linalg.inv(cam.intrinsics())).T
-    affine[3, :3] = cam.position()
+    pose, k, centre = camera_matrices(cameras)
+    affine = np.zeros((len(cameras), 4, 6))
+    affine[:, :3, 3:] = np.swapaxes(np.swapaxes(pose[:, :3, :3], 1, 2) @ np.linalg.inv(k), 1, 2)
+    affine[:, 3, :3] = centre
     return affine.astype(np.float32)
 
 
@@ -207,8 +219,8 @@ def _rays(cameras: list[Camera], rects: list[tuple[int, int, int, int]]) -> np.n
     w, h = _image_size(cameras)
     start = 0
     with _BLAS.limit(limits=1, user_api="blas"):
-        for cam, rect, n in zip(cameras, rects, counts):
-            np.dot(_pixels(*rect, w, h), _ray_affine(cam), out=rays[start:start + n])
+        for affine, rect, n in zip(_ray_affines(cameras), rects, counts):
+            np.dot(_pixels(*rect, w, h), affine, out=rays[start:start + n])
             start += n
     return rays
 
@@ -229,26 +241,24 @@ def _visible_rects(cameras: list[Camera], lo: np.ndarray,
     pixel of slack for rounding) are background and need no ray. All cameras at once.
     """
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    poses = np.stack([c.extrinsic() for c in cameras])
-    ks = np.stack([c.intrinsics() for c in cameras])
+    w, h = _image_size(cameras)
+    poses, ks, _ = camera_matrices(cameras)
     pc = np.einsum("nij,cj->nci", poses[:, :3, :3], corners) + poses[:, None, :3, 3]
-    rects = []
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = np.einsum("nij,ncj->nci", ks, pc)[..., :2] / pc[..., 2:3]
-    for cam, p, q in zip(cameras, pc, uv):
-        if (p[:, 2] <= 1e-6).any():  # box reaches behind the camera: no safe bound
-            rects.append((0, cam.width, 0, cam.height))
-            continue
-        u0 = int(np.clip(np.floor(q[:, 0].min() - 0.5) - 1, 0, cam.width))
-        u1 = int(np.clip(np.ceil(q[:, 0].max() - 0.5) + 2, 0, cam.width))
-        v0 = int(np.clip(np.floor(q[:, 1].min() - 0.5) - 1, 0, cam.height))
-        v1 = int(np.clip(np.ceil(q[:, 1].max() - 0.5) + 2, 0, cam.height))
-        rects.append((u0, max(u0, u1), v0, max(v0, v1)))
-    return rects
+    lo_uv, hi_uv = uv.min(axis=1), uv.max(axis=1)  # (n, 2)
+    u0 = np.clip(np.floor(lo_uv[:, 0] - 0.5) - 1, 0, w)
+    u1 = np.clip(np.ceil(hi_uv[:, 0] - 0.5) + 2, 0, w)
+    v0 = np.clip(np.floor(lo_uv[:, 1] - 0.5) - 1, 0, h)
+    v1 = np.clip(np.ceil(hi_uv[:, 1] - 0.5) + 2, 0, h)
+    behind = (pc[..., 2] <= 1e-6).any(axis=1)  # box reaches behind the camera: no safe bound
+    u0[behind], u1[behind], v0[behind], v1[behind] = 0, w, 0, h
+    u1, v1 = np.maximum(u0, u1), np.maximum(v0, v1)
+    return [(int(a), int(b), int(c), int(d)) for a, b, c, d in zip(u0, u1, v0, v1)]
 
 
-def _cast(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray) -> dict[str, np.ndarray]:
-    hits = scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)))
+def _cast(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray, nthreads: int = 0) -> dict[str, np.ndarray]:
+    hits = scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)), nthreads=nthreads)
     return {"t_hit": hits["t_hit"].numpy(), "normals": hits["primitive_normals"].numpy()}
 
 
@@ -257,6 +267,7 @@ def cast_depth(
     cameras: list[Camera],
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     dtype: npt.DTypeLike = np.float32,
+    nthreads: int = 0,
 ) -> np.ndarray:
     """(N, H, W) z-depth of a prepared scene in ``dtype``, background 0.0.
 
@@ -275,7 +286,7 @@ def cast_depth(
     if sum(counts) == 0:
         return out
     rays = _rays(cameras, rects)
-    depth = depth_from_hits(scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy())
+    depth = depth_from_hits(_cast(scene, rays, nthreads)["t_hit"])
     start = 0
     for img, (u0, u1, v0, v1), n in zip(out, rects, counts):
         img[v0:v1, u0:u1] = depth[start:start + n].reshape(v1 - v0, u1 - u0)
@@ -286,7 +297,8 @@ def cast_depth(
 def depth_from_hits(t_hit: np.ndarray) -> np.ndarray:
     """Map Open3D's t_hit (inf on miss) to depth with a 0.0 background, in place."""
     depth = np.asarray(t_hit, dtype=np.float32)
-    return np.nan_to_num(depth, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    depth[~np.isfinite(depth)] = 0.0
+    return depth
 
 
 def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -294,41 +306,46 @@ def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return (v.min(axis=0), v.max(axis=0)) if len(v) else None
 
 
-def render_depth(vertices: np.ndarray, faces: np.ndarray, cameras: list[Camera]) -> np.ndarray:
-    """(N, H, W) float32 z-depth images, background 0.0, all views in one cast."""
-    return cast_depth(build_scene(vertices, faces), cameras, _bounds(vertices))
+def render_depth(vertices: np.ndarray, faces: np.ndarray, cameras: list[Camera],
+                 dtype: npt.DTypeLike = np.float32, nthreads: int = 0) -> np.ndarray:
+    """(N, H, W) z-depth images in ``dtype``, background 0.0, all views in one cast."""
+    return cast_depth(build_scene(vertices, faces, nthreads), cameras, _bounds(vertices), dtype, nthreads)
 
 
 def camera_arrays(cameras: list[Camera]) -> dict[str, np.ndarray]:
     """Column arrays describing the cameras, for storage next to the images."""
+    pose, k, _ = camera_matrices(cameras)
     return {
         "azimuth_deg": np.array([c.azimuth_deg for c in cameras], dtype=np.float32),
         "elevation_deg": np.array([c.elevation_deg for c in cameras], dtype=np.float32),
         "distance": np.array([c.distance for c in cameras], dtype=np.float32),
         "roll_deg": np.array([c.roll_deg for c in cameras], dtype=np.float32),
-        "intrinsics": np.stack([c.intrinsics() for c in cameras]).astype(np.float32),
-        "extrinsics": np.stack([c.extrinsic() for c in cameras]).astype(np.float32),
+        "intrinsics": k.astype(np.float32),
+        "extrinsics": pose.astype(np.float32),
     }
 
 
-def npz_bytes(arrays: dict[str, np.ndarray], compresslevel: int = 1) -> bytes:
-    """A deflate-compressed .npz (what ``np.savez_compressed`` writes) as bytes, for blobs.
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 
-    ``np.savez_compressed`` fixes zlib level 6; depth maps are mostly flat background, so
-    level 1 is ~30% faster for ~30% more bytes, which keeps storage well below the cost of
-    the ray cast.
+
+def npz_bytes(arrays: dict[str, np.ndarray], level: int = 1) -> bytes:
+    """An uncompressed .npz compressed as a whole with zstd (a ``.npz.zst``), as blob bytes.
+
+    Depth maps are mostly flat background; zstd at level 1 packs them ~15% smaller than
+    deflate and 4-6x faster (0.6 vs 2.5-4 ms for 20 views of 128^2), which keeps storage
+    well below the cost of the ray cast. Anyone can read a blob with
+    ``zstd -d blob -o x.npz`` and ``numpy.load``, or ``load_npz``.
     """
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED,
-                         compresslevel=compresslevel) as zf:
-        for key, arr in arrays.items():
-            with zf.open(key + ".npy", "w", force_zip64=True) as fh:
-                np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
-    return buf.getvalue()
+    np.savez(buf, **{k: np.asanyarray(a) for k, a in arrays.items()})
+    return zstandard.ZstdCompressor(level=level).compress(buf.getbuffer())
 
 
 def load_npz(data: bytes) -> dict[str, np.ndarray]:
-    with np.load(io.BytesIO(data)) as z:
+    """Arrays of a ``npz_bytes`` blob; also reads plain (deflated) .npz written before zstd."""
+    if data[:4] == _ZSTD_MAGIC:
+        data = zstandard.ZstdDecompressor().decompress(data)
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
 
 
@@ -340,6 +357,7 @@ def render_shaded(
     elevation_deg: float = 20.0,
     distance: float = 2.5,
     fov_deg: float = 40.0,
+    nthreads: int = 0,
 ) -> np.ndarray:
     """(K, H, W) uint8 Lambert-shaded turntable on a white background, for people.
 
@@ -347,9 +365,9 @@ def render_shaded(
     meshes have inconsistently oriented normals; back faces must not go black.
     """
     cams = turntable(k, elevation_deg, distance, size, fov_deg)
-    scene = build_scene(vertices, faces)
+    scene = build_scene(vertices, faces, nthreads)
     rays = camera_rays(cams)
-    hits = _cast(scene, rays)
+    hits = _cast(scene, rays, nthreads)
     d = rays[..., 3:]
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     lambert = np.abs(np.sum(hits["normals"] * d, axis=-1))

@@ -39,6 +39,7 @@ def surface_voxels(
     supersample: int = 2,
     lower: Sequence[float] = (-0.5, -0.5, -0.5),
     size: float = 1.0,
+    nthreads: int = 0,
 ) -> np.ndarray:
     """Boolean (R, R, R) grid, [x, y, z], of voxels holding a ray/surface hit.
 
@@ -61,7 +62,7 @@ def surface_voxels(
         return grid
     lower = np.asarray(lower, dtype=np.float64)
     # Work in grid units (one voxel = 1) so float32 rays keep sub-voxel precision.
-    scene = build_scene((v - lower) * (r / size), f)
+    scene = build_scene((v - lower) * (r / size), f, nthreads)
     n = r * ss
     cols = (np.arange(n) + 0.5) / ss  # column positions, in voxels
     u, w = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
@@ -71,7 +72,7 @@ def surface_voxels(
         rays[:, others[0]], rays[:, others[1]] = cols[u], cols[w]
         rays[:, axis] = -(r + 1)  # start a grid's length before the grid, pointing in
         rays[:, 3 + axis] = 1.0
-        hit = scene.list_intersections(o3d.core.Tensor(rays))
+        hit = scene.list_intersections(o3d.core.Tensor(rays), nthreads=nthreads)
         ids = hit["ray_ids"].numpy()
         k = np.floor(hit["t_hit"].numpy().astype(np.float64) - (r + 1)).astype(np.int64)
         keep = (k >= -1) & (k <= r)
@@ -90,6 +91,7 @@ def voxelize(
     supersample: int = 2,
     lower: Sequence[float] = (-0.5, -0.5, -0.5),
     size: float = 1.0,
+    nthreads: int = 0,
 ) -> np.ndarray:
     """Solid occupancy (R, R, R) bool, indexed [x, y, z], over ``lower + [0, size]^3``.
 
@@ -98,7 +100,7 @@ def voxelize(
     ``lower``/``size`` put the grid on another lattice, e.g. a reference
     voxelization's, so two grids can be compared without resampling either.
     """
-    return fill_enclosed(surface_voxels(vertices, faces, resolution, supersample, lower, size))
+    return fill_enclosed(surface_voxels(vertices, faces, resolution, supersample, lower, size, nthreads))
 
 
 def fill_enclosed(shell: np.ndarray) -> np.ndarray:
