@@ -3,7 +3,7 @@
     python bench/bench_geometry.py [--views 20] [--size 224] [--repeats 5]
 
 (a) 64^3 solid voxelization, ours vs trimesh ``voxelized(pitch).fill()``
-    (goal: >= 20x faster);
+    (goal: >= 20x faster), and IoU with ShapeNet's own binvox on the real fixture (>= 0.90);
 (b) depth images/s end to end through the store (``dataset render``: mesh blob read,
     BVH build, rays, cast, float16 .npz blob written, rows committed) vs a bare
     ``cast_rays`` of prepared full-image rays on prebuilt scenes of the same views
@@ -93,6 +93,23 @@ def bench_voxels(data, repeats: int) -> None:
           "   (goal >= 20x)")
 
 
+def bench_iou() -> None:
+    """Agreement with ShapeNet's own solid binvox on the real fixture (the issue's >= 0.90)."""
+    from dataset.geometry import binvox_in_frame, binvox_to_canonical, iou, read_binvox
+    solid = FIXTURE.with_name("model_normalized.solid.binvox")
+    if not solid.exists():
+        print(f"\n(a') IoU skipped: {solid} absent")
+        return
+    m = trimesh.load(FIXTURE, force="mesh", process=False)
+    verts, transform = normalize(to_canonical(m.vertices, "shapenet"))
+    bv = read_binvox(solid)
+    ref, lower, size = binvox_in_frame(bv, transform)
+    on_lattice = iou(voxelize(verts, m.faces, 64, lower=lower, size=size), ref)
+    centred = iou(voxelize(verts, m.faces, 64), binvox_to_canonical(bv, transform))
+    print(f"\n(a') IoU with ShapeNet solid.binvox (128^3 pooled to 64^3, canonical frame): "
+          f"{on_lattice:.4f} on its lattice (goal >= 0.90), {centred:.4f} resampled onto our centred grid")
+
+
 def _store_with(data, root: Path):
     """A scratch store holding the benchmark meshes as ordinary objects."""
     from dataset.ingest import prepare_mesh, store_prepared
@@ -158,6 +175,7 @@ def main() -> None:
     data = meshes()
     print(f"open3d {o3d.__version__}, trimesh {trimesh.__version__}, {len(data)} meshes")
     bench_voxels(data, args.repeats)
+    bench_iou()
     bench_depth(data, args.views, args.size, args.repeats)
 
 

@@ -13,9 +13,10 @@ change, so a 6-step between two voxels without hits never crosses the surface;
 a leak needs a voxel all 12 of whose sub-segments miss the surface, i.e. a hole
 about a voxel wide, not the hairline cracks of a soup. What it drops: features
 thinner than the column spacing that no column meets (binvox drops them too).
-On the ShapeNet fixture, on binvox's own lattice, IoU is 0.93 against binvox's
-0.87 for the exact triangle/box overlap used before; and it is faster, since
-the hits come back from Embree as arrays (~10 ms per mesh at 64^3).
+On the ShapeNet fixture, on binvox's own lattice, the IoU with binvox is 0.93
+(the exact triangle/box overlap used before scored 0.87 and left some generated
+cars hollow); and it is faster, since the hits come back from Embree as arrays
+(10-30 ms for typical meshes at 64^3).
 """
 
 from __future__ import annotations
