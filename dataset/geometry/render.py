@@ -49,11 +49,11 @@ class Camera:
 
     def intrinsics(self) -> np.ndarray:
         """3x3 K with square pixels and the principal point at the image centre."""
-        return camera_matrices([self])[1][0]
+        return camera_matrices([self])[1][0].copy()
 
     def position(self) -> np.ndarray:
         """Camera centre in world coordinates."""
-        return camera_matrices([self])[2][0]
+        return camera_matrices([self])[2][0].copy()
 
     def extrinsic(self) -> np.ndarray:
         """4x4 world→camera transform (OpenCV axes: x right, y down, z forward).
@@ -61,14 +61,21 @@ class Camera:
         The image's right axis is built from the azimuth alone, so the pose stays
         well defined straight above or below the object (elevation ±90).
         """
-        return camera_matrices([self])[0][0]
+        return camera_matrices([self])[0][0].copy()
 
 
 def camera_matrices(cameras: list[Camera]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, 4, 4) extrinsics, (N, 3, 3) intrinsics and (N, 3) centres, for all cameras at once.
 
     One vectorized pass: per-camera numpy calls cost more than the rays of a small image.
+    Culling, rays and storage all ask for the same cameras, so the last few are cached
+    (read-only arrays).
     """
+    return _camera_matrices(tuple(cameras))
+
+
+@functools.lru_cache(maxsize=4)
+def _camera_matrices(cameras: tuple[Camera, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     az, el, dist, roll, w, h, fov = (np.array(x, dtype=np.float64) for x in zip(*(
         (c.azimuth_deg, c.elevation_deg, c.distance, c.roll_deg, c.width, c.height, c.fov_deg)
         for c in cameras)))
@@ -88,6 +95,8 @@ def camera_matrices(cameras: list[Camera]) -> tuple[np.ndarray, np.ndarray, np.n
     f = (w / 2.0) / np.tan(np.radians(fov) / 2.0)
     k = np.zeros((len(cameras), 3, 3))
     k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2], k[:, 2, 2] = f, f, w / 2.0, h / 2.0, 1.0
+    for a in (pose, k, centre):
+        a.flags.writeable = False
     return pose, k, centre
 
 
