@@ -48,7 +48,7 @@ TABLE_QUERIES = {
                "ORDER BY response_id, attribute",
     "sentences": "SELECT t.response_id, t.object_id, t.annotator_id, t.text, t.submitted_at, "
                  "t.batch FROM sentences t JOIN obj USING (object_id) ORDER BY response_id",
-    "voxels": "SELECT v.object_id, v.mesh_checksum, v.resolution, v.blob, v.occupied "
+    "voxels": "SELECT v.object_id, v.mesh_checksum, v.resolution, v.blob, v.occupied, v.method "
               "FROM voxels v JOIN obj o USING (object_id) "
               "WHERE v.mesh_checksum = o.mesh_checksum ORDER BY object_id, resolution",
     "renders": "SELECT r.object_id, r.mesh_checksum, r.kind, r.config_hash, r.n_views, r.width, "

@@ -35,6 +35,8 @@ def test_tiny_build_ends_in_loadable_snapshot(tiny_demo):
     assert ratings.annotator_id.str.startswith("sim-w").all()  # worker ids are kept
     ids, vox = snap.voxels()
     assert vox.shape == (sum(n.values()), 32, 32, 32) and vox.any(axis=(1, 2, 3)).all()
+    from dataset.geometry.voxelize import VOXEL_METHOD
+    assert set(snap.table("voxels").method) == {VOXEL_METHOD}  # the snapshot says how they were made
     views = snap.depth_views(ids[0])
     assert views["depth"].shape == (8, 64, 64) and (views["depth"] > 0).any()
     assert set(snap.table("views").view_label) <= {"front", "front-side", "side", "side-rear",
