@@ -9,6 +9,7 @@ from dataset.executor import LocalExecutor, RayExecutor
 from dataset.ingest import import_meshes
 from dataset.geometry.render import load_npz
 from dataset.jobs import RenderConfig, render_all, voxelize_all
+from dataset.store import Store
 from dataset.geometry.voxelize import VOXEL_METHOD, unpack
 
 CFG = RenderConfig(n_views=6, width=32, height=32)
@@ -56,6 +57,12 @@ def test_rerun_skips_finished_and_redoes_changed(meshes_store):
         con.execute("UPDATE voxels SET method = NULL WHERE object_id = 'shape2'")
     assert voxelize_all(meshes_store, 32, LocalExecutor(1))["todo"] == 1
     assert meshes_store.df("SELECT DISTINCT method FROM voxels").method.tolist() == [VOXEL_METHOD]
+    # a store file from before the column existed is migrated on open, and its grids redone
+    with meshes_store.write() as con:
+        con.execute("ALTER TABLE voxels DROP COLUMN method")
+    reopened = Store(meshes_store.root)
+    assert voxelize_all(reopened, 32, LocalExecutor(1))["todo"] == 3
+    assert len(reopened.df("SELECT * FROM voxels")) == 3
     views = meshes_store.df("SELECT object_id, count(*) AS n FROM views GROUP BY 1")
     assert set(views.n) == {4}
 
