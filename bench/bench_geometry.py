@@ -124,16 +124,20 @@ def _store_with(data, root: Path):
     return store
 
 
-def bench_depth(data, views: int, size: int, repeats: int, copies: int = 4) -> None:
+def bench_depth(data, views: int, size: int, repeats: int, copies: int = 8) -> None:
     """The real job (`dataset render`: blob read, BVH, rays, cast, npz, blob write, rows).
 
     Each mesh appears `copies` times (as distinct objects with their own views) so the job has
-    a realistic size and its fixed costs (opening the database twice) are not the story."""
+    a realistic size: a job's own fixed costs (forking the pool, the to-do query, the final
+    commit and sync: ~0.15 s) are a sixth of a 36-object job but little of a real one (the
+    demo renders 360 objects). This CPU's speed drifts by +-20% within seconds, so every e2e run
+    is bracketed by two bare runs and the ratio is taken per run; the median and range print."""
     data = {f"{name} #{c}": vf for c in range(copies) for name, vf in data.items()}
     from dataset.executor import LocalExecutor
     from dataset.jobs import RenderConfig, _seed_for, render_all
     cfg = RenderConfig(n_views=views, width=size, height=size)
-    print(f"\n(b) depth rendering, {views} views of {size}x{size} per object, {len(data)} objects")
+    print(f"\n(b) depth rendering, {views} views of {size}x{size} per object, {len(data)} objects, "
+          f"{repeats} repeats")
     with tempfile.TemporaryDirectory() as tmp:
         store = _store_with(data, Path(tmp) / "store")
         scenes = []
@@ -146,23 +150,30 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 4) -> N
             rays = o3d.core.Tensor.from_numpy(camera_rays(cams))
             scene.cast_rays(rays)  # builds the BVH, so "bare" is the cast alone
             scenes.append((scene, rays))
+
+        def bare() -> float:
+            return _time(lambda: [s.cast_rays(r) for s, r in scenes])
+
         executors = {"in-process": LocalExecutor(1), "process pool (default)": LocalExecutor()}
-        bare, e2e = [], {k: [] for k in executors}
+        bares, e2e, ratios = [], {k: [] for k in executors}, {k: [] for k in executors}
         for _ in range(repeats):
-            bare.append(_time(lambda: [s.cast_rays(r) for s, r in scenes]))
             for name, ex in executors.items():
                 with store.write() as con:
                     con.execute("DELETE FROM renders")
-                e2e[name].append(_time(lambda: render_all(store, cfg, ex)))
-        b = statistics.median(bare)
+                before = bare()
+                e = _time(lambda ex=ex: render_all(store, cfg, ex))
+                after = bare()
+                bares += [before, after]
+                e2e[name].append(e)
+                ratios[name].append((before + after) / 2 / e)
         n = views * len(data)
         kib = store.df("SELECT blob FROM renders").blob.map(
             lambda d: store.blob_path(d).stat().st_size).mean() / 1024
-    print(f"{'bare cast_rays (Embree, all cores)':40s} {n / b:9.1f} img/s")
+    print(f"{'bare cast_rays (Embree, all cores)':40s} {n / statistics.median(bares):9.1f} img/s")
     for name, times in e2e.items():
-        e = statistics.median(times)
-        print(f"{'end to end through the store, ' + name:40s} {n / e:9.1f} img/s   "
-              f"ratio {b / e:.2f}   (goal >= 0.8)")
+        r = ratios[name]
+        print(f"{'end to end through the store, ' + name:40s} {n / statistics.median(times):9.1f} img/s   "
+              f"ratio {statistics.median(r):.2f} (runs {min(r):.2f}-{max(r):.2f})   (goal >= 0.8)")
     print(f"{kib:.0f} KiB per object (float16 depth + cameras, zstd level 1)")
 
 
@@ -171,12 +182,13 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--copies", type=int, default=8, help="objects per benchmark mesh in the render job")
     args = ap.parse_args()
     data = meshes()
     print(f"open3d {o3d.__version__}, trimesh {trimesh.__version__}, {len(data)} meshes")
     bench_voxels(data, args.repeats)
     bench_iou()
-    bench_depth(data, args.views, args.size, args.repeats)
+    bench_depth(data, args.views, args.size, args.repeats, args.copies)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
+from threadpoolctl import ThreadpoolController
 from tqdm import tqdm
 
 
@@ -27,6 +28,7 @@ class Outcome:
 
 
 THREADS_ENV = "GBEO_WORKER_THREADS"
+_POOLS = ThreadpoolController()  # inspecting the loaded libraries once; limits are then cheap
 
 
 def worker_threads() -> int:
@@ -39,7 +41,13 @@ def worker_threads() -> int:
 
 
 def _set_worker_threads(n: int) -> None:
+    """Give a worker process its share of the cores, for Embree and for BLAS/OpenMP alike.
+
+    Idle OpenBLAS threads spin for a while after every small numpy call; in two workers on
+    two cores that spinning took ~30% of the CPU from the ray casts (50 vs 37 ms per object).
+    """
     os.environ[THREADS_ENV] = str(max(1, n))
+    _POOLS.limit(limits=max(1, n))
 
 
 def _call(fn: Callable, key: Any, arg: Any) -> Outcome:
@@ -92,7 +100,9 @@ class LocalExecutor:
         with tqdm(total=total, desc=desc, unit="item", disable=None) as bar:
             if self.workers == 1:
                 for key, arg in items:
-                    yield _call(fn, key, arg)
+                    with _POOLS.limit(limits=1, user_api="blas"):  # items are small numpy work
+                        out = _call(fn, key, arg)
+                    yield out
                     bar.update()
                 return
             share = (os.cpu_count() or 1) // self.workers

@@ -229,7 +229,7 @@ def _rays(cameras: list[Camera], rects: list[tuple[int, int, int, int]]) -> np.n
     start = 0
     with _BLAS.limit(limits=1, user_api="blas"):
         for affine, rect, n in zip(_ray_affines(cameras), rects, counts):
-            np.dot(_pixels(*rect, w, h), affine, out=rays[start:start + n])
+            np.matmul(_pixels(*rect, w, h), affine, out=rays[start:start + n])
             start += n
     return rays
 
