@@ -1,6 +1,6 @@
 """Benchmark the geometry layer: voxelization and depth rendering throughput.
 
-    python bench/bench_geometry.py [--views 20] [--size 224] [--repeats 5]
+    python bench/bench_geometry.py [--views 20] [--size 128] [--repeats 5] [--copies 40]
 
 (a) 64^3 solid voxelization, ours vs trimesh ``voxelized(pitch).fill()``
     (goal: >= 20x faster), and IoU with ShapeNet's own binvox on the real fixture (>= 0.90);
@@ -124,14 +124,20 @@ def _store_with(data, root: Path):
     return store
 
 
-def bench_depth(data, views: int, size: int, repeats: int, copies: int = 8) -> None:
+BARE_OBJECTS = 36
+
+
+def bench_depth(data, views: int, size: int, repeats: int, copies: int = 40) -> None:
     """The real job (`dataset render`: blob read, BVH, rays, cast, npz, blob write, rows).
 
     Each mesh appears `copies` times (as distinct objects with their own views) so the job has
-    a realistic size: a job's own fixed costs (forking the pool, the to-do query, the final
-    commit and sync: ~0.15 s) are a sixth of a 36-object job but little of a real one (the
-    demo renders 360 objects). This CPU's speed drifts by +-20% within seconds, so every e2e run
-    is bracketed by two bare runs and the ratio is taken per run; the median and range print."""
+    a realistic size, by default the 360 objects the embedded demo renders: a job's own fixed
+    costs (forking the pool, DuckDB connections for the to-do query and each commit, the sync:
+    ~0.15-0.2 s) are a sixth of a 36-object job but little of a real one. Bare casts use the
+    first 36 objects only: holding every object's prepared rays would make the baseline
+    memory-bound. This CPU's speed drifts by
+    +-20% within seconds, so every e2e run is bracketed by two bare runs and the ratio is taken
+    per run; the median and range print."""
     data = {f"{name} #{c}": vf for c in range(copies) for name, vf in data.items()}
     from dataset.executor import LocalExecutor
     from dataset.jobs import RenderConfig, _seed_for, render_all
@@ -140,8 +146,8 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 8) -> N
           f"{repeats} repeats")
     with tempfile.TemporaryDirectory() as tmp:
         store = _store_with(data, Path(tmp) / "store")
-        scenes = []
-        for k, (v, f) in enumerate(data.values()):
+        scenes = []  # bare rays stay in memory (8 MB per object at 20 views): the first 36 objects
+        for k, (v, f) in enumerate(list(data.values())[:BARE_OBJECTS]):
             ids = store.df("SELECT object_id FROM objects WHERE object_id = ?", [f"bench{k}"])
             cams = sample_views(views, seed=_seed_for(ids.iloc[0, 0], cfg.seed),
                                 elevation_range=cfg.elevation_range, distance=cfg.distance,
@@ -152,7 +158,8 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 8) -> N
             scenes.append((scene, rays))
 
         def bare() -> float:
-            return _time(lambda: [s.cast_rays(r) for s, r in scenes])
+            """Seconds per image."""
+            return _time(lambda: [s.cast_rays(r) for s, r in scenes]) / (views * len(scenes))
 
         executors = {"in-process": LocalExecutor(1), "process pool (default)": LocalExecutor()}
         bares, e2e, ratios = [], {k: [] for k in executors}, {k: [] for k in executors}
@@ -164,12 +171,13 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 8) -> N
                 e = _time(lambda ex=ex: render_all(store, cfg, ex))
                 after = bare()
                 bares += [before, after]
+                n = views * len(data)
                 e2e[name].append(e)
-                ratios[name].append((before + after) / 2 / e)
-        n = views * len(data)
+                ratios[name].append((before + after) / 2 / (e / n))
         kib = store.df("SELECT blob FROM renders").blob.map(
             lambda d: store.blob_path(d).stat().st_size).mean() / 1024
-    print(f"{'bare cast_rays (Embree, all cores)':40s} {n / statistics.median(bares):9.1f} img/s")
+    print(f"{'bare cast_rays (Embree, all cores)':40s} {1 / statistics.median(bares):9.1f} img/s"
+          f"   (on the first {len(scenes)} objects)")
     for name, times in e2e.items():
         r = ratios[name]
         print(f"{'end to end through the store, ' + name:40s} {n / statistics.median(times):9.1f} img/s   "
@@ -182,7 +190,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--copies", type=int, default=8, help="objects per benchmark mesh in the render job")
+    ap.add_argument("--copies", type=int, default=40,
+                    help="objects per benchmark mesh in the render job (40 x 9 meshes = the demo's 360)")
     args = ap.parse_args()
     data = meshes()
     print(f"open3d {o3d.__version__}, trimesh {trimesh.__version__}, {len(data)} meshes")
