@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from annotation.agreement import compute_and_store
 from dataset.cli_common import add_store_argument, open_store, print_table
 
 
@@ -16,6 +15,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--class", dest="class_name", default=None)
     s.add_argument("--csv", action="store_true")
     args = p.parse_args(argv)
+    from dataset.agreement import compute_and_store  # reads the store, computes with annotation
     try:
         table = compute_and_store(open_store(args), args.class_name)
     except KeyError as exc:

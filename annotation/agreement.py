@@ -3,21 +3,17 @@
 Worker ids are unknown in the public data, so Krippendorff's alpha treats each object as a unit
 and its ratings as the values of anonymous coders: alpha only compares values within a unit, so
 which coder gave which value does not matter.
+
+Pure: rating frames in, statistics frames out. Reading ratings from the store and writing the
+results back is `dataset.agreement`'s job, so this package never depends on the store.
 """
 from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
 
 import krippendorff
 import numpy as np
 import pandas as pd
-
-from dataset.schema import get_class
-from dataset.store import Store
-
-RATINGS_SQL = """
-SELECT r.object_id, o.class, r.response_id, r.attribute, r.value
-FROM ratings r JOIN objects o USING (object_id)
-{where}
-"""
 
 
 def reliability_matrix(values: pd.DataFrame) -> np.ndarray:
@@ -37,12 +33,18 @@ def object_stats(ratings: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def agreement_table(ratings: pd.DataFrame) -> pd.DataFrame:
-    """Per class and attribute: alpha (ordinal, interval), mean, std, share of means == 3, balance."""
+def agreement_table(ratings: pd.DataFrame,
+                    attributes: Mapping[str, Sequence[str]] | None = None) -> pd.DataFrame:
+    """Per class and attribute: alpha (ordinal, interval), mean, std, share of means == 3, balance.
+
+    ``ratings`` has columns object_id, class, attribute, value. ``attributes`` gives each
+    class's attribute order (the schema's); without it attributes come sorted by name.
+    """
     stats = object_stats(ratings)
     rows = []
     for cls, by_cls in ratings.groupby("class", sort=True):
-        order = get_class(cls).attribute_names
+        order = (attributes[cls] if attributes is not None
+                 else sorted(by_cls["attribute"].unique()))
         for attr in order:
             vals = by_cls[by_cls["attribute"] == attr]
             if vals.empty:
@@ -65,29 +67,3 @@ def _alpha(m: np.ndarray, level: str) -> float:
     if np.unique(m[~np.isnan(m)]).size < 2:
         return float("nan")
     return float(krippendorff.alpha(reliability_data=m, level_of_measurement=level))
-
-
-def load_ratings(store: Store, class_name: str | None = None) -> pd.DataFrame:
-    where = "WHERE o.class = ?" if class_name else ""
-    return store.df(RATINGS_SQL.format(where=where), [class_name] if class_name else [])
-
-
-def compute_and_store(store: Store, class_name: str | None = None) -> pd.DataFrame:
-    """Recompute agreement for one class (or all) and replace those rows in the store."""
-    if class_name:
-        get_class(class_name)
-    ratings = load_ratings(store, class_name)
-    table = agreement_table(ratings)
-    stats = object_stats(ratings)
-    classes = sorted(ratings["class"].unique()) if class_name is None else [class_name]
-    with store.write() as con:
-        con.register("new_agreement", table)
-        con.register("new_stats", stats)
-        for cls in classes:
-            con.execute("DELETE FROM agreement WHERE class = ?", [cls])
-            con.execute("DELETE FROM object_stats WHERE class = ?", [cls])
-        if len(table):
-            con.execute("INSERT INTO agreement BY NAME SELECT * FROM new_agreement")
-        if len(stats):
-            con.execute("INSERT INTO object_stats BY NAME SELECT * FROM new_stats")
-    return table

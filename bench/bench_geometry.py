@@ -28,8 +28,10 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dataset.geometry import normalize, sample_views, to_canonical, voxelize  # noqa: E402
-from dataset.geometry.render import build_scene, camera_rays  # noqa: E402
+from dataset.geometry.frames import to_canonical  # noqa: E402
+from dataset.geometry.normalize import normalize  # noqa: E402
+from dataset.geometry.render import build_scene, camera_rays, sample_views  # noqa: E402
+from dataset.geometry.voxelize import voxelize  # noqa: E402
 
 FIXTURE = (Path(__file__).resolve().parents[1].parent / "shared" / "fixtures/shapenet/v2/02691156"
            / "a0d3a490ee1b74762a4947824596dce3/models/model_normalized.obj")
@@ -95,7 +97,8 @@ def bench_voxels(data, repeats: int) -> None:
 
 def bench_iou() -> None:
     """Agreement with ShapeNet's own solid binvox on the real fixture (the issue's >= 0.90)."""
-    from dataset.geometry import binvox_in_frame, binvox_to_canonical, iou, read_binvox
+    from dataset.geometry.binvox import binvox_in_frame, binvox_to_canonical, read_binvox
+    from dataset.geometry.voxelize import iou
     solid = FIXTURE.with_name("model_normalized.solid.binvox")
     if not solid.exists():
         print(f"\n(a') IoU skipped: {solid} absent")

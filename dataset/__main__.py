@@ -1,18 +1,22 @@
-"""`python -m dataset …`: the store's command line. Logic lives in the importable modules."""
+"""`python -m dataset …`: the store's command line. Logic lives in the importable modules.
+
+Each command imports what it uses when it runs, so `sql` or `snapshot list` never load the mesh
+and rendering libraries (Open3D, trimesh), and `import-amt` works on a machine without them.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 
-import duckdb
-
-from dataset import amt_import, snapshot, sql
-from dataset.cli_common import add_store_argument, open_store, print_table
+from dataset.catalog import SnapshotError
+from dataset.cli_common import (add_executor_arguments, add_store_argument, open_store,
+                                print_rows, print_table)
 from dataset.store import ChecksumError, StoreLockedError
 
 
 def _import_amt(args) -> int:
+    from dataset import amt_import
     store = open_store(args)
     try:
         report = amt_import.import_amt(args.dir, store, strict=args.strict)
@@ -25,19 +29,20 @@ def _import_amt(args) -> int:
 
 def _snapshot(args) -> int:
     store = open_store(args)
+    if args.action == "list":
+        from dataset.catalog import list_versions
+        cols = ["version", "parent", "created_at", "objects", "responses", "tie_rule", "note"]
+        print_rows(cols, [(m["version"], m["parent"], m["created_at"],
+                           sum(m["counts"]["objects_by_class"].values()), m["counts"]["responses"],
+                           m["rules"]["tie_rule"], m["note"]) for m in list_versions(store)])
+        return 0
+    from dataset import snapshot
     if args.action == "create":
         m = snapshot.create(store, args.version, note=args.note, tie_rule=args.tie_rule,
                             seed=args.seed, parent=args.parent, class_name=args.class_name)
         print(f"created snapshot {m['version']} (parent {m['parent']}): "
               f"{m['counts']['objects_by_class']}, {m['counts']['responses']} responses, "
               f"{m['blobs']['count']} blobs")
-    elif args.action == "list":
-        import pandas as pd
-        rows = [{"version": m["version"], "parent": m["parent"], "created_at": m["created_at"],
-                 "objects": sum(m["counts"]["objects_by_class"].values()),
-                 "responses": m["counts"]["responses"], "tie_rule": m["rules"]["tie_rule"],
-                 "note": m["note"]} for m in snapshot.list_versions(store)]
-        print_table(pd.DataFrame(rows))
     elif args.action == "show":
         print(json.dumps(snapshot.load(args.version, store).manifest, indent=2))
     elif args.action == "diff":
@@ -134,16 +139,19 @@ def _gallery(args) -> int:
 
 
 def _sql(args) -> int:
+    import duckdb
+
+    from dataset import sql
     store = open_store(args)
     try:
-        df = sql.run_sql(store, args.query)
+        columns, rows = sql.query(store, args.query)
     except sql.WriteRefused as exc:
         print(exc, file=sys.stderr)
         return 2
     except duckdb.Error as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print_table(df, "csv" if args.csv else "json" if args.json else "table")
+    print_rows(columns, rows, "csv" if args.csv else "json" if args.json else "table")
     return 0
 
 
@@ -168,7 +176,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--class", dest="class_name", default=None, help="freeze one class only")
     s.set_defaults(func=_snapshot)
 
-    from dataset.executor import add_executor_arguments
     s = sub.add_parser("import-meshes", help="ingest ShapeNet folders or loose mesh files")
     s.add_argument("path")
     s.add_argument("--layout", choices=["shapenet", "files"], required=True)
@@ -205,9 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_executor_arguments(s)
     s.set_defaults(func=_process)
 
-    from dataset.demo import PRESETS
     s = sub.add_parser("build-demo", help="the embedded default: procedural objects → demo-v1")
-    s.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    s.add_argument("--preset", default="default",
+                   help="tiny (seconds, for tests), default (the README's main job) or paper")
     add_executor_arguments(s)
     s.set_defaults(func=_build_demo)
 
@@ -240,12 +247,17 @@ def main(argv: list[str] | None = None) -> int:
         given = sum(x is not None for x in (args.version, args.other))
         if given != needs:
             parser.error(f"snapshot {args.action} takes {needs} version name(s)")
+    if args.command == "build-demo":  # checked here, so that parsing never imports the generators
+        from dataset.demo import PRESETS
+        if args.preset not in PRESETS:
+            parser.error(f"argument --preset: invalid choice: {args.preset!r} "
+                         f"(choose from {', '.join(sorted(PRESETS))})")
     try:
         return args.func(args)
     except BrokenPipeError:  # e.g. `… | head`
         sys.stderr.close()
         return 0
-    except (snapshot.SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
+    except (SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
             KeyError, ValueError, PermissionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

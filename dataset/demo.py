@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from dataset import jobs, snapshot
+from dataset.agreement import compute_and_store
 from dataset.amt_import import import_amt
 from dataset.executor import LocalExecutor
 from dataset.ingest import prepare_mesh, store_prepared, update_class_outliers
@@ -155,7 +156,6 @@ def simulate_crowd(store: Store, preset: DemoPreset) -> int:
 def build_demo(store: Store, preset: str | DemoPreset = "default", executor=None,
                version: str = DEMO_VERSION, log=print) -> dict:
     """From nothing to the snapshot `version`; returns timings and counts."""
-    from annotation.agreement import compute_and_store  # agreement is the annotation stage
     p = PRESETS[preset] if isinstance(preset, str) else preset
     executor = executor or LocalExecutor()
     t = {"start": time.perf_counter()}

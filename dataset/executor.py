@@ -164,10 +164,3 @@ def make_executor(name: str = "local", workers: int | None = None,
     if name == "ray":
         return RayExecutor(ray_address, num_cpus=workers)
     raise ValueError(f"unknown executor {name!r}; expected 'local' or 'ray'")
-
-
-def add_executor_arguments(parser) -> None:
-    parser.add_argument("--executor", choices=["local", "ray"], default="local",
-                        help="local process pool (default) or Ray")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes / Ray CPUs")
-    parser.add_argument("--ray-address", default=None, help="Ray cluster address (ray://…)")

@@ -8,7 +8,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from dataset.geometry.render import render_shaded
-from dataset.mesh_io import unpack_mesh
+from dataset.codec import unpack_mesh
 from dataset.schema import get_class
 from dataset.store import Store
 

@@ -24,8 +24,8 @@ from dataset.curation import CurationConfig, class_outliers, run_checks, shape_f
 from dataset.executor import LocalExecutor
 from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
 from dataset.geometry.normalize import normalize
-from dataset.mesh_io import (DEFAULT_MAX_BYTES, discover, load_mesh,
-                             mesh_checksum, pack_mesh)
+from dataset.codec import mesh_checksum, pack_mesh
+from dataset.mesh_io import DEFAULT_MAX_BYTES, discover, load_mesh
 from dataset.store import Store, atomic_write_bytes, sha256_file
 
 AUTO = "auto-curation"

@@ -16,11 +16,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
+from dataset.codec import npz_bytes, pack_voxels, unpack_mesh
 from dataset.executor import LocalExecutor, worker_threads
-from dataset.geometry.render import (camera_arrays, npz_bytes, render_depth,
-                                     render_shaded, sample_views, view_label)
-from dataset.geometry.voxelize import VOXEL_METHOD, pack, voxelize
-from dataset.mesh_io import unpack_mesh
 from dataset.store import Store
 
 
@@ -57,13 +54,15 @@ def _seed_for(object_id: str, seed: int) -> int:
 
 
 def _voxel_work(arg: tuple[bytes, int]) -> tuple[bytes, int]:
+    from dataset.geometry.voxelize import voxelize
     packed_mesh, resolution = arg
     v, f = unpack_mesh(packed_mesh)
     vox = voxelize(v, f, resolution, nthreads=worker_threads())
-    return pack(vox), int(vox.sum())
+    return pack_voxels(vox), int(vox.sum())
 
 
 def _depth_work(arg: tuple[bytes, str, RenderConfig]) -> tuple[bytes, dict]:
+    from dataset.geometry.render import camera_arrays, render_depth, sample_views
     packed_mesh, object_id, cfg = arg
     v, f = unpack_mesh(packed_mesh)
     cams = sample_views(cfg.n_views, seed=_seed_for(object_id, cfg.seed),
@@ -77,6 +76,7 @@ def _depth_work(arg: tuple[bytes, str, RenderConfig]) -> tuple[bytes, dict]:
 
 
 def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
+    from dataset.geometry.render import render_shaded
     packed_mesh, cfg = arg
     v, f = unpack_mesh(packed_mesh)
     return npz_bytes({"images": render_shaded(v, f, k=cfg.k, size=cfg.size,
@@ -86,6 +86,7 @@ def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
 def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,
           object_ids: list[str] | None) -> list[tuple[str, str, str]]:
     if kind == "voxels":
+        from dataset.geometry.voxelize import VOXEL_METHOD
         done = ("SELECT 1 FROM voxels x WHERE x.object_id = o.object_id AND "
                 f"x.mesh_checksum = o.mesh_checksum AND x.method = '{VOXEL_METHOD}' "
                 "AND x.resolution = ?")
@@ -159,6 +160,7 @@ def _run(store: Store, todo, make_arg, work, rows_for, executor, desc: str,
 def voxelize_all(store: Store, resolution: int = 64, executor=None, class_name: str | None = None,
                  object_ids: list[str] | None = None) -> dict:
     """Solid occupancy grids for every object whose current mesh has none at `resolution`."""
+    from dataset.geometry.voxelize import VOXEL_METHOD
     todo = _todo(store, "voxels", resolution, class_name, object_ids)
 
     def rows_for(oid, checksum, result):
@@ -174,6 +176,7 @@ def voxelize_all(store: Store, resolution: int = 64, executor=None, class_name: 
 def render_all(store: Store, config: RenderConfig = RenderConfig(), executor=None,
                class_name: str | None = None, object_ids: list[str] | None = None) -> dict:
     """Depth views (with intrinsics, poses and view labels) for objects lacking them."""
+    from dataset.geometry.render import view_label
     h = config.config_hash()
     todo = _todo(store, "depth", h, class_name, object_ids)
 

@@ -17,7 +17,6 @@ Loading policy (why it is not just ``trimesh.load``):
 """
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import logging
@@ -33,7 +32,6 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import FilePathResolver
 
-from dataset.geometry.render import load_npz, npz_bytes
 from dataset.schema import class_for_synset, class_names, get_class
 
 log = logging.getLogger(__name__)
@@ -411,55 +409,3 @@ def _weld(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     return corners[first[order]], rank[inverse.ravel()].reshape(-1, 3).astype(np.int64)
-
-
-# -------------------------------------------------------------------------- identity & storage
-
-_PACK_VERSION = 1
-
-
-def _canonical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"expected vertices (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
-    if f.size and not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be integers, got {f.dtype}")
-    return (np.ascontiguousarray(v, dtype="<f8") + 0.0, np.ascontiguousarray(f, dtype="<i8"))
-
-
-def mesh_checksum(vertices: np.ndarray, faces: np.ndarray) -> str:
-    """sha256 hex of the mesh exactly as stored: shapes, float64 vertices, int64 faces, all LE.
-
-    ``pack_mesh`` is lossless, so a mesh and its unpacked copy have the same checksum.
-    """
-    v, f = _canonical(vertices, faces)
-    h = hashlib.sha256(b"mesh-v1")
-    h.update(np.array([*v.shape, *f.shape], dtype="<i8").tobytes())
-    h.update(v.tobytes())
-    h.update(f.tobytes())
-    return h.hexdigest()
-
-
-def pack_mesh(vertices: np.ndarray, faces: np.ndarray) -> bytes:
-    """A zstd-compressed npz (see ``npz_bytes``); float64/int64 are kept so the checksum
-    survives a round trip."""
-    v, f = _canonical(vertices, faces)
-    return npz_bytes({"version": np.array(_PACK_VERSION), "vertices": v, "faces": f})
-
-
-def unpack_mesh(data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of ``pack_mesh``; raises ``ValueError`` on bytes that are not a packed mesh."""
-    try:
-        z = load_npz(data)  # also reads the deflated npz blobs written before zstd
-        version, v, f = int(z["version"]), z["vertices"], z["faces"]
-    except Exception as e:
-        raise ValueError(f"not a packed mesh ({type(e).__name__}: {e})") from None
-    if version != _PACK_VERSION:
-        raise ValueError(f"packed mesh version {version}, expected {_PACK_VERSION}")
-    if v.dtype != np.float64 or f.dtype != np.int64:
-        raise ValueError(f"packed mesh has dtypes {v.dtype}/{f.dtype}, expected float64/int64")
-    v, f = _canonical(v, f)
-    if f.size and (f.min() < 0 or f.max() >= len(v)):
-        raise ValueError("packed mesh has face indices outside its vertex array")
-    return v, f

@@ -65,6 +65,11 @@ def get_class(name: str) -> ObjectClass:
     return schema[name]
 
 
+def attribute_order() -> dict[str, list[str]]:
+    """Each class's attribute names in the schema's order (the order every table reports)."""
+    return {name: c.attribute_names for name, c in load_schema().items()}
+
+
 def class_names() -> list[str]:
     return list(load_schema())
 

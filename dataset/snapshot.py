@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import subprocess
 import time
@@ -29,11 +28,11 @@ import pandas as pd
 
 from annotation.agreement import agreement_table, object_stats
 from annotation.binarize import TIE_RULES, binarize
+from dataset.catalog import MANIFEST, SnapshotError, check_version_name, list_versions
+from dataset.schema import attribute_order
 from dataset.splits import assign_missing
 from dataset.store import ChecksumError, Store, sha256_bytes, sha256_file
 
-VERSION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-MANIFEST = "manifest.json"
 FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety test
 
 # Each frozen table and the query that reads it from the live store; `obj` is the accepted set.
@@ -60,10 +59,6 @@ TABLE_QUERIES = {
 BLOB_TABLES = ("voxels", "renders")
 
 
-class SnapshotError(RuntimeError):
-    pass
-
-
 def _code_version() -> str:
     from importlib.metadata import PackageNotFoundError, version
     try:
@@ -77,12 +72,6 @@ def _code_version() -> str:
     except (OSError, subprocess.SubprocessError):
         sha = ""
     return f"{v}+{sha}" if sha else v
-
-
-def _check_version_name(version: str) -> None:
-    if not VERSION_RE.match(version):
-        raise SnapshotError(f"invalid snapshot version {version!r}: use letters, digits, '.', '_' "
-                            f"or '-', starting with a letter or digit (e.g. v3, demo-v1)")
 
 
 def _remove_stale_tmp(snapshots_dir: Path) -> None:
@@ -106,23 +95,10 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def list_versions(store: Store) -> list[dict]:
-    """Published versions (folders with a manifest), oldest first."""
-    if not store.snapshots_dir.exists():
-        return []
-    out = []
-    for d in store.snapshots_dir.iterdir():
-        if d.name.startswith(".") or not (d / MANIFEST).exists():
-            continue
-        m = json.loads((d / MANIFEST).read_text())
-        out.append(m)
-    return sorted(out, key=lambda m: (m["created_at"], m["version"]))
-
-
 def create(store: Store, version: str, note: str = "", tie_rule: str = "random", seed: int = 0,
            parent: str | None = None, class_name: str | None = None) -> dict:
     """Freeze the accepted part of the store as `version`; returns the manifest."""
-    _check_version_name(version)
+    check_version_name(version)
     if tie_rule not in TIE_RULES:
         raise SnapshotError(f"--tie-rule must be one of {TIE_RULES}, got {tie_rule!r}")
     final = store.snapshots_dir / version
@@ -141,7 +117,7 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
         raise SnapshotError("no accepted objects to snapshot (curate or import some first)")
     stats_input = tables["ratings"].merge(tables["objects"][["object_id", "class"]], on="object_id")
     tables["object_stats"] = object_stats(stats_input)
-    tables["agreement"] = agreement_table(stats_input)
+    tables["agreement"] = agreement_table(stats_input, attribute_order())
     tables["labels"] = binarize(tables["object_stats"], tie_rule=tie_rule, seed=seed)
 
     store.snapshots_dir.mkdir(parents=True, exist_ok=True)
@@ -248,7 +224,7 @@ class Snapshot:
     def voxels(self, object_ids: list[str] | None = None,
                resolution: int | None = None) -> tuple[list[str], np.ndarray]:
         """(ids, bool (N, R, R, R)) occupancy grids, each blob verified against its digest."""
-        from dataset.geometry.voxelize import unpack
+        from dataset.codec import unpack_voxels
         t = self.table("voxels")
         if resolution is None:
             if t.empty:
@@ -260,13 +236,13 @@ class Snapshot:
         if missing:
             raise SnapshotError(f"snapshot {self.version}: no {resolution}³ voxels for "
                                 f"{len(missing)} objects, e.g. {missing[0]}")
-        grids = np.stack([unpack(self.blob(t.at[o, "blob"]), resolution) for o in ids]) \
+        grids = np.stack([unpack_voxels(self.blob(t.at[o, "blob"]), resolution) for o in ids]) \
             if ids else np.zeros((0,) + (resolution,) * 3, bool)
         return ids, grids
 
     def depth_views(self, object_id: str) -> dict[str, np.ndarray]:
         """All depth views of one object (float32, background 0) with their camera arrays."""
-        from dataset.geometry.render import load_npz
+        from dataset.codec import load_npz
         t = self._renders_by_object()
         try:
             blob = t.loc[(object_id, "depth"), "blob"]
@@ -291,7 +267,7 @@ class Snapshot:
 def load(version: str, store: Store | None = None) -> Snapshot:
     """Open a snapshot after checking every file against the manifest's SHA-256."""
     store = store or Store()
-    _check_version_name(version)
+    check_version_name(version)
     path = store.snapshots_dir / version
     if not (path / MANIFEST).exists():
         have = [m["version"] for m in list_versions(store)]

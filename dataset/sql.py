@@ -9,12 +9,15 @@ odd spellings are refused too, and the store is attached read-only as a second l
 from __future__ import annotations
 
 import re
+from typing import TYPE_CHECKING, Any
 
 import duckdb
-import pandas as pd
 
-from dataset.snapshot import list_versions
+from dataset.catalog import list_versions
 from dataset.store import Store
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 READ_ONLY_TYPES = {"SELECT", "EXPLAIN", "PRAGMA"}
 READ_ONLY_PRAGMAS = ("show_tables", "table_info", "database_list", "show")
@@ -44,8 +47,13 @@ def check_read_only(sql: str) -> None:
 
 
 def connect(store: Store) -> duckdb.DuckDBPyConnection:
-    """An in-memory session with the store attached read-only and one schema per snapshot."""
-    store.ensure_schema()
+    """An in-memory session with the store attached read-only and one schema per snapshot.
+
+    A store that exists is attached as it is: a read-only console does not migrate tables, and
+    skipping the write connection that would take halves the start-up of a query.
+    """
+    if not store.db_path.exists():
+        store.ensure_schema()
     con = duckdb.connect(":memory:")
     path = str(store.db_path).replace("'", "''")
     # Attaching takes the same file lock as connecting, so it waits the same way.
@@ -81,7 +89,19 @@ def _attach_tables(con: duckdb.DuckDBPyConnection, store: Store) -> None:
                         f"SELECT * FROM read_parquet('{glob}', union_by_name = true)")
 
 
-def run_sql(store: Store, sql: str) -> pd.DataFrame:
+def query(store: Store, sql: str) -> tuple[list[str], list[tuple[Any, ...]]]:
+    """Column names and rows of a read-only query (no pandas: the CLI path stays light)."""
+    check_read_only(sql)
+    con = connect(store)
+    try:
+        cur = con.execute(sql)
+        return [d[0] for d in cur.description or []], cur.fetchall()
+    finally:
+        con.close()
+
+
+def run_sql(store: Store, sql: str) -> "pd.DataFrame":
+    """The same query as a DataFrame, for code that goes on computing with the result."""
     check_read_only(sql)
     con = connect(store)
     try:

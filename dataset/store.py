@@ -18,10 +18,12 @@ import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import duckdb
-import pandas as pd
+
+if TYPE_CHECKING:  # pandas costs ~0.5 s to import; commands that print SQL rows never need it
+    import pandas as pd
 
 STORE_ENV = "GBEO_STORE"
 DEFAULT_STORE = "store"
@@ -287,7 +289,7 @@ class Store:
         finally:
             con.close()
 
-    def df(self, sql: str, params: list | tuple | None = None) -> pd.DataFrame:
+    def df(self, sql: str, params: list | tuple | None = None) -> "pd.DataFrame":
         with self.read() as con:
             return con.execute(sql, params or []).df()
 

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from annotation.agreement import compute_and_store
+from dataset.agreement import compute_and_store
 from annotation.binarize import binarize
 from conftest import AMT_DIR, require_shared, run_cli
 from dataset.amt_import import import_amt

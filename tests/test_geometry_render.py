@@ -4,11 +4,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from dataset.codec import load_npz, npz_bytes
 from dataset.geometry.render import (
     Camera,
     camera_arrays,
-    load_npz,
-    npz_bytes,
     render_depth,
     render_shaded,
     sample_views,
@@ -135,22 +134,6 @@ def test_npz_blob_roundtrip():
     np.testing.assert_allclose(data["extrinsics"][2], cams[2].extrinsic(), atol=1e-6)
     f16 = render_depth(BOX.vertices, BOX.faces, cams, dtype=np.float16)
     assert f16.dtype == np.float16 and np.array_equal(f16, ref.astype(np.float16))
-
-
-def test_blob_is_a_zstd_npz_and_old_deflated_blobs_still_load():
-    import io
-
-    import zstandard
-
-    arrays = {"depth": np.arange(24, dtype=np.float16).reshape(2, 3, 4), "k": np.eye(3)}
-    blob = npz_bytes(arrays)
-    with np.load(io.BytesIO(zstandard.ZstdDecompressor().decompress(blob))) as z:  # `zstd -d` + numpy
-        assert np.array_equal(z["depth"], arrays["depth"])
-    old = io.BytesIO()
-    np.savez_compressed(old, **arrays)  # blobs written before the switch to zstd
-    for data in (blob, old.getvalue()):
-        out = load_npz(data)
-        assert out.keys() == arrays.keys() and all(np.array_equal(out[k], arrays[k]) for k in arrays)
 
 
 def test_render_shaded_turntable():

@@ -4,7 +4,7 @@ import pytest
 import trimesh
 
 from dataset.geometry.render import build_scene
-from dataset.geometry.voxelize import iou, pack, surface_voxels, unpack, voxelize
+from dataset.geometry.voxelize import iou, surface_voxels, voxelize
 
 R = 64
 H = 1.0 / R
@@ -90,18 +90,6 @@ def test_empty_and_invalid_input():
         voxelize(np.zeros((3, 2)), np.zeros((1, 3), int))
     with pytest.raises(ValueError, match="NaN"):
         voxelize(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
-
-
-def test_pack_roundtrip():
-    rng = np.random.default_rng(3)
-    vox = rng.random((R, R, R)) < 0.3
-    data = pack(vox)
-    assert isinstance(data, bytes) and len(data) == R**3 // 8
-    assert np.array_equal(unpack(data, R), vox)
-    odd = rng.random((5, 5, 5)) < 0.5
-    assert np.array_equal(unpack(pack(odd), 5), odd)
-    with pytest.raises(ValueError, match="not a packed"):
-        unpack(data[:-1], R)
 
 
 def test_iou():

@@ -12,7 +12,7 @@ from conftest import AMT_DIR, FIXTURE_V2, require_shared, run_cli
 from dataset.amt_import import import_amt
 from dataset.executor import LocalExecutor
 from dataset.ingest import import_meshes
-from dataset.mesh_io import unpack_mesh
+from dataset.codec import unpack_mesh
 
 SYNSET, MODEL = "02691156", "a0d3a490ee1b74762a4947824596dce3"
 ONE = LocalExecutor(1)

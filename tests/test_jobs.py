@@ -7,10 +7,10 @@ import trimesh
 
 from dataset.executor import LocalExecutor, RayExecutor
 from dataset.ingest import import_meshes
-from dataset.geometry.render import load_npz
+from dataset.codec import load_npz, unpack_voxels
 from dataset.jobs import RenderConfig, render_all, voxelize_all
 from dataset.store import Store
-from dataset.geometry.voxelize import VOXEL_METHOD, unpack
+from dataset.geometry.voxelize import VOXEL_METHOD
 
 CFG = RenderConfig(n_views=6, width=32, height=32)
 
@@ -32,7 +32,7 @@ def meshes_store(store, tmp_path):
 
 
 def _outputs(store):
-    vox = {o: unpack(store.get_blob(b), 32) for o, b in
+    vox = {o: unpack_voxels(store.get_blob(b), 32) for o, b in
            store.df("SELECT object_id, blob FROM voxels").values}
     dep = {o: load_npz(store.get_blob(b))["depth"] for o, b in
            store.df("SELECT object_id, blob FROM renders WHERE kind='depth'").values}

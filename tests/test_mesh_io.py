@@ -11,8 +11,8 @@ import pytest
 import trimesh
 
 from dataset import mesh_io
-from dataset.mesh_io import (MeshLoadError, discover, load_mesh, mesh_checksum, pack_mesh,
-                             unpack_mesh, weld)
+from dataset.codec import mesh_checksum, pack_mesh, unpack_mesh
+from dataset.mesh_io import MeshLoadError, discover, load_mesh, weld
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 MODEL_ID = "a0d3a490ee1b74762a4947824596dce3"

@@ -19,14 +19,12 @@ Conventions (shared with the voxel grids, see ``frames``):
 from __future__ import annotations
 
 import functools
-import io
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 import open3d as o3d
-import zstandard
 from threadpoolctl import ThreadpoolController
 
 _GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
@@ -332,30 +330,6 @@ def camera_arrays(cameras: list[Camera]) -> dict[str, np.ndarray]:
         "intrinsics": k.astype(np.float32),
         "extrinsics": pose.astype(np.float32),
     }
-
-
-_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
-
-
-def npz_bytes(arrays: dict[str, np.ndarray], level: int = 1) -> bytes:
-    """An uncompressed .npz compressed as a whole with zstd (a ``.npz.zst``), as blob bytes.
-
-    Depth maps are mostly flat background; zstd at level 1 packs them ~15% smaller than
-    deflate and 4-6x faster (0.6 vs 2.5-4 ms for 20 views of 128^2), which keeps storage
-    well below the cost of the ray cast. Anyone can read a blob with
-    ``zstd -d blob -o x.npz`` and ``numpy.load``, or ``load_npz``.
-    """
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asanyarray(a) for k, a in arrays.items()})
-    return zstandard.ZstdCompressor(level=level).compress(buf.getbuffer())
-
-
-def load_npz(data: bytes) -> dict[str, np.ndarray]:
-    """Arrays of a ``npz_bytes`` blob; also reads plain (deflated) .npz written before zstd."""
-    if data[:4] == _ZSTD_MAGIC:
-        data = zstandard.ZstdDecompressor().decompress(data)
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
 
 
 def render_shaded(

@@ -119,20 +119,6 @@ def fill_enclosed(shell: np.ndarray) -> np.ndarray:
     return ~outside[labels]
 
 
-def pack(vox: np.ndarray) -> bytes:
-    """Bit-pack a boolean grid (C order) for storage: 64^3 → 32 KiB."""
-    return np.packbits(np.asarray(vox, dtype=bool).ravel()).tobytes()
-
-
-def unpack(data: bytes, resolution: int = 64) -> np.ndarray:
-    """Inverse of ``pack`` for a cubic grid of the given resolution."""
-    n = int(resolution) ** 3
-    if len(data) != (n + 7) // 8:
-        raise ValueError(f"{len(data)} bytes is not a packed {resolution}^3 grid ({(n + 7) // 8} expected)")
-    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), count=n)
-    return bits.astype(bool).reshape((resolution,) * 3)
-
-
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two boolean grids (1.0 when both are empty)."""
     a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
