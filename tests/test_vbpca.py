@@ -232,6 +232,20 @@ def test_n_components_capped_and_validation():
         model.transform(X[:, :10])
 
 
+@pytest.mark.parametrize("param,bad", [
+    ("n_components", 0), ("n_components", 2.5), ("n_components", True), ("max_iter", 0),
+    ("tol", -1e-3), ("tol", np.nan), ("prune_tol", -0.1), ("alpha_shape", 0.0),
+    ("alpha_rate", -1.0), ("noise_shape", np.inf), ("noise_rate", "1e-3"),
+    ("mean_precision", 0), ("init", "svd"), ("random_state", -1), ("random_state", "seed"),
+])
+def test_invalid_hyper_parameters_raise_at_fit_not_init(param, bad):
+    X, _ = planted(20, 8, 2, seed=15)
+    model = VBPCA(3).set_params(**{param: bad})          # storing a value never raises
+    with pytest.raises(ValueError, match=f"'{param}' parameter of VBPCA must be"):
+        model.fit(X)
+    assert not hasattr(model, "components_")
+
+
 def test_voxel_iou_and_explained_variance_helpers():
     truth = np.zeros((3, 2, 2, 2), dtype=bool)
     truth[0, 0] = True                       # 4 voxels

@@ -44,10 +44,8 @@ from numbers import Integral, Real
 import numpy as np
 from scipy.special import digamma, gammaln
 from threadpoolctl import threadpool_limits
-from sklearn.base import (BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin,
-                          _fit_context)
+from sklearn.base import BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin
 from sklearn.utils import check_random_state
-from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 _LOG_2PI = np.log(2.0 * np.pi)
@@ -132,20 +130,6 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         Evidence lower bound after each sweep (non-decreasing between pruning events).
     """
 
-    _parameter_constraints: dict = {
-        "n_components": [Interval(Integral, 1, None, closed="left")],
-        "max_iter": [Interval(Integral, 1, None, closed="left")],
-        "tol": [Interval(Real, 0, None, closed="left")],
-        "alpha_shape": [Interval(Real, 0, None, closed="neither")],
-        "alpha_rate": [Interval(Real, 0, None, closed="neither")],
-        "noise_shape": [Interval(Real, 0, None, closed="neither")],
-        "noise_rate": [Interval(Real, 0, None, closed="neither")],
-        "mean_precision": [Interval(Real, 0, None, closed="neither")],
-        "prune_tol": [Interval(Real, 0, None, closed="left")],
-        "init": [StrOptions({"pca", "random"})],
-        "random_state": ["random_state"],
-    }
-
     def __init__(self, n_components: int = 300, *, max_iter: int = 1000, tol: float = 1e-8,
                  alpha_shape: float = 1e-3, alpha_rate: float = 1e-3, noise_shape: float = 1e-3,
                  noise_rate: float = 1e-3, mean_precision: float = 1e-3, prune_tol: float = 0.1,
@@ -166,6 +150,31 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         tags = super().__sklearn_tags__()
         tags.transformer_tags.preserves_dtype = ["float64", "float32"]
         return tags
+
+    def _check_params(self) -> None:
+        """Raise ValueError for an invalid hyper-parameter; run by ``fit``, as scikit-learn does,
+        so that ``__init__`` and ``set_params`` only store values."""
+        def fail(name, what):
+            raise ValueError(f"The {name!r} parameter of {type(self).__name__} must be {what}. "
+                             f"Got {getattr(self, name)!r} instead.")
+
+        for name in ("n_components", "max_iter"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+                fail(name, "an int >= 1")
+        for name, low_ok in (("tol", True), ("prune_tol", True), ("alpha_shape", False),
+                             ("alpha_rate", False), ("noise_shape", False), ("noise_rate", False),
+                             ("mean_precision", False)):
+            value = getattr(self, name)
+            if (isinstance(value, bool) or not isinstance(value, Real) or not np.isfinite(value)
+                    or value < 0 or (value == 0 and not low_ok)):
+                fail(name, "a finite float >= 0" if low_ok else "a finite float > 0")
+        if not isinstance(self.init, str) or self.init not in ("pca", "random"):
+            fail("init", "'pca' or 'random'")
+        try:
+            check_random_state(self.random_state)
+        except ValueError:
+            fail("random_state", "None, an int in [0, 2**32 - 1] or a numpy RandomState")
 
     # ------------------------------------------------------------------ data span
     @staticmethod
@@ -224,9 +233,9 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         return mean, lam, (vecs.T @ xc_mean) / sv, trace_c, lift
 
     # ------------------------------------------------------------------ fit
-    @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X, y=None) -> "VBPCA":
         """Fit by coordinate ascent on the variational posterior; ``y`` is ignored."""
+        self._check_params()
         X = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=2)
         n, d = X.shape
         mean, lam, c_v, trace_c, lift = self._data_basis(X)
