@@ -104,7 +104,7 @@ def main() -> None:
     ratio = statistics.median(times["VBPCA"]) / statistics.median(times["PCA randomized"])
     print(f"\ntime ratio VBPCA / PCA: {ratio:.2f} (goal <= 3)")
     print(f"VBPCA: {vb.n_iter_} sweeps, {vb.n_components_}/{min(args.k, args.n - 1)} components "
-          f"kept, basis {vb.components_.shape[1]} columns (W and mean), noise var "
+          f"kept, basis {vb.components_.shape[0]} directions (W and mean), noise var "
           f"{vb.noise_variance_:.4g}")
     print(f"explained_variance_ratio_ sum: VBPCA {vb.explained_variance_ratio_.sum():.4f}, "
           f"PCA {pca.explained_variance_ratio_.sum():.4f}")

@@ -53,7 +53,7 @@ def test_models_load_without_retraining(trained):
     assert meta["config"]["n_components"] == 4
     X = data.X()
     coeffs = beo.transform(X)
-    assert coeffs.shape == (len(X), beo.components_.shape[1])
+    assert coeffs.shape == (len(X), beo.components_.shape[0])
     a = predict(net, data.depth[:4])
     b = predict(load_beo(store, "demo-v1", "car", run_id="test-run")[1], data.depth[:4])
     assert a.shape == (4, coeffs.shape[1]) and np.allclose(a, b)

@@ -69,8 +69,9 @@ def test_span_computation_matches_dense_bishop_updates(n, d, k):
     W, mu, tau, alpha = dense_bishop(X, k, 12)
     order = np.argsort(-(W**2).sum(0), kind="stable")
     W, alpha = W[:, order], alpha[order]
-    signs = np.sign(np.sum(W * model.W_, axis=0))
-    np.testing.assert_allclose(model.W_ * signs, W, rtol=1e-6, atol=1e-8 * np.abs(W).max())
+    assert model.W_.shape == (k, d)                       # rows, like components_
+    signs = np.sign(np.sum(W * model.W_.T, axis=0))
+    np.testing.assert_allclose(model.W_.T * signs, W, rtol=1e-6, atol=1e-8 * np.abs(W).max())
     np.testing.assert_allclose(model.mean_, mu, rtol=1e-8)
     np.testing.assert_allclose(model.noise_precision_, tau, rtol=1e-8)
     np.testing.assert_allclose(model.alpha_, alpha, rtol=1e-6)
@@ -96,7 +97,7 @@ def test_recovers_planted_subspace_and_prunes_extra_components(n, d):
         assert model.n_components_ == rank
     else:  # D >> N: components at the noise edge can hover just above the pruning test
         assert rank <= model.n_components_ <= rank + 2
-    strongest = model.W_[:, :rank]
+    strongest = model.W_[:rank].T
     assert max_angle_deg(strongest, W_true) < 3.0
     assert model.noise_precision_ == pytest.approx(1 / 0.25, rel=0.05)
     assert np.all(model.alpha_[:rank] < 0.01 * model.alpha_[rank:].min(initial=np.inf))
@@ -109,7 +110,7 @@ def test_large_n_limit_is_maximum_likelihood_ppca():
     vb = VBPCA(3, prune_tol=0).fit(X)
     ppca = PCA(3, svd_solver="full").fit(X)
     assert vb.noise_variance_ == pytest.approx(ppca.noise_variance_, rel=1e-3)
-    cov_vb = vb.W_ @ vb.W_.T + vb.noise_variance_ * np.eye(20)
+    cov_vb = vb.W_.T @ vb.W_ + vb.noise_variance_ * np.eye(20)
     cov_ml = ppca.get_covariance()
     assert np.linalg.norm(cov_vb - cov_ml) / np.linalg.norm(cov_ml) < 5e-3
     np.testing.assert_allclose(vb.mean_, ppca.mean_, atol=1e-3 * np.abs(ppca.mean_).max())
@@ -162,13 +163,13 @@ def test_round_trip_exact_in_span_and_consistent_with_explained_variance():
     X, _ = planted(120, 400, 5, seed=7)
     model = VBPCA(5, prune_tol=0).fit(X)
     C = model.transform(X)
-    assert C.shape == (120, model.components_.shape[1]) == (120, 6)
+    assert C.shape == (120, model.components_.shape[0]) == (120, 6)
     X_hat = model.inverse_transform(C)
     resid = np.sum((X - X_hat) ** 2) / np.sum((X - X.mean(0)) ** 2)
     assert resid == pytest.approx(1 - explained_variance(model, X), rel=1e-9)
     assert 0.0 < resid < 0.1
-    # anything in span(W, mu), e.g. mean_ + W_ c, is reproduced exactly
-    inside = model.mean_ + np.random.default_rng(8).standard_normal((10, 5)) @ model.W_.T
+    # anything in span(W, mu), e.g. mean_ + z @ W_, is reproduced exactly
+    inside = model.mean_ + np.random.default_rng(8).standard_normal((10, 5)) @ model.W_
     np.testing.assert_allclose(model.inverse_transform(model.transform(inside)), inside,
                                atol=1e-9 * np.abs(inside).max())
     # noiseless rank-5 data with its mean lies in the basis: training reconstruction is exact
@@ -181,12 +182,17 @@ def test_round_trip_exact_in_span_and_consistent_with_explained_variance():
 def test_projection_is_of_raw_vectors_through_an_orthonormal_basis_containing_mu():
     X, _ = planted(60, 200, 3, seed=10)
     model = VBPCA(8).fit(X)
-    B = model.components_
-    assert B.shape == (200, model.n_components_ + 1)
-    np.testing.assert_allclose(B.T @ B, np.eye(B.shape[1]), atol=1e-10)
-    for v in (model.mean_, *model.W_.T):
-        np.testing.assert_allclose(B @ (B.T @ v), v, atol=1e-9 * np.linalg.norm(v))
-    np.testing.assert_allclose(model.transform(X), X @ B)  # no centring
+    B = model.components_                                 # scikit-learn's layout: rows
+    assert B.shape == (model.n_components_ + 1, 200)
+    assert model.W_.shape == (model.n_components_, 200)
+    np.testing.assert_allclose(B @ B.T, np.eye(B.shape[0]), atol=1e-10)
+    for v in (model.mean_, *model.W_):
+        np.testing.assert_allclose(B.T @ (B @ v), v, atol=1e-9 * np.linalg.norm(v))
+    Z = model.transform(X)
+    np.testing.assert_allclose(Z, X @ B.T)                 # no centring
+    np.testing.assert_allclose(model.inverse_transform(Z), Z @ B)
+    names = model.get_feature_names_out()
+    assert names.tolist() == [f"vbpca{i}" for i in range(B.shape[0])] and len(names) == Z.shape[1]
 
 
 def test_deterministic_with_seed_and_init_independent_optimum():
@@ -197,10 +203,10 @@ def test_deterministic_with_seed_and_init_independent_optimum():
     other = VBPCA(10, init="random", random_state=1).fit(X)
     assert not np.array_equal(other.lower_bound_, runs[0].lower_bound_)
     pca_init = VBPCA(10).fit(X)
-    assert max_angle_deg(other.W_[:, :4], pca_init.W_[:, :4]) < 0.5
+    assert max_angle_deg(other.W_[:4].T, pca_init.W_[:4].T) < 0.5
     # as close to the truth as the sample allows (PCA's own error at N=100, D=300 is ~3 degrees)
     pca = PCA(4, svd_solver="full").fit(X).components_.T
-    assert max_angle_deg(runs[0].W_[:, :4], W_true) < max_angle_deg(pca, W_true) + 0.5
+    assert max_angle_deg(runs[0].W_[:4].T, W_true) < max_angle_deg(pca, W_true) + 0.5
     # the random start creeps along VB-PCA's slow rotation mode; the PCA start is not worse
     assert pca_init.lower_bound_[-1] >= other.lower_bound_[-1]
 
@@ -214,9 +220,9 @@ def test_float32_input_keeps_float32_and_matches_float64():
     assert m32.transform(X32).dtype == np.float32
     assert m32.inverse_transform(m32.transform(X32)).dtype == np.float32
     B = m32.components_.astype(np.float64)
-    np.testing.assert_allclose(B.T @ B, np.eye(B.shape[1]), atol=1e-5)
+    np.testing.assert_allclose(B @ B.T, np.eye(B.shape[0]), atol=1e-5)
     assert m32.n_components_ == m64.n_components_
-    assert max_angle_deg(m32.W_.astype(np.float64), m64.W_) < 0.1
+    assert max_angle_deg(m32.W_.T.astype(np.float64), m64.W_.T) < 0.1
     assert explained_variance(m32, X32) == pytest.approx(explained_variance(m64, X64), abs=1e-4)
 
 

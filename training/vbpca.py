@@ -109,8 +109,11 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
     ----------
     mean_ : ndarray (n_features,)
         Posterior mean of mu.
-    W_ : ndarray (n_features, n_components_)
-        Posterior mean loadings of the surviving components, by decreasing norm.
+    W_ : ndarray (n_components_, n_features)
+        Posterior mean loadings of the surviving components, one per row by decreasing norm: the
+        model's W is ``W_.T`` (x = W z + mu + eps), and ``mean_ + z @ W_`` is E[x | z]. Rows, not
+        columns, so that every array of directions here is laid out like scikit-learn's
+        ``PCA.components_`` and ``FactorAnalysis.components_`` (n_directions, n_features).
     alpha_ : ndarray (n_components_,)
         Posterior mean ARD precisions of the surviving components.
     active_ : ndarray of bool (n_components_init,)
@@ -119,9 +122,13 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         Posterior mean of tau, and 1 / tau.
     n_components_ : int
         Effective number of components after pruning.
-    components_ : ndarray (n_features, n_basis)
-        The BEO basis W' = orth([W, mu]), orthonormal columns, n_basis = n_components_ + 1 unless
-        mu lies in span(W). Note the column layout: ``transform`` is ``X @ components_``.
+    components_ : ndarray (n_basis, n_features)
+        The BEO basis W' = orth([W, mu]) as orthonormal rows (scikit-learn's layout, W'^T in the
+        paper's notation); n_basis = n_components_ + 1 unless mu lies in span(W). ``transform``
+        is ``X @ components_.T`` (no centring: mu is in the basis) and returns n_basis columns,
+        named by ``get_feature_names_out``; ``inverse_transform`` is ``Z @ components_``. Stored
+        in Fortran order (the transpose of the n_features x n_basis matrix that ``fit`` builds),
+        so neither method copies it.
     explained_variance_, explained_variance_ratio_ : ndarray (n_components_,)
         Training variance (about the data mean) along the orthonormalised directions of W, and
         its fraction of the total; their sum is what span(W) captures.
@@ -270,8 +277,9 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
             Uw = np.linalg.svd(M_W, full_matrices=False)[0]
         comps = self._cholesky_qr(lift(top, h))
 
-        self.components_ = comps
-        self.W_ = comps @ proj[:, :-1].astype(X.dtype)
+        # Transposed views, Fortran-ordered: no copy of the n_features x n_basis matrices.
+        self.components_ = comps.T
+        self.W_ = (comps @ proj[:, :-1].astype(X.dtype)).T
         self.mean_ = comps @ proj[:, -1].astype(X.dtype)
         self.alpha_ = alpha
         self.noise_precision_ = float(tau)
@@ -375,18 +383,19 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
     # ------------------------------------------------------------------ projection
     @property
     def _n_features_out(self) -> int:
-        return self.components_.shape[1]
+        return self.components_.shape[0]
 
     def transform(self, X) -> np.ndarray:
-        """o' = W'^T o on raw (uncentred) vectors: mu is in the basis, as in the BEO paper."""
+        """o' = W'^T o on raw (uncentred) vectors, ``X @ components_.T``: mu is in the basis, as
+        in the BEO paper. Returns (n_samples, n_basis)."""
         check_is_fitted(self)
         X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
-        return X @ self.components_.astype(X.dtype, copy=False)
+        return X @ self.components_.T.astype(X.dtype, copy=False)
 
     def inverse_transform(self, X) -> np.ndarray:
-        """o_hat = W' o'."""
+        """o_hat = W' o', ``X @ components_``: (n_samples, n_basis) back to (n_samples, n_features)."""
         check_is_fitted(self)
         X = np.asarray(X)
         if X.dtype not in (np.float32, np.float64):
             X = X.astype(np.float64)
-        return X @ self.components_.T.astype(X.dtype, copy=False)
+        return X @ self.components_.astype(X.dtype, copy=False)
