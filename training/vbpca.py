@@ -44,10 +44,8 @@ from numbers import Integral, Real
 import numpy as np
 from scipy.special import digamma, gammaln
 from threadpoolctl import threadpool_limits
-from sklearn.base import (BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin,
-                          _fit_context)
+from sklearn.base import BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin
 from sklearn.utils import check_random_state
-from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 _LOG_2PI = np.log(2.0 * np.pi)
@@ -111,8 +109,11 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
     ----------
     mean_ : ndarray (n_features,)
         Posterior mean of mu.
-    W_ : ndarray (n_features, n_components_)
-        Posterior mean loadings of the surviving components, by decreasing norm.
+    W_ : ndarray (n_components_, n_features)
+        Posterior mean loadings of the surviving components, one per row by decreasing norm: the
+        model's W is ``W_.T`` (x = W z + mu + eps), and ``mean_ + z @ W_`` is E[x | z]. Rows, not
+        columns, so that every array of directions here is laid out like scikit-learn's
+        ``PCA.components_`` and ``FactorAnalysis.components_`` (n_directions, n_features).
     alpha_ : ndarray (n_components_,)
         Posterior mean ARD precisions of the surviving components.
     active_ : ndarray of bool (n_components_init,)
@@ -121,9 +122,13 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         Posterior mean of tau, and 1 / tau.
     n_components_ : int
         Effective number of components after pruning.
-    components_ : ndarray (n_features, n_basis)
-        The BEO basis W' = orth([W, mu]), orthonormal columns, n_basis = n_components_ + 1 unless
-        mu lies in span(W). Note the column layout: ``transform`` is ``X @ components_``.
+    components_ : ndarray (n_basis, n_features)
+        The BEO basis W' = orth([W, mu]) as orthonormal rows (scikit-learn's layout, W'^T in the
+        paper's notation); n_basis = n_components_ + 1 unless mu lies in span(W). ``transform``
+        is ``X @ components_.T`` (no centring: mu is in the basis) and returns n_basis columns,
+        named by ``get_feature_names_out``; ``inverse_transform`` is ``Z @ components_``. Stored
+        in Fortran order (the transpose of the n_features x n_basis matrix that ``fit`` builds),
+        so neither method copies it.
     explained_variance_, explained_variance_ratio_ : ndarray (n_components_,)
         Training variance (about the data mean) along the orthonormalised directions of W, and
         its fraction of the total; their sum is what span(W) captures.
@@ -131,20 +136,6 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
     lower_bound_ : ndarray (n_iter_,)
         Evidence lower bound after each sweep (non-decreasing between pruning events).
     """
-
-    _parameter_constraints: dict = {
-        "n_components": [Interval(Integral, 1, None, closed="left")],
-        "max_iter": [Interval(Integral, 1, None, closed="left")],
-        "tol": [Interval(Real, 0, None, closed="left")],
-        "alpha_shape": [Interval(Real, 0, None, closed="neither")],
-        "alpha_rate": [Interval(Real, 0, None, closed="neither")],
-        "noise_shape": [Interval(Real, 0, None, closed="neither")],
-        "noise_rate": [Interval(Real, 0, None, closed="neither")],
-        "mean_precision": [Interval(Real, 0, None, closed="neither")],
-        "prune_tol": [Interval(Real, 0, None, closed="left")],
-        "init": [StrOptions({"pca", "random"})],
-        "random_state": ["random_state"],
-    }
 
     def __init__(self, n_components: int = 300, *, max_iter: int = 1000, tol: float = 1e-8,
                  alpha_shape: float = 1e-3, alpha_rate: float = 1e-3, noise_shape: float = 1e-3,
@@ -166,6 +157,31 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         tags = super().__sklearn_tags__()
         tags.transformer_tags.preserves_dtype = ["float64", "float32"]
         return tags
+
+    def _check_params(self) -> None:
+        """Raise ValueError for an invalid hyper-parameter; run by ``fit``, as scikit-learn does,
+        so that ``__init__`` and ``set_params`` only store values."""
+        def fail(name, what):
+            raise ValueError(f"The {name!r} parameter of {type(self).__name__} must be {what}. "
+                             f"Got {getattr(self, name)!r} instead.")
+
+        for name in ("n_components", "max_iter"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+                fail(name, "an int >= 1")
+        for name, low_ok in (("tol", True), ("prune_tol", True), ("alpha_shape", False),
+                             ("alpha_rate", False), ("noise_shape", False), ("noise_rate", False),
+                             ("mean_precision", False)):
+            value = getattr(self, name)
+            if (isinstance(value, bool) or not isinstance(value, Real) or not np.isfinite(value)
+                    or value < 0 or (value == 0 and not low_ok)):
+                fail(name, "a finite float >= 0" if low_ok else "a finite float > 0")
+        if not isinstance(self.init, str) or self.init not in ("pca", "random"):
+            fail("init", "'pca' or 'random'")
+        try:
+            check_random_state(self.random_state)
+        except ValueError:
+            fail("random_state", "None, an int in [0, 2**32 - 1] or a numpy RandomState")
 
     # ------------------------------------------------------------------ data span
     @staticmethod
@@ -224,9 +240,9 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         return mean, lam, (vecs.T @ xc_mean) / sv, trace_c, lift
 
     # ------------------------------------------------------------------ fit
-    @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X, y=None) -> "VBPCA":
         """Fit by coordinate ascent on the variational posterior; ``y`` is ignored."""
+        self._check_params()
         X = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=2)
         n, d = X.shape
         mean, lam, c_v, trace_c, lift = self._data_basis(X)
@@ -261,8 +277,9 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
             Uw = np.linalg.svd(M_W, full_matrices=False)[0]
         comps = self._cholesky_qr(lift(top, h))
 
-        self.components_ = comps
-        self.W_ = comps @ proj[:, :-1].astype(X.dtype)
+        # Transposed views, Fortran-ordered: no copy of the n_features x n_basis matrices.
+        self.components_ = comps.T
+        self.W_ = (comps @ proj[:, :-1].astype(X.dtype)).T
         self.mean_ = comps @ proj[:, -1].astype(X.dtype)
         self.alpha_ = alpha
         self.noise_precision_ = float(tau)
@@ -366,18 +383,19 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
     # ------------------------------------------------------------------ projection
     @property
     def _n_features_out(self) -> int:
-        return self.components_.shape[1]
+        return self.components_.shape[0]
 
     def transform(self, X) -> np.ndarray:
-        """o' = W'^T o on raw (uncentred) vectors: mu is in the basis, as in the BEO paper."""
+        """o' = W'^T o on raw (uncentred) vectors, ``X @ components_.T``: mu is in the basis, as
+        in the BEO paper. Returns (n_samples, n_basis)."""
         check_is_fitted(self)
         X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
-        return X @ self.components_.astype(X.dtype, copy=False)
+        return X @ self.components_.T.astype(X.dtype, copy=False)
 
     def inverse_transform(self, X) -> np.ndarray:
-        """o_hat = W' o'."""
+        """o_hat = W' o', ``X @ components_``: (n_samples, n_basis) back to (n_samples, n_features)."""
         check_is_fitted(self)
         X = np.asarray(X)
         if X.dtype not in (np.float32, np.float64):
             X = X.astype(np.float64)
-        return X @ self.components_.T.astype(X.dtype, copy=False)
+        return X @ self.components_.astype(X.dtype, copy=False)
