@@ -1,0 +1,62 @@
+"""The paper's retrieval protocol: one description, its object and two distractors of its class.
+
+Every trial is drawn from a generator seeded by (seed, response id), so a trial does not depend
+on which other descriptions exist or on row order: adding a sentence to a snapshot leaves every
+other trial as it was, and the app's human-baseline trials and the models' trials on the same
+description are the same three objects. Distractors are distinct objects of the target's class
+other than the target; candidates are shuffled so the target's position carries no signal.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pandas as pd
+
+N_CANDIDATES = 3
+
+
+def trial_rng(seed: int, key: str) -> np.random.Generator:
+    """A generator that depends only on (seed, key)."""
+    digest = hashlib.sha256(f"{seed}\x1f{key}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
+                  n_candidates: int = N_CANDIDATES) -> pd.DataFrame:
+    """One trial per description.
+
+    ``descriptions`` has columns response_id, object_id, class (and any others, kept);
+    ``pool`` has object_id, class: the objects a distractor may be drawn from (the test split).
+    Returns the description columns plus ``candidates`` (a list of ``n_candidates`` distinct
+    object ids of the description's class, the target among them) and ``target_index``.
+    Descriptions whose class has fewer than ``n_candidates`` objects in the pool, or whose
+    object is not in the pool, raise ValueError: a trial with fewer candidates is not the task.
+    """
+    need = {"response_id", "object_id", "class"}
+    for name, frame, cols in (("descriptions", descriptions, need),
+                              ("pool", pool, {"object_id", "class"})):
+        missing = cols - set(frame.columns)
+        if missing:
+            raise ValueError(f"{name} lacks columns {sorted(missing)}")
+    by_class = {c: np.array(sorted(set(g["object_id"]))) for c, g in pool.groupby("class")}
+    out_candidates, out_index = [], []
+    for rid, oid, cls in descriptions[["response_id", "object_id", "class"]].itertuples(
+            index=False, name=None):
+        objects = by_class.get(cls, np.array([], dtype=object))
+        others = objects[objects != oid]
+        if len(others) == len(objects):
+            raise ValueError(f"description {rid}: its object {oid} is not in the {cls} pool")
+        if len(others) < n_candidates - 1:
+            raise ValueError(f"class {cls} has {len(objects)} objects in the pool; a trial needs "
+                             f"{n_candidates}")
+        rng = trial_rng(seed, str(rid))
+        chosen = list(rng.choice(others, size=n_candidates - 1, replace=False)) + [oid]
+        order = rng.permutation(n_candidates)
+        candidates = [str(chosen[i]) for i in order]
+        out_candidates.append(candidates)
+        out_index.append(int(np.flatnonzero(order == n_candidates - 1)[0]))
+    out = descriptions.reset_index(drop=True).copy()
+    out["candidates"] = out_candidates
+    out["target_index"] = np.array(out_index, dtype=np.int64)
+    return out
