@@ -1,6 +1,6 @@
 """Benchmark the geometry layer: voxelization and depth rendering throughput.
 
-    python bench/bench_geometry.py [--views 20] [--size 128] [--repeats 5] [--copies 40]
+    python bench/bench_geometry.py [--views 20] [--size 128] [--repeats 5] [--copies 40] [--voxels-only]
 
 (a) 64^3 solid voxelization, ours vs trimesh ``voxelized(pitch).fill()``
     (goal: >= 20x faster), and IoU with ShapeNet's own binvox on the real fixture (>= 0.90);
@@ -192,12 +192,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--copies", type=int, default=40,
                     help="objects per benchmark mesh in the render job (40 x 9 meshes = the demo's 360)")
+    ap.add_argument("--voxels-only", action="store_true", help="run (a) and (a') only, skip the render job")
     args = ap.parse_args()
     data = meshes()
     print(f"open3d {o3d.__version__}, trimesh {trimesh.__version__}, {len(data)} meshes")
     bench_voxels(data, args.repeats)
     bench_iou()
-    bench_depth(data, args.views, args.size, args.repeats, args.copies)
+    if not args.voxels_only:
+        bench_depth(data, args.views, args.size, args.repeats, args.copies)
 
 
 if __name__ == "__main__":
