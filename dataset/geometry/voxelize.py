@@ -63,13 +63,20 @@ def surface_voxels(
         return grid
     lower = np.asarray(lower, dtype=np.float64)
     # Work in grid units (one voxel = 1) so float32 rays keep sub-voxel precision.
-    scene = build_scene((v - lower) * (r / size), f, nthreads)
+    v = (v - lower) * (r / size)
+    scene = build_scene(v, f, nthreads)
     n = r * ss
     cols = (np.arange(n) + 0.5) / ss  # column positions, in voxels
-    u, w = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    # Only columns that meet the mesh's bounding box can hit (a car fills a quarter of the
+    # square, on average): casting just those saves a quarter of the time.
+    first = np.clip(np.ceil((v.min(0) - 1e-3) * ss - 0.5), 0, n).astype(int)
+    last = np.clip(np.floor((v.max(0) + 1e-3) * ss - 0.5), -1, n - 1).astype(int)
     for axis in range(3):
         others = [a for a in range(3) if a != axis]
-        rays = np.zeros((n * n, 6), dtype=np.float32)
+        u, w = (a.ravel() for a in np.meshgrid(*(np.arange(first[a], last[a] + 1) for a in others), indexing="ij"))
+        if u.size == 0:
+            continue
+        rays = np.zeros((u.size, 6), dtype=np.float32)
         rays[:, others[0]], rays[:, others[1]] = cols[u], cols[w]
         rays[:, axis] = -(r + 1)  # start a grid's length before the grid, pointing in
         rays[:, 3 + axis] = 1.0
