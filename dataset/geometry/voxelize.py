@@ -1,4 +1,5 @@
-"""Solid occupancy grids, by ray stabbing at twice the resolution and a flood fill.
+"""Solid occupancy grids, by ray stabbing at twice the resolution and a flood fill
+that shuts gaps up to two voxels wide.
 
 Triangle soups (ShapeNet models are thousands of disconnected, intersecting,
 non-watertight pieces) break ray-parity inside tests, so occupancy follows
@@ -13,9 +14,28 @@ change, so a 6-step between two voxels without hits never crosses the surface;
 a leak needs a voxel all 12 of whose sub-segments miss the surface, i.e. a hole
 about a voxel wide, not the hairline cracks of a soup. What it drops: features
 thinner than the column spacing that no column meets (binvox drops them too).
-On the ShapeNet fixture, on binvox's own lattice, the IoU with binvox is 0.93
-(the exact triangle/box overlap used before scored 0.87 and left some generated
-cars hollow); and it is faster, since the hits come back from Embree as arrays
+
+Holes that wide are common, though: a car's window gaps and panel seams are
+about a voxel wide, and whether the plain flood runs through one depends on how
+the grid happens to meet it (on a held-out ShapeNet car it kept 8,199 of binvox's
+14,186 voxels). So ``fill_solid`` floods through the shell thickened by one voxel,
+which shuts every gap up to two voxels wide at any grid offset, then grows the
+outside back by one voxel, which restores open concavities wider than that. What
+this adds to the plain flood is kept where it reaches beyond the thickened shell
+(an interior behind a shut gap), and where it is a thin region (a closed part
+three or so voxels thick) that touches the outside at few of its voxels; thin
+regions open along their length are crevices between parts and stay empty.
+
+Measured alternatives: the closing alone (everything it shuts kept) also fills
+the crevices, which cost the ShapeNet fixture 0.02 IoU; a visibility vote from
+every voxel centre (inside when rays escape the mesh in at most a few of 26
+directions) fills open cups, whose bottoms see out through a small solid angle,
+and empties much of an interior behind several seams; deciding only the thin
+regions by such a vote matched the rule above on generated meshes but cost up to
+100 ms of rays on a bumpy sphere. On the ShapeNet fixture the IoU with binvox is 0.93 on binvox's own
+lattice and 0.875 on the centred grid, as with the plain flood (the exact
+triangle/box overlap used before scored 0.87 and left some generated cars
+hollow); and it is fast, since the hits come back from Embree as arrays
 (10-30 ms for typical meshes at 64^3).
 """
 
@@ -30,7 +50,12 @@ from scipy import ndimage
 from .render import build_scene
 
 #: Stored with every grid; grids from another method are recomputed by the voxel job.
-VOXEL_METHOD = "raystab2-flood6"
+VOXEL_METHOD = "raystab2-flood6-close1"
+
+#: A thin added region is kept (a closed thin part) when at most this share of its
+#: voxels touch the outside. Measured on generated meshes with and without cut seams:
+#: crevices between parts >= 0.5, thin parts behind a seam 0.002-0.12.
+_OPEN_SHARE = 0.25
 
 
 def surface_voxels(
@@ -108,7 +133,7 @@ def voxelize(
     ``lower``/``size`` put the grid on another lattice, e.g. a reference
     voxelization's, so two grids can be compared without resampling either.
     """
-    return fill_enclosed(surface_voxels(vertices, faces, resolution, supersample, lower, size, nthreads))
+    return fill_solid(surface_voxels(vertices, faces, resolution, supersample, lower, size, nthreads))
 
 
 def fill_enclosed(shell: np.ndarray) -> np.ndarray:
@@ -124,6 +149,57 @@ def fill_enclosed(shell: np.ndarray) -> np.ndarray:
         outside[face] = True
     outside[0] = False  # label 0 is the shell itself
     return ~outside[labels]
+
+
+def fill_solid(shell: np.ndarray) -> np.ndarray:
+    """``fill_enclosed``, plus what lies behind gaps in the shell up to two voxels wide.
+
+    The outside is flooded through the free space the shell leaves when thickened
+    by one voxel (3x3x3), which shuts those gaps, and grown back by one voxel short
+    of the shell, which undoes the thickening wherever the outside is wider than
+    the gap it came through. Of the regions this adds to the plain flood, those
+    reaching beyond the thickened shell are kept, and so are thin ones of which at
+    most ``_OPEN_SHARE`` of the voxels touch the outside. See the module docstring.
+    """
+    shell = np.asarray(shell, dtype=bool)
+    solid = np.zeros(shell.shape, dtype=bool)
+    if not shell.any():
+        return solid
+    # Beyond the shell's bounding box all is outside: work inside it, padded so that
+    # the thickened shell never meets the border.
+    box = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in (
+        np.flatnonzero(shell.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)))
+    sub = np.pad(shell[box], 2)
+    near = _dilate(sub)
+    outside = _dilate(~fill_enclosed(near)) & ~sub
+    free = ~outside & ~sub
+    labels, count = ndimage.label(free)
+    # The plain flood reaches exactly the regions the grown-back outside touches.
+    reached = np.zeros(count + 1, dtype=bool)
+    reached[labels[_dilate(outside, cross=True) & free]] = True
+    keep = ~reached
+    keep[labels[free & ~near]] = True  # beyond the thickened shell
+    thin = free & ~keep[labels]
+    if thin.any():
+        size = np.bincount(labels[thin], minlength=count + 1)
+        touching = np.bincount(labels[thin & _dilate(outside)], minlength=count + 1)
+        keep |= (size > 0) & (touching <= _OPEN_SHARE * size)
+    keep[0] = False
+    solid[box] = (sub | keep[labels])[2:-2, 2:-2, 2:-2]
+    return solid
+
+
+def _dilate(grid: np.ndarray, cross: bool = False) -> np.ndarray:
+    """3x3x3 (or, with ``cross``, 6-neighbour) dilation by shifted ORs; many times
+    faster than ``ndimage.binary_dilation``. Nothing enters from beyond the border."""
+    out = grid.copy()
+    for axis in range(3):
+        src = grid if cross else out.copy()
+        lo = (slice(None),) * axis + (slice(None, -1),)
+        hi = (slice(None),) * axis + (slice(1, None),)
+        out[hi] |= src[lo]
+        out[lo] |= src[hi]
+    return out
 
 
 def pack(vox: np.ndarray) -> bytes:
