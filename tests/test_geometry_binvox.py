@@ -107,6 +107,9 @@ def test_voxelization_matches_shapenet_binvox_on_its_lattice():
     score = iou(ours, ref)
     print(f"IoU(voxelize, ShapeNet solid.binvox pooled to 64^3, same lattice, canonical frame) = {score:.4f}")
     assert score >= 0.90  # measured 0.9305 (exact triangle/box overlap scored 0.8668)
+    # Issue 13: shutting gaps in the shell must cost nothing here. 1634 / 1756 voxels; one voxel
+    # more or less already fails, which is the point.
+    assert score >= 0.93
     assert (ref & ~ours).sum() < 0.01 * ref.sum()  # almost nothing of binvox is missed
     # The alignment is a genuine optimum: a one-voxel shift of the lattice or a flip is far worse.
     for axis, step in itertools.product(range(3), (-1, 1)):
@@ -127,6 +130,7 @@ def test_voxelization_matches_shapenet_binvox_resampled_onto_our_grid():
     # costs more than the voxelizer's own error: our voxels computed on binvox's lattice and
     # resampled the same way agree with ours on the centred grid only to 0.835.
     assert score >= 0.85
+    assert score >= 0.875  # issue 13: no worse than the plain flood (1856 / 2121; one voxel fails)
     # Binvox-like 128^3 (one column per voxel) on binvox's lattice, resampled like binvox:
     own = voxelize(verts, faces, 128, supersample=1, lower=binvox_in_frame(bv, transform)[1], size=1.0)
     assert iou(ours, _resample_like(own, bv, transform)) < score  # the ceiling is resampling
