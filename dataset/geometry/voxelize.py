@@ -24,7 +24,9 @@ outside back by one voxel, which restores open concavities wider than that. What
 this adds to the plain flood is kept where it reaches beyond the thickened shell
 (an interior behind a shut gap), and where it is a thin region (a closed part
 three or so voxels thick) that touches the outside at few of its voxels; thin
-regions open along their length are crevices between parts and stay empty.
+regions open along their length are crevices between parts and stay empty. What
+it joins: two sheets one or two free voxels apart over ten or more voxels each
+way, which look the same as a thin part whose rim is a seam.
 
 Measured alternatives: the closing alone (everything it shuts kept) also fills
 the crevices, which cost the ShapeNet fixture 0.02 IoU; a visibility vote from
