@@ -138,21 +138,6 @@ def voxelize(
     return fill_solid(surface_voxels(vertices, faces, resolution, supersample, lower, size, nthreads))
 
 
-def fill_enclosed(shell: np.ndarray) -> np.ndarray:
-    """Shell plus every empty voxel the outside cannot reach (6-connected flood).
-
-    One connected-component pass: the same result as
-    ``ndimage.binary_fill_holes`` but 2-3x faster, since that one dilates
-    iteratively until convergence.
-    """
-    labels, count = ndimage.label(~shell)  # default structure: 6-connectivity
-    outside = np.zeros(count + 1, dtype=bool)
-    for face in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]):
-        outside[face] = True
-    outside[0] = False  # label 0 is the shell itself
-    return ~outside[labels]
-
-
 def fill_solid(shell: np.ndarray) -> np.ndarray:
     """``fill_enclosed``, plus what lies behind gaps in the shell up to two voxels wide.
 
@@ -202,6 +187,21 @@ def _dilate(grid: np.ndarray, cross: bool = False) -> np.ndarray:
         out[hi] |= src[lo]
         out[lo] |= src[hi]
     return out
+
+
+def fill_enclosed(shell: np.ndarray) -> np.ndarray:
+    """Shell plus every empty voxel the outside cannot reach (6-connected flood).
+
+    One connected-component pass: the same result as
+    ``ndimage.binary_fill_holes`` but 2-3x faster, since that one dilates
+    iteratively until convergence.
+    """
+    labels, count = ndimage.label(~shell)  # default structure: 6-connectivity
+    outside = np.zeros(count + 1, dtype=bool)
+    for face in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]):
+        outside[face] = True
+    outside[0] = False  # label 0 is the shell itself
+    return ~outside[labels]
 
 
 def pack(vox: np.ndarray) -> bytes:
