@@ -33,8 +33,9 @@ the crevices, which cost the ShapeNet fixture 0.02 IoU; a visibility vote from
 every voxel centre (inside when rays escape the mesh in at most a few of 26
 directions) fills open cups, whose bottoms see out through a small solid angle,
 and empties much of an interior behind several seams; deciding only the thin
-regions by such a vote matched the rule above on generated meshes but cost up to
-100 ms of rays on a bumpy sphere. On the ShapeNet fixture the IoU with binvox is 0.93 on binvox's own
+regions by such a vote did no better than the rule above on generated meshes
+(it missed 3-voxel slabs behind seams) and cost up to 100 ms of rays on a bumpy
+sphere. On the ShapeNet fixture the IoU with binvox is 0.93 on binvox's own
 lattice and 0.875 on the centred grid, as with the plain flood (the exact
 triangle/box overlap used before scored 0.87 and left some generated cars
 hollow); and it is fast, since the hits come back from Embree as arrays
