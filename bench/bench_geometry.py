@@ -98,7 +98,7 @@ def bench_voxels(data, repeats: int) -> None:
 def bench_iou() -> None:
     """Agreement with ShapeNet's own solid binvox on the real fixture (the issue's >= 0.90)."""
     from dataset.geometry.binvox import binvox_in_frame, binvox_to_canonical, read_binvox
-    from dataset.geometry.voxelize import iou
+    from evaluation.metrics import iou
     solid = FIXTURE.with_name("model_normalized.solid.binvox")
     if not solid.exists():
         print(f"\n(a') IoU skipped: {solid} absent")

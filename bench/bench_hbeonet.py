@@ -19,8 +19,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from training.hbeonet import HBEONet, HBEONetConfig, predict  # noqa: E402
-from training.preprocess import preprocess_depth  # noqa: E402
+from training.object.hbeonet import HBEONet, HBEONetConfig, predict  # noqa: E402
+from training.object.preprocess import preprocess_depth  # noqa: E402
 from training.run import ARCHS  # noqa: E402
 
 

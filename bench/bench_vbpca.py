@@ -26,8 +26,8 @@ from sklearn.decomposition import PCA
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from training.subspace_quality import explained_variance, voxel_iou  # noqa: E402
-from training.vbpca import VBPCA  # noqa: E402
+from evaluation.metrics import explained_variance, voxel_iou  # noqa: E402
+from training.object.vbpca import VBPCA  # noqa: E402
 
 
 def make_voxels(n: int, d: int, rank: int = 40, seed: int = 0) -> np.ndarray:

@@ -127,8 +127,10 @@ def _build_amt_proxy(args) -> int:
                              make_executor(args.executor, args.workers, args.ray_address),
                              strict=args.strict)
     print(result["import"].summary())
-    print(f"{result['proxies']} proxy meshes in {result['seconds']}s; "
-          f"{len(result['errors'])} errors")
+    print(f"build-amt-proxy: {result['total_seconds']}s "
+          f"({', '.join(f'{k} {v}s' for k, v in result['seconds'].items())}); "
+          f"{result['proxies']} new proxy meshes; {len(result['errors'])} errors; "
+          f"snapshot amt-proxy-v1")
     return _report_errors(result["errors"], limit=20)
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -33,6 +33,7 @@ from dataset.synthetic.annotators import WorkerPool, object_rng, simulate_annota
 from dataset.synthetic.shapes import generate, generate_from_scores
 
 DEMO_VERSION = "demo-v1"
+AMT_PROXY_VERSION = "amt-proxy-v1"
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ class DemoPreset:
 
 PRESETS = {
     # for the test suite: seconds
-    "tiny": DemoPreset({"couch": 8, "car": 8, "airplane": 8}, 32,
+    "tiny": DemoPreset({"couch": 24, "car": 24, "airplane": 24}, 32,
                        jobs.RenderConfig(n_views=8, width=64, height=64), 4),
     # the README's main job: minutes on 2 cores
     "default": DemoPreset({"couch": 120, "car": 120, "airplane": 120}, 64,
@@ -56,6 +57,12 @@ PRESETS = {
     "paper": DemoPreset({"couch": 1250, "car": 3405, "airplane": 4044}, 64,
                         jobs.RenderConfig(n_views=600, width=128, height=128), 12),
 }
+
+
+# The AMT-proxy benchmark: 8,699 objects, so fewer and smaller depth views than the demo
+# (HBEONet sees 64x64 crops either way); 20 views leave about 5 side-rear and 7 frontal views
+# per object for view transfer.
+AMT_PROXY_PRESET = DemoPreset({}, 64, jobs.RenderConfig(n_views=20, width=96, height=96), 12)
 
 
 def _generated_work(arg: tuple[str, int]) -> dict:
@@ -164,6 +171,17 @@ def build_demo(store: Store, preset: str | DemoPreset = "default", executor=None
     t["meshes"] = time.perf_counter()
     responses = simulate_crowd(store, p)
     t["annotations"] = time.perf_counter()
+    errors += _derive_and_snapshot(store, p, executor, version,
+                                   "embedded default (procedural demo)", t, log)
+    return {"seconds": _step_seconds(t), "total_seconds": round(t["snapshot"] - t["start"], 1),
+            "new_responses": responses, "errors": errors}
+
+
+def _derive_and_snapshot(store: Store, p: DemoPreset, executor, version: str, note: str,
+                         t: dict, log) -> list:
+    """Voxels, depth views, turntables, splits, agreement, then the snapshot (each resumable:
+    jobs skip finished objects, an existing snapshot is left as it is)."""
+    errors = []
     for step, fn in (("voxels", lambda: jobs.voxelize_all(store, p.resolution, executor)),
                      ("renders", lambda: jobs.render_all(store, p.render, executor)),
                      ("turntables", lambda: jobs.render_shaded_all(
@@ -176,22 +194,27 @@ def build_demo(store: Store, preset: str | DemoPreset = "default", executor=None
     if version in existing:
         log(f"snapshot {version} already exists; left as it is")
     else:
-        snapshot.create(store, version, note="embedded default (procedural demo)",
-                        seed=p.seed)
+        snapshot.create(store, version, note=note, seed=p.seed)
     t["snapshot"] = time.perf_counter()
-    steps = ["meshes", "annotations", "voxels", "renders", "turntables", "snapshot"]
+    return errors
+
+
+def _step_seconds(t: dict) -> dict:
+    steps = [s for s in ("meshes", "annotations", "voxels", "renders", "turntables", "snapshot")
+             if s in t]
     times, prev = {}, t["start"]
     for s in steps:
         times[s] = round(t[s] - prev, 2)
         prev = t[s]
-    return {"seconds": times, "total_seconds": round(prev - t["start"], 1),
-            "new_responses": responses, "errors": errors}
+    return times
 
 
 def build_amt_proxy(store: Store, directory: str | Path, executor=None, strict: bool = False,
-                    seed: int = 0) -> dict:
-    """Import real annotations and give every annotated object without a real mesh a proxy."""
-    t0 = time.perf_counter()
+                    seed: int = 0, version: str = AMT_PROXY_VERSION, log=print) -> dict:
+    """The realistic benchmark in one command: the paper's real annotations, a generated proxy
+    shape for every annotated object without a real mesh, then voxels, depth views, splits
+    (the files' own), agreement and the snapshot ``version``. Rerunning resumes."""
+    t = {"start": time.perf_counter()}
     report = import_amt(directory, store, strict=strict)
     means = store.df("""
         SELECT r.object_id, o.class, r.attribute, avg(r.value) AS mean
@@ -210,6 +233,11 @@ def build_amt_proxy(store: Store, directory: str | Path, executor=None, strict: 
                                       for oid, tg in targets.items()),
                         total=len(targets), desc="proxy shapes")
     errors = _write_meshes(store, outs, classes, "proxy")
-    update_class_outliers(store, sorted(set(classes.values())))
+    update_class_outliers(store, sorted(set(classes.values())) or
+                          sorted(set(store.df("SELECT DISTINCT class FROM objects")["class"])))
+    t["meshes"] = time.perf_counter()
+    errors += _derive_and_snapshot(store, replace(AMT_PROXY_PRESET, seed=seed), executor, version,
+                                   "AMT-proxy: the paper's real annotations, generated proxy shapes",
+                                   t, log)
     return {"import": report, "proxies": len(targets) - len(errors), "errors": errors,
-            "seconds": round(time.perf_counter() - t0, 1)}
+            "seconds": _step_seconds(t), "total_seconds": round(t["snapshot"] - t["start"], 1)}

@@ -240,8 +240,10 @@ class Snapshot:
             if ids else np.zeros((0,) + (resolution,) * 3, bool)
         return ids, grids
 
-    def depth_views(self, object_id: str) -> dict[str, np.ndarray]:
-        """All depth views of one object (float32, background 0) with their camera arrays."""
+    def depth_views(self, object_id: str, dtype=np.float32) -> dict[str, np.ndarray]:
+        """All depth views of one object (background 0) with their camera arrays.
+
+        Depth is stored as float16; ``dtype=np.float16`` keeps it so (half the memory)."""
         from dataset.codec import load_npz
         t = self._renders_by_object()
         try:
@@ -249,7 +251,7 @@ class Snapshot:
         except KeyError:
             raise SnapshotError(f"snapshot {self.version}: no depth views for {object_id}") from None
         out = load_npz(self.blob(blob))
-        out["depth"] = out["depth"].astype(np.float32)
+        out["depth"] = out["depth"].astype(dtype, copy=False)
         return out
 
     def _renders_by_object(self) -> pd.DataFrame:

@@ -8,18 +8,12 @@ other than the target; candidates are shuffled so the target's position carries 
 """
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pandas as pd
 
+from dataset.fingerprint import keyed_rng
+
 N_CANDIDATES = 3
-
-
-def trial_rng(seed: int, key: str) -> np.random.Generator:
-    """A generator that depends only on (seed, key)."""
-    digest = hashlib.sha256(f"{seed}\x1f{key}".encode()).digest()
-    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
 def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
@@ -50,7 +44,7 @@ def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
         if len(others) < n_candidates - 1:
             raise ValueError(f"class {cls} has {len(objects)} objects in the pool; a trial needs "
                              f"{n_candidates}")
-        rng = trial_rng(seed, str(rid))
+        rng = keyed_rng(seed, str(rid))
         chosen = list(rng.choice(others, size=n_candidates - 1, replace=False)) + [oid]
         order = rng.permutation(n_candidates)
         candidates = [str(chosen[i]) for i in order]

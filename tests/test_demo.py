@@ -101,8 +101,17 @@ def test_amt_proxy_on_a_slice_of_the_real_data(tmp_path):
                      "GROUP BY 1").set_index("object_id")["m"]
     gen = objs.set_index("object_id").s.map(lambda s: json.loads(s)["seats"])
     assert np.corrcoef(means.loc[gen.index], gen)[0, 1] > 0.8
-    # a rerun keeps the proxies (nothing new to build)
-    assert build_amt_proxy(store, d, LocalExecutor(1))["proxies"] == 0
+    # it goes on to a loadable snapshot with voxels and depth views for every object
+    snap = snapshot.load("amt-proxy-v1", store)
+    assert set(snap.table("voxels")["object_id"]) == set(objs.object_id)
+    renders = snap.table("renders")
+    assert set(renders[renders.kind == "depth"]["object_id"]) == set(objs.object_id)
+    assert set(snap.table("splits")["split"]) == {"dev"}  # the files' own split is kept
+    assert len(snap.table("sentences")) == 3 * 40 and len(snap.table("agreement")) == 18
+    # a rerun keeps the proxies and the snapshot (nothing new to build)
+    again = build_amt_proxy(store, d, LocalExecutor(1), log=lambda *_: None)
+    assert again["proxies"] == 0 and again["errors"] == []
+    assert [m["version"] for m in snapshot.list_versions(store)] == ["amt-proxy-v1"]
 
 
 def test_cli_build_demo_refuses_unknown_preset(tmp_path):

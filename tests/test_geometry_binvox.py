@@ -8,7 +8,8 @@ import trimesh
 from dataset.geometry.binvox import Binvox, binvox_in_frame, binvox_to_canonical, read_binvox
 from dataset.geometry.frames import to_canonical
 from dataset.geometry.normalize import normalize
-from dataset.geometry.voxelize import iou, voxelize
+from dataset.geometry.voxelize import voxelize
+from evaluation.metrics import iou
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 MODEL = SHARED / "fixtures/shapenet/v2/02691156/a0d3a490ee1b74762a4947824596dce3/models"

@@ -4,7 +4,8 @@ import pytest
 import trimesh
 
 from dataset.geometry.render import build_scene
-from dataset.geometry.voxelize import iou, surface_voxels, voxelize
+from dataset.geometry.voxelize import surface_voxels, voxelize
+from evaluation.metrics import iou
 
 R = 64
 H = 1.0 / R
@@ -90,14 +91,6 @@ def test_empty_and_invalid_input():
         voxelize(np.zeros((3, 2)), np.zeros((1, 3), int))
     with pytest.raises(ValueError, match="NaN"):
         voxelize(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
-
-
-def test_iou():
-    a = np.zeros((4, 4, 4), bool); a[:2] = True
-    b = np.zeros((4, 4, 4), bool); b[1:3] = True
-    assert iou(a, b) == pytest.approx(1 / 3)
-    assert iou(a, a) == 1.0
-    assert iou(np.zeros_like(a), np.zeros_like(a)) == 1.0
 
 
 def test_fill_matches_scipy_fill_holes():

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from training.hbeonet import (HBEONet, HBEONetConfig, encode_views, fit_hbeonet, load_model,
+from training.object.hbeonet import (HBEONet, HBEONetConfig, encode_views, fit_hbeonet, load_model,
                               predict, save_model)
-from training.preprocess import preprocess_depth
+from training.object.preprocess import preprocess_depth
 
 
 @pytest.fixture(autouse=True)

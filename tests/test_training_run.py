@@ -1,86 +1,147 @@
-"""training.run on the tiny demo snapshot: metrics, saved models that load without retraining."""
+"""training.run on the tiny demo snapshot: every stage, results in the store, resumability."""
 from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import run_cli
 from dataset import snapshot
 from dataset.sql import run_sql
+from dataset.store import Store
+from training import config as C
 from training import run
-from training.artifacts import load_beo
+from training.artifacts import load_beo, load_grounding, run_manifest
 from training.data import load_class
-from training.hbeonet import predict
+from training.object.hbeonet import predict
+
+FAST = {"beo": {"n_components": 6}, "hbeonet": {"max_epochs": 2},
+        "joint": {"max_epochs": 6, "patience": 3, "variants": ["wordmean:cosine", "minilm:infonce"]},
+        "monolithic": {"max_epochs": 1}}
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_demo):
-    store, _ = tiny_demo
+def trained(tiny_demo, tmp_path_factory):
+    """One full run (train + evaluate) on a copy of the tiny demo store."""
+    from evaluation.evaluate import evaluate_run
+    src, _ = tiny_demo
+    store = Store(tmp_path_factory.mktemp("run") / "store")
+    shutil.copytree(src.root, store.root)
+    cfg = C.resolve("demo", {**FAST, "snapshot": "demo-v1"})
     snap = snapshot.load("demo-v1", store)
-    cfg = run.RunConfig("demo-v1", ("car",), n_components=4)
-    cfg.hbeonet.max_epochs, cfg.hbeonet.progress = 3, False
-    data = load_class(snap, "car")
-    rows = run.run_class(cfg, snap, data, "test-run", log=lambda *_: None)
-    return store, snap, data, rows
+    logs = []
+    manifest = run.train(cfg, snap, log=logs.append)
+    tables = evaluate_run(store, snap, manifest, cfg, data=manifest.pop("_data"), log=logs.append)
+    return store, snap, cfg, manifest, tables, logs
 
 
-def test_class_data_shapes(trained):
-    _, _, data, _ = trained
+def test_class_data_shapes(tiny_demo):
+    store, _ = tiny_demo
+    data = load_class(snapshot.load("demo-v1", store), "car")
     n = len(data.object_ids)
     assert data.voxels.shape == (n, 32, 32, 32)
     assert data.depth.shape[0] == len(data.view_object) == len(data.view_label) == n * 8
     assert set(data.split) <= {"train", "dev", "test"} and (data.split == "train").any()
+    assert data.labels.shape == (n, 6) and len(data.sentences) == 10 * n
+    assert data.attributes[0] == "long_short"
 
 
-def test_metrics_cover_every_condition(trained):
-    *_, rows = trained
-    keys = {(r["condition"], r["method"], r["metric"]) for r in rows}
-    for expected in [("subspace", "vbpca", "explained_variance_train"),
-                     ("full-view", "vbpca", "iou"),
-                     ("partial-view", "hbeonet", "iou"),
-                     ("partial-view", "nearest-neighbour", "iou")]:
-        assert expected in keys
-    ev = next(r["value"] for r in rows if r["metric"] == "explained_variance_train")
-    assert 0.5 < ev <= 1.0
-    for r in rows:
-        if r["metric"] == "iou":
-            assert 0.0 <= r["value"] <= 1.0 and r["n"] > 0
+def test_every_stage_is_trained_and_saved(trained):
+    store, _, cfg, manifest, _, logs = trained
+    for cls, stages in manifest["classes"].items():
+        expected = {"beo", "hbeonet", "hbeonet-frontal", "mono-all", "mono-frontal"} | {
+            f"joint-{c}-{v.replace(':', '-')}" for c in C.CONDITIONS for v in cfg.joint.variants}
+        assert set(stages) == expected
+        assert not any(s["reused"] for s in stages.values())
+        for s in stages.values():
+            stage = json.loads((Path(s["path"]) / "stage.json").read_text())
+            assert stage["fingerprint"] == s["fingerprint"] and Path(s["path"]).parent.name == cls
+    assert run_manifest(store, manifest["run_id"][:6])["run_id"] == manifest["run_id"]
 
 
-def test_models_load_without_retraining(trained):
-    store, snap, data, _ = trained
-    beo, net, meta = load_beo(store, "demo-v1", "car", run_id="test-run")
-    assert meta["snapshot"] == "demo-v1" and meta["class"] == "car"
-    assert meta["config"]["n_components"] == 4
-    X = data.X()
-    coeffs = beo.transform(X)
-    assert coeffs.shape == (len(X), beo.components_.shape[0])
+def test_models_load_without_retraining(trained, tiny_demo):
+    store, snap, _, manifest, _, _ = trained
+    beo, net, meta = load_beo(store, "car", manifest["run_id"])
+    assert meta["snapshot"] == "demo-v1"
+    data = load_class(snap, "car")
+    coeffs = beo.transform(data.X()[:4])
+    assert coeffs.shape == (4, beo.components_.shape[0])
     a = predict(net, data.depth[:4])
-    b = predict(load_beo(store, "demo-v1", "car", run_id="test-run")[1], data.depth[:4])
-    assert a.shape == (4, coeffs.shape[1]) and np.allclose(a, b)
+    assert a.shape == coeffs.shape and np.allclose(a, predict(load_beo(store, "car")[1], data.depth[:4]))
+    g = load_grounding(store, "car", manifest["run_id"], "full")
+    e, p = g.embed_objects(coeffs)
+    assert e.shape == (4, 64) and p.shape == (4, 6)
 
 
-def test_cli_end_to_end_and_sql(tiny_demo, tmp_path):
-    import shutil
-    from conftest import run_cli
-    from dataset.store import Store
+def test_results_are_in_the_store_and_answer_sql(trained):
+    store, _, cfg, manifest, tables, _ = trained
+    rid = manifest["run_id"]
+    df = run_sql(store, f"SELECT class, condition, model, value, ci_low, ci_high, n FROM "
+                        f"results.metrics WHERE run_id = '{rid}' AND metric = 'top1'")
+    conds = set(df["condition"])
+    assert conds == {"full-view", "partial-view", "view-transfer"}
+    models = set(df["model"])
+    assert {"joint:wordmean:cosine", "joint:minilm:infonce", "monolithic", "attribute-only",
+            "chance", "joint:wordmean:cosine+multiview"} <= models
+    assert {"yardstick:minilm-lr+true-labels", "yardstick:tfidf-lr+true-labels"} <= models
+    real = df[df["model"] != "chance"]
+    assert ((real["ci_low"] <= real["value"]) & (real["value"] <= real["ci_high"])).all()
+    assert (df["n"] > 0).all()
+    trials = run_sql(store, f"SELECT count(*) AS n, sum(CAST(correct AS INT)) AS k FROM "
+                            f"results.trials WHERE run_id = '{rid}'")
+    assert trials["n"].iloc[0] > 0
+    runs = run_sql(store, "SELECT run_id, snapshot, code_version, wall_seconds FROM results.runs")
+    assert list(runs["run_id"]) == [rid] and runs["wall_seconds"].iloc[0] > 0
+    f1 = tables["metrics"][tables["metrics"]["metric"] == "f1_weighted:depth"]
+    assert len(f1) == 3 * 3 * 2 * 6  # classes x conditions x variants x attributes
+    iou = tables["metrics"][tables["metrics"]["metric"] == "iou"]
+    assert {"beo", "hbeonet", "nearest-neighbour"} <= set(iou["model"])
+
+
+def test_second_identical_run_trains_nothing(trained):
+    store, snap, cfg, manifest, _, _ = trained
+    logs = []
+    again = run.train(cfg, snap, log=logs.append)
+    assert again["run_id"] == manifest["run_id"]
+    assert all(s["reused"] for c in again["classes"].values() for s in c.values())
+    assert any("nothing to train" in line for line in logs)
+    # a changed language setting retrains only the language stages
+    other = C.update(cfg, {"joint": {"max_epochs": 7}})
+    changed = run.train(other, snap, log=lambda *_: None)
+    assert changed["run_id"] != manifest["run_id"]
+    for stages in changed["classes"].values():
+        for name, s in stages.items():
+            assert s["reused"] == (not name.startswith("joint-")), name
+
+
+def test_cli_flags_toml_and_errors(tiny_demo, tmp_path):
     src, _ = tiny_demo
     store = Store(tmp_path / "store")
     shutil.copytree(src.root, store.root)
-    proc = run_cli("training.run", "--snapshot", "demo-v1", "--class", "airplane",
-                   "--components", "3", "--max-epochs", "2", "--no-view-transfer",
-                   store=store, env={"GBEO_STORE": str(store.root)})
+    toml = tmp_path / "run.toml"
+    toml.write_text('[hbeonet]\nmax_epochs = 1\n[joint]\nmax_epochs = 2\n'
+                    'variants = ["wordmean:cosine"]\n[monolithic]\nenabled = false\n')
+    proc = run_cli("training.run", "--snapshot", "demo-v1", "--class", "couch", "--config",
+                   str(toml), "--conditions", "full", "--beo.n-components", "3", store=store)
     assert proc.returncode == 0, proc.stderr
-    assert "partial-view" in proc.stdout and "nearest-neighbour" in proc.stdout
-    df = run_sql(store, "SELECT DISTINCT class, method FROM results.beo_metrics ORDER BY 2")
-    assert list(df.method) == ["hbeonet", "nearest-neighbour", "vbpca"]
+    assert "Retrieval among 3" in proc.stdout and "joint:wordmean:cosine" in proc.stdout
+    m = run_manifest(store)
+    assert m["config"]["beo"]["n_components"] == 3 and m["config"]["hbeonet"]["max_epochs"] == 1
+    assert set(m["classes"]["couch"]) == {"beo", "joint-full-wordmean-cosine"}
     bad = run_cli("training.run", "--snapshot", "v404", store=store)
     assert bad.returncode == 1 and "not found" in bad.stderr
+    bad = run_cli("training.run", "--snapshot", "demo-v1", "--joint.variants", "bert:cosine",
+                  store=store)
+    assert bad.returncode == 1 and "joint variant 'bert:cosine'" in bad.stderr
+    bad = run_cli("training.run", "--snapshot", "demo-v1", "--class", "boat", store=store)
+    assert bad.returncode == 1 and "no class ['boat']" in bad.stderr
 
 
 def test_snapshot_without_voxels_is_refused_clearly(tmp_path):
-    from conftest import run_cli
     from dataset.amt_import import import_amt
-    from dataset.store import Store
     from test_snapshot import _make_amt
     store = Store(tmp_path / "store")
     import_amt(_make_amt(tmp_path / "amt"), store)

@@ -6,8 +6,8 @@ import pytest
 from scipy.linalg import subspace_angles
 from sklearn.decomposition import PCA
 
-from training.subspace_quality import explained_variance, voxel_iou
-from training.vbpca import VBPCA
+from evaluation.metrics import explained_variance, voxel_iou
+from training.object.vbpca import VBPCA
 
 
 def planted(n, d, rank, noise=0.5, seed=0, draw_seed=None, dtype=np.float64):

@@ -25,7 +25,7 @@ from sklearn.utils.estimator_checks import (check_global_output_transform_pandas
                                             check_transformer_get_feature_names_out_pandas,
                                             parametrize_with_checks)
 
-from training.vbpca import VBPCA
+from training.object.vbpca import VBPCA
 
 ESTIMATORS = [VBPCA(n_components=3, max_iter=20),
               VBPCA(n_components=2, max_iter=20, init="random", random_state=0)]

@@ -1,41 +1,87 @@
-"""Saved models: where they live and how later stages load them without retraining.
+"""Saved models: where a run's stages live and how later code loads them without retraining.
 
-Layout: `STORE/models/<snapshot>/<run_id>/<class>/` holding `vbpca.joblib`, `hbeonet.pt`,
-`hbeonet_frontal.pt` and `run.json` (the config and snapshot they came from). A model is only
-ever read back together with the snapshot version it was trained on.
+A run's manifest, ``STORE/models/<snapshot>/runs/<run_id>.json``, names every stage it used
+per class (``STORE/models/<snapshot>/<class>/<stage>-<fingerprint>/``, see
+``training.stages``) with the full configuration, the snapshot's identity and the code version.
+A model is only ever read back through a manifest, so it is always traceable to its data.
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import joblib
-
 from dataset.store import Store
-from training.hbeonet import load_model
 
 
-def model_dir(store: Store, snapshot: str, run_id: str, class_name: str) -> Path:
-    return store.root / "models" / snapshot / run_id / class_name
+def run_manifests(store: Store) -> list[dict]:
+    """Every training run's manifest in the store, oldest first."""
+    out = []
+    for path in (Path(store.root) / "models").glob("*/runs/*.json"):
+        try:
+            out.append(json.loads(path.read_text()))
+        except (OSError, json.JSONDecodeError):
+            continue  # a damaged manifest hides only its own run
+    return sorted(out, key=lambda m: (m["started"], m["run_id"]))
 
 
-def latest_run(store: Store, snapshot: str) -> str:
-    runs = sorted((store.root / "models" / snapshot).glob("*/"), key=lambda p: p.name)
+def run_manifest(store: Store, run: str = "latest") -> dict:
+    """The manifest of a run: ``latest``, a full id, or a unique id prefix."""
+    runs = run_manifests(store)
     if not runs:
-        raise FileNotFoundError(f"no trained models for snapshot {snapshot!r} under "
-                                f"{store.root / 'models'}; run `python -m training.run "
-                                f"--snapshot {snapshot}` first")
-    return runs[-1].name
+        raise FileNotFoundError(f"no trained runs under {Path(store.root) / 'models'}; run "
+                                f"`python -m training.run --snapshot NAME` first")
+    if run == "latest":
+        return runs[-1]
+    match = [m for m in runs if m["run_id"].startswith(run)]
+    if len({m["run_id"] for m in match}) != 1:
+        raise FileNotFoundError(f"run {run!r} matches {len(match)} trained runs; known: "
+                                f"{[m['run_id'] for m in runs][-5:]}")
+    return match[0]
 
 
-def load_beo(store: Store, snapshot: str, class_name: str, run_id: str | None = None,
-             frontal: bool = False) -> tuple:
-    """(vbpca, hbeonet, meta) for one class, from the newest run unless `run_id` is given."""
-    run_id = run_id or latest_run(store, snapshot)
-    d = model_dir(store, snapshot, run_id, class_name)
-    if not d.exists():
-        raise FileNotFoundError(f"run {run_id} of snapshot {snapshot} has no {class_name} models")
-    vbpca = joblib.load(d / "vbpca.joblib")
-    net, meta = load_model(d / ("hbeonet_frontal.pt" if frontal else "hbeonet.pt"))
-    meta = {**meta, **json.loads((d / "run.json").read_text())}
-    return vbpca, net, meta
+def stage_path(manifest: dict, class_name: str, stage: str) -> Path:
+    classes = manifest["classes"]
+    if class_name not in classes:
+        raise KeyError(f"run {manifest['run_id']} has no {class_name!r} models; it has "
+                       f"{sorted(classes)}")
+    if stage not in classes[class_name]:
+        raise KeyError(f"run {manifest['run_id']} has no stage {stage!r} for {class_name}; "
+                       f"it has {sorted(classes[class_name])}")
+    return Path(classes[class_name][stage]["path"])
+
+
+def load_beo(store: Store, class_name: str, run: str = "latest", frontal: bool = False
+             ) -> tuple:
+    """(vbpca, hbeonet, manifest) of one class of a run."""
+    import joblib
+
+    from training.object.hbeonet import load_model
+    m = run_manifest(store, run)
+    vbpca = joblib.load(stage_path(m, class_name, "beo") / "vbpca.joblib")
+    net, _ = load_model(stage_path(m, class_name, "hbeonet-frontal" if frontal else "hbeonet")
+                        / "hbeonet.pt")
+    return vbpca, net, m
+
+
+def load_hbeonet(store: Store, class_name: str, run: str = "latest", frontal: bool = False):
+    """The HBEONet of one class of a run (all views, or frontal views only)."""
+    from training.object.hbeonet import load_model
+    m = run_manifest(store, run)
+    net, _ = load_model(stage_path(m, class_name, "hbeonet-frontal" if frontal else "hbeonet")
+                        / "hbeonet.pt", device="cpu")
+    return net
+
+
+def load_grounding(store: Store, class_name: str, run: str = "latest", condition: str = "partial",
+                   variant: str | None = None, cache: bool = True):
+    """The grounding model of one class, condition and variant (default: the paper's recipe).
+
+    ``cache=False`` encodes MiniLM phrases without the store's sentence cache (query time:
+    one new phrase per query is not worth a cache file)."""
+    from training.language.joint import GroundingModel
+    from training.language.minilm import SentenceVectors
+    m = run_manifest(store, run)
+    variant = variant or m["config"]["joint"]["variants"][0]
+    path = stage_path(m, class_name, f"joint-{condition}-{variant.replace(':', '-')}")
+    cache_dir = Path(store.root) / "cache" / "sentence-vectors" if cache else None
+    return GroundingModel.load(path / "model.pt", SentenceVectors(cache_dir, progress=False))

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from dataset.schema import get_class
 from dataset.snapshot import Snapshot
 
 
@@ -22,7 +23,10 @@ class ClassData:
     view_object: np.ndarray    # (M,) index into object_ids
     view_label: np.ndarray     # (M,) front / front-side / side / side-rear / rear
     view_angles: np.ndarray    # (M, 2) azimuth, elevation in degrees
-    depth: np.ndarray          # (M, H, W) float32, background 0
+    depth: np.ndarray          # (M, H, W) float16 as stored (z-depth, unit-cube units), background 0
+    attributes: list[str]      # the class's attributes in the schema's order
+    labels: np.ndarray         # (N, 6) float32 binarized labels, NaN where a tie was dropped
+    sentences: pd.DataFrame    # response_id, object (row in object_ids), text
 
     @property
     def resolution(self) -> int:
@@ -42,6 +46,10 @@ class ClassData:
         return np.flatnonzero(keep)
 
 
+    def sentences_in(self, split: str) -> pd.DataFrame:
+        return self.sentences[np.isin(self.sentences["object"], self.objects_in(split))]
+
+
 def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) -> ClassData:
     objects = snap.table("objects")
     objects = objects[objects["class"] == class_name]
@@ -57,16 +65,25 @@ def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) ->
     views = snap.table("views").set_index(["object_id", "view_index"]).sort_index()
     depth, vobj, vlab, vang = [], [], [], []
     for i, oid in enumerate(ids):
-        d = snap.depth_views(oid)["depth"]
+        d = snap.depth_views(oid, dtype=np.float16)["depth"]
         v = views.loc[oid]
         n = len(d) if max_views is None else min(max_views, len(d))
         depth.append(d[:n])
         vobj += [i] * n
         vlab += list(v["view_label"].to_numpy()[:n])
         vang.append(v[["azimuth", "elevation"]].to_numpy()[:n])
+    attributes = get_class(class_name).attribute_names
+    labels = (snap.labels_wide.reindex(index=ids, columns=attributes)
+              .to_numpy(dtype=np.float32))
+    row = {o: i for i, o in enumerate(ids)}
+    sent = snap.table("sentences")
+    sent = sent[sent["object_id"].isin(row)].sort_values("response_id")
+    sentences = pd.DataFrame({"response_id": sent["response_id"].to_numpy(),
+                              "object": sent["object_id"].map(row).to_numpy(dtype=np.int64),
+                              "text": sent["text"].to_numpy()})
     return ClassData(class_name, ids, splits.loc[ids].to_numpy(), voxels, np.array(vobj),
                      np.array(vlab), np.concatenate(vang).astype(np.float32),
-                     np.concatenate(depth))
+                     np.concatenate(depth), attributes, labels, sentences.reset_index(drop=True))
 
 
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:

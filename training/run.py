@@ -1,18 +1,23 @@
-"""Train the object side of the grounding model from one snapshot, and measure it.
+"""Train the whole grounding chain from one snapshot, then evaluate it.
 
-    python -m training.run --snapshot demo-v1 [--class couch] [--arch small|paper]
+    python -m training.run --snapshot v3 [--preset demo|paper] [--config run.toml]
+                           [--class couch] [--conditions full,partial,transfer] [--FLAG ...]
 
-Per class, top to bottom:
-  1. BEO: VBPCA over the training objects' voxel vectors (W' = orth([W, μ])), scored on
-     held-out objects by explained variance and IoU of the back-projected voxels.
-  2. HBEONet on depth views of training objects → full-view BEO coefficients, early-stopped on
-     dev objects; scored on test views by IoU of back-projected predictions, per view label.
-  3. Nearest-neighbour baseline in the same run: the training object whose depth view is
-     closest to the query view (the object-database approach the paper contrasts with).
-  4. View transfer: HBEONet and the baseline see only frontal views in training and are tested
-     on side-rear views.
-Metrics go to `STORE/tables/results/beo_metrics/<run_id>.parquet` (SQL: results.beo_metrics);
-models to `STORE/models/<snapshot>/<run_id>/<class>/`.
+Per class, top to bottom (each stage is reused when its inputs, configuration and code are
+unchanged; see ``training.stages``):
+
+  1. beo             VBPCA over the training objects' voxel vectors: W' = orth([W, mu]),
+                     coefficients o' = W'^T o of every object (the full-view input).
+  2. hbeonet         HBEONet on every view of the training objects -> full-view coefficients,
+                     early-stopped on dev views; its predictions for every view are kept.
+  3. hbeonet-frontal the same on frontal views only (view transfer).
+  4. joint-*         the grounding model per condition and variant: full-view on the BEO
+                     coefficients, partial-view on HBEONet vectors of five views per training
+                     object, view-transfer on frontal-HBEONet vectors of frontal views.
+  5. mono-*          the monolithic baseline: a CNN from depth straight into the joint space.
+
+Then the evaluation stage (``evaluation.evaluate``) scores everything on the test split and
+publishes the result tables (SQL: results.runs, results.metrics, results.trials).
 """
 from __future__ import annotations
 
@@ -20,172 +25,280 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict
 from datetime import datetime, timezone
 
-import joblib
 import numpy as np
-import torch
 
 from dataset import snapshot as snapshots
-from dataset.store import Store
-from training.artifacts import model_dir
-from training.data import ClassData, load_class, metrics_frame
-from training.hbeonet import HBEONetConfig, fit_hbeonet, predict, save_model
-from training.preprocess import preprocess_depth
-from training.subspace_quality import explained_variance, voxel_iou
-from training.vbpca import VBPCA
-
-FRONTAL = ("front", "front-side")
-TRANSFER_TEST = ("side-rear",)
-VIEW_LABELS = ("front", "front-side", "side", "side-rear", "rear")
-ARCHS = {
-    "small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(256,)),  # demo scale on a laptop
-    "paper": dict(conv_widths=(32, 64, 128, 256), fc_sizes=(512, 256)),
-}
+from dataset.fingerprint import fingerprint, keyed_rng, snapshot_identity, source_digest
+from dataset.store import ChecksumError, Store, atomic_write_bytes
+from training import config as C
+from training.data import ClassData, load_class
+from training.stages import Stage, StageStore
 
 
-@dataclass
-class RunConfig:
-    snapshot: str
-    classes: tuple[str, ...] = ()       # empty: every class in the snapshot
-    n_components: int = 300             # capped by the number of training objects
-    vbpca_max_iter: int = 300
-    arch: str = "small"
-    max_views: int | None = None        # per object; None uses every stored view
-    view_transfer: bool = True
-    seed: int = 0
-    hbeonet: HBEONetConfig = field(default_factory=lambda: HBEONetConfig(
-        max_epochs=25, patience=5, batch_size=64, progress=True))
+# ----------------------------------------------------------------------------- stages
 
+def fit_beo(cfg: C.RunConfig, data: ClassData, out) -> dict:
+    import joblib
 
-def fit_subspace(cfg: RunConfig, data: ClassData) -> VBPCA:
-    X = data.X()
+    from training.object.vbpca import VBPCA
     train = data.objects_in("train")
-    k = min(cfg.n_components, len(train) - 1)
-    return VBPCA(n_components=k, max_iter=cfg.vbpca_max_iter,
-                 random_state=cfg.seed).fit(X[train])
-
-
-def nearest_neighbour_voxels(cfg: HBEONetConfig, data: ClassData, train_views: np.ndarray,
-                             query_views: np.ndarray) -> np.ndarray:
-    """Voxels of the training object whose preprocessed depth view is closest to each query."""
-    prep = lambda idx: torch.from_numpy(preprocess_depth(  # noqa: E731
-        data.depth[idx], cfg.image_size, cfg.margin, cfg.depth_scale).reshape(len(idx), -1))
-    db, q = prep(train_views), prep(query_views)
-    best = torch.cdist(q, db).argmin(dim=1).numpy()
-    return data.voxels[data.view_object[train_views[best]]]
-
-
-def run_class(cfg: RunConfig, snap, data: ClassData, run_id: str, log=print) -> list[dict]:
-    rows = []
-    def record(model, condition, method, metric, values):
-        values = np.atleast_1d(values)
-        rows.append({"run_id": run_id, "snapshot": snap.version, "class": data.class_name,
-                     "model": model, "condition": condition, "method": method, "metric": metric,
-                     "value": float(np.mean(values)), "n": int(values.size)})
-    X = data.X()
-    test, train = data.objects_in("test"), data.objects_in("train")
-    if len(test) == 0 or len(train) < 2:
-        raise ValueError(f"{data.class_name}: need train and test objects, got "
-                         f"{len(train)} train / {len(test)} test")
-
-    # 1. BEO subspace
-    t = time.perf_counter()
-    beo = fit_subspace(cfg, data)
-    log(f"[{data.class_name}] VBPCA: {beo.n_components_} components from {len(train)} objects "
-        f"in {time.perf_counter() - t:.1f}s")
-    record("beo", "subspace", "vbpca", "explained_variance_train", explained_variance(beo, X[train]))
-    held_out = test if len(test) >= 2 else np.union1d(test, data.objects_in("dev"))
-    record("beo", "subspace", "vbpca", "explained_variance_test",
-           explained_variance(beo, X[held_out]) if len(held_out) >= 2 else np.nan)
-    record("beo", "full-view", "vbpca", "iou",
-           voxel_iou(data.voxels[test], beo.inverse_transform(beo.transform(X[test]))
-                     .reshape(data.voxels[test].shape)))
-    record("beo", "subspace", "vbpca", "n_components", beo.n_components_)
-    coeffs = beo.transform(X)  # the full-view targets of every object
-
-    # 2-4. HBEONet and the nearest-neighbour baseline, all views and frontal-only
-    hb = replace(cfg.hbeonet, seed=cfg.seed, **ARCHS[cfg.arch])
-    out = model_dir(snap.store, snap.version, run_id, data.class_name)
-    out.mkdir(parents=True, exist_ok=True)
+    k = min(cfg.beo.n_components, len(train) - 1)
+    beo = VBPCA(n_components=k, max_iter=cfg.beo.max_iter, random_state=cfg.seed)
+    beo.fit(data.X()[train])
     joblib.dump(beo, out / "vbpca.joblib")
-    conditions = [("partial-view", None, None, "hbeonet.pt")]
-    if cfg.view_transfer:
-        conditions.append(("view-transfer", FRONTAL, TRANSFER_TEST, "hbeonet_frontal.pt"))
-    for condition, train_labels, test_labels, filename in conditions:
-        tr, dv = data.views_of("train", train_labels), data.views_of("dev", train_labels)
-        te = data.views_of("test", test_labels)
-        if len(tr) == 0 or len(te) == 0:
-            log(f"[{data.class_name}] {condition}: no views to train or test on; skipped")
-            continue
-        if len(dv) == 0:
-            dv = tr  # tiny snapshots: early stopping on training views
-        t = time.perf_counter()
-        net, history = fit_hbeonet(hb, data.depth[tr], coeffs[data.view_object[tr]],
-                                   data.depth[dv], coeffs[data.view_object[dv]], log=lambda *_: None)
-        log(f"[{data.class_name}] HBEONet ({condition}): {len(tr)} views, "
-            f"{len(history['train_loss'])} epochs, {time.perf_counter() - t:.1f}s")
-        save_model(out / filename, net, {"snapshot": snap.version, "run_id": run_id,
-                                         "class": data.class_name, "condition": condition})
-        truth = data.voxels[data.view_object[te]]
-        pred = beo.inverse_transform(predict(net, data.depth[te])).reshape(truth.shape)
-        iou_hb = voxel_iou(truth, pred)
-        iou_nn = voxel_iou(truth, nearest_neighbour_voxels(hb, data, tr, te).astype(np.float32))
-        record("hbeonet", condition, "hbeonet", "iou", iou_hb)
-        record("hbeonet", condition, "nearest-neighbour", "iou", iou_nn)
-        for label in VIEW_LABELS:
-            sel = data.view_label[te] == label
-            if sel.any():
-                record("hbeonet", f"{condition}:{label}", "hbeonet", "iou", iou_hb[sel])
-                record("hbeonet", f"{condition}:{label}", "nearest-neighbour", "iou", iou_nn[sel])
-    (out / "run.json").write_text(json.dumps({"snapshot": snap.version, "run_id": run_id,
-                                              "config": asdict(cfg)}, indent=2, default=str))
-    return rows
+    np.save(out / "coefficients.npy", transform_in_batches(beo, data))
+    return {"n_components": int(beo.n_components_), "n_basis": int(beo.components_.shape[0]),
+            "n_iter": int(beo.n_iter_), "train_objects": int(len(train))}
+
+
+def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
+    """o' = W'^T o for every object, without a float copy of all voxel grids at once."""
+    flat = data.voxels.reshape(len(data.voxels), -1)
+    return np.concatenate([beo.transform(flat[i:i + batch].astype(np.float32))
+                           for i in range(0, len(flat), batch)]).astype(np.float32)
+
+
+def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
+                      labels: tuple[str, ...] | None, out, desc: str) -> dict:
+    from training.object.hbeonet import fit_hbeonet, predict, save_model
+    tr = _training_views(cfg, data, "train", labels)
+    dv = _training_views(cfg, data, "dev", labels)
+    if len(tr) == 0:
+        raise ValueError(f"{data.class_name}: no training views for {desc}")
+    if len(dv) == 0:
+        dv = tr  # tiny snapshots: early stopping on training views
+    net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
+                               coeffs[data.view_object[tr]], data.depth[dv],
+                               coeffs[data.view_object[dv]], log=None, desc=desc)
+    save_model(out / "hbeonet.pt", net, {"class": data.class_name, "views": list(labels or [])})
+    np.save(out / "predictions.npy", predict(net, data.depth).astype(np.float32))
+    return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
+            "best_epoch": int(history["best_epoch"]),
+            "best_dev_loss": float(history["best_dev_loss"])}
+
+
+def _training_views(cfg: C.RunConfig, data: ClassData, split: str,
+                    labels: tuple[str, ...] | None) -> np.ndarray:
+    views = data.views_of(split, labels)
+    if cfg.hbeonet.max_views:
+        keep = np.concatenate([views[data.view_object[views] == o][:cfg.hbeonet.max_views]
+                               for o in np.unique(data.view_object[views])]) if len(views) else views
+        views = np.sort(keep)
+    return views
+
+
+def sampled_views(data: ClassData, split: str, labels: tuple[str, ...] | None, per_object: int,
+                  seed: int) -> np.ndarray:
+    """``per_object`` views of each object of the split (of those labels), seeded per object."""
+    views = data.views_of(split, labels)
+    out = []
+    for o in np.unique(data.view_object[views]):
+        own = views[data.view_object[views] == o]
+        rng = keyed_rng(seed, data.object_ids[o])
+        out.append(np.sort(rng.choice(own, size=min(per_object, len(own)), replace=False)))
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def object_inputs(condition: str, data: ClassData, split: str, coeffs: np.ndarray,
+                  nets: dict[str, Stage], per_object: int, seed: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs, object rows) the grounding model sees for a split under a condition."""
+    if condition == "full":
+        objs = data.objects_in(split)
+        return coeffs[objs], objs
+    net = nets["all" if condition == "partial" else "frontal"]
+    labels = None if condition == "partial" else C.FRONTAL
+    views = sampled_views(data, split, labels, per_object, seed)
+    return np.load(net.file("predictions.npy"))[views], data.view_object[views]
+
+
+def grounding_data(data: ClassData, split: str, inputs: np.ndarray, rows: np.ndarray):
+    from training.language.joint import GroundingData
+    s = data.sentences_in(split)
+    return GroundingData(list(s["text"]), s["object"].to_numpy(), inputs, rows, data.labels)
+
+
+def fit_joint_stage(cfg: C.RunConfig, data: ClassData, condition: str, variant: str,
+                    coeffs: np.ndarray, nets: dict[str, Stage], sentence_vectors, out) -> dict:
+    from training.language.joint import GroundingModel
+    j = cfg.joint
+    encoder, _, loss = variant.partition(":")
+    per = j.views_per_object
+    train = grounding_data(data, "train", *object_inputs(condition, data, "train", coeffs, nets,
+                                                          per, cfg.seed))
+    dev = grounding_data(data, "dev", *object_inputs(condition, data, "dev", coeffs, nets, per,
+                                                      cfg.seed + 1))
+    model = GroundingModel(
+        encoder=encoder, loss=loss, hidden=j.hidden, embed=j.embed, leaky_slope=j.leaky_slope,
+        dropout=j.dropout, lr=j.lr, weight_decay=j.weight_decay, batch_size=j.batch_size,
+        max_epochs=j.max_epochs, patience=j.patience, attr_weight=j.attr_weight,
+        temperature=j.temperature, hard_negatives=j.hard_negatives, word_vectors=j.word_vectors,
+        random_state=cfg.seed, desc=f"[{data.class_name}] joint {condition} {variant}")
+    model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
+              sentence_vectors=sentence_vectors)
+    model.save(out / "model.pt", {"class": data.class_name, "condition": condition,
+                                  "variant": variant})
+    h = model.history_
+    return {"train_sentences": len(train.texts), "train_inputs": int(len(train.inputs)),
+            "epochs": len(h["train_loss"]), "best_epoch": int(h["best_epoch"]),
+            "best_dev_loss": float(h["best_dev_loss"])}
+
+
+def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, ...] | None,
+                         sentence_vectors, out) -> dict:
+    from training.language.joint import GroundingModel
+    from training.object.preprocess import preprocess_depth
+    m, hb = cfg.monolithic, cfg.hbeonet.hbeonet(cfg.seed)
+
+    def split_data(split):
+        views = _training_views(cfg, data, split, labels)
+        images = preprocess_depth(data.depth[views], hb.image_size, hb.margin, hb.depth_scale)
+        return grounding_data(data, split, images, data.view_object[views])
+
+    train, dev = split_data("train"), split_data("dev")
+    model = GroundingModel(
+        encoder=m.encoder, loss="cosine", object_input="image", hidden=cfg.joint.hidden,
+        embed=cfg.joint.embed, leaky_slope=cfg.joint.leaky_slope, dropout=cfg.joint.dropout,
+        lr=m.lr, batch_size=m.batch_size, max_epochs=m.max_epochs, patience=m.patience,
+        attr_weight=cfg.joint.attr_weight, word_vectors=cfg.joint.word_vectors, cnn=hb,
+        random_state=cfg.seed, desc=f"[{data.class_name}] monolithic {'frontal' if labels else 'all'}")
+    model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
+              sentence_vectors=sentence_vectors)
+    model.save(out / "model.pt", {"class": data.class_name, "views": list(labels or [])})
+    h = model.history_
+    return {"train_images": int(len(train.inputs)), "epochs": len(h["train_loss"]),
+            "best_epoch": int(h["best_epoch"]), "best_dev_loss": float(h["best_dev_loss"])}
+
+
+# ----------------------------------------------------------------------------- the run
+
+def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
+                sentence_vectors) -> dict[str, Stage]:
+    """Every stage of one class, in order; returns them by name."""
+    cls = data.class_name
+    base = {"snapshot": snapshot_identity(snap.manifest), "class": cls, "seed": cfg.seed,
+            "code": source_digest("training")}
+    out: dict[str, Stage] = {}
+    out["beo"] = stages.run(cls, "beo", {**base, "beo": asdict(cfg.beo)},
+                            lambda d: fit_beo(cfg, data, d))
+    coeffs = np.load(out["beo"].file("coefficients.npy"))
+    hb = {**base, "beo": out["beo"].fingerprint, "hbeonet": asdict(cfg.hbeonet)}
+    nets: dict[str, Stage] = {}
+    if "partial" in cfg.conditions or cfg.monolithic.enabled:
+        nets["all"] = out["hbeonet"] = stages.run(
+            cls, "hbeonet", {**hb, "views": "all"},
+            lambda d: fit_hbeonet_stage(cfg, data, coeffs, None, d, f"[{cls}] HBEONet all views"))
+    if "transfer" in cfg.conditions:
+        nets["frontal"] = out["hbeonet-frontal"] = stages.run(
+            cls, "hbeonet-frontal", {**hb, "views": list(C.FRONTAL)},
+            lambda d: fit_hbeonet_stage(cfg, data, coeffs, C.FRONTAL, d,
+                                        f"[{cls}] HBEONet frontal views"))
+    joint = {k: v for k, v in asdict(cfg.joint).items() if k != "variants"}
+    for condition in cfg.conditions:
+        upstream = out["beo"] if condition == "full" else nets["all" if condition == "partial"
+                                                                 else "frontal"]
+        for variant in cfg.joint.variants:
+            name = f"joint-{condition}-{variant.replace(':', '-')}"
+            out[name] = stages.run(
+                cls, name, {**base, "upstream": upstream.fingerprint, "joint": joint,
+                            "condition": condition, "variant": variant},
+                lambda d, c=condition, v=variant: fit_joint_stage(cfg, data, c, v, coeffs, nets,
+                                                                  sentence_vectors, d))
+    if cfg.monolithic.enabled:
+        mono = {**base, "monolithic": asdict(cfg.monolithic), "hbeonet": asdict(cfg.hbeonet),
+                "joint": {k: joint[k] for k in ("hidden", "embed", "leaky_slope", "dropout",
+                                                "attr_weight", "word_vectors")}}
+        wanted = [("all", None)] if {"full", "partial"} & set(cfg.conditions) else []
+        if "transfer" in cfg.conditions:
+            wanted.append(("frontal", C.FRONTAL))
+        for tag, labels in wanted:
+            out[f"mono-{tag}"] = stages.run(
+                cls, f"mono-{tag}", {**mono, "views": list(labels or ["all"])},
+                lambda d, lb=labels: fit_monolithic_stage(cfg, data, lb, sentence_vectors, d))
+    return out
+
+
+def run_id_for(cfg: C.RunConfig, snap) -> str:
+    return fingerprint(snapshot_identity(snap.manifest), C.to_dict(cfg), source_digest("training"))
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m training.run", description=__doc__.split("\n")[0])
-    p.add_argument("--snapshot", required=True)
-    p.add_argument("--store", default=None)
-    p.add_argument("--class", dest="classes", action="append", default=[])
-    p.add_argument("--components", type=int, default=300)
-    p.add_argument("--arch", choices=sorted(ARCHS), default="small")
-    p.add_argument("--max-epochs", type=int, default=25)
-    p.add_argument("--max-views", type=int, default=None)
-    p.add_argument("--no-view-transfer", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
+    p = argparse.ArgumentParser(prog="python -m training.run", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--store", dest="_store", default=None, help="store folder (default ./store)")
+    p.add_argument("--preset", dest="_preset", default="demo", choices=sorted(C.PRESETS))
+    p.add_argument("--config", dest="_config", default=None, help="TOML file of settings")
+    p.add_argument("--no-eval", dest="_no_eval", action="store_true",
+                   help="train only; evaluate later with `python -m evaluation run`")
+    C.add_flags(p)
     args = p.parse_args(argv)
-    store = Store(args.store) if args.store else Store()
-    cfg = RunConfig(args.snapshot, tuple(args.classes), args.components, arch=args.arch,
-                    max_views=args.max_views, view_transfer=not args.no_view_transfer,
-                    seed=args.seed)
-    cfg.hbeonet = replace(cfg.hbeonet, max_epochs=args.max_epochs)
     try:
+        cfg = C.resolve(args._preset, C.load_toml(args._config) if args._config else None,
+                        C.flag_values(args))
+        if not cfg.snapshot:
+            p.error("--snapshot is required")
+        store = Store(args._store) if args._store else Store()
         snap = snapshots.load(cfg.snapshot, store)
-    except (snapshots.SnapshotError, RuntimeError) as exc:
+        result = train(cfg, snap)
+        if not args._no_eval:
+            # The last stage of the command: evaluation scores what was just trained.
+            from evaluation.evaluate import evaluate_run
+            evaluate_run(store, snap, result, cfg, data=result.pop("_data"))
+    except (ValueError, snapshots.SnapshotError, ChecksumError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    classes = cfg.classes or tuple(sorted(snap.manifest["counts"]["objects_by_class"]))
-    run_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
-    rows = []
-    for cls in classes:
-        try:
-            rows += run_class(cfg, snap, load_class(snap, cls, cfg.max_views), run_id)
-        except ValueError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
-    df = metrics_frame(rows)
-    path = store.root / "tables" / "results" / "beo_metrics" / f"{run_id}.parquet"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
-    summary = df[~df["condition"].str.contains(":")].pivot_table(
-        index=["class", "condition", "method"], columns="metric", values="value")
-    print(summary.to_string(float_format=lambda x: f"{x:.3f}"))
-    print(f"\nrun {run_id}: metrics in {path} (SQL: results.beo_metrics)")
+    except KeyboardInterrupt:
+        print("\ninterrupted: finished stages are kept; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
     return 0
+
+
+def train(cfg: C.RunConfig, snap, log=print) -> dict:
+    """Train (or reuse) every stage for every class; write and return the run manifest."""
+    from training.language.minilm import SentenceVectors
+    store = snap.store
+    classes = cfg.classes or tuple(sorted(snap.manifest["counts"]["objects_by_class"]))
+    unknown = set(classes) - set(snap.manifest["counts"]["objects_by_class"])
+    if unknown:
+        raise ValueError(f"snapshot {snap.version} has no class {sorted(unknown)}; it has "
+                         f"{sorted(snap.manifest['counts']['objects_by_class'])}")
+    run_id = run_id_for(cfg, snap)
+    started = datetime.now(timezone.utc)
+    t0 = time.perf_counter()
+    stages = StageStore(store.root / "models" / snap.version, log)
+    vectors = SentenceVectors(store.root / "cache" / "sentence-vectors")
+    manifest = {"run_id": run_id, "snapshot": snap.version,
+                "snapshot_identity": snapshot_identity(snap.manifest),
+                "code_version": source_digest("training"), "config": C.to_dict(cfg),
+                "started": started.isoformat(timespec="seconds"), "classes": {}}
+    data_by_class = {}
+    for cls in classes:
+        t = time.perf_counter()
+        data = load_class(snap, cls)
+        log(f"[{cls}] {len(data.object_ids)} objects, {len(data.depth)} views, "
+            f"{len(data.sentences)} sentences loaded in {time.perf_counter() - t:.1f}s")
+        if len(data.objects_in("train")) < 2 or len(data.objects_in("test")) == 0:
+            raise ValueError(f"{cls}: need train and test objects, got "
+                             f"{len(data.objects_in('train'))} train / "
+                             f"{len(data.objects_in('test'))} test")
+        done = train_class(cfg, snap, data, stages, vectors)
+        manifest["classes"][cls] = {n: {"fingerprint": s.fingerprint, "path": str(s.path),
+                                        "reused": s.reused, "seconds": round(s.seconds, 2),
+                                        "info": s.info} for n, s in done.items()}
+        data_by_class[cls] = data
+    manifest["train_wall_seconds"] = round(time.perf_counter() - t0, 1)
+    trained = sum(not s["reused"] for c in manifest["classes"].values() for s in c.values())
+    total = sum(len(c) for c in manifest["classes"].values())
+    log(f"run {run_id}: {total - trained} of {total} stages reused, {trained} trained "
+        f"({manifest['train_wall_seconds']}s)" + ("; nothing to train" if trained == 0 else ""))
+    path = store.root / "models" / snap.version / "runs" / f"{run_id}.json"
+    atomic_write_bytes(path, json.dumps(manifest, indent=2, default=str).encode())
+    manifest["_data"] = data_by_class
+    return manifest
 
 
 if __name__ == "__main__":

@@ -203,12 +203,3 @@ def fill_enclosed(shell: np.ndarray) -> np.ndarray:
         outside[face] = True
     outside[0] = False  # label 0 is the shell itself
     return ~outside[labels]
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two boolean grids (1.0 when both are empty)."""
-    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
-    if a.shape != b.shape:
-        raise ValueError(f"shape mismatch {a.shape} vs {b.shape}")
-    union = np.logical_or(a, b).sum()
-    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)

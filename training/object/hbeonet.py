@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from training.preprocess import N_CHANNELS, preprocess_depth
+from training.object.preprocess import N_CHANNELS, preprocess_depth
 
 FORMAT = "hbeonet/1"
 
@@ -54,7 +54,7 @@ class HBEONetConfig:
     device: str = "auto"  # "auto" -> cuda when available, else cpu
     num_threads: int = 0  # torch CPU threads during fit; 0 leaves torch's setting alone
     checkpoint_path: str | None = None
-    progress: bool = True  # tqdm bar per epoch
+    progress: bool = True  # one tqdm bar for the whole fit (shown on a terminal only)
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -158,7 +158,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                 dev_images: np.ndarray | None = None, dev_targets: np.ndarray | None = None,
                 train_views: np.ndarray | None = None, dev_views: np.ndarray | None = None,
                 log: Callable[[str], None] | None = print, meta: dict | None = None,
-                ) -> tuple[HBEONet, dict]:
+                desc: str = "HBEONet") -> tuple[HBEONet, dict]:
     """Train HBEONet; returns the model with the best dev weights restored, and the history.
 
     Images are raw depth (preprocessed here) or already preprocessed (N, 2, S, S); targets are
@@ -208,13 +208,15 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                    "best_dev_loss": math.inf, "stopped_early": False}
         best_state, bad_epochs = None, 0
 
+        # One bar per fit, advancing per epoch; tqdm hides it when output is not a terminal,
+        # so a log piped to a file holds only the log lines.
+        bar = tqdm(total=c.max_epochs, desc=desc, unit="epoch", disable=None if c.progress else True)
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
             model.train()
             perm = torch.randperm(n, generator=gen).to(device)
             total = 0.0
-            for i in tqdm(range(0, n, c.batch_size), desc=f"epoch {epoch}", leave=False,
-                          disable=not c.progress):
+            for i in range(0, n, c.batch_size):
                 idx = perm[i:i + c.batch_size]
                 pred, view = model.forward_standardized(x_tr[idx])
                 loss = F.mse_loss(pred, z_tr[idx])
@@ -230,6 +232,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
             history["seconds"].append(time.perf_counter() - t0)
             log(f"epoch {epoch}: train {total / n:.4f}  dev {dev:.4f}  "
                 f"({history['seconds'][-1]:.1f}s)")
+            bar.set_postfix(train=f"{total / n:.4f}", dev=f"{dev:.4f}", refresh=False)
+            bar.update()
 
             if not has_dev:
                 continue
@@ -248,6 +252,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                         f"{history['best_epoch']})")
                     break
 
+        bar.close()
         if best_state is not None:
             model.load_state_dict(best_state)
         elif c.checkpoint_path:

@@ -1,0 +1,113 @@
+"""`python -m evaluation …`: score runs, write reports, ground a phrase in depth images.
+
+    python -m evaluation run --run RUN_ID          # evaluate a trained run (training.run does it)
+    python -m evaluation report --run latest [--compare RUN]
+    python -m evaluation query --run latest --class couch --text "the couch with no arms" a.png b.png c.png
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from dataset.cli_common import add_store_argument, open_store
+
+
+def _run(args) -> int:
+    from dataset import snapshot as snapshots
+    from evaluation.evaluate import evaluate_run
+    from training import config as C
+    from training.artifacts import run_manifest
+    store = open_store(args)
+    manifest = run_manifest(store, args.run)
+    cfg = C.update(C.RunConfig(), manifest["config"], "run config")
+    evaluate_run(store, snapshots.load(manifest["snapshot"], store), manifest, cfg)
+    return 0
+
+
+def _report(args) -> int:
+    from evaluation import report, results
+    store = open_store(args)
+    run_id = results.resolve_run(store, args.run)
+    metrics = results.read(store, "metrics", run_id)
+    run = results.read(store, "runs", run_id).iloc[0]
+    print(report.text_report(metrics, run))
+    if args.compare:
+        other = results.resolve_run(store, args.compare)
+        print(f"\nTop-1 %: run {other} vs run {run_id}")
+        print(report.compare_table(results.read(store, "metrics", other), metrics, other, run_id)
+              .to_string(index=False))
+    path = report.write_report(store, run_id, args.compare, examples=not args.no_examples)
+    print(f"\nreport: {path}")
+    return 0
+
+
+def _query(args) -> int:
+    from evaluation.ground import Grounder, load_depth
+    store = open_store(args)
+    if args.masks and len(args.masks) != len(args.images):
+        raise ValueError(f"{len(args.masks)} masks for {len(args.images)} images")
+    images, masks = [], []
+    for i, path in enumerate(args.images):
+        depth, mask = load_depth(path, args.masks[i] if args.masks else None, fx=args.fx,
+                                 size=args.size, units=args.units)
+        images.append(depth)
+        masks.append(mask)
+    g = Grounder.load(store, args.run, args.class_name, args.variant)
+    r = g.rank(args.text, images, masks)
+    if args.json:
+        print(json.dumps({"best": r.best, "best_image": args.images[r.best],
+                          "scores": [float(s) for s in r.scores], "attributes": r.attributes,
+                          "text_attributes": r.text_attributes, "question": r.question}, indent=2))
+        return 0
+    for rank, i in enumerate(r.order, 1):
+        attrs = ", ".join(f"{k} {v:.2f}" for k, v in r.attributes[i].items())
+        print(f"{rank}. {args.images[i]}  score {r.scores[i]:+.3f}  ({attrs})")
+    print(f"best: {args.images[r.best]}")
+    if r.question:
+        print(f"not sure — ask: {r.question}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m evaluation", description=__doc__.split("\n")[0])
+    add_store_argument(p)
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("run", help="evaluate a trained run and publish its result tables")
+    s.add_argument("--run", required=True, help="run id (from training.run)")
+    s.set_defaults(func=_run)
+    s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
+    s.add_argument("--run", default="latest")
+    s.add_argument("--compare", default=None, help="a second run to put side by side")
+    s.add_argument("--no-examples", action="store_true", help="skip the example figures")
+    s.set_defaults(func=_report)
+    s = sub.add_parser("query", help="rank depth images by how well they fit a phrase")
+    s.add_argument("--run", default="latest")
+    s.add_argument("--class", dest="class_name", required=True)
+    s.add_argument("--text", required=True)
+    s.add_argument("images", nargs="+", help="16-bit PNG (mm) or .npy (m) depth images")
+    s.add_argument("--mask", dest="masks", action="append", default=[],
+                   help="a mask per image, in order (PNG or .npy, nonzero = object)")
+    s.add_argument("--units", choices=["metres", "scene"], default=None,
+                   help="units of .npy depth (default metres; scene: the training renders')")
+    s.add_argument("--size", type=float, default=None,
+                   help="the object's longest side in metres (default: estimated)")
+    s.add_argument("--fx", type=float, default=None, help="focal length in pixels")
+    s.add_argument("--variant", default=None, help="grounding variant, e.g. wordmean:cosine")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_query)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from evaluation.ground import QueryError
+    try:
+        return args.func(args)
+    except (QueryError, ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,357 @@
+"""Score a training run on its snapshot's test split, as the paper does, and publish the tables.
+
+    python -m evaluation run --run RUN_ID      (training.run does this as its last stage)
+
+Per class:
+  * the object side: explained variance of the BEO subspace, voxel IoU of full-view
+    back-projection and of HBEONet predictions (partial-view, view-transfer), each against the
+    nearest-neighbour baseline, overall and per view label;
+  * retrieval among three (``evaluation.protocol``): every test description, its object and two
+    distractors, one test image per candidate per trial (full-view uses the true voxels' BEO
+    projection); top-1 and top-2 with Wilson intervals per condition and model: each grounding
+    variant, its multi-view average, attribute-only matching, the monolithic CNN, chance, the
+    label-fit yardsticks, and one clarifying question;
+  * attribute F1 from depth and from language, per attribute (weighted and positive-class).
+Results go to ``results.runs``, ``results.metrics`` and ``results.trials``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evaluation import baselines, metrics, results
+from evaluation.protocol import sample_trials
+from evaluation.retrieval import clarify, cosine_scores, draw_views, test_views
+
+CONDITION_NAMES = {"full": "full-view", "partial": "partial-view", "transfer": "view-transfer"}
+FRONTAL = ("front", "front-side")
+TRANSFER_TEST = ("side-rear",)
+VIEW_LABELS = ("front", "front-side", "side", "side-rear", "rear")
+
+
+def model_name(variant: str) -> str:
+    """'wordmean:cosine' -> 'joint:wordmean:cosine' (the paper's recipe is the first)."""
+    return f"joint:{variant}"
+
+
+@dataclass
+class Rows:
+    """Accumulates metric rows for one run."""
+    run_id: str
+    rows: list
+
+    def add(self, cls, condition, model, metric, value, n, ci=(np.nan, np.nan), attribute=None):
+        self.rows.append({"run_id": self.run_id, "class": cls, "condition": condition,
+                          "model": model, "metric": metric, "attribute": attribute,
+                          "value": float(value), "ci_low": float(ci[0]), "ci_high": float(ci[1]),
+                          "n": int(n)})
+
+    def accuracy(self, cls, condition, model, hits_by_k: dict[int, np.ndarray]):
+        for k, hits in hits_by_k.items():
+            a = metrics.accuracy_with_ci(hits)
+            self.add(cls, condition, model, f"top{k}", a["value"], a["n"],
+                     (a["ci_low"], a["ci_high"]))
+
+
+# ----------------------------------------------------------------------------- object side
+
+def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log) -> None:
+    from training.object.preprocess import preprocess_depth
+    cls = data.class_name
+    test, train = data.objects_in("test"), data.objects_in("train")
+    flat = data.voxels.reshape(len(data.voxels), -1)
+    out.add(cls, "subspace", "beo", "n_components", beo.n_components_, 1)
+    out.add(cls, "subspace", "beo", "explained_variance_train",
+            metrics.explained_variance(beo, flat[train].astype(np.float32)), len(train))
+    held = test if len(test) >= 2 else np.union1d(test, data.objects_in("dev"))
+    if len(held) >= 2:
+        out.add(cls, "subspace", "beo", "explained_variance_test",
+                metrics.explained_variance(beo, flat[held].astype(np.float32)), len(held))
+    iou = _iou_of(beo, coeffs[test], data.voxels[test])
+    out.add(cls, "full-view", "beo", "iou", iou.mean(), len(iou))
+    hb = cfg.hbeonet.hbeonet(cfg.seed)
+    prep = lambda rows: preprocess_depth(data.depth[rows], hb.image_size, hb.margin,  # noqa: E731
+                                         hb.depth_scale)
+    for condition, key, train_labels, test_labels in (
+            ("partial-view", "all", None, None), ("view-transfer", "frontal", FRONTAL, TRANSFER_TEST)):
+        if key not in nets:
+            continue
+        te = data.views_of("test", test_labels)
+        tr = data.views_of("train", train_labels)
+        if len(te) == 0 or len(tr) == 0:
+            continue
+        truth = data.view_object[te]
+        iou_hb = _iou_of(beo, nets[key][te], data.voxels[truth])
+        nn_object = data.view_object[tr][baselines.nearest_neighbour(prep(tr), prep(te))]
+        iou_nn = metrics.voxel_iou(data.voxels[truth].reshape(len(te), -1),
+                                   data.voxels[nn_object].reshape(len(te), -1))
+        for model, v in (("hbeonet", iou_hb), ("nearest-neighbour", iou_nn)):
+            out.add(cls, condition, model, "iou", v.mean(), len(v))
+            for label in VIEW_LABELS:
+                sel = data.view_label[te] == label
+                if sel.any():
+                    out.add(cls, f"{condition}:{label}", model, "iou", v[sel].mean(), sel.sum())
+    log(f"[{cls}] object side scored")
+
+
+def _iou_of(beo, coefficients: np.ndarray, truth: np.ndarray, batch: int = 128) -> np.ndarray:
+    """Per-row IoU of back-projected coefficients with the true grids, in batches (memory)."""
+    out = []
+    for i in range(0, len(coefficients), batch):
+        recon = beo.inverse_transform(coefficients[i:i + batch])
+        out.append(metrics.voxel_iou(truth[i:i + batch].reshape(len(recon), -1), recon))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+# ----------------------------------------------------------------------------- grounding
+
+@dataclass
+class Condition:
+    """What one condition shows the models: trials, and each candidate's test inputs."""
+    name: str
+    trials: pd.DataFrame
+    drawn: np.ndarray | None          # (T, C, k) view rows, None for full-view
+    object_rows: np.ndarray           # (T, C) object rows of the candidates
+
+
+def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame) -> Condition | None:
+    test = data.objects_in("test")
+    ids = data.object_ids
+    if condition == "full":
+        views = None
+        pool_rows = test
+    else:
+        labels = None if condition == "partial" else TRANSFER_TEST
+        views = test_views(data.view_object, data.view_label, test, ids,
+                           cfg.eval.views_per_object, cfg.eval.seed, labels)
+        pool_rows = np.array(sorted(views))
+    pool = pd.DataFrame({"object_id": [ids[o] for o in pool_rows], "class": data.class_name})
+    desc = descriptions[descriptions["object_id"].isin(set(pool["object_id"]))]
+    if len(pool) < 3 or desc.empty:
+        return None
+    trials = sample_trials(desc, pool, seed=cfg.eval.seed)
+    row_of = {o: i for i, o in enumerate(ids)}
+    object_rows = np.array([[row_of[c] for c in cands] for cands in trials["candidates"]])
+    drawn = None if views is None else draw_views(trials, row_of, views,
+                                                  max(1, cfg.eval.multiview), cfg.eval.seed)
+    return Condition(CONDITION_NAMES[condition], trials, drawn, object_rows)
+
+
+def _embed_rows(model, inputs: np.ndarray, rows: np.ndarray):
+    """Embeddings and attribute probabilities of ``inputs[rows]`` for any-shaped ``rows``."""
+    uniq, inverse = np.unique(rows, return_inverse=True)
+    emb, attr = model.embed_objects(inputs[uniq])
+    shape = rows.shape
+    return emb[inverse].reshape(*shape, -1), attr[inverse].reshape(*shape, -1)
+
+
+def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str, model,
+                    inputs: np.ndarray, text_emb, text_attr, target_means, cfg, attr_only: bool):
+    """One grounding model in one condition: single image, multi-view, attributes, question."""
+    cls, name = data.class_name, key
+    t = cond.trials
+    target = t["target_index"].to_numpy()
+    rows = cond.object_rows if cond.drawn is None else cond.drawn
+    emb, attr = _embed_rows(model, inputs, rows)
+    single_emb = emb if cond.drawn is None else emb[:, :, 0]
+    single_attr = attr if cond.drawn is None else attr[:, :, 0]
+    scores = cosine_scores(text_emb, single_emb)
+    _record(out, trial_rows, cls, cond, name, scores, target)
+    if cond.drawn is not None and cond.drawn.shape[2] > 1:
+        _record(out, trial_rows, cls, cond, name + "+multiview",
+                cosine_scores(text_emb, emb.mean(axis=2)), target)
+    if attr_only:
+        _record(out, trial_rows, cls, cond, "attribute-only",
+                baselines.attribute_agreement(text_attr, single_attr), target)
+    q = clarify(scores, single_attr, target_means, cfg.eval.question_margin)
+    hits = q["choice"] == target
+    a = metrics.accuracy_with_ci(hits)
+    out.add(cls, cond.name, name, "top1_after_question", a["value"], a["n"],
+            (a["ci_low"], a["ci_high"]))
+    out.add(cls, cond.name, name, "question_rate", q["asked"].mean(), len(hits))
+
+
+def _record(out: Rows, trial_rows: list, cls: str, cond: Condition, model: str,
+            scores: np.ndarray, target: np.ndarray) -> None:
+    out.accuracy(cls, cond.name, model, {k: metrics.topk_hits(scores, target, k) for k in (1, 2)})
+    chosen = scores.argmax(axis=1)
+    t = cond.trials
+    trial_rows.append(pd.DataFrame({
+        "class": cls, "condition": cond.name, "model": model,
+        "response_id": t["response_id"].to_numpy(), "text": t["text"].to_numpy(),
+        "candidates": list(t["candidates"]), "target_index": target,
+        "scores": [list(map(float, s)) for s in scores], "chosen": chosen,
+        "correct": chosen == target}))
+
+
+def attribute_scores(out: Rows, data, condition: str, model, name: str, inputs: np.ndarray,
+                     rows: np.ndarray, input_object: np.ndarray, text_attr: np.ndarray,
+                     text_object: np.ndarray) -> None:
+    """F1 per attribute of the object branch (on test inputs) and the text branch."""
+    _, p_obj = model.embed_objects(inputs[rows])
+    for source, p, objs in (("depth", p_obj, input_object), ("language", text_attr, text_object)):
+        for a, attr in enumerate(data.attributes):
+            y = data.labels[objs, a]
+            known = ~np.isnan(y)
+            if not known.any():
+                continue
+            f = metrics.attribute_f1(y[known], p[known, a] > 0.5)
+            for metric in ("f1_weighted", "f1_positive"):
+                out.add(data.class_name, CONDITION_NAMES[condition], name, f"{metric}:{source}",
+                        f[metric], f["n"], attribute=attr)
+
+
+def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors) -> None:
+    """Rank candidates by how well their true labels fit P(attribute | sentence) from logistic
+    regression on frozen MiniLM embeddings, and on TF-IDF (the issue's yardstick)."""
+    from sklearn.feature_extraction.text import TfidfVectorizer
+    from sklearn.linear_model import LogisticRegression
+    train = data.sentences_in("train")
+    texts = list(train["text"])
+    y = data.labels[train["object"].to_numpy()]
+    test_texts = list(cond.trials["text"])
+    feats = {}
+    if vectors is not None:  # only when a MiniLM variant ran, so the vectors are cached
+        feats["minilm"] = (vectors.encode(texts), vectors.encode(test_texts))
+    tfidf = TfidfVectorizer(min_df=2, ngram_range=(1, 2), sublinear_tf=True)
+    feats["tfidf"] = (tfidf.fit_transform(texts), tfidf.transform(test_texts))
+    labels = data.labels[cond.object_rows]            # (T, C, A) true binarized labels
+    target = cond.trials["target_index"].to_numpy()
+    for name, (xtr, xte) in feats.items():
+        p = np.full((len(test_texts), len(data.attributes)), 0.5)
+        for a in range(len(data.attributes)):
+            known = ~np.isnan(y[:, a])
+            if len(np.unique(y[known, a])) < 2:
+                continue
+            lr = LogisticRegression(max_iter=2000, C=1.0).fit(xtr[known], y[known, a].astype(int))
+            p[:, a] = lr.predict_proba(xte)[:, 1]
+        _record(out, trial_rows, data.class_name, cond, f"yardstick:{name}-lr+true-labels",
+                baselines.label_fit(p, labels), target)
+
+
+def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=print
+                   ) -> tuple[list, list]:
+    import joblib
+
+    from training.language.joint import GroundingModel
+    from training.object.preprocess import preprocess_depth
+    cls = data.class_name
+    out, trial_rows = Rows(run_id, []), []
+    beo = joblib.load(Path(stages["beo"]["path"]) / "vbpca.joblib")
+    coeffs = np.load(Path(stages["beo"]["path"]) / "coefficients.npy")
+    nets = {k: np.load(Path(stages[s]["path"]) / "predictions.npy")
+            for k, s in (("all", "hbeonet"), ("frontal", "hbeonet-frontal")) if s in stages}
+    object_metrics(out, data, beo, coeffs, nets, cfg, log)
+
+    test_sent = data.sentences_in("test")
+    descriptions = pd.DataFrame({"response_id": test_sent["response_id"].to_numpy(),
+                                 "object_id": [data.object_ids[o] for o in test_sent["object"]],
+                                 "class": cls, "text": test_sent["text"].to_numpy()})
+    stats = snap.table("object_stats")
+    means = (stats[stats["class"] == cls].pivot(index="object_id", columns="attribute",
+                                               values="mean")
+             .reindex(index=data.object_ids, columns=data.attributes).to_numpy())
+    hb = cfg.hbeonet.hbeonet(cfg.seed)
+    conditions = {c: build_condition(c, data, cfg, descriptions) for c in cfg.conditions}
+    for condition, cond in conditions.items():
+        if cond is None:
+            log(f"[{cls}] {condition}: too few test objects or descriptions; not scored")
+            continue
+        t = cond.trials
+        row_of = {o: i for i, o in enumerate(data.object_ids)}
+        target_rows = np.array([row_of[o] for o in t["object_id"]])
+        target_means = means[target_rows]
+        n = len(t)
+        for k, chance in ((1, 1 / 3), (2, 2 / 3)):
+            out.add(cls, cond.name, "chance", f"top{k}", chance, n, (chance, chance))
+        inputs = coeffs if condition == "full" else nets["all" if condition == "partial"
+                                                         else "frontal"]
+        # Test inputs for attribute F1: every test object (full) or every test image.
+        if cond.drawn is None:
+            attr_rows = data.objects_in("test")
+            attr_objects = attr_rows
+        else:
+            attr_rows = np.unique(cond.drawn)
+            attr_objects = data.view_object[attr_rows]
+        for i, variant in enumerate(cfg.joint.variants):
+            stage = stages[f"joint-{condition}-{variant.replace(':', '-')}"]
+            model = GroundingModel.load(Path(stage["path"]) / "model.pt", sentence_vectors=vectors)
+            text_emb, text_attr = model.embed_texts(list(t["text"]))
+            score_grounding(out, trial_rows, data, cond, model_name(variant), model, inputs,
+                            text_emb, text_attr, target_means, cfg, attr_only=(i == 0))
+            _, all_attr = model.embed_texts(list(test_sent["text"]))
+            attribute_scores(out, data, condition, model, model_name(variant), inputs, attr_rows,
+                             attr_objects, all_attr, test_sent["object"].to_numpy())
+        mono_key = "mono-frontal" if condition == "transfer" else "mono-all"
+        if mono_key in stages:
+            mono = GroundingModel.load(Path(stages[mono_key]["path"]) / "model.pt",
+                                       sentence_vectors=vectors)
+            views = cond.drawn if cond.drawn is not None else conditions_views(data, cfg, cond)
+            images = preprocess_depth(data.depth[np.unique(views)], hb.image_size, hb.margin,
+                                      hb.depth_scale)
+            emb, _ = mono.embed_objects(images)
+            lookup = np.searchsorted(np.unique(views), views)
+            cand = emb[lookup]                              # (T, C, k, d)
+            cand = cand[:, :, 0] if cond.drawn is not None else cand.mean(axis=2)
+            text_emb, _ = mono.embed_texts(list(t["text"]))
+            _record(out, trial_rows, cls, cond, "monolithic", cosine_scores(text_emb, cand),
+                    t["target_index"].to_numpy())
+        if condition == "full":
+            uses_minilm = any(v.startswith("minilm") for v in cfg.joint.variants)
+            yardsticks(out, trial_rows, data, cond, vectors if uses_minilm else None)
+        log(f"[{cls}] {cond.name}: {n} trials scored")
+    return out.rows, trial_rows
+
+
+def conditions_views(data, cfg, cond: Condition) -> np.ndarray:
+    """Full-view for a depth-only model: every test image of each candidate, averaged."""
+    test = data.objects_in("test")
+    views = test_views(data.view_object, data.view_label, test, data.object_ids,
+                       cfg.eval.views_per_object, cfg.eval.seed)
+    k = max(len(v) for v in views.values())
+    rows = np.empty(cond.object_rows.shape + (k,), dtype=np.int64)
+    for idx in np.ndindex(cond.object_rows.shape):
+        own = views[int(cond.object_rows[idx])]
+        rows[idx] = np.resize(own, k)   # pad by repeating: the mean is over its own images
+    return rows
+
+
+def evaluate_run(store, snap, manifest: dict, cfg, data: dict | None = None, log=print) -> dict:
+    """Evaluate every class of a training run, write the result tables and print them."""
+    from evaluation import report
+    from training.data import load_class
+    from training.language.minilm import SentenceVectors
+    t0 = time.perf_counter()
+    run_id = manifest["run_id"]
+    vectors = SentenceVectors(Path(store.root) / "cache" / "sentence-vectors")
+    rows, trials = [], []
+    for cls, stages in manifest["classes"].items():
+        d = (data or {}).get(cls) or load_class(snap, cls)
+        r, tr = evaluate_class(cfg, snap, d, stages, vectors, run_id, log)
+        rows += r
+        trials += tr
+    metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)
+    trials_frame = pd.concat(trials, ignore_index=True) if trials else pd.DataFrame()
+    trials_frame.insert(0, "run_id", run_id)
+    wall = manifest.get("train_wall_seconds", 0.0) + (time.perf_counter() - t0)
+    runs = pd.DataFrame([{"run_id": run_id, "snapshot": snap.version,
+                          "config": json.dumps(manifest["config"], default=str),
+                          "code_version": manifest["code_version"],
+                          "started": pd.Timestamp(manifest["started"]),
+                          "wall_seconds": round(wall, 1),
+                          "stages": json.dumps({c: {n: {"seconds": s["seconds"], "reused": s["reused"]}
+                                                    for n, s in st.items()}
+                                                for c, st in manifest["classes"].items()})}])
+    for name, frame in (("metrics", metrics_frame), ("trials", trials_frame), ("runs", runs)):
+        results.write(store, name, run_id, frame)
+    log(f"evaluation: {time.perf_counter() - t0:.1f}s")
+    print(report.text_report(metrics_frame, runs.iloc[0]))
+    print(f"\nrun {run_id}: results in SQL as results.runs / results.metrics / results.trials "
+          f"(e.g. python -m dataset sql \"SELECT * FROM results.metrics WHERE run_id = "
+          f"'{run_id}' AND metric = 'top1'\")")
+    return {"metrics": metrics_frame, "trials": trials_frame, "runs": runs}

@@ -1,0 +1,112 @@
+"""Every score the project reports, as pure functions over arrays: one home, one of each.
+
+* Shapes: explained variance of a subspace and voxel IoU (the only IoU in the project). Both
+  work with any fitted transformer with ``transform`` / ``inverse_transform`` (VBPCA, or
+  scikit-learn's PCA as a baseline), so subspaces are compared by what they reconstruct.
+* Retrieval: top-k accuracy among candidates, with Wilson 95% intervals (scipy's).
+* Attributes: weighted and positive-class F1 (scikit-learn's).
+
+Nothing here imports from ``training``: evaluation scores what training produced.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def explained_variance(model, X, *, batch_size: int = 64) -> float:
+    """1 - ||X - X_hat||^2 / ||X - mean(X)||^2, with X_hat = model's projection-reconstruction.
+
+    The denominator uses the evaluated set's own mean, so on held-out data this is the fraction
+    of that set's variance the subspace keeps, comparable across models that centre (PCA) and
+    models that carry the mean in their basis (the BEO projection). Rows are processed in
+    batches so a D = 64^3 evaluation set never needs a second full-size copy.
+    """
+    X = np.asarray(X)
+    if X.ndim != 2 or X.shape[0] < 2:
+        raise ValueError("X must be 2-D with at least two rows.")
+    mean = X.mean(axis=0, dtype=np.float64)
+    residual = total = 0.0
+    for s in range(0, X.shape[0], batch_size):
+        block = X[s:s + batch_size]
+        recon = model.inverse_transform(model.transform(block))
+        residual += float(np.sum(np.square(block - recon), dtype=np.float64))
+        total += float(np.sum(np.square(block - mean), dtype=np.float64))
+    if total == 0.0:
+        raise ValueError("X has no variance.")
+    return 1.0 - residual / total
+
+
+def voxel_iou(true_bool, reconstructed_float, threshold: float = 0.5) -> np.ndarray:
+    """Per-object intersection-over-union of the thresholded reconstruction with the truth.
+
+    The first axis indexes objects and the rest are voxels (any grid shape); a 1-D input is one
+    object. An object empty in both is scored 1, since the reconstruction is then exact.
+    """
+    truth = np.asarray(true_bool).astype(bool, copy=False)
+    recon = np.asarray(reconstructed_float)
+    if truth.shape != recon.shape:
+        raise ValueError(f"shape mismatch: {truth.shape} vs {recon.shape}")
+    if truth.ndim == 1:
+        truth, recon = truth[None], recon[None]
+    truth = truth.reshape(len(truth), -1)
+    pred = recon.reshape(len(recon), -1) > threshold
+    inter = np.count_nonzero(truth & pred, axis=1)
+    union = np.count_nonzero(truth | pred, axis=1)
+    return np.where(union == 0, 1.0, inter / np.maximum(union, 1))
+
+
+def iou(a, b) -> float:
+    """IoU of two boolean grids of the same shape (1.0 when both are empty)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape:
+        raise ValueError(f"shape mismatch {a.shape} vs {b.shape}")
+    return float(voxel_iou(a.reshape(1, -1), b.reshape(1, -1).astype(bool))[0])
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (NaN, NaN when n == 0)."""
+    from scipy.stats import binomtest
+    if n == 0:
+        return float("nan"), float("nan")
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence,
+                                                          method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def topk_hits(scores, target_index, k: int) -> np.ndarray:
+    """Per trial: is the target among the k highest scores? Ties count against the target.
+
+    ``scores`` is (trials, candidates); a tie with the target ranks the target below, so a
+    scorer that says nothing (all equal) gets no credit rather than all of it.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    t = np.asarray(target_index, dtype=np.int64)
+    if s.ndim != 2 or len(s) != len(t):
+        raise ValueError(f"scores must be (trials, candidates) matching {len(t)} targets, "
+                         f"got {s.shape}")
+    own = s[np.arange(len(s)), t]
+    above = (s > own[:, None]).sum(axis=1)
+    ties = (s == own[:, None]).sum(axis=1) - 1
+    return above + ties < k
+
+
+def accuracy_with_ci(hits) -> dict:
+    """Mean of boolean hits with its Wilson 95% interval and n."""
+    h = np.asarray(hits, dtype=bool)
+    low, high = wilson_interval(int(h.sum()), h.size)
+    return {"value": float(h.mean()) if h.size else float("nan"), "ci_low": low,
+            "ci_high": high, "n": int(h.size)}
+
+
+def attribute_f1(y_true, y_pred) -> dict:
+    """F1 of binary attribute predictions: weighted over both labels, and of the positive class.
+
+    The paper's Table I reports one F1 per attribute; which average it used is not stated, so
+    both are given. Degenerate cases (one label only) score 0 for the missing class, as
+    scikit-learn does with ``zero_division=0``.
+    """
+    from sklearn.metrics import f1_score
+    yt, yp = np.asarray(y_true).astype(int), np.asarray(y_pred).astype(int)
+    return {"f1_weighted": float(f1_score(yt, yp, average="weighted", zero_division=0)),
+            "f1_positive": float(f1_score(yt, yp, average="binary", zero_division=0)),
+            "n": int(yt.size)}

@@ -1,0 +1,60 @@
+"""The result tables: one Parquet file per run and table, queryable with SQL.
+
+``STORE/tables/results/<table>/<run_id>.parquet`` appears as ``results.<table>`` in
+``python -m dataset sql``. Tables:
+
+* ``runs``: run_id, snapshot, config (JSON), code_version, started, wall_seconds
+* ``metrics``: run_id, class, condition, model, metric, attribute, value, ci_low, ci_high, n
+* ``trials``: run_id, class, condition, model, response_id, text, candidates, target_index,
+  scores, chosen, correct (one row per retrieval trial and model)
+
+Writing a run's tables again (the same run evaluated twice) replaces its files atomically.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pandas as pd
+
+TABLES = ("runs", "metrics", "trials")
+METRIC_COLUMNS = ["run_id", "class", "condition", "model", "metric", "attribute", "value",
+                  "ci_low", "ci_high", "n"]
+
+
+def table_dir(store, table: str) -> Path:
+    return Path(store.root) / "tables" / "results" / table
+
+
+def write(store, table: str, run_id: str, frame: pd.DataFrame) -> Path:
+    if table not in TABLES:
+        raise ValueError(f"unknown result table {table!r}; expected one of {TABLES}")
+    path = table_dir(store, table) / f"{run_id}.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    frame.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+    return path
+
+
+def read(store, table: str, run_id: str | None = None) -> pd.DataFrame:
+    """One run's rows (or every run's) of a result table; empty if none were written."""
+    folder = table_dir(store, table)
+    files = [folder / f"{run_id}.parquet"] if run_id else sorted(folder.glob("*.parquet"))
+    frames = [pd.read_parquet(f) for f in files if f.exists()]
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def resolve_run(store, run: str) -> str:
+    """A run id from ``latest`` (the newest evaluated run) or a unique id prefix."""
+    runs = read(store, "runs")
+    if runs.empty:
+        raise ValueError(f"no evaluated runs in {store.root}; run `python -m training.run "
+                         f"--snapshot NAME` first")
+    if run == "latest":
+        return str(runs.sort_values("started")["run_id"].iloc[-1])
+    match = sorted({r for r in runs["run_id"] if str(r).startswith(run)})
+    if len(match) != 1:
+        raise ValueError(f"run {run!r} matches {len(match)} evaluated runs"
+                         + (f": {match[:5]}" if match else f"; known: {sorted(runs['run_id'])[-5:]}"))
+    return match[0]

@@ -1,0 +1,265 @@
+"""The run configuration: one set of dataclasses, the only place defaults live.
+
+    python -m training.run --snapshot v3 [--preset demo|paper] [--config run.toml] [--FLAG ...]
+
+Precedence: the preset's values, then a TOML file, then command-line flags. Flags are derived
+from the fields (``JointConfig.max_epochs`` is ``--joint.max-epochs``), so adding a field adds
+its flag and its TOML key, and nothing else has to change. The resolved configuration is saved
+with every model and fingerprints every stage (see ``training.stages``).
+
+A TOML file mirrors the sections::
+
+    classes = ["couch"]
+    [hbeonet]
+    max_epochs = 40
+    [joint]
+    variants = ["wordmean:cosine", "minilm:infonce"]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from training.object.hbeonet import HBEONetConfig
+
+CONDITIONS = ("full", "partial", "transfer")
+CONDITION_NAMES = {"full": "full-view", "partial": "partial-view", "transfer": "view-transfer"}
+ENCODERS = ("wordmean", "minilm")
+LOSSES = ("cosine", "infonce")
+FRONTAL = ("front", "front-side")      # view-transfer trains on these ...
+TRANSFER_TEST = ("side-rear",)         # ... and is tested on these (the paper's split)
+ARCHS = {
+    "small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(256,)),  # demo scale on a laptop
+    "paper": dict(conv_widths=(32, 64, 128, 256), fc_sizes=(512, 256)),
+}
+
+
+@dataclass
+class BEOConfig:
+    n_components: int = 300           # capped by the number of training objects - 1
+    max_iter: int = 300               # VBPCA coordinate-ascent sweeps
+
+
+@dataclass
+class ObjectNetConfig:
+    """HBEONet: which views it sees and its size; the rest is ``HBEONetConfig``."""
+    arch: str = "small"               # small | paper (see ARCHS)
+    max_views: int = 0                # views per object to train on; 0: every stored view
+    max_epochs: int = 25
+    patience: int = 5
+    batch_size: int = 64
+    lr: float = 1e-3
+
+    def hbeonet(self, seed: int) -> HBEONetConfig:
+        return replace(HBEONetConfig(), max_epochs=self.max_epochs, patience=self.patience,
+                       batch_size=self.batch_size, lr=self.lr, seed=seed, progress=True,
+                       **ARCHS[self.arch])
+
+
+@dataclass
+class JointConfig:
+    """The grounding model (paper section IV-C) and the switches compared in one run."""
+    hidden: int = 256
+    embed: int = 64
+    leaky_slope: float = 0.2
+    dropout: float = 0.1
+    lr: float = 1e-4                  # the paper's Adam learning rate
+    weight_decay: float = 0.0
+    batch_size: int = 32
+    max_epochs: int = 300
+    patience: int = 30                # epochs without a better dev loss before stopping
+    attr_weight: float = 1.0          # BCE weight, per modality, next to the embedding loss
+    temperature: float = 0.1          # InfoNCE
+    hard_negatives: bool = True       # InfoNCE batches pair each object with its nearest neighbour
+    views_per_object: int = 5         # partial-view / transfer: HBEONet vectors per training object
+    # Each variant is "<encoder>:<loss>"; the first is the paper's recipe.
+    variants: tuple[str, ...] = ("wordmean:cosine", "wordmean:infonce", "minilm:cosine",
+                                 "minilm:infonce")
+    word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
+
+
+@dataclass
+class MonolithicConfig:
+    """The baseline without the BEO subspace: a CNN from depth straight into the joint space."""
+    enabled: bool = True
+    max_epochs: int = 30
+    patience: int = 6
+    batch_size: int = 64
+    lr: float = 1e-3
+    encoder: str = "wordmean"         # which sentence encoder its language branch uses
+
+
+@dataclass
+class EvalConfig:
+    seed: int = 0                      # the retrieval trials (candidates, views)
+    views_per_object: int = 10         # depth images per test object; one drawn per trial
+    multiview: int = 5                 # views averaged per candidate by the multi-view switch
+    question_margin: float = 0.05      # ask a clarifying question when top-2 scores are this close
+
+
+@dataclass
+class RunConfig:
+    snapshot: str = ""
+    classes: tuple[str, ...] = ()      # empty: every class in the snapshot
+    conditions: tuple[str, ...] = CONDITIONS
+    seed: int = 0
+    beo: BEOConfig = field(default_factory=BEOConfig)
+    hbeonet: ObjectNetConfig = field(default_factory=ObjectNetConfig)
+    joint: JointConfig = field(default_factory=JointConfig)
+    monolithic: MonolithicConfig = field(default_factory=MonolithicConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def validate(self) -> "RunConfig":
+        bad = [c for c in self.conditions if c not in CONDITIONS]
+        if bad or not self.conditions:
+            raise ValueError(f"conditions must be a subset of {CONDITIONS}, got {self.conditions}")
+        if self.hbeonet.arch not in ARCHS:
+            raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.hbeonet.arch!r}")
+        for v in self.joint.variants:
+            enc, _, loss = v.partition(":")
+            if enc not in ENCODERS or loss not in LOSSES:
+                raise ValueError(f"joint variant {v!r} must be '<encoder>:<loss>' with encoder in "
+                                 f"{ENCODERS} and loss in {LOSSES}")
+        if not self.joint.variants:
+            raise ValueError("joint.variants is empty: nothing to train")
+        if self.monolithic.encoder not in ENCODERS:
+            raise ValueError(f"monolithic.encoder must be one of {ENCODERS}")
+        if self.joint.word_vectors and not Path(self.joint.word_vectors).is_file():
+            raise ValueError(f"joint.word_vectors: no such file {self.joint.word_vectors!r}")
+        return self
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The README's main job on 2 CPU cores (embedded default, ~100 objects per class).
+    "demo": {},
+    # The paper's scale: bigger HBEONet, longer training.
+    "paper": {"hbeonet": {"arch": "paper", "max_epochs": 60, "patience": 10},
+              "joint": {"max_epochs": 500, "patience": 40, "batch_size": 64},
+              "monolithic": {"max_epochs": 40, "patience": 8}},
+}
+
+
+# ----------------------------------------------------------------------- dicts, TOML, flags
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _hints(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """A TOML or JSON value as the field's type, with an error naming the field."""
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        inner = typing.get_args(hint)[0]
+        return tuple(_coerce(v, inner, where) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return None if value is None else _coerce(value, args[0], where)
+    if hint is bool:
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "false", "0", "no"):
+            return value.lower() in ("true", "1", "yes")
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint in (int, float, str):
+        try:
+            if hint is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return hint(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: expected {hint.__name__}, got {value!r}") from None
+    raise TypeError(f"{where}: unsupported field type {hint!r}")
+
+
+def update(cfg, values: dict, where: str = "config"):
+    """A copy of dataclass ``cfg`` with ``values`` (nested dicts for sections) applied."""
+    hints = _hints(type(cfg))
+    names = {f.name for f in fields(cfg)}
+    changes = {}
+    for key, value in values.items():
+        if key not in names:
+            raise ValueError(f"{where}: unknown key {key!r}; expected one of {sorted(names)}")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ValueError(f"{where}.{key}: expected a section (table), got {value!r}")
+            changes[key] = update(current, value, f"{where}.{key}")
+        else:
+            changes[key] = _coerce(value, hints[key], f"{where}.{key}")
+    return replace(cfg, **changes)
+
+
+def load_toml(path: str | Path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"--config: no such file {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+
+
+ALIASES = {"classes": ("--class",)}  # `--class couch` reads better than `--classes couch`
+
+
+def add_flags(parser: argparse.ArgumentParser, cfg=None, prefix: str = "") -> None:
+    """One flag per leaf field, named after it; defaults stay None so unset flags change nothing.
+
+    Lists are given comma-separated (``--conditions full,transfer``)."""
+    cfg = cfg if cfg is not None else RunConfig()
+    hints = _hints(type(cfg))
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            add_flags(parser, value, f"{name}.")
+            continue
+        flags = ("--" + name.replace("_", "-"), *ALIASES.get(name, ()))
+        flag = flags[0]
+        hint = hints[f.name]
+        shown = ",".join(value) if isinstance(value, tuple) else value
+        if hint is bool:
+            parser.add_argument(*flags, dest=name, default=None,
+                                type=lambda s, w=flag: _coerce(s, bool, w),
+                                metavar="{true,false}", help=f"(default {shown})")
+        else:
+            parser.add_argument(*flags, dest=name, default=None, metavar=f.name.upper(),
+                                help=f"(default {shown!r})")
+
+
+def flag_values(args: argparse.Namespace) -> dict:
+    """The flags given on the command line, as nested dicts for ``update``."""
+    out: dict = {}
+    for name, value in vars(args).items():
+        if value is None or name.startswith("_"):
+            continue
+        node = out
+        *sections, leaf = name.split(".")
+        for s in sections:
+            node = node.setdefault(s, {})
+        node[leaf] = value
+    return out
+
+
+def resolve(preset: str = "demo", toml: dict | None = None, flags: dict | None = None) -> RunConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    cfg = update(RunConfig(), PRESETS[preset], f"preset {preset}")
+    if toml:
+        cfg = update(cfg, toml, "--config")
+    if flags:
+        cfg = update(cfg, flags, "flag")
+    return cfg.validate()

@@ -1,0 +1,1 @@
+"""The language side: text encoders and the joint language-shape grounding model."""

@@ -1,0 +1,90 @@
+"""Stages of a training run, each stored under the fingerprint of what it was made from.
+
+``STORE/models/<snapshot>/<class>/<stage>-<fingerprint>/`` holds a finished stage's files and
+``stage.json`` (its inputs, configuration, code version and wall time). A stage is built in a
+hidden temporary folder and appears by one rename, so an interrupted run leaves nothing that
+looks finished; the next identical run reuses every finished stage and rebuilds only the rest.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from dataset.fingerprint import fingerprint
+
+
+@dataclass
+class Stage:
+    class_name: str
+    name: str
+    fingerprint: str
+    path: Path
+    reused: bool
+    seconds: float          # wall time of the build (of the original build when reused)
+    info: dict
+
+    def file(self, name: str) -> Path:
+        return self.path / name
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return pid != os.getpid()
+
+
+class StageStore:
+    """Finished stages of one snapshot's runs; `run` builds a stage or reuses it."""
+
+    def __init__(self, root: Path, log: Callable[[str], None] = print):
+        self.root = Path(root)
+        self.log = log
+
+    def run(self, class_name: str, name: str, inputs: dict[str, Any],
+            build: Callable[[Path], dict | None]) -> Stage:
+        """The stage for ``inputs`` (its fingerprint), built by ``build(folder)`` if missing.
+
+        ``build`` writes its files into the folder it is given and may return a JSON-able
+        summary (epochs, losses) that is stored in stage.json.
+        """
+        fp = fingerprint(inputs)
+        parent = self.root / class_name
+        final = parent / f"{name}-{fp}"
+        done = final / "stage.json"
+        if done.exists():
+            meta = json.loads(done.read_text())
+            self.log(f"[{class_name}] {name}: reused {final.name} (built in {meta['seconds']:.1f}s)")
+            return Stage(class_name, name, fp, final, True, meta["seconds"], meta.get("info") or {})
+        parent.mkdir(parents=True, exist_ok=True)
+        for stale in parent.glob(f".tmp-{name}-*"):
+            pid = stale.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and not _pid_alive(int(pid)):
+                shutil.rmtree(stale, ignore_errors=True)  # left by a killed run
+        tmp = parent / f".tmp-{name}-{fp}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        t = time.perf_counter()
+        try:
+            info = build(tmp) or {}
+            seconds = time.perf_counter() - t
+            (tmp / "stage.json").write_text(json.dumps(
+                {"class": class_name, "stage": name, "fingerprint": fp, "inputs": inputs,
+                 "seconds": seconds, "info": info}, indent=2, default=str))
+            try:
+                os.rename(tmp, final)
+            except OSError:  # another run finished the same stage first: same inputs, same result
+                shutil.rmtree(tmp, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.log(f"[{class_name}] {name}: trained in {seconds:.1f}s")
+        return Stage(class_name, name, fp, final, False, seconds, info)
