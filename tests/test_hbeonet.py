@@ -197,3 +197,22 @@ def test_early_stopping_restores_best(tmp_path):
     best, meta = load_model(ckpt, device="cpu")
     assert meta["epoch"] == hist["best_epoch"]
     np.testing.assert_array_equal(predict(best, dev), predict(model, dev))
+
+
+def test_fully_connected_units_cannot_all_die():
+    """A plain ReLU layer can go silent for an input, so distinct images get the same prediction
+    (the head's bias): it happened to a demo airplane net for 2/3 of the views. LeakyReLU keeps
+    every input's output distinct."""
+    cfg = HBEONetConfig(**SMALL)
+    net = HBEONet(cfg, 3).eval()
+    with torch.no_grad():
+        for layer in net.fc:
+            if isinstance(layer, torch.nn.Linear):
+                layer.bias.fill_(-1e3)  # every unit negative for every input
+        out = net(torch.from_numpy(preprocess_depth(shapes(4), cfg.image_size)))
+    assert len({tuple(np.round(o.numpy(), 6)) for o in out}) == 4
+    relu = HBEONet(HBEONetConfig(**{**SMALL, "fc_slope": 0.0}), 3).eval()
+    relu.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        out = relu(torch.from_numpy(preprocess_depth(shapes(4), cfg.image_size)))
+    assert len({tuple(np.round(o.numpy(), 6)) for o in out}) == 1  # the failure it prevents

@@ -42,6 +42,10 @@ class HBEONetConfig:
     conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # one conv-BN-ReLU-maxpool stage each
     fc_sizes: tuple[int, ...] = (512, 256)
     dropout: float = 0.2
+    # Slope of the fully connected layers' LeakyReLU; 0 is a plain ReLU. With a plain ReLU one
+    # demo airplane net lost its whole 256-unit layer for two thirds of the views, which then all
+    # got the same prediction (the head's bias); a small slope cannot die that way.
+    fc_slope: float = 0.01
     # optimisation
     lr: float = 1e-3
     weight_decay: float = 1e-5
@@ -93,7 +97,8 @@ class HBEONet(nn.Module):
         width *= (c.image_size // 2 ** len(c.conv_widths)) ** 2
         fc = []
         for f in c.fc_sizes:
-            fc += [nn.Linear(width, f), nn.ReLU(inplace=True), nn.Dropout(c.dropout)]
+            act = nn.LeakyReLU(c.fc_slope, inplace=True) if c.fc_slope else nn.ReLU(inplace=True)
+            fc += [nn.Linear(width, f), act, nn.Dropout(c.dropout)]
             width = f
         self.fc = nn.Sequential(*fc)
         self.coef_head = nn.Linear(width, self.n_outputs)
@@ -298,6 +303,7 @@ def load_model(path: str | os.PathLike, device: str = "auto") -> tuple[HBEONet, 
     known = {f.name for f in fields(HBEONetConfig)}
     cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()
            if k in known}
+    cfg.setdefault("fc_slope", 0.0)  # checkpoints from before the setting used a plain ReLU
     model = HBEONet(HBEONetConfig(**cfg), payload["n_outputs"])
     model.load_state_dict(payload["state_dict"])
     return model.to(resolve_device(device)).eval(), payload["meta"]
