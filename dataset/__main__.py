@@ -155,6 +155,29 @@ def _sql(args) -> int:
     return 0
 
 
+def _curator(args) -> int:
+    """`curator add NAME`: a curator with a password (prompted, or one line of stdin)."""
+    from dataset import accounts
+    store = open_store(args)
+    if args.action == "list":
+        print_table(accounts.list_curators(store))
+        return 0
+    if not args.name:
+        print("error: curator add needs a NAME", file=sys.stderr)
+        return 2
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+    else:
+        import getpass
+        password = getpass.getpass(f"password for curator {args.name}: ")
+        if getpass.getpass("repeat it: ") != password:
+            print("error: the two passwords differ; nothing stored", file=sys.stderr)
+            return 1
+    accounts.add_curator(store, args.name, password, replace=args.replace)
+    print(f"curator {args.name} {'has a new password' if args.replace else 'added'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dataset", description=__doc__)
     add_store_argument(p)
@@ -229,6 +252,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--n", type=int, default=24)
     s.add_argument("--out", default=None, help="PNG path (default STORE/gallery/CLASS.png)")
     s.set_defaults(func=_gallery)
+
+    s = sub.add_parser("curator", help="add a curator with a password (the app's curator sign-in)")
+    s.add_argument("action", choices=["add", "list"])
+    s.add_argument("name", nargs="?")
+    s.add_argument("--password-stdin", action="store_true",
+                   help="read the password from the first line of stdin instead of prompting")
+    s.add_argument("--replace", action="store_true", help="set a new password for an existing one")
+    s.set_defaults(func=_curator)
 
     s = sub.add_parser("sql", help="read-only SQL over the store and snapshots (v3.ratings)")
     s.add_argument("query")

@@ -24,24 +24,38 @@ def flagged_checks(store: Store, class_name: str | None = None) -> pd.DataFrame:
 def decide(store: Store, object_ids: list[str], status: str, curator: str,
            reason: str = "") -> int:
     """Record a curator's accept/reject; returns how many objects changed."""
+    with store.write() as con:
+        con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role) VALUES (?, 'curator')",
+                    [curator])
+        return decide_in(con, object_ids, status, curator, reason)
+
+
+def decide_in(con, object_ids: list[str], status: str, curator: str, reason: str = "") -> int:
+    """`decide` inside the caller's transaction (the app checks the curator's sign-in in it).
+
+    Every decision is appended to `curation_decisions` (who, when, from which status), so the
+    log keeps the whole history while `objects.status` holds the latest.
+    """
     if status not in ("accepted", "rejected", "pending"):
         raise ValueError(f"status must be accepted, rejected or pending, got {status!r}")
     if status == "rejected" and not reason.strip():
         raise ValueError("a rejection needs a reason (e.g. 'broken mesh', 'not a couch')")
     now = datetime.now(timezone.utc).replace(tzinfo=None)
-    with store.write() as con:
-        con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role) VALUES (?, 'curator')",
-                    [curator])
-        role = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
-                           [curator]).fetchone()[0]
-        if role != "curator":
-            raise PermissionError(f"{curator!r} is registered as {role}, not a curator")
-        missing = [o for o in object_ids if con.execute(
-            "SELECT 1 FROM objects WHERE object_id = ?", [o]).fetchone() is None]
-        if missing:
-            raise KeyError(f"unknown object ids: {missing[:5]}")
-        for oid in object_ids:
-            con.execute("UPDATE objects SET status = ?, status_reason = ?, status_by = ?, "
-                        "status_at = ? WHERE object_id = ?",
-                        [status, reason or f"{status} by curator", curator, now, oid])
-    return len(object_ids)
+    rows = con.execute("SELECT role FROM annotators WHERE annotator_id = ?", [curator]).fetchall()
+    role = rows[0][0] if rows else None  # fetchall: DuckDB refuses register() mid-result
+    if role != "curator":
+        raise PermissionError(f"{curator!r} is registered as {role}, not a curator")
+    ids = pd.DataFrame({"object_id": pd.unique(pd.Series(object_ids, dtype=object))})
+    con.register("decided_ids", ids)
+    missing = con.execute("SELECT object_id FROM decided_ids WHERE object_id NOT IN "
+                          "(SELECT object_id FROM objects) ORDER BY 1 LIMIT 5").fetchall()
+    if missing:
+        raise KeyError(f"unknown object ids: {[m[0] for m in missing]}")
+    text = reason.strip() or f"{status} by curator"
+    con.execute("INSERT INTO curation_decisions SELECT o.object_id, ?, o.status, ?, ?, ? "
+                "FROM objects o JOIN decided_ids USING (object_id)", [status, text, curator, now])
+    con.execute("UPDATE objects SET status = ?, status_reason = ?, status_by = ?, status_at = ? "
+                "WHERE object_id IN (SELECT object_id FROM decided_ids)",
+                [status, text, curator, now])
+    con.unregister("decided_ids")
+    return len(ids)

@@ -36,6 +36,8 @@ from dataset.store import ChecksumError, Store, sha256_bytes, sha256_file
 FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety test
 
 # Each frozen table and the query that reads it from the live store; `obj` is the accepted set.
+# Banned annotators' ratings and sentences stay in the store but are not frozen.
+NOT_BANNED = "annotator_id NOT IN (SELECT annotator_id FROM bans)"
 TABLE_QUERIES = {
     "objects": "SELECT object_id, class, source, source_path, mesh_checksum, "
                "CAST(params AS VARCHAR) AS params, CAST(true_scores AS VARCHAR) AS true_scores "
@@ -44,9 +46,10 @@ TABLE_QUERIES = {
               "ORDER BY object_id",
     "ratings": "SELECT r.response_id, r.object_id, r.annotator_id, r.attribute, r.value, "
                "r.submitted_at, r.batch FROM ratings r JOIN obj USING (object_id) "
-               "ORDER BY response_id, attribute",
+               f"WHERE r.{NOT_BANNED} ORDER BY response_id, attribute",
     "sentences": "SELECT t.response_id, t.object_id, t.annotator_id, t.text, t.submitted_at, "
-                 "t.batch FROM sentences t JOIN obj USING (object_id) ORDER BY response_id",
+                 f"t.batch FROM sentences t JOIN obj USING (object_id) WHERE t.{NOT_BANNED} "
+                 "ORDER BY response_id",
     "voxels": "SELECT v.object_id, v.mesh_checksum, v.resolution, v.blob, v.occupied, v.method "
               "FROM voxels v JOIN obj o USING (object_id) "
               "WHERE v.mesh_checksum = o.mesh_checksum ORDER BY object_id, resolution",
@@ -151,7 +154,8 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
             "note": note,
             "code_version": _code_version(),
             "rules": {"tie_rule": tie_rule, "tie_seed": seed, "binarize": "label = mean > 3",
-                      "status": "accepted", "class": class_name},
+                      "status": "accepted", "class": class_name,
+                      "annotators": "banned ones left out"},
             "counts": {
                 "objects_by_class": objs["class"].value_counts().sort_index().to_dict(),
                 "responses": int(len(tables["sentences"])),

@@ -154,6 +154,57 @@ CREATE TABLE IF NOT EXISTS object_stats (
     std       DOUBLE,
     PRIMARY KEY (object_id, attribute)
 );
+CREATE TABLE IF NOT EXISTS curator_credentials (
+    annotator_id  VARCHAR PRIMARY KEY,       -- a curator in `annotators`
+    algorithm     VARCHAR NOT NULL,          -- scrypt
+    salt          VARCHAR NOT NULL,          -- hex, 16 random bytes per password
+    password_hash VARCHAR NOT NULL,          -- hex hashlib.scrypt(password, salt, n, r, p, dklen)
+    n             INTEGER NOT NULL,
+    r             INTEGER NOT NULL,
+    p             INTEGER NOT NULL,
+    dklen         INTEGER NOT NULL,
+    created_at    TIMESTAMP NOT NULL,
+    updated_at    TIMESTAMP NOT NULL
+);
+CREATE TABLE IF NOT EXISTS bans (
+    annotator_id VARCHAR PRIMARY KEY,        -- their rows stay; snapshots made later leave them out
+    banned_by    VARCHAR NOT NULL,
+    banned_at    TIMESTAMP NOT NULL,
+    reason       VARCHAR NOT NULL
+);
+CREATE TABLE IF NOT EXISTS curation_decisions (
+    object_id       VARCHAR NOT NULL,        -- every decision, in order; objects.status is the last
+    status          VARCHAR NOT NULL,
+    previous_status VARCHAR,
+    reason          VARCHAR NOT NULL,
+    curator         VARCHAR NOT NULL,
+    decided_at      TIMESTAMP NOT NULL
+);
+CREATE TABLE IF NOT EXISTS response_times (
+    response_id  VARCHAR PRIMARY KEY,        -- time on task of one app submission
+    annotator_id VARCHAR NOT NULL,
+    object_id    VARCHAR NOT NULL,
+    shown_at     TIMESTAMP NOT NULL,
+    submitted_at TIMESTAMP NOT NULL,
+    seconds      DOUBLE NOT NULL
+);
+CREATE TABLE IF NOT EXISTS human_trials (
+    trial_id       VARCHAR PRIMARY KEY,      -- token issued when the trial was shown
+    participant_id VARCHAR NOT NULL,
+    snapshot       VARCHAR NOT NULL,
+    split          VARCHAR NOT NULL,         -- the pool the distractors came from
+    seed           INTEGER NOT NULL,
+    class          VARCHAR NOT NULL,
+    response_id    VARCHAR NOT NULL,         -- the description shown
+    candidates     VARCHAR[] NOT NULL,       -- object ids in the order shown
+    target_index   INTEGER NOT NULL,
+    target_object  VARCHAR NOT NULL,
+    chosen_index   INTEGER NOT NULL,
+    chosen_object  VARCHAR NOT NULL,
+    correct        BOOLEAN NOT NULL,
+    shown_at       TIMESTAMP NOT NULL,
+    answered_at    TIMESTAMP NOT NULL
+);
 """
 
 

@@ -1,0 +1,189 @@
+"""Who may do what: annotators by worker id, curators by password, and bans.
+
+Annotators sign in with a worker id, as on a crowd platform: no password, because the id is what
+the platform vouches for. Curators change what every later snapshot contains, so they sign in
+with a password that the store keeps only as a salted ``hashlib.scrypt`` hash together with its
+parameters (so stronger parameters can be adopted later without breaking old hashes). A failed
+curator sign-in says the same thing whether the name or the password was wrong, and costs the
+same scrypt either way, so neither the text nor the timing tells which.
+
+A ban keeps the annotator's rows in the store (nothing stored is lost) and makes snapshots
+created afterwards leave them out (``dataset.snapshot.TABLE_QUERIES``); a banned worker cannot
+submit new work.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import re
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import TYPE_CHECKING
+
+from dataset.store import Store
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{1,63}$")
+MIN_PASSWORD = 8
+MAX_PASSWORD = 1024
+# scrypt's recommended interactive parameters: 16 MiB and ~50 ms per attempt.
+SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
+SIGN_IN_REFUSED = "unknown curator name or wrong password"
+_DUMMY_SALT = bytes(16)
+
+
+class SignInError(PermissionError):
+    """A refused sign-in; the message never says which part was wrong."""
+
+
+@dataclass(frozen=True)
+class Principal:
+    """A signed-in person: who they are and the role they signed in with."""
+    annotator_id: str
+    role: str  # annotator | curator
+
+    @property
+    def is_curator(self) -> bool:
+        return self.role == "curator"
+
+
+def _now() -> datetime:
+    return datetime.now(timezone.utc).replace(tzinfo=None)
+
+
+def check_id(value: str, what: str = "worker id") -> str:
+    """The id stripped of surrounding blanks, or ValueError saying what an id looks like."""
+    text = (value or "").strip()
+    if not ID_RE.match(text):
+        raise ValueError(f"{what} {text!r} is not valid: use 2-64 letters, digits, '.', '_' or "
+                         f"'-', starting with a letter or digit (e.g. A1B2C3D4E5)")
+    return text
+
+
+def _hash(password: str, salt: bytes, n: int, r: int, p: int, dklen: int) -> bytes:
+    return hashlib.scrypt(password.encode("utf-8"), salt=salt, n=n, r=r, p=p, dklen=dklen,
+                          maxmem=64 * 2**20)
+
+
+def _check_password(password: str) -> None:
+    if not isinstance(password, str) or len(password) < MIN_PASSWORD:
+        raise ValueError(f"a curator password needs at least {MIN_PASSWORD} characters")
+    if len(password) > MAX_PASSWORD:
+        raise ValueError(f"a curator password has at most {MAX_PASSWORD} characters")
+
+
+def add_curator(store: Store, name: str, password: str, replace: bool = False) -> None:
+    """Register `name` as a curator with a password (or a new one with `replace`)."""
+    name = check_id(name, "curator name")
+    _check_password(password)
+    salt = os.urandom(16)
+    digest = _hash(password, salt, **SCRYPT)
+    now = _now()
+    with store.write() as con:
+        row = con.execute("SELECT role FROM annotators WHERE annotator_id = ?", [name]).fetchone()
+        if row is not None and row[0] != "curator":
+            raise ValueError(f"{name!r} is already an annotator's worker id; choose another "
+                             f"curator name")
+        has = con.execute("SELECT 1 FROM curator_credentials WHERE annotator_id = ?",
+                          [name]).fetchone()
+        if has and not replace:
+            raise ValueError(f"curator {name!r} already has a password (use --replace to set a "
+                             f"new one)")
+        if row is None:
+            con.execute("INSERT INTO annotators (annotator_id, role, note) VALUES (?, 'curator', "
+                        "'added with a password')", [name])
+        con.execute("DELETE FROM curator_credentials WHERE annotator_id = ?", [name])
+        con.execute("INSERT INTO curator_credentials VALUES (?, 'scrypt', ?, ?, ?, ?, ?, ?, ?, ?)",
+                    [name, salt.hex(), digest.hex(), SCRYPT["n"], SCRYPT["r"], SCRYPT["p"],
+                     SCRYPT["dklen"], now, now])
+
+
+def sign_in_curator(store: Store, name: str, password: str) -> Principal:
+    """A curator principal, or SignInError with the same message for every failure."""
+    name = (name or "").strip()
+    row = None
+    if ID_RE.match(name) and isinstance(password, str) and len(password) <= MAX_PASSWORD:
+        with store.read() as con:
+            row = con.execute(
+                "SELECT c.salt, c.password_hash, c.n, c.r, c.p, c.dklen FROM curator_credentials c "
+                "JOIN annotators a USING (annotator_id) "
+                "WHERE c.annotator_id = ? AND a.role = 'curator' AND c.algorithm = 'scrypt'",
+                [name]).fetchone()
+    if row is None:
+        _hash(str(password)[:MAX_PASSWORD], _DUMMY_SALT, **SCRYPT)  # same cost as a real check
+        raise SignInError(SIGN_IN_REFUSED)
+    salt, expected, n, r, p, dklen = row
+    if not hmac.compare_digest(_hash(password, bytes.fromhex(salt), n, r, p, dklen).hex(),
+                               expected):
+        raise SignInError(SIGN_IN_REFUSED)
+    return Principal(name, "curator")
+
+
+def sign_in_annotator(store: Store, worker_id: str) -> Principal:
+    """An annotator principal for a worker id, registering the id on first use.
+
+    A curator's name cannot be used as a worker id: it would let anyone submit in their name.
+    """
+    worker_id = check_id(worker_id)
+    with store.write() as con:
+        row = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
+                          [worker_id]).fetchone()
+        if row is not None and row[0] == "curator":
+            raise SignInError(f"{worker_id!r} is a curator: sign in with the curator password")
+        if row is None:
+            con.execute("INSERT INTO annotators (annotator_id, role, note) VALUES "
+                        "(?, 'annotator', 'signed in with a worker id')", [worker_id])
+    return Principal(worker_id, "annotator")
+
+
+def require_curator(con, principal: Principal | None) -> None:
+    """PermissionError unless `principal` signed in as a curator and still is one in the store.
+
+    `con` is an open store connection, so the check and the action share one transaction.
+    """
+    if principal is None or not principal.is_curator:
+        raise PermissionError("this needs a curator: sign in with a curator name and password")
+    row = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
+                      [principal.annotator_id]).fetchone()
+    if row is None or row[0] != "curator":
+        raise PermissionError(f"{principal.annotator_id!r} is no longer a curator")
+
+
+def is_banned(con, annotator_id: str) -> bool:
+    return con.execute("SELECT 1 FROM bans WHERE annotator_id = ?", [annotator_id]).fetchone() \
+        is not None
+
+
+def ban(store: Store, principal: Principal, annotator_id: str, reason: str) -> None:
+    """Ban an annotator: their rows stay, later snapshots and new submissions leave them out."""
+    reason = (reason or "").strip()
+    if not reason:
+        raise ValueError("a ban needs a reason (e.g. 'straight-lining', 'copied descriptions')")
+    with store.write() as con:
+        require_curator(con, principal)
+        row = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
+                          [annotator_id]).fetchone()
+        if row is None:
+            raise KeyError(f"unknown annotator {annotator_id!r}")
+        if row[0] == "curator":
+            raise ValueError(f"{annotator_id!r} is a curator; only annotators can be banned")
+        when = con.execute("SELECT banned_at FROM bans WHERE annotator_id = ?",
+                           [annotator_id]).fetchone()
+        if when is not None:
+            raise ValueError(f"{annotator_id!r} has been banned since {when[0]:%Y-%m-%d %H:%M}")
+        con.execute("INSERT INTO bans VALUES (?, ?, ?, ?)",
+                    [annotator_id, principal.annotator_id, _now(), reason])
+
+
+def list_bans(store: Store) -> "pd.DataFrame":
+    return store.df("SELECT * FROM bans ORDER BY banned_at")
+
+
+def list_curators(store: Store) -> "pd.DataFrame":
+    return store.df("SELECT a.annotator_id AS curator, a.created_at, "
+                    "c.annotator_id IS NOT NULL AS has_password, c.updated_at AS password_set_at "
+                    "FROM annotators a LEFT JOIN curator_credentials c USING (annotator_id) "
+                    "WHERE a.role = 'curator' ORDER BY 1")
