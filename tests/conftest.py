@@ -49,3 +49,40 @@ def tiny_demo(tmp_path_factory):
     store = Store(tmp_path_factory.mktemp("tiny-demo") / "store")
     result = build_demo(store, "tiny", LocalExecutor(2))
     return store, result
+
+
+APP_CURATOR, APP_PASSWORD, APP_VERSION = "alice", "correct-horse-battery", "app-v1"
+
+
+@pytest.fixture(scope="session")
+def app_template(tiny_demo, tmp_path_factory):
+    """The tiny demo copied, with a curator (APP_CURATOR/APP_PASSWORD) and snapshot APP_VERSION
+    whose test split holds three objects per class (the tiny preset has one, and a retrieval
+    trial needs three)."""
+    import shutil
+
+    from dataset import accounts, snapshot
+    from dataset.store import Store
+    src, _ = tiny_demo
+    root = tmp_path_factory.mktemp("app-template") / "store"
+    shutil.copytree(src.root, root)
+    store = Store(root)
+    with store.write() as con:
+        con.execute("UPDATE splits SET split = 'test' WHERE object_id IN (SELECT object_id FROM "
+                    "(SELECT object_id, row_number() OVER (PARTITION BY class ORDER BY object_id) "
+                    "AS k FROM objects) WHERE k <= 3)")
+    accounts.add_curator(store, APP_CURATOR, APP_PASSWORD)
+    snapshot.create(store, APP_VERSION, note="app tests")
+    return root
+
+
+@pytest.fixture
+def app_store(app_template, tmp_path, monkeypatch):
+    """A private copy of `app_template` as the app's store ($GBEO_STORE points at it)."""
+    import shutil
+
+    from app import services
+    root = tmp_path / "store"
+    shutil.copytree(app_template, root)
+    monkeypatch.setenv("GBEO_STORE", str(root))
+    return services.open_store(root)

@@ -1,0 +1,99 @@
+"""Curate (curators): filter objects by flag, score and class; accept or reject; snapshots."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import streamlit as st  # noqa: E402
+
+from app import services, ui  # noqa: E402
+from dataset.schema import class_names  # noqa: E402
+
+st.set_page_config(page_title="Curate", layout="wide")
+ui.sidebar()
+p = ui.require_curator()
+store = ui.store()
+st.title("Curate")
+
+flash = st.session_state.pop("curate_flash", None)
+if flash:
+    st.success(flash)
+
+c1, c2, c3, c4 = st.columns(4)
+classes = c1.multiselect("Class", class_names())
+statuses = c2.multiselect("Status", services.STATUSES)
+check = c3.selectbox("Check", ["(any check)", *services.check_names(store)])
+check = None if check == "(any check)" else check
+flag = c4.radio("Flag", services.FLAG_FILTERS, horizontal=True)
+min_score = max_score = None
+if check:
+    s1, s2 = st.columns(2)
+    if s1.checkbox("minimum score"):
+        min_score = s1.number_input("score ≥", value=0.0, format="%.4f")
+    if s2.checkbox("maximum score"):
+        max_score = s2.number_input("score ≤", value=1.0, format="%.4f")
+
+queue = services.curation_queue(store, classes, statuses, check, flag, min_score, max_score)
+st.caption(f"{len(queue)} objects match the filter")
+st.dataframe(queue, hide_index=True, height=240)
+
+if not queue.empty:
+    oid = st.selectbox("Object", queue["object_id"].tolist())
+    left, right = st.columns(2)
+    with left:
+        st.markdown("**Renders**")
+        ui.turntable(services.turntable(store, oid))
+    with right:
+        st.markdown("**Mesh**")
+        ui.mesh(store, oid, key=f"mesh-{oid}")
+    st.markdown("**Checks**")
+    st.dataframe(services.object_checks(store, oid), hide_index=True)
+
+    one, bulk = st.columns(2)
+    with one, st.form("decide_one"):
+        st.markdown(f"**Decide `{oid}`**")
+        status = st.radio("Decision", ["accepted", "rejected", "pending"], horizontal=True,
+                          key="one_status")
+        reason = st.text_input("Reason (required to reject)", key="one_reason")
+        go_one = st.form_submit_button("Record decision")
+    with bulk, st.form("decide_bulk"):
+        st.markdown(f"**Decide all {len(queue)} objects in the filter**")
+        b_status = st.radio("Decision", ["accepted", "rejected", "pending"], horizontal=True,
+                            key="bulk_status")
+        b_reason = st.text_input("Reason (required to reject)", key="bulk_reason")
+        sure = st.checkbox(f"yes, apply to all {len(queue)} objects", key="bulk_sure")
+        go_bulk = st.form_submit_button("Record for all")
+    try:
+        if go_one:
+            n = services.decide(store, p, [oid], status, reason)
+            st.session_state["curate_flash"] = f"{oid}: {status}"
+            st.rerun()
+        if go_bulk:
+            if not sure:
+                st.error("tick the confirmation to apply the decision to every object in the filter")
+            else:
+                n = services.decide(store, p, queue["object_id"].tolist(), b_status, b_reason)
+                st.session_state["curate_flash"] = f"{n} objects: {b_status}"
+                st.rerun()
+    except (ValueError, KeyError, PermissionError) as exc:
+        st.error(str(exc))
+
+st.subheader("Decision log")
+st.dataframe(services.decision_log(store), hide_index=True, height=200)
+
+st.subheader("Create a snapshot")
+with st.form("snapshot"):
+    versions = services.snapshot_versions(store)
+    st.caption(f"existing: {', '.join(versions) or 'none'}. Accepted objects only; banned "
+               f"annotators' work left out.")
+    version = st.text_input("Version", placeholder="v2")
+    note = st.text_input("Note", placeholder="after curation round 2")
+    tie = st.radio("Ties (mean rating exactly 3)", ["random", "drop"], horizontal=True)
+    if st.form_submit_button("Create snapshot"):
+        try:
+            with st.spinner("freezing the store…"):
+                m = services.create_snapshot(store, p, version, note, tie)
+            st.success(f"created {m['version']}: {m['counts']['objects_by_class']}, "
+                       f"{m['counts']['responses']} responses")
+        except Exception as exc:  # SnapshotError, ChecksumError, lock timeouts: all shown
+            st.error(f"{type(exc).__name__}: {exc}")

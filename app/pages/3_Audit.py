@@ -1,0 +1,75 @@
+"""Audit (curators): agreement, rating distributions, annotator quality, bans."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import altair as alt  # noqa: E402
+import streamlit as st  # noqa: E402
+
+from app import services, ui  # noqa: E402
+from dataset.schema import class_names  # noqa: E402
+
+st.set_page_config(page_title="Audit", layout="wide")
+ui.sidebar()
+p = ui.require_curator()
+store = ui.store()
+st.title("Audit")
+
+flash = st.session_state.pop("audit_flash", None)
+if flash:
+    st.success(flash)
+
+c1, c2 = st.columns(2)
+cls = c1.selectbox("Class", ["(all)", *class_names()])
+cls = None if cls == "(all)" else cls
+include_banned = c2.checkbox("include banned annotators' ratings")
+t = services.audit(store, p, cls, include_banned)
+
+st.subheader("Agreement")
+if t["agreement"].empty:
+    st.info("no ratings yet")
+else:
+    st.dataframe(t["agreement"], hide_index=True)
+
+st.subheader("Rating distributions")
+dist = t["distributions"]
+if not dist.empty:
+    chart = (alt.Chart(dist).mark_bar()
+             .encode(x=alt.X("value:O", title="rating"), y=alt.Y("count:Q", title="ratings"),
+                     tooltip=["class", "attribute", "value", "count"])
+             .properties(width=120, height=90)
+             .facet(column=alt.Column("attribute:N", title=None),
+                    row=alt.Row("class:N", title=None))
+             .resolve_scale(x="independent"))
+    st.altair_chart(chart)
+
+st.subheader("Annotators")
+q = t["annotators"]
+if q.empty:
+    st.info("no annotators with ratings yet")
+else:
+    only = st.checkbox("only flagged (straight-lining or too fast)")
+    shown = q[q["straight_lining"] | q["too_fast"]] if only else q
+    st.caption("loo_r / loo_mae: correlation and mean absolute difference with the mean of the "
+               "other annotators of the same object and attribute; straight_share: responses "
+               "with one value everywhere; too_fast: median time on task under "
+               "10 s.")
+    st.dataframe(shown, hide_index=True, height=260)
+
+    st.subheader("Ban an annotator")
+    st.caption("Their ratings and sentences stay in the store; snapshots created after the ban "
+               "leave them out, and they can no longer submit.")
+    candidates = q.loc[~q["banned"], "annotator_id"].tolist()
+    with st.form("ban"):
+        who = st.selectbox("Annotator", candidates, index=None)
+        reason = st.text_input("Reason")
+        if st.form_submit_button("Ban"):
+            try:
+                if who is None:
+                    raise ValueError("choose an annotator to ban")
+                services.ban(store, p, who, reason)
+                st.session_state["audit_flash"] = f"banned {who}"
+                st.rerun()
+            except (ValueError, KeyError, PermissionError) as exc:
+                st.error(str(exc))

@@ -1,0 +1,73 @@
+"""Human baseline: one description, three objects of its class; pick the one it describes."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import streamlit as st  # noqa: E402
+
+from app import services, ui  # noqa: E402
+from dataset.schema import class_names  # noqa: E402
+
+st.set_page_config(page_title="Human baseline", layout="wide")
+ui.sidebar()
+p = ui.require_signed_in()
+store = ui.store()
+st.title("Human retrieval baseline")
+
+versions = services.snapshot_versions(store)
+if not versions:
+    st.info("no snapshot yet: a curator creates one on the Curate page")
+    st.stop()
+c1, c2, c3 = st.columns(3)
+version = c1.selectbox("Snapshot", versions[::-1])
+cls = c2.selectbox("Class", class_names())
+split = c3.selectbox("Objects from split", services.BASELINE_SPLITS,
+                     help="test is the paper's protocol (the models' trials); 'all' is for "
+                          "stores with fewer than three test objects of a class")
+
+flash = st.session_state.pop("trial_flash", None)
+if flash:
+    st.success(flash)
+
+key = (version, cls, split)
+trial = st.session_state.get("trial")
+if trial is None or (trial.snapshot, trial.class_name, trial.split) != key:
+    try:
+        trial = services.next_trial(store, p, version, cls, split)
+    except ValueError as exc:
+        st.warning(str(exc))
+        st.stop()
+    st.session_state["trial"] = trial
+
+if trial is None:
+    st.info(f"You have answered every {cls} description of this snapshot and split. Thank you!")
+else:
+    st.write("Which of these three objects does this description describe?")
+    st.markdown(f"#### “{ui.plain(trial.text)}”")
+    cols = st.columns(3)
+    for i, (col, images) in enumerate(zip(cols, services.candidate_turntables(store, trial))):
+        with col:
+            ui.turntable(images, caption=f"Object {i + 1}", width=240)
+    labels = [f"Object {i + 1}" for i in range(len(trial.candidates))]
+    with st.form(f"pick-{trial.token}"):
+        choice = st.radio("Your answer", labels, index=None, horizontal=True,
+                          key=f"{trial.token}-choice")
+        submitted = st.form_submit_button("Submit answer", type="primary")
+    if submitted:
+        result = services.submit_trial(store, p, trial,
+                                       None if choice is None else labels.index(choice))
+        if result.stored or result.duplicate:
+            st.session_state["trial"] = None
+            st.session_state["trial_flash"] = "Answer recorded — here is the next one."
+            st.rerun()
+        st.error(result.error)
+
+st.subheader("Accuracy per class")
+table = services.baseline_table(store, version, split)
+if table.empty:
+    st.caption("no answers yet")
+else:
+    st.caption("human accuracy with its standard error (chance is 1/3), beside the best model's "
+               "top-1 accuracy on the same class where a run has published it")
+    st.dataframe(table, hide_index=True)

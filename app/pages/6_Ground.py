@@ -1,0 +1,84 @@
+"""Ground: a phrase against objects of the test split (or uploaded depth images), ranked."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import streamlit as st  # noqa: E402
+
+from app import services, ui  # noqa: E402
+
+st.set_page_config(page_title="Ground", layout="wide")
+ui.sidebar()
+p = ui.require_signed_in()
+store = ui.store()
+st.title("Ground a phrase")
+
+runs = services.grounding_runs(store)
+if runs is None:
+    st.info(services.NO_RUN)
+    st.stop()
+c1, c2 = st.columns(2)
+run_id = c1.selectbox("Run", runs["run_id"].tolist())
+run = runs[runs["run_id"] == run_id].iloc[0]
+cls = c2.selectbox("Class", services.run_classes(store, run_id))
+try:
+    grounder = services.cached_grounder(store, run_id, cls)
+except LookupError as exc:
+    st.info(str(exc))
+    st.stop()
+except Exception as exc:  # a run that cannot be loaded is reported, not a traceback
+    st.error(f"cannot load run {run_id} for {cls}: {type(exc).__name__}: {exc}")
+    st.stop()
+
+phrase = st.text_input("Phrase", placeholder="a long couch with no arms")
+source = st.radio("Candidates", ["objects from the test split", "uploaded depth images"],
+                  horizontal=True)
+names, depths, previews = [], [], []
+if source.startswith("objects"):
+    version = str(run.get("snapshot", ""))
+    try:
+        pool = services.split_objects(store, version, cls)
+    except Exception as exc:
+        st.error(f"snapshot {version!r} of run {run_id}: {exc}")
+        st.stop()
+    chosen = st.multiselect("Objects", pool, default=pool[:3])
+    view = st.number_input("view index", min_value=0, value=0, step=1)
+    for oid in chosen:
+        names.append(oid)
+        depths.append(services.object_depth(store, version, oid, int(view)))
+        previews.append(services.turntable(store, oid))
+else:
+    files = st.file_uploader("Depth images (.npy, one (H, W) float array each, background 0)",
+                             type=["npy"], accept_multiple_files=True)
+    for f in files or []:
+        try:
+            d = services.read_depth_upload(f.name, f.getvalue())
+        except ValueError as exc:
+            st.error(str(exc))
+            continue
+        names.append(f.name)
+        depths.append(d)
+        previews.append(None)
+
+if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
+    try:
+        result = grounder.rank(phrase.strip(), depths)
+    except ValueError as exc:  # the query API's QueryError: a bad image, mask or phrase
+        st.error(str(exc))
+        st.stop()
+    if result.question:
+        st.info(f"The model asks: {result.question}")
+    order = sorted(range(len(names)), key=lambda i: -float(result.scores[i]))
+    for rank, i in enumerate(order, 1):
+        c_img, c_txt = st.columns([1, 2])
+        with c_img:
+            if previews[i] is not None:
+                ui.turntable(previews[i], width=180)
+            else:
+                st.image(services.depth_preview(depths[i]), width=180)
+        with c_txt:
+            best = " — best match" if i == int(result.best) else ""
+            st.markdown(f"**{rank}. {names[i]}** score {float(result.scores[i]):.3f}{best}")
+            attrs = sorted(result.attributes[i].items(), key=lambda kv: -kv[1])
+            st.caption(", ".join(f"{a} {v:.2f}" for a, v in attrs))
