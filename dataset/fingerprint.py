@@ -26,17 +26,30 @@ def fingerprint(*parts: Any) -> str:
 
 
 @lru_cache(maxsize=None)
-def source_digest(package: str) -> str:
-    """Hash of a package's Python sources (paths and bytes): its code version.
+def source_digest(module: str) -> str:
+    """Hash of a module's source, or of every source file of a package: its code version.
 
     Unlike `git describe`, it is the same on every machine for the same code, needs no git,
     and changes with an uncommitted edit — so a stage trained by edited code is never reused.
     """
-    root = Path(import_module(package).__file__).resolve().parent
+    path = Path(import_module(module).__file__).resolve()
+    if path.name != "__init__.py":
+        return hashlib.sha256(path.read_bytes()).hexdigest()[:LENGTH]
+    root = path.parent
     h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    for file in sorted(root.rglob("*.py")):
+        h.update(str(file.relative_to(root)).encode() + b"\0" + file.read_bytes() + b"\0")
     return h.hexdigest()[:LENGTH]
+
+
+def code_fingerprint(functions: list, modules: list[str]) -> dict:
+    """The code a derived result depends on: the source of the functions that build it and of
+    the modules they call into (Hugging Face datasets hashes its transforms the same way).
+    Editing anything else — a report, a log line — leaves the result reusable."""
+    import inspect
+    return {"functions": {f.__qualname__: hashlib.sha256(inspect.getsource(f).encode())
+                          .hexdigest()[:LENGTH] for f in functions},
+            "modules": {m: source_digest(m) for m in modules}}
 
 
 def keyed_rng(seed: int, key: str) -> np.random.Generator:

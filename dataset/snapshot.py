@@ -58,6 +58,9 @@ TABLE_QUERIES = {
                "WHERE r.mesh_checksum = o.mesh_checksum ORDER BY object_id, kind",
     "views": "SELECT v.* FROM views v JOIN obj USING (object_id) "
              "ORDER BY object_id, view_index",
+    # The human retrieval baseline collected so far (the app's page), for the run's tables.
+    "human_trials": "SELECT h.* FROM human_trials h WHERE h.target_object IN "
+                    "(SELECT object_id FROM obj) ORDER BY trial_id",
 }
 BLOB_TABLES = ("voxels", "renders")
 

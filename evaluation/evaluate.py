@@ -81,8 +81,11 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log) -> None:
             ("partial-view", "all", None, None), ("view-transfer", "frontal", FRONTAL, TRANSFER_TEST)):
         if key not in nets:
             continue
-        te = data.views_of("test", test_labels)
-        tr = data.views_of("train", train_labels)
+        # The same fixed test images as retrieval; the database is what HBEONet trained on.
+        fixed = test_views(data.view_object, data.view_label, test, data.object_ids,
+                           cfg.eval.views_per_object, cfg.eval.seed, test_labels)
+        te = np.concatenate(list(fixed.values())) if fixed else np.zeros(0, np.int64)
+        tr = data.views_of("train", train_labels, cfg.hbeonet.max_views)
         if len(te) == 0 or len(tr) == 0:
             continue
         truth = data.view_object[te]
@@ -301,6 +304,13 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             text_emb, _ = mono.embed_texts(list(t["text"]))
             _record(out, trial_rows, cls, cond, "monolithic", cosine_scores(text_emb, cand),
                     t["target_index"].to_numpy())
+        if condition == "full" and "human_trials" in snap.tables:
+            human = snap.table("human_trials")
+            human = human[(human["class"] == cls) & (human["split"] == "test")]
+            if len(human):  # people see the whole object turn: the full-view condition
+                a = metrics.accuracy_with_ci(human["correct"].to_numpy(dtype=bool))
+                out.add(cls, cond.name, "human", "top1", a["value"], a["n"],
+                        (a["ci_low"], a["ci_high"]))
         if condition == "full":
             uses_minilm = any(v.startswith("minilm") for v in cfg.joint.variants)
             yardsticks(out, trial_rows, data, cond, vectors if uses_minilm else None)

@@ -167,3 +167,21 @@ def test_minilm_vectors_are_cached_per_text(tmp_path):
     b = again.encode(["a short couch", "a long couch"])
     assert again.encoded == 0 and again._model is None  # nothing encoded, model never loaded
     assert np.allclose(b, a[[1, 0]])
+
+
+def test_calibrated_noise_is_the_extra_dev_error():
+    from training.run import calibrated_noise
+    coeffs = np.zeros((4, 3), np.float32)
+    rows = np.array([0, 1, 2, 3])
+    train = GroundingData(["a"] * 4, rows, np.array([[1, 0, 2]] * 4, np.float32), rows, np.zeros((4, 6)))
+    dev = GroundingData(["a"] * 4, rows, np.array([[3, 0, 1]] * 4, np.float32), rows, np.zeros((4, 6)))
+    # dev error^2 (9, 0, 1) minus train error^2 (1, 0, 4), floored at 0
+    assert np.allclose(calibrated_noise(train, dev, coeffs), [np.sqrt(8), 0, 0])
+
+
+def test_input_noise_trains_and_changes_the_fit(data):
+    train, dev, _, vectors = data
+    quiet = _fit(train, dev, max_epochs=4)
+    noisy = GroundingModel(lr=1e-3, max_epochs=4, patience=100, progress=False, random_state=0)
+    noisy.fit(train, dev, input_noise=np.full(vectors.shape[1], 0.5, np.float32))
+    assert not np.allclose(quiet.embed_objects(vectors[:3])[0], noisy.embed_objects(vectors[:3])[0])

@@ -78,9 +78,11 @@ class JointConfig:
     temperature: float = 0.1          # InfoNCE
     hard_negatives: bool = True       # InfoNCE batches pair each object with its nearest neighbour
     views_per_object: int = 5         # partial-view / transfer: HBEONet vectors per training object
-    # Each variant is "<encoder>:<loss>"; the first is the paper's recipe.
+    # Each variant is "<encoder>:<loss>[:noise]"; the first is the paper's recipe. ":noise" adds
+    # Gaussian noise to HBEONet inputs while training, as large per coefficient as HBEONet's
+    # extra error on dev views over training views (partial-view and view-transfer only).
     variants: tuple[str, ...] = ("wordmean:cosine", "wordmean:infonce", "minilm:cosine",
-                                 "minilm:infonce")
+                                 "minilm:infonce", "wordmean:cosine:noise", "minilm:cosine:noise")
     word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
 
 
@@ -122,10 +124,7 @@ class RunConfig:
         if self.hbeonet.arch not in ARCHS:
             raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.hbeonet.arch!r}")
         for v in self.joint.variants:
-            enc, _, loss = v.partition(":")
-            if enc not in ENCODERS or loss not in LOSSES:
-                raise ValueError(f"joint variant {v!r} must be '<encoder>:<loss>' with encoder in "
-                                 f"{ENCODERS} and loss in {LOSSES}")
+            parse_variant(v)
         if not self.joint.variants:
             raise ValueError("joint.variants is empty: nothing to train")
         if self.monolithic.encoder not in ENCODERS:
@@ -135,9 +134,25 @@ class RunConfig:
         return self
 
 
+def parse_variant(variant: str) -> tuple[str, str, bool]:
+    """'minilm:infonce:noise' -> ('minilm', 'infonce', True)."""
+    parts = variant.split(":")
+    ok = (len(parts) in (2, 3) and parts[0] in ENCODERS and parts[1] in LOSSES
+          and (len(parts) == 2 or parts[2] == "noise"))
+    if not ok:
+        raise ValueError(f"joint variant {variant!r} must be '<encoder>:<loss>[:noise]' with "
+                         f"encoder in {ENCODERS} and loss in {LOSSES}")
+    return parts[0], parts[1], len(parts) == 3
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     # The README's main job on 2 CPU cores (embedded default, ~100 objects per class).
     "demo": {},
+    # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores: HBEONet on 10 of
+    # each training object's 20 views, bigger batches for the grounding model.
+    "benchmark": {"hbeonet": {"max_views": 10, "max_epochs": 20, "patience": 4},
+                  "joint": {"batch_size": 128, "max_epochs": 120, "patience": 12},
+                  "monolithic": {"max_epochs": 10, "patience": 3, "batch_size": 128}},
     # The paper's scale: bigger HBEONet, longer training.
     "paper": {"hbeonet": {"arch": "paper", "max_epochs": 60, "patience": 10},
               "joint": {"max_epochs": 500, "patience": 40, "batch_size": 64},

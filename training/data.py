@@ -39,11 +39,19 @@ class ClassData:
     def objects_in(self, split: str) -> np.ndarray:
         return np.flatnonzero(self.split == split)
 
-    def views_of(self, split: str, labels: tuple[str, ...] | None = None) -> np.ndarray:
+    def views_of(self, split: str, labels: tuple[str, ...] | None = None,
+                 per_object: int = 0) -> np.ndarray:
+        """View rows of a split's objects (of those labels); the first ``per_object`` of each
+        object when that is > 0 (stored views are in random order already)."""
         keep = np.isin(self.view_object, self.objects_in(split))
         if labels is not None:
             keep &= np.isin(self.view_label, labels)
-        return np.flatnonzero(keep)
+        rows = np.flatnonzero(keep)
+        if per_object > 0 and len(rows):
+            obj = self.view_object[rows]
+            first = np.searchsorted(obj, obj, side="left")  # rows are sorted by object
+            rows = rows[np.arange(len(rows)) - first < per_object]
+        return rows
 
 
     def sentences_in(self, split: str) -> pd.DataFrame:

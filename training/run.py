@@ -31,7 +31,8 @@ from datetime import datetime, timezone
 import numpy as np
 
 from dataset import snapshot as snapshots
-from dataset.fingerprint import fingerprint, keyed_rng, snapshot_identity, source_digest
+from dataset.fingerprint import (code_fingerprint, fingerprint, keyed_rng, snapshot_identity,
+                                 source_digest)
 from dataset.store import ChecksumError, Store, atomic_write_bytes
 from training import config as C
 from training.data import ClassData, load_class
@@ -64,8 +65,8 @@ def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
 def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
                       labels: tuple[str, ...] | None, out, desc: str) -> dict:
     from training.object.hbeonet import fit_hbeonet, predict, save_model
-    tr = _training_views(cfg, data, "train", labels)
-    dv = _training_views(cfg, data, "dev", labels)
+    tr = data.views_of("train", labels, cfg.hbeonet.max_views)
+    dv = data.views_of("dev", labels, cfg.hbeonet.max_views)
     if len(tr) == 0:
         raise ValueError(f"{data.class_name}: no training views for {desc}")
     if len(dv) == 0:
@@ -78,16 +79,6 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
     return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
             "best_epoch": int(history["best_epoch"]),
             "best_dev_loss": float(history["best_dev_loss"])}
-
-
-def _training_views(cfg: C.RunConfig, data: ClassData, split: str,
-                    labels: tuple[str, ...] | None) -> np.ndarray:
-    views = data.views_of(split, labels)
-    if cfg.hbeonet.max_views:
-        keep = np.concatenate([views[data.view_object[views] == o][:cfg.hbeonet.max_views]
-                               for o in np.unique(data.view_object[views])]) if len(views) else views
-        views = np.sort(keep)
-    return views
 
 
 def sampled_views(data: ClassData, split: str, labels: tuple[str, ...] | None, per_object: int,
@@ -125,12 +116,13 @@ def fit_joint_stage(cfg: C.RunConfig, data: ClassData, condition: str, variant: 
                     coeffs: np.ndarray, nets: dict[str, Stage], sentence_vectors, out) -> dict:
     from training.language.joint import GroundingModel
     j = cfg.joint
-    encoder, _, loss = variant.partition(":")
+    encoder, loss, noisy = C.parse_variant(variant)
     per = j.views_per_object
     train = grounding_data(data, "train", *object_inputs(condition, data, "train", coeffs, nets,
                                                           per, cfg.seed))
     dev = grounding_data(data, "dev", *object_inputs(condition, data, "dev", coeffs, nets, per,
                                                       cfg.seed + 1))
+    noise = calibrated_noise(train, dev, coeffs) if noisy and condition != "full" else None
     model = GroundingModel(
         encoder=encoder, loss=loss, hidden=j.hidden, embed=j.embed, leaky_slope=j.leaky_slope,
         dropout=j.dropout, lr=j.lr, weight_decay=j.weight_decay, batch_size=j.batch_size,
@@ -138,13 +130,25 @@ def fit_joint_stage(cfg: C.RunConfig, data: ClassData, condition: str, variant: 
         temperature=j.temperature, hard_negatives=j.hard_negatives, word_vectors=j.word_vectors,
         random_state=cfg.seed, desc=f"[{data.class_name}] joint {condition} {variant}")
     model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
-              sentence_vectors=sentence_vectors)
+              sentence_vectors=sentence_vectors, input_noise=noise)
     model.save(out / "model.pt", {"class": data.class_name, "condition": condition,
                                   "variant": variant})
     h = model.history_
     return {"train_sentences": len(train.texts), "train_inputs": int(len(train.inputs)),
             "epochs": len(h["train_loss"]), "best_epoch": int(h["best_epoch"]),
             "best_dev_loss": float(h["best_dev_loss"])}
+
+
+def calibrated_noise(train, dev, coeffs: np.ndarray) -> np.ndarray:
+    """Per coefficient: how much worse HBEONet is on dev views than on training views.
+
+    The grounding model learns from HBEONet's predictions for *training* views, which are
+    closer to the truth than its predictions for new views will be; noise of the size of the
+    difference (measured on dev, never on test) shows it the error it will meet.
+    """
+    def err_var(d):
+        return ((d.inputs - coeffs[d.input_object]) ** 2).mean(axis=0)
+    return np.sqrt(np.maximum(err_var(dev) - err_var(train), 0.0)).astype(np.float32)
 
 
 def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, ...] | None,
@@ -154,7 +158,7 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
     m, hb = cfg.monolithic, cfg.hbeonet.hbeonet(cfg.seed)
 
     def split_data(split):
-        views = _training_views(cfg, data, split, labels)
+        views = data.views_of(split, labels, cfg.hbeonet.max_views)
         images = preprocess_depth(data.depth[views], hb.image_size, hb.margin, hb.depth_scale)
         return grounding_data(data, split, images, data.view_object[views])
 
@@ -173,19 +177,34 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
             "best_epoch": int(h["best_epoch"]), "best_dev_loss": float(h["best_dev_loss"])}
 
 
+# What each stage's result depends on, for its fingerprint: the functions that build it here
+# and the modules they call into.
+STAGE_CODE = {
+    "beo": ([fit_beo, transform_in_batches], ["training.object.vbpca"]),
+    "hbeonet": ([fit_hbeonet_stage],
+                ["training.object.hbeonet", "training.object.preprocess"]),
+    "joint": ([fit_joint_stage, object_inputs, sampled_views, grounding_data, calibrated_noise],
+              ["training.language"]),
+    "mono": ([fit_monolithic_stage, grounding_data],
+             ["training.language", "training.object.hbeonet", "training.object.preprocess"]),
+}
+
+
 # ----------------------------------------------------------------------------- the run
 
 def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
                 sentence_vectors) -> dict[str, Stage]:
     """Every stage of one class, in order; returns them by name."""
     cls = data.class_name
-    base = {"snapshot": snapshot_identity(snap.manifest), "class": cls, "seed": cfg.seed,
-            "code": source_digest("training")}
+    base = {"snapshot": snapshot_identity(snap.manifest), "class": cls, "seed": cfg.seed}
+    code = {name: code_fingerprint(fns, ["training.data", *mods]) for name, (fns, mods) in
+            STAGE_CODE.items()}
     out: dict[str, Stage] = {}
-    out["beo"] = stages.run(cls, "beo", {**base, "beo": asdict(cfg.beo)},
+    out["beo"] = stages.run(cls, "beo", {**base, "code": code["beo"], "beo": asdict(cfg.beo)},
                             lambda d: fit_beo(cfg, data, d))
     coeffs = np.load(out["beo"].file("coefficients.npy"))
-    hb = {**base, "beo": out["beo"].fingerprint, "hbeonet": asdict(cfg.hbeonet)}
+    hb = {**base, "code": code["hbeonet"], "beo": out["beo"].fingerprint,
+          "hbeonet": asdict(cfg.hbeonet)}
     nets: dict[str, Stage] = {}
     if "partial" in cfg.conditions or cfg.monolithic.enabled:
         nets["all"] = out["hbeonet"] = stages.run(
@@ -203,12 +222,14 @@ def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
         for variant in cfg.joint.variants:
             name = f"joint-{condition}-{variant.replace(':', '-')}"
             out[name] = stages.run(
-                cls, name, {**base, "upstream": upstream.fingerprint, "joint": joint,
+                cls, name, {**base, "code": code["joint"], "upstream": upstream.fingerprint,
+                            "joint": joint,
                             "condition": condition, "variant": variant},
                 lambda d, c=condition, v=variant: fit_joint_stage(cfg, data, c, v, coeffs, nets,
                                                                   sentence_vectors, d))
     if cfg.monolithic.enabled:
-        mono = {**base, "monolithic": asdict(cfg.monolithic), "hbeonet": asdict(cfg.hbeonet),
+        mono = {**base, "code": code["mono"], "monolithic": asdict(cfg.monolithic),
+                "hbeonet": asdict(cfg.hbeonet),
                 "joint": {k: joint[k] for k in ("hidden", "embed", "leaky_slope", "dropout",
                                                 "attr_weight", "word_vectors")}}
         wanted = [("all", None)] if {"full", "partial"} & set(cfg.conditions) else []

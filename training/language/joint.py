@@ -184,13 +184,15 @@ class GroundingModel:
     def fit(self, train: GroundingData, dev: GroundingData | None = None,
             vocabulary_texts: list[str] | None = None,
             sentence_vectors: SentenceVectors | None = None,
-            log: Callable[[str], None] | None = None) -> "GroundingModel":
+            log: Callable[[str], None] | None = None,
+            input_noise: np.ndarray | None = None) -> "GroundingModel":
         """Train on ``train``; keep the weights of the best dev-loss epoch (last if no dev).
 
         ``vocabulary_texts`` (default: the training texts) are the sentences whose tokens get
         an embedding row: pass every sentence of the snapshot so that dev and test words keep
         their initial vectors rather than collapsing to UNK. ``sentence_vectors`` is the MiniLM
-        cache (encoder='minilm').
+        cache (encoder='minilm'). ``input_noise`` (per input dimension, vector inputs only) is
+        the standard deviation of Gaussian noise added to object inputs in training batches.
         """
         self._check_params()
         saved_threads = torch.get_num_threads()
@@ -201,6 +203,8 @@ class GroundingModel:
         if threads > 0:
             torch.set_num_threads(threads)
         try:
+            self.input_noise_ = None if input_noise is None else \
+                torch.as_tensor(np.asarray(input_noise, dtype=np.float32))
             return self._fit(train, dev, vocabulary_texts, sentence_vectors, log or (lambda _: None))
         finally:
             torch.set_num_threads(saved_threads)
@@ -236,7 +240,7 @@ class GroundingModel:
             self.module_.train()
             total, count = 0.0, 0
             for batch in self._batches(tr, rng):
-                loss = self._loss(tr, batch)
+                loss = self._loss(tr, batch, noisy=True)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -293,10 +297,16 @@ class GroundingModel:
                 continue
             yield data.sample_texts(objs, rng), data.sample_inputs(objs, rng), None
 
-    def _loss(self, data: "_Prepared", batch) -> torch.Tensor:
+    def _objects(self, data: "_Prepared", rows, noisy: bool):
+        x = data.inputs[rows]
+        if noisy and getattr(self, "input_noise_", None) is not None:
+            x = x + torch.randn_like(x) * self.input_noise_
+        return self.module_["object"](x)
+
+    def _loss(self, data: "_Prepared", batch, noisy: bool = False) -> torch.Tensor:
         sent, pos, neg = batch
         text_emb, text_attr = self.module_["text"](data.text_in[sent])
-        obj_emb, obj_attr = self.module_["object"](data.inputs[pos])
+        obj_emb, obj_attr = self._objects(data, pos, noisy)
         labels = data.labels[data.input_object[pos]]
         attr = _masked_bce(text_attr, data.labels[data.text_object[sent]]) + \
             _masked_bce(obj_attr, labels)
@@ -307,7 +317,7 @@ class GroundingModel:
                 text_neg = text_emb[other]
                 neg_emb = neg_emb[other]
             else:
-                neg_emb, _ = self.module_["object"](data.inputs[neg])
+                neg_emb, _ = self._objects(data, neg, noisy)
                 text_neg = text_emb
             emb = torch.cat([text_emb, text_neg])
             target = torch.cat([torch.ones(len(text_emb)), -torch.ones(len(text_neg))])
