@@ -158,8 +158,9 @@ def compare_table(a: pd.DataFrame, b: pd.DataFrame, run_a: str, run_b: str) -> p
     def top1(m):
         m = m[m["metric"] == "top1"]
         return m.set_index(["class", "condition", "model"])["value"] * 100
-    both = pd.concat({run_a[:8]: top1(a), run_b[:8]: top1(b)}, axis=1).dropna(how="all")
-    both["difference"] = both.iloc[:, 1] - both.iloc[:, 0]
+    names = (f"A {run_a[:8]}", f"B {run_b[:8]}")
+    both = pd.concat({names[0]: top1(a), names[1]: top1(b)}, axis=1).dropna(how="all")
+    both["B - A"] = both[names[1]] - both[names[0]]
     return both.round(1).reset_index()
 
 

@@ -149,3 +149,26 @@ def test_snapshot_without_voxels_is_refused_clearly(tmp_path):
     proc = run_cli("training.run", "--snapshot", "v1", store=store)
     assert proc.returncode == 1 and "no car objects with both voxels and depth views" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_report_with_figures_and_comparison(trained):
+    from evaluation.report import write_report
+    store, _, _, manifest, _, _ = trained
+    rid = manifest["run_id"]
+    path = write_report(store, rid, compare=rid[:8])
+    text = path.read_text()
+    assert "Retrieval among three" in text and "| joint:wordmean:cosine" in text
+    assert f"Compared with run {rid}" in text and "Examples: couch" in text
+    for png in ("retrieval.png", "attributes.png", "examples_couch.png"):
+        assert (path.parent / png).stat().st_size > 5000, png
+    proc = run_cli("evaluation", "report", "--run", "latest", "--no-examples", store=store)
+    assert proc.returncode == 0, proc.stderr
+    assert "paper's Table II" in proc.stdout and "paper's Table I" in proc.stdout
+
+
+def test_views_per_object_cap(tiny_demo):
+    store, _ = tiny_demo
+    data = load_class(snapshot.load("demo-v1", store), "couch")
+    rows = data.views_of("train", None, 3)
+    counts = np.bincount(data.view_object[rows])
+    assert set(counts[data.objects_in("train")]) == {3} and counts[data.objects_in("test")].sum() == 0
