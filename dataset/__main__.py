@@ -30,11 +30,14 @@ def _import_amt(args) -> int:
 def _snapshot(args) -> int:
     store = open_store(args)
     if args.action == "list":
-        from dataset.catalog import list_versions
+        from dataset.catalog import scan_versions
+        manifests, broken = scan_versions(store)
         cols = ["version", "parent", "created_at", "objects", "responses", "tie_rule", "note"]
-        print_rows(cols, [(m["version"], m["parent"], m["created_at"],
+        print_rows(cols, [(m["version"], m.get("parent"), m["created_at"],
                            sum(m["counts"]["objects_by_class"].values()), m["counts"]["responses"],
-                           m["rules"]["tie_rule"], m["note"]) for m in list_versions(store)])
+                           m["rules"]["tie_rule"], m.get("note", "")) for m in manifests])
+        for b in broken:
+            print(f"warning: {b}", file=sys.stderr)
         return 0
     from dataset import snapshot
     if args.action == "create":

@@ -85,25 +85,31 @@ def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
 
 def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,
           object_ids: list[str] | None) -> list[tuple[str, str, str]]:
+    """(object, mesh checksum, mesh blob) of objects lacking a current output.
+
+    An output whose blob file is gone counts as lacking: reading a corrupt blob moves it aside
+    (`Store.get_blob`), so rerunning the job is how a corrupt grid or render is repaired.
+    """
     if kind == "voxels":
         from dataset.geometry.voxelize import VOXEL_METHOD
-        done = ("SELECT 1 FROM voxels x WHERE x.object_id = o.object_id AND "
-                f"x.mesh_checksum = o.mesh_checksum AND x.method = '{VOXEL_METHOD}' "
-                "AND x.resolution = ?")
+        out = ("LEFT JOIN voxels x ON x.object_id = o.object_id AND "
+               f"x.mesh_checksum = o.mesh_checksum AND x.method = '{VOXEL_METHOD}' "
+               "AND x.resolution = ?")
     else:
-        done = ("SELECT 1 FROM renders x WHERE x.object_id = o.object_id AND "
-                f"x.mesh_checksum = o.mesh_checksum AND x.kind = '{kind}' AND x.config_hash = ?")
-    where = ["o.mesh_checksum IS NOT NULL", "o.status <> 'rejected'", f"NOT EXISTS ({done})"]
+        out = ("LEFT JOIN renders x ON x.object_id = o.object_id AND "
+               f"x.mesh_checksum = o.mesh_checksum AND x.kind = '{kind}' AND x.config_hash = ?")
+    where = ["o.mesh_checksum IS NOT NULL", "o.status <> 'rejected'"]
     params: list = [config_hash]
     if class_name:
         where.append("o.class = ?")
         params.append(class_name)
-    rows = store.df(f"SELECT o.object_id, o.mesh_checksum, m.blob FROM objects o JOIN meshes m "
-                    f"ON m.checksum = o.mesh_checksum WHERE {' AND '.join(where)} "
-                    f"ORDER BY o.object_id", params)
+    rows = store.df(f"SELECT o.object_id, o.mesh_checksum, m.blob, x.blob AS out_blob "
+                    f"FROM objects o JOIN meshes m ON m.checksum = o.mesh_checksum {out} "
+                    f"WHERE {' AND '.join(where)} ORDER BY o.object_id", params)
     if object_ids is not None:
         rows = rows[rows["object_id"].isin(set(object_ids))]
-    return list(rows.itertuples(index=False, name=None))
+    return [(oid, checksum, blob) for oid, checksum, blob, done in rows.itertuples(index=False)
+            if not isinstance(done, str) or not store.blob_path(done).exists()]
 
 
 def _insert(con, table: str, rows: list[dict], replace_objects: bool = False) -> None:

@@ -13,6 +13,7 @@ after annotation, even though its command lives with the other store commands.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -28,12 +29,14 @@ import pandas as pd
 
 from annotation.agreement import agreement_table, object_stats
 from annotation.binarize import TIE_RULES, binarize
-from dataset.catalog import MANIFEST, SnapshotError, check_version_name, list_versions
+from dataset.catalog import (MANIFEST, SnapshotError, check_new_version_name, check_version_name,
+                             list_versions, read_manifest, version_folders)
 from dataset.schema import attribute_order
 from dataset.splits import assign_missing
 from dataset.store import ChecksumError, Store, sha256_bytes, sha256_file
 
-FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety test
+FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety tests
+FAULT_SLEEP_PUBLISHED_ENV = "GBEO_FAULT_SLEEP_AFTER_RENAME"  # between folder rename and table row
 
 # Each frozen table and the query that reads it from the live store; `obj` is the accepted set.
 TABLE_QUERIES = {
@@ -98,14 +101,13 @@ def _pid_alive(pid: int) -> bool:
 def create(store: Store, version: str, note: str = "", tie_rule: str = "random", seed: int = 0,
            parent: str | None = None, class_name: str | None = None) -> dict:
     """Freeze the accepted part of the store as `version`; returns the manifest."""
-    check_version_name(version)
+    check_new_version_name(version, version_folders(store))
     if tie_rule not in TIE_RULES:
         raise SnapshotError(f"--tie-rule must be one of {TIE_RULES}, got {tie_rule!r}")
     final = store.snapshots_dir / version
     existing = {m["version"] for m in list_versions(store)}
     if final.exists() or version in existing:
-        raise SnapshotError(f"snapshot {version!r} already exists in {store.snapshots_dir}; "
-                            f"versions are immutable — choose a new name")
+        raise _exists(store, version)
     if parent is None and existing:
         parent = list_versions(store)[-1]["version"]
     elif parent is not None and parent not in existing:
@@ -163,15 +165,42 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, default=str))
         _fsync_dir(tmp)
-        os.rename(tmp, final)  # the atomic step: before it nothing is visible, after it all is
-        _fsync_dir(store.snapshots_dir)
+        _publish(store, tmp, final, manifest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    with store.write() as con:
-        con.execute("INSERT OR REPLACE INTO snapshots VALUES (?, ?, ?, ?)",
-                    [version, parent, manifest["created_at"], json.dumps(manifest, default=str)])
     return manifest
+
+
+def _exists(store: Store, version: str) -> SnapshotError:
+    return SnapshotError(f"snapshot {version!r} already exists in {store.snapshots_dir}; "
+                         f"versions are immutable — choose a new name")
+
+
+def _publish(store: Store, tmp: Path, final: Path, manifest: dict) -> None:
+    """Rename the finished folder into place and record it, under the store's write lock.
+
+    The lock makes concurrent creates take turns, so the names are checked again here, where
+    they cannot change underneath: a loser sees the winner's version and says so. A kill after
+    the rename but before the commit leaves a complete version without its row; the store
+    records it on the next open (`Store.ensure_schema`).
+    """
+    version = manifest["version"]
+    with store.write() as con:
+        check_new_version_name(version, version_folders(store))
+        try:
+            os.rename(tmp, final)  # the atomic step: before it nothing is visible, after it all is
+        except OSError as exc:
+            if exc.errno in (errno.ENOTEMPTY, errno.EEXIST) or final.exists():
+                raise _exists(store, version) from None
+            raise
+        _fsync_dir(store.snapshots_dir)
+        fault_sleep = float(os.environ.get(FAULT_SLEEP_PUBLISHED_ENV, "0") or 0)
+        if fault_sleep:
+            time.sleep(fault_sleep)
+        con.execute("INSERT OR REPLACE INTO snapshots VALUES (?, ?, ?, ?)",
+                    [version, manifest["parent"], manifest["created_at"],
+                     json.dumps(manifest, default=str)])
 
 
 def _fsync_dir(path: Path) -> None:
@@ -218,8 +247,19 @@ class Snapshot:
     def tables(self) -> list[str]:
         return sorted(f.removesuffix(".parquet") for f in self.manifest["files"])
 
-    def blob(self, digest: str) -> bytes:
-        return self.store.get_blob(digest, verify=True)
+    def blob(self, digest: str, object_id: str | None = None, what: str = "blob",
+             rerun: str | None = None) -> bytes:
+        """A referenced blob, verified against its digest. A corrupt or missing one stops the
+        reader with the digest, the object and `rerun`, the job that makes the blob again."""
+        try:
+            return self.store.get_blob(digest, verify=True)
+        except (ChecksumError, FileNotFoundError) as exc:
+            state = "is corrupt" if isinstance(exc, ChecksumError) else "is missing"
+            hint = (f"re-run `{rerun}` (it recomputes missing and corrupt outputs), then load "
+                    f"the snapshot again" if rerun else "restore the store's blobs")
+            raise ChecksumError(f"snapshot {self.version}: {what} {digest} of object "
+                                f"{object_id or '?'} {state} ({self.store.blob_path(digest)}); "
+                                f"{hint}", digest=digest) from None
 
     def voxels(self, object_ids: list[str] | None = None,
                resolution: int | None = None) -> tuple[list[str], np.ndarray]:
@@ -236,7 +276,9 @@ class Snapshot:
         if missing:
             raise SnapshotError(f"snapshot {self.version}: no {resolution}³ voxels for "
                                 f"{len(missing)} objects, e.g. {missing[0]}")
-        grids = np.stack([unpack_voxels(self.blob(t.at[o, "blob"]), resolution) for o in ids]) \
+        rerun = f"python -m dataset voxelize --resolution {resolution}"
+        grids = np.stack([unpack_voxels(self.blob(t.at[o, "blob"], o, "voxel grid", rerun),
+                                        resolution) for o in ids]) \
             if ids else np.zeros((0,) + (resolution,) * 3, bool)
         return ids, grids
 
@@ -245,10 +287,11 @@ class Snapshot:
         from dataset.codec import load_npz
         t = self._renders_by_object()
         try:
-            blob = t.loc[(object_id, "depth"), "blob"]
+            row = t.loc[(object_id, "depth")]
         except KeyError:
             raise SnapshotError(f"snapshot {self.version}: no depth views for {object_id}") from None
-        out = load_npz(self.blob(blob))
+        rerun = f"python -m dataset render --views {row['n_views']} --size {row['width']}"
+        out = load_npz(self.blob(row["blob"], object_id, "depth-view blob", rerun))
         out["depth"] = out["depth"].astype(np.float32)
         return out
 
@@ -269,11 +312,14 @@ def load(version: str, store: Store | None = None) -> Snapshot:
     store = store or Store()
     check_version_name(version)
     path = store.snapshots_dir / version
-    if not (path / MANIFEST).exists():
+    if not path.is_dir():
         have = [m["version"] for m in list_versions(store)]
         raise SnapshotError(f"snapshot {version!r} not found in {store.snapshots_dir}; "
                             f"available: {have or 'none'}")
-    manifest = json.loads((path / MANIFEST).read_text())
+    try:
+        manifest = read_manifest(path)
+    except SnapshotError as exc:
+        raise SnapshotError(f"snapshot {version!r} is broken: {exc}") from None
     for file, meta in manifest["files"].items():
         f = path / file
         if not f.exists():

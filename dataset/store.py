@@ -12,6 +12,7 @@ lock, telling the user why it is waiting, instead of crashing.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import sys
 import tempfile
@@ -28,6 +29,7 @@ if TYPE_CHECKING:  # pandas costs ~0.5 s to import; commands that print SQL rows
 STORE_ENV = "GBEO_STORE"
 DEFAULT_STORE = "store"
 DB_FILE = "store.duckdb"
+MANIFEST = "manifest.json"  # of each snapshot folder; dataset.catalog reads and checks it
 
 SCHEMA_SQL = """
 CREATE TABLE IF NOT EXISTS objects (
@@ -260,9 +262,34 @@ class Store:
         con = self._connect(read_only=False)
         try:
             con.execute(SCHEMA_SQL)
+            self._record_published_snapshots(con)
         finally:
             con.close()
         self._initialized = True
+
+    def _record_published_snapshots(self, con: duckdb.DuckDBPyConnection) -> None:
+        """Give every published snapshot folder its `snapshots` row, if it lacks one.
+
+        A snapshot is published by renaming its folder into place and then recorded in the
+        table; a writer killed between the two left a version that loads but is not in the
+        table. The folder is the truth (it is complete and verified by hash), so the row is
+        recovered from its manifest on the next open. Unreadable manifests are left alone here:
+        `dataset.catalog` reports them by name.
+        """
+        if not self.snapshots_dir.is_dir():
+            return
+        recorded = {v for (v,) in con.execute("SELECT version FROM snapshots").fetchall()}
+        for folder in sorted(self.snapshots_dir.iterdir()):
+            if folder.name.startswith(".") or folder.name in recorded:
+                continue
+            try:
+                m = json.loads((folder / MANIFEST).read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(m, dict) and m.get("version") == folder.name \
+                    and isinstance(m.get("created_at"), str):
+                con.execute("INSERT OR IGNORE INTO snapshots VALUES (?, ?, ?, ?)",
+                            [folder.name, m.get("parent"), m["created_at"], json.dumps(m)])
 
     @contextmanager
     def write(self) -> Iterator[duckdb.DuckDBPyConnection]:
@@ -308,15 +335,29 @@ class Store:
         return digest
 
     def get_blob(self, digest: str, verify: bool = False) -> bytes:
+        """The bytes of a blob; with `verify`, checked against the digest that names them.
+
+        A blob that fails the check is moved aside (`<digest>.corrupt`): its bytes are garbage,
+        and with the file gone the job that made it (`voxelize`, `render`) makes it again.
+        """
         path = self.blob_path(digest)
         try:
             data = path.read_bytes()
         except FileNotFoundError:
             raise FileNotFoundError(f"blob {digest} is missing from {self.blobs_dir}") from None
         if verify and sha256_bytes(data) != digest:
-            raise ChecksumError(f"blob {path} is corrupt: its SHA-256 is not {digest}")
+            try:
+                os.replace(path, path.with_name(f"{digest}.corrupt"))
+            except OSError:
+                pass  # a read-only store: the error below still says what is wrong
+            raise ChecksumError(f"blob {digest} is corrupt ({path}: its SHA-256 no longer "
+                                f"matches its name)", digest=digest)
         return data
 
 
 class ChecksumError(RuntimeError):
     """Stored bytes no longer match the hash recorded for them."""
+
+    def __init__(self, message: str, digest: str | None = None):
+        super().__init__(message)
+        self.digest = digest

@@ -1,6 +1,7 @@
 """Snapshots: immutable, atomic, verified on load; diff and list."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -122,3 +123,89 @@ def test_diff_list_and_parent(tmp_path, filled):
     assert '"added": 3' in out
     # snapshots are frozen: v1 still has car0 though the store rejected it
     assert "car0" in set(snapshot.load("v1", filled).table("objects")["object_id"])
+
+
+@pytest.mark.parametrize("name", ["store", "memory", "main", "temp", "system", "results",
+                                  "STORE", "Results"])
+def test_catalog_names_are_refused_at_create(filled, name):
+    with pytest.raises(snapshot.SnapshotError, match="reserved"):
+        snapshot.create(filled, name)
+    assert snapshot.list_versions(filled) == []
+
+
+def test_name_differing_only_in_case_is_refused(filled):
+    snapshot.create(filled, "v1")
+    with pytest.raises(snapshot.SnapshotError, match="only in case"):
+        snapshot.create(filled, "V1")
+    proc = run_cli("dataset", "snapshot", "create", "V1", store=filled)
+    assert proc.returncode == 1 and "'v1'" in proc.stderr and "case" in proc.stderr
+    assert [m["version"] for m in snapshot.list_versions(filled)] == ["v1"]
+
+
+def test_corrupt_manifest_is_skipped_by_name_and_the_rest_works(filled):
+    snapshot.create(filled, "v1")
+    snapshot.create(filled, "v2")
+    bad = filled.snapshots_dir / "v1" / "manifest.json"
+    bad.write_text("")
+    proc = run_cli("dataset", "snapshot", "list", store=filled)
+    assert proc.returncode == 0
+    assert [ln.split()[0] for ln in proc.stdout.splitlines()[1:]] == ["v2"]
+    assert "'v1' is broken" in proc.stderr and str(bad) in proc.stderr
+    m = snapshot.create(filled, "v3")
+    assert m["parent"] == "v2"
+    proc = run_cli("dataset", "sql", "SELECT count(*) AS n FROM v3.ratings", store=filled)
+    assert proc.returncode == 0 and proc.stdout.split() == ["n", "360"], proc.stderr
+    assert len(snapshot.load("v2", filled).table("ratings")) == 360
+    with pytest.raises(snapshot.SnapshotError, match=f"'v1' is broken: {bad}"):
+        snapshot.load("v1", filled)
+    proc = run_cli("dataset", "snapshot", "show", "v1", store=filled)
+    assert proc.returncode == 1 and str(bad) in proc.stderr and "Traceback" not in proc.stderr
+    with pytest.raises(snapshot.SnapshotError, match="already exists"):
+        snapshot.create(filled, "v1")  # a broken version's name is still taken
+
+
+def test_manifest_pointing_outside_its_folder_is_broken(filled):
+    snapshot.create(filled, "v1")
+    path = filled.snapshots_dir / "v1" / "manifest.json"
+    path.write_text(path.read_text().replace('"labels.parquet"', '"../../../../etc/passwd.parquet"'))
+    assert snapshot.list_versions(filled) == []
+    with pytest.raises(snapshot.SnapshotError, match="not a plain .parquet file name"):
+        snapshot.load("v1", filled)
+
+
+def test_concurrent_creates_of_one_name_lose_cleanly(filled):
+    env = {**os.environ, "GBEO_STORE": str(filled.root), snapshot.FAULT_SLEEP_ENV: "0.3"}
+    procs = [subprocess.Popen([sys.executable, "-m", "dataset", "snapshot", "create", "same"],
+                              cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(3)]
+    results = [(p.wait(timeout=120), *p.communicate()) for p in procs]
+    codes = sorted(rc for rc, _, _ in results)
+    assert codes == [0, 1, 1], results
+    for rc, out, err in results:
+        if rc:
+            assert "already exists" in err and "Traceback" not in err and "OSError" not in err, err
+    assert [m["version"] for m in snapshot.list_versions(filled)] == ["same"]
+    assert not list(filled.snapshots_dir.glob(".tmp-*"))
+    assert snapshot.load("same", filled).version == "same"
+
+
+def test_kill_between_publish_and_row_is_recovered_on_open(filled):
+    env = {**os.environ, "GBEO_STORE": str(filled.root), snapshot.FAULT_SLEEP_PUBLISHED_ENV: "30"}
+    proc = subprocess.Popen([sys.executable, "-m", "dataset", "snapshot", "create", "v4"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while not (filled.snapshots_dir / "v4" / "manifest.json").exists():
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail(f"snapshot create never published: {proc.communicate()}")
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert [m["version"] for m in snapshot.list_versions(filled)] == ["v4"]  # it is published
+    reopened = Store(filled.root)
+    rows = reopened.df("SELECT version, parent, manifest FROM snapshots")
+    assert list(rows.version) == ["v4"]
+    assert json.loads(rows.manifest[0]) == snapshot.load("v4", reopened).manifest
+    out = run_cli("dataset", "sql", "SELECT version FROM snapshots", "--csv", store=filled,
+                  check=True).stdout
+    assert out.split() == ["version", "v4"]

@@ -88,3 +88,34 @@ def test_snapshot_without_voxels_is_refused_clearly(tmp_path):
     proc = run_cli("training.run", "--snapshot", "v1", store=store)
     assert proc.returncode == 1 and "no car objects with both voxels and depth views" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_corrupt_voxel_blob_stops_training_with_its_digest_and_a_fix(tiny_demo, tmp_path):
+    """A flipped byte in one grid: `error:` naming digest, object and the job that repairs it."""
+    import shutil
+
+    from conftest import run_cli
+    from dataset.store import Store
+    store = Store(tmp_path / "store")
+    shutil.copytree(tiny_demo[0].root, store.root)
+    snap = snapshot.load("demo-v1", store)
+    voxels = snap.table("voxels")
+    objects = snap.table("objects").set_index("object_id")["class"]
+    oid, digest = next((o, b) for o, b in zip(voxels.object_id, voxels.blob) if objects[o] == "car")
+    path = store.blob_path(digest)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    proc = run_cli("training.run", "--snapshot", "demo-v1", "--store", str(store.root),
+                   "--class", "car", "--max-epochs", "1")
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    err = proc.stderr.strip()
+    assert err.startswith("error: ") and digest in err and oid in err and "corrupt" in err
+    assert "python -m dataset voxelize --resolution 32" in err
+    # the hint is true: the job recomputes the grid, and the snapshot verifies again
+    fix = run_cli("dataset", "voxelize", "--resolution", "32", "--workers", "1", store=store,
+                  check=True)
+    assert "1 of 1 objects done" in fix.stdout
+    again = load_class(snapshot.load("demo-v1", store), "car")
+    assert oid in again.object_ids and store.get_blob(digest, verify=True)

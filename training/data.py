@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from dataset.snapshot import Snapshot
+from dataset.snapshot import Snapshot, SnapshotError
+from dataset.store import ChecksumError
 
 
 @dataclass
@@ -43,6 +44,15 @@ class ClassData:
 
 
 def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) -> ClassData:
+    """Every array of one class. Bad data (a corrupt or missing blob, a missing table) raises
+    ValueError with the snapshot's own message, which names the blob, object and fix."""
+    try:
+        return _load_class(snap, class_name, max_views)
+    except (ChecksumError, SnapshotError) as exc:
+        raise ValueError(str(exc)) from exc
+
+
+def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> ClassData:
     objects = snap.table("objects")
     objects = objects[objects["class"] == class_name]
     with_vox = set(snap.table("voxels")["object_id"])
