@@ -2,17 +2,29 @@
 
 Each command imports what it uses when it runs, so `sql` or `snapshot list` never load the mesh
 and rendering libraries (Open3D, trimesh), and `import-amt` works on a machine without them.
+
+Exit codes: 0 done; 1 error (nothing done, or a job's items failed); 2 refused (`--strict`, or
+SQL that would write); 3 imported, but some rows or files were refused (listed in the report);
+130 interrupted (Ctrl-C): what was committed is kept and rerunning the command resumes.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 
+import duckdb
+
+from dataset import progress
 from dataset.catalog import SnapshotError
-from dataset.cli_common import (add_executor_arguments, add_store_argument, open_store,
+from dataset.cli_common import (add_executor_arguments, add_store_argument, ctrl_c, open_store,
                                 print_rows, print_table)
 from dataset.store import ChecksumError, StoreLockedError
+
+EXIT_REFUSED = 2      # --strict refused everything, or SQL that would write
+EXIT_PARTIAL = 3      # imported, but some rows or files were refused
+EXIT_INTERRUPTED = 130
 
 
 def _import_amt(args) -> int:
@@ -242,7 +254,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupted(argv: list[str]) -> int:
+    """One message for Ctrl-C wherever it lands: what is kept, and how to go on."""
+    done = progress.finished()
+    print("\ninterrupted (Ctrl-C).", file=sys.stderr)
+    if done:
+        print("Finished and kept:", file=sys.stderr)
+        for line in done:
+            print(f"  {line}", file=sys.stderr)
+    else:
+        print("Nothing was finished yet.", file=sys.stderr)
+    print("Work in progress was rolled back; nothing is half-written. To resume, run the same "
+          "command again (finished work is skipped):", file=sys.stderr)
+    print("  " + shlex.join(["python", "-m", "dataset", *argv]), file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    progress.reset()
+    with ctrl_c() as interrupt:
+        try:
+            return _main(argv)
+        except BaseException as exc:
+            # After Ctrl-C, whatever surfaces (KeyboardInterrupt, DuckDB's "Query interrupted",
+            # a pool torn down mid-call) is the interruption, reported once.
+            if not (isinstance(exc, (KeyboardInterrupt, duckdb.InterruptException))
+                    or (progress.stop_requested() and isinstance(exc, Exception))):
+                raise
+            if interrupt is not None:
+                interrupt.handled()
+            return _interrupted(argv)
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "snapshot":
@@ -262,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except (SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
             KeyError, ValueError, PermissionError) as exc:
+        if progress.stop_requested():
+            raise
         print(f"error: {exc}", file=sys.stderr)
         return 1
 

@@ -11,9 +11,15 @@ import datetime as dt
 import decimal
 import json
 import math
+import os
+import signal
+import socket
 import sys
-from typing import TYPE_CHECKING, Any, Sequence
+import threading
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
+from dataset import progress
 from dataset.store import STORE_ENV, Store, default_store_path
 
 if TYPE_CHECKING:
@@ -93,3 +99,78 @@ def print_table(df: "pd.DataFrame", fmt: str = "table", floatfmt: str = "{:.4f}"
     """`print_rows` for a DataFrame (commands that computed one anyway)."""
     print_rows([str(c) for c in df.columns], list(df.itertuples(index=False, name=None)), fmt,
                floatfmt)
+
+
+class CtrlC:
+    """Ctrl-C as one KeyboardInterrupt that always reaches the command's handler, promptly.
+
+    Two things get in the way. Python drops an exception raised where it cannot propagate (an
+    at-fork hook while a pool starts its workers, a `__del__`), printing "Exception ignored" and
+    carrying on; and a DuckDB query runs in native code that never sees the interrupt. So a
+    watcher thread learns of each SIGINT through Python's wakeup fd, asks registered long calls
+    to stop (`dataset.progress.request_stop`), and repeats the signal every second until the
+    command says it has `handled()` it; dropped KeyboardInterrupts are not printed.
+    """
+
+    def __init__(self, repeat_every: float = 1.0):
+        self.repeat_every = repeat_every
+        self._handled = threading.Event()
+        self._read, self._write = socket.socketpair()
+        self._write.setblocking(False)
+
+    def install(self) -> None:
+        self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        self._previous_fd = signal.set_wakeup_fd(self._write.fileno(), warn_on_full_buffer=False)
+        self._previous_hook = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
+        threading.Thread(target=self._watch, daemon=True, name="ctrl-c").start()
+
+    def uninstall(self) -> None:
+        self._handled.set()
+        signal.signal(signal.SIGINT, self._previous)
+        signal.set_wakeup_fd(self._previous_fd)
+        sys.unraisablehook = self._previous_hook
+        self._write.close()  # ends the watcher
+
+    def _on_sigint(self, signum, frame) -> None:
+        if not self._handled.is_set():
+            raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable) -> None:
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            self._previous_hook(unraisable)
+
+    def _watch(self) -> None:
+        try:
+            while True:
+                data = self._read.recv(64)
+                if not data:
+                    return  # uninstalled
+                if signal.SIGINT in data:
+                    break
+        except OSError:
+            return
+        while not self._handled.is_set():
+            progress.request_stop()
+            if self._handled.wait(self.repeat_every):
+                break
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def handled(self) -> None:
+        """The command caught it: no more repeats, and a second Ctrl-C cannot cut the report."""
+        self._handled.set()
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextmanager
+def ctrl_c() -> Iterator[CtrlC | None]:
+    """`CtrlC` for the duration of a command (main thread only; elsewhere None)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield None
+        return
+    state = CtrlC()
+    state.install()
+    try:
+        yield state
+    finally:
+        state.uninstall()

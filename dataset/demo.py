@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dataset import jobs, snapshot
+from dataset import jobs, progress, snapshot
 from dataset.agreement import compute_and_store
 from dataset.amt_import import import_amt
 from dataset.executor import LocalExecutor
@@ -80,8 +80,10 @@ def _prepared(shape) -> dict:
 def _write_meshes(store: Store, outcomes, classes: dict[str, str], source: str) -> list:
     """Store prepared meshes in small transactions; returns the errors."""
     errors, batch = [], []
+    stored = 0
 
     def flush():
+        nonlocal stored
         if not batch:
             return
         now = datetime.now(timezone.utc).replace(tzinfo=None)
@@ -90,7 +92,9 @@ def _write_meshes(store: Store, outcomes, classes: dict[str, str], source: str) 
             for (oid, r), blob in zip(batch, blobs):
                 store_prepared(con, oid, classes[oid], source, f"{source}:{oid}", r, blob, now,
                                params=r["params"], true_scores=r["scores"])
+        stored += len(batch)
         batch.clear()
+        progress.record(f"{source} meshes", f"{stored} of {len(classes)} objects stored")
 
     for out in outcomes:
         if out.ok:
@@ -150,6 +154,7 @@ def simulate_crowd(store: Store, preset: DemoPreset) -> int:
             "batch"]))
         con.execute("INSERT OR IGNORE INTO sentences BY NAME SELECT * FROM new_sent")
         con.execute("INSERT OR IGNORE INTO ratings BY NAME SELECT * FROM new_rat")
+    progress.record("simulated annotations", f"{len(sentences)} responses stored")
     return len(sentences)
 
 
@@ -178,6 +183,7 @@ def build_demo(store: Store, preset: str | DemoPreset = "default", executor=None
     else:
         snapshot.create(store, version, note="embedded default (procedural demo)",
                         seed=p.seed)
+    progress.record("snapshot", f"{version} published")
     t["snapshot"] = time.perf_counter()
     steps = ["meshes", "annotations", "voxels", "renders", "turntables", "snapshot"]
     times, prev = {}, t["start"]

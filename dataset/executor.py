@@ -3,10 +3,20 @@
 Workers only compute; they never touch the store. Results stream back to the calling process,
 which writes them in small committed batches, so stopping a job (Ctrl-C, a crash, a killed node)
 loses only the items in flight, and a rerun skips what is already stored.
+
+Local workers never outlive the job: Ctrl-C is the parent's alone (workers ignore SIGINT), a
+stopped job kills its workers instead of waiting for them, and a worker whose parent dies (even
+by SIGKILL) is killed by the kernel (`PR_SET_PDEATHSIG` on Linux) or, failing that, exits
+within a second by noticing it has been re-parented.
 """
 from __future__ import annotations
 
+import ctypes
 import os
+import signal
+import sys
+import threading
+import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -48,6 +58,48 @@ def _set_worker_threads(n: int) -> None:
     """
     os.environ[THREADS_ENV] = str(max(1, n))
     _POOLS.limit(limits=max(1, n))
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _init_worker(threads: int, parent_pid: int) -> None:
+    """Pool worker set-up: its share of the cores, no Ctrl-C of its own, death with the parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent(parent_pid)
+    _set_worker_threads(threads)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass  # the watchdog below still ends us
+    if os.getppid() != parent_pid:  # the parent died before the kernel was told to tell us
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True,
+                     name="parent-watchdog").start()
+
+
+def _watch_parent(parent_pid: int, interval: float = 1.0) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(interval)
+    os._exit(1)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """End a pool now: drop queued items and kill the workers (their results would be lost)."""
+    kill = getattr(pool, "kill_workers", None)  # Python >= 3.14
+    if kill is not None:
+        kill()
+    else:
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            try:
+                proc.kill()
+            except (OSError, ValueError):
+                pass
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _call(fn: Callable, key: Any, arg: Any) -> Outcome:
@@ -106,14 +158,19 @@ class LocalExecutor:
                     bar.update()
                 return
             share = (os.cpu_count() or 1) // self.workers
-            with ProcessPoolExecutor(self.workers, initializer=_set_worker_threads,
-                                     initargs=(share,)) as pool:
-                submit = lambda key, arg: pool.submit(_call, fn, key, arg)  # noqa: E731
-                wait_some = lambda fs: wait(fs, return_when=FIRST_COMPLETED)[0]  # noqa: E731
+            pool = ProcessPoolExecutor(self.workers, initializer=_init_worker,
+                                       initargs=(share, os.getpid()))
+            submit = lambda key, arg: pool.submit(_call, fn, key, arg)  # noqa: E731
+            wait_some = lambda fs: wait(fs, return_when=FIRST_COMPLETED)[0]  # noqa: E731
+            try:
                 for _, future in _bounded(items, submit, wait_some, self.max_in_flight,
                                           cancel=lambda f: f.cancel()):
                     yield future.result()
                     bar.update()
+            except BaseException:  # Ctrl-C, an error, or the caller stopped iterating
+                _stop_pool(pool)
+                raise
+            pool.shutdown(wait=True)
 
 
 def _ray_call(fn: Callable, key: Any, arg: Any) -> Outcome:

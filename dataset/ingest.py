@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dataset import progress
 from dataset.curation import CurationConfig, class_outliers, run_checks, shape_features
 from dataset.executor import LocalExecutor
 from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
@@ -241,6 +242,7 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
                 report.replaced_proxy += outcome == "replaced_proxy"
                 report.flagged += _status_for(r["checks"])[0] == "pending"
         batch.clear()
+        progress.record("import meshes", f"{report.ingested} of {len(tasks)} files stored")
 
     items = ((t.object_id, t) for t in tasks)
     for out in executor.map(_ingest_one, items, total=len(tasks), desc="import meshes"):

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from dataset.codec import npz_bytes, pack_voxels, unpack_mesh
+from dataset import progress
 from dataset.executor import LocalExecutor, worker_threads
 from dataset.store import Store
 
@@ -137,6 +138,7 @@ def _run(store: Store, todo, make_arg, work, rows_for, executor, desc: str,
     batch: dict[str, list] = {}
     pending = 0
     last = time.monotonic()
+    progress.record(desc, f"0 of {len(todo)} objects stored")
 
     def flush():
         nonlocal pending, last
@@ -149,6 +151,7 @@ def _run(store: Store, todo, make_arg, work, rows_for, executor, desc: str,
             stats["done"] += pending
             batch.clear()
             pending = 0
+            progress.record(desc, f"{stats['done']} of {len(todo)} objects stored")
 
     for out in executor.map(work, items, total=len(todo), desc=desc):
         if out.ok:

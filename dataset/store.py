@@ -301,7 +301,10 @@ class Store:
             try:
                 yield con
             except BaseException:
-                con.execute("ROLLBACK")
+                try:
+                    con.execute("ROLLBACK")
+                except duckdb.Error:
+                    pass  # an interrupted statement may have aborted it already; closing ends it
                 raise
             con.execute("COMMIT")
         finally:
