@@ -154,18 +154,22 @@ def _gallery(args) -> int:
 
 
 def _sql(args) -> int:
-    import duckdb
-
     from dataset import sql
     store = open_store(args)
+    notes: list[str] = []
     try:
-        columns, rows = sql.query(store, args.query)
+        columns, rows = sql.query(store, args.query, notes)
     except sql.WriteRefused as exc:
         print(exc, file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     except duckdb.Error as exc:
+        if progress.stop_requested():
+            raise  # Ctrl-C cut the query short: main reports the interruption
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        for note in notes:
+            print(f"note: {note}", file=sys.stderr)
     print_rows(columns, rows, "csv" if args.csv else "json" if args.json else "table")
     return 0
 

@@ -110,6 +110,24 @@ def test_ctrl_c_stops_within_seconds_says_what_is_kept_and_resumes(tmp_path, nth
             {"airplane": 8, "car": 8, "couch": 8}
 
 
+def test_ctrl_c_during_a_query_exits_130(tmp_path):
+    store = Store(tmp_path / "store")
+    store.ensure_schema()
+    proc = subprocess.Popen([sys.executable, "-m", "dataset", "--store", str(store.root), "sql",
+                             "SELECT sum(hash(i)) FROM range(100000000000) t(i)"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    time.sleep(3)
+    assert proc.poll() is None, proc.communicate()
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("Ctrl-C did not stop the query")
+    assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err, err
+
+
 WATCHDOG = """
 import os, sys, time
 from dataset.executor import _watch_parent
