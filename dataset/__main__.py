@@ -34,9 +34,9 @@ def _import_amt(args) -> int:
         report = amt_import.import_amt(args.dir, store, strict=args.strict)
     except amt_import.ImportRefused as exc:
         print(exc.report.summary(), file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     print(report.summary())
-    return 0
+    return EXIT_PARTIAL if report.bad_rows else 0
 
 
 def _snapshot(args) -> int:
@@ -74,7 +74,7 @@ def _import_meshes(args) -> int:
                            executor=make_executor(args.executor, args.workers, args.ray_address),
                            up=args.up, front=args.front)
     print(report.summary())
-    return 0
+    return EXIT_PARTIAL if report.errors else 0
 
 
 def _curate(args) -> int:
@@ -144,7 +144,8 @@ def _build_amt_proxy(args) -> int:
     print(result["import"].summary())
     print(f"{result['proxies']} proxy meshes in {result['seconds']}s; "
           f"{len(result['errors'])} errors")
-    return _report_errors(result["errors"], limit=20)
+    return _report_errors(result["errors"], limit=20) or (
+        EXIT_PARTIAL if result["import"].bad_rows else 0)
 
 
 def _gallery(args) -> int:

@@ -5,17 +5,26 @@ Files are `<prefix>_<split>.csv` without a header, rows
 *response* (six ratings and one sentence) by the anonymous annotator `amt:anonymous`; the response
 id is a hash of the row's content and its occurrence number, which makes re-importing the same
 files a no-op. The whole import is one transaction: a failure leaves the store as it was.
+
+Files are read defensively: a UTF-8 byte-order mark is dropped, a row with bytes that are not
+UTF-8 is rejected at its line (the rest of the file is read), a quote that is opened and never
+properly closed is reported at the line where it opened and reading goes on at the next line
+(instead of swallowing the rest of the file into one description), exact repeats of a row are
+kept (independent workers do give identical answers) but counted per file, and every entry of
+the folder that is not imported is listed with the reason.
 """
 from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import re
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Iterator
 
 import pandas as pd
 
@@ -24,7 +33,8 @@ from dataset.store import Store, atomic_write_bytes
 
 AMT_ANNOTATOR = "amt:anonymous"
 SPLIT_ORDER = ("train", "dev", "test")
-FILE_RE = re.compile(r"^(?P<prefix>[A-Za-z0-9]+)_(?P<split>[A-Za-z0-9]+)\.csv$")
+FILE_RE = re.compile(r"^(?P<prefix>[A-Za-z0-9]+)_(?P<split>[A-Za-z0-9]+)\.csv$", re.IGNORECASE)
+_NOT_UTF8 = re.compile("[\udc80-\udcff]")  # undecodable bytes, as surrogateescape keeps them
 N_COLUMNS = 8
 EXPECTED_ROWS_PER_OBJECT = 10
 
@@ -49,6 +59,9 @@ class ImportReport:
     objects_by_class: dict[str, int] = field(default_factory=dict)
     rows_by_class: dict[str, int] = field(default_factory=dict)
     bad_rows: list[BadRow] = field(default_factory=list)
+    skipped_files: list[tuple[str, str]] = field(default_factory=list)  # name, why
+    duplicate_rows: dict[str, int] = field(default_factory=dict)  # file -> exact repeats kept
+    duplicated_distinct: int = 0  # distinct rows that occur more than once
     odd_row_counts: list[tuple[str, str, int]] = field(default_factory=list)  # class, id, rows
     strict_refused: bool = False
     seconds: float = 0.0
@@ -68,6 +81,14 @@ class ImportReport:
             lines += [f"  {b}" for b in self.bad_rows[:50]]
             if len(self.bad_rows) > 50:
                 lines.append(f"  … and {len(self.bad_rows) - 50} more (see the JSON report)")
+        if self.duplicate_rows:
+            lines.append(f"{sum(self.duplicate_rows.values())} rows repeat an earlier row exactly "
+                         f"({self.duplicated_distinct} distinct rows occur more than once; kept: "
+                         f"identical answers of different workers are real responses):")
+            lines += [f"  {f}: {n}" for f, n in sorted(self.duplicate_rows.items())]
+        if self.skipped_files:
+            lines.append(f"{len(self.skipped_files)} entries of the folder not imported:")
+            lines += [f"  {f}: {why}" for f, why in self.skipped_files]
         if self.odd_row_counts:
             lines.append(f"{len(self.odd_row_counts)} objects without exactly "
                          f"{EXPECTED_ROWS_PER_OBJECT} rows (imported):")
@@ -95,53 +116,101 @@ class _Row:
     text: str
 
 
+def _records(path: Path) -> Iterator[tuple[int, list[str] | None, str | None]]:
+    """(line, fields, None) for each CSV record of a file, or (line, None, reason) for a bad one.
+
+    `line` is where the record starts. A record whose quoting is broken (a quote that never
+    closes, or text after a closing quote) is reported at its first line and reading starts
+    over on the next line, so one stray quote costs one row, not the rest of the file.
+    """
+    text = path.read_bytes().decode("utf-8", errors="surrogateescape").removeprefix("\ufeff")
+    lines = list(io.StringIO(text, newline=""))  # splits at \n, \r\n and \r, as csv does
+    pos = 0  # lines consumed
+
+    def feed() -> Iterator[str]:
+        nonlocal pos
+        while pos < len(lines):
+            pos += 1
+            yield lines[pos - 1]
+
+    reader = csv.reader(feed(), strict=True)
+    while pos < len(lines):
+        start = pos + 1
+        try:
+            fields = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as exc:
+            if "unexpected end of data" in str(exc):
+                reason = (f"a quote opened on this line is never closed (it would swallow the "
+                          f"{len(lines) - start} lines after it into one description)")
+            elif pos > start:
+                reason = (f"a quote opened on this line is not closed properly ({exc}, "
+                          f"on line {pos})")
+            else:
+                reason = f"unreadable CSV ({exc})"
+            yield start, None, reason
+            pos = start  # start over on the line after the broken record
+            reader = csv.reader(feed(), strict=True)
+            continue
+        for number in range(start, pos + 1):
+            bad = _NOT_UTF8.search(lines[number - 1])
+            if bad:
+                byte = ord(bad.group()) - 0xDC00
+                yield number, None, (f"not UTF-8 (byte 0x{byte:02X} at column {bad.start() + 1}); "
+                                     f"save the file as UTF-8")
+                break
+        else:
+            yield start, fields, None
+
+
 def _parse_file(path: Path, cls: str, split: str, report: ImportReport) -> list[_Row]:
     rows = []
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        while True:
-            try:
-                fields = next(reader)
-            except StopIteration:
+    for line, fields, problem in _records(path):
+        report.rows_read += 1
+        if problem:
+            report.bad_rows.append(BadRow(path.name, line, problem))
+            continue
+        if len(fields) != N_COLUMNS:
+            report.bad_rows.append(BadRow(path.name, line,
+                f"expected {N_COLUMNS} columns (object_id, attr_1..attr_6, description), "
+                f"got {len(fields)}"))
+            continue
+        object_id = fields[0].strip()
+        if not object_id:
+            report.bad_rows.append(BadRow(path.name, line, "empty object_id"))
+            continue
+        ratings, problem = [], None
+        for i, raw in enumerate(fields[1:7], start=1):
+            raw = raw.strip()
+            if not re.fullmatch(r"[+-]?\d+", raw):
+                problem = f"attr_{i} = {raw!r} is not an integer rating 1-5"
                 break
-            except csv.Error as exc:
-                report.bad_rows.append(BadRow(path.name, reader.line_num, f"unreadable CSV: {exc}"))
-                continue
-            line = reader.line_num
-            report.rows_read += 1
-            if len(fields) != N_COLUMNS:
-                report.bad_rows.append(BadRow(path.name, line,
-                    f"expected {N_COLUMNS} columns (object_id, attr_1..attr_6, description), "
-                    f"got {len(fields)}"))
-                continue
-            object_id = fields[0].strip()
-            if not object_id:
-                report.bad_rows.append(BadRow(path.name, line, "empty object_id"))
-                continue
-            ratings, problem = [], None
-            for i, raw in enumerate(fields[1:7], start=1):
-                raw = raw.strip()
-                if not re.fullmatch(r"[+-]?\d+", raw):
-                    problem = f"attr_{i} = {raw!r} is not an integer rating 1-5"
-                    break
-                value = int(raw)
-                if not 1 <= value <= 5:
-                    problem = f"attr_{i} = {value} is outside the rating scale 1-5"
-                    break
-                ratings.append(value)
-            if problem:
-                report.bad_rows.append(BadRow(path.name, line, problem))
-                continue
-            text = fields[7].strip()
-            if not text:
-                report.bad_rows.append(BadRow(path.name, line, "empty description"))
-                continue
-            rows.append(_Row(path.name, line, cls, split, object_id, ratings, text))
+            value = int(raw)
+            if not 1 <= value <= 5:
+                problem = f"attr_{i} = {value} is outside the rating scale 1-5"
+                break
+            ratings.append(value)
+        if problem:
+            report.bad_rows.append(BadRow(path.name, line, problem))
+            continue
+        text = fields[7].strip()
+        if not text:
+            report.bad_rows.append(BadRow(path.name, line, "empty description"))
+            continue
+        rows.append(_Row(path.name, line, cls, split, object_id, ratings, text))
     return rows
 
 
 def _collect(directory: Path, report: ImportReport) -> list[_Row]:
-    files = sorted(p for p in directory.iterdir() if p.suffix == ".csv")
+    files = []
+    for p in sorted(directory.iterdir()):
+        if p.is_dir():
+            report.skipped_files.append((p.name, "a folder (import-amt does not look inside)"))
+        elif p.suffix.lower() != ".csv":
+            report.skipped_files.append((p.name, "not a .csv file"))
+        else:
+            files.append(p)
     if not files:
         raise FileNotFoundError(f"{directory}: no <prefix>_<split>.csv files found")
     schema = load_schema()
@@ -150,25 +219,37 @@ def _collect(directory: Path, report: ImportReport) -> list[_Row]:
     # Process train before dev before test so conflicts are reported against the earlier split.
     def order(p: Path):
         m = FILE_RE.match(p.name)
-        split = m["split"] if m else ""
+        split = m["split"].lower() if m else ""
         return (SPLIT_ORDER.index(split) if split in SPLIT_ORDER else 9, p.name)
     for path in sorted(files, key=order):
         m = FILE_RE.match(path.name)
-        if not m or m["split"] not in SPLIT_ORDER:
+        if not m or m["split"].lower() not in SPLIT_ORDER:
             report.bad_rows.append(BadRow(path.name, 0,
                 f"file name must be <prefix>_<split>.csv with split one of {SPLIT_ORDER}"))
             continue
-        cls = class_for_prefix(m["prefix"])
+        cls = class_for_prefix(m["prefix"].lower())
         report.files.append(path.name)
         if cls is None:
-            with open(path, newline="", encoding="utf-8") as f:
-                n = sum(1 for _ in csv.reader(f))
-            report.rows_read += n
-            report.bad_rows += [BadRow(path.name, i, f"unknown class prefix {m['prefix']!r}; "
-                                       f"expected one of {prefixes}") for i in range(1, n + 1)]
+            records = list(_records(path))
+            report.rows_read += len(records)
+            report.bad_rows += [BadRow(path.name, line, f"unknown class prefix {m['prefix']!r}; "
+                                       f"expected one of {prefixes}") for line, _, _ in records]
             continue
-        rows += _parse_file(path, cls.name, m["split"], report)
+        rows += _parse_file(path, cls.name, m["split"].lower(), report)
     return rows
+
+
+def _count_duplicates(rows: list[_Row], report: ImportReport) -> None:
+    """Rows identical to an earlier one (object, ratings, text): kept, and counted per file."""
+    seen: Counter = Counter()
+    dups: Counter = Counter()
+    for r in rows:
+        key = (r.cls, r.object_id, *r.ratings, r.text)
+        if seen[key]:
+            dups[r.file] += 1
+        seen[key] += 1
+    report.duplicate_rows = dict(sorted(dups.items()))
+    report.duplicated_distinct = sum(1 for n in seen.values() if n > 1)
 
 
 def _reject_conflicts(rows: list[_Row], existing: dict[str, tuple[str, str, str]],
@@ -216,6 +297,7 @@ def import_amt(directory: str | Path, store: Store, strict: bool = False) -> Imp
         "SELECT o.object_id, o.class, s.split, s.origin FROM objects o "
         "LEFT JOIN splits s USING (object_id)").itertuples(index=False)}
     rows = _reject_conflicts(rows, existing, report)
+    _count_duplicates(rows, report)
     report.bad_rows.sort(key=lambda b: (b.file, b.line))
     report.rows_valid = len(rows)
 

@@ -13,6 +13,7 @@ curator's decision on a mesh is kept when the same mesh is ingested again.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
@@ -111,8 +112,10 @@ def store_prepared(con, object_id: str, class_name: str, source: str, source_pat
                 "VALUES (?, ?, ?, ?, ?)", [prepared["checksum"], prepared["n_vertices"],
                                            prepared["n_faces"], blob,
                                            json.dumps(prepared["features"])])
-    row = con.execute("SELECT source, mesh_checksum, status, status_by FROM objects "
+    row = con.execute("SELECT source, mesh_checksum, status, status_by, class FROM objects "
                       "WHERE object_id = ?", [object_id]).fetchone()
+    if row is not None and row[4] != class_name:
+        raise ValueError(class_conflict(object_id, row[4], class_name))
     status, reason = _status_for(prepared["checks"])
     outcome = "new"
     if row is None:
@@ -124,7 +127,7 @@ def store_prepared(con, object_id: str, class_name: str, source: str, source_pat
                      json.dumps(true_scores) if true_scores is not None else None,
                      source_file_sha256])
     else:
-        old_source, old_checksum, old_status, old_by = row
+        old_source, old_checksum, old_status, old_by, _ = row
         if old_checksum == prepared["checksum"]:
             outcome = "unchanged"
         elif old_source == "proxy" and source != "proxy":
@@ -154,6 +157,11 @@ def store_prepared(con, object_id: str, class_name: str, source: str, source_pat
                       _finite(c["threshold"]), c["flagged"], c["reason"]]
                      for c in prepared["checks"]])
     return outcome
+
+
+def class_conflict(object_id: str, stored: str, new: str) -> str:
+    return (f"object {object_id!r} is already stored as a {stored}; refusing to attach a {new} "
+            f"mesh to it (check --class, or give the file another name)")
 
 
 def _finite(x) -> float | None:
@@ -196,7 +204,9 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
                   batch_size: int = 32) -> MeshImportReport:
     """Ingest every mesh under `root`. Loose files default to ShapeNet's axes (+Y up, -Z front)."""
     t0 = time.perf_counter()
-    root = Path(root)
+    # Absolute from here on: discovery yields paths under `root`, the loader checks each stays
+    # inside it, and stored source paths must not depend on the directory the import ran from.
+    root = Path(os.path.abspath(root))
     if not root.exists():
         raise FileNotFoundError(f"{root}: no such folder")
     if layout not in ("shapenet", "files"):
@@ -210,8 +220,14 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     store.ensure_schema()
     known = dict(store.df("SELECT source_path, source_file_sha256 FROM objects "
                           "WHERE source_file_sha256 IS NOT NULL").values)
+    stored_class = dict(store.df("SELECT object_id, class FROM objects").values)
     tasks, file_sha = [], {}
     for s in sources:
+        if stored_class.get(s.object_id, s.class_name) != s.class_name:
+            report.errors.append((str(s.path), class_conflict(s.object_id,
+                                                              stored_class[s.object_id],
+                                                              s.class_name)))
+            continue
         try:
             digest = sha256_file(s.path)
         except OSError as exc:

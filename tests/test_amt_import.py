@@ -176,3 +176,100 @@ def test_failure_mid_write_leaves_store_unchanged(tmp_path, monkeypatch):
     monkeypatch.setattr(Store, "write", real_write)
     for t in ("objects", "sentences", "ratings", "splits", "annotators"):
         assert store.df(f"SELECT count(*) FROM {t}").iloc[0, 0] == 0
+
+
+def test_cli_exit_code_says_rows_were_rejected(tmp_path):
+    d = tmp_path / "amt"
+    _write(d, "car_train.csv", GOOD + "carB,3,2,9,3,3,3,bad\n")
+    store = Store(tmp_path / "store")
+    proc = run_cli("dataset", "import-amt", str(d), store=store)
+    assert proc.returncode == 3, proc.stderr
+    assert "car_train.csv:11: attr_3 = 9" in proc.stdout and "new: 1 objects, 10 responses" in proc.stdout
+    clean = tmp_path / "clean"
+    _write(clean, "car_dev.csv", HEADER_FREE_ROW.format(oid="carC"))
+    assert run_cli("dataset", "import-amt", str(clean), store=store).returncode == 0
+
+
+def test_unterminated_quote_is_reported_where_it_opened(tmp_path):
+    d = tmp_path / "amt"
+    rows = [HEADER_FREE_ROW.format(oid=f"car{i}") for i in range(6)]
+    rows[2] = 'car2,3,2,1,3,3,3,"A sedan, red\n'  # the quote never closes
+    _write(d, "car_train.csv", "".join(rows))
+    store = Store(tmp_path / "store")
+    report = import_amt(d, store)
+    assert [(b.file, b.line) for b in report.bad_rows] == [("car_train.csv", 3)]
+    assert "never closed" in report.bad_rows[0].reason
+    texts = store.df("SELECT object_id, text FROM sentences ORDER BY 1")
+    assert list(texts.object_id) == ["car0", "car1", "car3", "car4", "car5"]
+    assert set(texts.text) == {"A small sedan."}  # nothing was swallowed into one description
+    with pytest.raises(ImportRefused, match="car_train.csv:3: a quote opened"):
+        import_amt(d, Store(tmp_path / "strict"), strict=True)
+
+
+def test_quote_closed_badly_costs_one_row(tmp_path):
+    d = tmp_path / "amt"
+    _write(d, "car_train.csv", 'car0,3,2,1,3,3,3,"open\n'
+                               'car1,3,2,1,3,3,3,"quoted, fine"\n'
+                               + HEADER_FREE_ROW.format(oid="car2"))
+    report = import_amt(d, Store(tmp_path / "store"))
+    assert [(b.line, "not closed properly" in b.reason) for b in report.bad_rows] == [(1, True)]
+    assert report.rows_valid == 2
+
+
+def test_byte_order_mark_is_stripped(tmp_path):
+    d = tmp_path / "amt"
+    d.mkdir()
+    (d / "car_train.csv").write_bytes("\ufeff".encode() + GOOD.encode())
+    store = Store(tmp_path / "store")
+    report = import_amt(d, store)
+    assert not report.bad_rows
+    assert list(store.df("SELECT object_id FROM objects").object_id) == ["carA"]
+
+
+def test_non_utf8_byte_is_reported_and_other_files_imported(tmp_path):
+    d = tmp_path / "amt"
+    d.mkdir()
+    (d / "car_train.csv").write_bytes(GOOD.encode() + b"carB,3,2,1,3,3,3,caf\xe9 racer\n"
+                                      + HEADER_FREE_ROW.format(oid="carC").encode())
+    _write(d, "couch_dev.csv", "c1,1,2,3,4,5,1,a sofa\n")
+    store = Store(tmp_path / "store")
+    report = import_amt(d, store)
+    assert [str(b) for b in report.bad_rows] == [
+        "car_train.csv:11: not UTF-8 (byte 0xE9 at column 21); save the file as UTF-8"]
+    assert sorted(store.df("SELECT object_id FROM objects").object_id) == ["c1", "carA", "carC"]
+    with pytest.raises(ImportRefused, match="car_train.csv:11: not UTF-8"):
+        import_amt(d, Store(tmp_path / "strict"), strict=True)
+    proc = run_cli("dataset", "import-amt", str(d), store=Store(tmp_path / "cli"))
+    assert proc.returncode == 3 and "Traceback" not in proc.stderr
+
+
+def test_exact_duplicates_are_kept_and_counted_per_file(tmp_path):
+    d = tmp_path / "amt"
+    _write(d, "car_train.csv", GOOD)  # ten identical rows: nine repeat the first
+    _write(d, "couch_dev.csv", "c1,1,2,3,4,5,1,a sofa\nc1,1,2,3,4,5,1,another sofa\n")
+    store = Store(tmp_path / "store")
+    report = import_amt(d, store)
+    assert report.duplicate_rows == {"car_train.csv": 9}
+    assert "9 rows repeat an earlier row exactly" in report.summary()
+    assert "car_train.csv: 9" in report.summary()
+    assert store.df("SELECT count(*) FROM sentences").iloc[0, 0] == 12
+
+
+def test_real_duplicates_are_reported(real_store):
+    _, report = real_store
+    assert sum(report.duplicate_rows.values()) == 477 and report.duplicated_distinct == 434
+    assert report.duplicate_rows["plane_train.csv"] == 334
+
+
+def test_upper_case_names_are_imported_and_other_entries_listed(tmp_path):
+    d = tmp_path / "amt"
+    _write(d, "CAR_TRAIN.CSV", GOOD)
+    _write(d, "notes.txt", "hello")
+    (d / "old").mkdir()
+    store = Store(tmp_path / "store")
+    report = import_amt(d, store)
+    assert report.files == ["CAR_TRAIN.CSV"] and not report.bad_rows
+    assert store.df("SELECT split FROM splits WHERE object_id = 'carA'").iloc[0, 0] == "train"
+    assert dict(report.skipped_files) == {"notes.txt": "not a .csv file",
+                                          "old": "a folder (import-amt does not look inside)"}
+    assert "notes.txt: not a .csv file" in report.summary()

@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import trimesh
 
-from conftest import AMT_DIR, FIXTURE_V2, require_shared, run_cli
+from conftest import AMT_DIR, FIXTURE_V2, REPO, require_shared, run_cli
 from dataset.amt_import import import_amt
 from dataset.executor import LocalExecutor
 from dataset.ingest import import_meshes
@@ -144,3 +146,75 @@ def test_curator_decisions(store, shapenet_tree):
     out = run_cli("dataset", "curate", "--accept", MODEL, "--curator", "alice", store=store,
                   check=True).stdout
     assert "accepted 1 objects as alice" in out
+
+
+@pytest.mark.parametrize("form", ["relative", "relative/", "./relative", ".", "..", "absolute",
+                                  "absolute/"])
+def test_every_form_of_the_import_root_works(store, tmp_path, form):
+    base = tmp_path / "work"
+    meshes = base / "my_meshes"
+    meshes.mkdir(parents=True)
+    trimesh.creation.box().export(meshes / "box.obj")
+    trimesh.creation.icosphere().export(meshes / "ball.obj")
+    cwd = {"relative": base, "relative/": base, "./relative": base, ".": meshes,
+           "..": meshes / "sub", "absolute": tmp_path, "absolute/": tmp_path}[form]
+    cwd.mkdir(exist_ok=True)
+    arg = {"relative": "my_meshes", "relative/": "my_meshes/", "./relative": "./my_meshes",
+           ".": ".", "..": "..", "absolute": str(meshes), "absolute/": f"{meshes}/"}[form]
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        report = import_meshes(store, arg, "files", class_name="couch", executor=ONE)
+    finally:
+        os.chdir(here)
+    assert report.errors == [] and report.ingested == 2, report.summary()
+    rows = store.df("SELECT object_id, source_path FROM objects ORDER BY 1")
+    assert list(rows.object_id) == ["ball", "box"]
+    assert list(rows.source_path) == [str(meshes / "ball.obj"), str(meshes / "box.obj")]
+    # the same files by another path form are recognised as unchanged
+    again = import_meshes(store, meshes, "files", class_name="couch", executor=ONE)
+    assert (again.unchanged, again.ingested) == (2, 0)
+
+
+def test_cli_relative_shapenet_root(store, shapenet_tree):
+    proc = subprocess.run([sys.executable, "-m", "dataset", "--store", str(store.root),
+                           "import-meshes", shapenet_tree.name, "--layout", "shapenet",
+                           "--workers", "1"], cwd=shapenet_tree.parent, capture_output=True,
+                          text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "1 ingested" in proc.stdout and "refused" not in proc.stdout
+
+
+def test_cli_exit_code_says_files_were_refused(store, tmp_path):
+    root = tmp_path / "meshes"
+    root.mkdir()
+    trimesh.creation.box().export(root / "good.obj")
+    (root / "empty.obj").write_bytes(b"")
+    proc = run_cli("dataset", "import-meshes", str(root), "--layout", "files", "--class", "couch",
+                   "--workers", "1", store=store)
+    assert proc.returncode == 3, proc.stderr
+    assert "1 files refused" in proc.stdout and "empty.obj" in proc.stdout
+    (root / "empty.obj").unlink()
+    ok = run_cli("dataset", "import-meshes", str(root), "--layout", "files", "--class", "couch",
+                 "--workers", "1", store=store)
+    assert ok.returncode == 0, ok.stdout
+
+
+def test_mesh_of_another_class_is_not_attached(store, tmp_path):
+    amt = tmp_path / "amt"
+    amt.mkdir()
+    (amt / "car_train.csv").write_text("".join(f"sedan1,3,2,1,3,3,3,a car {i}\n" for i in range(10)))
+    import_amt(amt, store)
+    root = tmp_path / "meshes"
+    root.mkdir()
+    trimesh.creation.box().export(root / "sedan1.obj")
+    trimesh.creation.icosphere().export(root / "sofa1.obj")
+    report = import_meshes(store, root, "files", class_name="couch", executor=ONE)
+    assert report.ingested == 1
+    assert [(os.path.basename(p), r) for p, r in report.errors] == [
+        ("sedan1.obj", "object 'sedan1' is already stored as a car; refusing to attach a couch "
+                       "mesh to it (check --class, or give the file another name)")]
+    objs = dict(store.df("SELECT object_id, class FROM objects").values)
+    assert objs == {"sedan1": "car", "sofa1": "couch"}
+    assert store.df("SELECT mesh_checksum FROM objects WHERE object_id = 'sedan1'").iloc[0, 0] is None
