@@ -109,7 +109,8 @@ class CtrlC:
     carrying on; and a DuckDB query runs in native code that never sees the interrupt. So a
     watcher thread learns of each SIGINT through Python's wakeup fd, asks registered long calls
     to stop (`dataset.progress.request_stop`), and repeats the signal every second until the
-    command says it has `handled()` it; dropped KeyboardInterrupts are not printed.
+    command says it has `handled()` it; dropped KeyboardInterrupts are not printed. Only the
+    process that installed it raises: forked workers leave Ctrl-C to their parent.
     """
 
     def __init__(self, repeat_every: float = 1.0):
@@ -119,6 +120,7 @@ class CtrlC:
         self._write.setblocking(False)
 
     def install(self) -> None:
+        self._pid = os.getpid()
         self._previous = signal.signal(signal.SIGINT, self._on_sigint)
         self._previous_fd = signal.set_wakeup_fd(self._write.fileno(), warn_on_full_buffer=False)
         self._previous_hook = sys.unraisablehook
@@ -133,7 +135,10 @@ class CtrlC:
         self._write.close()  # ends the watcher
 
     def _on_sigint(self, signum, frame) -> None:
-        if not self._handled.is_set():
+        # A forked pool worker inherits this handler until its initializer ignores SIGINT; a
+        # Ctrl-C landing in between must not make it unwind the parent's stack it was forked on.
+        if os.getpid() == self._pid and not self._handled.is_set():
+            progress.request_stop(cut_short=False)  # before anything else can see an error
             raise KeyboardInterrupt
 
     def _unraisable(self, unraisable) -> None:

@@ -99,7 +99,10 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
                 proc.kill()
             except (OSError, ValueError):
                 pass
-    pool.shutdown(wait=True, cancel_futures=True)
+    try:
+        pool.shutdown(wait=True, cancel_futures=True)
+    except RuntimeError:  # interrupted while starting its manager thread: nothing to join
+        pass
 
 
 def _call(fn: Callable, key: Any, arg: Any) -> Outcome:

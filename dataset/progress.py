@@ -43,9 +43,11 @@ def stoppable(stop: Callable[[], None]) -> Iterator[None]:
             _stoppers.remove(stop)
 
 
-def request_stop() -> None:
-    """Ask the command to stop (Ctrl-C): cut short every registered long call. Any thread."""
+def request_stop(cut_short: bool = True) -> None:
+    """Ask the command to stop (Ctrl-C); `cut_short` every registered long call. Any thread."""
     _stop.set()
+    if not cut_short:
+        return
     with _lock:
         stoppers = list(_stoppers)
     for stop in stoppers:
