@@ -2,17 +2,29 @@
 
 Each command imports what it uses when it runs, so `sql` or `snapshot list` never load the mesh
 and rendering libraries (Open3D, trimesh), and `import-amt` works on a machine without them.
+
+Exit codes: 0 done; 1 error (nothing done, or a job's items failed); 2 refused (`--strict`, or
+SQL that would write); 3 imported, but some rows or files were refused (listed in the report);
+130 interrupted (Ctrl-C): what was committed is kept and rerunning the command resumes.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 
+import duckdb
+
+from dataset import progress
 from dataset.catalog import SnapshotError
-from dataset.cli_common import (add_executor_arguments, add_store_argument, open_store,
+from dataset.cli_common import (add_executor_arguments, add_store_argument, ctrl_c, open_store,
                                 print_rows, print_table)
 from dataset.store import ChecksumError, StoreLockedError
+
+EXIT_REFUSED = 2      # --strict refused everything, or SQL that would write
+EXIT_PARTIAL = 3      # imported, but some rows or files were refused
+EXIT_INTERRUPTED = 130
 
 
 def _import_amt(args) -> int:
@@ -22,19 +34,22 @@ def _import_amt(args) -> int:
         report = amt_import.import_amt(args.dir, store, strict=args.strict)
     except amt_import.ImportRefused as exc:
         print(exc.report.summary(), file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     print(report.summary())
-    return 0
+    return EXIT_PARTIAL if report.bad_rows else 0
 
 
 def _snapshot(args) -> int:
     store = open_store(args)
     if args.action == "list":
-        from dataset.catalog import list_versions
+        from dataset.catalog import scan_versions
+        manifests, broken = scan_versions(store)
         cols = ["version", "parent", "created_at", "objects", "responses", "tie_rule", "note"]
-        print_rows(cols, [(m["version"], m["parent"], m["created_at"],
+        print_rows(cols, [(m["version"], m.get("parent"), m["created_at"],
                            sum(m["counts"]["objects_by_class"].values()), m["counts"]["responses"],
-                           m["rules"]["tie_rule"], m["note"]) for m in list_versions(store)])
+                           m["rules"]["tie_rule"], m.get("note", "")) for m in manifests])
+        for b in broken:
+            print(f"warning: {b}", file=sys.stderr)
         return 0
     from dataset import snapshot
     if args.action == "create":
@@ -59,7 +74,7 @@ def _import_meshes(args) -> int:
                            executor=make_executor(args.executor, args.workers, args.ray_address),
                            up=args.up, front=args.front)
     print(report.summary())
-    return 0
+    return EXIT_PARTIAL if report.errors else 0
 
 
 def _curate(args) -> int:
@@ -131,7 +146,8 @@ def _build_amt_proxy(args) -> int:
           f"({', '.join(f'{k} {v}s' for k, v in result['seconds'].items())}); "
           f"{result['proxies']} new proxy meshes; {len(result['errors'])} errors; "
           f"snapshot amt-proxy-v1")
-    return _report_errors(result["errors"], limit=20)
+    return _report_errors(result["errors"], limit=20) or (
+        EXIT_PARTIAL if result["import"].bad_rows else 0)
 
 
 def _gallery(args) -> int:
@@ -141,18 +157,22 @@ def _gallery(args) -> int:
 
 
 def _sql(args) -> int:
-    import duckdb
-
     from dataset import sql
     store = open_store(args)
+    notes: list[str] = []
     try:
-        columns, rows = sql.query(store, args.query)
+        columns, rows = sql.query(store, args.query, notes)
     except sql.WriteRefused as exc:
         print(exc, file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     except duckdb.Error as exc:
+        if progress.stop_requested():
+            raise  # Ctrl-C cut the query short: main reports the interruption
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        for note in notes:
+            print(f"note: {note}", file=sys.stderr)
     print_rows(columns, rows, "csv" if args.csv else "json" if args.json else "table")
     return 0
 
@@ -272,7 +292,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupted(argv: list[str]) -> int:
+    """One message for Ctrl-C wherever it lands: what is kept, and how to go on."""
+    done = progress.finished()
+    print("\ninterrupted (Ctrl-C).", file=sys.stderr)
+    if done:
+        print("Finished and kept:", file=sys.stderr)
+        for line in done:
+            print(f"  {line}", file=sys.stderr)
+    else:
+        print("Nothing was finished yet.", file=sys.stderr)
+    print("Work in progress was rolled back; nothing is half-written. To resume, run the same "
+          "command again (finished work is skipped):", file=sys.stderr)
+    print("  " + shlex.join(["python", "-m", "dataset", *argv]), file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    progress.reset()
+    with ctrl_c() as interrupt:
+        try:
+            return _main(argv)
+        except BaseException as exc:
+            # After Ctrl-C, whatever surfaces (KeyboardInterrupt, DuckDB's "Query interrupted",
+            # a pool torn down mid-call) is the interruption, reported once.
+            if not (isinstance(exc, (KeyboardInterrupt, duckdb.InterruptException))
+                    or (progress.stop_requested() and isinstance(exc, Exception))):
+                raise
+            if interrupt is not None:
+                interrupt.handled()
+            return _interrupted(argv)
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "snapshot":
@@ -292,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except (SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
             KeyError, ValueError, PermissionError) as exc:
+        if progress.stop_requested():
+            raise
         print(f"error: {exc}", file=sys.stderr)
         return 1
 
