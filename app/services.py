@@ -650,7 +650,11 @@ def run_query(store: Store, sql: str, max_rows: int = 1000) -> tuple[pd.DataFram
     if tables & set(HIDDEN_TABLES) or any(h in sql.lower() for h in HIDDEN_TABLES):
         raise WriteRefused("refused: curator credentials are not readable from the app")
     with _released(store):
-        df = run_sql(store, sql)
+        try:
+            df = run_sql(store, sql)
+        except duckdb.PermissionException as exc:  # DuckDB's sandbox: files outside the store
+            raise WriteRefused(f"refused: this console reads only the store's tables ({exc})") \
+                from None
     return df.head(max_rows), len(df)
 
 

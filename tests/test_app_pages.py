@@ -9,8 +9,12 @@ from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, REPO
 from dataset import snapshot
 from dataset.accounts import SIGN_IN_REFUSED
 from dataset.schema import get_class
+from dataset.demo import PRESETS
 
 TEXT = "a wide couch with thick rolled arms and a low straight back"
+
+N = PRESETS["tiny"].objects_per_class["couch"]  # objects per class in the tiny demo
+
 
 
 def page(name: str, principal=None) -> AppTest:
@@ -179,7 +183,7 @@ def _curator():
 
 def test_curate_rejects_with_a_reason_in_bulk_and_makes_a_snapshot(app_store):
     at = page("2_Curate", _curator())
-    assert not refused(at) and at.dataframe[0].value.shape[0] == 24
+    assert not refused(at) and at.dataframe[0].value.shape[0] == 3 * N
     assert at.selectbox[1].label == "Object"
     oid = at.selectbox[1].value
     at.radio(key="one_status").set_value("rejected")
@@ -200,9 +204,9 @@ def test_curate_rejects_with_a_reason_in_bulk_and_makes_a_snapshot(app_store):
     at.text_input(key="bulk_reason").input("toy planes")
     at.checkbox(key="bulk_sure").check()
     at = click(at, "Record for all")
-    assert "8 objects: rejected" in [s.value for s in at.success]
+    assert f"{N} objects: rejected" in [s.value for s in at.success]
     log = services.decision_log(app_store)
-    assert len(log) == 9 and set(log["curator"]) == {APP_CURATOR}
+    assert len(log) == N + 1 and set(log["curator"]) == {APP_CURATOR}
     assert set(log["reason"]) == {"broken mesh", "toy planes"}
     at.text_input[-2].input("curated-1")  # the snapshot form: version, note
     at = click(at, "Create snapshot")

@@ -15,8 +15,12 @@ from app.services import Principal
 from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, run_cli
 from dataset import snapshot
 from dataset.schema import get_class
+from dataset.demo import PRESETS
 
 TEXT = "a long couch with two thin square arms and three seat cushions"
+
+N = PRESETS["tiny"].objects_per_class["couch"]  # objects per class in the tiny demo
+
 
 
 def answers_for(class_name: str, k: int = 0) -> dict[str, str]:
@@ -311,7 +315,7 @@ def test_decisions_are_logged_with_who_and_when_and_rejects_leave_the_next_snaps
     assert cli[["curator", "status", "reason"]].values.tolist() == [["bob", "rejected", "cli says no"]]
     m = services.create_snapshot(store, cur, "after-curation")
     frozen = set(snapshot.load("after-curation", store).table("objects")["object_id"])
-    assert not frozen & set(objs[:4]) and m["counts"]["objects_by_class"]["airplane"] == 4
+    assert not frozen & set(objs[:4]) and m["counts"]["objects_by_class"]["airplane"] == N - 4
     assert "by alice" in m["note"]
 
 
@@ -346,7 +350,7 @@ def test_audit_tables(app_store):
     t = services.audit(store, cur, "couch")
     assert set(t["agreement"]["attribute"]) == set(get_class("couch").attribute_names)
     assert set(t["distributions"]["value"]) <= {1, 2, 3, 4, 5}
-    assert t["distributions"]["count"].sum() == 8 * 10 * 6
+    assert t["distributions"]["count"].sum() == N * 10 * 6
     q = t["annotators"]
     assert {"loo_r", "straight_lining", "too_fast", "median_seconds", "banned"} <= set(q.columns)
     services.ban(store, cur, q["annotator_id"][0], "test")
@@ -372,8 +376,14 @@ def test_baseline_trials_are_the_protocols_trials(app_store):
     for rid in expected.index:
         assert list(got.loc[rid, "candidates"]) == list(expected.loc[rid, "candidates"])
         assert got.loc[rid, "target_index"] == expected.loc[rid, "target_index"]
+    # a snapshot with only two test cars left cannot make a trial
+    from dataset.curate_cli import decide
+    test_cars = sorted(objs["object_id"])
+    decide(store, test_cars[2:], "rejected", APP_CURATOR, "too few on purpose")
+    snapshot.create(store, "two-test-cars")
     with pytest.raises(ValueError, match="a trial needs 3"):
-        services.baseline_trials(store, "demo-v1", "car")  # the tiny demo: one test car
+        services.baseline_trials(store, "two-test-cars", "car")
+    decide(store, test_cars[2:], "accepted", APP_CURATOR, "restored")
 
 
 def test_trials_are_stored_once_and_never_repeat_for_a_participant(app_store):
@@ -437,21 +447,20 @@ def test_sql_box_reads_and_refuses_writes_and_credentials(app_store):
     store = app_store
     df, total = services.run_query(store, "SELECT class, count(*) AS n FROM objects GROUP BY 1 "
                                           "ORDER BY 1")
-    assert df.values.tolist() == [["airplane", 8], ["car", 8], ["couch", 8]] and total == 3
+    assert df.values.tolist() == [["airplane", N], ["car", N], ["couch", N]] and total == 3
     df, total = services.run_query(store, "SELECT * FROM ratings", max_rows=10)
-    assert len(df) == 10 and total == 24 * 10 * 6
+    assert len(df) == 10 and total == 3 * N * 10 * 6
     from dataset.sql import WriteRefused
     for sql in ["DROP TABLE ratings", "DELETE FROM bans", "COPY ratings TO '/tmp/x.csv'",
                 "SELECT * FROM curator_credentials", "SELECT * FROM store.main.Curator_Credentials",
                 "SELECT * FROM query_table('curator_credentials')"]:
         with pytest.raises(WriteRefused, match="refused"):
             services.run_query(store, sql)
-    assert store.df("SELECT count(*) AS n FROM ratings")["n"][0] == 24 * 10 * 6
+    assert store.df("SELECT count(*) AS n FROM ratings")["n"][0] == 3 * N * 10 * 6
 
 
 def test_sql_box_refuses_reading_files_outside_the_store(app_store):
-    # Depends on issue 12: `dataset.sql.run_sql` becomes the guarded single entry that refuses
-    # file-reading functions. Until that is merged this assertion FAILS on purpose (not weakened).
+    # `dataset.sql.run_sql` runs in DuckDB's sandbox (issue 12); the box reports it as a refusal.
     with pytest.raises(ValueError, match="refused"):
         services.run_query(app_store, "SELECT * FROM read_csv('/etc/passwd')")
 

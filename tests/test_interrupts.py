@@ -15,6 +15,7 @@ import pytest
 
 from conftest import REPO
 from dataset import snapshot
+from dataset.demo import PRESETS
 from dataset.store import Store
 
 
@@ -107,7 +108,7 @@ def test_ctrl_c_stops_within_seconds_says_what_is_kept_and_resumes(tmp_path, nth
                                capture_output=True, text=True, timeout=300)
         assert again.returncode == 0, again.stderr
         assert snapshot.load("demo-v1", store).manifest["counts"]["objects_by_class"] == \
-            {"airplane": 8, "car": 8, "couch": 8}
+            PRESETS["tiny"].objects_per_class
 
 
 def test_ctrl_c_during_a_query_exits_130(tmp_path):
