@@ -51,7 +51,7 @@ PRESETS = {
     "tiny": DemoPreset({"couch": 24, "car": 24, "airplane": 24}, 32,
                        jobs.RenderConfig(n_views=8, width=64, height=64), 4),
     # the README's main job: minutes on 2 cores
-    "default": DemoPreset({"couch": 120, "car": 120, "airplane": 120}, 64,
+    "default": DemoPreset({"couch": 160, "car": 160, "airplane": 160}, 64,
                           jobs.RenderConfig(n_views=16, width=128, height=128), 12),
     # the paper's scale, for machines that can afford it
     "paper": DemoPreset({"couch": 1250, "car": 3405, "airplane": 4044}, 64,

@@ -146,8 +146,14 @@ def parse_variant(variant: str) -> tuple[str, str, bool]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The README's main job on 2 CPU cores (embedded default, ~100 objects per class).
-    "demo": {},
+    # The README's main job on 2 CPU cores, within 10 minutes: the embedded default (160 objects
+    # per class). HBEONet sees 8 of each training object's 16 views; the grounding model takes
+    # bigger batches at a proportionally larger step, and compares the paper's recipe with the
+    # MiniLM encoder trained with calibrated noise (the AMT-proxy benchmark compares them all).
+    "demo": {"hbeonet": {"max_views": 8},
+             "joint": {"batch_size": 128, "lr": 3e-4, "max_epochs": 200, "patience": 20,
+                       "variants": ["wordmean:cosine", "minilm:cosine:noise"]},
+             "monolithic": {"max_epochs": 10, "patience": 3}},
     # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores: HBEONet on 10 of
     # each training object's 20 views, bigger batches for the grounding model.
     "benchmark": {"hbeonet": {"max_views": 10, "max_epochs": 20, "patience": 4},
