@@ -86,13 +86,14 @@ def _curate(args) -> int:
         n = curate_cli.decide(store, ids, status, args.curator, args.reason)
         print(f"{status} {n} objects as {args.curator}")
         return 0
+    params = [args.class_name] if args.class_name else []
     if args.list == "flagged":
-        print_table(curate_cli.flagged_checks(store, args.class_name))
+        cls = "AND o.class = ?" if args.class_name else ""
+        print_rows(*store.rows(curate_cli.LIST_SQL.format(cls=cls), params))
     else:
         cls = "WHERE class = ?" if args.class_name else ""
-        print_table(store.df(f"SELECT class, status, count(*) AS objects FROM objects {cls} "
-                             f"GROUP BY ALL ORDER BY ALL",
-                             [args.class_name] if args.class_name else []))
+        print_rows(*store.rows(f"SELECT class, status, count(*) AS objects FROM objects {cls} "
+                               f"GROUP BY ALL ORDER BY ALL", params))
     return 0
 
 

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from dataset.store import Store
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 LIST_SQL = """
 SELECT o.object_id, o.class, o.status, c.check_name, round(c.score, 4) AS score,
@@ -16,7 +18,7 @@ ORDER BY o.class, o.object_id, c.check_name
 """
 
 
-def flagged_checks(store: Store, class_name: str | None = None) -> pd.DataFrame:
+def flagged_checks(store: Store, class_name: str | None = None) -> "pd.DataFrame":
     cls = "AND o.class = ?" if class_name else ""
     return store.df(LIST_SQL.format(cls=cls), [class_name] if class_name else [])
 
@@ -45,6 +47,7 @@ def decide_in(con, object_ids: list[str], status: str, curator: str, reason: str
     role = rows[0][0] if rows else None  # fetchall: DuckDB refuses register() mid-result
     if role != "curator":
         raise PermissionError(f"{curator!r} is registered as {role}, not a curator")
+    import pandas as pd  # a decision is rare; listing (the common command) stays light
     ids = pd.DataFrame({"object_id": pd.unique(pd.Series(object_ids, dtype=object))})
     con.register("decided_ids", ids)
     missing = con.execute("SELECT object_id FROM decided_ids WHERE object_id NOT IN "

@@ -370,6 +370,12 @@ class Store:
         finally:
             con.close()
 
+    def rows(self, sql: str, params: list | tuple | None = None) -> tuple[list[str], list[tuple]]:
+        """Column names and rows of a query, without pandas (for light command-line paths)."""
+        with self.read() as con:
+            cur = con.execute(sql, params or [])
+            return [d[0] for d in cur.description or []], cur.fetchall()
+
     def df(self, sql: str, params: list | tuple | None = None) -> "pd.DataFrame":
         with self.read() as con:
             return con.execute(sql, params or []).df()
