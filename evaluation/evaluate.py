@@ -237,6 +237,15 @@ def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors) -> N
                 baselines.label_fit(p, labels), target)
 
 
+def human_baseline(out: Rows, trials: pd.DataFrame, cls: str) -> None:
+    """People's top-1 on test-split trials, as a full-view row (they see the object turn)."""
+    human = trials[(trials["class"] == cls) & (trials["split"] == "test")]
+    if len(human):
+        a = metrics.accuracy_with_ci(human["correct"].to_numpy(dtype=bool))
+        out.add(cls, CONDITION_NAMES["full"], "human", "top1", a["value"], a["n"],
+                (a["ci_low"], a["ci_high"]))
+
+
 def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=print
                    ) -> tuple[list, list]:
     import joblib
@@ -305,12 +314,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             _record(out, trial_rows, cls, cond, "monolithic", cosine_scores(text_emb, cand),
                     t["target_index"].to_numpy())
         if condition == "full" and "human_trials" in snap.tables:
-            human = snap.table("human_trials")
-            human = human[(human["class"] == cls) & (human["split"] == "test")]
-            if len(human):  # people see the whole object turn: the full-view condition
-                a = metrics.accuracy_with_ci(human["correct"].to_numpy(dtype=bool))
-                out.add(cls, cond.name, "human", "top1", a["value"], a["n"],
-                        (a["ci_low"], a["ci_high"]))
+            human_baseline(out, snap.table("human_trials"), cls)
         if condition == "full":
             uses_minilm = any(v.startswith("minilm") for v in cfg.joint.variants)
             yardsticks(out, trial_rows, data, cond, vectors if uses_minilm else None)

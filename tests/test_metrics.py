@@ -63,3 +63,19 @@ def test_attribute_f1_weighted_and_positive():
     # positive class: precision 2/3, recall 2/3; negative: precision 4/5, recall 4/5
     assert f["f1_positive"] == pytest.approx(2 / 3)
     assert f["f1_weighted"] == pytest.approx((3 * 2 / 3 + 5 * 0.8) / 8)
+
+
+def test_human_trials_become_a_full_view_row():
+    import pandas as pd
+
+    from evaluation.evaluate import Rows, human_baseline
+    trials = pd.DataFrame({"class": ["couch"] * 5 + ["car"], "split": ["test"] * 4 + ["dev", "test"],
+                           "correct": [True, True, False, True, True, False]})
+    out = Rows("r", [])
+    human_baseline(out, trials, "couch")
+    (row,) = out.rows
+    assert (row["model"], row["condition"], row["metric"], row["n"]) == ("human", "full-view", "top1", 4)
+    assert row["value"] == 0.75 and (row["ci_low"], row["ci_high"]) == pytest.approx(wilson_interval(3, 4))
+    out = Rows("r", [])
+    human_baseline(out, trials, "airplane")
+    assert out.rows == []

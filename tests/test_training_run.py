@@ -203,3 +203,26 @@ def test_corrupt_voxel_blob_stops_training_with_its_digest_and_a_fix(tiny_demo, 
     assert "1 of 1 objects done" in fix.stdout
     again = load_class(snapshot.load("demo-v1", store), "car")
     assert oid in again.object_ids and store.get_blob(digest, verify=True)
+
+
+def test_app_ground_page_ranks_with_the_trained_run(trained, monkeypatch):
+    """The app's Ground page on a real run: ranked candidates with scores and attributes."""
+    from streamlit.testing.v1 import AppTest
+
+    from app import services
+    from conftest import REPO
+    store = trained[0]
+    monkeypatch.setenv("GBEO_STORE", str(store.root))
+    at = AppTest.from_file(str(REPO / "app" / "pages" / "6_Ground.py"), default_timeout=120)
+    at.session_state["principal"] = services.Principal("W1", "annotator")
+    at.run()
+    assert not at.exception, at.exception
+    at.selectbox[1].set_value("couch")
+    at.run()
+    at.text_input[0].input("a long couch with arms")
+    at.run()
+    at = [b for b in at.button if b.label == "Rank"][0].click().run()
+    assert not at.exception, at.exception
+    ranked = [m.value for m in at.markdown if "score" in str(m.value)]
+    assert len(ranked) == 3 and sum("best match" in r for r in ranked) == 1
+    assert any("arms" in str(c.value) for c in at.caption)
