@@ -33,7 +33,7 @@ from dataset.catalog import (MANIFEST, SnapshotError, check_new_version_name, ch
                              list_versions, read_manifest, version_folders)
 from dataset.schema import attribute_order
 from dataset.splits import assign_missing
-from dataset.store import ChecksumError, Store, sha256_bytes, sha256_file
+from dataset.store import ChecksumError, Store, pid_alive, sha256_bytes, sha256_file
 
 FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety tests
 FAULT_SLEEP_PUBLISHED_ENV = "GBEO_FAULT_SLEEP_AFTER_RENAME"  # between folder rename and table row
@@ -87,21 +87,9 @@ def _remove_stale_tmp(snapshots_dir: Path) -> None:
     """Temporary folders of writers that died (SIGKILL, power loss) are garbage."""
     for tmp in snapshots_dir.glob(".tmp-*"):
         pid = tmp.name.rsplit("-", 1)[-1]
-        alive = pid.isdigit() and _pid_alive(int(pid))
+        alive = pid.isdigit() and pid_alive(int(pid))
         if not alive:
             shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return False  # a leftover of ours from an earlier failed attempt
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def create(store: Store, version: str, note: str = "", tie_rule: str = "random", seed: int = 0,

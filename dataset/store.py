@@ -253,6 +253,20 @@ def atomic_write_bytes(path: Path, data: bytes, sync: bool = True) -> None:
         raise
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether another process with this pid runs: the owner test for temporary folders named
+    after their writer (a folder of our own pid is a leftover of an earlier failed attempt)."""
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 class Store:
     """Handle on a store folder; cheap to create, holds no open connection between calls."""
 

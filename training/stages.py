@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from dataset.fingerprint import fingerprint
+from dataset.store import pid_alive
 
 
 @dataclass
@@ -30,16 +31,6 @@ class Stage:
 
     def file(self, name: str) -> Path:
         return self.path / name
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return pid != os.getpid()
 
 
 class StageStore:
@@ -67,7 +58,7 @@ class StageStore:
         parent.mkdir(parents=True, exist_ok=True)
         for stale in parent.glob(f".tmp-{name}-*"):
             pid = stale.name.rsplit("-", 1)[-1]
-            if pid.isdigit() and not _pid_alive(int(pid)):
+            if pid.isdigit() and not pid_alive(int(pid)):
                 shutil.rmtree(stale, ignore_errors=True)  # left by a killed run
         tmp = parent / f".tmp-{name}-{fp}-{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
