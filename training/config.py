@@ -154,11 +154,14 @@ PRESETS: dict[str, dict[str, Any]] = {
              "joint": {"batch_size": 128, "lr": 3e-4, "max_epochs": 200, "patience": 20,
                        "variants": ["wordmean:cosine", "minilm:cosine:noise"]},
              "monolithic": {"max_epochs": 10, "patience": 3}},
-    # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores: HBEONet on 10 of
-    # each training object's 20 views, bigger batches for the grounding model.
+    # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores in a few hours:
+    # HBEONet on 10 of each training object's 20 views, bigger batches for the grounding model
+    # (the paper's learning rate), the paper's recipe against each switch, a short monolithic fit.
     "benchmark": {"hbeonet": {"max_views": 10, "max_epochs": 20, "patience": 4},
-                  "joint": {"batch_size": 128, "max_epochs": 120, "patience": 12},
-                  "monolithic": {"max_epochs": 10, "patience": 3, "batch_size": 128}},
+                  "joint": {"batch_size": 128, "max_epochs": 60, "patience": 6,
+                            "variants": ["wordmean:cosine", "wordmean:infonce", "minilm:cosine",
+                                         "minilm:cosine:noise"]},
+                  "monolithic": {"max_epochs": 4, "patience": 2, "batch_size": 128}},
     # The paper's scale: bigger HBEONet, longer training.
     "paper": {"hbeonet": {"arch": "paper", "max_epochs": 60, "patience": 10},
               "joint": {"max_epochs": 500, "patience": 40, "batch_size": 64},
