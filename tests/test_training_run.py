@@ -226,3 +226,15 @@ def test_app_ground_page_ranks_with_the_trained_run(trained, monkeypatch):
     ranked = [m.value for m in at.markdown if "score" in str(m.value)]
     assert len(ranked) == 3 and sum("best match" in r for r in ranked) == 1
     assert any("arms" in str(c.value) for c in at.caption)
+
+
+def test_help_shows_each_default_once(capsys):
+    """Regression: argparse's defaults formatter appended '(default: None)' to every derived
+    flag, next to the real default the field gives."""
+    with pytest.raises(SystemExit) as exit_:
+        run.main(["--help"])
+    assert exit_.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "default: None" not in text and "default: False" not in text
+    assert "--joint.lr LR (default 0.0001, before the preset)" in text
+    assert "--store DIR" in text and "--config FILE" in text
