@@ -180,9 +180,15 @@ def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str
 
 
 def _record(out: Rows, trial_rows: list, cls: str, cond: Condition, model: str,
-            scores: np.ndarray, target: np.ndarray) -> None:
-    out.accuracy(cls, cond.name, model, {k: metrics.topk_hits(scores, target, k) for k in (1, 2)})
-    chosen = scores.argmax(axis=1)
+            scores: np.ndarray, target: np.ndarray, ties: str = "against",
+            rng: np.random.Generator | None = None) -> None:
+    """Top-1/top-2 rows and one trials row per trial; ``chosen`` agrees with the top-1 hit
+    under the same tie rule (the target when it is a hit, else the best other candidate)."""
+    hits = {k: metrics.topk_hits(scores, target, k, ties, rng) for k in (1, 2)}
+    out.accuracy(cls, cond.name, model, hits)
+    others = np.asarray(scores, dtype=np.float64).copy()
+    others[np.arange(len(others)), target] = -np.inf
+    chosen = np.where(hits[1], target, others.argmax(axis=1))
     t = cond.trials
     trial_rows.append(pd.DataFrame({
         "class": cls, "condition": cond.name, "model": model,
@@ -209,7 +215,7 @@ def attribute_scores(out: Rows, data, condition: str, model, name: str, inputs: 
                         f[metric], f["n"], attribute=attr)
 
 
-def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors) -> None:
+def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors, seed: int) -> None:
     """Rank candidates by how well their true labels fit P(attribute | sentence) from logistic
     regression on frozen MiniLM embeddings, and on TF-IDF (the issue's yardstick)."""
     from sklearn.feature_extraction.text import TfidfVectorizer
@@ -233,8 +239,14 @@ def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors) -> N
                 continue
             lr = LogisticRegression(max_iter=2000, C=1.0).fit(xtr[known], y[known, a].astype(int))
             p[:, a] = lr.predict_proba(xte)[:, 1]
+        # Binary labels tie often (a third of AMT airplane trials have a distractor with the
+        # target's six labels), so ties are broken at random; the ":ties-win" row counts them
+        # as hits, the convention that reproduces the issue's figures (78.2 for airplanes).
+        fit = baselines.label_fit(p, labels)
         _record(out, trial_rows, data.class_name, cond, f"yardstick:{name}-lr+true-labels",
-                baselines.label_fit(p, labels), target)
+                fit, target, "random", np.random.default_rng(seed))
+        _record(out, trial_rows, data.class_name, cond,
+                f"yardstick:{name}-lr+true-labels:ties-win", fit, target, "for")
 
 
 def human_baseline(out: Rows, trials: pd.DataFrame, cls: str) -> None:
@@ -317,7 +329,8 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             human_baseline(out, snap.table("human_trials"), cls)
         if condition == "full":
             uses_minilm = any(v.startswith("minilm") for v in cfg.joint.variants)
-            yardsticks(out, trial_rows, data, cond, vectors if uses_minilm else None)
+            yardsticks(out, trial_rows, data, cond, vectors if uses_minilm else None,
+                       cfg.eval.seed)
         log(f"[{cls}] {cond.name}: {n} trials scored")
     return out.rows, trial_rows
 

@@ -73,11 +73,16 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     return float(ci.low), float(ci.high)
 
 
-def topk_hits(scores, target_index, k: int) -> np.ndarray:
-    """Per trial: is the target among the k highest scores? Ties count against the target.
+def topk_hits(scores, target_index, k: int, ties: str = "against",
+              rng: np.random.Generator | None = None) -> np.ndarray:
+    """Per trial: is the target among the k highest scores?
 
-    ``scores`` is (trials, candidates); a tie with the target ranks the target below, so a
-    scorer that says nothing (all equal) gets no credit rather than all of it.
+    ``scores`` is (trials, candidates). ``ties`` says how candidates scoring exactly the target's
+    score rank: ``"against"`` (the default) puts the target below them, so a scorer that says
+    nothing (all equal) gets no credit rather than all of it; ``"random"`` puts it at a uniformly
+    drawn place among them (``rng``), the fair rule for scorers with few distinct values, such
+    as a fit of binary labels; ``"for"`` puts it above them (optimistic: it reproduces figures
+    computed as ``score[target] >= max(score)``).
     """
     s = np.asarray(scores, dtype=np.float64)
     t = np.asarray(target_index, dtype=np.int64)
@@ -86,8 +91,16 @@ def topk_hits(scores, target_index, k: int) -> np.ndarray:
                          f"got {s.shape}")
     own = s[np.arange(len(s)), t]
     above = (s > own[:, None]).sum(axis=1)
-    ties = (s == own[:, None]).sum(axis=1) - 1
-    return above + ties < k
+    tied = (s == own[:, None]).sum(axis=1) - 1
+    if ties == "against":
+        return above + tied < k
+    if ties == "for":
+        return above < k
+    if ties == "random":
+        if rng is None:
+            raise ValueError("ties='random' needs rng")
+        return above + rng.integers(0, tied + 1) < k
+    raise ValueError(f"ties must be 'against', 'random' or 'for', got {ties!r}")
 
 
 def accuracy_with_ci(hits) -> dict:

@@ -46,6 +46,25 @@ def test_topk_counts_ties_against_the_target():
     assert topk_hits(scores, target, 3).tolist() == [True, True, True]
 
 
+def test_tie_rules_for_scorers_with_few_values():
+    """Regression: the label-fit yardstick scores binary label vectors, which tie often; with
+    ties against the target it fell to 45% on AMT airplanes where random tie-breaking gives 60%
+    and ties-as-hits (the issue's convention) 77%."""
+    scores = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [0.0, 2.0, 2.0]])
+    target = np.array([0, 2, 1])
+    assert topk_hits(scores, target, 1, "for").tolist() == [True, True, True]
+    assert topk_hits(scores, target, 2, "for").tolist() == [True, True, True]
+    assert topk_hits(scores, target, 1, "against").tolist() == [False, False, False]
+    many = np.repeat(scores, 20000, axis=0)
+    hits = topk_hits(many, np.repeat(target, 20000), 1, "random", np.random.default_rng(0))
+    rates = hits.reshape(3, 20000).mean(axis=1)        # 1/2, 1/3, 1/2 of a tied top
+    assert np.allclose(rates, [1 / 2, 1 / 3, 1 / 2], atol=0.015)
+    with pytest.raises(ValueError, match="needs rng"):
+        topk_hits(scores, target, 1, "random")
+    with pytest.raises(ValueError, match="ties must be"):
+        topk_hits(scores, target, 1, "maybe")
+
+
 def test_random_scores_get_a_third_and_two_thirds():
     rng = np.random.default_rng(1)
     scores = rng.random((30000, 3))

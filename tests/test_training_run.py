@@ -86,13 +86,20 @@ def test_results_are_in_the_store_and_answer_sql(trained):
     models = set(df["model"])
     assert {"joint:wordmean:cosine", "joint:minilm:infonce", "monolithic", "attribute-only",
             "chance", "joint:wordmean:cosine+multiview"} <= models
-    assert {"yardstick:minilm-lr+true-labels", "yardstick:tfidf-lr+true-labels"} <= models
+    assert {"yardstick:minilm-lr+true-labels", "yardstick:tfidf-lr+true-labels",
+            "yardstick:minilm-lr+true-labels:ties-win"} <= models
     real = df[df["model"] != "chance"]
     assert ((real["ci_low"] <= real["value"]) & (real["value"] <= real["ci_high"])).all()
     assert (df["n"] > 0).all()
     trials = run_sql(store, f"SELECT count(*) AS n, sum(CAST(correct AS INT)) AS k FROM "
                             f"results.trials WHERE run_id = '{rid}'")
     assert trials["n"].iloc[0] > 0
+    # Each trial's `correct` is the top-1 hit under the same tie rule as the metric.
+    agree = run_sql(store, f"""
+        SELECT m.model, m.condition, m.class, m.value, avg(CAST(t.correct AS DOUBLE)) AS rate
+        FROM results.metrics m JOIN results.trials t USING (run_id, class, condition, model)
+        WHERE m.run_id = '{rid}' AND m.metric = 'top1' GROUP BY ALL""")
+    assert len(agree) > 10 and np.allclose(agree["value"], agree["rate"])
     runs = run_sql(store, "SELECT run_id, snapshot, code_version, wall_seconds FROM results.runs")
     assert list(runs["run_id"]) == [rid] and runs["wall_seconds"].iloc[0] > 0
     f1 = tables["metrics"][tables["metrics"]["metric"] == "f1_weighted:depth"]
