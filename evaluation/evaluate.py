@@ -308,6 +308,13 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             text_emb, text_attr = model.embed_texts(list(t["text"]))
             score_grounding(out, trial_rows, data, cond, model_name(variant), model, inputs,
                             text_emb, text_attr, target_means, cfg, attr_only=(i == 0))
+            if condition == "transfer" and "all" in nets:
+                # Which half transfers? The same frontal-trained language model, fed the
+                # all-view HBEONet's vectors of the same side-rear images: the language side's
+                # transfer alone, apart from the frontal HBEONet's own.
+                emb, _ = _embed_rows(model, nets["all"], cond.drawn[:, :, 0])
+                _record(out, trial_rows, cls, cond, model_name(variant) + "+allview-hbeonet",
+                        cosine_scores(text_emb, emb), t["target_index"].to_numpy())
             _, all_attr = model.embed_texts(list(test_sent["text"]))
             attribute_scores(out, data, condition, model, model_name(variant), inputs, attr_rows,
                              attr_objects, all_attr, test_sent["object"].to_numpy())

@@ -88,6 +88,9 @@ def test_results_are_in_the_store_and_answer_sql(trained):
             "chance", "joint:wordmean:cosine+multiview"} <= models
     assert {"yardstick:minilm-lr+true-labels", "yardstick:tfidf-lr+true-labels",
             "yardstick:minilm-lr+true-labels:ties-win"} <= models
+    allview = df[df["model"].str.endswith("+allview-hbeonet")]
+    assert set(allview["condition"]) == {"view-transfer"}
+    assert len(allview) == 2 * df["class"].nunique()  # both variants in every class
     real = df[df["model"] != "chance"]
     assert ((real["ci_low"] <= real["value"]) & (real["value"] <= real["ci_high"])).all()
     assert (df["n"] > 0).all()
