@@ -248,3 +248,22 @@ def test_help_shows_each_default_once(capsys):
     assert "default: None" not in text and "default: False" not in text
     assert "--joint.lr LR (default 0.0001, before the preset)" in text
     assert "--store DIR" in text and "--config FILE" in text
+
+
+def test_a_copied_store_loads_its_own_models(trained, tmp_path, monkeypatch):
+    """Regression: manifests held the stage paths as the run saw them (relative to the folder it
+    started in when the store was `./store`), so `bench_query --store other/store` or a moved
+    store looked for models that were not there."""
+    from evaluation.ground import Grounder
+    store = trained[0]
+    manifest = json.loads(next((Path(store.root) / "models").glob("*/runs/*.json")).read_text())
+    on_disk = [s["path"] for st in manifest["classes"].values() for s in st.values()]
+    assert on_disk and all(not Path(p).is_absolute() and p.startswith("models/") for p in on_disk)
+    copy = Store(tmp_path / "elsewhere" / "store")
+    shutil.copytree(store.root, copy.root)
+    monkeypatch.chdir(tmp_path)
+    m = run_manifest(copy)
+    paths = [Path(s["path"]) for st in m["classes"].values() for s in st.values()]
+    assert all(p.is_dir() and copy.root.resolve() in p.parents for p in paths)
+    assert load_grounding(copy, "couch") is not None
+    assert Grounder.load(copy, "latest", "couch") is not None

@@ -18,10 +18,23 @@ def run_manifests(store: Store) -> list[dict]:
     out = []
     for path in (Path(store.root) / "models").glob("*/runs/*.json"):
         try:
-            out.append(json.loads(path.read_text()))
+            manifest = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError):
             continue  # a damaged manifest hides only its own run
+        out.append(_located(manifest, Path(store.root)))
     return sorted(out, key=lambda m: (m["started"], m["run_id"]))
+
+
+def _located(manifest: dict, root: Path) -> dict:
+    """Stage paths as absolute paths under the store being read. A stage's folder is
+    ``models/<snapshot>/<class>/<stage>-<fingerprint>`` by construction, so the path follows
+    from the manifest alone, also for manifests written with paths relative to the folder
+    the run was started from."""
+    for cls, stages in manifest.get("classes", {}).items():
+        for name, s in stages.items():
+            s["path"] = str((root / "models" / manifest["snapshot"] / cls /
+                             f"{name}-{s['fingerprint']}").resolve())
+    return manifest
 
 
 def run_manifest(store: Store, run: str = "latest") -> dict:

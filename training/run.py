@@ -27,6 +27,7 @@ import sys
 import time
 from dataclasses import asdict
 from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 
@@ -242,6 +243,18 @@ def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
     return out
 
 
+def stored_form(manifest: dict, store: Store) -> dict:
+    """The manifest as written: stage paths relative to the store's root, so a store opened
+    from another folder, or moved, still finds its models (``training.artifacts`` resolves
+    them against the store it reads from)."""
+    root = Path(store.root).resolve()
+    out = dict(manifest, classes={})
+    for cls, stages in manifest["classes"].items():
+        out["classes"][cls] = {n: dict(s, path=Path(s["path"]).resolve().relative_to(root)
+                                       .as_posix()) for n, s in stages.items()}
+    return out
+
+
 def run_id_for(cfg: C.RunConfig, snap) -> str:
     return fingerprint(snapshot_identity(snap.manifest), C.to_dict(cfg), source_digest("training"))
 
@@ -307,7 +320,8 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
                              f"{len(data.objects_in('train'))} train / "
                              f"{len(data.objects_in('test'))} test")
         done = train_class(cfg, snap, data, stages, vectors)
-        manifest["classes"][cls] = {n: {"fingerprint": s.fingerprint, "path": str(s.path),
+        manifest["classes"][cls] = {n: {"fingerprint": s.fingerprint,
+                                        "path": str(Path(s.path).resolve()),
                                         "reused": s.reused, "seconds": round(s.seconds, 2),
                                         "info": s.info} for n, s in done.items()}
         data_by_class[cls] = data
@@ -317,7 +331,8 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
     log(f"run {run_id}: {total - trained} of {total} stages reused, {trained} trained "
         f"({manifest['train_wall_seconds']}s)" + ("; nothing to train" if trained == 0 else ""))
     path = store.root / "models" / snap.version / "runs" / f"{run_id}.json"
-    atomic_write_bytes(path, json.dumps(manifest, indent=2, default=str).encode())
+    atomic_write_bytes(path, json.dumps(stored_form(manifest, store), indent=2,
+                                        default=str).encode())
     manifest["_data"] = data_by_class
     return manifest
 
