@@ -26,14 +26,25 @@ def run_manifests(store: Store) -> list[dict]:
 
 
 def _located(manifest: dict, root: Path) -> dict:
-    """Stage paths as absolute paths under the store being read. A stage's folder is
-    ``models/<snapshot>/<class>/<stage>-<fingerprint>`` by construction, so the path follows
-    from the manifest alone, also for manifests written with paths relative to the folder
-    the run was started from."""
+    """Stage paths as absolute paths under the store being read.
+
+    A stage trained by ``training.run`` lives in ``models/<snapshot>/<class>/<stage>-<fingerprint>``
+    of its store, so its path follows from the manifest wherever the store now is; manifests
+    store it relative to the store's root (older ones: relative to the folder the run started
+    in, or absolute). The first of those places that exists wins; if none does, the first is
+    kept, so the error names where the stage was expected.
+    """
     for cls, stages in manifest.get("classes", {}).items():
         for name, s in stages.items():
-            s["path"] = str((root / "models" / manifest["snapshot"] / cls /
-                             f"{name}-{s['fingerprint']}").resolve())
+            given = Path(s.get("path", ""))
+            places = []
+            if "fingerprint" in s:
+                places.append(root / "models" / manifest.get("snapshot", "") / cls /
+                              f"{name}-{s['fingerprint']}")
+            if not given.is_absolute():
+                places.append(root / given)
+            places.append(given)
+            s["path"] = str(next((p for p in places if p.is_dir()), places[0]).resolve())
     return manifest
 
 
