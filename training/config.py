@@ -258,7 +258,8 @@ def add_flags(parser: argparse.ArgumentParser, cfg=None, prefix: str = "") -> No
         if hint is bool:
             parser.add_argument(*flags, dest=name, default=None,
                                 type=lambda s, w=flag: _coerce(s, bool, w),
-                                metavar="{true,false}", help=f"(default {shown}, before the preset)")
+                                metavar="{true,false}",
+                                help=f"(default {shown}, before the preset)")
         else:
             parser.add_argument(*flags, dest=name, default=None, metavar=f.name.upper(),
                                 help=f"(default {shown!r}, before the preset)")

@@ -261,10 +261,12 @@ def run_id_for(cfg: C.RunConfig, snap) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.run", description=__doc__.split("\n")[0])
-    p.add_argument("--store", dest="_store", default=None, metavar="DIR", help="store folder (default ./store)")
+    p.add_argument("--store", dest="_store", default=None, metavar="DIR",
+                   help="store folder (default ./store)")
     p.add_argument("--preset", dest="_preset", default="demo", choices=sorted(C.PRESETS),
                    help="named settings applied before --config and the flags (default demo)")
-    p.add_argument("--config", dest="_config", default=None, metavar="FILE", help="TOML file of settings")
+    p.add_argument("--config", dest="_config", default=None, metavar="FILE",
+                   help="TOML file of settings")
     p.add_argument("--no-eval", dest="_no_eval", action="store_true",
                    help="train only; evaluate later with `python -m evaluation run`")
     C.add_flags(p)
