@@ -262,6 +262,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
                    ) -> tuple[list, list]:
     import joblib
 
+    from training.config import joint_stage
     from training.language.joint import GroundingModel
     from training.object.preprocess import preprocess_depth
     cls = data.class_name
@@ -293,8 +294,6 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
         n = len(t)
         for k, chance in ((1, 1 / 3), (2, 2 / 3)):
             out.add(cls, cond.name, "chance", f"top{k}", chance, n, (chance, chance))
-        inputs = coeffs if condition == "full" else nets["all" if condition == "partial"
-                                                         else "frontal"]
         # Test inputs for attribute F1: every test object (full) or every test image.
         if cond.drawn is None:
             attr_rows = data.objects_in("test")
@@ -302,22 +301,19 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
         else:
             attr_rows = np.unique(cond.drawn)
             attr_objects = data.view_object[attr_rows]
-        for i, variant in enumerate(cfg.joint.variants):
-            stage = stages[f"joint-{condition}-{variant.replace(':', '-')}"]
-            model = GroundingModel.load(Path(stage["path"]) / "model.pt", sentence_vectors=vectors)
-            text_emb, text_attr = model.embed_texts(list(t["text"]))
-            score_grounding(out, trial_rows, data, cond, model_name(variant), model, inputs,
-                            text_emb, text_attr, target_means, cfg, attr_only=(i == 0))
-            if condition == "transfer" and "all" in nets:
-                # Which half transfers? The same frontal-trained language model, fed the
-                # all-view HBEONet's vectors of the same side-rear images: the language side's
-                # transfer alone, apart from the frontal HBEONet's own.
-                emb, _ = _embed_rows(model, nets["all"], cond.drawn[:, :, 0])
-                _record(out, trial_rows, cls, cond, model_name(variant) + "+allview-hbeonet",
-                        cosine_scores(text_emb, emb), t["target_index"].to_numpy())
-            _, all_attr = model.embed_texts(list(test_sent["text"]))
-            attribute_scores(out, data, condition, model, model_name(variant), inputs, attr_rows,
-                             attr_objects, all_attr, test_sent["object"].to_numpy())
+        for j, (source, suffix) in enumerate(_sources(condition, stages, cfg)):
+            inputs = coeffs if source is None else nets[source]
+            for i, variant in enumerate(cfg.joint.variants):
+                stage = stages[joint_stage(condition, variant, source)]
+                model = GroundingModel.load(Path(stage["path"]) / "model.pt",
+                                            sentence_vectors=vectors)
+                name = model_name(variant) + suffix
+                text_emb, text_attr = model.embed_texts(list(t["text"]))
+                score_grounding(out, trial_rows, data, cond, name, model, inputs, text_emb,
+                                text_attr, target_means, cfg, attr_only=(i == j == 0))
+                _, all_attr = model.embed_texts(list(test_sent["text"]))
+                attribute_scores(out, data, condition, model, name, inputs, attr_rows,
+                                 attr_objects, all_attr, test_sent["object"].to_numpy())
         mono_key = "mono-frontal" if condition == "transfer" else "mono-all"
         if mono_key in stages:
             mono = GroundingModel.load(Path(stages[mono_key]["path"]) / "model.pt",
@@ -340,6 +336,22 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
                        cfg.eval.seed)
         log(f"[{cls}] {cond.name}: {n} trials scored")
     return out.rows, trial_rows
+
+
+def _sources(condition: str, stages: dict, cfg) -> list[tuple[str | None, str]]:
+    """(HBEONet, model-name suffix) of each grounding model trained for a condition.
+
+    View-transfer has one per ``joint.transfer_hbeonet`` entry whose stages the run holds (a
+    run from before the switch holds the frontal one only): the all-view HBEONet's models keep
+    the plain name, the frontal one's are '+frontal-hbeonet'."""
+    from training.config import TRANSFER_NETS, joint_stage
+    if condition == "full":
+        return [(None, "")]
+    if condition == "partial":
+        return [("all", "")]
+    first = cfg.joint.variants[0]
+    return [(net, "" if net == "all" else "+frontal-hbeonet") for net in TRANSFER_NETS
+            if joint_stage(condition, first, net) in stages]
 
 
 def conditions_views(data, cfg, cond: Condition) -> np.ndarray:

@@ -227,13 +227,14 @@ def _figure_examples(store, snap, manifest: dict, cls: str, path, n: int = 3) ->
     from training.data import load_class
     from training.language.joint import GroundingModel
     stages = manifest["classes"][cls]
-    variant = manifest["config"]["joint"]["variants"][0].replace(":", "-")
-    if "hbeonet" not in stages or f"joint-partial-{variant}" not in stages:
+    from training.config import joint_stage
+    name = joint_stage("partial", manifest["config"]["joint"]["variants"][0])
+    if "hbeonet" not in stages or name not in stages:
         return False
     data = load_class(snap, cls)
     beo = joblib.load(Path(stages["beo"]["path"]) / "vbpca.joblib")
     pred = np.load(Path(stages["hbeonet"]["path"]) / "predictions.npy")
-    model = GroundingModel.load(Path(stages[f"joint-partial-{variant}"]["path"]) / "model.pt")
+    model = GroundingModel.load(Path(stages[name]["path"]) / "model.pt")
     stats = snap.table("object_stats")
     means = stats[stats["class"] == cls].pivot(index="object_id", columns="attribute",
                                                values="mean")

@@ -12,6 +12,7 @@ from conftest import run_cli
 from dataset import snapshot
 from dataset.sql import run_sql
 from dataset.store import Store
+from evaluation.evaluate import model_name
 from training import config as C
 from training import run
 from training.artifacts import load_beo, load_grounding, run_manifest
@@ -19,7 +20,8 @@ from training.data import load_class
 from training.object.hbeonet import predict
 
 FAST = {"beo": {"n_components": 6}, "hbeonet": {"max_epochs": 2},
-        "joint": {"max_epochs": 6, "patience": 3, "variants": ["wordmean:cosine", "minilm:infonce"]},
+        "joint": {"max_epochs": 6, "patience": 3, "variants": ["wordmean:cosine", "minilm:infonce"],
+                  "transfer_hbeonet": ["all", "frontal"]},
         "monolithic": {"max_epochs": 1}}
 
 
@@ -53,7 +55,8 @@ def test_every_stage_is_trained_and_saved(trained):
     store, _, cfg, manifest, _, logs = trained
     for cls, stages in manifest["classes"].items():
         expected = {"beo", "hbeonet", "hbeonet-frontal", "mono-all", "mono-frontal"} | {
-            f"joint-{c}-{v.replace(':', '-')}" for c in C.CONDITIONS for v in cfg.joint.variants}
+            f"joint-{c}-{v.replace(':', '-')}" for c in C.CONDITIONS for v in cfg.joint.variants
+        } | {f"joint-transfer-allviews-{v.replace(':', '-')}" for v in cfg.joint.variants}
         assert set(stages) == expected
         assert not any(s["reused"] for s in stages.values())
         for s in stages.values():
@@ -88,9 +91,15 @@ def test_results_are_in_the_store_and_answer_sql(trained):
             "chance", "joint:wordmean:cosine+multiview"} <= models
     assert {"yardstick:minilm-lr+true-labels", "yardstick:tfidf-lr+true-labels",
             "yardstick:minilm-lr+true-labels:ties-win"} <= models
-    allview = df[df["model"].str.endswith("+allview-hbeonet")]
-    assert set(allview["condition"]) == {"view-transfer"}
-    assert len(allview) == 2 * df["class"].nunique()  # both variants in every class
+    # View-transfer both ways: the language model on the all-view HBEONet's vectors (the
+    # paper's) and on the frontal HBEONet's, every variant, single image and multi-view.
+    frontal = df[df["model"].str.contains("+frontal-hbeonet", regex=False)]
+    assert set(frontal["condition"]) == {"view-transfer"}
+    assert len(frontal) == 2 * len(cfg.joint.variants) * df["class"].nunique()
+    transfer = set(df[df["condition"] == "view-transfer"]["model"])
+    assert {model_name(v) + s for v in cfg.joint.variants
+            for s in ("", "+multiview", "+frontal-hbeonet", "+frontal-hbeonet+multiview")
+            } <= transfer
     real = df[df["model"] != "chance"]
     assert ((real["ci_low"] <= real["value"]) & (real["value"] <= real["ci_high"])).all()
     assert (df["n"] > 0).all()
@@ -106,7 +115,8 @@ def test_results_are_in_the_store_and_answer_sql(trained):
     runs = run_sql(store, "SELECT run_id, snapshot, code_version, wall_seconds FROM results.runs")
     assert list(runs["run_id"]) == [rid] and runs["wall_seconds"].iloc[0] > 0
     f1 = tables["metrics"][tables["metrics"]["metric"] == "f1_weighted:depth"]
-    assert len(f1) == 3 * 3 * 2 * 6  # classes x conditions x variants x attributes
+    # classes x (full, partial, transfer on two HBEONets) x variants x attributes
+    assert len(f1) == 3 * 4 * 2 * 6
     iou = tables["metrics"][tables["metrics"]["metric"] == "iou"]
     assert {"beo", "hbeonet", "nearest-neighbour"} <= set(iou["model"])
 
@@ -125,6 +135,30 @@ def test_second_identical_run_trains_nothing(trained):
     for stages in changed["classes"].values():
         for name, s in stages.items():
             assert s["reused"] == (not name.startswith("joint-")), name
+    # view-transfer on the all-view HBEONet only: a subset of the first run, nothing trains
+    paper = run.train(C.update(cfg, {"joint": {"transfer_hbeonet": ["all"]}}), snap,
+                      log=lambda *_: None)
+    for cls, stages in paper["classes"].items():
+        assert "hbeonet-frontal" not in stages and all(s["reused"] for s in stages.values())
+        assert set(stages) == set(manifest["classes"][cls]) - {
+            "hbeonet-frontal", *(C.joint_stage("transfer", v, "frontal")
+                                 for v in cfg.joint.variants)}
+
+
+def test_view_transfer_models_are_found_by_the_hbeonet_they_read(trained):
+    """A run from before the switch holds only the frontal-HBEONet models, under the plain
+    stage name; they are scored as '+frontal-hbeonet', never as the all-view (paper's) rows."""
+    from evaluation.evaluate import _sources
+    _, _, cfg, manifest, _, _ = trained
+    stages = manifest["classes"]["car"]
+    assert _sources("transfer", stages, cfg) == [("all", ""), ("frontal", "+frontal-hbeonet")]
+    old = {k: v for k, v in stages.items() if "allviews" not in k}
+    assert _sources("transfer", old, cfg) == [("frontal", "+frontal-hbeonet")]
+    assert _sources("partial", stages, cfg) == [("all", "")]
+    assert C.joint_stage("transfer", "minilm:cosine:noise", "all") == \
+        "joint-transfer-allviews-minilm-cosine-noise"
+    with pytest.raises(ValueError, match="transfer_hbeonet"):
+        C.update(cfg, {"joint": {"transfer_hbeonet": ["side"]}}).validate()
 
 
 def test_cli_flags_toml_and_errors(tiny_demo, tmp_path):

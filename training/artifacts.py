@@ -97,15 +97,17 @@ def load_hbeonet(store: Store, class_name: str, run: str = "latest", frontal: bo
 
 
 def load_grounding(store: Store, class_name: str, run: str = "latest", condition: str = "partial",
-                   variant: str | None = None, cache: bool = True):
-    """The grounding model of one class, condition and variant (default: the paper's recipe).
+                   variant: str | None = None, cache: bool = True, net: str = "all"):
+    """The grounding model of one class, condition and variant (default: the paper's recipe);
+    for view-transfer, ``net`` says which HBEONet's vectors it learned from ('all', 'frontal').
 
     ``cache=False`` encodes MiniLM phrases without the store's sentence cache (query time:
     one new phrase per query is not worth a cache file)."""
+    from training.config import joint_stage
     from training.language.joint import GroundingModel
     from training.language.minilm import SentenceVectors
     m = run_manifest(store, run)
     variant = variant or m["config"]["joint"]["variants"][0]
-    path = stage_path(m, class_name, f"joint-{condition}-{variant.replace(':', '-')}")
+    path = stage_path(m, class_name, joint_stage(condition, variant, net))
     cache_dir = Path(store.root) / "cache" / "sentence-vectors" if cache else None
     return GroundingModel.load(path / "model.pt", SentenceVectors(cache_dir, progress=False))

@@ -34,6 +34,11 @@ ENCODERS = ("wordmean", "minilm")
 LOSSES = ("cosine", "infonce")
 FRONTAL = ("front", "front-side")      # view-transfer trains on these ...
 TRANSFER_TEST = ("side-rear",)         # ... and is tested on these (the paper's split)
+# Which HBEONet the view-transfer grounding model reads. "all": the one trained on every view of
+# the training meshes -- the paper's decoupling: the object network learns from unlabeled meshes,
+# only the language-annotated depth images are frontal. "frontal": the object network too saw
+# frontal views only, so neither half has seen a side-rear view (stricter than the paper).
+TRANSFER_NETS = ("all", "frontal")
 ARCHS = {
     "small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(256,)),  # demo scale on a laptop
     "paper": dict(conv_widths=(32, 64, 128, 256), fc_sizes=(512, 256)),
@@ -84,6 +89,7 @@ class JointConfig:
     variants: tuple[str, ...] = ("wordmean:cosine", "wordmean:infonce", "minilm:cosine",
                                  "minilm:infonce", "wordmean:cosine:noise", "minilm:cosine:noise")
     word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
+    transfer_hbeonet: tuple[str, ...] = TRANSFER_NETS  # view-transfer: see TRANSFER_NETS
 
 
 @dataclass
@@ -127,11 +133,30 @@ class RunConfig:
             parse_variant(v)
         if not self.joint.variants:
             raise ValueError("joint.variants is empty: nothing to train")
+        bad = [n for n in self.joint.transfer_hbeonet if n not in TRANSFER_NETS]
+        if bad or ("transfer" in self.conditions and not self.joint.transfer_hbeonet):
+            raise ValueError(f"joint.transfer_hbeonet must be a non-empty subset of "
+                             f"{TRANSFER_NETS}, got {self.joint.transfer_hbeonet}")
         if self.monolithic.encoder not in ENCODERS:
             raise ValueError(f"monolithic.encoder must be one of {ENCODERS}")
         if self.joint.word_vectors and not Path(self.joint.word_vectors).is_file():
             raise ValueError(f"joint.word_vectors: no such file {self.joint.word_vectors!r}")
         return self
+
+
+def joint_stage(condition: str, variant: str, net: str | None = None) -> str:
+    """The stage name of one grounding model: 'joint-partial-wordmean-cosine'.
+
+    View-transfer names which HBEONet it read (``net``, see TRANSFER_NETS): the frontal one
+    keeps the plain name, which runs from before the switch used for it, so their manifests
+    still mean what they meant; the all-view one is 'joint-transfer-allviews-...'."""
+    tag = "allviews-" if condition == "transfer" and net == "all" else ""
+    return f"joint-{condition}-{tag}{variant.replace(':', '-')}"
+
+
+def transfer_nets(cfg: "RunConfig") -> tuple[str, ...]:
+    """The HBEONets view-transfer grounding models are trained on ('all', 'frontal')."""
+    return cfg.joint.transfer_hbeonet if "transfer" in cfg.conditions else ()
 
 
 def parse_variant(variant: str) -> tuple[str, str, bool]:
@@ -150,9 +175,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     # per class). HBEONet sees 8 of each training object's 16 views; the grounding model takes
     # bigger batches at a proportionally larger step, and compares the paper's recipe with the
     # MiniLM encoder trained with calibrated noise (the AMT-proxy benchmark compares them all).
+    # View transfer reads the all-view HBEONet, as the paper does; the stricter frontal-HBEONet
+    # comparison (`--joint.transfer-hbeonet all,frontal`) would take the job past 10 minutes.
     "demo": {"hbeonet": {"max_views": 8},
              "joint": {"batch_size": 128, "lr": 3e-4, "max_epochs": 200, "patience": 20,
-                       "variants": ["wordmean:cosine", "minilm:cosine:noise"]},
+                       "variants": ["wordmean:cosine", "minilm:cosine:noise"],
+                       "transfer_hbeonet": ["all"]},
              "monolithic": {"max_epochs": 10, "patience": 3}},
     # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores in a few hours:
     # HBEONet on 10 of each training object's 20 views, bigger batches for the grounding model

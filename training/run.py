@@ -10,10 +10,12 @@ unchanged; see ``training.stages``):
                      coefficients o' = W'^T o of every object (the full-view input).
   2. hbeonet         HBEONet on every view of the training objects -> full-view coefficients,
                      early-stopped on dev views; its predictions for every view are kept.
-  3. hbeonet-frontal the same on frontal views only (view transfer).
+  3. hbeonet-frontal the same on frontal views only (the stricter view transfer).
   4. joint-*         the grounding model per condition and variant: full-view on the BEO
                      coefficients, partial-view on HBEONet vectors of five views per training
-                     object, view-transfer on frontal-HBEONet vectors of frontal views.
+                     object, view-transfer on HBEONet vectors of frontal views only -- from the
+                     all-view HBEONet (the paper's: the object network learns from unlabeled
+                     meshes) and from the frontal one (``joint.transfer_hbeonet``).
   5. mono-*          the monolithic baseline: a CNN from depth straight into the joint space.
 
 Then the evaluation stage (``evaluation.evaluate``) scores everything on the test split and
@@ -95,13 +97,13 @@ def sampled_views(data: ClassData, split: str, labels: tuple[str, ...] | None, p
 
 
 def object_inputs(condition: str, data: ClassData, split: str, coeffs: np.ndarray,
-                  nets: dict[str, Stage], per_object: int, seed: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(inputs, object rows) the grounding model sees for a split under a condition."""
+                  net: Stage | None, per_object: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs, object rows) the grounding model sees for a split under a condition: the BEO
+    coefficients (full-view), or ``net``'s HBEONet vectors of sampled views of every object
+    (partial-view: any view; view-transfer: frontal views)."""
     if condition == "full":
         objs = data.objects_in(split)
         return coeffs[objs], objs
-    net = nets["all" if condition == "partial" else "frontal"]
     labels = None if condition == "partial" else C.FRONTAL
     views = sampled_views(data, split, labels, per_object, seed)
     return np.load(net.file("predictions.npy"))[views], data.view_object[views]
@@ -114,14 +116,14 @@ def grounding_data(data: ClassData, split: str, inputs: np.ndarray, rows: np.nda
 
 
 def fit_joint_stage(cfg: C.RunConfig, data: ClassData, condition: str, variant: str,
-                    coeffs: np.ndarray, nets: dict[str, Stage], sentence_vectors, out) -> dict:
+                    coeffs: np.ndarray, net: Stage | None, sentence_vectors, out) -> dict:
     from training.language.joint import GroundingModel
     j = cfg.joint
     encoder, loss, noisy = C.parse_variant(variant)
     per = j.views_per_object
-    train = grounding_data(data, "train", *object_inputs(condition, data, "train", coeffs, nets,
+    train = grounding_data(data, "train", *object_inputs(condition, data, "train", coeffs, net,
                                                           per, cfg.seed))
-    dev = grounding_data(data, "dev", *object_inputs(condition, data, "dev", coeffs, nets, per,
+    dev = grounding_data(data, "dev", *object_inputs(condition, data, "dev", coeffs, net, per,
                                                       cfg.seed + 1))
     noise = calibrated_noise(train, dev, coeffs) if noisy and condition != "full" else None
     model = GroundingModel(
@@ -207,27 +209,29 @@ def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
     hb = {**base, "code": code["hbeonet"], "beo": out["beo"].fingerprint,
           "hbeonet": asdict(cfg.hbeonet)}
     nets: dict[str, Stage] = {}
-    if "partial" in cfg.conditions or cfg.monolithic.enabled:
+    transfer = C.transfer_nets(cfg)
+    if "partial" in cfg.conditions or cfg.monolithic.enabled or "all" in transfer:
         nets["all"] = out["hbeonet"] = stages.run(
             cls, "hbeonet", {**hb, "views": "all"},
             lambda d: fit_hbeonet_stage(cfg, data, coeffs, None, d, f"[{cls}] HBEONet all views"))
-    if "transfer" in cfg.conditions:
+    if "frontal" in transfer:
         nets["frontal"] = out["hbeonet-frontal"] = stages.run(
             cls, "hbeonet-frontal", {**hb, "views": list(C.FRONTAL)},
             lambda d: fit_hbeonet_stage(cfg, data, coeffs, C.FRONTAL, d,
                                         f"[{cls}] HBEONet frontal views"))
-    joint = {k: v for k, v in asdict(cfg.joint).items() if k != "variants"}
+    joint = {k: v for k, v in asdict(cfg.joint).items() if k not in ("variants",
+                                                                        "transfer_hbeonet")}
     for condition in cfg.conditions:
-        upstream = out["beo"] if condition == "full" else nets["all" if condition == "partial"
-                                                                 else "frontal"]
-        for variant in cfg.joint.variants:
-            name = f"joint-{condition}-{variant.replace(':', '-')}"
+        sources = {"full": [None], "partial": ["all"]}.get(condition, transfer)
+        for source, variant in ((s, v) for s in sources for v in cfg.joint.variants):
+            net = nets[source] if source else None
+            name = C.joint_stage(condition, variant, source)
             out[name] = stages.run(
-                cls, name, {**base, "code": code["joint"], "upstream": upstream.fingerprint,
-                            "joint": joint,
+                cls, name, {**base, "code": code["joint"],
+                            "upstream": (net or out["beo"]).fingerprint, "joint": joint,
                             "condition": condition, "variant": variant},
-                lambda d, c=condition, v=variant: fit_joint_stage(cfg, data, c, v, coeffs, nets,
-                                                                  sentence_vectors, d))
+                lambda d, c=condition, v=variant, n=net: fit_joint_stage(
+                    cfg, data, c, v, coeffs, n, sentence_vectors, d))
     if cfg.monolithic.enabled:
         mono = {**base, "code": code["mono"], "monolithic": asdict(cfg.monolithic),
                 "hbeonet": asdict(cfg.hbeonet),
