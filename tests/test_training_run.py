@@ -301,3 +301,17 @@ def test_a_copied_store_loads_its_own_models(trained, tmp_path, monkeypatch):
     assert all(p.is_dir() and copy.root.resolve() in p.parents for p in paths)
     assert load_grounding(copy, "couch") is not None
     assert Grounder.load(copy, "latest", "couch") is not None
+
+
+def test_monolithic_cnn_has_its_own_views_per_object_cap(tiny_demo, tmp_path):
+    """The demo gives HBEONet every view but the monolithic CNN 8: its cap is its own."""
+    from training.language.minilm import SentenceVectors
+    store, _ = tiny_demo
+    snap = snapshot.load("demo-v1", store)
+    data = load_class(snap, "couch")
+    cfg = C.update(C.resolve("demo", {**FAST, "snapshot": "demo-v1"}),
+                   {"hbeonet": {"max_views": 0}, "monolithic": {"max_views": 2}})
+    info = run.fit_monolithic_stage(cfg, data, None, SentenceVectors(tmp_path / "cache"),
+                                    tmp_path)
+    assert info["train_images"] == 2 * len(data.objects_in("train"))
+    assert (tmp_path / "model.pt").is_file()

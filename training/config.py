@@ -96,6 +96,7 @@ class JointConfig:
 class MonolithicConfig:
     """The baseline without the BEO subspace: a CNN from depth straight into the joint space."""
     enabled: bool = True
+    max_views: int = 0                # views per object to train on; 0: every stored view
     max_epochs: int = 30
     patience: int = 6
     batch_size: int = 64
@@ -172,16 +173,18 @@ def parse_variant(variant: str) -> tuple[str, str, bool]:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The README's main job on 2 CPU cores, within 10 minutes: the embedded default (160 objects
-    # per class). HBEONet sees 8 of each training object's 16 views; the grounding model takes
-    # bigger batches at a proportionally larger step, and compares the paper's recipe with the
-    # MiniLM encoder trained with calibrated noise (the AMT-proxy benchmark compares them all).
-    # View transfer reads the all-view HBEONet, as the paper does; the stricter frontal-HBEONet
-    # comparison (`--joint.transfer-hbeonet all,frontal`) would take the job past 10 minutes.
-    "demo": {"hbeonet": {"max_views": 8},
+    # per class). HBEONet sees all 16 views of each training object (with 8, airplane retrieval
+    # from one side-rear image fell from 46.7 to 38.8, seed 0) for 20 epochs; the monolithic CNN
+    # sees 8. The grounding model takes bigger batches at a proportionally larger step, and
+    # compares the paper's recipe with the MiniLM encoder trained with calibrated noise (the
+    # AMT-proxy benchmark compares them all). View transfer reads the all-view HBEONet, as the
+    # paper does; the stricter frontal-HBEONet comparison (`--joint.transfer-hbeonet
+    # all,frontal`) would take the job past 10 minutes.
+    "demo": {"hbeonet": {"max_epochs": 20},
              "joint": {"batch_size": 128, "lr": 3e-4, "max_epochs": 200, "patience": 20,
                        "variants": ["wordmean:cosine", "minilm:cosine:noise"],
                        "transfer_hbeonet": ["all"]},
-             "monolithic": {"max_epochs": 10, "patience": 3}},
+             "monolithic": {"max_views": 8, "max_epochs": 10, "patience": 3}},
     # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores in a few hours:
     # HBEONet on 10 of each training object's 20 views, bigger batches for the grounding model
     # (the paper's learning rate), the paper's recipe against each switch, a short monolithic fit.
@@ -189,7 +192,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "joint": {"batch_size": 128, "max_epochs": 60, "patience": 6,
                             "variants": ["wordmean:cosine", "wordmean:infonce", "minilm:cosine",
                                          "minilm:cosine:noise"]},
-                  "monolithic": {"max_epochs": 4, "patience": 2, "batch_size": 128}},
+                  "monolithic": {"max_views": 10, "max_epochs": 4, "patience": 2,
+                                 "batch_size": 128}},
     # The paper's scale: bigger HBEONet, longer training.
     "paper": {"hbeonet": {"arch": "paper", "max_epochs": 60, "patience": 10},
               "joint": {"max_epochs": 500, "patience": 40, "batch_size": 64},

@@ -161,7 +161,7 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
     m, hb = cfg.monolithic, cfg.hbeonet.hbeonet(cfg.seed)
 
     def split_data(split):
-        views = data.views_of(split, labels, cfg.hbeonet.max_views)
+        views = data.views_of(split, labels, m.max_views)
         images = preprocess_depth(data.depth[views], hb.image_size, hb.margin, hb.depth_scale)
         return grounding_data(data, split, images, data.view_object[views])
 
