@@ -224,10 +224,10 @@ def _figure_examples(store, snap, manifest: dict, cls: str, path, n: int = 3) ->
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from training.config import joint_stage
     from training.data import load_class
     from training.language.joint import GroundingModel
     stages = manifest["classes"][cls]
-    from training.config import joint_stage
     name = joint_stage("partial", manifest["config"]["joint"]["variants"][0])
     if "hbeonet" not in stages or name not in stages:
         return False

@@ -174,9 +174,10 @@ def parse_variant(variant: str) -> tuple[str, str, bool]:
 PRESETS: dict[str, dict[str, Any]] = {
     # The README's main job on 2 CPU cores, within 10 minutes: the embedded default (160 objects
     # per class). HBEONet sees all 16 views of each training object for 20 epochs (on 8 views,
-    # airplane view-transfer top-1 was 38.8 at seed 0; on 16, 44.2); the monolithic CNN sees 8. The grounding model takes bigger batches at a proportionally larger step, and
-    # compares the paper's recipe with the MiniLM encoder trained with calibrated noise (the
-    # AMT-proxy benchmark compares them all). View transfer reads the all-view HBEONet, as the
+    # airplane view-transfer top-1 was 38.8 at seed 0; on 16, 44.2); the monolithic CNN sees 8.
+    # The grounding model takes bigger batches at a proportionally larger step, and compares the
+    # paper's recipe with the MiniLM encoder trained with calibrated noise (the AMT-proxy
+    # benchmark compares them all). View transfer reads the all-view HBEONet, as the
     # paper does; the stricter frontal-HBEONet comparison (`--joint.transfer-hbeonet
     # all,frontal`) would take the job past 10 minutes.
     "demo": {"hbeonet": {"max_epochs": 20},
