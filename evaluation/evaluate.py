@@ -120,6 +120,8 @@ class Condition:
     trials: pd.DataFrame
     drawn: np.ndarray | None          # (T, C, k) view rows, None for full-view
     object_rows: np.ndarray           # (T, C) object rows of the candidates
+    distinct: np.ndarray              # (T,) the target's binarized labels differ from each
+                                      # distractor's (elsewhere, label-based scorers must tie)
 
 
 def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame) -> Condition | None:
@@ -142,7 +144,20 @@ def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame) -> Co
     object_rows = np.array([[row_of[c] for c in cands] for cands in trials["candidates"]])
     drawn = None if views is None else draw_views(trials, row_of, views,
                                                   max(1, cfg.eval.multiview), cfg.eval.seed)
-    return Condition(CONDITION_NAMES[condition], trials, drawn, object_rows)
+    return Condition(CONDITION_NAMES[condition], trials, drawn, object_rows,
+                     distinct_labels(data.labels, object_rows, trials["target_index"].to_numpy()))
+
+
+def distinct_labels(labels: np.ndarray, object_rows: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Per trial: does every distractor differ from the target in some binarized label?
+
+    Where one does not, nothing that ranks by binarized labels can separate them (the label-fit
+    yardstick ties), so ``top1_distinct_labels`` scores every model on the other trials only."""
+    y = np.nan_to_num(np.asarray(labels, dtype=np.float64)[object_rows], nan=-1.0)  # (T, C, A)
+    own = y[np.arange(len(y)), target][:, None, :]
+    differs = (y != own).any(axis=-1)
+    differs[np.arange(len(y)), target] = True
+    return differs.all(axis=1)
 
 
 def _embed_rows(model, inputs: np.ndarray, rows: np.ndarray):
@@ -186,6 +201,10 @@ def _record(out: Rows, trial_rows: list, cls: str, cond: Condition, model: str,
     under the same tie rule (the target when it is a hit, else the best other candidate)."""
     hits = {k: metrics.topk_hits(scores, target, k, ties, rng) for k in (1, 2)}
     out.accuracy(cls, cond.name, model, hits)
+    if cond.distinct.any():
+        a = metrics.accuracy_with_ci(hits[1][cond.distinct])
+        out.add(cls, cond.name, model, "top1_distinct_labels", a["value"], a["n"],
+                (a["ci_low"], a["ci_high"]))
     others = np.asarray(scores, dtype=np.float64).copy()
     others[np.arange(len(others)), target] = -np.inf
     chosen = np.where(hits[1], target, others.argmax(axis=1))
@@ -277,10 +296,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
     descriptions = pd.DataFrame({"response_id": test_sent["response_id"].to_numpy(),
                                  "object_id": [data.object_ids[o] for o in test_sent["object"]],
                                  "class": cls, "text": test_sent["text"].to_numpy()})
-    stats = snap.table("object_stats")
-    means = (stats[stats["class"] == cls].pivot(index="object_id", columns="attribute",
-                                               values="mean")
-             .reindex(index=data.object_ids, columns=data.attributes).to_numpy())
+    means = data.ratings
     hb = cfg.hbeonet.hbeonet(cfg.seed)
     conditions = {c: build_condition(c, data, cfg, descriptions) for c in cfg.conditions}
     for condition, cond in conditions.items():

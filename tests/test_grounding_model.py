@@ -185,3 +185,16 @@ def test_input_noise_trains_and_changes_the_fit(data):
     noisy = GroundingModel(lr=1e-3, max_epochs=4, patience=100, progress=False, random_state=0)
     noisy.fit(train, dev, input_noise=np.full(vectors.shape[1], 0.5, np.float32))
     assert not np.allclose(quiet.embed_objects(vectors[:3])[0], noisy.embed_objects(vectors[:3])[0])
+
+
+def test_soft_attribute_targets_are_learned_as_probabilities(data):
+    """A ':soft' variant's heads learn a rescaled mean rating (here 0.25 / 0.75 by object), not
+    a 0/1 label: the object head's probabilities land near the targets, on both sides of 0.5."""
+    train, dev, _, vectors = data
+    soft = np.where(train.labels > 0.5, 0.75, 0.25).astype(np.float32)
+    tr = GroundingData(train.texts, train.text_object, train.inputs, train.input_object, soft)
+    dv = GroundingData(dev.texts, dev.text_object, dev.inputs, dev.input_object, soft)
+    m = _fit(tr, dv, max_epochs=60, lr=3e-3)
+    _, p = m.embed_objects(vectors[:40])
+    assert abs(np.median(p[soft[:40] == 0.75]) - 0.75) < 0.1
+    assert abs(np.median(p[soft[:40] == 0.25]) - 0.25) < 0.1

@@ -98,3 +98,16 @@ def test_human_trials_become_a_full_view_row():
     out = Rows("r", [])
     human_baseline(out, trials, "airplane")
     assert out.rows == []
+
+
+def test_distinct_labels_marks_trials_a_label_scorer_cannot_tie():
+    """Trial 0: every distractor differs somewhere; trial 1: candidate 2 has the target's
+    labels; trial 2: a NaN (dropped tie) matches only a NaN in the same place."""
+    from evaluation.evaluate import distinct_labels
+    nan = np.nan
+    labels = np.array([[1, 0, 1], [1, 0, 0], [0, 0, 1], [1, 0, 1], [1, nan, 1], [1, 1, 1]])
+    rows = np.array([[0, 1, 2], [0, 1, 3], [4, 0, 5]])
+    target = np.array([0, 0, 0])
+    assert distinct_labels(labels, rows, target).tolist() == [True, False, True]
+    rows2 = np.array([[4, 4, 0]])  # two rows with the same NaN pattern tie
+    assert distinct_labels(labels, rows2, np.array([1])).tolist() == [False]

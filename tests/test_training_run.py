@@ -315,3 +315,37 @@ def test_monolithic_cnn_has_its_own_views_per_object_cap(tiny_demo, tmp_path):
                                     tmp_path)
     assert info["train_images"] == 2 * len(data.objects_in("train"))
     assert (tmp_path / "model.pt").is_file()
+
+
+def test_soft_variant_trains_on_rescaled_mean_ratings(tiny_demo, tmp_path, monkeypatch):
+    """`:soft` is one more variant: its own stage, attribute targets (mean - 1) / 4 from the
+    snapshot's object_stats, where the paper recipe gets the binarized labels."""
+    from training.language.joint import GroundingModel
+    from training.language.minilm import SentenceVectors
+    store, _ = tiny_demo
+    snap = snapshot.load("demo-v1", store)
+    data = load_class(snap, "couch")
+    stats = snap.table("object_stats")
+    stats = stats[stats["class"] == "couch"].set_index(["object_id", "attribute"])["mean"]
+    oid, attr = data.object_ids[3], data.attributes[2]
+    assert data.ratings[3, 2] == pytest.approx(stats[(oid, attr)])
+    soft = data.soft_labels()
+    assert soft[3, 2] == pytest.approx((stats[(oid, attr)] - 1) / 4)
+    decided = data.ratings != 3
+    assert ((soft[decided] > 0.5) == (data.labels[decided] == 1)).all()
+    assert C.parse_variant("minilm:cosine:noise:soft") == ("minilm", "cosine", True, True)
+    for bad in ("wordmean:cosine:soft:soft", "wordmean:cosine:hard"):
+        with pytest.raises(ValueError, match="joint variant"):
+            C.parse_variant(bad)
+    seen = {}
+    fit = GroundingModel.fit
+    monkeypatch.setattr(GroundingModel, "fit", lambda self, train, *a, **k: (
+        seen.setdefault(self.desc, train.labels), fit(self, train, *a, **k))[1])
+    cfg = C.resolve("demo", {**FAST, "snapshot": "demo-v1"})
+    coeffs = np.zeros((len(data.object_ids), 3), np.float32)
+    for variant in ("wordmean:cosine", "wordmean:cosine:soft"):
+        run.fit_joint_stage(cfg, data, "full", variant, coeffs, None,
+                            SentenceVectors(tmp_path / "cache"), tmp_path / variant)
+    assert np.array_equal(seen["[couch] joint full wordmean:cosine"], data.labels, equal_nan=True)
+    assert np.array_equal(seen["[couch] joint full wordmean:cosine:soft"], soft, equal_nan=True)
+    assert C.joint_stage("full", "wordmean:cosine:soft") == "joint-full-wordmean-cosine-soft"

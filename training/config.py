@@ -80,12 +80,17 @@ class JointConfig:
     max_epochs: int = 300
     patience: int = 30                # epochs without a better dev loss before stopping
     attr_weight: float = 1.0          # BCE weight, per modality, next to the embedding loss
-    temperature: float = 0.1          # InfoNCE
+    # InfoNCE. 0.2, chosen on amt-proxy-v1's dev trials (full-view top-1, wordmean): couch
+    # 52.4 / 62.1 / 61.0 / 60.2 at 0.1 / 0.2 / 0.3 / 0.5, airplane 70.8 / 71.1 at 0.2 / 0.3.
+    temperature: float = 0.2
     hard_negatives: bool = True       # InfoNCE batches pair each object with its nearest neighbour
     views_per_object: int = 5         # partial-view / transfer: HBEONet vectors per training object
-    # Each variant is "<encoder>:<loss>[:noise]"; the first is the paper's recipe. ":noise" adds
-    # Gaussian noise to HBEONet inputs while training, as large per coefficient as HBEONet's
-    # extra error on dev views over training views (partial-view and view-transfer only).
+    # Each variant is "<encoder>:<loss>[:noise][:soft]"; the first is the paper's recipe.
+    # ":noise" adds Gaussian noise to HBEONet inputs while training, as large per coefficient as
+    # HBEONet's extra error on dev views over training views (partial-view and view-transfer
+    # only). ":soft" trains the attribute heads on each object's mean human rating rescaled to
+    # [0, 1] instead of its binarized label: 3.4 and 5.0 are both "1" once binarized, but a
+    # description tells them apart, and so can the shape.
     variants: tuple[str, ...] = ("wordmean:cosine", "wordmean:infonce", "minilm:cosine",
                                  "minilm:infonce", "wordmean:cosine:noise", "minilm:cosine:noise")
     word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
@@ -160,15 +165,26 @@ def transfer_nets(cfg: "RunConfig") -> tuple[str, ...]:
     return cfg.joint.transfer_hbeonet if "transfer" in cfg.conditions else ()
 
 
-def parse_variant(variant: str) -> tuple[str, str, bool]:
-    """'minilm:infonce:noise' -> ('minilm', 'infonce', True)."""
+class Variant(typing.NamedTuple):
+    encoder: str      # wordmean | minilm
+    loss: str         # cosine | infonce
+    noise: bool       # calibrated noise on HBEONet inputs while training
+    soft: bool        # attribute targets: mean ratings rescaled to [0, 1], not binarized labels
+
+
+MODIFIERS = ("noise", "soft")
+
+
+def parse_variant(variant: str) -> Variant:
+    """'minilm:infonce:noise' -> Variant('minilm', 'infonce', noise=True, soft=False)."""
     parts = variant.split(":")
-    ok = (len(parts) in (2, 3) and parts[0] in ENCODERS and parts[1] in LOSSES
-          and (len(parts) == 2 or parts[2] == "noise"))
+    mods = parts[2:]
+    ok = (len(parts) >= 2 and parts[0] in ENCODERS and parts[1] in LOSSES
+          and all(m in MODIFIERS for m in mods) and len(set(mods)) == len(mods))
     if not ok:
-        raise ValueError(f"joint variant {variant!r} must be '<encoder>:<loss>[:noise]' with "
-                         f"encoder in {ENCODERS} and loss in {LOSSES}")
-    return parts[0], parts[1], len(parts) == 3
+        raise ValueError(f"joint variant {variant!r} must be '<encoder>:<loss>[:noise][:soft]' "
+                         f"with encoder in {ENCODERS} and loss in {LOSSES}")
+    return Variant(parts[0], parts[1], "noise" in mods, "soft" in mods)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -191,7 +207,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "benchmark": {"hbeonet": {"max_views": 10, "max_epochs": 20, "patience": 4},
                   "joint": {"batch_size": 128, "max_epochs": 60, "patience": 6,
                             "variants": ["wordmean:cosine", "wordmean:infonce", "minilm:cosine",
-                                         "minilm:cosine:noise"]},
+                                         "minilm:cosine:noise", "wordmean:cosine:soft",
+                                         "wordmean:infonce:soft"]},
                   "monolithic": {"max_views": 10, "max_epochs": 4, "patience": 2,
                                  "batch_size": 128}},
     # The paper's scale: bigger HBEONet, longer training.

@@ -28,6 +28,13 @@ class ClassData:
     attributes: list[str]      # the class's attributes in the schema's order
     labels: np.ndarray         # (N, 6) float32 binarized labels, NaN where a tie was dropped
     sentences: pd.DataFrame    # response_id, object (row in object_ids), text
+    ratings: np.ndarray        # (N, 6) float32 mean human rating, 1..5, NaN where none
+
+    def soft_labels(self) -> np.ndarray:
+        """Mean ratings rescaled to [0, 1] (1 -> 0, 3 -> 0.5, 5 -> 1): the targets of a
+        ``:soft`` grounding variant. An object with no rating keeps its label (or NaN)."""
+        soft = np.clip((self.ratings - 1.0) / 4.0, 0.0, 1.0).astype(np.float32)
+        return np.where(np.isnan(soft), self.labels, soft).astype(np.float32)
 
     @property
     def resolution(self) -> int:
@@ -93,6 +100,10 @@ def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> Class
     attributes = get_class(class_name).attribute_names
     labels = (snap.labels_wide.reindex(index=ids, columns=attributes)
               .to_numpy(dtype=np.float32))
+    stats = snap.table("object_stats")
+    ratings = (stats[stats["class"] == class_name]
+               .pivot(index="object_id", columns="attribute", values="mean")
+               .reindex(index=ids, columns=attributes).to_numpy(dtype=np.float32))
     row = {o: i for i, o in enumerate(ids)}
     sent = snap.table("sentences")
     sent = sent[sent["object_id"].isin(row)].sort_values("response_id")
@@ -101,7 +112,8 @@ def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> Class
                               "text": sent["text"].to_numpy()})
     return ClassData(class_name, ids, splits.loc[ids].to_numpy(), voxels, np.array(vobj),
                      np.array(vlab), np.concatenate(vang).astype(np.float32),
-                     np.concatenate(depth), attributes, labels, sentences.reset_index(drop=True))
+                     np.concatenate(depth), attributes, labels, sentences.reset_index(drop=True),
+                     ratings)
 
 
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:

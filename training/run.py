@@ -109,25 +109,29 @@ def object_inputs(condition: str, data: ClassData, split: str, coeffs: np.ndarra
     return np.load(net.file("predictions.npy"))[views], data.view_object[views]
 
 
-def grounding_data(data: ClassData, split: str, inputs: np.ndarray, rows: np.ndarray):
+def grounding_data(data: ClassData, split: str, inputs: np.ndarray, rows: np.ndarray,
+                   soft: bool = False):
+    """Sentences of a split paired with object inputs; attribute targets are the binarized
+    labels, or (``soft``) the mean ratings rescaled to [0, 1] (``ClassData.soft_labels``)."""
     from training.language.joint import GroundingData
     s = data.sentences_in(split)
-    return GroundingData(list(s["text"]), s["object"].to_numpy(), inputs, rows, data.labels)
+    return GroundingData(list(s["text"]), s["object"].to_numpy(), inputs, rows,
+                         data.soft_labels() if soft else data.labels)
 
 
 def fit_joint_stage(cfg: C.RunConfig, data: ClassData, condition: str, variant: str,
                     coeffs: np.ndarray, net: Stage | None, sentence_vectors, out) -> dict:
     from training.language.joint import GroundingModel
     j = cfg.joint
-    encoder, loss, noisy = C.parse_variant(variant)
+    v = C.parse_variant(variant)
     per = j.views_per_object
     train = grounding_data(data, "train", *object_inputs(condition, data, "train", coeffs, net,
-                                                          per, cfg.seed))
+                                                          per, cfg.seed), soft=v.soft)
     dev = grounding_data(data, "dev", *object_inputs(condition, data, "dev", coeffs, net, per,
-                                                      cfg.seed + 1))
-    noise = calibrated_noise(train, dev, coeffs) if noisy and condition != "full" else None
+                                                      cfg.seed + 1), soft=v.soft)
+    noise = calibrated_noise(train, dev, coeffs) if v.noise and condition != "full" else None
     model = GroundingModel(
-        encoder=encoder, loss=loss, hidden=j.hidden, embed=j.embed, leaky_slope=j.leaky_slope,
+        encoder=v.encoder, loss=v.loss, hidden=j.hidden, embed=j.embed, leaky_slope=j.leaky_slope,
         dropout=j.dropout, lr=j.lr, weight_decay=j.weight_decay, batch_size=j.batch_size,
         max_epochs=j.max_epochs, patience=j.patience, attr_weight=j.attr_weight,
         temperature=j.temperature, hard_negatives=j.hard_negatives, word_vectors=j.word_vectors,

@@ -16,7 +16,8 @@ Losses: the paper's cosine embedding loss over matched and unmatched (sentence, 
 in equal numbers (for the monolithic CNN the unmatched image is another item's of the same batch,
 which halves its convolutions), or (beyond the paper) a symmetric in-batch InfoNCE whose batches pair each
 object with its nearest neighbour, so the negatives are the look-alikes a description must tell
-apart. Either is added to binary cross-entropy on the binarized attributes from both branches.
+apart. Either is added to binary cross-entropy on the attribute targets (binarized labels, or
+rescaled mean ratings) from both branches.
 Adam; the weights of the epoch with the lowest dev loss are kept (dev split only).
 """
 from __future__ import annotations
@@ -46,7 +47,8 @@ class GroundingData:
 
     ``texts[i]`` describes object ``text_object[i]``; ``inputs[j]`` (a BEO vector or a
     preprocessed depth image) shows object ``input_object[j]``; ``labels`` is
-    (n_objects, n_attributes) binarized attributes, NaN where a tie was dropped.
+    (n_objects, n_attributes) attribute targets in [0, 1] -- binarized labels (NaN where a tie
+    was dropped) or soft ones (mean ratings rescaled) -- for the attribute heads' BCE.
     """
     texts: list[str]
     text_object: np.ndarray
@@ -120,7 +122,7 @@ class GroundingModel:
                  hidden: int = 256, embed: int = 64, leaky_slope: float = 0.2, dropout: float = 0.1,
                  lr: float = 1e-4, weight_decay: float = 0.0, batch_size: int = 32,
                  max_epochs: int = 300, patience: int = 30, attr_weight: float = 1.0,
-                 temperature: float = 0.1, hard_negatives: bool = True, word_vectors: str = "",
+                 temperature: float = 0.2, hard_negatives: bool = True, word_vectors: str = "",
                  cnn=None, num_threads: int | None = None, random_state: int = 0,
                  progress: bool = True,
                  desc: str = "grounding"):
