@@ -124,8 +124,11 @@ class Condition:
                                       # distractor's (elsewhere, label-based scorers must tie)
 
 
-def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame) -> Condition | None:
-    test = data.objects_in("test")
+def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame,
+                    split: str = "test") -> Condition | None:
+    """The trials of one condition over a split's objects (the test split; the dev split when
+    choosing hyper-parameters, as ``bench/dev_sweep.py`` does)."""
+    test = data.objects_in(split)
     ids = data.object_ids
     if condition == "full":
         views = None
@@ -158,6 +161,14 @@ def distinct_labels(labels: np.ndarray, object_rows: np.ndarray, target: np.ndar
     differs = (y != own).any(axis=-1)
     differs[np.arange(len(y)), target] = True
     return differs.all(axis=1)
+
+
+def descriptions_of(data, split: str) -> pd.DataFrame:
+    """A split's sentences as the trial sampler wants them (response_id, object_id, class, text)."""
+    s = data.sentences_in(split)
+    return pd.DataFrame({"response_id": s["response_id"].to_numpy(),
+                         "object_id": [data.object_ids[o] for o in s["object"]],
+                         "class": data.class_name, "text": s["text"].to_numpy()})
 
 
 def _embed_rows(model, inputs: np.ndarray, rows: np.ndarray):
@@ -293,9 +304,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
     object_metrics(out, data, beo, coeffs, nets, cfg, log)
 
     test_sent = data.sentences_in("test")
-    descriptions = pd.DataFrame({"response_id": test_sent["response_id"].to_numpy(),
-                                 "object_id": [data.object_ids[o] for o in test_sent["object"]],
-                                 "class": cls, "text": test_sent["text"].to_numpy()})
+    descriptions = descriptions_of(data, "test")
     means = data.ratings
     hb = cfg.hbeonet.hbeonet(cfg.seed)
     conditions = {c: build_condition(c, data, cfg, descriptions) for c in cfg.conditions}

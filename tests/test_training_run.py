@@ -349,3 +349,17 @@ def test_soft_variant_trains_on_rescaled_mean_ratings(tiny_demo, tmp_path, monke
     assert np.array_equal(seen["[couch] joint full wordmean:cosine"], data.labels, equal_nan=True)
     assert np.array_equal(seen["[couch] joint full wordmean:cosine:soft"], soft, equal_nan=True)
     assert C.joint_stage("full", "wordmean:cosine:soft") == "joint-full-wordmean-cosine-soft"
+
+
+def test_dev_trials_for_choosing_hyper_parameters_never_touch_test(tiny_demo):
+    """bench/dev_sweep.py scores on the evaluation's protocol over the dev split only."""
+    from evaluation.evaluate import build_condition, descriptions_of
+    store, _ = tiny_demo
+    data = load_class(snapshot.load("demo-v1", store), "couch")
+    cfg = C.resolve("demo", {**FAST, "snapshot": "demo-v1"})
+    dev = build_condition("full", data, cfg, descriptions_of(data, "dev"), split="dev")
+    test = build_condition("full", data, cfg, descriptions_of(data, "test"))
+    assert set(data.split[dev.object_rows.ravel()]) == {"dev"}
+    assert set(data.split[test.object_rows.ravel()]) == {"test"}
+    dev_ids = {data.object_ids[o] for o in data.objects_in("dev")}
+    assert set(dev.trials["object_id"]) <= dev_ids and len(dev.trials) > 0
