@@ -128,14 +128,14 @@ def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame,
                     split: str = "test") -> Condition | None:
     """The trials of one condition over a split's objects (the test split; the dev split when
     choosing hyper-parameters, as ``bench/dev_sweep.py`` does)."""
-    test = data.objects_in(split)
+    objects = data.objects_in(split)
     ids = data.object_ids
     if condition == "full":
         views = None
-        pool_rows = test
+        pool_rows = objects
     else:
         labels = None if condition == "partial" else TRANSFER_TEST
-        views = test_views(data.view_object, data.view_label, test, ids,
+        views = test_views(data.view_object, data.view_label, objects, ids,
                            cfg.eval.views_per_object, cfg.eval.seed, labels)
         pool_rows = np.array(sorted(views))
     pool = pd.DataFrame({"object_id": [ids[o] for o in pool_rows], "class": data.class_name})
