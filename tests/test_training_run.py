@@ -337,6 +337,12 @@ def test_soft_variant_trains_on_rescaled_mean_ratings(tiny_demo, tmp_path, monke
     for bad in ("wordmean:cosine:soft:soft", "wordmean:cosine:hard"):
         with pytest.raises(ValueError, match="joint variant"):
             C.parse_variant(bad)
+    # Regression: modifier order once gave one model two stage names (two trainings, two rows).
+    spelled = C.resolve("demo", {"joint": {"variants": ["wordmean:cosine:soft:noise"]}})
+    assert spelled.joint.variants == ("wordmean:cosine:noise:soft",)
+    with pytest.raises(ValueError, match="more than once"):
+        C.resolve("demo", {"joint": {"variants": ["minilm:cosine:soft:noise",
+                                                  "minilm:cosine:noise:soft"]}})
     seen = {}
     fit = GroundingModel.fit
     monkeypatch.setattr(GroundingModel, "fit", lambda self, train, *a, **k: (

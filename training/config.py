@@ -135,8 +135,12 @@ class RunConfig:
             raise ValueError(f"conditions must be a subset of {CONDITIONS}, got {self.conditions}")
         if self.hbeonet.arch not in ARCHS:
             raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.hbeonet.arch!r}")
-        for v in self.joint.variants:
-            parse_variant(v)
+        names = tuple(parse_variant(v).name for v in self.joint.variants)
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"joint.variants names {twice} more than once "
+                             f"(modifiers in any order are one variant)")
+        self.joint.variants = names
         if not self.joint.variants:
             raise ValueError("joint.variants is empty: nothing to train")
         bad = [n for n in self.joint.transfer_hbeonet if n not in TRANSFER_NETS]
@@ -170,6 +174,13 @@ class Variant(typing.NamedTuple):
     loss: str         # cosine | infonce
     noise: bool       # calibrated noise on HBEONet inputs while training
     soft: bool        # attribute targets: mean ratings rescaled to [0, 1], not binarized labels
+
+    @property
+    def name(self) -> str:
+        """The one spelling of this variant, modifiers in MODIFIERS order: stage and model names
+        derive from it, so ':soft:noise' and ':noise:soft' are the same models, not two."""
+        mods = [m for m in MODIFIERS if getattr(self, m)]
+        return ":".join([self.encoder, self.loss, *mods])
 
 
 MODIFIERS = ("noise", "soft")
