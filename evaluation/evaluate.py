@@ -85,7 +85,7 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log) -> None:
         fixed = test_views(data.view_object, data.view_label, test, data.object_ids,
                            cfg.eval.views_per_object, cfg.eval.seed, test_labels)
         te = np.concatenate(list(fixed.values())) if fixed else np.zeros(0, np.int64)
-        tr = data.views_of("train", train_labels, cfg.hbeonet.max_views)
+        tr = data.views_of("train", train_labels, cfg.hbeonet.max_views, cfg.seed)
         if len(te) == 0 or len(tr) == 0:
             continue
         truth = data.view_object[te]

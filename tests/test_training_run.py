@@ -216,6 +216,24 @@ def test_views_per_object_cap(tiny_demo):
     rows = data.views_of("train", None, 3)
     counts = np.bincount(data.view_object[rows])
     assert set(counts[data.objects_in("train")]) == {3} and counts[data.objects_in("test")].sum() == 0
+    assert (data.views_of("train", None, 3) == rows).all()
+    assert (data.views_of("train", None, 3, seed=1) != rows).any()
+
+
+def test_capped_views_cover_every_elevation_not_the_first_stored(tiny_demo):
+    """Regression: the cap took each object's first N stored views, and the renderer stores
+    them along a spiral (elevation rising with the index), so HBEONet at 10 of 20 views never
+    saw a view above 19 degrees and erred twice as much on the highest test views."""
+    store, _ = tiny_demo
+    data = load_class(snapshot.load("demo-v1", store), "couch")
+    elev = data.view_angles[:, 1]
+    first = np.searchsorted(data.view_object, data.view_object, side="left")
+    position = np.arange(len(elev)) - first
+    per = int(np.bincount(data.view_object).min())
+    assert np.corrcoef(position, elev)[0, 1] > 0.9, "the stored order is no longer a spiral"
+    rows = data.views_of("train", None, per // 2)
+    high = elev[rows] > np.median(elev)
+    assert 0.3 < high.mean() < 0.7, f"{high.mean():.0%} of capped views are high ones"
 
 
 def test_corrupt_voxel_blob_stops_training_with_its_digest_and_a_fix(tiny_demo, tmp_path):

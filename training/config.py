@@ -55,7 +55,7 @@ class BEOConfig:
 class ObjectNetConfig:
     """HBEONet: which views it sees and its size; the rest is ``HBEONetConfig``."""
     arch: str = "small"               # small | paper (see ARCHS)
-    max_views: int = 0                # views per object to train on; 0: every stored view
+    max_views: int = 0                # views per object to train on, drawn per object; 0: all
     max_epochs: int = 25
     patience: int = 5
     batch_size: int = 64
@@ -101,7 +101,7 @@ class JointConfig:
 class MonolithicConfig:
     """The baseline without the BEO subspace: a CNN from depth straight into the joint space."""
     enabled: bool = True
-    max_views: int = 0                # views per object to train on; 0: every stored view
+    max_views: int = 0                # views per object to train on, drawn per object; 0: all
     max_epochs: int = 30
     patience: int = 6
     batch_size: int = 64

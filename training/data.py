@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from dataset.fingerprint import keyed_rng
 from dataset.schema import get_class
 from dataset.snapshot import Snapshot, SnapshotError
 from dataset.store import ChecksumError
@@ -48,19 +49,26 @@ class ClassData:
         return np.flatnonzero(self.split == split)
 
     def views_of(self, split: str, labels: tuple[str, ...] | None = None,
-                 per_object: int = 0) -> np.ndarray:
-        """View rows of a split's objects (of those labels); the first ``per_object`` of each
-        object when that is > 0 (stored views are in random order already)."""
+                 per_object: int = 0, seed: int = 0) -> np.ndarray:
+        """View rows of a split's objects (of those labels); when ``per_object`` > 0, that many
+        of each object's, drawn by a generator seeded per (seed, object id).
+
+        Drawn, never the first N: the renderer stores each object's views along a spiral, so
+        elevation rises with view index and the first half are the lowest views. (A network
+        trained on those erred twice as much on the highest test views.)"""
         keep = np.isin(self.view_object, self.objects_in(split))
         if labels is not None:
             keep &= np.isin(self.view_label, labels)
         rows = np.flatnonzero(keep)
-        if per_object > 0 and len(rows):
-            obj = self.view_object[rows]
-            first = np.searchsorted(obj, obj, side="left")  # rows are sorted by object
-            rows = rows[np.arange(len(rows)) - first < per_object]
-        return rows
-
+        if per_object <= 0 or not len(rows):
+            return rows
+        obj = self.view_object[rows]
+        starts = np.flatnonzero(np.r_[True, obj[1:] != obj[:-1]])  # rows are sorted by object
+        out = []
+        for own in np.split(rows, starts[1:]):
+            rng = keyed_rng(seed, self.object_ids[self.view_object[own[0]]])
+            out.append(np.sort(rng.choice(own, size=min(per_object, len(own)), replace=False)))
+        return np.concatenate(out)
 
     def sentences_in(self, split: str) -> pd.DataFrame:
         return self.sentences[np.isin(self.sentences["object"], self.objects_in(split))]

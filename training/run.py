@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset import snapshot as snapshots
-from dataset.fingerprint import (code_fingerprint, fingerprint, keyed_rng, snapshot_identity,
+from dataset.fingerprint import (code_fingerprint, fingerprint, snapshot_identity,
                                  source_digest)
 from dataset.store import ChecksumError, Store, atomic_write_bytes
 from training import config as C
@@ -68,8 +68,8 @@ def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
 def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
                       labels: tuple[str, ...] | None, out, desc: str) -> dict:
     from training.object.hbeonet import fit_hbeonet, predict, save_model
-    tr = data.views_of("train", labels, cfg.hbeonet.max_views)
-    dv = data.views_of("dev", labels, cfg.hbeonet.max_views)
+    tr = data.views_of("train", labels, cfg.hbeonet.max_views, cfg.seed)
+    dv = data.views_of("dev", labels, cfg.hbeonet.max_views, cfg.seed)
     if len(tr) == 0:
         raise ValueError(f"{data.class_name}: no training views for {desc}")
     if len(dv) == 0:
@@ -84,18 +84,6 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
             "best_dev_loss": float(history["best_dev_loss"])}
 
 
-def sampled_views(data: ClassData, split: str, labels: tuple[str, ...] | None, per_object: int,
-                  seed: int) -> np.ndarray:
-    """``per_object`` views of each object of the split (of those labels), seeded per object."""
-    views = data.views_of(split, labels)
-    out = []
-    for o in np.unique(data.view_object[views]):
-        own = views[data.view_object[views] == o]
-        rng = keyed_rng(seed, data.object_ids[o])
-        out.append(np.sort(rng.choice(own, size=min(per_object, len(own)), replace=False)))
-    return np.concatenate(out) if out else np.zeros(0, np.int64)
-
-
 def object_inputs(condition: str, data: ClassData, split: str, coeffs: np.ndarray,
                   net: Stage | None, per_object: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(inputs, object rows) the grounding model sees for a split under a condition: the BEO
@@ -105,7 +93,7 @@ def object_inputs(condition: str, data: ClassData, split: str, coeffs: np.ndarra
         objs = data.objects_in(split)
         return coeffs[objs], objs
     labels = None if condition == "partial" else C.FRONTAL
-    views = sampled_views(data, split, labels, per_object, seed)
+    views = data.views_of(split, labels, per_object, seed)
     return np.load(net.file("predictions.npy"))[views], data.view_object[views]
 
 
@@ -165,7 +153,7 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
     m, hb = cfg.monolithic, cfg.hbeonet.hbeonet(cfg.seed)
 
     def split_data(split):
-        views = data.views_of(split, labels, m.max_views)
+        views = data.views_of(split, labels, m.max_views, cfg.seed)
         images = preprocess_depth(data.depth[views], hb.image_size, hb.margin, hb.depth_scale)
         return grounding_data(data, split, images, data.view_object[views])
 
@@ -188,11 +176,12 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
 # and the modules they call into.
 STAGE_CODE = {
     "beo": ([fit_beo, transform_in_batches], ["training.object.vbpca"]),
-    "hbeonet": ([fit_hbeonet_stage],
+    "hbeonet": ([fit_hbeonet_stage, ClassData.views_of],
                 ["training.object.hbeonet", "training.object.preprocess"]),
-    "joint": ([fit_joint_stage, object_inputs, sampled_views, grounding_data, calibrated_noise],
+    "joint": ([fit_joint_stage, object_inputs, ClassData.views_of, grounding_data,
+               calibrated_noise],
               ["training.language"]),
-    "mono": ([fit_monolithic_stage, grounding_data],
+    "mono": ([fit_monolithic_stage, ClassData.views_of, grounding_data],
              ["training.language", "training.object.hbeonet", "training.object.preprocess"]),
 }
 
