@@ -76,7 +76,11 @@ class ClassData:
 
 def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) -> ClassData:
     """Every array of one class. Bad data (a corrupt or missing blob, a missing table) raises
-    ValueError with the snapshot's own message, which names the blob, object and fix."""
+    ValueError with the snapshot's own message, which names the blob, object and fix.
+
+    ``max_views`` keeps only each object's first stored views, to save memory where views are
+    not used (they are the lowest ones, see ``ClassData.views_of``); to train on a subset of
+    views, load them all and draw with ``views_of``."""
     try:
         return _load_class(snap, class_name, max_views)
     except (ChecksumError, SnapshotError) as exc:
