@@ -176,12 +176,11 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
 # and the modules they call into.
 STAGE_CODE = {
     "beo": ([fit_beo, transform_in_batches], ["training.object.vbpca"]),
-    "hbeonet": ([fit_hbeonet_stage, ClassData.views_of],
+    "hbeonet": ([fit_hbeonet_stage],
                 ["training.object.hbeonet", "training.object.preprocess"]),
-    "joint": ([fit_joint_stage, object_inputs, ClassData.views_of, grounding_data,
-               calibrated_noise],
+    "joint": ([fit_joint_stage, object_inputs, grounding_data, calibrated_noise],
               ["training.language"]),
-    "mono": ([fit_monolithic_stage, ClassData.views_of, grounding_data],
+    "mono": ([fit_monolithic_stage, grounding_data],
              ["training.language", "training.object.hbeonet", "training.object.preprocess"]),
 }
 
