@@ -26,7 +26,7 @@ def main() -> None:
     from dataset.store import Store
     from evaluation import metrics
     from evaluation.evaluate import build_condition, descriptions_of
-    from evaluation.retrieval import cosine_scores
+    from evaluation.retrieval import model_scores
     from training import config as C
     from training.artifacts import run_manifest, stage_path
     from training.data import load_class
@@ -69,9 +69,7 @@ def main() -> None:
             info = fit_joint_stage(run_cfg, data, "full", args.variant, coeffs, None, vectors,
                                    Path(tmp))
             model = GroundingModel.load(Path(tmp) / "model.pt", sentence_vectors=vectors)
-        text, _ = model.embed_texts(list(cond.trials["text"]))
-        obj, _ = model.embed_objects(coeffs[cond.object_rows.reshape(-1)])
-        scores = cosine_scores(text, obj.reshape(*cond.object_rows.shape, -1))
+        scores = model_scores(model, list(cond.trials["text"]), coeffs[cond.object_rows])
         a = metrics.accuracy_with_ci(metrics.topk_hits(scores, target, 1))
         print(f"| {value} | {100 * a['value']:.1f} [{100 * a['ci_low']:.1f}, "
               f"{100 * a['ci_high']:.1f}] | {info['epochs']} | {time.perf_counter() - t:.0f} |",

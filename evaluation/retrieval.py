@@ -55,6 +55,14 @@ def cosine_scores(text_emb: np.ndarray, cand_emb: np.ndarray) -> np.ndarray:
     return np.einsum("td,tcd->tc", t, c)
 
 
+def model_scores(model, texts: list[str], inputs: np.ndarray) -> np.ndarray:
+    """(T, C) scores of a grounding model: trial t's sentence against its candidates, whose
+    object inputs (BEO vectors, true or HBEONet's) are ``inputs[t]``, (T, C, k)."""
+    text_emb, _ = model.embed_texts(texts)
+    emb, _ = model.embed_objects(inputs.reshape(-1, inputs.shape[-1]))
+    return cosine_scores(text_emb, emb.reshape(*inputs.shape[:2], -1))
+
+
 def question_wording(question: str, labels: tuple[str, ...], p_first: float,
                      p_second: float) -> str:
     """'No Arms vs. Has Arms: the one that looks "Has Arms", or the one that looks "No Arms"?'"""

@@ -387,3 +387,42 @@ def test_dev_trials_for_choosing_hyper_parameters_never_touch_test(tiny_demo):
     assert set(data.split[test.object_rows.ravel()]) == {"test"}
     dev_ids = {data.object_ids[o] for o in data.objects_in("dev")}
     assert set(dev.trials["object_id"]) <= dev_ids and len(dev.trials) > 0
+
+
+def test_transfer_inputs_diagnostic_scores_as_the_evaluation_does(trained):
+    """bench/transfer_inputs.py's top-1 of a model on HBEONet's one-view inputs is the
+    evaluation's view-transfer row on the same trials; its own table reads the dev split."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    from evaluation.evaluate import build_condition, descriptions_of
+    from training.artifacts import stage_path
+    from training.language.joint import GroundingModel
+    from training.language.minilm import SentenceVectors
+    store, snap, cfg, manifest, tables, _ = trained
+    path = Path(__file__).parents[1] / "bench" / "transfer_inputs.py"
+    spec = importlib.util.spec_from_file_location("transfer_inputs", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    data = load_class(snap, "couch")
+    cond = build_condition("transfer", data, cfg, descriptions_of(data, "test"))
+    predictions = np.load(stage_path(manifest, "couch", "hbeonet") / "predictions.npy")
+    stage = C.joint_stage("transfer", "wordmean:cosine", "all")
+    model = GroundingModel.load(stage_path(manifest, "couch", stage) / "model.pt",
+                                sentence_vectors=SentenceVectors(store.root / "cache"
+                                                                 / "sentence-vectors"))
+    got = bench.top1(model, list(cond.trials["text"]), predictions[cond.drawn[:, :, 0]],
+                     cond.trials["target_index"].to_numpy())
+    m = tables["metrics"]
+    want = m[(m["class"] == "couch") & (m["condition"] == "view-transfer")
+             & (m["model"] == "joint:wordmean:cosine") & (m["metric"] == "top1")]["value"]
+    assert len(want) == 1 and np.isclose(got, 100 * want.iloc[0])
+
+    out = subprocess.run([sys.executable, str(path), "--store", str(store.root), "--run",
+                          manifest["run_id"], "--class", "couch"], capture_output=True,
+                         text=True, check=True).stdout
+    rows = [line for line in out.splitlines() if line.startswith("| ") and "trained on" not in line]
+    assert len(rows) == 2, out
+    cells = [float(c) for r in rows for c in r.strip("| ").split(" | ")[1:]]
+    assert len(cells) == 6 and all(0 <= c <= 100 for c in cells), out
