@@ -292,6 +292,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
                    ) -> tuple[list, list]:
     import joblib
 
+    from training.artifacts import stored_stage
     from training.config import joint_stage
     from training.language.joint import GroundingModel
     from training.object.preprocess import preprocess_depth
@@ -329,7 +330,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
         for j, (source, suffix) in enumerate(_sources(condition, stages, cfg)):
             inputs = coeffs if source is None else nets[source]
             for i, variant in enumerate(cfg.joint.variants):
-                stage = stages[joint_stage(condition, variant, source)]
+                stage = stages[stored_stage(stages, joint_stage(condition, variant, source))]
                 model = GroundingModel.load(Path(stage["path"]) / "model.pt",
                                             sentence_vectors=vectors)
                 name = model_name(variant) + suffix

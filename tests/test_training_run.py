@@ -145,6 +145,44 @@ def test_second_identical_run_trains_nothing(trained):
                                  for v in cfg.joint.variants)}
 
 
+def test_full_view_noise_variant_is_its_plain_model_trained_once(trained, tmp_path):
+    """Regression: ':noise' perturbs only HBEONet's vectors, yet full-view 'X:noise' trained and
+    stored a second copy of 'X' (the default and benchmark variants hold both forms of
+    'minilm:cosine'). It is one stage now, scored under both names, and an older run's separate
+    full-view ':noise' stage is still found under either name."""
+    from evaluation.evaluate import evaluate_run
+    store = Store(tmp_path / "store")
+    shutil.copytree(trained[0].root, store.root)
+    cfg = C.update(trained[2], {"conditions": ["full"], "joint": {
+        "variants": ["wordmean:cosine", "wordmean:cosine:noise"]}}).validate()
+    snap = snapshot.load("demo-v1", store)
+    assert C.joint_stage("full", "wordmean:cosine:noise") == "joint-full-wordmean-cosine"
+    assert C.joint_stage("partial", "wordmean:cosine:noise") == "joint-partial-wordmean-cosine-noise"
+    logs = []
+    manifest = run.train(cfg, snap, log=logs.append)
+    for cls, stages in manifest["classes"].items():
+        assert [n for n in stages if n.startswith("joint-")] == ["joint-full-wordmean-cosine"]
+        assert all(s["reused"] for s in stages.values()), cls  # the first run's model, reused
+    evaluate_run(store, snap, manifest, cfg, data=manifest.pop("_data"), log=logs.append)
+    top1 = run_sql(store, f"SELECT class, model, value FROM results.metrics WHERE run_id = "
+                          f"'{manifest['run_id']}' AND metric = 'top1' AND model LIKE 'joint:%'")
+    by = top1.pivot(index="class", columns="model", values="value")
+    assert len(by) == 3 and (by["joint:wordmean:cosine"] == by["joint:wordmean:cosine:noise"]).all()
+
+    # An older run held the same model as 'joint-full-wordmean-cosine-noise'.
+    path = Path(store.root) / "models" / "demo-v1" / "runs" / f"{manifest['run_id']}.json"
+    old = json.loads(path.read_text())
+    for stages in old["classes"].values():
+        stages["joint-full-wordmean-cosine-noise"] = stages.pop("joint-full-wordmean-cosine")
+    path.write_text(json.dumps(old))
+    coeffs = np.zeros((2, load_beo(store, "car", manifest["run_id"])[0].components_.shape[0]))
+    emb = [load_grounding(store, "car", manifest["run_id"], "full", v).embed_objects(coeffs)[0]
+           for v in cfg.joint.variants]
+    assert np.array_equal(emb[0], emb[1])
+    with pytest.raises(KeyError, match="joint-full-minilm-cosine"):
+        load_grounding(store, "car", manifest["run_id"], "full", "minilm:cosine:noise")
+
+
 def test_view_transfer_models_are_found_by_the_hbeonet_they_read(trained):
     """A run from before the switch holds only the frontal-HBEONet models, under the plain
     stage name; they are scored as '+frontal-hbeonet', never as the all-view (paper's) rows."""

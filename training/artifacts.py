@@ -63,11 +63,22 @@ def run_manifest(store: Store, run: str = "latest") -> dict:
     return match[0]
 
 
+def stored_stage(stages: dict, name: str) -> str:
+    """The key a run's ``stages`` hold stage ``name`` under: ``name`` itself, or for a run from
+    before full-view ':noise' models were folded into their plain variant
+    (``training.config.trained_variant``), the name it had then; ``name`` if neither is there."""
+    from training.config import legacy_stage_alias
+    if name in stages:
+        return name
+    return next((n for n in stages if legacy_stage_alias(n) == name), name)
+
+
 def stage_path(manifest: dict, class_name: str, stage: str) -> Path:
     classes = manifest["classes"]
     if class_name not in classes:
         raise KeyError(f"run {manifest['run_id']} has no {class_name!r} models; it has "
                        f"{sorted(classes)}")
+    stage = stored_stage(classes[class_name], stage)
     if stage not in classes[class_name]:
         raise KeyError(f"run {manifest['run_id']} has no stage {stage!r} for {class_name}; "
                        f"it has {sorted(classes[class_name])}")

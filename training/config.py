@@ -157,11 +157,31 @@ class RunConfig:
 def joint_stage(condition: str, variant: str, net: str | None = None) -> str:
     """The stage name of one grounding model: 'joint-partial-wordmean-cosine'.
 
-    View-transfer names which HBEONet it read (``net``, see TRANSFER_NETS): the frontal one
-    keeps the plain name, which runs from before the switch used for it, so their manifests
-    still mean what they meant; the all-view one is 'joint-transfer-allviews-...'."""
+    The name is that of the model actually trained (``trained_variant``), so two variants that
+    train the same model share one stage. View-transfer names which HBEONet it read (``net``,
+    see TRANSFER_NETS): the frontal one keeps the plain name, which runs from before the switch
+    used for it, so their manifests still mean what they meant; the all-view one is
+    'joint-transfer-allviews-...'."""
     tag = "allviews-" if condition == "transfer" and net == "all" else ""
-    return f"joint-{condition}-{tag}{variant.replace(':', '-')}"
+    return f"joint-{condition}-{tag}{trained_variant(condition, variant).replace(':', '-')}"
+
+
+def trained_variant(condition: str, variant: str) -> str:
+    """The variant whose model a condition trains for ``variant``.
+
+    ':noise' perturbs HBEONet's vectors; full-view reads true coefficients, so there 'X:noise'
+    is the model 'X', and training it again would only repeat the same run (the default and
+    benchmark variants hold both 'minilm:cosine' and 'minilm:cosine:noise')."""
+    v = parse_variant(variant)
+    return (v._replace(noise=False) if condition == "full" else v).name
+
+
+def legacy_stage_alias(name: str) -> str | None:
+    """Today's name of a stage that runs from before ``trained_variant`` trained separately:
+    'joint-full-minilm-cosine-noise' -> 'joint-full-minilm-cosine'; None for any other name."""
+    if name.startswith("joint-full-") and "-noise" in name:
+        return name.replace("-noise", "", 1)
+    return None
 
 
 def transfer_nets(cfg: "RunConfig") -> tuple[str, ...]:

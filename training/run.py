@@ -217,7 +217,10 @@ def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
         sources = {"full": [None], "partial": ["all"]}.get(condition, transfer)
         for source, variant in ((s, v) for s in sources for v in cfg.joint.variants):
             net = nets[source] if source else None
-            name = C.joint_stage(condition, variant, source)
+            name, variant = (C.joint_stage(condition, variant, source),
+                             C.trained_variant(condition, variant))
+            if name in out:
+                continue  # another variant's model (full-view 'X:noise' is 'X')
             out[name] = stages.run(
                 cls, name, {**base, "code": code["joint"],
                             "upstream": (net or out["beo"]).fingerprint, "joint": joint,
