@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from training.object.hbeonet import (HBEONet, HBEONetConfig, encode_views, fit_hbeonet, load_model,
-                              predict, save_model)
+from training.object.hbeonet import (HBEONet, HBEONetConfig, attribute_metric, encode_views,
+                                     fit_hbeonet, load_model, metric_basis, predict, save_model)
 from training.object.preprocess import preprocess_depth
 
 
@@ -142,12 +142,12 @@ def test_overfits_tiny_set():
     assert np.abs(pred - targets).mean() < 0.2 * np.abs(targets - targets.mean(0)).mean()
 
 
-def _fit_small(seed: int, **kw):
+def _fit_small(seed: int, target_metric=None, **kw):
     images, dev = shapes(16, seed=2), shapes(8, seed=3)
     rng = np.random.default_rng(4)
     cfg = HBEONetConfig(**{**SMALL, "batch_size": 4, "max_epochs": 3, "seed": seed, **kw})
     return fit_hbeonet(cfg, images, rng.normal(size=(16, 6)), dev, rng.normal(size=(8, 6)),
-                       log=None), dev
+                       log=None, target_metric=target_metric), dev
 
 
 def test_same_seed_same_model():
@@ -216,3 +216,75 @@ def test_fully_connected_units_cannot_all_die():
     with torch.no_grad():
         out = relu(torch.from_numpy(preprocess_depth(shapes(4), cfg.image_size)))
     assert len({tuple(np.round(o.numpy(), 6)) for o in out}) == 1  # the failure it prevents
+
+
+# ---------------------------------------------------------------- attribute-aware loss
+
+def test_metric_basis_is_the_symmetric_square_root():
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+    g = q @ np.diag([0.5, 1.0, 4.0, 9.0]) @ q.T
+    root, inverse = metric_basis(g, 4)
+    np.testing.assert_allclose(root, root.T, atol=1e-6)
+    np.testing.assert_allclose(root @ root, g, atol=1e-5)
+    np.testing.assert_allclose(root @ inverse, np.eye(4), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.eigvalsh(root), [0.5 ** 0.5, 1, 2, 3], atol=1e-5)
+    with pytest.raises(ValueError, match=r"must be \(4, 4\)"):
+        metric_basis(np.eye(3), 4)
+    with pytest.raises(ValueError, match="symmetric"):
+        metric_basis(np.triu(np.ones((4, 4))), 4)
+    with pytest.raises(ValueError, match="positive definite"):
+        metric_basis(np.diag([1.0, 1.0, 0.0, 1.0]), 4)
+
+
+def test_attribute_metric_known_answer():
+    """One attribute that is 0.3 * c0 + 1 exactly: M is 0.3 e0, and lam is chosen so the
+    attribute term's variance is ``weight`` times the total coefficient variance, so
+    G = I + weight * (sum var c) / var(c0) * e0 e0^T."""
+    rng = np.random.default_rng(1)
+    c = rng.normal(size=(400, 5)) * np.array([3.0, 2.0, 1.0, 0.5, 0.25])
+    r = np.c_[0.3 * c[:, 0] + 1.0]
+    r[::50] = np.nan  # unrated objects are left out, not a crash
+    g = attribute_metric(c, r, weight=2.0)
+    keep = np.isfinite(r[:, 0])
+    expect = np.eye(5)
+    expect[0, 0] += 2.0 * c[keep].var(axis=0).sum() / c[keep, 0].var()
+    np.testing.assert_allclose(g, expect, rtol=1e-3, atol=1e-3)
+    np.testing.assert_array_equal(attribute_metric(c, r, weight=0.0), np.eye(5))
+    with pytest.raises(ValueError, match="at least 3 objects"):
+        attribute_metric(c[:2], r[:2], 1.0)
+    with pytest.raises(ValueError, match="weight"):
+        attribute_metric(c, r, -1.0)
+
+
+def test_identity_metric_is_the_plain_loss():
+    (plain, h1), dev = _fit_small(seed=7)
+    (same, h2), _ = _fit_small(seed=7, target_metric=np.eye(6))
+    assert h1["train_loss"] == pytest.approx(h2["train_loss"], rel=1e-6)
+    np.testing.assert_allclose(predict(same, dev), predict(plain, dev), rtol=1e-5, atol=1e-6)
+
+
+def test_metric_steers_the_fit_and_predictions_stay_in_coefficient_units(tmp_path):
+    """Weighting coefficient 0 a hundredfold makes a short fit get it much closer than the
+    plain loss does; predictions come back in coefficient units either way, and the checkpoint
+    keeps the basis (while one saved before the basis existed still loads)."""
+    images = shapes(16)
+    targets = np.random.default_rng(1).normal(size=(16, 6)).astype(np.float32) * 3 + 5
+    cfg = HBEONetConfig(**SMALL, dropout=0.0, lr=3e-3, weight_decay=0.0, batch_size=16,
+                        max_epochs=60)
+    errors = {}
+    for name, metric in (("plain", None), ("weighted", np.diag([100.0, 1, 1, 1, 1, 1]))):
+        model, _ = fit_hbeonet(cfg, images, targets, log=None, target_metric=metric)
+        err = ((predict(model, images) - targets) ** 2).mean(axis=0)
+        errors[name] = err[0] / err[1:].mean()
+        assert (np.sqrt(err) < 0.3 * targets.std(axis=0)).all()  # fitted, in target units
+    assert errors["weighted"] < 0.3 * errors["plain"]  # 0.08 against 0.77 when written
+    path = tmp_path / "weighted.pt"
+    save_model(path, model)
+    loaded, _ = load_model(path, device="cpu")
+    np.testing.assert_array_equal(predict(loaded, images), predict(model, images))
+    payload = torch.load(path, weights_only=True)
+    del payload["state_dict"]["output_basis"]
+    torch.save(payload, path)
+    old, _ = load_model(path, device="cpu")
+    assert torch.equal(old.output_basis, torch.eye(6))

@@ -373,6 +373,27 @@ def test_monolithic_cnn_has_its_own_views_per_object_cap(tiny_demo, tmp_path):
     assert (tmp_path / "model.pt").is_file()
 
 
+def test_hbeonet_attribute_weight_trains_in_the_attribute_metric(tiny_demo, tmp_path):
+    """`--hbeonet.attribute-weight`: the stage's HBEONet is trained in the metric built from
+    the training objects' ratings, and still stores predictions in BEO coefficient units."""
+    import torch
+
+    from training.object.hbeonet import attribute_metric, load_model, metric_basis
+    store, _ = tiny_demo
+    data = load_class(snapshot.load("demo-v1", store), "couch")
+    coeffs = np.random.default_rng(0).normal(size=(len(data.object_ids), 4)).astype(np.float32)
+    cfg = C.resolve("demo", {**FAST, "snapshot": "demo-v1"}, {"hbeonet": {"attribute_weight": 1.5}})
+    assert cfg.hbeonet.attribute_weight == 1.5
+    run.fit_hbeonet_stage(cfg, data, coeffs, None, tmp_path, "test")
+    net, _ = load_model(tmp_path / "hbeonet.pt", device="cpu")
+    train = data.objects_in("train")
+    _, inverse = metric_basis(attribute_metric(coeffs[train], data.soft_labels()[train], 1.5), 4)
+    np.testing.assert_allclose(net.output_basis.numpy(), inverse, atol=1e-5)
+    assert not torch.allclose(net.output_basis, torch.eye(4), atol=1e-3)
+    np.testing.assert_array_equal(np.load(tmp_path / "predictions.npy"),
+                                  predict(net, data.depth).astype(np.float32))
+
+
 def test_soft_variant_trains_on_rescaled_mean_ratings(tiny_demo, tmp_path, monkeypatch):
     """`:soft` is one more variant: its own stage, attribute targets (mean - 1) / 4 from the
     snapshot's object_stats, where the paper recipe gets the binarized labels."""

@@ -60,6 +60,10 @@ class ObjectNetConfig:
     patience: int = 5
     batch_size: int = 64
     lr: float = 1e-3
+    # > 0: the loss also weighs the error in the six attributes a ridge regression reads from
+    # the coefficients (training objects' mean ratings), this many times the coefficients' own
+    # variance (``training.object.hbeonet.attribute_metric``); 0 is the paper's plain MSE.
+    attribute_weight: float = 0.0
 
     def hbeonet(self, seed: int) -> HBEONetConfig:
         return replace(HBEONetConfig(), max_epochs=self.max_epochs, patience=self.patience,

@@ -67,16 +67,22 @@ def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
 
 def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
                       labels: tuple[str, ...] | None, out, desc: str) -> dict:
-    from training.object.hbeonet import fit_hbeonet, predict, save_model
+    from training.object.hbeonet import attribute_metric, fit_hbeonet, predict, save_model
     tr = data.views_of("train", labels, cfg.hbeonet.max_views, cfg.seed)
     dv = data.views_of("dev", labels, cfg.hbeonet.max_views, cfg.seed)
     if len(tr) == 0:
         raise ValueError(f"{data.class_name}: no training views for {desc}")
     if len(dv) == 0:
         dv = tr  # tiny snapshots: early stopping on training views
+    metric = None
+    if cfg.hbeonet.attribute_weight > 0:
+        train = data.objects_in("train")
+        metric = attribute_metric(coeffs[train], data.soft_labels()[train],
+                                  cfg.hbeonet.attribute_weight)
     net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
                                coeffs[data.view_object[tr]], data.depth[dv],
-                               coeffs[data.view_object[dv]], log=None, desc=desc)
+                               coeffs[data.view_object[dv]], log=None, desc=desc,
+                               target_metric=metric)
     save_model(out / "hbeonet.pt", net, {"class": data.class_name, "views": list(labels or [])})
     np.save(out / "predictions.npy", predict(net, data.depth).astype(np.float32))
     return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),

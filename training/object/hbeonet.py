@@ -105,6 +105,9 @@ class HBEONet(nn.Module):
         self.view_head = nn.Linear(width, 3) if c.view_loss_weight > 0 else None
         self.register_buffer("target_mean", torch.zeros(self.n_outputs))
         self.register_buffer("target_std", torch.ones(self.n_outputs))
+        # Maps the basis the loss was taken in back to BEO coefficients (identity unless
+        # trained with a ``target_metric``; the product with the identity is exact).
+        self.register_buffer("output_basis", torch.eye(self.n_outputs))
 
     def forward_standardized(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Standardised coefficients (what the loss sees) and the viewpoint head's output."""
@@ -112,7 +115,8 @@ class HBEONet(nn.Module):
         return self.coef_head(h), (self.view_head(h) if self.view_head is not None else None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.forward_standardized(x)[0] * self.target_std + self.target_mean
+        u = self.forward_standardized(x)[0] * self.target_std + self.target_mean
+        return u @ self.output_basis
 
 
 def _as_input(images: np.ndarray, config: HBEONetConfig) -> torch.Tensor:
@@ -163,7 +167,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                 dev_images: np.ndarray | None = None, dev_targets: np.ndarray | None = None,
                 train_views: np.ndarray | None = None, dev_views: np.ndarray | None = None,
                 log: Callable[[str], None] | None = print, meta: dict | None = None,
-                desc: str = "HBEONet") -> tuple[HBEONet, dict]:
+                desc: str = "HBEONet", target_metric: np.ndarray | None = None,
+                ) -> tuple[HBEONet, dict]:
     """Train HBEONet; returns the model with the best dev weights restored, and the history.
 
     Images are raw depth (preprocessed here) or already preprocessed (N, 2, S, S); targets are
@@ -171,12 +176,21 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
     ``config.view_loss_weight > 0`` (``dev_views`` is accepted for symmetry; early stopping
     watches the coefficient MSE only, the quantity the embedding is for). Without a dev set
     training runs ``max_epochs`` and keeps the last weights. ``meta`` goes into checkpoints.
+
+    ``target_metric`` (k, k), symmetric positive definite, makes the loss the squared error in
+    that metric, (y_hat - y)^T G (y_hat - y), instead of the plain one (G = I): the network is
+    trained on targets in the basis L = G^(1/2) and the model maps its output back with L^-1,
+    so ``model(x)`` still answers in BEO coefficients. (:func:`attribute_metric` builds one.)
     """
     c, log = config, (log or (lambda _: None))
     device = resolve_device(c.device)
     y_tr = np.asarray(train_targets, dtype=np.float32)
     if y_tr.ndim != 2:
         raise ValueError(f"train_targets must be (N, k), got {y_tr.shape}")
+    basis = inverse = None
+    if target_metric is not None:
+        basis, inverse = metric_basis(target_metric, y_tr.shape[1])
+        y_tr = (y_tr @ basis).astype(np.float32)
     use_views = c.view_loss_weight > 0
     if use_views and train_views is None:
         raise ValueError("view_loss_weight > 0 needs train_views (N, 2)")
@@ -201,11 +215,15 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
             if y_dev.shape != (len(x_dev), y_tr.shape[1]):
                 raise ValueError(f"dev_targets must be ({len(x_dev)}, {y_tr.shape[1]}), "
                                  f"got {y_dev.shape}")
+            if basis is not None:
+                y_dev = (y_dev @ basis).astype(np.float32)
             z_dev = torch.from_numpy((y_dev - mean) / std).to(device)
 
         model = HBEONet(c, y_tr.shape[1]).to(device)
         model.target_mean.copy_(torch.from_numpy(mean))
         model.target_std.copy_(torch.from_numpy(std))
+        if inverse is not None:
+            model.output_basis.copy_(torch.from_numpy(inverse))
         opt = torch.optim.Adam(model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         gen = torch.Generator().manual_seed(c.seed)  # shuffling independent of other RNG use
         n = len(x_tr)
@@ -266,6 +284,50 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
     return model, history
 
 
+def metric_basis(metric: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(L, L^-1) with L = L^T and L @ L = ``metric``, for a symmetric positive definite (k, k)
+    matrix; raises naming what is wrong otherwise."""
+    g = np.asarray(metric, dtype=np.float64)
+    if g.shape != (k, k):
+        raise ValueError(f"target_metric must be ({k}, {k}), got {g.shape}")
+    if not np.isfinite(g).all() or not np.allclose(g, g.T, rtol=1e-6, atol=1e-9):
+        raise ValueError("target_metric must be finite and symmetric")
+    w, v = np.linalg.eigh((g + g.T) / 2)
+    if w.min() <= 0:
+        raise ValueError(f"target_metric must be positive definite (smallest eigenvalue {w.min():.3g})")
+    return ((v * np.sqrt(w)) @ v.T).astype(np.float32), ((v / np.sqrt(w)) @ v.T).astype(np.float32)
+
+
+def attribute_metric(coefficients: np.ndarray, ratings: np.ndarray, weight: float) -> np.ndarray:
+    """G = I + lam M^T M, the metric :func:`fit_hbeonet` trains in when attributes matter.
+
+    Why: the plain squared error is the voxel error (W' is orthonormal), and details a few
+    voxels large carry attributes a sentence names (a car's roof light, how boxy its body is)
+    while barely moving it. M (6, k) is a ridge regression from the coefficients to the
+    attributes (``ratings``, e.g. mean ratings in [0, 1]; rows with a NaN are left out) on the
+    objects given (the training split's), so M (y_hat - y) is the error in predicted
+    attributes; lam is set so that, over these objects, the attribute term's variance is
+    ``weight`` times the coefficients' total variance (weight 1: equal say)."""
+    from sklearn.linear_model import RidgeCV
+    c = np.asarray(coefficients, dtype=np.float64)
+    r = np.asarray(ratings, dtype=np.float64)
+    if c.ndim != 2 or r.ndim != 2 or len(c) != len(r):
+        raise ValueError(f"need (N, k) coefficients and (N, a) ratings, got {c.shape}, {r.shape}")
+    if weight < 0:
+        raise ValueError(f"weight must be >= 0, got {weight}")
+    keep = np.isfinite(r).all(axis=1)
+    if keep.sum() < 3:
+        raise ValueError(f"need at least 3 objects with every rating, got {int(keep.sum())}")
+    c, r = c[keep], r[keep]
+    mean, std = c.mean(axis=0), c.std(axis=0) + 1e-8
+    ridge = RidgeCV(alphas=np.logspace(-2, 4, 13)).fit((c - mean) / std, r)
+    # attributes from raw coefficients; (a, k) even for one attribute, where sklearn drops an axis
+    m = np.reshape(ridge.coef_, (r.shape[1], -1)) / std
+    spread = float((c @ m.T).var(axis=0).sum())
+    lam = weight * float(c.var(axis=0).sum()) / spread if spread > 0 else 0.0
+    return np.eye(c.shape[1]) + lam * m.T @ m
+
+
 @torch.no_grad()
 def predict(model: HBEONet, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
     """(N, k) BEO coefficients for raw depth images or preprocessed (N, 2, S, S) inputs."""
@@ -305,5 +367,7 @@ def load_model(path: str | os.PathLike, device: str = "auto") -> tuple[HBEONet, 
            if k in known}
     cfg.setdefault("fc_slope", 0.0)  # checkpoints from before the setting used a plain ReLU
     model = HBEONet(HBEONetConfig(**cfg), payload["n_outputs"])
-    model.load_state_dict(payload["state_dict"])
+    state = dict(payload["state_dict"])
+    state.setdefault("output_basis", model.output_basis)  # checkpoints from before the metric
+    model.load_state_dict(state)
     return model.to(resolve_device(device)).eval(), payload["meta"]
