@@ -179,6 +179,16 @@ def _embed_rows(model, inputs: np.ndarray, rows: np.ndarray):
     return emb[inverse].reshape(*shape, -1), attr[inverse].reshape(*shape, -1)
 
 
+def attribute_only_variant(variants) -> int | None:
+    """Index of the variant whose attribute heads the "attribute-only" baseline matches: the
+    first with binarized targets. A ``:soft`` head predicts a rescaled mean rating (0.6 for
+    "somewhat"), and the agreement score, sum log(p q + (1-p)(1-q)), then prefers extreme
+    candidates to matching ones (a car run with only ':soft' scored 40.5, near chance).
+    None when every variant is ':soft': no row rather than a misleading one."""
+    from training.config import parse_variant
+    return next((i for i, v in enumerate(variants) if not parse_variant(v).soft), None)
+
+
 def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str, model,
                     inputs: np.ndarray, text_emb, text_attr, target_means, cfg, attr_only: bool):
     """One grounding model in one condition: single image, multi-view, attributes, question."""
@@ -327,6 +337,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
         else:
             attr_rows = np.unique(cond.drawn)
             attr_objects = data.view_object[attr_rows]
+        attr_only_at = attribute_only_variant(cfg.joint.variants)
         for j, (source, suffix) in enumerate(_sources(condition, stages, cfg)):
             inputs = coeffs if source is None else nets[source]
             for i, variant in enumerate(cfg.joint.variants):
@@ -336,7 +347,8 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
                 name = model_name(variant) + suffix
                 text_emb, text_attr = model.embed_texts(list(t["text"]))
                 score_grounding(out, trial_rows, data, cond, name, model, inputs, text_emb,
-                                text_attr, target_means, cfg, attr_only=(i == j == 0))
+                                text_attr, target_means, cfg,
+                                attr_only=(j == 0 and i == attr_only_at))
                 _, all_attr = model.embed_texts(list(test_sent["text"]))
                 attribute_scores(out, data, condition, model, name, inputs, attr_rows,
                                  attr_objects, all_attr, test_sent["object"].to_numpy())

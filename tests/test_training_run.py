@@ -434,6 +434,15 @@ def test_soft_variant_trains_on_rescaled_mean_ratings(tiny_demo, tmp_path, monke
     assert C.joint_stage("full", "wordmean:cosine:soft") == "joint-full-wordmean-cosine-soft"
 
 
+def test_attribute_only_baseline_reads_a_binarized_variant():
+    """Regression: the baseline took the first variant's heads; with ':soft' first it scored
+    near chance (car 40.5) though nothing about attribute matching had changed."""
+    from evaluation.evaluate import attribute_only_variant
+    assert attribute_only_variant(["wordmean:cosine", "wordmean:infonce:soft"]) == 0
+    assert attribute_only_variant(["wordmean:infonce:soft", "minilm:cosine:noise"]) == 1
+    assert attribute_only_variant(["wordmean:infonce:soft"]) is None
+
+
 def test_dev_trials_for_choosing_hyper_parameters_never_touch_test(tiny_demo):
     """bench/dev_sweep.py scores on the evaluation's protocol over the dev split only."""
     from evaluation.evaluate import build_condition, descriptions_of
