@@ -384,6 +384,9 @@ def test_hbeonet_attribute_weight_trains_in_the_attribute_metric(tiny_demo, tmp_
     coeffs = np.random.default_rng(0).normal(size=(len(data.object_ids), 4)).astype(np.float32)
     cfg = C.resolve("demo", {**FAST, "snapshot": "demo-v1"}, {"hbeonet": {"attribute_weight": 1.5}})
     assert cfg.hbeonet.attribute_weight == 1.5
+    for bad in (-1.0, float("nan")):  # refused, not silently the plain loss
+        with pytest.raises(ValueError, match="attribute_weight"):
+            C.resolve("demo", flags={"hbeonet": {"attribute_weight": bad}})
     run.fit_hbeonet_stage(cfg, data, coeffs, None, tmp_path, "test")
     net, _ = load_model(tmp_path / "hbeonet.pt", device="cpu")
     train = data.objects_in("train")

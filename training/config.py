@@ -139,6 +139,9 @@ class RunConfig:
             raise ValueError(f"conditions must be a subset of {CONDITIONS}, got {self.conditions}")
         if self.hbeonet.arch not in ARCHS:
             raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.hbeonet.arch!r}")
+        w = self.hbeonet.attribute_weight
+        if not (w >= 0 and w < float("inf")):  # NaN fails too
+            raise ValueError(f"hbeonet.attribute_weight must be a finite number >= 0, got {w}")
         names = tuple(parse_variant(v).name for v in self.joint.variants)
         twice = sorted({n for n in names if names.count(n) > 1})
         if twice:
