@@ -319,6 +319,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
     means = data.ratings
     hb = cfg.hbeonet.hbeonet(cfg.seed)
     conditions = {c: build_condition(c, data, cfg, descriptions) for c in cfg.conditions}
+    attr_only_at = attribute_only_variant(cfg.joint.variants)
     for condition, cond in conditions.items():
         if cond is None:
             log(f"[{cls}] {condition}: too few test objects or descriptions; not scored")
@@ -337,7 +338,6 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
         else:
             attr_rows = np.unique(cond.drawn)
             attr_objects = data.view_object[attr_rows]
-        attr_only_at = attribute_only_variant(cfg.joint.variants)
         for j, (source, suffix) in enumerate(_sources(condition, stages, cfg)):
             inputs = coeffs if source is None else nets[source]
             for i, variant in enumerate(cfg.joint.variants):
