@@ -54,7 +54,7 @@ def _query(args) -> int:
                                  size=args.size, units=args.units)
         images.append(depth)
         masks.append(mask)
-    g = Grounder.load(store, args.run, args.class_name, args.variant)
+    g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
     r = g.rank(args.text, images, masks)
     if args.json:
         print(json.dumps({"best": r.best, "best_image": args.images[r.best],
@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the object's longest side in metres (default: estimated)")
     s.add_argument("--fx", type=float, default=None, help="focal length in pixels")
     s.add_argument("--variant", default=None, help="grounding variant, e.g. wordmean:cosine")
+    s.add_argument("--mirror", action="store_true",
+                   help="average HBEONet over each image and its mirror image (symmetric objects)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_query)
     s = sub.add_parser("human-baseline", help="human retrieval accuracy per class (Table II)")

@@ -189,21 +189,55 @@ def attribute_only_variant(variants) -> int | None:
     return next((i for i, v in enumerate(variants) if not parse_variant(v).soft), None)
 
 
-def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str, model,
-                    inputs: np.ndarray, text_emb, text_attr, target_means, cfg, attr_only: bool):
-    """One grounding model in one condition: single image, multi-view, attributes, question."""
-    cls, name = data.class_name, key
-    t = cond.trials
-    target = t["target_index"].to_numpy()
+def score_views(out: Rows, trial_rows: list, data, cond: Condition, name: str, model,
+                inputs: np.ndarray, text_emb) -> tuple[np.ndarray, np.ndarray]:
+    """Retrieval rows of one grounding model on one set of object inputs: the trial's single
+    image (or the true coefficients), and averaged over the drawn views (``+multiview``).
+    Returns the single-image scores and attribute probabilities of the candidates."""
+    target = cond.trials["target_index"].to_numpy()
     rows = cond.object_rows if cond.drawn is None else cond.drawn
     emb, attr = _embed_rows(model, inputs, rows)
     single_emb = emb if cond.drawn is None else emb[:, :, 0]
     single_attr = attr if cond.drawn is None else attr[:, :, 0]
     scores = cosine_scores(text_emb, single_emb)
-    _record(out, trial_rows, cls, cond, name, scores, target)
+    _record(out, trial_rows, data.class_name, cond, name, scores, target)
     if cond.drawn is not None and cond.drawn.shape[2] > 1:
-        _record(out, trial_rows, cls, cond, name + "+multiview",
+        _record(out, trial_rows, data.class_name, cond, name + "+multiview",
                 cosine_scores(text_emb, emb.mean(axis=2)), target)
+    return scores, single_attr
+
+
+def mirror_averaged(net_path: Path, depth: np.ndarray, rows: np.ndarray,
+                    predictions: np.ndarray) -> np.ndarray:
+    """HBEONet's predictions, those of the views ``rows`` averaged over the image and its
+    mirror image (the ``+mirror`` switch).
+
+    Why: a left-right symmetric object (most couches, cars and airplanes) mirrored is the same
+    object seen from the mirrored azimuth, so the mirror image gives HBEONet a second look at
+    the same coefficients (on amt-proxy-v1's dev trials with the attribute-weighted HBEONet:
+    2-3% less coefficient error, +0.7 top-1 on average). An asymmetric object (an L-shaped
+    sectional) is averaged with its mirror twin, so the switch is scored beside the plain
+    rows rather than replacing them."""
+    from training.object.hbeonet import load_model, predict
+    net, _ = load_model(net_path)
+    rows = np.unique(rows)
+    out = np.array(predictions, dtype=np.float32, copy=True)
+    if len(rows):
+        mirrored = np.ascontiguousarray(np.asarray(depth)[rows][..., ::-1])
+        out[rows] = (out[rows] + predict(net, mirrored)) / 2
+    return out
+
+
+def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str, model,
+                    inputs: np.ndarray, text_emb, text_attr, target_means, cfg, attr_only: bool,
+                    mirrored: np.ndarray | None = None):
+    """One grounding model in one condition: single image, multi-view, attributes, question;
+    with ``mirrored`` inputs (see :func:`mirror_averaged`) the same again as ``+mirror``."""
+    cls, name = data.class_name, key
+    target = cond.trials["target_index"].to_numpy()
+    scores, single_attr = score_views(out, trial_rows, data, cond, name, model, inputs, text_emb)
+    if mirrored is not None:
+        score_views(out, trial_rows, data, cond, name + "+mirror", model, mirrored, text_emb)
     if attr_only:
         _record(out, trial_rows, cls, cond, "attribute-only",
                 baselines.attribute_agreement(text_attr, single_attr), target)
@@ -310,8 +344,11 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
     out, trial_rows = Rows(run_id, []), []
     beo = joblib.load(Path(stages["beo"]["path"]) / "vbpca.joblib")
     coeffs = np.load(Path(stages["beo"]["path"]) / "coefficients.npy")
-    nets = {k: np.load(Path(stages[s]["path"]) / "predictions.npy")
-            for k, s in (("all", "hbeonet"), ("frontal", "hbeonet-frontal")) if s in stages}
+    net_stages = {k: Path(stages[s]["path"]) for k, s in (("all", "hbeonet"),
+                                                          ("frontal", "hbeonet-frontal"))
+                  if s in stages}
+    nets = {k: np.load(p / "predictions.npy") for k, p in net_stages.items()}
+    net_files = {k: p / "hbeonet.pt" for k, p in net_stages.items()}
     object_metrics(out, data, beo, coeffs, nets, cfg, log)
 
     test_sent = data.sentences_in("test")
@@ -340,6 +377,9 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             attr_objects = data.view_object[attr_rows]
         for j, (source, suffix) in enumerate(_sources(condition, stages, cfg)):
             inputs = coeffs if source is None else nets[source]
+            mirrored = None
+            if cfg.eval.mirror and source is not None:
+                mirrored = mirror_averaged(net_files[source], data.depth, cond.drawn, inputs)
             for i, variant in enumerate(cfg.joint.variants):
                 stage = stages[stored_stage(stages, joint_stage(condition, variant, source))]
                 model = GroundingModel.load(Path(stage["path"]) / "model.pt",
@@ -348,7 +388,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
                 text_emb, text_attr = model.embed_texts(list(t["text"]))
                 score_grounding(out, trial_rows, data, cond, name, model, inputs, text_emb,
                                 text_attr, target_means, cfg,
-                                attr_only=(j == 0 and i == attr_only_at))
+                                attr_only=(j == 0 and i == attr_only_at), mirrored=mirrored)
                 _, all_attr = model.embed_texts(list(test_sent["text"]))
                 attribute_scores(out, data, condition, model, name, inputs, attr_rows,
                                  attr_objects, all_attr, test_sent["object"].to_numpy())

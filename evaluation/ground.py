@@ -43,19 +43,22 @@ class Grounder:
     """One class of one trained run, loaded once, answering many queries."""
 
     def __init__(self, class_name: str, hbeonet, model, attributes, schema_attributes,
-                 margin: float = 0.05):
+                 margin: float = 0.05, mirror: bool = False):
         self.class_name = class_name
         self.hbeonet = hbeonet
         self.model = model
         self.attributes = list(attributes)
         self.schema_attributes = schema_attributes
         self.margin = margin
+        self.mirror = mirror   # average HBEONet over each image and its mirror image (+mirror)
 
     @classmethod
     def load(cls, store, run: str = "latest", class_name: str = "couch",
-             variant: str | None = None) -> "Grounder":
+             variant: str | None = None, mirror: bool = False) -> "Grounder":
         """The partial-view grounding model of ``run`` (``latest``, or an id or prefix) for a
-        class; ``variant`` (e.g. 'wordmean:cosine') defaults to the run's first, the paper's."""
+        class; ``variant`` (e.g. 'wordmean:cosine') defaults to the run's first, the paper's;
+        ``mirror`` averages HBEONet over each image and its mirror image, as the evaluation's
+        ``+mirror`` rows do (for left-right symmetric objects)."""
         from dataset.schema import get_class
         from training import artifacts
         try:
@@ -68,7 +71,7 @@ class Grounder:
             raise QueryError(str(exc).strip("'\"")) from None
         schema = get_class(class_name)
         return cls(class_name, net, model, schema.attribute_names, schema.attributes,
-                   manifest["config"]["eval"]["question_margin"])
+                   manifest["config"]["eval"]["question_margin"], mirror)
 
     def rank(self, text: str, depth_images: list[np.ndarray],
              masks: list[np.ndarray | None] | None = None) -> RankResult:
@@ -86,10 +89,14 @@ class Grounder:
         images = [segment(np.asarray(d, dtype=np.float32), m, i)
                   for i, (d, m) in enumerate(zip(depth_images, masks))]
         c = self.hbeonet.config
+        views = images + [np.ascontiguousarray(d[:, ::-1]) for d in images] if self.mirror \
+            else images
         x = np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
-                            for d in images])
+                            for d in views])
         with torch.inference_mode():
             coeffs = self.hbeonet(torch.from_numpy(x)).numpy()
+        if self.mirror:
+            coeffs = (coeffs[:len(images)] + coeffs[len(images):]) / 2
         obj_emb, obj_attr = self.model.embed_objects(coeffs)
         text_emb, text_attr = self.model.embed_texts([text])
         scores = obj_emb @ text_emb[0]

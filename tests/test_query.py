@@ -105,6 +105,30 @@ def test_cli_ranks_the_crafted_case(crafted_store, images):
     assert len(out["scores"]) == 2 and out["scores"][1] > out["scores"][0]
 
 
+def test_mirror_averages_each_image_with_its_mirror_image(crafted_store, images):
+    """``mirror=True`` (the evaluation's ``+mirror``): HBEONet sees the image and its mirror
+    image and the two predictions are averaged, so an image and its mirror image score alike,
+    and an image that is its own mirror image scores as without the switch."""
+    g = Grounder.load(crafted_store, "latest", "couch")
+    gm = Grounder.load(crafted_store, "latest", "couch", mirror=True)
+    square = np.load(images / "square.npy")
+    ramp = square * np.linspace(0.7, 1.3, square.shape[1])[None, :]   # not its own mirror
+    flipped = np.ascontiguousarray(ramp[:, ::-1])
+    text = "a square couch"
+    assert not np.allclose(g.rank(text, [ramp]).scores, g.rank(text, [flipped]).scores)
+    np.testing.assert_allclose(gm.rank(text, [ramp, square]).scores,
+                               gm.rank(text, [flipped, square]).scores, atol=1e-6)
+    symmetric = np.maximum(square, square[:, ::-1])
+    np.testing.assert_allclose(gm.rank(text, [symmetric]).scores,
+                               g.rank(text, [symmetric]).scores, atol=1e-5)
+    proc = run_cli("evaluation", "query", "--run", RUN[:6], "--class", "couch", "--text", text,
+                   str(images / "square.npy"), "--units", "scene", "--json", "--mirror",
+                   store=crafted_store)
+    assert proc.returncode == 0, proc.stderr
+    assert np.isclose(json.loads(proc.stdout)["scores"][0],
+                      gm.rank(text, [square]).scores[0], atol=1e-5)
+
+
 def test_question_is_asked_when_the_top_two_are_close(crafted_store, images):
     g = Grounder.load(crafted_store, "latest", "couch")
     g.margin = 10.0  # every pair counts as close

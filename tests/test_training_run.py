@@ -12,12 +12,12 @@ from conftest import run_cli
 from dataset import snapshot
 from dataset.sql import run_sql
 from dataset.store import Store
-from evaluation.evaluate import model_name
+from evaluation.evaluate import mirror_averaged, model_name
 from training import config as C
 from training import run
 from training.artifacts import load_beo, load_grounding, run_manifest
 from training.data import load_class
-from training.object.hbeonet import predict
+from training.object.hbeonet import load_model, predict
 
 FAST = {"beo": {"n_components": 6}, "hbeonet": {"max_epochs": 2},
         "joint": {"max_epochs": 6, "patience": 3, "variants": ["wordmean:cosine", "minilm:infonce"],
@@ -79,6 +79,27 @@ def test_models_load_without_retraining(trained, tiny_demo):
     assert e.shape == (4, 64) and p.shape == (4, 6)
 
 
+def test_mirror_switch_averages_an_image_with_its_mirror_image(trained):
+    """``+mirror``: HBEONet's prediction for the drawn views, averaged with its prediction for
+    the mirror image; other views keep their stored prediction."""
+    _, snap, _, manifest, _, _ = trained
+    stage = Path(manifest["classes"]["car"]["hbeonet"]["path"])
+    net, _ = load_model(stage / "hbeonet.pt")
+    depth = load_class(snap, "car").depth[:6].astype(np.float32)
+    stored = np.load(stage / "predictions.npy")[:6]
+    np.testing.assert_allclose(predict(net, depth), stored, atol=1e-5)
+    out = mirror_averaged(stage / "hbeonet.pt", depth, np.array([[1, 4], [4, 4]]), stored)
+    flipped = predict(net, np.ascontiguousarray(depth[[1, 4], :, ::-1]))
+    np.testing.assert_allclose(out[[1, 4]], (stored[[1, 4]] + flipped) / 2, atol=1e-5)
+    assert not np.allclose(out[[1, 4]], stored[[1, 4]], atol=1e-6)   # a car is not its mirror
+    np.testing.assert_array_equal(out[[0, 2, 3, 5]], stored[[0, 2, 3, 5]])
+    # A left-right symmetric image is its own mirror image: the average changes nothing.
+    symmetric = np.maximum(depth, depth[..., ::-1])
+    plain = predict(net, symmetric)
+    np.testing.assert_allclose(mirror_averaged(stage / "hbeonet.pt", symmetric, np.arange(6), plain),
+                               plain, atol=1e-5)
+
+
 def test_results_are_in_the_store_and_answer_sql(trained):
     store, _, cfg, manifest, tables, _ = trained
     rid = manifest["run_id"]
@@ -92,14 +113,18 @@ def test_results_are_in_the_store_and_answer_sql(trained):
     assert {"yardstick:minilm-lr+true-labels", "yardstick:tfidf-lr+true-labels",
             "yardstick:minilm-lr+true-labels:ties-win"} <= models
     # View-transfer both ways: the language model on the all-view HBEONet's vectors (the
-    # paper's) and on the frontal HBEONet's, every variant, single image and multi-view.
+    # paper's) and on the frontal HBEONet's, every variant, single image and multi-view, each
+    # also with HBEONet averaged over the image and its mirror image.
     frontal = df[df["model"].str.contains("+frontal-hbeonet", regex=False)]
     assert set(frontal["condition"]) == {"view-transfer"}
-    assert len(frontal) == 2 * len(cfg.joint.variants) * df["class"].nunique()
+    assert len(frontal) == 4 * len(cfg.joint.variants) * df["class"].nunique()
+    views = ("", "+multiview", "+mirror", "+mirror+multiview")
     transfer = set(df[df["condition"] == "view-transfer"]["model"])
-    assert {model_name(v) + s for v in cfg.joint.variants
-            for s in ("", "+multiview", "+frontal-hbeonet", "+frontal-hbeonet+multiview")
-            } <= transfer
+    assert {model_name(v) + h + s for v in cfg.joint.variants
+            for h in ("", "+frontal-hbeonet") for s in views} <= transfer
+    partial = set(df[df["condition"] == "partial-view"]["model"])
+    assert {model_name(v) + s for v in cfg.joint.variants for s in views} <= partial
+    assert not any("+mirror" in m for m in df[df["condition"] == "full-view"]["model"])
     real = df[df["model"] != "chance"]
     assert ((real["ci_low"] <= real["value"]) & (real["value"] <= real["ci_high"])).all()
     assert (df["n"] > 0).all()

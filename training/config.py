@@ -118,6 +118,7 @@ class EvalConfig:
     seed: int = 0                      # the retrieval trials (candidates, views)
     views_per_object: int = 10         # depth images per test object; one drawn per trial
     multiview: int = 5                 # views averaged per candidate by the multi-view switch
+    mirror: bool = True                # also score HBEONet averaged with the mirror image (+mirror)
     question_margin: float = 0.05      # ask a clarifying question when top-2 scores are this close
 
 
