@@ -1,13 +1,16 @@
 """Latency of one grounding query: one phrase, three depth images, models loaded, on CPU.
 
     python bench/bench_query.py [--store STORE] [--run latest] [--class couch] [--repeats 300]
+                                [--mirror]
 
 End to end is ``Grounder.rank`` (segmentation, crop and resample, HBEONet, both branches of the
 grounding model, cosine, the optional question); the baseline in the same run is the bare
 network forward passes on already preprocessed inputs (HBEONet on three images, the object
 branch, the text branch on pre-tokenised input). The paper reports under 100 ms per query; the
 goal here is a median at or under 5 ms on 2 cores. Each grounding variant of the run is timed
-(MiniLM variants include the transformer's forward pass for the phrase).
+(MiniLM variants include the transformer's forward pass for the phrase). ``--mirror`` also
+times each variant with HBEONet averaged over every image and its mirror image (``+mirror``),
+against the same baseline.
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ def main() -> None:
     p.add_argument("--class", dest="class_name", default="couch")
     p.add_argument("--repeats", type=int, default=300)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--mirror", action="store_true", help="also time the +mirror switch")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     store = Store(args.store)
@@ -60,7 +64,7 @@ def main() -> None:
     text = {"couch": PHRASES[0], "car": PHRASES[1], "airplane": PHRASES[2]}[args.class_name]
     print(f"run {manifest['run_id']}, class {args.class_name}, {len(images)} images of "
           f"{images[0].shape}, {args.threads} torch threads, {args.repeats} repeats")
-    print(f"{'variant':22s} {'e2e median ms':>14s} {'p90 ms':>8s} {'bare forward ms':>16s} "
+    print(f"{'variant':28s} {'e2e median ms':>14s} {'p90 ms':>8s} {'bare forward ms':>16s} "
           f"{'ratio':>6s}")
     for variant in manifest["config"]["joint"]["variants"]:
         g = Grounder.load(store, manifest["run_id"], args.class_name, variant)
@@ -76,11 +80,16 @@ def main() -> None:
                 g.model.module_["text"](tokens)
 
         phrases = iter(f"{text} {i}" for i in range(10 ** 6))  # a new phrase every query
-        e2e = timeit(lambda: g.rank(next(phrases), images), args.repeats)
         base = timeit(bare, args.repeats)
-        med, b = statistics.median(e2e) * 1e3, statistics.median(base) * 1e3
-        p90 = sorted(e2e)[int(0.9 * len(e2e))] * 1e3
-        print(f"{variant:22s} {med:14.2f} {p90:8.2f} {b:16.2f} {med / b:6.2f}x")
+        b = statistics.median(base) * 1e3
+        grounders = [(variant, g)]
+        if args.mirror:
+            grounders.append((variant + "+mirror", Grounder.load(
+                store, manifest["run_id"], args.class_name, variant, mirror=True)))
+        for name, gr in grounders:
+            e2e = timeit(lambda gr=gr: gr.rank(next(phrases), images), args.repeats)
+            med, p90 = statistics.median(e2e) * 1e3, sorted(e2e)[int(0.9 * len(e2e))] * 1e3
+            print(f"{name:28s} {med:14.2f} {p90:8.2f} {b:16.2f} {med / b:6.2f}x")
     print("\ngoal: median <= 5 ms per query (the paper: < 100 ms)")
 
 
