@@ -89,13 +89,12 @@ class Grounder:
         images = [segment(np.asarray(d, dtype=np.float32), m, i)
                   for i, (d, m) in enumerate(zip(depth_images, masks))]
         c = self.hbeonet.config
-        views = images + [np.ascontiguousarray(d[:, ::-1]) for d in images] if self.mirror \
-            else images
+        mirrored = [np.ascontiguousarray(d[:, ::-1]) for d in images] if self.mirror else []
         x = np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
-                            for d in views])
+                            for d in images + mirrored])
         with torch.inference_mode():
             coeffs = self.hbeonet(torch.from_numpy(x)).numpy()
-        if self.mirror:
+        if mirrored:
             coeffs = (coeffs[:len(images)] + coeffs[len(images):]) / 2
         obj_emb, obj_attr = self.model.embed_objects(coeffs)
         text_emb, text_attr = self.model.embed_texts([text])
