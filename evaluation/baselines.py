@@ -38,11 +38,13 @@ def attribute_agreement(p_text: np.ndarray, p_objects: np.ndarray) -> np.ndarray
 
 
 def label_fit(p_text: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """Log-likelihood of each candidate's binarized labels under the sentence's probabilities.
+    """Log-likelihood of each candidate's labels under the sentence's probabilities.
 
-    ``p_text`` (T, A), ``labels`` (T, C, A) in {0, 1} or NaN (unknown: contributes nothing).
+    ``p_text`` (T, A), ``labels`` (T, C, A) in [0, 1] or NaN (unknown: contributes nothing):
+    sum_a y log p + (1 - y) log(1 - p). Binarized labels give the yardstick's fit; mean ratings
+    rescaled to [0, 1] give the same fit without its ties.
     """
     pt = np.clip(np.asarray(p_text, dtype=np.float64), EPS, 1 - EPS)[:, None, :]
     y = np.asarray(labels, dtype=np.float64)
-    ll = np.where(y == 1, np.log(pt), np.log(1 - pt))
+    ll = y * np.log(pt) + (1 - y) * np.log(1 - pt)
     return np.where(np.isnan(y), 0.0, ll).sum(axis=-1)

@@ -289,30 +289,41 @@ def attribute_scores(out: Rows, data, condition: str, model, name: str, inputs: 
                         f[metric], f["n"], attribute=attr)
 
 
-def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors, seed: int) -> None:
-    """Rank candidates by how well their true labels fit P(attribute | sentence) from logistic
-    regression on frozen MiniLM embeddings, and on TF-IDF (the issue's yardstick)."""
+def sentence_attribute_probabilities(data, texts: list[str], vectors) -> dict[str, np.ndarray]:
+    """P(attribute | sentence) for ``texts`` from logistic regression on the training split's
+    sentences and their objects' binarized labels: per feature set (frozen MiniLM when
+    ``vectors`` is given, TF-IDF always), a (len(texts), A) array, 0.5 where an attribute has
+    one label only. The language side of the label-fit yardstick."""
     from sklearn.feature_extraction.text import TfidfVectorizer
     from sklearn.linear_model import LogisticRegression
     train = data.sentences_in("train")
-    texts = list(train["text"])
+    train_texts = list(train["text"])
     y = data.labels[train["object"].to_numpy()]
-    test_texts = list(cond.trials["text"])
     feats = {}
     if vectors is not None:  # only when a MiniLM variant ran, so the vectors are cached
-        feats["minilm"] = (vectors.encode(texts), vectors.encode(test_texts))
+        feats["minilm"] = (vectors.encode(train_texts), vectors.encode(texts))
     tfidf = TfidfVectorizer(min_df=2, ngram_range=(1, 2), sublinear_tf=True)
-    feats["tfidf"] = (tfidf.fit_transform(texts), tfidf.transform(test_texts))
-    labels = data.labels[cond.object_rows]            # (T, C, A) true binarized labels
-    target = cond.trials["target_index"].to_numpy()
+    feats["tfidf"] = (tfidf.fit_transform(train_texts), tfidf.transform(texts))
+    out = {}
     for name, (xtr, xte) in feats.items():
-        p = np.full((len(test_texts), len(data.attributes)), 0.5)
+        p = np.full((len(texts), len(data.attributes)), 0.5)
         for a in range(len(data.attributes)):
             known = ~np.isnan(y[:, a])
             if len(np.unique(y[known, a])) < 2:
                 continue
             lr = LogisticRegression(max_iter=2000, C=1.0).fit(xtr[known], y[known, a].astype(int))
             p[:, a] = lr.predict_proba(xte)[:, 1]
+        out[name] = p
+    return out
+
+
+def yardsticks(out: Rows, trial_rows: list, data, cond: Condition, vectors, seed: int) -> None:
+    """Rank candidates by how well their true labels fit P(attribute | sentence) from logistic
+    regression on frozen MiniLM embeddings, and on TF-IDF (the issue's yardstick)."""
+    probabilities = sentence_attribute_probabilities(data, list(cond.trials["text"]), vectors)
+    labels = data.labels[cond.object_rows]            # (T, C, A) true binarized labels
+    target = cond.trials["target_index"].to_numpy()
+    for name, p in probabilities.items():
         # Binary labels tie often (a third of AMT airplane trials have a distractor with the
         # target's six labels), so ties are broken at random; the ":ties-win" row counts them
         # as hits, the convention that reproduces the issue's figures (78.2 for airplanes).

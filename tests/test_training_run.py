@@ -522,3 +522,31 @@ def test_transfer_inputs_diagnostic_scores_as_the_evaluation_does(trained):
     assert len(rows) == 2, out
     cells = [float(c) for r in rows for c in r.strip("| ").split(" | ")[1:]]
     assert len(cells) == 6 and all(0 <= c <= 100 for c in cells), out
+
+
+def test_ratings_ceiling_scores_the_evaluations_own_test_trials(trained):
+    """bench/ratings_ceiling.py reproduces the run's yardstick rows (so it scores the same test
+    trials under the same tie rules) and adds the ratings oracle for each seed asked."""
+    import re
+    import subprocess
+    import sys
+    store, snap, cfg, manifest, tables, _ = trained
+    path = Path(__file__).parents[1] / "bench" / "ratings_ceiling.py"
+    out = subprocess.run([sys.executable, str(path), "--store", str(store.root), "--run",
+                          manifest["run_id"], "--class", "couch", "--variant", "wordmean:cosine",
+                          "--seeds", "0,1"], capture_output=True, text=True, check=True).stdout
+    top1 = {name: float(value) for name, value in
+            re.findall(r"^\| (.+?) \| ([\d.]+) \[", out, flags=re.MULTILINE)}
+    m = tables["metrics"]
+    full = m[(m["class"] == "couch") & (m["condition"] == "full-view") & (m["metric"] == "top1")]
+    for features, model in (("MiniLM-LR", "minilm-lr"), ("TF-IDF-LR", "tfidf-lr")):
+        for rule, suffix in (("ties random", ""), ("ties win (the issue's rule)", ":ties-win")):
+            want = full[full["model"] == f"yardstick:{model}+true-labels{suffix}"]["value"]
+            assert len(want) == 1, full["model"].tolist()
+            got = top1[f"yardstick {features}, binary labels, {rule}"]
+            assert abs(got - 100 * want.iloc[0]) < 0.051, (features, rule, out)
+        assert 0 <= top1[f"yardstick {features}, mean ratings in [0, 1]"] <= 100
+    oracle = [k for k in top1 if k.startswith("joint:wordmean:cosine from the true mean ratings")]
+    assert [k.split(", seed ")[1].split(" ")[0] for k in oracle] == ["0", "1"], out
+    shape = full[full["model"] == "joint:wordmean:cosine"]["value"].iloc[0]
+    assert f"run's top1 from shapes: {100 * shape:.1f}" in out
