@@ -53,8 +53,7 @@ def main() -> None:
     data = load_class(snap, args.cls, max_views=1)
     coeffs = np.load(stage_path(manifest, args.cls, "beo") / "coefficients.npy")
     if args.ratings_oracle:
-        coeffs = np.where(np.isnan(data.ratings), np.nanmean(data.ratings, axis=0),
-                          data.ratings).astype(np.float32)
+        coeffs = data.rating_inputs()
     cond = build_condition("full", data, cfg, descriptions_of(data, "dev"), split="dev")
     target = cond.trials["target_index"].to_numpy()
     vectors = SentenceVectors(Path(store.root) / "cache" / "sentence-vectors")

@@ -92,8 +92,7 @@ def main() -> None:
         row(f"yardstick {features}, mean ratings in [0, 1]",
             metrics.topk_hits(baselines.label_fit(p_text, soft), target, 1))
 
-    ratings = np.where(np.isnan(data.ratings), np.nanmean(data.ratings, axis=0),
-                       data.ratings).astype(np.float32)
+    ratings = data.rating_inputs()
     for seed in (int(s) for s in args.seeds.split(",")):
         run_cfg = C.update(cfg, {"seed": seed}, "--seeds").validate()
         with tempfile.TemporaryDirectory() as tmp:

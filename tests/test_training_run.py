@@ -550,3 +550,20 @@ def test_ratings_ceiling_scores_the_evaluations_own_test_trials(trained):
     assert [k.split(", seed ")[1].split(" ")[0] for k in oracle] == ["0", "1"], out
     shape = full[full["model"] == "joint:wordmean:cosine"]["value"].iloc[0]
     assert f"run's top1 from shapes: {100 * shape:.1f}" in out
+
+
+def test_rating_inputs_fill_an_unknown_rating_with_its_attribute_mean(tiny_demo):
+    """The ratings oracle's object input (bench/dev_sweep.py, bench/ratings_ceiling.py)."""
+    import dataclasses
+    store, _ = tiny_demo
+    data = load_class(snapshot.load("demo-v1", store), "couch")
+    ratings = np.tile(np.array([[1.0, 2.0, 3.0, 4.0, 5.0, 2.0]], np.float32),
+                      (len(data.object_ids), 1))
+    ratings[1] = [5.0, 4.0, 3.0, 2.0, 1.0, np.nan]
+    ratings[2, 0] = np.nan
+    got = dataclasses.replace(data, ratings=ratings).rating_inputs()
+    n = len(ratings)
+    assert got.dtype == np.float32 and not np.isnan(got).any()
+    assert np.isclose(got[2, 0], (5.0 + (n - 2) * 1.0) / (n - 1))
+    assert np.isclose(got[1, 5], 2.0) and np.array_equal(got[1, :5], ratings[1, :5])
+    assert np.array_equal(got[3], ratings[3])

@@ -37,6 +37,12 @@ class ClassData:
         soft = np.clip((self.ratings - 1.0) / 4.0, 0.0, 1.0).astype(np.float32)
         return np.where(np.isnan(soft), self.labels, soft).astype(np.float32)
 
+    def rating_inputs(self) -> np.ndarray:
+        """Mean ratings with an unknown one set to its attribute's mean over objects: the object
+        input of a ratings oracle (what the AMT proxy shapes are built from)."""
+        return np.where(np.isnan(self.ratings), np.nanmean(self.ratings, axis=0),
+                        self.ratings).astype(np.float32)
+
     @property
     def resolution(self) -> int:
         return self.voxels.shape[1]
