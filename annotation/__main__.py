@@ -1,31 +1,23 @@
-"""`python -m annotation …`: agreement statistics over the store's ratings."""
+"""`python -m annotation agreement …`: kept for scripts that call it; it runs
+`python -m dataset agreement …`.
+
+`annotation` is pure statistics (frames in, frames out) and never opens the store, so the
+command that reads ratings from the store and writes the statistics back lives with the store's
+other commands. This module starts that command in a child process with the same arguments and
+returns its exit code.
+"""
 from __future__ import annotations
 
-import argparse
+import subprocess
 import sys
-
-from dataset.cli_common import add_store_argument, open_store, print_table
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m annotation", description=__doc__)
-    add_store_argument(p)
-    sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("agreement", help="Krippendorff's alpha and rating statistics per attribute")
-    s.add_argument("--class", dest="class_name", default=None)
-    s.add_argument("--csv", action="store_true")
-    args = p.parse_args(argv)
-    from dataset.agreement import compute_and_store  # reads the store, computes with annotation
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        table = compute_and_store(open_store(args), args.class_name)
-    except KeyError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    if table.empty:
-        print("no ratings in the store yet (import some with `python -m dataset import-amt DIR`)")
-        return 0
-    print_table(table, "csv" if args.csv else "table")
-    return 0
+        return subprocess.call([sys.executable, "-m", "dataset", *argv])
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

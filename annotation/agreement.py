@@ -5,7 +5,7 @@ and its ratings as the values of anonymous coders: alpha only compares values wi
 which coder gave which value does not matter.
 
 Pure: rating frames in, statistics frames out. Reading ratings from the store and writing the
-results back is `dataset.agreement`'s job, so this package never depends on the store.
+results back is `dataset.snapshot.agreement`'s job, so this package never depends on the store.
 """
 from __future__ import annotations
 

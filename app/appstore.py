@@ -15,7 +15,7 @@ how those threads reach the store:
   retry interval, so a waiting process gets its turn. While the app holds the file nobody else
   can write to it, so what the lingering connection sees is never stale.
 
-Code that opens its own connection (`dataset.sql.run_sql` attaches the file read-only) runs
+Code that opens its own connection (`dataset.snapshot.sql.run_sql` attaches the file read-only) runs
 inside `released()`, which closes the lingering connection and keeps the lock meanwhile.
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Iterator
 
 import duckdb
 
-from dataset.store import Store
+from dataset.core.store import Store
 
 
 class _Lease:

@@ -26,10 +26,10 @@ import numpy as np
 import pandas as pd
 
 from app.appstore import AppStore
-from dataset import accounts
-from dataset.accounts import Principal, SignInError, require_curator
-from dataset.schema import get_class
-from dataset.store import Store
+from dataset.core import accounts
+from dataset.core.accounts import Principal, SignInError, require_curator
+from dataset.core.schema import get_class
+from dataset.core.store import Store
 
 # ------------------------------------------------------------------------------------- store
 
@@ -247,7 +247,7 @@ def turntable(store: Store, object_id: str) -> np.ndarray | None:
 
 
 def _turntable_blob(store: Store, digest: str) -> np.ndarray:
-    from dataset.codec import load_npz
+    from dataset.core.codec import load_npz
     return load_npz(store.get_blob(digest, verify=True))["images"]
 
 
@@ -270,7 +270,7 @@ MAX_VIEW_FACES = 5000
 
 @lru_cache(maxsize=64)
 def _decimated(store: Store, checksum: str, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    from dataset.codec import unpack_mesh
+    from dataset.core.codec import unpack_mesh
     with store.read() as con:
         row = con.execute("SELECT blob FROM meshes WHERE checksum = ?", [checksum]).fetchall()
     if not row:
@@ -399,7 +399,7 @@ def object_checks(store: Store, object_id: str) -> pd.DataFrame:
 def decide(store: Store, principal: Principal | None, object_ids: Sequence[str], status: str,
            reason: str = "") -> int:
     """A curator's accept/reject of some objects, logged; refused to anyone else."""
-    from dataset.curate_cli import decide_in
+    from dataset.curation.decisions import decide_in
     if not object_ids:
         raise ValueError("no objects selected")
     with store.write() as con:
@@ -424,7 +424,7 @@ def create_snapshot(store: Store, principal: Principal | None, version: str, not
 
 
 def snapshot_versions(store: Store) -> list[str]:
-    from dataset.catalog import list_versions
+    from dataset.core.catalog import list_versions
     return [m["version"] for m in list_versions(store)]
 
 
@@ -447,7 +447,7 @@ def audit(store: Store, principal: Principal | None, class_name: str | None = No
     """The tables of the Audit page (curators only): agreement, distributions, annotators."""
     from annotation.agreement import agreement_table
     from annotation.quality import annotator_quality
-    from dataset.schema import attribute_order
+    from dataset.core.schema import attribute_order
     check_curator(store, principal)
     ratings = live_ratings(store, class_name, include_banned)
     times = store.df("SELECT response_id, seconds FROM response_times")
@@ -552,7 +552,7 @@ def next_trial(store: Store, principal: Principal | None, version: str, class_na
 
 def candidate_turntables(store: Store, trial: Trial) -> list[np.ndarray | None]:
     """The three candidates' turntables, read from the snapshot's verified render blobs."""
-    from dataset.codec import load_npz
+    from dataset.core.codec import load_npz
     snap = load_snapshot(store, trial.snapshot)
     r = snap.table("renders")
     r = r[r["kind"] == "shaded"].set_index("object_id")["blob"]
@@ -611,7 +611,7 @@ def baseline_table(store: Store, version: str | None = None, split: str | None =
 
 def results_table(store: Store, name: str) -> pd.DataFrame | None:
     """`results.<name>` (Parquet under STORE/tables/results/<name>/), or None if unpublished."""
-    from dataset.sql import run_sql
+    from dataset.snapshot.sql import run_sql
     if not re.fullmatch(r"[a-z_][a-z0-9_]*", name):
         raise ValueError(f"invalid result table name {name!r}")
     folder = store.root / "tables" / "results" / name
@@ -635,14 +635,14 @@ HIDDEN_TABLES = ("curator_credentials",)
 
 
 def run_query(store: Store, sql: str, max_rows: int = 1000) -> tuple[pd.DataFrame, int]:
-    """The SQL box: `dataset.sql.run_sql`'s guard (read-only, no files outside the store).
+    """The SQL box: `dataset.snapshot.sql.run_sql`'s guard (read-only, no files outside the store).
 
     The credentials table is refused on top of that: even salted hashes are not for display.
     Returns the first `max_rows` rows and the total row count.
     """
     import duckdb
 
-    from dataset.sql import WriteRefused, run_sql
+    from dataset.snapshot.sql import WriteRefused, run_sql
     try:
         tables = {t.lower().rsplit(".", 1)[-1] for t in duckdb.get_table_names(sql)}
     except duckdb.Error:
@@ -716,7 +716,7 @@ def load_grounder(store: Store, run_id: str, class_name: str):
 
 def run_classes(store: Store, run_id: str) -> list[str]:
     """Classes a run published metrics for, else every schema class."""
-    from dataset.schema import class_names
+    from dataset.core.schema import class_names
     metrics = results_table(store, "metrics")
     if metrics is not None and not metrics.empty:
         have = sorted(metrics.loc[metrics["run_id"] == run_id, "class"].dropna().unique())

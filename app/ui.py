@@ -12,7 +12,7 @@ import sys
 import streamlit as st
 
 from app import services
-from dataset.store import STORE_ENV, default_store_path
+from dataset.core.store import STORE_ENV, default_store_path
 
 PRINCIPAL = "principal"
 

@@ -115,8 +115,8 @@ def bench_iou() -> None:
 
 def _store_with(data, root: Path):
     """A scratch store holding the benchmark meshes as ordinary objects."""
-    from dataset.ingest import prepare_mesh, store_prepared
-    from dataset.store import Store
+    from dataset.sources.meshes import prepare_mesh, store_prepared
+    from dataset.core.store import Store
     store = Store(root)
     now = datetime.now(timezone.utc).replace(tzinfo=None)
     with store.write() as con:
@@ -142,8 +142,8 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 40) -> 
     +-20% within seconds, so every e2e run is bracketed by two bare runs and the ratio is taken
     per run; the median and range print."""
     data = {f"{name} #{c}": vf for c in range(copies) for name, vf in data.items()}
-    from dataset.executor import LocalExecutor
-    from dataset.jobs import RenderConfig, _seed_for, render_all
+    from dataset.core.executor import LocalExecutor
+    from dataset.curation.jobs import RenderConfig, _seed_for, render_all
     cfg = RenderConfig(n_views=views, width=size, height=size)
     print(f"\n(b) depth rendering, {views} views of {size}x{size} per object, {len(data)} objects, "
           f"{repeats} repeats")

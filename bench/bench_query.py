@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dataset import snapshot as snapshots  # noqa: E402
-from dataset.store import Store  # noqa: E402
+from dataset.core.store import Store  # noqa: E402
 from evaluation.ground import Grounder  # noqa: E402
 from training.artifacts import run_manifest  # noqa: E402
 from training.object.preprocess import preprocess_depth  # noqa: E402

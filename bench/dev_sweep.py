@@ -23,7 +23,7 @@ import numpy as np
 
 def main() -> None:
     from dataset import snapshot as snapshots
-    from dataset.store import Store
+    from dataset.core.store import Store
     from evaluation import metrics
     from evaluation.evaluate import build_condition, descriptions_of
     from evaluation.retrieval import model_scores

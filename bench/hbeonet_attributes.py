@@ -33,7 +33,7 @@ def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_eval: np.ndarray,
 
 def main() -> None:
     from dataset import snapshot as snapshots
-    from dataset.store import Store
+    from dataset.core.store import Store
     from training.artifacts import run_manifest, stage_path
     from training.data import load_class
 

@@ -32,7 +32,7 @@ import numpy as np
 
 def main() -> None:
     from dataset import snapshot as snapshots
-    from dataset.store import Store
+    from dataset.core.store import Store
     from evaluation import baselines, metrics, results
     from evaluation.evaluate import (build_condition, descriptions_of,
                                      sentence_attribute_probabilities)

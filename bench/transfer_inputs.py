@@ -32,7 +32,7 @@ def top1(model, texts: list[str], inputs: np.ndarray, target: np.ndarray) -> flo
 
 def main() -> None:
     from dataset import snapshot as snapshots
-    from dataset.store import Store
+    from dataset.core.store import Store
     from evaluation.evaluate import build_condition, descriptions_of
     from training import config as C
     from training.artifacts import run_manifest, stage_path

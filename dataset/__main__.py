@@ -16,11 +16,11 @@ import sys
 
 import duckdb
 
-from dataset import progress
-from dataset.catalog import SnapshotError
-from dataset.cli_common import (add_executor_arguments, add_store_argument, ctrl_c, open_store,
+from dataset.core import progress
+from dataset.core.catalog import SnapshotError
+from dataset.core.cli import (add_executor_arguments, add_store_argument, ctrl_c, open_store,
                                 print_rows, print_table)
-from dataset.store import ChecksumError, StoreLockedError
+from dataset.core.store import ChecksumError, StoreLockedError
 
 EXIT_REFUSED = 2      # --strict refused everything, or SQL that would write
 EXIT_PARTIAL = 3      # imported, but some rows or files were refused
@@ -28,7 +28,7 @@ EXIT_INTERRUPTED = 130
 
 
 def _import_amt(args) -> int:
-    from dataset import amt_import
+    from dataset.sources import amt as amt_import
     store = open_store(args)
     try:
         report = amt_import.import_amt(args.dir, store, strict=args.strict)
@@ -42,7 +42,7 @@ def _import_amt(args) -> int:
 def _snapshot(args) -> int:
     store = open_store(args)
     if args.action == "list":
-        from dataset.catalog import scan_versions
+        from dataset.core.catalog import scan_versions
         manifests, broken = scan_versions(store)
         cols = ["version", "parent", "created_at", "objects", "responses", "tie_rule", "note"]
         print_rows(cols, [(m["version"], m.get("parent"), m["created_at"],
@@ -66,8 +66,8 @@ def _snapshot(args) -> int:
 
 
 def _import_meshes(args) -> int:
-    from dataset.executor import make_executor
-    from dataset.ingest import import_meshes
+    from dataset.core.executor import make_executor
+    from dataset.sources.meshes import import_meshes
     store = open_store(args)
     report = import_meshes(store, args.path, args.layout, args.class_name,
                            max_bytes=int(args.max_mb * 2**20),
@@ -78,7 +78,7 @@ def _import_meshes(args) -> int:
 
 
 def _curate(args) -> int:
-    from dataset import curate_cli
+    from dataset.curation import decisions as curate_cli
     store = open_store(args)
     if args.accept or args.reject:
         ids = args.accept or args.reject
@@ -99,8 +99,8 @@ def _curate(args) -> int:
 
 def _process(args) -> int:
     """voxelize / render: resumable jobs over every stored mesh lacking that output."""
-    from dataset import jobs
-    from dataset.executor import make_executor
+    from dataset.curation import jobs
+    from dataset.core.executor import make_executor
     store = open_store(args)
     ex = make_executor(args.executor, args.workers, args.ray_address)
     if args.command == "voxelize":
@@ -127,7 +127,7 @@ def _report_errors(errors: list[tuple[str, str]], limit: int | None = None) -> i
 
 def _build_demo(args) -> int:
     from dataset.demo import build_demo
-    from dataset.executor import make_executor
+    from dataset.core.executor import make_executor
     result = build_demo(open_store(args), args.preset,
                         make_executor(args.executor, args.workers, args.ray_address))
     print(f"build-demo ({args.preset}): {result['total_seconds']}s "
@@ -138,7 +138,7 @@ def _build_demo(args) -> int:
 
 def _build_amt_proxy(args) -> int:
     from dataset.demo import build_amt_proxy
-    from dataset.executor import make_executor
+    from dataset.core.executor import make_executor
     result = build_amt_proxy(open_store(args), args.dir,
                              make_executor(args.executor, args.workers, args.ray_address),
                              strict=args.strict)
@@ -152,13 +152,13 @@ def _build_amt_proxy(args) -> int:
 
 
 def _gallery(args) -> int:
-    from dataset.gallery import gallery
+    from dataset.curation.gallery import gallery
     print(gallery(open_store(args), args.class_name, args.n, args.out))
     return 0
 
 
 def _sql(args) -> int:
-    from dataset import sql
+    from dataset.snapshot import sql
     store = open_store(args)
     notes: list[str] = []
     try:
@@ -180,7 +180,7 @@ def _sql(args) -> int:
 
 def _curator(args) -> int:
     """`curator add NAME`: a curator with a password (prompted, or one line of stdin)."""
-    from dataset import accounts
+    from dataset.core import accounts
     store = open_store(args)
     if args.action == "list":
         print_table(accounts.list_curators(store))
@@ -201,6 +201,20 @@ def _curator(args) -> int:
     return 0
 
 
+def _agreement(args) -> int:
+    from dataset.snapshot.agreement import compute_and_store  # reads the store, computes with annotation
+    try:
+        table = compute_and_store(open_store(args), args.class_name)
+    except KeyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if table.empty:
+        print("no ratings in the store yet (import some with `python -m dataset import-amt DIR`)")
+        return 0
+    print_table(table, "csv" if args.csv else "table")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dataset", description=__doc__)
     add_store_argument(p)
@@ -210,6 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("dir")
     s.add_argument("--strict", action="store_true", help="refuse the whole import on any bad row")
     s.set_defaults(func=_import_amt)
+
+    s = sub.add_parser("agreement", help="Krippendorff's alpha and rating statistics per attribute")
+    s.add_argument("--class", dest="class_name", default=None)
+    s.add_argument("--csv", action="store_true")
+    s.set_defaults(func=_agreement)
 
     s = sub.add_parser("snapshot", help="create, list, show or diff immutable snapshots")
     s.add_argument("action", choices=["create", "list", "show", "diff"])

@@ -8,7 +8,7 @@ already generated, annotated, voxelized or rendered.
 `build_amt_proxy` pairs the paper's real ratings and sentences with generated shapes whose
 attribute-linked parameters follow each object's mean human ratings, so the realistic benchmark
 has geometry that carries the same attributes. A real ShapeNet mesh imported later for the same
-id replaces the proxy (see `dataset.ingest`).
+id replaces the proxy (see `dataset.sources.meshes`).
 """
 from __future__ import annotations
 
@@ -22,13 +22,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dataset import jobs, progress, snapshot
-from dataset.agreement import compute_and_store
-from dataset.amt_import import import_amt
-from dataset.executor import LocalExecutor
-from dataset.ingest import prepare_mesh, store_prepared, update_class_outliers
-from dataset.splits import assign_missing
-from dataset.store import Store
+from dataset.curation import jobs
+from dataset.core import progress
+from dataset import snapshot
+from dataset.snapshot.agreement import compute_and_store
+from dataset.sources.amt import import_amt
+from dataset.core.executor import LocalExecutor
+from dataset.sources.meshes import prepare_mesh, store_prepared, update_class_outliers
+from dataset.curation.splits import assign_missing
+from dataset.core.store import Store
 from dataset.synthetic.annotators import WorkerPool, object_rng, simulate_annotations
 from dataset.synthetic.shapes import generate, generate_from_scores
 

@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 
-from dataset.cli_common import add_store_argument, open_store, print_rows
+from dataset.core.cli import add_store_argument, open_store, print_rows
 
 
 def _run(args) -> int:
@@ -72,7 +72,7 @@ def _query(args) -> int:
 
 def _results_table(store, name: str):
     """`results.<name>` as a DataFrame, or None when no run has published it."""
-    from dataset.sql import run_sql
+    from dataset.snapshot.sql import run_sql
     folder = store.root / "tables" / "results" / name
     if not folder.is_dir() or not any(folder.glob("*.parquet")):
         return None

@@ -59,7 +59,7 @@ class Grounder:
         class; ``variant`` (e.g. 'wordmean:cosine') defaults to the run's first, the paper's;
         ``mirror`` averages HBEONet over each image and its mirror image, as the evaluation's
         ``+mirror`` rows do (for left-right symmetric objects)."""
-        from dataset.schema import get_class
+        from dataset.core.schema import get_class
         from training import artifacts
         try:
             get_class(class_name)

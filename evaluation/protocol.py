@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from dataset.fingerprint import keyed_rng
+from dataset.core.fingerprint import keyed_rng
 
 N_CANDIDATES = 3
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from dataset.fingerprint import keyed_rng
+from dataset.core.fingerprint import keyed_rng
 
 
 def test_views(view_object: np.ndarray, view_label: np.ndarray, objects: np.ndarray,

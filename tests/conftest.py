@@ -23,7 +23,7 @@ def require_shared(path: Path = SHARED) -> Path:
 
 @pytest.fixture
 def store(tmp_path):
-    from dataset.store import Store
+    from dataset.core.store import Store
     return Store(tmp_path / "store")
 
 
@@ -44,8 +44,8 @@ def run_cli(module: str, *args: str, store=None, env=None, check=False, timeout=
 def tiny_demo(tmp_path_factory):
     """The embedded default at the `tiny` preset, built once per test session (read-only use)."""
     from dataset.demo import build_demo
-    from dataset.executor import LocalExecutor
-    from dataset.store import Store
+    from dataset.core.executor import LocalExecutor
+    from dataset.core.store import Store
     store = Store(tmp_path_factory.mktemp("tiny-demo") / "store")
     result = build_demo(store, "tiny", LocalExecutor(2))
     return store, result
@@ -61,8 +61,9 @@ def app_template(tiny_demo, tmp_path_factory):
     trial needs three)."""
     import shutil
 
-    from dataset import accounts, snapshot
-    from dataset.store import Store
+    from dataset.core import accounts
+    from dataset import snapshot
+    from dataset.core.store import Store
     src, _ = tiny_demo
     root = tmp_path_factory.mktemp("app-template") / "store"
     shutil.copytree(src.root, root)

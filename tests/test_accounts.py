@@ -9,9 +9,9 @@ import duckdb
 import pytest
 
 from conftest import REPO, run_cli
-from dataset import accounts
-from dataset.accounts import Principal, SignInError
-from dataset.store import Store
+from dataset.core import accounts
+from dataset.core.accounts import Principal, SignInError
+from dataset.core.store import Store
 
 PASSWORD = "correct-horse-battery"
 

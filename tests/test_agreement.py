@@ -8,12 +8,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dataset.agreement import compute_and_store
+from dataset.snapshot.agreement import compute_and_store
 from annotation.binarize import binarize
 from conftest import AMT_DIR, require_shared, run_cli
-from dataset.amt_import import import_amt
-from dataset.schema import load_schema
-from dataset.store import Store
+from dataset.sources.amt import import_amt
+from dataset.core.schema import load_schema
+from dataset.core.store import Store
 
 
 @pytest.fixture(scope="module")

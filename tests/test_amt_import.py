@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from conftest import AMT_DIR, require_shared, run_cli
-from dataset.amt_import import ImportRefused, import_amt
-from dataset.store import Store
+from dataset.sources.amt import ImportRefused, import_amt
+from dataset.core.store import Store
 
 HEADER_FREE_ROW = "{oid},3,2,1,3,3,3,A small sedan.\n"
 

@@ -20,8 +20,8 @@ from pathlib import Path
 import pytest
 
 from conftest import APP_CURATOR, APP_PASSWORD, REPO
-from dataset.schema import class_names, get_class
-from dataset.store import Store
+from dataset.core.schema import class_names, get_class
+from dataset.core.store import Store
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

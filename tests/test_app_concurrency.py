@@ -16,7 +16,7 @@ import time
 from app import services
 from conftest import REPO
 from dataset import snapshot
-from dataset.schema import get_class
+from dataset.core.schema import get_class
 
 SESSIONS, SUBMITS = 10, 20
 TEXT = "a mid-sized {} with a rounded body and {} visible parts, submitted by session {}"
@@ -25,7 +25,7 @@ SNAPSHOTTER = """
 import json, sys, time
 from pathlib import Path
 from dataset import snapshot
-from dataset.store import Store
+from dataset.core.store import Store
 store, stop = Store(sys.argv[1]), Path(sys.argv[2])
 print("ready", flush=True)
 i = 0

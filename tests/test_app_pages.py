@@ -7,8 +7,8 @@ from streamlit.testing.v1 import AppTest
 from app import services, ui
 from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, REPO
 from dataset import snapshot
-from dataset.accounts import SIGN_IN_REFUSED
-from dataset.schema import get_class
+from dataset.core.accounts import SIGN_IN_REFUSED
+from dataset.core.schema import get_class
 from dataset.demo import PRESETS
 
 TEXT = "a wide couch with thick rolled arms and a low straight back"

@@ -14,7 +14,7 @@ from app import services
 from app.services import Principal
 from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, run_cli
 from dataset import snapshot
-from dataset.schema import get_class
+from dataset.core.schema import get_class
 from dataset.demo import PRESETS
 
 TEXT = "a long couch with two thin square arms and three seat cushions"
@@ -377,7 +377,7 @@ def test_baseline_trials_are_the_protocols_trials(app_store):
         assert list(got.loc[rid, "candidates"]) == list(expected.loc[rid, "candidates"])
         assert got.loc[rid, "target_index"] == expected.loc[rid, "target_index"]
     # a snapshot with only two test cars left cannot make a trial
-    from dataset.curate_cli import decide
+    from dataset.curation.decisions import decide
     test_cars = sorted(objs["object_id"])
     decide(store, test_cars[2:], "rejected", APP_CURATOR, "too few on purpose")
     snapshot.create(store, "two-test-cars")
@@ -450,7 +450,7 @@ def test_sql_box_reads_and_refuses_writes_and_credentials(app_store):
     assert df.values.tolist() == [["airplane", N], ["car", N], ["couch", N]] and total == 3
     df, total = services.run_query(store, "SELECT * FROM ratings", max_rows=10)
     assert len(df) == 10 and total == 3 * N * 10 * 6
-    from dataset.sql import WriteRefused
+    from dataset.snapshot.sql import WriteRefused
     for sql in ["DROP TABLE ratings", "DELETE FROM bans", "COPY ratings TO '/tmp/x.csv'",
                 "SELECT * FROM curator_credentials", "SELECT * FROM store.main.Curator_Credentials",
                 "SELECT * FROM query_table('curator_credentials')"]:
@@ -460,7 +460,7 @@ def test_sql_box_reads_and_refuses_writes_and_credentials(app_store):
 
 
 def test_sql_box_refuses_reading_files_outside_the_store(app_store):
-    # `dataset.sql.run_sql` runs in DuckDB's sandbox (issue 12); the box reports it as a refusal.
+    # `dataset.snapshot.sql.run_sql` runs in DuckDB's sandbox (issue 12); the box reports it as a refusal.
     with pytest.raises(ValueError, match="refused"):
         services.run_query(app_store, "SELECT * FROM read_csv('/etc/passwd')")
 

@@ -1,8 +1,8 @@
-"""Blob codecs (dataset.codec): lossless round trips, and readable with plain tools."""
+"""Blob codecs (dataset.core.codec): lossless round trips, and readable with plain tools."""
 import numpy as np
 import pytest
 
-from dataset.codec import load_npz, npz_bytes, pack_voxels, unpack_voxels
+from dataset.core.codec import load_npz, npz_bytes, pack_voxels, unpack_voxels
 
 R = 64
 

@@ -1,4 +1,4 @@
-"""Scored curation checks (dataset/curation.py): each fires on a mesh built to trip it."""
+"""Scored curation checks (dataset/curation/checks.py): each fires on a mesh built to trip it."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataset.curation import (CHECK_NAMES, CurationConfig, class_outliers, run_checks,
+from dataset.curation.checks import (CHECK_NAMES, CurationConfig, class_outliers, run_checks,
                               shape_features)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -141,7 +141,7 @@ def test_bad_shapes_are_a_programming_error():
 def test_real_shapenet_model_flags_only_non_watertight():
     if not FIXTURE.is_file():
         pytest.skip(f"ShapeNet fixture not found at {FIXTURE} (../shared is absent in this clone)")
-    from dataset.mesh_io import load_mesh
+    from dataset.sources.mesh_io import load_mesh
 
     mesh = load_mesh(FIXTURE, SHARED)
     assert flagged(mesh.vertices, mesh.faces) == {"non_watertight"}

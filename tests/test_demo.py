@@ -11,10 +11,10 @@ from PIL import Image
 from conftest import AMT_DIR, require_shared, run_cli
 from dataset import snapshot
 from dataset.demo import PRESETS, build_amt_proxy, build_demo
-from dataset.executor import LocalExecutor
-from dataset.gallery import gallery
-from dataset.schema import get_class
-from dataset.store import Store
+from dataset.core.executor import LocalExecutor
+from dataset.curation.gallery import gallery
+from dataset.core.schema import get_class
+from dataset.core.store import Store
 
 
 def test_tiny_build_ends_in_loadable_snapshot(tiny_demo):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataset.codec import load_npz, npz_bytes
+from dataset.core.codec import load_npz, npz_bytes
 from dataset.geometry.render import (
     Camera,
     camera_arrays,

@@ -11,10 +11,10 @@ import pytest
 import trimesh
 
 from conftest import AMT_DIR, FIXTURE_V2, REPO, require_shared, run_cli
-from dataset.amt_import import import_amt
-from dataset.executor import LocalExecutor
-from dataset.ingest import import_meshes
-from dataset.codec import unpack_mesh
+from dataset.sources.amt import import_amt
+from dataset.core.executor import LocalExecutor
+from dataset.sources.meshes import import_meshes
+from dataset.core.codec import unpack_mesh
 
 SYNSET, MODEL = "02691156", "a0d3a490ee1b74762a4947824596dce3"
 ONE = LocalExecutor(1)
@@ -127,7 +127,7 @@ def test_cli_import_and_curate_listing(store, shapenet_tree):
 
 
 def test_curator_decisions(store, shapenet_tree):
-    from dataset.curate_cli import decide
+    from dataset.curation.decisions import decide
     import_meshes(store, shapenet_tree, "shapenet", executor=ONE)
     with pytest.raises(ValueError, match="needs a reason"):
         decide(store, [MODEL], "rejected", "alice")

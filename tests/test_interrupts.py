@@ -16,7 +16,7 @@ import pytest
 from conftest import REPO
 from dataset import snapshot
 from dataset.demo import PRESETS
-from dataset.store import Store
+from dataset.core.store import Store
 
 
 def _children(pid: int) -> set[int]:
@@ -131,7 +131,7 @@ def test_ctrl_c_during_a_query_exits_130(tmp_path):
 
 WATCHDOG = """
 import os, sys, time
-from dataset.executor import _watch_parent
+from dataset.core.executor import _watch_parent
 parent = os.getpid()
 child = os.fork()
 if child == 0:  # the worker side, without PR_SET_PDEATHSIG: only the watchdog can end it

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataset.executor import LocalExecutor, RayExecutor
-from dataset.ingest import import_meshes
-from dataset.codec import load_npz, unpack_voxels
-from dataset.jobs import RenderConfig, render_all, voxelize_all
-from dataset.store import Store
+from dataset.core.executor import LocalExecutor, RayExecutor
+from dataset.sources.meshes import import_meshes
+from dataset.core.codec import load_npz, unpack_voxels
+from dataset.curation.jobs import RenderConfig, render_all, voxelize_all
+from dataset.core.store import Store
 from dataset.geometry.voxelize import VOXEL_METHOD
 
 CFG = RenderConfig(n_views=6, width=32, height=32)

@@ -1,4 +1,4 @@
-"""Discovery, defensive loading and storage encoding of meshes (dataset/mesh_io.py)."""
+"""Discovery, defensive loading and storage encoding of meshes (dataset/sources/mesh_io.py)."""
 from __future__ import annotations
 
 import json
@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataset import mesh_io
-from dataset.codec import mesh_checksum, pack_mesh, unpack_mesh
-from dataset.mesh_io import MeshLoadError, discover, load_mesh, weld
+from dataset.sources import mesh_io
+from dataset.core.codec import mesh_checksum, pack_mesh, unpack_mesh
+from dataset.geometry.weld import weld
+from dataset.sources.mesh_io import MeshLoadError, discover, load_mesh
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 MODEL_ID = "a0d3a490ee1b74762a4947824596dce3"

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from conftest import run_cli
-from dataset.store import Store
+from dataset.core.store import Store
 from evaluation.ground import Grounder, QueryError, load_depth
 from test_hbeonet import render
 from training.language.joint import GroundingData, GroundingModel

@@ -12,8 +12,8 @@ import pytest
 
 from conftest import REPO, run_cli
 from dataset import snapshot
-from dataset.amt_import import import_amt
-from dataset.store import ChecksumError, Store
+from dataset.sources.amt import import_amt
+from dataset.core.store import ChecksumError, Store
 
 ROWS = {
     "car_train.csv": [f"car{i},{1 + i % 5},2,{1 + (i * 7) % 5},4,5,{1 + (i * 3) % 5},a car {i}"

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pandas as pd
 
-from dataset.splits import assign
+from dataset.curation.splits import assign
 
 
 def _objs(cls, n, start=0):

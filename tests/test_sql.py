@@ -7,9 +7,9 @@ import pytest
 
 from conftest import run_cli
 from dataset import snapshot
-from dataset.amt_import import import_amt
-from dataset.sql import WriteRefused, check_read_only, query, run_sql
-from dataset.store import Store
+from dataset.sources.amt import import_amt
+from dataset.snapshot.sql import WriteRefused, check_read_only, query, run_sql
+from dataset.core.store import Store
 from test_snapshot import _make_amt
 
 

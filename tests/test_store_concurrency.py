@@ -6,11 +6,11 @@ import sys
 import time
 
 from conftest import REPO
-from dataset.store import Store, StoreLockedError
+from dataset.core.store import Store, StoreLockedError
 
 HOLDER = """
 import sys, time
-from dataset.store import Store
+from dataset.core.store import Store
 s = Store(sys.argv[1])
 with s.write() as con:
     con.execute("INSERT INTO annotators (annotator_id, role) VALUES ('holder', 'curator')")

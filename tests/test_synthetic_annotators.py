@@ -8,7 +8,7 @@ import krippendorff
 import numpy as np
 import pytest
 
-from dataset.schema import class_names, get_class
+from dataset.core.schema import class_names, get_class
 from dataset.synthetic import descriptions as D
 from dataset.synthetic.annotators import (
     Worker, WorkerPool, object_rng, sample_true_scores, simulate_annotations,

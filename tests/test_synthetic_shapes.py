@@ -14,7 +14,7 @@ import open3d as o3d
 import pytest
 from scipy import ndimage
 
-from dataset.schema import get_class
+from dataset.core.schema import get_class
 from dataset.synthetic.shapes import (
     GeneratedShape, build, family, generate, generate_from_scores, scores_for,
 )
@@ -361,7 +361,7 @@ def test_airplane_engines_and_propeller_from_mesh(shapes):
 
 @pytest.mark.parametrize("cls", CLASSES)
 def test_generated_meshes_pass_the_curation_checks(cls):
-    from dataset.curation import run_checks
+    from dataset.curation.checks import run_checks
     for seed in range(150):
         m = generate(cls, seed).mesh
         flagged = [c.reason for c in run_checks(m.vertices, m.faces) if c.flagged]

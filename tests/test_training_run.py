@@ -10,8 +10,8 @@ import pytest
 
 from conftest import run_cli
 from dataset import snapshot
-from dataset.sql import run_sql
-from dataset.store import Store
+from dataset.snapshot.sql import run_sql
+from dataset.core.store import Store
 from evaluation.evaluate import mirror_averaged, model_name
 from training import config as C
 from training import run
@@ -248,7 +248,7 @@ def test_cli_flags_toml_and_errors(tiny_demo, tmp_path):
 
 
 def test_snapshot_without_voxels_is_refused_clearly(tmp_path):
-    from dataset.amt_import import import_amt
+    from dataset.sources.amt import import_amt
     from test_snapshot import _make_amt
     store = Store(tmp_path / "store")
     import_amt(_make_amt(tmp_path / "amt"), store)
@@ -304,7 +304,7 @@ def test_corrupt_voxel_blob_stops_training_with_its_digest_and_a_fix(tiny_demo, 
     import shutil
 
     from conftest import run_cli
-    from dataset.store import Store
+    from dataset.core.store import Store
     store = Store(tmp_path / "store")
     shutil.copytree(tiny_demo[0].root, store.root)
     snap = snapshot.load("demo-v1", store)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from dataset.store import Store
+from dataset.core.store import Store
 
 
 def run_manifests(store: Store) -> list[dict]:

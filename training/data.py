@@ -10,10 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from dataset.fingerprint import keyed_rng
-from dataset.schema import get_class
+from dataset.core.fingerprint import keyed_rng
+from dataset.core.schema import get_class
 from dataset.snapshot import Snapshot, SnapshotError
-from dataset.store import ChecksumError
+from dataset.core.store import ChecksumError
 
 
 @dataclass

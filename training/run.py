@@ -34,9 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from dataset import snapshot as snapshots
-from dataset.fingerprint import (code_fingerprint, fingerprint, snapshot_identity,
+from dataset.core.fingerprint import (code_fingerprint, fingerprint, snapshot_identity,
                                  source_digest)
-from dataset.store import ChecksumError, Store, atomic_write_bytes
+from dataset.core.store import ChecksumError, Store, atomic_write_bytes
 from training import config as C
 from training.data import ClassData, load_class
 from training.stages import Stage, StageStore

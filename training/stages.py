@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from dataset.fingerprint import fingerprint
-from dataset.store import pid_alive
+from dataset.core.fingerprint import fingerprint
+from dataset.core.store import pid_alive
 
 
 @dataclass

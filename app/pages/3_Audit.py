@@ -8,7 +8,7 @@ import altair as alt  # noqa: E402
 import streamlit as st  # noqa: E402
 
 from app import services, ui  # noqa: E402
-from dataset.schema import class_names  # noqa: E402
+from dataset.core.schema import class_names  # noqa: E402
 
 st.set_page_config(page_title="Audit", layout="wide")
 ui.sidebar()

@@ -7,7 +7,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import streamlit as st  # noqa: E402
 
 from app import services, ui  # noqa: E402
-from dataset.schema import class_names  # noqa: E402
+from dataset.core.schema import class_names  # noqa: E402
 
 st.set_page_config(page_title="Human baseline", layout="wide")
 ui.sidebar()

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import krippendorff
 import numpy as np
 
-from dataset.schema import class_names, get_class
+from dataset.core.schema import class_names, get_class
 from dataset.synthetic.descriptions import (
     TYPO_RATE, Mention, careless_description, describe_with_mentions,
 )

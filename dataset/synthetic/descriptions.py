@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dataset.schema import get_class
+from dataset.core.schema import get_class
 
 # Share of descriptions that mention none of the six attributes, per class, for attentive
 # workers. The real AMT text has roughly 8% (couch), 13% (car) and 8% (airplane) such

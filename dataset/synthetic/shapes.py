@@ -26,7 +26,7 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from dataset.schema import class_names, get_class
+from dataset.core.schema import class_names, get_class
 
 Manifold = manifold3d.Manifold
 _ADD = manifold3d.OpType.Add

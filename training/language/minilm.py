@@ -94,7 +94,7 @@ class SentenceVectors:
     def _write_shard(self, keys: list[bytes], vecs: np.ndarray) -> None:
         if self.root is None:
             return
-        from dataset.store import atomic_write_bytes
+        from dataset.core.store import atomic_write_bytes
         buf = io.BytesIO()
         keys_u8 = np.frombuffer(b"".join(keys), dtype=np.uint8).reshape(len(keys), 32)
         np.savez(buf, keys=keys_u8, vectors=vecs.astype(np.float32))

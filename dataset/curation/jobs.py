@@ -16,10 +16,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from dataset.codec import npz_bytes, pack_voxels, unpack_mesh
-from dataset import progress
-from dataset.executor import LocalExecutor, worker_threads
-from dataset.store import Store
+from dataset.core.codec import npz_bytes, pack_voxels, unpack_mesh
+from dataset.core import progress
+from dataset.core.executor import LocalExecutor, worker_threads
+from dataset.core.store import Store
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
-from dataset.store import Store
+from dataset.core.store import Store
 
 if TYPE_CHECKING:
     import pandas as pd

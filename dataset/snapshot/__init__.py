@@ -29,11 +29,11 @@ import pandas as pd
 
 from annotation.agreement import agreement_table, object_stats
 from annotation.binarize import TIE_RULES, binarize
-from dataset.catalog import (MANIFEST, SnapshotError, check_new_version_name, check_version_name,
+from dataset.core.catalog import (MANIFEST, SnapshotError, check_new_version_name, check_version_name,
                              list_versions, read_manifest, version_folders)
-from dataset.schema import attribute_order
-from dataset.splits import assign_missing
-from dataset.store import ChecksumError, Store, pid_alive, sha256_bytes, sha256_file
+from dataset.core.schema import attribute_order
+from dataset.curation.splits import assign_missing
+from dataset.core.store import ChecksumError, Store, pid_alive, sha256_bytes, sha256_file
 
 FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety tests
 FAULT_SLEEP_PUBLISHED_ENV = "GBEO_FAULT_SLEEP_AFTER_RENAME"  # between folder rename and table row
@@ -259,7 +259,7 @@ class Snapshot:
     def voxels(self, object_ids: list[str] | None = None,
                resolution: int | None = None) -> tuple[list[str], np.ndarray]:
         """(ids, bool (N, R, R, R)) occupancy grids, each blob verified against its digest."""
-        from dataset.codec import unpack_voxels
+        from dataset.core.codec import unpack_voxels
         t = self.table("voxels")
         if resolution is None:
             if t.empty:
@@ -281,7 +281,7 @@ class Snapshot:
         """All depth views of one object (background 0) with their camera arrays.
 
         Depth is stored as float16; ``dtype=np.float16`` keeps it so (half the memory)."""
-        from dataset.codec import load_npz
+        from dataset.core.codec import load_npz
         t = self._renders_by_object()
         try:
             row = t.loc[(object_id, "depth")]

@@ -44,7 +44,7 @@ class ObjectClass:
 
 @lru_cache(maxsize=1)
 def load_schema() -> dict[str, ObjectClass]:
-    raw = json.loads(resources.files("dataset").joinpath(SCHEMA_FILE).read_text())
+    raw = json.loads(resources.files("dataset.core").joinpath(SCHEMA_FILE).read_text())
     classes = {}
     for name, c in raw["classes"].items():
         attrs = tuple(

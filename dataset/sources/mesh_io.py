@@ -32,7 +32,8 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import FilePathResolver
 
-from dataset.schema import class_for_synset, class_names, get_class
+from dataset.core.schema import class_for_synset, class_names, get_class
+from dataset.geometry.weld import weld_corners
 
 log = logging.getLogger(__name__)
 
@@ -282,7 +283,7 @@ def _parse(data: bytes, file_type: str, resolved: Path, root: Path,
                    f"no vertices or faces found; not a {name} mesh or nothing in it")
     if not np.isfinite(corners).all():
         raise _Bad("scene transforms produce NaN or infinite coordinates")
-    return _weld(corners)
+    return weld_corners(corners)
 
 
 def _precheck(data: bytes, file_type: str) -> None:
@@ -389,23 +390,3 @@ def _world_corners(scene: trimesh.Scene) -> np.ndarray:
             points = trimesh.transform_points(geom.vertices, transform)
             parts.append(points[geom.faces].reshape(-1, 3))
     return np.concatenate(parts) if parts else np.zeros((0, 3))
-
-
-def weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices at bit-identical positions and drop unreferenced ones; faces unchanged.
-
-    Geometry-preserving, unlike a tolerance merge: only the indexing changes.
-    """
-    return _weld(np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
-                 .reshape(-1, 3))
-
-
-def _weld(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge bit-identical corner positions; vertices keep their order of first use."""
-    corners = np.ascontiguousarray(corners, dtype="<f8") + 0.0  # -0.0 -> 0.0
-    keys = corners.view(np.dtype((np.void, 24))).ravel()
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    return corners[first[order]], rank[inverse.ravel()].reshape(-1, 3).astype(np.int64)

@@ -30,9 +30,9 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 import duckdb
 
-from dataset import progress
-from dataset.catalog import RESERVED_NAMES, scan_versions
-from dataset.store import Store
+from dataset.core import progress
+from dataset.core.catalog import RESERVED_NAMES, scan_versions
+from dataset.core.store import Store
 
 if TYPE_CHECKING:
     import pandas as pd

@@ -5,7 +5,7 @@ a broken mesh is something to report, not a reason to crash an import. ``flagged
 ``score > threshold`` except for ``face_count_low`` (``score < threshold``).
 
 Topology is judged on geometry, not indexing: vertices at bit-identical positions are welded
-first (``mesh_io.weld``), so an STL soup or an OBJ split per normal is not "fragmented".
+first (``geometry.weld``), so an STL soup or an OBJ split per normal is not "fragmented".
 
 Default thresholds (``CurationConfig``) and why:
 
@@ -42,7 +42,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from dataset.mesh_io import weld
+from dataset.geometry.weld import weld
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # pandas costs ~0.5 s to import; commands that print SQL rows
 STORE_ENV = "GBEO_STORE"
 DEFAULT_STORE = "store"
 DB_FILE = "store.duckdb"
-MANIFEST = "manifest.json"  # of each snapshot folder; dataset.catalog reads and checks it
+MANIFEST = "manifest.json"  # of each snapshot folder; dataset.core.catalog reads and checks it
 
 SCHEMA_SQL = """
 CREATE TABLE IF NOT EXISTS objects (
@@ -339,7 +339,7 @@ class Store:
         table; a writer killed between the two left a version that loads but is not in the
         table. The folder is the truth (it is complete and verified by hash), so the row is
         recovered from its manifest on the next open. Unreadable manifests are left alone here:
-        `dataset.catalog` reports them by name.
+        `dataset.core.catalog` reports them by name.
         """
         if not self.snapshots_dir.is_dir():
             return

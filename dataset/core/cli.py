@@ -19,8 +19,8 @@ import threading
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
-from dataset import progress
-from dataset.store import STORE_ENV, Store, default_store_path
+from dataset.core import progress
+from dataset.core.store import STORE_ENV, Store, default_store_path
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -108,7 +108,7 @@ class CtrlC:
     at-fork hook while a pool starts its workers, a `__del__`), printing "Exception ignored" and
     carrying on; and a DuckDB query runs in native code that never sees the interrupt. So a
     watcher thread learns of each SIGINT through Python's wakeup fd, asks registered long calls
-    to stop (`dataset.progress.request_stop`), and repeats the signal every second until the
+    to stop (`dataset.core.progress.request_stop`), and repeats the signal every second until the
     command says it has `handled()` it; dropped KeyboardInterrupts are not printed. Only the
     process that installed it raises: forked workers leave Ctrl-C to their parent.
     """

@@ -28,8 +28,8 @@ from typing import Iterator
 
 import pandas as pd
 
-from dataset.schema import class_for_prefix, load_schema
-from dataset.store import Store, atomic_write_bytes
+from dataset.core.schema import class_for_prefix, load_schema
+from dataset.core.store import Store, atomic_write_bytes
 
 AMT_ANNOTATOR = "amt:anonymous"
 SPLIT_ORDER = ("train", "dev", "test")

@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from dataset.store import MANIFEST, Store
+from dataset.core.store import MANIFEST, Store
 
 VERSION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 # Catalog names of the SQL console (`store`, DuckDB's own, the result tables' `results`): a

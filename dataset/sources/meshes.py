@@ -21,14 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset import progress
-from dataset.curation import CurationConfig, class_outliers, run_checks, shape_features
-from dataset.executor import LocalExecutor
+from dataset.core import progress
+from dataset.curation.checks import CurationConfig, class_outliers, run_checks, shape_features
+from dataset.core.executor import LocalExecutor
 from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
 from dataset.geometry.normalize import normalize
-from dataset.codec import mesh_checksum, pack_mesh
-from dataset.mesh_io import DEFAULT_MAX_BYTES, discover, load_mesh
-from dataset.store import Store, atomic_write_bytes, sha256_file
+from dataset.core.codec import mesh_checksum, pack_mesh
+from dataset.sources.mesh_io import DEFAULT_MAX_BYTES, discover, load_mesh
+from dataset.core.store import Store, atomic_write_bytes, sha256_file
 
 AUTO = "auto-curation"
 INFORMATIONAL_CHECKS = {"non_watertight"}

@@ -11,7 +11,7 @@ import hashlib
 import numpy as np
 import pandas as pd
 
-from dataset.store import Store
+from dataset.core.store import Store
 
 SPLITS = ("train", "dev", "test")
 DEFAULT_FRACTIONS = (0.70, 0.15, 0.15)

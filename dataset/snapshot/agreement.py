@@ -9,8 +9,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from annotation.agreement import agreement_table, object_stats
-from dataset.schema import attribute_order, get_class
-from dataset.store import Store
+from dataset.core.schema import attribute_order, get_class
+from dataset.core.store import Store
 
 if TYPE_CHECKING:
     import pandas as pd

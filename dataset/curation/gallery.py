@@ -8,9 +8,9 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from dataset.geometry.render import render_shaded
-from dataset.codec import unpack_mesh
-from dataset.schema import get_class
-from dataset.store import Store
+from dataset.core.codec import unpack_mesh
+from dataset.core.schema import get_class
+from dataset.core.store import Store
 
 
 def _short(name: str) -> str:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
-from dataset.store import Store
+from dataset.core.store import Store
 
 if TYPE_CHECKING:
     import pandas as pd
