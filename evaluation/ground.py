@@ -19,13 +19,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from dataset.core.errors import GroundingError
 
 from evaluation.retrieval import best_question, question_wording
 
 KINECT_FX_640 = 525.0  # Kinect v1 focal length in pixels at 640 px width
 
 
-class QueryError(ValueError):
+class QueryError(GroundingError, ValueError):
     """A query the grounder cannot answer: a bad image, mask, class or run."""
 
 

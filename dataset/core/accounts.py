@@ -22,6 +22,7 @@ from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
 from dataset.core.store import Store
+from dataset.core.errors import GroundingError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -35,7 +36,7 @@ SIGN_IN_REFUSED = "unknown curator name or wrong password"
 _DUMMY_SALT = bytes(16)
 
 
-class SignInError(PermissionError):
+class SignInError(GroundingError, PermissionError):
     """A refused sign-in; the message never says which part was wrong."""
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dataset.core.store import MANIFEST, Store
+from dataset.core.errors import GroundingError
 
 VERSION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 # Catalog names of the SQL console (`store`, DuckDB's own, the result tables' `results`): a
@@ -25,7 +26,7 @@ RESERVED_NAMES = frozenset({"store", "memory", "main", "temp", "system", "result
 _FILE_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*\.parquet$")
 
 
-class SnapshotError(RuntimeError):
+class SnapshotError(GroundingError, RuntimeError):
     pass
 
 

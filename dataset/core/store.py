@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
 
 import duckdb
+from dataset.core.errors import GroundingError
 
 if TYPE_CHECKING:  # pandas costs ~0.5 s to import; commands that print SQL rows never need it
     import pandas as pd
@@ -210,7 +211,7 @@ CREATE TABLE IF NOT EXISTS human_trials (
 """
 
 
-class StoreLockedError(RuntimeError):
+class StoreLockedError(GroundingError, RuntimeError):
     """Another process kept the store's database locked for longer than we were willing to wait."""
 
 
@@ -429,7 +430,7 @@ class Store:
         return data
 
 
-class ChecksumError(RuntimeError):
+class ChecksumError(GroundingError, RuntimeError):
     """Stored bytes no longer match the hash recorded for them."""
 
     def __init__(self, message: str, digest: str | None = None):

@@ -33,6 +33,7 @@ import duckdb
 from dataset.core import progress
 from dataset.core.catalog import RESERVED_NAMES, scan_versions
 from dataset.core.store import Store
+from dataset.core.errors import Refused
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -45,7 +46,7 @@ READ_NODES = {"SELECT_NODE", "SET_OPERATION_NODE", "RECURSIVE_CTE_NODE", "CTE_NO
 STORE_CATALOG = "store"
 
 
-class WriteRefused(ValueError):
+class WriteRefused(Refused, ValueError):
     pass
 
 

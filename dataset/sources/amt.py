@@ -30,6 +30,7 @@ import pandas as pd
 
 from dataset.core.schema import class_for_prefix, load_schema
 from dataset.core.store import Store, atomic_write_bytes
+from dataset.core.errors import Refused
 
 AMT_ANNOTATOR = "amt:anonymous"
 SPLIT_ORDER = ("train", "dev", "test")
@@ -99,7 +100,7 @@ class ImportReport:
         return json.dumps(asdict(self), indent=2)
 
 
-class ImportRefused(RuntimeError):
+class ImportRefused(Refused, RuntimeError):
     def __init__(self, report: ImportReport):
         super().__init__(report.summary())
         self.report = report

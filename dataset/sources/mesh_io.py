@@ -34,6 +34,7 @@ from trimesh.resolvers import FilePathResolver
 
 from dataset.core.schema import class_for_synset, class_names, get_class
 from dataset.geometry.weld import weld_corners
+from dataset.core.errors import GroundingError
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +53,7 @@ _MAGIC = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF
 _MAGIC_FORMAT = {"a GLB file": "glb", "a PLY file": "ply"}
 
 
-class MeshLoadError(Exception):
+class MeshLoadError(GroundingError):
     """A file that cannot become a mesh; ``str()`` names the file and the reason."""
 
     def __init__(self, path: Path | str, reason: str):
