@@ -9,7 +9,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout be
 
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import signin  # noqa: E402
 
 st.set_page_config(page_title="Grounding BEO", page_icon="🛋️", layout="wide")
 ui.sidebar()
@@ -24,7 +25,7 @@ if p is None:
         worker = st.text_input("Worker id", help="the id your crowd platform gave you")
         if st.form_submit_button("Sign in", type="primary"):
             try:
-                st.session_state[ui.PRINCIPAL] = services.sign_in_annotator(store, worker)
+                st.session_state[ui.PRINCIPAL] = signin.sign_in_annotator(store, worker)
                 st.rerun()
             except (ValueError, PermissionError) as exc:
                 st.error(str(exc))
@@ -33,9 +34,9 @@ if p is None:
         password = st.text_input("Password", type="password")
         if st.form_submit_button("Sign in", type="primary"):
             try:
-                st.session_state[ui.PRINCIPAL] = services.sign_in_curator(store, name, password)
+                st.session_state[ui.PRINCIPAL] = signin.sign_in_curator(store, name, password)
                 st.rerun()
-            except services.SignInError as exc:
+            except signin.SignInError as exc:
                 st.error(str(exc))
         st.caption("Curators are created on the command line: `python -m dataset curator add NAME`.")
 else:

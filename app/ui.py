@@ -11,7 +11,8 @@ import sys
 
 import streamlit as st
 
-from app import services
+from app.appstore import AppStore
+from app.services import common, media, signin
 from dataset.core.store import STORE_ENV, default_store_path
 
 PRINCIPAL = "principal"
@@ -29,15 +30,15 @@ def store_path() -> str:
 
 
 @st.cache_resource(show_spinner=False)
-def _store(path: str) -> services.AppStore:
-    return services.open_store(path)
+def _store(path: str) -> AppStore:
+    return common.open_store(path)
 
 
-def store() -> services.AppStore:
+def store() -> AppStore:
     return _store(os.path.abspath(store_path()))
 
 
-def principal() -> services.Principal | None:
+def principal() -> signin.Principal | None:
     return st.session_state.get(PRINCIPAL)
 
 
@@ -54,7 +55,7 @@ def sidebar() -> None:
                 st.rerun()
 
 
-def require_signed_in() -> services.Principal:
+def require_signed_in() -> signin.Principal:
     p = principal()
     if p is None:
         st.warning("Sign in on the Home page first (annotators with a worker id, curators with "
@@ -63,11 +64,11 @@ def require_signed_in() -> services.Principal:
     return p
 
 
-def require_curator() -> services.Principal:
+def require_curator() -> signin.Principal:
     """The curator principal, or an error and nothing else of the page."""
     p = principal()
     try:
-        services.check_curator(store(), p)
+        signin.check_curator(store(), p)
     except PermissionError as exc:
         st.error(f"Refused: {exc}.")
         st.stop()
@@ -91,15 +92,15 @@ def turntable(images, caption: str | None = None, width: int = 260) -> None:
     if images is None:
         st.info("no turntable rendered for this object (run `python -m dataset render`)")
         return
-    st.image(services.gif_bytes(images, width=width), caption=caption)
+    st.image(media.gif_bytes(images, width=width), caption=caption)
 
 
 def mesh(store_, object_id: str, key: str, height: int = 360) -> None:
-    got = services.view_mesh(store_, object_id)
+    got = media.view_mesh(store_, object_id)
     if got is None:
         st.info("no mesh stored for this object")
         return
     v, f = got
-    st.plotly_chart(services.mesh_figure(v, f, height=height), key=key,
+    st.plotly_chart(media.mesh_figure(v, f, height=height), key=key,
                     config={"displaylogo": False})
     st.caption(f"interactive: drag to turn, scroll to zoom ({len(f)} triangles shown)")

@@ -6,7 +6,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import annotation, media  # noqa: E402
 from dataset.core.schema import get_class  # noqa: E402
 
 st.set_page_config(page_title="Annotate", layout="wide")
@@ -21,7 +22,7 @@ if flash:
 
 a = st.session_state.get("assignment")
 if a is None:
-    a = services.next_object(store, p.annotator_id)
+    a = annotation.next_object(store, p.annotator_id)
     st.session_state["assignment"] = a
 if a is None:
     st.info("Nothing left for you to rate: you have rated every object that is open for "
@@ -34,7 +35,7 @@ with views:
     st.write(f"This object is a **{a.class_name}**. Look at it from all sides, then answer the "
              f"questions about it.")
     st.markdown("**360° view**")
-    ui.turntable(services.turntable(store, a.object_id), width=300)
+    ui.turntable(media.turntable(store, a.object_id), width=300)
     st.markdown("**3D view**")
     ui.mesh(store, a.object_id, key=f"mesh-{a.token}", height=300)
 
@@ -43,14 +44,14 @@ with questions, st.form(f"rate-{a.token}"):
                                    key=f"{a.token}-{attr.name}")
                for attr in cls.attributes}
     text = st.text_area("Describe the object", key=f"{a.token}-description",
-                        max_chars=services.MAX_CHARS, help=services.DESCRIPTION_GUIDE,
+                        max_chars=annotation.MAX_CHARS, help=annotation.DESCRIPTION_GUIDE,
                         placeholder="e.g. a long, low couch with thin square arms and three "
                                     "seat cushions on short legs")
-    st.caption(services.DESCRIPTION_GUIDE)
+    st.caption(annotation.DESCRIPTION_GUIDE)
     submitted = st.form_submit_button("Submit", type="primary")
 
 if submitted:
-    result = services.submit_annotation(store, p, a, answers, text)
+    result = annotation.submit_annotation(store, p, a, answers, text)
     if result.stored or result.duplicate:
         st.session_state["assignment"] = None
         st.session_state["annotate_flash"] = (
@@ -62,5 +63,5 @@ if submitted:
         st.session_state["assignment"] = None
         st.button("Next object")
 
-st.caption(f"You have submitted {services.annotation_progress(store, p.annotator_id)['submitted']} "
+st.caption(f"You have submitted {annotation.annotation_progress(store, p.annotator_id)['submitted']} "
            f"responses.")

@@ -6,7 +6,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import curation, media  # noqa: E402
 from dataset.core.schema import class_names  # noqa: E402
 
 st.set_page_config(page_title="Curate", layout="wide")
@@ -21,10 +22,10 @@ if flash:
 
 c1, c2, c3, c4 = st.columns(4)
 classes = c1.multiselect("Class", class_names())
-statuses = c2.multiselect("Status", services.STATUSES)
-check = c3.selectbox("Check", ["(any check)", *services.check_names(store)])
+statuses = c2.multiselect("Status", curation.STATUSES)
+check = c3.selectbox("Check", ["(any check)", *curation.check_names(store)])
 check = None if check == "(any check)" else check
-flag = c4.radio("Flag", services.FLAG_FILTERS, horizontal=True)
+flag = c4.radio("Flag", curation.FLAG_FILTERS, horizontal=True)
 min_score = max_score = None
 if check:
     s1, s2 = st.columns(2)
@@ -33,7 +34,7 @@ if check:
     if s2.checkbox("maximum score"):
         max_score = s2.number_input("score ≤", value=1.0, format="%.4f")
 
-queue = services.curation_queue(store, classes, statuses, check, flag, min_score, max_score)
+queue = curation.curation_queue(store, classes, statuses, check, flag, min_score, max_score)
 st.caption(f"{len(queue)} objects match the filter")
 st.dataframe(queue, hide_index=True, height=240)
 
@@ -42,12 +43,12 @@ if not queue.empty:
     left, right = st.columns(2)
     with left:
         st.markdown("**Renders**")
-        ui.turntable(services.turntable(store, oid))
+        ui.turntable(media.turntable(store, oid))
     with right:
         st.markdown("**Mesh**")
         ui.mesh(store, oid, key=f"mesh-{oid}")
     st.markdown("**Checks**")
-    st.dataframe(services.object_checks(store, oid), hide_index=True)
+    st.dataframe(curation.object_checks(store, oid), hide_index=True)
 
     one, bulk = st.columns(2)
     with one, st.form("decide_one"):
@@ -65,25 +66,25 @@ if not queue.empty:
         go_bulk = st.form_submit_button("Record for all")
     try:
         if go_one:
-            n = services.decide(store, p, [oid], status, reason)
+            n = curation.decide(store, p, [oid], status, reason)
             st.session_state["curate_flash"] = f"{oid}: {status}"
             st.rerun()
         if go_bulk:
             if not sure:
                 st.error("tick the confirmation to apply the decision to every object in the filter")
             else:
-                n = services.decide(store, p, queue["object_id"].tolist(), b_status, b_reason)
+                n = curation.decide(store, p, queue["object_id"].tolist(), b_status, b_reason)
                 st.session_state["curate_flash"] = f"{n} objects: {b_status}"
                 st.rerun()
     except (ValueError, KeyError, PermissionError) as exc:
         st.error(str(exc))
 
 st.subheader("Decision log")
-st.dataframe(services.decision_log(store), hide_index=True, height=200)
+st.dataframe(curation.decision_log(store), hide_index=True, height=200)
 
 st.subheader("Create a snapshot")
 with st.form("snapshot"):
-    versions = services.snapshot_versions(store)
+    versions = curation.snapshot_versions(store)
     st.caption(f"existing: {', '.join(versions) or 'none'}. Accepted objects only; banned "
                f"annotators' work left out.")
     version = st.text_input("Version", placeholder="v2")
@@ -92,7 +93,7 @@ with st.form("snapshot"):
     if st.form_submit_button("Create snapshot"):
         try:
             with st.spinner("freezing the store…"):
-                m = services.create_snapshot(store, p, version, note, tie)
+                m = curation.create_snapshot(store, p, version, note, tie)
             st.success(f"created {m['version']}: {m['counts']['objects_by_class']}, "
                        f"{m['counts']['responses']} responses")
         except Exception as exc:  # SnapshotError, ChecksumError, lock timeouts: all shown

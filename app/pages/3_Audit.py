@@ -7,7 +7,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import altair as alt  # noqa: E402
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import auditing  # noqa: E402
 from dataset.core.schema import class_names  # noqa: E402
 
 st.set_page_config(page_title="Audit", layout="wide")
@@ -24,7 +25,7 @@ c1, c2 = st.columns(2)
 cls = c1.selectbox("Class", ["(all)", *class_names()])
 cls = None if cls == "(all)" else cls
 include_banned = c2.checkbox("include banned annotators' ratings")
-t = services.audit(store, p, cls, include_banned)
+t = auditing.audit(store, p, cls, include_banned)
 
 st.subheader("Agreement")
 if t["agreement"].empty:
@@ -68,7 +69,7 @@ else:
             try:
                 if who is None:
                     raise ValueError("choose an annotator to ban")
-                services.ban(store, p, who, reason)
+                auditing.ban(store, p, who, reason)
                 st.session_state["audit_flash"] = f"banned {who}"
                 st.rerun()
             except (ValueError, KeyError, PermissionError) as exc:

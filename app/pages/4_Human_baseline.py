@@ -6,7 +6,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import baseline, curation  # noqa: E402
 from dataset.core.schema import class_names  # noqa: E402
 
 st.set_page_config(page_title="Human baseline", layout="wide")
@@ -15,14 +16,14 @@ p = ui.require_signed_in()
 store = ui.store()
 st.title("Human retrieval baseline")
 
-versions = services.snapshot_versions(store)
+versions = curation.snapshot_versions(store)
 if not versions:
     st.info("no snapshot yet: a curator creates one on the Curate page")
     st.stop()
 c1, c2, c3 = st.columns(3)
 version = c1.selectbox("Snapshot", versions[::-1])
 cls = c2.selectbox("Class", class_names())
-split = c3.selectbox("Objects from split", services.BASELINE_SPLITS,
+split = c3.selectbox("Objects from split", baseline.BASELINE_SPLITS,
                      help="test is the paper's protocol (the models' trials); 'all' is for "
                           "stores with fewer than three test objects of a class")
 
@@ -34,7 +35,7 @@ key = (version, cls, split)
 trial = st.session_state.get("trial")
 if trial is None or (trial.snapshot, trial.class_name, trial.split) != key:
     try:
-        trial = services.next_trial(store, p, version, cls, split)
+        trial = baseline.next_trial(store, p, version, cls, split)
     except ValueError as exc:
         st.warning(str(exc))
         st.stop()
@@ -46,7 +47,7 @@ else:
     st.write("Which of these three objects does this description describe?")
     st.markdown(f"#### “{ui.plain(trial.text)}”")
     cols = st.columns(3)
-    for i, (col, images) in enumerate(zip(cols, services.candidate_turntables(store, trial))):
+    for i, (col, images) in enumerate(zip(cols, baseline.candidate_turntables(store, trial))):
         with col:
             ui.turntable(images, caption=f"Object {i + 1}", width=240)
     labels = [f"Object {i + 1}" for i in range(len(trial.candidates))]
@@ -55,7 +56,7 @@ else:
                           key=f"{trial.token}-choice")
         submitted = st.form_submit_button("Submit answer", type="primary")
     if submitted:
-        result = services.submit_trial(store, p, trial,
+        result = baseline.submit_trial(store, p, trial,
                                        None if choice is None else labels.index(choice))
         if result.stored or result.duplicate:
             st.session_state["trial"] = None
@@ -64,7 +65,7 @@ else:
         st.error(result.error)
 
 st.subheader("Accuracy per class")
-table = services.baseline_table(store, version, split)
+table = baseline.baseline_table(store, version, split)
 if table.empty:
     st.caption("no answers yet")
 else:

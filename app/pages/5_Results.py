@@ -7,7 +7,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import altair as alt  # noqa: E402
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import console, results  # noqa: E402
 
 st.set_page_config(page_title="Results", layout="wide")
 ui.sidebar()
@@ -15,8 +16,8 @@ p = ui.require_signed_in()
 store = ui.store()
 st.title("Results")
 
-runs = services.results_table(store, "runs")
-metrics = services.results_table(store, "metrics")
+runs = results.results_table(store, "runs")
+metrics = results.results_table(store, "metrics")
 st.subheader("Runs")
 if runs is None:
     st.info("no run has published results yet (results.runs)")
@@ -54,12 +55,12 @@ else:
         st.dataframe(m, hide_index=True)
 
 st.subheader("Reports")
-reports = services.run_reports(store)
+reports = results.run_reports(store)
 if not reports:
     st.info("no run reports yet (STORE/reports/runs/<run_id>/report.md)")
 else:
     rid = st.selectbox("Report of run", list(reports)[::-1])
-    for kind, part in services.report_parts(reports[rid]):
+    for kind, part in results.report_parts(reports[rid]):
         if kind == "image":
             st.image(str(part), caption=part.name)
         else:
@@ -77,7 +78,7 @@ else:
         run_it = st.form_submit_button("Run")
     if run_it:
         try:
-            df, total = services.run_query(store, sql)
+            df, total = console.run_query(store, sql)
             st.caption(f"{total} rows" + (f" (first {len(df)} shown)" if total > len(df) else ""))
             st.dataframe(df, hide_index=True)
         except Exception as exc:  # refused statements and DuckDB errors alike, as text

@@ -6,7 +6,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import streamlit as st  # noqa: E402
 
-from app import services, ui  # noqa: E402
+from app import ui  # noqa: E402
+from app.services import grounding, media  # noqa: E402
 
 st.set_page_config(page_title="Ground", layout="wide")
 ui.sidebar()
@@ -14,16 +15,16 @@ p = ui.require_signed_in()
 store = ui.store()
 st.title("Ground a phrase")
 
-runs = services.grounding_runs(store)
+runs = grounding.grounding_runs(store)
 if runs is None:
-    st.info(services.NO_RUN)
+    st.info(grounding.NO_RUN)
     st.stop()
 c1, c2 = st.columns(2)
 run_id = c1.selectbox("Run", runs["run_id"].tolist())
 run = runs[runs["run_id"] == run_id].iloc[0]
-cls = c2.selectbox("Class", services.run_classes(store, run_id))
+cls = c2.selectbox("Class", grounding.run_classes(store, run_id))
 try:
-    grounder = services.cached_grounder(store, run_id, cls)
+    grounder = grounding.cached_grounder(store, run_id, cls)
 except LookupError as exc:
     st.info(str(exc))
     st.stop()
@@ -38,7 +39,7 @@ names, depths, previews = [], [], []
 if source.startswith("objects"):
     version = str(run.get("snapshot", ""))
     try:
-        pool = services.split_objects(store, version, cls)
+        pool = grounding.split_objects(store, version, cls)
     except Exception as exc:
         st.error(f"snapshot {version!r} of run {run_id}: {exc}")
         st.stop()
@@ -46,14 +47,14 @@ if source.startswith("objects"):
     view = st.number_input("view index", min_value=0, value=0, step=1)
     for oid in chosen:
         names.append(oid)
-        depths.append(services.object_depth(store, version, oid, int(view)))
-        previews.append(services.turntable(store, oid))
+        depths.append(grounding.object_depth(store, version, oid, int(view)))
+        previews.append(media.turntable(store, oid))
 else:
     files = st.file_uploader("Depth images (.npy, one (H, W) float array each, background 0)",
                              type=["npy"], accept_multiple_files=True)
     for f in files or []:
         try:
-            d = services.read_depth_upload(f.name, f.getvalue())
+            d = grounding.read_depth_upload(f.name, f.getvalue())
         except ValueError as exc:
             st.error(str(exc))
             continue
@@ -76,7 +77,7 @@ if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
             if previews[i] is not None:
                 ui.turntable(previews[i], width=180)
             else:
-                st.image(services.depth_preview(depths[i]), width=180)
+                st.image(grounding.depth_preview(depths[i]), width=180)
         with c_txt:
             best = " — best match" if i == int(result.best) else ""
             st.markdown(f"**{rank}. {names[i]}** score {float(result.scores[i]):.3f}{best}")
