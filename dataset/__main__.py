@@ -11,20 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 
-import duckdb
-
-from dataset.core import progress
-from dataset.core.catalog import SnapshotError
-from dataset.core.cli import (add_executor_arguments, add_store_argument, ctrl_c, open_store,
-                                print_rows, print_table)
-from dataset.core.store import ChecksumError, StoreLockedError
-
-EXIT_REFUSED = 2      # --strict refused everything, or SQL that would write
-EXIT_PARTIAL = 3      # imported, but some rows or files were refused
-EXIT_INTERRUPTED = 130
+from dataset.core.cli import (add_executor_arguments, command_parser, open_store, print_rows,
+                              print_table, run_command)
+from dataset.core.errors import EXIT_PARTIAL, EXIT_REFUSED
 
 
 def _import_amt(args) -> int:
@@ -158,6 +149,9 @@ def _gallery(args) -> int:
 
 
 def _sql(args) -> int:
+    import duckdb
+
+    from dataset.core import progress
     from dataset.snapshot import sql
     store = open_store(args)
     notes: list[str] = []
@@ -216,8 +210,7 @@ def _agreement(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m dataset", description=__doc__)
-    add_store_argument(p)
+    p = command_parser("python -m dataset", __doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("import-amt", help="import AMT-format annotation CSVs from a folder")
@@ -312,37 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _interrupted(argv: list[str]) -> int:
-    """One message for Ctrl-C wherever it lands: what is kept, and how to go on."""
-    done = progress.finished()
-    print("\ninterrupted (Ctrl-C).", file=sys.stderr)
-    if done:
-        print("Finished and kept:", file=sys.stderr)
-        for line in done:
-            print(f"  {line}", file=sys.stderr)
-    else:
-        print("Nothing was finished yet.", file=sys.stderr)
-    print("Work in progress was rolled back; nothing is half-written. To resume, run the same "
-          "command again (finished work is skipped):", file=sys.stderr)
-    print("  " + shlex.join(["python", "-m", "dataset", *argv]), file=sys.stderr)
-    return EXIT_INTERRUPTED
-
-
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    progress.reset()
-    with ctrl_c() as interrupt:
-        try:
-            return _main(argv)
-        except BaseException as exc:
-            # After Ctrl-C, whatever surfaces (KeyboardInterrupt, DuckDB's "Query interrupted",
-            # a pool torn down mid-call) is the interruption, reported once.
-            if not (isinstance(exc, (KeyboardInterrupt, duckdb.InterruptException))
-                    or (progress.stop_requested() and isinstance(exc, Exception))):
-                raise
-            if interrupt is not None:
-                interrupt.handled()
-            return _interrupted(argv)
+    return run_command(_main, argv, "dataset")
 
 
 def _main(argv: list[str]) -> int:
@@ -358,17 +322,7 @@ def _main(argv: list[str]) -> int:
         if args.preset not in PRESETS:
             parser.error(f"argument --preset: invalid choice: {args.preset!r} "
                          f"(choose from {', '.join(sorted(PRESETS))})")
-    try:
-        return args.func(args)
-    except BrokenPipeError:  # e.g. `… | head`
-        sys.stderr.close()
-        return 0
-    except (SnapshotError, ChecksumError, StoreLockedError, FileNotFoundError,
-            KeyError, ValueError, PermissionError) as exc:
-        if progress.stop_requested():
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -12,14 +12,17 @@ import decimal
 import json
 import math
 import os
+import shlex
 import signal
 import socket
 import sys
 import threading
 from contextlib import contextmanager
-from typing import TYPE_CHECKING, Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from dataset.core import progress
+from dataset.core.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, GroundingError
+from dataset.core.text import terminal_safe
 from dataset.core.store import STORE_ENV, Store, default_store_path
 
 if TYPE_CHECKING:
@@ -179,3 +182,75 @@ def ctrl_c() -> Iterator[CtrlC | None]:
         yield state
     finally:
         state.uninstall()
+
+
+# ----------------------------------------------------------------------------- one convention
+
+# What every command reports as `error: …` (exit 1, or the error's own code) instead of a traceback.
+USER_ERRORS = (GroundingError, FileNotFoundError, KeyError, ValueError, PermissionError)
+
+
+class CommandParser(argparse.ArgumentParser):
+    """argparse with the project's exit codes: a usage error exits 1 (argparse's 2 means "refused")."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_ERROR, f"{self.prog}: error: {message}\n")
+
+
+def command_parser(prog: str, description: str | None = None, store: bool = True) -> CommandParser:
+    """The top-level parser of a `python -m …` command: the project's exit codes, and `--store`."""
+    p = CommandParser(prog=prog, description=description)
+    if store:
+        add_store_argument(p)
+    return p
+
+
+def _report_interrupt(command: Sequence[str]) -> int:
+    """One message for Ctrl-C wherever it lands: what is kept, and how to go on."""
+    done = progress.finished()
+    print("\ninterrupted (Ctrl-C).", file=sys.stderr)
+    if done:
+        print("Finished and kept:", file=sys.stderr)
+        for line in done:
+            print(f"  {line}", file=sys.stderr)
+    else:
+        print("Nothing was finished yet.", file=sys.stderr)
+    print("Work in progress was rolled back; nothing is half-written. To resume, run the same "
+          "command again (finished work is skipped):", file=sys.stderr)
+    print("  " + shlex.join(["python", "-m", *command]), file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def run_command(main: Callable[[list[str]], int], argv: Sequence[str] | None, module: str) -> int:
+    """Run one command the way every entry point does.
+
+    Ctrl-C becomes exit 130 with what was kept and the line to resume with; a `USER_ERRORS`
+    exception becomes `error: <message>` (control characters shown, not run) and its exit code;
+    a closed pipe (`… | head`) ends quietly. Anything else is a bug and keeps its traceback.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    progress.reset()
+    with ctrl_c() as interrupt:
+        try:
+            try:
+                return main(argv)
+            except BrokenPipeError:
+                sys.stderr.close()
+                return EXIT_OK
+            except USER_ERRORS as exc:
+                if progress.stop_requested():
+                    raise
+                message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+                print(f"error: {terminal_safe(str(message))}", file=sys.stderr)
+                return getattr(exc, "exit_code", EXIT_ERROR)
+        except BaseException as exc:
+            # After Ctrl-C, whatever surfaces (KeyboardInterrupt, DuckDB's "Query interrupted",
+            # a pool torn down mid-call) is the interruption, reported once.
+            import duckdb
+            if not (isinstance(exc, (KeyboardInterrupt, duckdb.InterruptException))
+                    or (progress.stop_requested() and isinstance(exc, Exception))):
+                raise
+            if interrupt is not None:
+                interrupt.handled()
+            return _report_interrupt([module, *argv])

@@ -9,7 +9,7 @@ EXIT_OK = 0
 EXIT_ERROR = 1        # an error: bad arguments, missing or bad input, a job item failed
 EXIT_REFUSED = 2      # refused and nothing written: --strict, SQL that would write
 EXIT_PARTIAL = 3      # imported, but some rows or files were refused (the report lists them)
-EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM: finished work is kept, rerunning resumes
+EXIT_INTERRUPTED = 130  # Ctrl-C: finished work is kept, rerunning the command resumes
 
 EXIT_CODES = {EXIT_OK: "done", EXIT_ERROR: "error", EXIT_REFUSED: "refused, nothing written",
               EXIT_PARTIAL: "done, but some inputs were refused", EXIT_INTERRUPTED: "interrupted"}
