@@ -20,6 +20,7 @@ import hashlib
 import io
 import json
 import re
+import stat
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
@@ -28,6 +29,7 @@ from typing import Iterator
 
 import pandas as pd
 
+from dataset.core.safefile import FileRefused, check_file, read_checked
 from dataset.core.schema import class_for_prefix, load_schema
 from dataset.core.store import Store, atomic_write_bytes
 from dataset.core.errors import Refused
@@ -37,6 +39,8 @@ SPLIT_ORDER = ("train", "dev", "test")
 FILE_RE = re.compile(r"^(?P<prefix>[A-Za-z0-9]+)_(?P<split>[A-Za-z0-9]+)\.csv$", re.IGNORECASE)
 _NOT_UTF8 = re.compile("[\udc80-\udcff]")  # undecodable bytes, as surrogateescape keeps them
 N_COLUMNS = 8
+# The released files are at most a few MB (car_train.csv: 2.3 MB); far more is not an AMT export.
+MAX_FILE_BYTES = 256 * 2**20
 EXPECTED_ROWS_PER_OBJECT = 10
 
 
@@ -117,14 +121,15 @@ class _Row:
     text: str
 
 
-def _records(path: Path) -> Iterator[tuple[int, list[str] | None, str | None]]:
+def _records(path: Path, root: Path) -> Iterator[tuple[int, list[str] | None, str | None]]:
     """(line, fields, None) for each CSV record of a file, or (line, None, reason) for a bad one.
 
     `line` is where the record starts. A record whose quoting is broken (a quote that never
     closes, or text after a closing quote) is reported at its first line and reading starts
     over on the next line, so one stray quote costs one row, not the rest of the file.
     """
-    text = path.read_bytes().decode("utf-8", errors="surrogateescape").removeprefix("\ufeff")
+    data = read_checked(path, root, MAX_FILE_BYTES)  # type, place, size before a byte is read
+    text = data.decode("utf-8", errors="surrogateescape").removeprefix("\ufeff")
     lines = list(io.StringIO(text, newline=""))  # splits at \n, \r\n and \r, as csv does
     pos = 0  # lines consumed
 
@@ -165,9 +170,9 @@ def _records(path: Path) -> Iterator[tuple[int, list[str] | None, str | None]]:
             yield start, fields, None
 
 
-def _parse_file(path: Path, cls: str, split: str, report: ImportReport) -> list[_Row]:
+def _parse_file(path: Path, root: Path, cls: str, split: str, report: ImportReport) -> list[_Row]:
     rows = []
-    for line, fields, problem in _records(path):
+    for line, fields, problem in _records(path, root):
         report.rows_read += 1
         if problem:
             report.bad_rows.append(BadRow(path.name, line, problem))
@@ -206,7 +211,7 @@ def _parse_file(path: Path, cls: str, split: str, report: ImportReport) -> list[
 def _collect(directory: Path, report: ImportReport) -> list[_Row]:
     files = []
     for p in sorted(directory.iterdir()):
-        if p.is_dir():
+        if stat.S_ISDIR(p.lstat().st_mode):  # lstat: a link is checked where it is read
             report.skipped_files.append((p.name, "a folder (import-amt does not look inside)"))
         elif p.suffix.lower() != ".csv":
             report.skipped_files.append((p.name, "not a .csv file"))
@@ -229,14 +234,22 @@ def _collect(directory: Path, report: ImportReport) -> list[_Row]:
                 f"file name must be <prefix>_<split>.csv with split one of {SPLIT_ORDER}"))
             continue
         cls = class_for_prefix(m["prefix"].lower())
+        try:
+            check_file(path, directory, MAX_FILE_BYTES)
+        except FileRefused as exc:  # a FIFO, socket, device or a link out of the folder
+            report.bad_rows.append(BadRow(path.name, 0, exc.reason))
+            continue
         report.files.append(path.name)
         if cls is None:
-            records = list(_records(path))
+            records = list(_records(path, directory))
             report.rows_read += len(records)
             report.bad_rows += [BadRow(path.name, line, f"unknown class prefix {m['prefix']!r}; "
                                        f"expected one of {prefixes}") for line, _, _ in records]
             continue
-        rows += _parse_file(path, cls.name, m["split"].lower(), report)
+        try:
+            rows += _parse_file(path, directory, cls.name, m["split"].lower(), report)
+        except FileRefused as exc:  # replaced between the check above and the read
+            report.bad_rows.append(BadRow(path.name, 0, exc.reason))
     return rows
 
 

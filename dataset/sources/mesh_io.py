@@ -32,6 +32,7 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import FilePathResolver
 
+from dataset.core.safefile import FileRefused, check_file, read_checked
 from dataset.core.schema import class_for_synset, class_names, get_class
 from dataset.geometry.weld import weld_corners
 from dataset.core.errors import GroundingError
@@ -193,12 +194,15 @@ class _RootedResolver(FilePathResolver):
 
     def get(self, name: str) -> bytes:
         path = self.absolute(name)
-        size = path.stat().st_size
-        if size > self.budget:
-            self.problems.append(f"referenced file '{name}' pushes the total over the size limit")
-            raise ValueError(self.problems[-1])
-        self.budget -= size
-        return path.read_bytes()
+        try:  # a buffer that is a FIFO or a device would hang or never end: checked first
+            data = read_checked(path, self.root, self.budget)
+        except FileRefused as exc:
+            over = "over the limit" in exc.reason
+            self.problems.append(f"referenced file '{name}' pushes the total over the size limit"
+                                 if over else f"referenced file '{name}' {exc.reason}")
+            raise ValueError(self.problems[-1]) from None
+        self.budget -= len(data)
+        return data
 
     def namespaced(self, namespace: str) -> _RootedResolver:
         child = _RootedResolver(Path(self.parent) / namespace, self.root, self.budget)
@@ -214,28 +218,19 @@ def load_mesh(path: Path, root: Path, max_bytes: int = DEFAULT_MAX_BYTES) -> Loa
     """
     root_r = Path(root).resolve()
     given = Path(path) if Path(path).is_absolute() else Path(root) / path
-    resolved = given.resolve()
-    if not resolved.is_relative_to(root_r):
-        raise MeshLoadError(given, f"resolves to {resolved}, outside the import root {root_r}")
-    if not resolved.exists():
-        raise MeshLoadError(given, "broken symbolic link" if given.is_symlink()
-                            else "file does not exist")
-    if not resolved.is_file():
-        raise MeshLoadError(given, "not a regular file")
-    file_type = MESH_SUFFIXES.get(resolved.suffix.lower())
-    if file_type is None:
-        raise MeshLoadError(given, f"unsupported extension '{resolved.suffix}'; expected one of "
-                                   f"{sorted(MESH_SUFFIXES)}")
-    size = resolved.stat().st_size
-    if size == 0:
+    try:
+        # Type, place and size from lstat before any byte is read (a FIFO, /dev/zero or a
+        # 3 GB sparse file must not be opened at all), then a non-blocking, no-follow open.
+        resolved, _ = check_file(given, root_r, max_bytes)
+        file_type = MESH_SUFFIXES.get(resolved.suffix.lower())
+        if file_type is None:
+            raise MeshLoadError(given, f"unsupported extension '{resolved.suffix}'; expected one "
+                                       f"of {sorted(MESH_SUFFIXES)}")
+        data = read_checked(given, root_r, max_bytes)
+    except FileRefused as exc:
+        raise MeshLoadError(given, exc.reason) from None
+    if not data:
         raise MeshLoadError(given, "empty file (0 bytes)")
-    if size > max_bytes:
-        raise MeshLoadError(given, f"file is {size:,} bytes ({size / 2**20:.1f} MiB), over the "
-                                   f"limit of {max_bytes:,} bytes (max_bytes); not loaded")
-    with open(resolved, "rb") as f:
-        data = f.read(max_bytes + 1)  # the file may have grown since stat()
-    if len(data) > max_bytes:
-        raise MeshLoadError(given, f"file grew past the {max_bytes}-byte limit while being read")
     try:
         vertices, faces = _parse(data, file_type, resolved, root_r, max_bytes - len(data))
     except _Bad as e:

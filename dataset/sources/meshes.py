@@ -28,7 +28,8 @@ from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
 from dataset.geometry.normalize import normalize
 from dataset.core.codec import mesh_checksum, pack_mesh
 from dataset.sources.mesh_io import DEFAULT_MAX_BYTES, discover, load_mesh
-from dataset.core.store import Store, atomic_write_bytes, sha256_file
+from dataset.core.safefile import FileRefused, sha256_checked
+from dataset.core.store import Store, atomic_write_bytes
 
 AUTO = "auto-curation"
 INFORMATIONAL_CHECKS = {"non_watertight"}
@@ -228,10 +229,13 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
                                                               stored_class[s.object_id],
                                                               s.class_name)))
             continue
-        try:
-            digest = sha256_file(s.path)
+        try:  # checked (type, root, size) before a byte is hashed
+            digest = sha256_checked(s.path, root, max_bytes)
+        except FileRefused as exc:
+            report.errors.append((str(s.path), exc.reason))
+            continue
         except OSError as exc:
-            report.errors.append((str(s.path), f"cannot read: {exc}"))
+            report.errors.append((str(s.path), f"cannot read: {exc.strerror or exc}"))
             continue
         if known.get(str(s.path)) == digest:
             report.unchanged += 1
