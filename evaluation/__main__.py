@@ -2,6 +2,7 @@
 
     python -m evaluation run --run RUN_ID          # evaluate a trained run (training.run does it)
     python -m evaluation report --run latest [--compare RUN]
+    python -m evaluation report --docs docs/results [--figures]   # the generated results pages
     python -m evaluation query --run latest --class couch --text "the couch with no arms" a.png b.png c.png
     python -m evaluation human-baseline [--snapshot V] [--split test|any]
 """
@@ -29,6 +30,14 @@ def _run(args) -> int:
 def _report(args) -> int:
     from evaluation import report, results
     store = open_store(args)
+    if args.docs:
+        from pathlib import Path
+
+        from evaluation.docs import write_docs
+        for page in write_docs(store, Path(args.docs), Path(args.experiments).resolve(),
+                               figures=args.figures, root=Path.cwd().resolve()):
+            print(f"wrote {page}")
+        return 0
     run_id = results.resolve_run(store, args.run)
     metrics = results.read(store, "metrics", run_id)
     run = results.read(store, "runs", run_id).iloc[0]
@@ -117,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run", default="latest")
     s.add_argument("--compare", default=None, help="a second run to put side by side")
     s.add_argument("--no-examples", action="store_true", help="skip the example figures")
+    s.add_argument("--docs", default=None, metavar="DIR",
+                   help="instead: write the results pages (index.md, one per study) from every "
+                        "run's results.* rows, e.g. docs/results")
+    s.add_argument("--experiments", default="experiments", metavar="DIR",
+                   help="with --docs: the experiment TOML files runs are matched to")
+    s.add_argument("--figures", action="store_true", help="with --docs: a top-1 figure per run")
     s.set_defaults(func=_report)
     s = sub.add_parser("query", help="rank depth images by how well they fit a phrase")
     s.add_argument("--run", default="latest")

@@ -1,0 +1,151 @@
+"""The generated results pages (evaluation.docs) and the checked-in experiment files."""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import REPO, run_cli
+from evaluation import docs
+from training import config as C
+
+EXPERIMENTS = REPO / "experiments"
+
+
+def parse_command(command: str) -> dict:
+    """The configuration ``python -m training.run ARGS`` resolves to, as training.run parses it."""
+    words = shlex.split(command)
+    assert words[:3] == ["python", "-m", "training.run"], command
+    p = argparse.ArgumentParser()
+    p.add_argument("--preset", dest="_preset", default="demo")
+    p.add_argument("--config", dest="_config", default=None)
+    C.add_flags(p)
+    args = p.parse_args(words[3:])
+    toml = C.load_toml(REPO / args._config) if args._config else None
+    return C.to_dict(C.resolve(args._preset, toml, C.flag_values(args)))
+
+
+def test_every_experiment_is_a_self_contained_run_config():
+    """Each experiments/*.toml loads with training.config, names its snapshot, and gives the same
+    configuration whichever preset is applied first, so `--config` alone reproduces the study
+    even after the default preset changes."""
+    files = sorted(EXPERIMENTS.glob("*.toml"))
+    names = {f.stem for f in files}
+    assert {"demo", "ci-tiny", "amt-proxy-benchmark", "amt-proxy-attribute-weight"} <= names
+    for path in files:
+        toml = C.load_toml(path)
+        resolved = {p: C.to_dict(C.resolve(p, toml)) for p in C.PRESETS}
+        first = next(iter(resolved.values()))
+        assert first["snapshot"], path
+        for preset, cfg in resolved.items():
+            assert cfg == first, f"{path.name} depends on preset {preset}: set every field"
+        assert path.read_text().startswith("# Study"), f"{path.name}: say what the study is"
+
+
+@pytest.mark.parametrize("preset, flags", [
+    ("demo", {}),
+    ("benchmark", {"conditions": "full", "monolithic": {"enabled": "false"},
+                   "joint": {"variants": "wordmean:cosine,wordmean:infonce:soft",
+                             "dropout": "0.3"}}),
+    ("paper", {"seed": "2", "classes": "car", "hbeonet": {"attribute_weight": "1"},
+               "eval": {"mirror": "false", "question_margin": "0.0001"}}),
+])
+def test_a_runs_command_resolves_to_the_runs_configuration(preset, flags):
+    """command_for rebuilds an ad-hoc run's command (preset + differing flags) exactly."""
+    cfg = C.to_dict(C.resolve(preset, None, {"snapshot": "v3", **flags}))
+    command = docs.command_for(cfg)
+    assert parse_command(command) == cfg, command
+
+
+def test_a_run_of_an_experiment_is_named_by_its_file_and_seed():
+    study = next(s for s in docs.load_experiments(EXPERIMENTS) if s.name == "amt-proxy-benchmark")
+    cfg = C.to_dict(C.update(C.resolve(toml=C.load_toml(study.path)),
+                             {"seed": 2, "classes": ["car"]}))
+    assert docs._matches(cfg, study)
+    command = docs.command_for(cfg, study, REPO)
+    assert command == ("python -m training.run --config experiments/amt-proxy-benchmark.toml "
+                       "--classes car --seed 2")
+    assert parse_command(command) == cfg
+    other = C.to_dict(C.update(C.resolve(toml=C.load_toml(study.path)), {"joint": {"lr": 1e-3}}))
+    assert not docs._matches(other, study)
+
+
+def _run(run_id: str, seed: int, started: str) -> dict:
+    cfg = C.to_dict(C.resolve("demo", None, {"snapshot": "demo-v1", "seed": seed}))
+    return {"run_id": run_id, "snapshot": "demo-v1", "config": json.dumps(cfg),
+            "code_version": "x", "started": pd.Timestamp(started), "wall_seconds": 1.0}
+
+
+def test_seeds_table_means_spreads_and_per_seed_drops():
+    """Known answer: two seeds, top-1 full-view 0.60/0.64, view-transfer 0.55/0.63 -> full
+    62.0 ± 2.8, transfer 59.0 ± 5.7, drop per seed -5 and -1 -> -3.0 ± 2.8; a newer run at the
+    same seed replaces the older one's rows."""
+    runs = [_run("a", 0, "2026-01-01"), _run("b", 1, "2026-01-02"), _run("c", 1, "2026-01-03")]
+    rows = []
+    for run, full, transfer in (("a", .60, .55), ("b", .10, .10), ("c", .64, .63)):
+        for cond, v in (("full-view", full), ("view-transfer", transfer)):
+            rows.append({"run_id": run, "class": "car", "condition": cond, "model": "joint:x",
+                         "metric": "top1", "attribute": None, "value": v, "ci_low": v - .05,
+                         "ci_high": v + .05, "n": 100})
+    study = docs.Study("s", None, runs=[pd.Series(r) for r in runs])
+    t = docs.seeds_table(study, pd.DataFrame(rows)).set_index("model")
+    assert t.loc["joint:x", "full-view"] == "62.0 ± 2.8"
+    assert t.loc["joint:x", "view-transfer"] == "59.0 ± 5.7"
+    assert t.loc["joint:x", "full → transfer"] == "-3.0 ± 2.8"
+    assert t.loc["joint:x", "seeds"] == "0, 1"
+    one = docs.Study("s", None, runs=[pd.Series(runs[0])])
+    t1 = docs.seeds_table(one, pd.DataFrame(rows)).set_index("model")
+    assert t1.loc["joint:x", "full-view"] == "60.0 [55.0, 65.0]"
+    assert t1.loc["joint:x", "full → transfer"] == "-5.0"
+
+
+def test_pages_are_regenerated_from_a_real_tiny_run(tiny_demo, tmp_path):
+    """CI's quick mode of the results pages: train experiments/ci-tiny.toml with the real CLI on
+    the tiny demo, generate the pages, and check that they name the run, the command that
+    reproduces it, and exactly the numbers in results.metrics; regenerating gives the same bytes."""
+    from dataset.core.store import Store
+    from evaluation import results
+    src, _ = tiny_demo
+    store = Store(tmp_path / "store")
+    shutil.copytree(src.root, store.root)
+    run_cli("training.run", "--config", "experiments/ci-tiny.toml", store=store, check=True,
+            timeout=900)
+    out = tmp_path / "docs"
+    proc = run_cli("evaluation", "report", "--docs", str(out), "--figures", store=store,
+                   check=True)
+    assert "wrote" in proc.stdout
+    run = results.read(store, "runs").iloc[0]
+    page = (out / "ci-tiny.md").read_text()
+    assert page.startswith(docs.HEADER)
+    command = "python -m training.run --config experiments/ci-tiny.toml"
+    assert f"| {run['run_id']} |" in page and f"`{command}`" in page
+    assert parse_command(command) == json.loads(run["config"])
+    assert (out / "figures" / f"{run['run_id']}.png").stat().st_size > 1000
+    m = results.read(store, "metrics")
+    want = m[(m["class"] == "couch") & (m["model"] == "joint:wordmean:cosine")
+             & (m["condition"] == "full-view") & (m["metric"] == "top1")].iloc[0]
+    row = next(line for line in page.splitlines()
+               if re.match(r"\|\s*couch\s*\|\s*joint:wordmean:cosine\s*\|", line))
+    assert f"{100 * want['value']:.1f} [{100 * want['ci_low']:.1f}, {100 * want['ci_high']:.1f}]" in row
+    index = (out / "index.md").read_text()
+    assert "[ci-tiny](ci-tiny.md) | `experiments/ci-tiny.toml` | 1 | demo-v1 |" in index
+    assert "No run of this experiment" in (out / "amt-proxy-benchmark.md").read_text()
+    before = {p.name: p.read_bytes() for p in out.glob("*.md")}
+    run_cli("evaluation", "report", "--docs", str(out), store=store, check=True)
+    assert {p.name: p.read_bytes() for p in out.glob("*.md")} == before
+
+
+def test_docs_of_an_empty_store_is_a_clear_error(store):
+    proc = run_cli("evaluation", "report", "--docs", str(store.root / "docs"), store=store)
+    assert proc.returncode == 1 and "no evaluated runs" in proc.stderr
+    assert not (store.root / "docs").exists()
+
+
+def test_seed_spread_uses_the_sample_standard_deviation():
+    assert docs._mean_sd(np.array([1.0, 2.0, 3.0])) == "2.0 ± 1.0"
