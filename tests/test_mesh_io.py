@@ -385,3 +385,30 @@ def test_meshes_packed_before_zstd_still_unpack():
     v2, f2 = unpack_mesh(buf.getvalue())
     assert np.array_equal(v2, v) and np.array_equal(f2, f)
     assert pack_mesh(v, f)[:4] == b"\x28\xb5\x2f\xfd"  # new blobs are zstd frames
+
+
+# ------------------------------------------------------------------ issue 26.6: silent repairs
+
+@pytest.mark.parametrize("face", ["f 0 2 3", "f 1 2 0", "f 1/0 2/1 3/1", "f 1//0 2//1 3//1"])
+def test_26_6_obj_face_index_0_is_refused_with_its_line(tmp_path, face):
+    path = write(tmp_path / "zero.obj", f"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n{face}\n")
+    message = load_error(path, tmp_path)
+    assert f"line 6: face {face!r} uses index 0" in message
+
+
+def test_26_6_obj_indices_with_zeros_inside_them_still_load(tmp_path):
+    verts = "".join(f"v {i} {i % 3} {i % 7}\n" for i in range(12))
+    path = write(tmp_path / "ok.obj", verts + "f 10 11 12\nf 1 2 10\nf -1 -2 -3\n")
+    assert load_mesh(path, tmp_path).faces.shape == (3, 3)
+
+
+def test_26_6_ply_body_with_more_faces_than_declared_is_refused(tmp_path):
+    data = export(trimesh.creation.icosphere(), "ply", encoding="ascii")
+    path = write(tmp_path / "short.ply", data.replace(b"element face 1280", b"element face 1000"))
+    message = load_error(path, tmp_path)
+    assert "declares 642 vertex, 1000 face records (1642 lines) but the body has 1922" in message
+    assert "after the last declared element 'face', would be dropped" in message
+    binary = export(trimesh.creation.icosphere(), "ply")
+    path = write(tmp_path / "short_bin.ply", binary.replace(b"element face 1280",
+                                                            b"element face 1000"))
+    assert "could not be read as PLY" in load_error(path, tmp_path)

@@ -293,7 +293,10 @@ def _precheck(data: bytes, file_type: str) -> None:
     if file_type == "obj":
         if not re.search(rb"(?m)^[ \t]*(v|f)[ \t]", data):
             raise _Bad("no vertex ('v') or face ('f') statements; not an OBJ file")
+        _check_obj_zero_index(data)
         _check_obj_complete(data)
+    if file_type == "ply":
+        _check_ply_ascii_body(data)
     if file_type == "gltf":
         try:
             doc = json.loads(data)
@@ -320,6 +323,44 @@ _OBJ_LAST_LINE = {  # statement -> pattern of its arguments, for the unterminate
 }
 # assimp (which wrote ShapeNet v2) announces each mesh: "# Mesh 'name' with 24 faces".
 _ASSIMP_MESH = re.compile(rb"(?m)^# Mesh '[^'\n]*' with (\d+) faces")
+
+
+# A face index that is 0 (OBJ counts from 1, or from -1 backwards): v, vt or vn part of a corner.
+_OBJ_ZERO_INDEX = re.compile(rb"(?m)^[ \t]*f[ \t](?:[^\n]*?[ \t/])?[+-]?0+(?=[/ \t\r\n]|\Z)")
+
+
+def _check_obj_zero_index(data: bytes) -> None:
+    """Refuse index 0, which trimesh silently wraps to the last vertex (a spike across the mesh)."""
+    m = _OBJ_ZERO_INDEX.search(data)
+    if m:
+        line = data.count(b"\n", 0, m.start()) + 1
+        end = data.find(b"\n", m.start())
+        text = data[m.start():end if end >= 0 else None].strip()[:60].decode("ascii", "replace")
+        raise _Bad(f"line {line}: face {text!r} uses index 0, but OBJ indices start at 1 "
+                   "(or count back from -1)")
+
+
+def _check_ply_ascii_body(data: bytes) -> None:
+    """Refuse an ASCII PLY whose body has more records than its header declares.
+
+    trimesh reads the declared counts and drops the rest without a word; binary PLY bodies of
+    the wrong length are already refused by trimesh ("unexpected length").
+    """
+    end = re.search(rb"(?m)^end_header[ \t]*\r?\n", data[:65536])
+    header = data[:end.start()] if end else b""
+    if not end or not re.search(rb"(?m)^format ascii ", header):
+        return
+    elements = [(name.decode("ascii", "replace"), int(n)) for name, n in
+                re.findall(rb"(?m)^element[ \t]+(\S+)[ \t]+(\d+)", header)]
+    declared = sum(n for _, n in elements)
+    body = data[end.end():]
+    records = sum(1 for line in body.splitlines() if line.strip())
+    if elements and records > declared:
+        counts = ", ".join(f"{n} {name}" for name, n in elements)
+        first_extra = header.count(b"\n") + 1 + declared + 1
+        raise _Bad(f"the header declares {counts} records ({declared} lines) but the body has "
+                   f"{records}: {records - declared} lines from line {first_extra} on, after the "
+                   f"last declared element '{elements[-1][0]}', would be dropped")
 
 
 def _count_lines(keyword: bytes, data: bytes) -> int:
