@@ -25,7 +25,7 @@ if p is None:
         worker = st.text_input("Worker id", help="the id your crowd platform gave you")
         if st.form_submit_button("Sign in", type="primary"):
             try:
-                st.session_state[ui.PRINCIPAL] = signin.sign_in_annotator(store, worker)
+                ui.sign_in(signin.sign_in_annotator(store, worker))
                 st.rerun()
             except (ValueError, PermissionError) as exc:
                 st.error(str(exc))
@@ -34,7 +34,7 @@ if p is None:
         password = st.text_input("Password", type="password")
         if st.form_submit_button("Sign in", type="primary"):
             try:
-                st.session_state[ui.PRINCIPAL] = signin.sign_in_curator(store, name, password)
+                ui.sign_in(signin.sign_in_curator(store, name, password, client=ui.client_id()))
                 st.rerun()
             except signin.SignInError as exc:
                 st.error(str(exc))
@@ -50,4 +50,3 @@ else:
     pages.append(("Ground", "ask a trained run which object a phrase means"))
     st.markdown("\n".join(f"- **{n}**: {d}" for n, d in pages))
 
-st.caption(f"store: `{store.root}`")

@@ -12,10 +12,17 @@ import sys
 import streamlit as st
 
 from app.appstore import AppStore
-from app.services import common, media, signin
+from app.services import common, media, sessions, signin
 from dataset.core.store import STORE_ENV, default_store_path
 
 PRINCIPAL = "principal"
+SESSION = "app_session"  # the sessions.Session behind the principal (absent in AppTest's pages)
+REFUSED = "session_refused"
+# (label, page file relative to Home.py, curators only)
+PAGES = [("Home", "Home.py", False), ("Annotate", "pages/1_Annotate.py", False),
+         ("Curate", "pages/2_Curate.py", True), ("Audit", "pages/3_Audit.py", True),
+         ("Human baseline", "pages/4_Human_baseline.py", False),
+         ("Results", "pages/5_Results.py", False), ("Ground", "pages/6_Ground.py", False)]
 
 
 def store_path() -> str:
@@ -39,19 +46,93 @@ def store() -> AppStore:
 
 
 def principal() -> signin.Principal | None:
-    return st.session_state.get(PRINCIPAL)
+    """The signed-in person: this tab's, else the one a valid session token in the URL or the
+    cookie names (a reload, or a page opened by its address)."""
+    p = st.session_state.get(PRINCIPAL)
+    if p is None and REFUSED not in st.session_state:
+        token = st.query_params.get(sessions.QUERY_PARAM) or st.context.cookies.get(sessions.COOKIE)
+        if token:
+            try:
+                s = sessions.resume_session(store(), token)
+            except sessions.SessionRefused as exc:
+                st.session_state[REFUSED] = str(exc)
+                st.query_params.pop(sessions.QUERY_PARAM, None)
+            else:
+                st.session_state[PRINCIPAL], st.session_state[SESSION] = s.principal, s
+                p = s.principal
+    return p
+
+
+def session() -> sessions.Session | None:
+    return st.session_state.get(SESSION)
+
+
+def sign_in(p: signin.Principal) -> None:
+    """Start a session for someone who just signed in and put its token in the URL."""
+    s = sessions.start_session(store(), p)
+    for k in (REFUSED,):
+        st.session_state.pop(k, None)
+    st.session_state[PRINCIPAL], st.session_state[SESSION] = p, s
+    st.query_params[sessions.QUERY_PARAM] = s.token
+
+
+def client_id() -> str | None:
+    """This browser tab's Streamlit session id: the 'per session' key of the sign-in throttle."""
+    from streamlit.runtime.scriptrunner import get_script_run_ctx
+    ctx = get_script_run_ctx()
+    return f"session:{ctx.session_id}" if ctx is not None else None
+
+
+def _cookie_script(token: str | None) -> None:
+    """Set (or, with None, expire) the session cookie from the page: Streamlit cannot set one
+    from the server, and the cookie is what lets a page opened by its bare address resume."""
+    import json
+
+    import streamlit.components.v1 as components
+    value = json.dumps(f"{sessions.COOKIE}={token}; path=/; SameSite=Strict; max-age="
+                       f"{sessions.SESSION_HOURS * 3600}" if token else
+                       f"{sessions.COOKIE}=; path=/; SameSite=Strict; max-age=0")
+    components.html(f"<script>window.parent.document.cookie = {value};</script>", height=0)
+
+
+def _nav(p: signin.Principal | None, s: sessions.Session | None) -> None:
+    """Links to the pages this person may use (Streamlit's own list, which shows every page to
+    everyone, is switched off in .streamlit/config.toml); the token rides along in each."""
+    from streamlit.errors import StreamlitAPIException
+    params = {sessions.QUERY_PARAM: s.token} if s is not None else None
+    for label, path, curators_only in PAGES:
+        if (p is None and label != "Home") or (curators_only and not p.is_curator):
+            continue
+        try:
+            st.page_link(path, label=label, query_params=params)
+        except StreamlitAPIException:  # AppTest runs a page file as its own entry point
+            return
 
 
 def sidebar() -> None:
     p = principal()
+    s = session()
+    if s is not None and st.query_params.get(sessions.QUERY_PARAM) != s.token:
+        st.query_params[sessions.QUERY_PARAM] = s.token  # a page switch dropped it: F5 keeps it
     with st.sidebar:
+        _nav(p, s)
         if p is None:
             st.caption("Not signed in — sign in on the Home page.")
+            if REFUSED in st.session_state:
+                st.caption(st.session_state[REFUSED])
+                if st.context.cookies.get(sessions.COOKIE):
+                    _cookie_script(None)
         else:
             st.caption(f"Signed in as **{p.annotator_id}** ({p.role})")
+            if s is not None and st.context.cookies.get(sessions.COOKIE) != s.token:
+                _cookie_script(s.token)
             if st.button("Sign out", key="sign_out"):
+                if s is not None:
+                    sessions.end_session(store(), s.token)
                 for k in list(st.session_state.keys()):
                     del st.session_state[k]
+                st.session_state[REFUSED] = "signed out"
+                st.query_params.clear()
                 st.rerun()
 
 

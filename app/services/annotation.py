@@ -1,6 +1,7 @@
 """Annotate: which object comes next, what a valid response is, and storing it once."""
 from __future__ import annotations
 
+import json
 import re
 import time
 from collections.abc import Mapping
@@ -49,6 +50,7 @@ WITH counts AS (
 ), mine AS (
     SELECT object_id FROM sentences WHERE annotator_id = $who
     UNION SELECT object_id FROM ratings WHERE annotator_id = $who
+    UNION SELECT object_id FROM annotation_skips WHERE annotator_id = $who
 )
 SELECT o.object_id, o.class, coalesce(c.n, 0) AS n
 FROM objects o
@@ -69,8 +71,9 @@ def next_object(store: Store, annotator_id: str, class_name: str | None = None,
 
     Objects with fewer than `target` responses come first, fewest first; the rest after them.
     Ties are broken by a hash of (person, object), so people working at the same time start on
-    different objects. Only accepted objects with a shaded turntable are shown, and banned
-    annotators' responses do not count toward `target`.
+    different objects. Only accepted objects with a shaded turntable are shown, never one the
+    person skipped or reported broken, and banned annotators' responses do not count toward
+    `target`.
     """
     params = {"who": annotator_id, "target": target}
     cls = ""
@@ -170,6 +173,7 @@ def submit_annotation(store: Store, principal: Principal | None, assignment: Ass
                         [[rid, oid, who, attr, v, submitted] for attr, v in values.items()])
         con.execute("INSERT INTO response_times VALUES (?, ?, ?, ?, ?, ?)",
                     [rid, who, oid, shown, submitted, seconds])
+        con.execute("DELETE FROM annotation_drafts WHERE annotator_id = ? AND token = ?", [who, rid])
     return SubmitResult(True, response_id=rid, seconds=seconds)
 
 
@@ -178,3 +182,171 @@ def annotation_progress(store: Store, annotator_id: str) -> dict:
         mine = con.execute("SELECT count(*) FROM sentences WHERE annotator_id = ?",
                            [annotator_id]).fetchone()[0]
     return {"submitted": int(mine)}
+
+
+# ------------------------------------------------------------ the form across reloads, skips
+
+def _utc(ts: float) -> datetime:
+    return datetime.fromtimestamp(ts, timezone.utc).replace(tzinfo=None)
+
+
+def save_draft(store: Store, principal: Principal, assignment: Assignment,
+               answers: Mapping[str, str | None], text: str | None) -> None:
+    """Keep the form as filled so far (one open form per worker): a reload shows it again.
+
+    Only the schema's labels are kept, and the text is cut to the form's limit, so a draft
+    never holds what the form itself could not have held.
+    """
+    cls = get_class(assignment.class_name)
+    kept = {a.name: answers[a.name] for a in cls.attributes if answers.get(a.name) in a.labels}
+    with store.write() as con:
+        con.execute("INSERT OR REPLACE INTO annotation_drafts VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    [principal.annotator_id, assignment.object_id, assignment.token,
+                     assignment.class_name, _utc(assignment.shown_at), json.dumps(kept),
+                     str(text or "")[:MAX_CHARS], _utc(time.time())])
+
+
+def open_draft(store: Store, annotator_id: str) -> tuple[Assignment, dict[str, str], str] | None:
+    """The worker's open form (assignment, answers, text) if it can still be submitted."""
+    with store.read() as con:
+        row = con.execute(
+            "SELECT d.object_id, d.class, d.token, d.shown_at, d.answers, d.text FROM "
+            "annotation_drafts d JOIN objects o ON o.object_id = d.object_id AND o.status = "
+            "'accepted' AND o.class = d.class WHERE d.annotator_id = ? AND d.token NOT IN "
+            "(SELECT response_id FROM sentences) AND d.object_id NOT IN (SELECT object_id FROM "
+            "annotation_skips WHERE annotator_id = ?)", [annotator_id, annotator_id]).fetchone()
+    if row is None or not TOKEN_RE.match(row[2]):
+        return None
+    shown = row[3].replace(tzinfo=timezone.utc).timestamp()
+    return Assignment(row[0], row[1], row[2], shown), json.loads(row[4]), row[5]
+
+
+def next_assignment(store: Store, principal: Principal) -> Assignment | None:
+    """The open form if there is one, else the next object (recorded as the open form)."""
+    got = open_draft(store, principal.annotator_id)
+    if got is not None:
+        return got[0]
+    a = next_object(store, principal.annotator_id)
+    if a is not None:
+        save_draft(store, principal, a, {}, "")
+    return a
+
+
+SKIP_KINDS = ("skip", "broken")
+BROKEN_CHECK = "reported_broken"
+
+
+def skip_object(store: Store, principal: Principal | None, assignment: Assignment | None,
+                kind: str = "skip", note: str = "") -> None:
+    """Leave this object out of the worker's queue; `broken` also flags it for curators.
+
+    A broken report is a `curation_checks` row (`reported_broken`, flagged, its score the number
+    of workers who reported it), so the object appears in Curate's flagged list until a curator
+    decides. The object is not withdrawn by one report: a curator decides.
+    """
+    if principal is None:
+        raise PermissionError("sign in with your worker id first")
+    if kind not in SKIP_KINDS:
+        raise ValueError(f"kind must be one of {SKIP_KINDS}, got {kind!r}")
+    if assignment is None or not TOKEN_RE.match(str(assignment.token)):
+        raise ValueError("this form is no longer valid; reload the page")
+    note = clean_description(note)[:200]
+    who, oid, now = principal.annotator_id, assignment.object_id, _utc(time.time())
+    with store.write() as con:
+        if accounts.is_banned(con, who):
+            raise PermissionError(f"worker {who} can no longer submit work")
+        checksum = con.execute("SELECT mesh_checksum FROM objects WHERE object_id = ?",
+                               [oid]).fetchone()
+        if checksum is None:
+            raise KeyError(f"unknown object {oid!r}")
+        con.execute("INSERT OR REPLACE INTO annotation_skips VALUES (?, ?, ?, ?, ?)",
+                    [who, oid, kind, note, now])
+        con.execute("DELETE FROM annotation_drafts WHERE annotator_id = ?", [who])
+        if kind == "broken":
+            n, notes = con.execute(
+                "SELECT count(*), string_agg(DISTINCT note, '; ') FILTER (WHERE note <> '') FROM "
+                "annotation_skips WHERE object_id = ? AND kind = 'broken' AND annotator_id NOT IN "
+                "(SELECT annotator_id FROM bans)", [oid]).fetchone()
+            reason = f"reported broken by {n} annotator{'s' if n != 1 else ''}" + \
+                (f": {notes}" if notes else "")
+            con.execute("INSERT OR REPLACE INTO curation_checks (object_id, mesh_checksum, "
+                        "check_name, score, threshold, flagged, reason, computed_at) VALUES "
+                        "(?, ?, ?, ?, 1, true, ?, ?)",
+                        [oid, checksum[0] or "", BROKEN_CHECK, float(n), reason[:500], now])
+
+
+def session_progress(store: Store, annotator_id: str, since) -> int:
+    """Responses this worker submitted since `since` (their session's start)."""
+    with store.read() as con:
+        return int(con.execute("SELECT count(*) FROM sentences WHERE annotator_id = ? AND "
+                               "batch = 'app' AND submitted_at >= ?",
+                               [annotator_id, since]).fetchone()[0])
+
+
+def last_response(store: Store, annotator_id: str) -> dict | None:
+    """The worker's latest app response (object, class, answers as labels, text), or None."""
+    with store.read() as con:
+        row = con.execute("SELECT s.response_id, s.object_id, o.class, s.text FROM sentences s "
+                          "JOIN objects o USING (object_id) WHERE s.annotator_id = ? AND "
+                          "s.batch = 'app' ORDER BY s.submitted_at DESC, s.response_id LIMIT 1",
+                          [annotator_id]).fetchone()
+        if row is None:
+            return None
+        values = dict(con.execute("SELECT attribute, value FROM ratings WHERE response_id = ?",
+                                  [row[0]]).fetchall())
+    cls = get_class(row[2])
+    answers = {a.name: a.labels[values[a.name] - 1] for a in cls.attributes if a.name in values}
+    return {"response_id": row[0], "object_id": row[1], "class_name": row[2], "answers": answers,
+            "text": row[3]}
+
+
+def edit_last_response(store: Store, principal: Principal | None, response_id: str,
+                       answers: Mapping[str, str | None], text: str | None) -> SubmitResult:
+    """Change the worker's latest response (ratings and sentence) in one transaction.
+
+    Only the latest, only one's own, only while not banned; the same validation as a new
+    response. Snapshots already made keep the old answer (they are frozen copies).
+    """
+    if principal is None:
+        return SubmitResult(False, errors={"form": "sign in with your worker id first"})
+    last = last_response(store, principal.annotator_id)
+    if last is None or last["response_id"] != response_id:
+        return SubmitResult(False, errors={"form": "only your latest answer can be changed"})
+    values, desc, errors = validate_annotation(last["class_name"], answers, text)
+    if errors:
+        return SubmitResult(False, errors=errors)
+    with store.write() as con:
+        if accounts.is_banned(con, principal.annotator_id):
+            return SubmitResult(False, errors={"form": f"worker {principal.annotator_id} can no "
+                                                       f"longer submit work"})
+        con.execute("UPDATE sentences SET text = ? WHERE response_id = ? AND annotator_id = ?",
+                    [desc, response_id, principal.annotator_id])
+        con.executemany("UPDATE ratings SET value = ? WHERE response_id = ? AND attribute = ?",
+                        [[v, response_id, attr] for attr, v in values.items()])
+    return SubmitResult(True, response_id=response_id)
+
+
+# ----------------------------------------------------------------- per-class instructions
+
+CLASS_GUIDES = {
+    "couch": ("Judge the couch as furniture: its seat, back and arms. *Straight* is one straight "
+              "run of seats; *bent* is an L or a curve. *Plush* has thick, soft cushions; "
+              "*under-stuffed* is thin or hard. *Ornate* has carving, tufting or decoration.",
+              "e.g. a long, low couch with thin square arms and three seat cushions on short legs"),
+    "car": ("Judge the car's body as you would on a street. *Long* is a limousine or a long "
+            "wagon; *short* a small city car. *Boxy* has flat sides and square corners; *curvy* "
+            "flowing lines. *Emergency* means police, ambulance or fire. *Luxury* is a high-end "
+            "make or shape; *economy* a plain, cheap one.",
+            "e.g. a low two-door sports car with a long hood, a sloping roof and big wheels"),
+    "airplane": ("Judge the aircraft's shape. *Rounded* has smooth curved surfaces; *angular* flat "
+                 "faces and sharp edges (like a stealth jet). *Military* includes fighters, bombers "
+                 "and transports in grey. Count *engines* you can see; *seats* means crew and "
+                 "passengers it looks built for.",
+                 "e.g. a twin-engine propeller plane with straight high wings and a tall tail fin"),
+}
+
+
+def class_guide(class_name: str) -> tuple[str, str]:
+    """(instructions, description placeholder) for the class's form; the generic text else."""
+    get_class(class_name)
+    return CLASS_GUIDES.get(class_name, (DESCRIPTION_GUIDE, f"e.g. a {class_name} with ..."))

@@ -19,13 +19,20 @@ def check_names(store: Store) -> list[str]:
             "SELECT DISTINCT check_name FROM curation_checks ORDER BY 1").fetchall()]
 
 
+# a flagged check newer than the object's last curator decision (none: every flag is open)
+OPEN_FLAG = ("k.flagged AND k.computed_at > coalesce((SELECT max(d.decided_at) FROM "
+             "curation_decisions d WHERE d.object_id = k.object_id), TIMESTAMP '1970-01-01')")
+
+
 def curation_queue(store: Store, classes: Sequence[str] = (), statuses: Sequence[str] = (),
                    check: str | None = None, flag: str = "any", min_score: float | None = None,
                    max_score: float | None = None) -> pd.DataFrame:
     """Objects matching the curator's filter, with their flagged checks and status.
 
     `flag` applies to `check` when one is given, else to any check; the score bounds apply to
-    `check`'s score (they need a check).
+    `check`'s score (they need a check). "flagged" means a flag no curator has answered yet: a
+    flag raised (or re-raised, e.g. by an annotator's broken report) after the object's last
+    decision, so a decided object leaves the list and the queue empties as the curator works.
     """
     if flag not in FLAG_FILTERS:
         raise ValueError(f"flag filter must be one of {FLAG_FILTERS}, got {flag!r}")
@@ -45,7 +52,7 @@ def curation_queue(store: Store, classes: Sequence[str] = (), statuses: Sequence
         sub = "SELECT 1 FROM curation_checks k WHERE k.object_id = o.object_id AND k.check_name = ?"
         params.append(check)
         if flag != "any":
-            sub += f" AND k.flagged = {'true' if flag == 'flagged' else 'false'}"
+            sub += f" AND {'' if flag == 'flagged' else 'NOT '}({OPEN_FLAG})"
         if min_score is not None:
             sub += " AND k.score >= ?"
             params.append(float(min_score))
@@ -56,7 +63,7 @@ def curation_queue(store: Store, classes: Sequence[str] = (), statuses: Sequence
     elif flag != "any":
         op = "" if flag == "flagged" else "NOT "
         where.append(f"{op}EXISTS (SELECT 1 FROM curation_checks k WHERE k.object_id = o.object_id "
-                     f"AND k.flagged)")
+                     f"AND {OPEN_FLAG})")
     sql = f"""
         SELECT o.object_id, o.class, o.status,
                coalesce(string_agg(c.check_name, ', ' ORDER BY c.check_name)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
+from dataset.core import credentials
 from dataset.core.store import Store
 from dataset.core.errors import GroundingError
 
@@ -88,18 +89,18 @@ def add_curator(store: Store, name: str, password: str, replace: bool = False) -
         if row is not None and row[0] != "curator":
             raise ValueError(f"{name!r} is already an annotator's worker id; choose another "
                              f"curator name")
-        has = con.execute("SELECT 1 FROM curator_credentials WHERE annotator_id = ?",
-                          [name]).fetchone()
-        if has and not replace:
-            raise ValueError(f"curator {name!r} already has a password (use --replace to set a "
-                             f"new one)")
-        if row is None:
-            con.execute("INSERT INTO annotators (annotator_id, role, note) VALUES (?, 'curator', "
-                        "'added with a password')", [name])
-        con.execute("DELETE FROM curator_credentials WHERE annotator_id = ?", [name])
-        con.execute("INSERT INTO curator_credentials VALUES (?, 'scrypt', ?, ?, ?, ?, ?, ?, ?, ?)",
-                    [name, salt.hex(), digest.hex(), SCRYPT["n"], SCRYPT["r"], SCRYPT["p"],
-                     SCRYPT["dklen"], now, now])
+        # The hash goes to the secrets file (`dataset.core.credentials`), committed just before
+        # the store's transaction: a credential without its curator row is never used and is
+        # replaced by the next `add`.
+        with credentials.connect(store.root, write=True, timeout=store.lock_timeout) as sq:
+            has = sq.execute("SELECT 1 FROM credentials WHERE annotator_id = ?", [name]).fetchone()
+            if has and row is not None and not replace:
+                raise ValueError(f"curator {name!r} already has a password (use --replace to set "
+                                 f"a new one)")
+            if row is None:
+                con.execute("INSERT INTO annotators (annotator_id, role, note) VALUES (?, "
+                            "'curator', 'added with a password')", [name])
+            credentials.set_hash(sq, name, salt.hex(), digest.hex(), SCRYPT, str(now))
 
 
 def sign_in_curator(store: Store, name: str, password: str) -> Principal:
@@ -108,11 +109,10 @@ def sign_in_curator(store: Store, name: str, password: str) -> Principal:
     row = None
     if ID_RE.match(name) and isinstance(password, str) and len(password) <= MAX_PASSWORD:
         with store.read() as con:
-            row = con.execute(
-                "SELECT c.salt, c.password_hash, c.n, c.r, c.p, c.dklen FROM curator_credentials c "
-                "JOIN annotators a USING (annotator_id) "
-                "WHERE c.annotator_id = ? AND a.role = 'curator' AND c.algorithm = 'scrypt'",
-                [name]).fetchone()
+            role = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
+                               [name]).fetchone()
+        if role is not None and role[0] == "curator":
+            row = credentials.get(store.root, name, timeout=store.lock_timeout)
     if row is None:
         _hash(str(password)[:MAX_PASSWORD], _DUMMY_SALT, **SCRYPT)  # same cost as a real check
         raise SignInError(SIGN_IN_REFUSED)
@@ -134,10 +134,54 @@ def sign_in_annotator(store: Store, worker_id: str) -> Principal:
                           [worker_id]).fetchone()
         if row is not None and row[0] == "curator":
             raise SignInError(f"{worker_id!r} is a curator: sign in with the curator password")
+        if row is not None and is_banned(con, worker_id):  # refused before any work is done
+            raise SignInError(f"worker {worker_id!r} has been banned from this project and can "
+                              f"no longer annotate")
         if row is None:
             con.execute("INSERT INTO annotators (annotator_id, role, note) VALUES "
                         "(?, 'annotator', 'signed in with a worker id')", [worker_id])
     return Principal(worker_id, "annotator")
+
+
+SESSION_KEY_BYTES = 32
+
+
+def session_key(store: Store) -> bytes:
+    """The HMAC key that signs the app's session tokens: STORE/secrets/session.key, created once.
+
+    It lives outside store.duckdb, in a folder the SQL console cannot reach (its allowed paths
+    are the database and the result tables), so reading every table gives no way to forge a
+    token. Created by a hard link of a finished temporary file, so two processes starting at
+    once agree on one key and nobody reads a half-written one; refused unless it is a plain
+    file of the right size.
+    """
+    import stat
+    folder = store.root / "secrets"
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path = folder / "session.key"
+    if not os.path.lexists(path):
+        tmp = folder / f".session.key.{os.getpid()}.{os.urandom(4).hex()}"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, os.urandom(SESSION_KEY_BYTES))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            pass  # another process made it first: use theirs
+        finally:
+            os.unlink(tmp)
+    info = os.lstat(path)
+    if not stat.S_ISREG(info.st_mode) or info.st_size != SESSION_KEY_BYTES:
+        raise PermissionError(f"{path}: expected a plain file of {SESSION_KEY_BYTES} bytes "
+                              f"(the session signing key); remove it to make a new one")
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    try:
+        return os.read(fd, SESSION_KEY_BYTES)
+    finally:
+        os.close(fd)
 
 
 def require_curator(con, principal: Principal | None) -> None:
@@ -184,7 +228,11 @@ def list_bans(store: Store) -> "pd.DataFrame":
 
 
 def list_curators(store: Store) -> "pd.DataFrame":
-    return store.df("SELECT a.annotator_id AS curator, a.created_at, "
-                    "c.annotator_id IS NOT NULL AS has_password, c.updated_at AS password_set_at "
-                    "FROM annotators a LEFT JOIN curator_credentials c USING (annotator_id) "
-                    "WHERE a.role = 'curator' ORDER BY 1")
+    """Curators, whether each has a password and when it was set (never the hash)."""
+    import pandas as pd
+    df = store.df("SELECT annotator_id AS curator, created_at FROM annotators "
+                  "WHERE role = 'curator' ORDER BY 1")
+    set_at = credentials.updated(store.root, timeout=store.lock_timeout)
+    df["has_password"] = df["curator"].isin(set_at)
+    df["password_set_at"] = pd.to_datetime(df["curator"].map(set_at))
+    return df

@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Iterator
 
 import duckdb
+
+from dataset.core import credentials
 from dataset.core.errors import GroundingError
 
 if TYPE_CHECKING:  # pandas costs ~0.5 s to import; commands that print SQL rows never need it
@@ -157,18 +159,6 @@ CREATE TABLE IF NOT EXISTS object_stats (
     std       DOUBLE,
     PRIMARY KEY (object_id, attribute)
 );
-CREATE TABLE IF NOT EXISTS curator_credentials (
-    annotator_id  VARCHAR PRIMARY KEY,       -- a curator in `annotators`
-    algorithm     VARCHAR NOT NULL,          -- scrypt
-    salt          VARCHAR NOT NULL,          -- hex, 16 random bytes per password
-    password_hash VARCHAR NOT NULL,          -- hex hashlib.scrypt(password, salt, n, r, p, dklen)
-    n             INTEGER NOT NULL,
-    r             INTEGER NOT NULL,
-    p             INTEGER NOT NULL,
-    dklen         INTEGER NOT NULL,
-    created_at    TIMESTAMP NOT NULL,
-    updated_at    TIMESTAMP NOT NULL
-);
 CREATE TABLE IF NOT EXISTS bans (
     annotator_id VARCHAR PRIMARY KEY,        -- their rows stay; snapshots made later leave them out
     banned_by    VARCHAR NOT NULL,
@@ -207,6 +197,36 @@ CREATE TABLE IF NOT EXISTS human_trials (
     correct        BOOLEAN NOT NULL,
     shown_at       TIMESTAMP NOT NULL,
     answered_at    TIMESTAMP NOT NULL
+);
+CREATE TABLE IF NOT EXISTS app_sessions (
+    session_id   VARCHAR PRIMARY KEY,        -- the random part of a signed session token (the
+    annotator_id VARCHAR NOT NULL,           -- HMAC key lives in STORE/secrets/, not here)
+    role         VARCHAR NOT NULL,
+    created_at   TIMESTAMP NOT NULL,
+    expires_at   TIMESTAMP NOT NULL,
+    ended_at     TIMESTAMP                   -- signed out
+);
+CREATE TABLE IF NOT EXISTS annotation_drafts (
+    annotator_id VARCHAR PRIMARY KEY,        -- one open form per worker: it survives a reload
+    object_id    VARCHAR NOT NULL,
+    token        VARCHAR NOT NULL,           -- the form's token, the response id once submitted
+    class        VARCHAR NOT NULL,
+    shown_at     TIMESTAMP NOT NULL,
+    answers      VARCHAR NOT NULL,           -- JSON {attribute: label}
+    text         VARCHAR NOT NULL,
+    updated_at   TIMESTAMP NOT NULL
+);
+CREATE TABLE IF NOT EXISTS annotation_skips (
+    annotator_id VARCHAR NOT NULL,           -- objects a worker skipped or reported broken are
+    object_id    VARCHAR NOT NULL,           -- not served to them again
+    kind         VARCHAR NOT NULL CHECK (kind IN ('skip', 'broken')),
+    note         VARCHAR NOT NULL,
+    skipped_at   TIMESTAMP NOT NULL,
+    PRIMARY KEY (annotator_id, object_id)
+);
+CREATE TABLE IF NOT EXISTS sign_in_failures (
+    key       VARCHAR NOT NULL,              -- 'name:<curator name>' or 'client:<address>'
+    failed_at TIMESTAMP NOT NULL
 );
 """
 
@@ -329,6 +349,8 @@ class Store:
         try:
             con.execute(SCHEMA_SQL)
             self._record_published_snapshots(con)
+            # curator password hashes never stay in this file: the SQL console can read it
+            credentials.migrate(con, self.root, timeout=self.lock_timeout)
         finally:
             con.close()
         self._initialized = True

@@ -1,0 +1,111 @@
+"""Sessions that survive a reload: a signed, expiring token in the page's address (and a cookie).
+
+Streamlit forgets everything about a browser tab when it reloads (a new websocket, a new
+session), so the signed-in person is carried by a token the page puts in its URL
+(`?session=...`) and in a cookie: `<session id>.<expiry, unix seconds>.<HMAC-SHA256>`. The HMAC
+key is `dataset.core.accounts.session_key` (STORE/secrets/, out of the SQL console's reach), so
+the `app_sessions` table, which anyone with the console can read, does not let anyone forge a
+token. The row is what makes signing out real (`ended_at`) and what the progress counter
+counts from. A token is refused when it is malformed, badly signed, expired, ended, or names a
+person who is now banned or no longer a curator.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import secrets
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+
+from dataset.core import accounts
+from dataset.core.accounts import Principal
+from dataset.core.store import Store
+
+SESSION_HOURS = 12
+QUERY_PARAM = "session"
+COOKIE = "gbeo_session"
+TOKEN_RE = re.compile(r"^([A-Za-z0-9_-]{24})\.([0-9]{1,12})\.([0-9a-f]{64})$")
+
+
+class SessionRefused(PermissionError):
+    """A token that does not (or no longer) sign anyone in; the message says why."""
+
+
+@dataclass(frozen=True)
+class Session:
+    principal: Principal
+    session_id: str
+    token: str
+    started: datetime  # UTC, naive (as the store keeps timestamps)
+    expires: datetime
+
+
+def _utc(ts: float) -> datetime:
+    return datetime.fromtimestamp(ts, timezone.utc).replace(tzinfo=None)
+
+
+def _sign(key: bytes, session_id: str, who: str, role: str, expires: int) -> str:
+    msg = "\x1f".join([session_id, who, role, str(expires)]).encode()
+    return hmac.new(key, msg, hashlib.sha256).hexdigest()
+
+
+def start_session(store: Store, principal: Principal, hours: float = SESSION_HOURS,
+                  now: float | None = None) -> Session:
+    """A new session for someone who just signed in; its token goes into the URL and a cookie."""
+    if not 0 < hours <= 24 * 7:
+        raise ValueError(f"a session lasts between 0 and 168 hours, got {hours}")
+    now = time.time() if now is None else now
+    sid = secrets.token_urlsafe(18)
+    expires = int(now + hours * 3600)
+    key = accounts.session_key(store)
+    token = f"{sid}.{expires}.{_sign(key, sid, principal.annotator_id, principal.role, expires)}"
+    with store.write() as con:
+        con.execute("INSERT INTO app_sessions VALUES (?, ?, ?, ?, ?, NULL)",
+                    [sid, principal.annotator_id, principal.role, _utc(now), _utc(expires)])
+    return Session(principal, sid, token, _utc(now), _utc(expires))
+
+
+def resume_session(store: Store, token: str | None, now: float | None = None) -> Session:
+    """The session a token signs, or SessionRefused saying why not (never a traceback)."""
+    m = TOKEN_RE.match(str(token or ""))
+    if not m:
+        raise SessionRefused("not a session token")
+    sid, expires = m.group(1), int(m.group(2))
+    now = time.time() if now is None else now
+    if expires <= now:
+        raise SessionRefused("your session has expired: sign in again")
+    with store.read() as con:
+        row = con.execute("SELECT annotator_id, role, created_at, expires_at, ended_at "
+                          "FROM app_sessions WHERE session_id = ?", [sid]).fetchone()
+        if row is None:
+            raise SessionRefused("unknown session: sign in again")
+        who, role, started, stored_expiry, ended = row
+        want = _sign(accounts.session_key(store), sid, who, role, expires)
+        if not hmac.compare_digest(want, m.group(3)) or _utc(expires) != stored_expiry:
+            raise SessionRefused("this session token is not valid: sign in again")
+        if ended is not None:
+            raise SessionRefused("you signed out of this session: sign in again")
+        principal = Principal(who, role)
+        if role == "curator":
+            try:
+                accounts.require_curator(con, principal)
+            except PermissionError as exc:
+                raise SessionRefused(str(exc)) from None
+        elif accounts.is_banned(con, who):
+            raise SessionRefused(f"worker {who!r} has been banned from this project and can no "
+                                 f"longer annotate")
+    return Session(principal, sid, str(token), started, stored_expiry)
+
+
+def end_session(store: Store, token: str | None, now: float | None = None) -> bool:
+    """Sign out: the token stops working everywhere (URL, cookie, other tabs). True if it did."""
+    m = TOKEN_RE.match(str(token or ""))
+    if not m:
+        return False
+    now = time.time() if now is None else now
+    with store.write() as con:
+        n = con.execute("UPDATE app_sessions SET ended_at = ? WHERE session_id = ? AND ended_at "
+                        "IS NULL RETURNING session_id", [_utc(now), m.group(1)]).fetchall()
+    return bool(n)
