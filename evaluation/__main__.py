@@ -53,18 +53,22 @@ def _report(args) -> int:
 
 
 def _query(args) -> int:
-    from evaluation.ground import Grounder, load_depth
+    from evaluation.ground import MAX_IMAGES, Grounder, QueryError, check_options, load_depth
     store = open_store(args)
     if args.masks and len(args.masks) != len(args.images):
         raise ValueError(f"{len(args.masks)} masks for {len(args.images)} images")
+    if len(args.images) > MAX_IMAGES:
+        raise QueryError(f"{len(args.images)} depth images; a query ranks at most {MAX_IMAGES}")
+    check_options(args.size, args.fx, args.fy, args.cx, args.cy)   # before any file is read
     images, masks = [], []
     for i, path in enumerate(args.images):
         depth, mask = load_depth(path, args.masks[i] if args.masks else None, fx=args.fx,
-                                 size=args.size, units=args.units)
+                                 size=args.size, units=args.units, fy=args.fy, cx=args.cx,
+                                 cy=args.cy, fill=args.fill)
         images.append(depth)
         masks.append(mask)
     g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
-    r = g.rank(args.text, images, masks)
+    r = g.rank(args.text, images, masks, fill=args.fill)
     if args.json:
         print(json.dumps({"best": r.best, "best_image": args.images[r.best],
                           "scores": [float(s) for s in r.scores], "attributes": r.attributes,
@@ -144,7 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="units of .npy depth (default metres; scene: the training renders')")
     s.add_argument("--size", type=float, default=None,
                    help="the object's longest side in metres (default: estimated)")
-    s.add_argument("--fx", type=float, default=None, help="focal length in pixels")
+    s.add_argument("--fx", type=float, default=None,
+                   help="focal length across, pixels (default: a Kinect's, scaled to the width)")
+    s.add_argument("--fy", type=float, default=None, help="focal length down, pixels (default --fx)")
+    s.add_argument("--cx", type=float, default=None, help="principal point x, pixels (default centre)")
+    s.add_argument("--cy", type=float, default=None, help="principal point y, pixels (default centre)")
+    s.add_argument("--fill", choices=["auto", "none"], default="auto",
+                   help="fill unmeasured pixels inside the object (auto: holes in a mask, and "
+                        "sparse LiDAR rows; refused when too sparse) or not (none)")
     s.add_argument("--variant", default=None, help="grounding variant, e.g. wordmean:cosine")
     s.add_argument("--mirror", action="store_true",
                    help="average HBEONet over each image and its mirror image (symmetric objects)")

@@ -12,6 +12,13 @@ grounding model embeds them and the phrase, and cosine similarity ranks the imag
 Images are z-depth in *scene units* (the unit-cube units of the training renders). Files from a
 sensor are converted by ``load_depth``: 16-bit PNG in millimetres (as a Kinect writes them) or
 ``.npy`` in metres, scaled by the object's size so that its longest side is 1, as in training.
+
+Every input is bounded before its pixels are read: at most ``MAX_SIDE`` pixels a side and
+``MAX_FILE_BYTES`` a file (from the .npy header / PNG header and the file's size), real numbers
+only (no complex, object or structured arrays), and numeric options finite and in range, each
+refused with the option's name. Sparse depth (a LiDAR scan projected into a camera, whose rows
+lie several pixels apart) is filled inside the object before HBEONet sees it (``fill_sparse``),
+since HBEONet was trained on dense renders; depth too sparse to fill is refused, with why.
 """
 from __future__ import annotations
 
@@ -24,6 +31,14 @@ from dataset.core.errors import GroundingError
 from evaluation.retrieval import best_question, question_wording
 
 KINECT_FX_640 = 525.0  # Kinect v1 focal length in pixels at 640 px width
+MAX_SIDE = 4096        # pixels a side of a depth image or mask (a 4096 x 4096 float64 is 128 MiB)
+MAX_IMAGES = 16        # images one query ranks
+MAX_FILE_BYTES = 8 * MAX_SIDE * MAX_SIDE + 65536   # that image as .npy, with room for its header
+DEPTH_KINDS, MASK_KINDS = "uif", "buif"   # numpy dtype kinds: real numbers (masks: also bool)
+FILL_MODES = ("auto", "none")
+MIN_POINTS = 64        # fewer measured object pixels than this: too little to fill or to rank
+MAX_GAP = 48           # px between measured rows or columns beyond which filling would invent shape
+MIN_DENSITY = 0.02     # measured share of the filled object below which it is mostly invented
 
 
 class QueryError(GroundingError, ValueError):
@@ -61,42 +76,52 @@ class Grounder:
         ``mirror`` averages HBEONet over each image and its mirror image, as the evaluation's
         ``+mirror`` rows do (for left-right symmetric objects)."""
         from dataset.core.schema import get_class
-        from training import artifacts
+        from training.runs import HBEONET, open_run
         try:
             get_class(class_name)
-            manifest = artifacts.run_manifest(store, run)
-            net = artifacts.load_hbeonet(store, class_name, manifest["run_id"])
-            model = artifacts.load_grounding(store, class_name, manifest["run_id"], "partial",
-                                             variant, cache=False)
+            r = open_run(store, run)
+            # A full-view-only run has no HBEONet: it loads, and says so when asked to rank.
+            net = r.hbeonet(class_name) if r.has(class_name, HBEONET) else None
+            model = r.grounding(class_name, "partial" if net else "full", variant,
+                                vectors=r.sentence_vectors(cache=False, progress=False))
         except (KeyError, FileNotFoundError) as exc:
             raise QueryError(str(exc).strip("'\"")) from None
         schema = get_class(class_name)
-        return cls(class_name, net, model, schema.attribute_names, schema.attributes,
-                   manifest["config"]["eval"]["question_margin"], mirror)
+        grounder = cls(class_name, net, model, schema.attribute_names, schema.attributes,
+                       r.config.eval.question_margin, mirror)
+        grounder.run_id = r.run_id
+        return grounder
 
     def rank(self, text: str, depth_images: list[np.ndarray],
-             masks: list[np.ndarray | None] | None = None) -> RankResult:
-        """Score each depth image (scene units, background <= 0) against the phrase."""
+             masks: list[np.ndarray | None] | None = None, fill: str = "auto") -> RankResult:
+        """Score each depth image (scene units, background <= 0) against the phrase; at most
+        ``MAX_IMAGES`` images of at most ``MAX_SIDE`` pixels a side, real numbers (QueryError
+        otherwise); unmeasured pixels inside each object are filled (``fill``, ``fill_sparse``)."""
         import torch
 
+        from training.object.hbeonet import mirror_averaged
         from training.object.preprocess import preprocess_depth
         if not isinstance(text, str) or not text.strip():
             raise QueryError("the phrase is empty")
         if len(depth_images) == 0:
             raise QueryError("no depth images to rank")
+        if len(depth_images) > MAX_IMAGES:
+            raise QueryError(f"{len(depth_images)} depth images; a query ranks at most {MAX_IMAGES}")
         masks = masks if masks is not None else [None] * len(depth_images)
         if len(masks) != len(depth_images):
             raise QueryError(f"{len(masks)} masks for {len(depth_images)} images")
-        images = [segment(np.asarray(d, dtype=np.float32), m, i)
-                  for i, (d, m) in enumerate(zip(depth_images, masks))]
+        images = [segment(d, m, i, fill) for i, (d, m) in enumerate(zip(depth_images, masks))]
+        if self.hbeonet is None:
+            raise QueryError(f"run {getattr(self, 'run_id', '')} was trained full-view only: it "
+                             f"has no HBEONet to read depth images (train it with "
+                             f"--conditions full,partial)")
         c = self.hbeonet.config
-        mirrored = [np.ascontiguousarray(d[:, ::-1]) for d in images] if self.mirror else []
         x = np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
-                            for d in images + mirrored])
+                            for d in images])
         with torch.inference_mode():
             coeffs = self.hbeonet(torch.from_numpy(x)).numpy()
-        if mirrored:
-            coeffs = (coeffs[:len(images)] + coeffs[len(images):]) / 2
+        if self.mirror:
+            coeffs = mirror_averaged(self.hbeonet, images, coeffs)
         obj_emb, obj_attr = self.model.embed_objects(coeffs)
         text_emb, text_attr = self.model.embed_texts([text])
         scores = obj_emb @ text_emb[0]
@@ -113,83 +138,277 @@ class Grounder:
                           question=question, order=order)
 
 
-def segment(depth: np.ndarray, mask: np.ndarray | None, index: int = 0) -> np.ndarray:
-    """The object's pixels (the mask's, or every finite depth > 0), background 0."""
-    if depth.ndim != 2:
-        raise QueryError(f"image {index}: depth must be a 2-D array, got shape {depth.shape}")
-    valid = np.isfinite(depth) & (depth > 0)
+def check_options(size: float | None = None, fx: float | None = None, fy: float | None = None,
+                  cx: float | None = None, cy: float | None = None) -> None:
+    """Refuse a numeric option that is not a finite number in range, naming the option.
+
+    ``size`` (metres) and the focal lengths ``fx``/``fy`` (pixels) must be > 0; the principal
+    point ``cx``/``cy`` (pixels) may be anywhere, but finite. Pixels further from square than
+    1:2 are refused: resampling them to square (see ``square_pixels``) would invent rows."""
+    for name, value, positive, unit in (("size", size, True, "metres"), ("fx", fx, True, "pixels"),
+                                        ("fy", fy, True, "pixels"), ("cx", cx, False, "pixels"),
+                                        ("cy", cy, False, "pixels")):
+        if value is None:
+            continue
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise QueryError(f"--{name}: expected a number ({unit}), got {value!r}") from None
+        if not np.isfinite(v) or (positive and v <= 0):
+            need = "a finite number > 0" if positive else "a finite number"
+            raise QueryError(f"--{name}: must be {need} ({unit}), got {value!r}")
+    if fy is not None and fx is None:
+        raise QueryError("--fy: give --fx as well (the focal length across)")
+    if fx is not None and fy is not None and not 0.5 <= fy / fx <= 2.0:
+        raise QueryError(f"--fy / --fx = {fy / fx:.3g}: pixels further from square than 1:2 are not "
+                         f"supported")
+
+
+def check_image(array, what: str, kinds: str = DEPTH_KINDS) -> np.ndarray:
+    """``array`` as a 2-D numpy array of real numbers at most ``MAX_SIDE`` a side, or QueryError.
+
+    Checked before any conversion: a complex array would lose its imaginary part silently, an
+    object array could hold anything, and an unbounded image costs unbounded memory."""
+    arr = array if isinstance(array, np.ndarray) else np.asarray(array)
+    if arr.dtype.kind not in kinds or arr.dtype.fields is not None:
+        raise QueryError(f"{what}: expected real numbers, got dtype {arr.dtype}")
+    check_shape(arr.shape, what)
+    return arr
+
+
+def check_shape(shape: tuple, what: str) -> None:
+    """A 2-D shape of at most ``MAX_SIDE`` pixels a side (and no empty side), or QueryError."""
+    if len(shape) != 2:
+        raise QueryError(f"{what}: depth must be a 2-D array (H, W), got shape {tuple(shape)}")
+    if min(shape) < 1 or max(shape) > MAX_SIDE:
+        raise QueryError(f"{what}: image of {shape[1]} x {shape[0]} pixels; the query takes 1 to "
+                         f"{MAX_SIDE} pixels a side")
+
+
+def _checked_file(path: Path, what: str) -> None:
+    """A regular file of at most ``MAX_FILE_BYTES``, checked before it is opened (a FIFO or
+    /dev/zero behind the name would block or never end)."""
+    import stat
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise QueryError(f"{path}: no such {what}") from None
+    except OSError as exc:
+        raise QueryError(f"{path}: cannot read ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise QueryError(f"{path}: not a regular file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise QueryError(f"{path}: {st.st_size / 2**20:.0f} MiB; the query reads files of at most "
+                         f"{MAX_FILE_BYTES / 2**20:.0f} MiB ({MAX_SIDE} x {MAX_SIDE} pixels)")
+
+
+def read_npy(source, what: str, kinds: str = DEPTH_KINDS) -> np.ndarray:
+    """One 2-D real array from a .npy file object (the app's uploads too), its header checked
+    (shape, dtype, size) before its data is read; never unpickles."""
+    from numpy.lib import format as npf
+    try:
+        version = npf.read_magic(source)
+        if version == (1, 0):
+            shape, fortran, dtype = npf.read_array_header_1_0(source)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = npf.read_array_header_2_0(source)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except (ValueError, OSError, SyntaxError) as exc:
+        raise QueryError(f"{what}: not a .npy array ({exc})") from None
+    if dtype.hasobject or dtype.kind not in kinds or dtype.fields is not None:
+        raise QueryError(f"{what}: expected real numbers, got dtype {dtype}")
+    if len(shape) == 3 and 1 in (shape[0], shape[-1]):
+        shape = tuple(n for i, n in enumerate(shape) if n != 1 or i == 1)  # (1, H, W) / (H, W, 1)
+    check_shape(shape, what)
+    n = int(np.prod(shape))
+    data = source.read(n * dtype.itemsize + 1)
+    if len(data) != n * dtype.itemsize:
+        raise QueryError(f"{what}: the .npy header declares {shape} {dtype} ({n * dtype.itemsize} "
+                         f"bytes of data), the file holds {len(data)}")
+    arr = np.frombuffer(data, dtype=dtype)
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+def _read_png(path: Path, what: str, mode: str | None = None) -> np.ndarray:
+    """A PNG's pixels, its size checked from the header before they are decoded; ``mode``
+    converts (masks: 'L'); without it the image must be 16-bit greyscale (millimetres)."""
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+    try:
+        with warnings.catch_warnings():   # PIL's bomb warning: the bound below is tighter
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(path)
+        with im:
+            w, h = im.size
+            check_shape((h, w), f"{path}")
+            if mode is not None:
+                return np.asarray(im.convert(mode))
+            if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
+                raise QueryError(f"{path}: a depth PNG must be 16-bit greyscale in millimetres "
+                                 f"(mode I;16), got mode {im.mode}")
+            return np.asarray(im, dtype=np.float32) / 1000.0
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, SyntaxError) as exc:
+        raise QueryError(f"{path}: not a readable {what} ({exc})") from None
+
+
+def _gaps(points: np.ndarray) -> tuple[int, int]:
+    """Distance (pixels) between consecutive measured pixels down each column and along each
+    row, upper quartile: 1 for dense depth, the scan-line spacing for LiDAR. The quartile, not
+    the median: LiDAR spacing varies along a row, and closing with the median left streaks."""
+    out = []
+    for axis in (0, 1):
+        p = points if axis == 0 else points.T
+        cols, rows = np.nonzero(p.T)          # sorted by column, then row
+        step = np.diff(rows)
+        same = np.diff(cols) == 0
+        g = step[same]
+        out.append(int(np.ceil(np.percentile(g, 75))) if len(g) else 1)
+    return out[0], out[1]
+
+
+def fill_sparse(depth: np.ndarray, points: np.ndarray, mask: np.ndarray | None = None,
+                index: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the object's unmeasured pixels with the nearest measured depth; (depth, support).
+
+    ``points`` are the measured object pixels. Dense depth (measured rows and columns next to
+    each other) keeps its shape: the support is the given mask, so holes inside it (a Kinect's
+    missing readings) are filled, and without a mask nothing changes (a render's see-through
+    holes are real). Sparse depth (LiDAR rows several pixels apart) is closed with a rectangle
+    as large as its median row and column spacing, and enclosed holes (car windows, which
+    LiDAR passes through) are filled, within the closed mask. Refused when the object has
+    fewer than ``MIN_POINTS`` measured pixels, rows more than ``MAX_GAP`` apart, or when less
+    than ``MIN_DENSITY`` of the filled object was measured: the shape would be invented.
+    """
+    from scipy import ndimage
+    n = int(points.sum())
+    gv, gh = _gaps(points)
+    if max(gv, gh) <= 1:
+        support = points if mask is None else mask
+    else:
+        if n < MIN_POINTS:
+            raise QueryError(f"image {index}: depth too sparse to fill: {n} measured pixels on the "
+                             f"object, at least {MIN_POINTS} needed (too far or too small)")
+        r, c = np.nonzero(points)
+        extent = min(np.ptp(r), np.ptp(c)) + 1
+        if max(gv, gh) > min(MAX_GAP, extent / 4):
+            raise QueryError(f"image {index}: depth too sparse to fill: measured pixels "
+                             f"{max(gv, gh)} px apart on an object {extent} px across (at most "
+                             f"{MAX_GAP} px and a quarter of the object)")
+        pad = max(gv, gh) + 1
+        r0, r1 = max(r.min() - pad, 0), min(r.max() + pad + 1, points.shape[0])
+        c0, c1 = max(c.min() - pad, 0), min(c.max() + pad + 1, points.shape[1])
+        box = np.pad(points[r0:r1, c0:c1], pad)      # padded so the image edge does not erode
+        closed = ndimage.binary_fill_holes(ndimage.binary_closing(box, np.ones((gv, gh), bool)))
+        support = np.zeros_like(points)
+        support[r0:r1, c0:c1] = closed[pad:-pad, pad:-pad] | points[r0:r1, c0:c1]
+        if mask is not None:   # a filled mask bounds the support; a sparse one is closed alike
+            mbox = np.pad(mask[r0:r1, c0:c1], pad)
+            mclosed = ndimage.binary_fill_holes(ndimage.binary_closing(mbox, np.ones((gv, gh), bool)))
+            support[r0:r1, c0:c1] &= mclosed[pad:-pad, pad:-pad] | mask[r0:r1, c0:c1]
+    if n / support.sum() < MIN_DENSITY:
+        raise QueryError(f"image {index}: depth too sparse to fill: {n} measured of "
+                         f"{int(support.sum())} object pixels (under {MIN_DENSITY:.0%})")
+    missing = support & ~points
+    out = np.where(points, depth, 0.0).astype(np.float32)
+    if missing.any():
+        r, c = np.nonzero(support)
+        r0, r1, c0, c1 = r.min(), r.max() + 1, c.min(), c.max() + 1
+        _, (ri, ci) = ndimage.distance_transform_edt(~points[r0:r1, c0:c1], return_indices=True)
+        nearest = out[r0:r1, c0:c1][ri, ci]
+        out[r0:r1, c0:c1] = np.where(missing[r0:r1, c0:c1], nearest, out[r0:r1, c0:c1])
+    return out, support
+
+
+def segment(depth: np.ndarray, mask: np.ndarray | None, index: int = 0,
+            fill: str = "auto") -> np.ndarray:
+    """The object's pixels (the mask's, or every finite depth > 0), background 0; with
+    ``fill='auto'`` unmeasured pixels inside the object are filled (``fill_sparse``)."""
+    if fill not in FILL_MODES:
+        raise QueryError(f"fill must be one of {FILL_MODES}, got {fill!r}")
+    depth = check_image(depth, f"image {index}").astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(depth) & (depth > 0)
     if mask is not None:
-        mask = np.asarray(mask)
+        mask = check_image(mask, f"image {index}: mask", MASK_KINDS)
         if mask.shape != depth.shape:
             raise QueryError(f"image {index}: mask shape {mask.shape} differs from the depth "
                              f"image's {depth.shape}")
-        valid &= mask > 0
+        mask = mask > 0
+        valid &= mask
         if not valid.any():
             raise QueryError(f"image {index}: the mask selects no pixel with depth (empty mask, "
                              f"or it misses the object)")
     elif not valid.any():
         raise QueryError(f"image {index}: no pixel has a depth > 0")
-    return np.where(valid, depth, 0.0).astype(np.float32)
+    if fill == "none":
+        return np.where(valid, depth, 0.0).astype(np.float32)
+    return fill_sparse(depth, valid, mask, index)[0]
+
+
+def square_pixels(depth: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """Rows resampled (nearest) so a pixel spans the same angle both ways, as in the renders:
+    the crop to a square then keeps the object's true aspect ratio."""
+    if fx == fy:
+        return depth
+    h = depth.shape[0]
+    new_h = max(1, int(round(h * fx / fy)))
+    rows = np.minimum(((np.arange(new_h) + 0.5) * h / new_h).astype(np.intp), h - 1)
+    return np.ascontiguousarray(depth[rows])
 
 
 def load_depth(path: str | Path, mask_path: str | Path | None = None, fx: float | None = None,
-               size: float | None = None, units: str | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """A depth file in scene units, and its mask.
+               size: float | None = None, units: str | None = None, *, fy: float | None = None,
+               cx: float | None = None, cy: float | None = None, fill: str = "auto"
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+    """A depth file in scene units, and the object's mask.
 
     ``.png``: 16-bit, millimetres (0 = no reading); ``.npy``: metres, or scene units with
     ``units="scene"``. Metric depth is divided by the object's longest side ``size`` in metres;
-    without it the size is estimated from the object's back-projected pixels (focal length
-    ``fx`` in pixels, default a Kinect's scaled to the image width) — a lower bound, since only
-    the visible side is measured.
+    without it the size is estimated from the object's measured pixels back-projected with the
+    intrinsics ``fx``, ``fy``, ``cx``, ``cy`` (pixels; default a Kinect's focal length scaled to
+    the image width, square pixels, the image centre) — a lower bound, since only the visible
+    side is measured. Unmeasured pixels inside the object are filled (``fill``, see
+    ``fill_sparse``), and the returned mask is the filled object's.
     """
+    check_options(size, fx, fy, cx, cy)
+    if units not in (None, "metres", "scene"):
+        raise QueryError(f"units must be 'metres' or 'scene', got {units!r}")
+    if fill not in FILL_MODES:
+        raise QueryError(f"fill must be one of {FILL_MODES}, got {fill!r}")
     path = Path(path)
-    if not path.exists():
-        raise QueryError(f"{path}: no such file")
     suffix = path.suffix.lower()
-    if suffix == ".png":
-        from PIL import Image, UnidentifiedImageError
-        try:
-            with Image.open(path) as im:
-                if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
-                    raise QueryError(f"{path}: a depth PNG must be 16-bit greyscale in millimetres "
-                                     f"(mode I;16), got mode {im.mode}")
-                depth = np.asarray(im, dtype=np.float32) / 1000.0
-        except (UnidentifiedImageError, OSError) as exc:
-            raise QueryError(f"{path}: not a readable PNG ({exc})") from None
-        units = units or "metres"
-    elif suffix == ".npy":
-        try:
-            depth = np.load(path, allow_pickle=False).astype(np.float32)
-        except (ValueError, OSError) as exc:
-            raise QueryError(f"{path}: not a readable .npy array ({exc})") from None
-        units = units or "metres"
-    else:
+    if suffix not in (".png", ".npy"):
         raise QueryError(f"{path}: unsupported depth format {suffix!r}; use a 16-bit .png "
                          f"(millimetres) or a .npy (metres)")
-    if depth.ndim != 2:
-        raise QueryError(f"{path}: depth must be one 2-D image, got shape {depth.shape}")
+    _checked_file(path, "file")
+    if suffix == ".png":
+        depth = _read_png(path, "PNG")
+    else:
+        with open(path, "rb") as f:
+            depth = read_npy(f, str(path)).astype(np.float32)
+    units = units or "metres"
     mask = None
     if mask_path is not None:
         mask = _read_mask(Path(mask_path), depth.shape)
     if units == "scene":
         return depth, mask
-    obj = segment(depth, mask)
-    scale = size or estimate_size(obj, fx)
-    return obj / scale, mask
+    measured = segment(depth, mask, fill="none")
+    obj = measured if fill == "none" else fill_sparse(depth, measured > 0, mask)[0]
+    scale = size if size is not None else estimate_size(measured, fx, fy, cx, cy)
+    if fx is not None and fy is not None:
+        obj = square_pixels(obj, fx, fy)
+    return obj / scale, obj > 0
 
 
 def _read_mask(path: Path, shape) -> np.ndarray:
-    if not path.exists():
-        raise QueryError(f"{path}: no such mask file")
-    try:
-        if path.suffix.lower() == ".npy":
-            m = np.load(path, allow_pickle=False)
-        else:
-            from PIL import Image
-            with Image.open(path) as im:
-                m = np.asarray(im.convert("L"))
-    except Exception as exc:  # PIL raises many kinds
-        raise QueryError(f"{path}: not a readable mask ({exc})") from None
+    _checked_file(path, "mask file")
+    if path.suffix.lower() == ".npy":
+        with open(path, "rb") as f:
+            m = read_npy(f, f"{path}", MASK_KINDS)
+    else:
+        m = _read_png(path, "mask", mode="L")
     if m.shape != tuple(shape):
         raise QueryError(f"{path}: mask shape {m.shape} differs from the depth image's {shape}")
     if not (m > 0).any():
@@ -197,13 +416,19 @@ def _read_mask(path: Path, shape) -> np.ndarray:
     return m > 0
 
 
-def estimate_size(depth_m: np.ndarray, fx: float | None = None) -> float:
-    """Longest side (metres) of the box around the object's back-projected pixels."""
+def estimate_size(depth_m: np.ndarray, fx: float | None = None, fy: float | None = None,
+                  cx: float | None = None, cy: float | None = None) -> float:
+    """Longest side (metres) of the box around the object's back-projected pixels (pixel
+    centres at integer coordinates, as OpenCV and KITTI count them)."""
+    check_options(fx=fx, fy=fy, cx=cx, cy=cy)
     h, w = depth_m.shape
     fx = fx or KINECT_FX_640 * w / 640.0
+    fy = fy or fx
+    cx = (w - 1) / 2 if cx is None else cx
+    cy = (h - 1) / 2 if cy is None else cy
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u]
-    x, y = (u + 0.5 - w / 2) * z / fx, (v + 0.5 - h / 2) * z / fx
+    x, y = (u - cx) * z / fx, (v - cy) * z / fy
     pts = np.stack([x, y, z], axis=1)
     lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
     size = float((hi - lo).max())

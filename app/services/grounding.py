@@ -69,18 +69,11 @@ def object_depth(store: Store, version: str, object_id: str, view: int = 0) -> n
 def read_depth_upload(name: str, data: bytes) -> np.ndarray:
     """A depth image from an uploaded .npy (H, W) float array: background 0, finite, >= 0."""
     import io
+
+    from evaluation.ground import read_npy   # the query's own bounds: header checked first
     if not name.lower().endswith(".npy"):
         raise ValueError(f"{name}: upload a .npy file holding one (H, W) depth array")
-    try:
-        arr = np.load(io.BytesIO(data), allow_pickle=False)
-    except Exception as exc:  # numpy raises several types for bad bytes
-        raise ValueError(f"{name}: not a .npy array ({type(exc).__name__}: {exc})") from None
-    if arr.ndim == 3 and 1 in (arr.shape[0], arr.shape[-1]):
-        arr = arr.squeeze()
-    if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name}: expected a numeric (H, W) depth array, got {arr.dtype} "
-                         f"{arr.shape}")
-    arr = arr.astype(np.float32)
+    arr = read_npy(io.BytesIO(data), name).astype(np.float32)
     if not np.isfinite(arr).all() or (arr < 0).any():
         raise ValueError(f"{name}: depth must be finite and non-negative (background 0)")
     return arr

@@ -1,0 +1,342 @@
+"""The query's inputs, hostile and real, without a model: bounds checked before pixels are read
+(issue 26 point 10), and real frames (issue 27 point 4): intrinsics, masks, sparse LiDAR depth
+filled inside the object or refused. Tests on the shared KITTI and Kinect frames skip without
+../shared/real."""
+from __future__ import annotations
+
+import io
+import os
+import struct
+import time
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import REPO, SHARED, require_shared, run_cli
+from evaluation import ground
+from evaluation.ground import (MAX_SIDE, QueryError, check_options, estimate_size, fill_sparse,
+                               load_depth, read_npy, segment, square_pixels)
+
+REAL = SHARED / "real" / "depth"
+KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/real/README.md
+
+
+def _npy_header(path, shape, dtype="<f8") -> None:
+    """A .npy whose header declares ``shape`` and whose data is absent (a sparse file would do
+    the same for a reader that trusts the header)."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": dtype, "fortran_order": False,
+                                                 "shape": shape})
+
+
+def _png_header(path, width, height) -> None:
+    """A PNG whose IHDR declares width x height 16-bit grey, with one tiny IDAT."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+                     + chunk(b"IEND", b""))
+
+
+# --------------------------------------------------------------------- issue 26 point 10
+
+def test_26_10_a_10000_square_npy_is_refused_from_its_header(tmp_path):
+    """A 10000 x 10000 float64 .npy (800 MB; sparse here) is refused from its size and its
+    header, in milliseconds: the old code read it whole (3.3 GB with the float32 copy)."""
+    big = tmp_path / "big.npy"
+    _npy_header(big, (10000, 10000))
+    with open(big, "r+b") as f:
+        f.truncate(big.stat().st_size + 10000 * 10000 * 8)   # sparse: no disk used
+    t = time.perf_counter()
+    with pytest.raises(QueryError, match=r"big.npy: 763 MiB; the query reads files of at most 128 MiB"):
+        load_depth(big)
+    assert time.perf_counter() - t < 1.0
+    # A file within the byte cap whose header declares the same shape: refused by the header.
+    _npy_header(tmp_path / "header.npy", (10000, 10000))
+    t = time.perf_counter()
+    with pytest.raises(QueryError, match=rf"image of 10000 x 10000 pixels; the query takes 1 to {MAX_SIDE}"):
+        load_depth(tmp_path / "header.npy")
+    assert time.perf_counter() - t < 1.0
+    _npy_header(tmp_path / "long.npy", (2, MAX_SIDE + 1), "<f4")
+    with pytest.raises(QueryError, match=f"image of {MAX_SIDE + 1} x 2 pixels"):
+        load_depth(tmp_path / "long.npy")
+
+
+def test_26_10_a_10000_square_png_is_refused_from_its_header(tmp_path):
+    _png_header(tmp_path / "big.png", 10000, 10000)
+    t = time.perf_counter()
+    with pytest.raises(QueryError, match="image of 10000 x 10000 pixels"):
+        load_depth(tmp_path / "big.png")
+    with pytest.raises(QueryError, match="image of 10000 x 10000 pixels"):
+        load_depth(_small_npy(tmp_path), tmp_path / "big.png")   # as a mask
+    assert time.perf_counter() - t < 1.0
+
+
+def _small_npy(tmp_path, value=2.0):
+    p = tmp_path / "small.npy"
+    a = np.zeros((32, 32), np.float32)
+    a[8:24, 8:24] = value
+    np.save(p, a)
+    return p
+
+
+@pytest.mark.parametrize("array, dtype", [
+    (np.ones((8, 8), np.complex64), "complex64"),
+    (np.ones((8, 8), np.complex128), "complex128"),
+    (np.array([["a"] * 8] * 8), "<U1"),
+    (np.zeros((8, 8), [("z", "<f4"), ("w", "<f4")]), "[('z', '<f4'), ('w', '<f4')]"),
+    (np.ones((8, 8), bool), "bool"),
+])
+def test_26_10_non_real_npy_is_refused(tmp_path, array, dtype):
+    """Complex depth lost its imaginary part silently; strings, records and booleans are not
+    depth. Refused from the header, by dtype."""
+    np.save(tmp_path / "d.npy", array)
+    with pytest.raises(QueryError, match=f"expected real numbers, got dtype {dtype}".replace("[", r"\[")
+                       .replace("(", r"\(").replace(")", r"\)")):
+        load_depth(tmp_path / "d.npy")
+
+
+def test_26_10_object_npy_is_never_unpickled(tmp_path):
+    np.save(tmp_path / "o.npy", np.array([[object()] * 4] * 4, dtype=object), allow_pickle=True)
+    with pytest.raises(QueryError, match="expected real numbers, got dtype object"):
+        load_depth(tmp_path / "o.npy")
+    with pytest.raises(QueryError, match="expected real numbers, got dtype object"):
+        load_depth(_small_npy(tmp_path), tmp_path / "o.npy")
+
+
+def test_26_10_truncated_npy_is_named(tmp_path):
+    _npy_header(tmp_path / "t.npy", (64, 64), "<f4")
+    with open(tmp_path / "t.npy", "ab") as f:
+        f.write(b"\0" * 100)
+    with pytest.raises(QueryError, match=r"declares \(64, 64\) float32 \(16384 bytes of data\), the file "
+                                         r"holds 100"):
+        load_depth(tmp_path / "t.npy")
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("size", 0.0, "--size: must be a finite number > 0 (metres), got 0.0"),
+    ("size", -1.0, "--size: must be a finite number > 0 (metres), got -1.0"),
+    ("size", float("nan"), "--size: must be a finite number > 0 (metres), got nan"),
+    ("size", float("inf"), "--size: must be a finite number > 0 (metres), got inf"),
+    ("fx", float("nan"), "--fx: must be a finite number > 0 (pixels), got nan"),
+    ("fx", 0.0, "--fx: must be a finite number > 0 (pixels), got 0.0"),
+    ("fx", -500.0, "--fx: must be a finite number > 0 (pixels), got -500.0"),
+    ("cx", float("inf"), "--cx: must be a finite number (pixels), got inf"),
+    ("cy", float("nan"), "--cy: must be a finite number (pixels), got nan"),
+    ("fy", 600.0, "--fy: give --fx as well"),
+])
+def test_26_10_numeric_options_are_checked_by_name(tmp_path, option, value, message):
+    """--size 0 was ignored (the size was estimated), --size -1 ended in "no object pixels",
+    --fx nan in "cannot estimate the object's size from a single pixel"."""
+    with pytest.raises(QueryError) as err:
+        load_depth(_small_npy(tmp_path), **{option: value})
+    assert message in str(err.value)
+
+
+def test_26_10_far_from_square_pixels_are_refused(tmp_path):
+    with pytest.raises(QueryError, match=r"--fy / --fx = 3: pixels further from square than 1:2"):
+        check_options(fx=500.0, fy=1500.0)
+
+
+def test_26_10_cli_names_the_option_before_reading_any_file(store, tmp_path):
+    for args, message in ((["--size", "0"], "--size: must be a finite number > 0"),
+                          (["--fx", "nan"], "--fx: must be a finite number > 0"),
+                          (["--size", "-1"], "--size: must be a finite number > 0")):
+        proc = run_cli("evaluation", "query", "--class", "couch", "--text", "x",
+                       str(tmp_path / "absent.npy"), *args, store=store)
+        assert proc.returncode == 1 and message in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_26_10_special_files_are_refused_unread(tmp_path):
+    os.mkfifo(tmp_path / "fifo.npy")
+    os.symlink("/dev/zero", tmp_path / "zero.png")
+    t = time.perf_counter()
+    for name in ("fifo.npy", "zero.png"):
+        with pytest.raises(QueryError, match=f"{name}: not a regular file"):
+            load_depth(tmp_path / name)
+    with pytest.raises(QueryError, match="fifo.npy: not a regular file"):
+        load_depth(_small_npy(tmp_path), tmp_path / "fifo.npy")
+    assert time.perf_counter() - t < 1.0
+
+
+def test_26_10_in_memory_arrays_get_the_same_checks():
+    """The Python API (Grounder.rank segments every image with ``segment``)."""
+    with pytest.raises(QueryError, match="image 0: expected real numbers, got dtype complex128"):
+        segment(np.ones((8, 8), complex), None)
+    with pytest.raises(QueryError, match="image 2: expected real numbers, got dtype object"):
+        segment(np.array([[None]]), None, 2)
+    with pytest.raises(QueryError, match=f"image 0: image of {MAX_SIDE + 1} x 1 pixels"):
+        segment(np.ones((1, MAX_SIDE + 1), np.float32), None)
+    with pytest.raises(QueryError, match="image 1: mask: expected real numbers, got dtype complex"):
+        segment(np.ones((8, 8)), np.ones((8, 8), complex), 1)
+    with pytest.raises(QueryError, match="fill must be one of"):
+        segment(np.ones((8, 8)), None, fill="magic")
+
+
+def test_26_10_app_uploads_are_read_through_the_query_checks():
+    from app.services.grounding import read_depth_upload
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10000, 10000)})
+    with pytest.raises(ValueError, match="image of 10000 x 10000 pixels"):
+        read_depth_upload("big.npy", header.getvalue())
+    buf = io.BytesIO()
+    np.save(buf, np.ones((8, 8), np.complex64))
+    with pytest.raises(ValueError, match="expected real numbers, got dtype complex64"):
+        read_depth_upload("c.npy", buf.getvalue())
+    buf = io.BytesIO()
+    np.save(buf, np.ones((1, 8, 6), np.float16))
+    assert read_depth_upload("ok.npy", buf.getvalue()).shape == (8, 6)
+
+
+def test_26_10_read_npy_keeps_fortran_order():
+    a = np.asfortranarray(np.arange(12, dtype=np.float32).reshape(3, 4))
+    buf = io.BytesIO()
+    np.save(buf, a)
+    buf.seek(0)
+    np.testing.assert_array_equal(read_npy(buf, "f.npy"), a)
+
+
+# --------------------------------------------------------------------- issue 27 point 4
+
+def _slanted_box(h=120, w=200, z0=5.0):
+    """A dense object: a rectangle of depth rising left to right, background 0."""
+    d = np.zeros((h, w), np.float32)
+    d[20:100, 30:170] = z0 + np.linspace(0, 1, 140)[None, :]
+    return d
+
+
+def test_27_4_sparse_lidar_rows_are_filled_inside_the_object():
+    """Rows 8 px apart, every other column (a LiDAR scan): the filled object covers the dense
+    one and its depth is the nearest measurement's."""
+    dense = _slanted_box()
+    sparse = np.zeros_like(dense)
+    sparse[20::8, ::2] = dense[20::8, ::2]
+    filled, support = fill_sparse(sparse, sparse > 0)
+    truth = dense > 0
+    iou = (support & truth).sum() / (support | truth).sum()
+    assert iou > 0.9, iou
+    assert np.abs(filled[support & truth] - dense[support & truth]).max() < 0.02
+    assert (filled[~support] == 0).all()
+    # measured pixels are kept as they are
+    np.testing.assert_array_equal(filled[sparse > 0], sparse[sparse > 0])
+
+
+def test_27_4_enclosed_holes_are_filled_like_car_windows():
+    dense = _slanted_box()
+    sparse = np.zeros_like(dense)
+    sparse[20::6, ::2] = dense[20::6, ::2]
+    sparse[40:70, 60:120] = 0              # a window LiDAR passes through
+    _, support = fill_sparse(sparse, sparse > 0)
+    assert support[40:70, 60:120].all()
+
+
+def test_27_4_too_sparse_depth_is_refused_with_why():
+    d = np.zeros((100, 100), np.float32)
+    d[10:90:20, 10:90:20] = 5.0              # 16 points
+    with pytest.raises(QueryError, match="image 3: depth too sparse to fill: 16 measured pixels on the "
+                                         "object, at least 64 needed"):
+        segment(d, None, 3)
+    d = np.zeros((400, 400), np.float32)
+    d[0:400:60, 0:400:2] = 5.0              # rows 60 px apart
+    with pytest.raises(QueryError, match="depth too sparse to fill: measured pixels 60 px apart"):
+        segment(d, None)
+    assert (segment(d, None, fill="none") == d).all()   # fill='none' takes it as it is
+
+
+def test_27_4_dense_images_keep_their_shape_and_masks_fill_their_holes():
+    """A render's see-through hole is real (nothing changes without a mask); missing readings
+    inside a given mask are filled, and nothing outside it."""
+    d = _slanted_box()
+    d[50:60, 80:90] = 0
+    np.testing.assert_array_equal(segment(d, None), d)
+    rng = np.random.default_rng(0)
+    holes = d.copy()
+    holes[rng.random(d.shape) < 0.05] = 0          # a Kinect's 5 % missing pixels
+    mask = _slanted_box() > 0
+    out = segment(holes, mask)
+    assert (out[mask] > 0).all() and (out[~mask] == 0).all()
+    assert np.abs(out[mask] - _slanted_box()[mask]).max() < 0.05
+
+
+def test_27_4_intrinsics_set_the_size_estimate():
+    """A 1 m x 2 m plane at 4 m, fx 500 and fy 1000: the estimate is 2 m with the intrinsics
+    and 4 m with the default square pixels; cx/cy move the rays, not the size of a plane."""
+    fx, fy, z = 500.0, 1000.0, 4.0
+    h, w = 700, 300
+    d = np.zeros((h, w), np.float32)
+    cx, cy = 140.0, 330.0
+    u0, u1 = int(cx - 0.5 * fx / z), int(cx + 0.5 * fx / z)        # x in [-0.5, 0.5] m
+    v0, v1 = int(cy - 1.0 * fy / z), int(cy + 1.0 * fy / z)        # y in [-1, 1] m
+    d[v0:v1 + 1, u0:u1 + 1] = z
+    assert estimate_size(d, fx, fy, cx, cy) == pytest.approx(2.0, rel=0.03)
+    assert estimate_size(d, fx, None, cx, cy) == pytest.approx(4.0, rel=0.03)
+    sq = square_pixels(d, fx, fy)
+    assert sq.shape == (350, 300)
+    rows = np.flatnonzero((sq > 0).any(axis=1))
+    cols = np.flatnonzero((sq > 0).any(axis=0))
+    assert len(rows) == pytest.approx(2 * len(cols), rel=0.05)     # 2 m tall, 1 m wide
+
+
+def test_27_4_load_depth_takes_intrinsics_masks_and_sparse_depth(tmp_path):
+    """A LiDAR-like PNG in millimetres with a point mask: filled, sized with the intrinsics,
+    and the returned mask is the filled object's (so Grounder.rank does not cut it back)."""
+    dense = _slanted_box()
+    sparse = np.zeros_like(dense)
+    sparse[20::8, ::2] = dense[20::8, ::2]
+    Image.fromarray(np.round(sparse * 1000).astype(np.uint16)).save(tmp_path / "lidar.png")
+    Image.fromarray(((sparse > 0) * 255).astype(np.uint8)).save(tmp_path / "points.png")
+    out, mask = load_depth(tmp_path / "lidar.png", tmp_path / "points.png", fx=700.0, fy=700.0,
+                           cx=100.0, cy=60.0)
+    assert mask.sum() > 8 * (sparse > 0).sum() and (out[mask] > 0).all() and (out[~mask] == 0).all()
+    size = estimate_size(np.where(sparse > 0, sparse, 0), 700.0, 700.0, 100.0, 60.0)
+    assert np.median(out[mask]) == pytest.approx(np.median(dense[dense > 0]) / size, rel=0.05)
+    np.testing.assert_array_equal(segment(out, mask), out)   # rank's own segmentation keeps it
+    raw, raw_mask = load_depth(tmp_path / "lidar.png", tmp_path / "points.png", fill="none",
+                               fx=700.0)
+    assert raw_mask.sum() == (sparse > 0).sum()
+
+
+# --------------------------------------------------------------------- the shared real frames
+
+def test_27_4_shared_kitti_cars_fill_or_refuse():
+    """KITTI 000008 with its intrinsics: the whole near cars are filled to many times their
+    LiDAR points; car4 (33 m, 41 points) and car5 (20 m, 48 px across) are refused as too
+    sparse, with why."""
+    kitti = require_shared(REAL / "kitti_000008")
+    depth = kitti / "depth_lidar_mm.png"
+    for car in ("car1_z7.9m", "car3_z14.4m"):
+        out, mask = load_depth(depth, kitti / f"mask_{car}.png", **KITTI)
+        points = load_depth(depth, kitti / f"mask_{car}.png", fill="none", **KITTI)[1]
+        assert mask.sum() > 5 * points.sum() and (mask >= points).all()
+        assert np.isfinite(out).all() and (out[mask] > 0).all()
+        z = np.asarray(Image.open(depth), np.float32)[points] / 1000
+        assert float(car.split("_z")[1][:-1]) == pytest.approx(np.median(z), rel=0.25)
+    with pytest.raises(QueryError, match="41 measured pixels on the object, at least 64"):
+        load_depth(depth, kitti / "mask_car4_z33.2m.png", **KITTI)
+    with pytest.raises(QueryError, match="depth too sparse to fill"):
+        load_depth(depth, kitti / "mask_car5_z20.0m.png", **KITTI)
+
+
+def test_27_4_shared_kinect_sofa_masked_and_whole():
+    """The Kinect sofa: masked, every mask pixel gets a depth (its 5 % missing readings filled);
+    the whole room without a mask is dense and passes unchanged but for scale."""
+    sofa = require_shared(REAL / "kinect2_sofa")
+    out, mask = load_depth(sofa / "depth.png", sofa / "mask.png")
+    given = np.asarray(Image.open(sofa / "mask.png")) > 0
+    np.testing.assert_array_equal(mask, given)
+    assert (out[given] > 0).all() and (out[~given] == 0).all()
+    room, room_mask = load_depth(sofa / "depth.png", fill="none")
+    filled_room, _ = load_depth(sofa / "depth.png")
+    np.testing.assert_array_equal(room, filled_room)
+    assert room_mask.mean() == pytest.approx(0.95, abs=0.02)
+
+
+def test_27_4_ground_module_bounds_are_documented():
+    """The README's query paragraph states the bounds the code enforces."""
+    text = (REPO / "README.md").read_text()
+    assert f"{MAX_SIDE} × {MAX_SIDE}" in text and f"{ground.MAX_FILE_BYTES // 2**20} MiB" in text
