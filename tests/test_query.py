@@ -198,3 +198,32 @@ def test_api_refuses_bad_arrays(crafted_store):
         g.rank("round", [np.ones((8, 8))] * 2, masks=[None])
     with pytest.raises(QueryError, match="the phrase is empty"):
         g.rank("  ", [np.ones((8, 8))])
+
+
+def test_26_10_rank_refuses_non_real_huge_and_too_many_images(crafted_store):
+    """Grounder.rank (the API and the app's Ground page) checks arrays as the CLI checks files."""
+    from evaluation.ground import MAX_IMAGES, MAX_SIDE
+    g = Grounder.load(crafted_store, "latest", "couch")
+    with pytest.raises(QueryError, match="image 1: expected real numbers, got dtype complex128"):
+        g.rank("round", [np.ones((8, 8)), np.ones((8, 8), complex)])
+    with pytest.raises(QueryError, match=f"image 0: image of 1 x {MAX_SIDE + 1} pixels"):
+        g.rank("round", [np.ones((MAX_SIDE + 1, 1), np.float32)])
+    with pytest.raises(QueryError, match=f"{MAX_IMAGES + 1} depth images; a query ranks at most"):
+        g.rank("round", [np.ones((8, 8))] * (MAX_IMAGES + 1))
+
+
+def test_27_4_cli_ranks_a_sparse_lidar_frame_with_intrinsics(crafted_store, images, tmp_path):
+    """The round object seen as LiDAR (every 4th row, every other column, metres) with the
+    intrinsics options: filled and ranked first for 'round'; a bad option is named."""
+    round_img = np.load(images / "round.npy")
+    lidar = np.zeros_like(round_img)
+    lidar[::4, ::2] = round_img[::4, ::2] * 1.5          # an object 1.5 m long
+    np.save(tmp_path / "lidar.npy", lidar)
+    args = ["evaluation", "query", "--run", RUN[:6], "--class", "couch", "--text", "the round couch",
+            str(images / "square.npy"), str(tmp_path / "lidar.npy"), "--json"]
+    proc = run_cli(*args, "--size", "1.5", "--fx", "300", "--fy", "300", "--cx", "64", "--cy", "64",
+                   store=crafted_store)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["best"] == 1
+    proc = run_cli(*args, "--size", "1.5", "--cy", "nan", store=crafted_store)
+    assert proc.returncode == 1 and "--cy: must be a finite number" in proc.stderr
