@@ -3,7 +3,9 @@
 Annotators sign in with a worker id, as on a crowd platform: no password, because the id is what
 the platform vouches for. Curators change what every later snapshot contains, so they sign in
 with a password that the store keeps only as a salted ``hashlib.scrypt`` hash together with its
-parameters (so stronger parameters can be adopted later without breaking old hashes). A failed
+parameters (so stronger parameters can be adopted later without breaking old hashes), in
+``STORE/secrets/credentials.sqlite`` (``dataset.core.credentials``), a file no SQL console opens or
+may read; store.duckdb says only who is a curator. A failed
 curator sign-in says the same thing whether the name or the password was wrong, and costs the
 same scrypt either way, so neither the text nor the timing tells which.
 
