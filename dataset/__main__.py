@@ -49,6 +49,8 @@ def _snapshot(args) -> int:
         print(f"created snapshot {m['version']} (parent {m['parent']}): "
               f"{m['counts']['objects_by_class']}, {m['counts']['responses']} responses, "
               f"{m['blobs']['count']} blobs")
+        if m["excluded"]:
+            print(snapshot.excluded_summary(m["excluded"]))
     elif args.action == "show":
         print(json.dumps(snapshot.load(args.version, store).manifest, indent=2))
     elif args.action == "diff":

@@ -147,7 +147,8 @@ def run_checks(vertices: np.ndarray, faces: np.ndarray,
 
 
 def _extents(points: np.ndarray) -> np.ndarray | None:
-    return points.max(axis=0) - points.min(axis=0) if len(points) else None
+    with np.errstate(over="ignore"):  # +-1.7e308 overflows to inf: reported, not warned
+        return points.max(axis=0) - points.min(axis=0) if len(points) else None
 
 
 def _zero_extent(extents: np.ndarray | None, c: CurationConfig) -> CheckResult:
@@ -247,7 +248,8 @@ def shape_features(vertices: np.ndarray) -> dict:
     if extents is None:
         return {"aspect_ratios": (float("nan"), float("nan")), "scale": float("nan")}
     e = np.sort(extents)[::-1]
-    ratios = (float(e[1] / e[0]), float(e[2] / e[0])) if e[0] > 0 else (float("nan"),) * 2
+    with np.errstate(invalid="ignore", over="ignore"):
+        ratios = (float(e[1] / e[0]), float(e[2] / e[0])) if e[0] > 0 else (float("nan"),) * 2
     return {"aspect_ratios": ratios, "scale": float(np.linalg.norm(extents))}
 
 

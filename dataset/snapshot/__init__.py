@@ -32,6 +32,7 @@ from annotation.binarize import TIE_RULES, binarize
 from dataset.core.catalog import (MANIFEST, SnapshotError, check_new_version_name, check_version_name,
                              list_versions, read_manifest, version_folders)
 from dataset.core.schema import attribute_order
+from dataset.core.text import terminal_safe
 from dataset.curation.splits import assign_missing
 from dataset.core.store import ChecksumError, Store, pid_alive, sha256_bytes, sha256_file
 
@@ -109,6 +110,7 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
 
     assign_missing(store, seed=seed)  # every frozen object needs a split
     tables = _read_tables(store, class_name)
+    excluded = exclude_without_derived(tables)
     if tables["objects"].empty:
         raise SnapshotError("no accepted objects to snapshot (curate or import some first)")
     stats_input = tables["ratings"].merge(tables["objects"][["object_id", "class"]], on="object_id")
@@ -154,6 +156,7 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
                 "responses": int(len(tables["sentences"])),
                 "ratings": int(len(tables["ratings"])),
             },
+            "excluded": excluded,
             "files": files,
             "blobs": {"count": len(blobs),
                       "sha256_of_list": sha256_bytes("\n".join(blobs).encode())},
@@ -204,6 +207,62 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def exclude_without_derived(tables: dict[str, pd.DataFrame]) -> list[dict]:
+    """Leave out accepted objects whose mesh lacks the derived data its class has; say why.
+
+    Policy: within a class, every voxel resolution and render kind that some object of the
+    class has is required of every object of the class with a mesh; a voxel grid with no
+    occupied voxel counts as missing. An object without one (its mesh failed to voxelize or
+    render, or the job has not reached it) is left out of every table and listed in the
+    manifest's ``excluded`` with the reason, rather than frozen with no or empty voxels where
+    training would fail later. Objects without a mesh (annotations only) are kept: there is
+    nothing to derive from them. Before any voxelize/render job a snapshot requires nothing.
+    """
+    objs = tables["objects"]
+    meshed = objs[objs["mesh_checksum"].notna()]
+    vox, ren = tables["voxels"], tables["renders"]
+    cls_of = dict(zip(objs["object_id"], objs["class"]))
+    need: dict[str, set] = {}
+    for oid, res in zip(vox["object_id"], vox["resolution"]):
+        need.setdefault(cls_of[oid], set()).add(("voxels", int(res)))
+    for oid, kind in zip(ren["object_id"], ren["kind"]):
+        need.setdefault(cls_of[oid], set()).add(("renders", kind))
+    have_vox = {(o, int(r)): int(n) for o, r, n in zip(vox["object_id"], vox["resolution"],
+                                                      vox["occupied"])}
+    have_ren = set(zip(ren["object_id"], ren["kind"]))
+    excluded = []
+    for oid, cls in zip(meshed["object_id"], meshed["class"]):
+        reasons = []
+        for table, key in sorted(need.get(cls, ()), key=str):
+            if table == "voxels" and (oid, key) not in have_vox:
+                reasons.append(f"no {key}³ voxel grid for its current mesh (other {cls}s have "
+                               f"one; `python -m dataset voxelize --resolution {key}` makes it)")
+            elif table == "voxels" and have_vox[(oid, key)] == 0:
+                reasons.append(f"its {key}³ voxel grid is empty (0 occupied voxels)")
+            elif table == "renders" and (oid, key) not in have_ren:
+                reasons.append(f"no {key} renders for its current mesh (other {cls}s have them)")
+        if reasons:
+            excluded.append({"object_id": oid, "class": cls, "reason": "; ".join(reasons)})
+    gone = {e["object_id"] for e in excluded}
+    if gone:
+        for name, df in tables.items():
+            col = "object_id" if "object_id" in df.columns else "target_object"
+            if col in df.columns:
+                tables[name] = df[~df[col].isin(gone)].reset_index(drop=True)
+    return excluded
+
+
+def excluded_summary(excluded: list[dict], limit: int = 20) -> str:
+    """The lines `snapshot create` prints for objects left out (ids shown terminal-safe)."""
+    lines = [f"left out {len(excluded)} accepted objects without valid derived data "
+             f"(listed in the manifest's 'excluded'):"]
+    lines += [f"  {terminal_safe(e['object_id'])} ({e['class']}): {e['reason']}"
+              for e in excluded[:limit]]
+    if len(excluded) > limit:
+        lines.append(f"  … and {len(excluded) - limit} more")
+    return "\n".join(lines)
 
 
 def _read_tables(store: Store, class_name: str | None) -> dict[str, pd.DataFrame]:

@@ -27,7 +27,7 @@ from dataset.core.executor import LocalExecutor
 from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
 from dataset.geometry.normalize import normalize
 from dataset.core.codec import mesh_checksum, pack_mesh
-from dataset.sources.mesh_io import DEFAULT_MAX_BYTES, discover, load_mesh
+from dataset.sources.mesh_io import DEFAULT_MAX_BYTES, MeshLoadError, discover, load_mesh
 from dataset.core.safefile import FileRefused, sha256_checked
 from dataset.core.store import Store, atomic_write_bytes
 
@@ -81,7 +81,12 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray,
     checks = run_checks(vertices, faces, curation)
     features = shape_features(vertices)
     canonical = np.asarray(vertices, dtype=np.float64) @ np.asarray(rotation).T
-    normalized, transform = normalize(canonical)
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            normalized, transform = normalize(canonical)
+    except ValueError as exc:  # coincident points, e.g. a cube shrunk below float64's range
+        raise NormalizeError(f"cannot be normalized into the unit cube: {exc}") from None
+    check_normalized(canonical, normalized)
     faces = np.asarray(faces, dtype=np.int64)
     return {
         "checksum": mesh_checksum(normalized, faces),
@@ -93,9 +98,35 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray,
     }
 
 
+class NormalizeError(ValueError):
+    """The mesh is fine as given but cannot be brought into the unit cube in float64."""
+
+
+def check_normalized(source: np.ndarray, normalized: np.ndarray) -> None:
+    """Refuse a normalization that float64 cannot represent, before anything is stored.
+
+    The input checks pass a cube 5e-324 wide (1 / extent overflows: every vertex becomes NaN)
+    and a box from -1.7e308 to 1.7e308 (the extent overflows to inf: every vertex becomes 0).
+    The stored mesh must be finite with a longest side of 1, as voxels and renders assume.
+    """
+    with np.errstate(over="ignore"):
+        extent = " x ".join(f"{e:.4g}" for e in source.max(axis=0) - source.min(axis=0))
+    if not np.isfinite(normalized).all():
+        raise NormalizeError(f"normalizing into the unit cube gives NaN or infinite coordinates "
+                             f"(bounding box {extent}: too small for float64 to scale up)")
+    longest = float((normalized.max(axis=0) - normalized.min(axis=0)).max())
+    if not abs(longest - 1.0) <= 1e-6:
+        raise NormalizeError(f"normalizing into the unit cube gives a longest side of "
+                             f"{longest:.4g}, not 1 (bounding box {extent}: too large or too "
+                             f"small for float64)")
+
+
 def _ingest_one(task: IngestTask) -> dict:
     mesh = load_mesh(Path(task.path), Path(task.root), max_bytes=task.max_bytes)
-    return prepare_mesh(mesh.vertices, mesh.faces, np.array(task.rotation), task.curation)
+    try:
+        return prepare_mesh(mesh.vertices, mesh.faces, np.array(task.rotation), task.curation)
+    except NormalizeError as exc:
+        raise MeshLoadError(task.path, str(exc)) from None
 
 
 def _status_for(checks: list[dict]) -> tuple[str, str]:
