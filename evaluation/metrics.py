@@ -3,7 +3,9 @@
 * Shapes: explained variance of a subspace and voxel IoU (the only IoU in the project). Both
   work with any fitted transformer with ``transform`` / ``inverse_transform`` (VBPCA, or
   scikit-learn's PCA as a baseline), so subspaces are compared by what they reconstruct.
-* Retrieval: top-k accuracy among candidates, with Wilson 95% intervals (scipy's).
+* Retrieval: top-k accuracy among candidates, with Wilson 95% intervals (scipy's), or, where
+  trials share objects (the real probe: every pair of a few real objects), a cluster bootstrap
+  over objects, since Wilson's interval assumes independent trials.
 * Attributes: weighted and positive-class F1 (scikit-learn's).
 
 Nothing here imports from ``training``: evaluation scores what training produced.
@@ -103,10 +105,51 @@ def topk_hits(scores, target_index, k: int, ties: str = "against",
     raise ValueError(f"ties must be 'against', 'random' or 'for', got {ties!r}")
 
 
-def accuracy_with_ci(hits) -> dict:
-    """Mean of boolean hits with its Wilson 95% interval and n."""
+def cluster_bootstrap(hits, clusters, n_boot: int = 2000, confidence: float = 0.95,
+                      seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of the mean of ``hits`` when trials share objects.
+
+    ``clusters`` is (T,) or (T, C): the object(s) each trial depends on (its target, or all
+    its candidates). Objects are resampled with replacement; a trial counts as often as the
+    product of its objects' multiplicities (the multiway "pigeonhole" bootstrap, Owen 2007), so
+    a trial whose object was drawn twice counts twice and one whose object was not drawn does
+    not count. With one object per trial and every object in one trial this is the ordinary
+    bootstrap; with many trials per object the interval widens to what the number of objects,
+    not of trials, supports. Deterministic for a ``seed``; (NaN, NaN) without trials.
+    """
+    h = np.asarray(hits, dtype=np.float64).ravel()
+    c = np.asarray(clusters)
+    c = c.reshape(len(c), -1 if len(c) else 1) if c.ndim else c.reshape(1, 1)
+    if len(c) != len(h):
+        raise ValueError(f"{len(c)} cluster rows for {len(h)} trials")
+    if h.size == 0:
+        return float("nan"), float("nan")
+    _, codes = np.unique(c.ravel(), return_inverse=True)
+    codes = codes.reshape(c.shape)
+    n_obj = int(codes.max()) + 1
+    rng = np.random.default_rng(seed)
+    stats = []
+    for start in range(0, n_boot, 100):   # batches bound memory at 100 x T trial weights
+        b = min(100, n_boot - start)
+        counts = rng.multinomial(n_obj, np.full(n_obj, 1.0 / n_obj), size=b).astype(np.float64)
+        w = np.prod(counts[:, codes], axis=2)            # (b, T)
+        total = w.sum(axis=1)
+        ok = total > 0
+        stats.append((w[ok] @ h) / total[ok])
+    stats = np.concatenate(stats)
+    alpha = (1.0 - confidence) / 2
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(low), float(high)
+
+
+def accuracy_with_ci(hits, clusters=None, seed: int = 0) -> dict:
+    """Mean of boolean hits with its 95% interval and n: Wilson's, or with ``clusters`` (the
+    objects each trial depends on) the cluster bootstrap over objects."""
     h = np.asarray(hits, dtype=bool)
-    low, high = wilson_interval(int(h.sum()), h.size)
+    if clusters is None:
+        low, high = wilson_interval(int(h.sum()), h.size)
+    else:
+        low, high = cluster_bootstrap(h, clusters, seed=seed)
     return {"value": float(h.mean()) if h.size else float("nan"), "ci_low": low,
             "ci_high": high, "n": int(h.size)}
 

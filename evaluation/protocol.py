@@ -5,6 +5,11 @@ on which other descriptions exist or on row order: adding a sentence to a snapsh
 other trial as it was, and the app's human-baseline trials and the models' trials on the same
 description are the same three objects. Distractors are distinct objects of the target's class
 other than the target; candidates are shuffled so the target's position carries no signal.
+
+The real probe (``real_probe_trials``) asks the same question of a few real objects: every
+description of a real object against every pair of other real objects of its class (capped),
+so each real object is a target and a distractor many times. Its trials are not independent,
+and its intervals come from a bootstrap over objects (``metrics.cluster_bootstrap``).
 """
 from __future__ import annotations
 
@@ -51,6 +56,48 @@ def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
         out_candidates.append(candidates)
         out_index.append(int(np.flatnonzero(order == n_candidates - 1)[0]))
     out = descriptions.reset_index(drop=True).copy()
+    out["candidates"] = out_candidates
+    out["target_index"] = np.array(out_index, dtype=np.int64)
+    return out
+
+
+def real_probe_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
+                      max_pairs: int = 100, n_candidates: int = N_CANDIDATES) -> pd.DataFrame:
+    """Every description against every set of ``n_candidates - 1`` other pool objects of its
+    class: all of them when there are at most ``max_pairs``, else ``max_pairs`` drawn without
+    replacement by a generator seeded by (seed, response id). ``pool`` holds only the probe's
+    objects (the real ones); descriptions of objects outside it are dropped, as are classes with
+    fewer than ``n_candidates`` pool objects. Columns as ``sample_trials``'s; candidates are
+    shuffled per trial by (seed, response id, distractors)."""
+    from itertools import combinations
+    need = {"response_id", "object_id", "class"}
+    for name, frame, cols in (("descriptions", descriptions, need),
+                              ("pool", pool, {"object_id", "class"})):
+        missing = cols - set(frame.columns)
+        if missing:
+            raise ValueError(f"{name} lacks columns {sorted(missing)}")
+    if max_pairs < 1:
+        raise ValueError(f"max_pairs must be >= 1, got {max_pairs}")
+    by_class = {c: sorted(set(g["object_id"])) for c, g in pool.groupby("class")}
+    rows, out_candidates, out_index = [], [], []
+    desc = descriptions.reset_index(drop=True)
+    for i, (rid, oid, cls) in enumerate(desc[["response_id", "object_id", "class"]].itertuples(
+            index=False, name=None)):
+        objects = by_class.get(cls, [])
+        if oid not in objects or len(objects) < n_candidates:
+            continue
+        others = [o for o in objects if o != oid]
+        sets = list(combinations(others, n_candidates - 1))
+        if len(sets) > max_pairs:
+            pick = keyed_rng(seed, f"probe|{rid}").choice(len(sets), size=max_pairs, replace=False)
+            sets = [sets[j] for j in sorted(pick)]
+        for distractors in sets:
+            order = keyed_rng(seed, f"probe|{rid}|{'|'.join(distractors)}").permutation(n_candidates)
+            chosen = list(distractors) + [oid]
+            rows.append(i)
+            out_candidates.append([str(chosen[j]) for j in order])
+            out_index.append(int(np.flatnonzero(order == n_candidates - 1)[0]))
+    out = desc.iloc[rows].reset_index(drop=True).copy()
     out["candidates"] = out_candidates
     out["target_index"] = np.array(out_index, dtype=np.int64)
     return out

@@ -111,3 +111,52 @@ def test_distinct_labels_marks_trials_a_label_scorer_cannot_tie():
     assert distinct_labels(labels, rows, target).tolist() == [True, False, True]
     rows2 = np.array([[4, 4, 0]])  # two rows with the same NaN pattern tie
     assert distinct_labels(labels, rows2, np.array([1])).tolist() == [False]
+
+
+# ----------------------------------------------------------------- cluster bootstrap (27.2)
+
+def test_27_2_cluster_bootstrap_with_one_object_per_trial_is_the_ordinary_interval():
+    """Known answer: independent trials (each its own object), p = 0.6, n = 400: the interval
+    is the binomial one, half-width 1.96 * sqrt(p (1 - p) / n) = 0.048, as Wilson's."""
+    from evaluation.metrics import cluster_bootstrap, wilson_interval
+    hits = np.arange(400) % 5 < 3
+    low, high = cluster_bootstrap(hits, np.arange(400), n_boot=4000, seed=1)
+    half = 1.96 * np.sqrt(0.6 * 0.4 / 400)
+    assert (high - low) / 2 == pytest.approx(half, rel=0.1)
+    w = wilson_interval(240, 400)
+    assert low == pytest.approx(w[0], abs=0.01) and high == pytest.approx(w[1], abs=0.01)
+
+
+def test_27_2_cluster_bootstrap_counts_objects_not_trials():
+    """Known answer: 20 objects, 50 trials each, every trial of an object hit or missed alike
+    (10 objects of each): the data hold 20 independent outcomes, so the half-width is
+    1.96 * sqrt(0.25 / 20) = 0.219, seven times Wilson's over the 1,000 trials (0.031)."""
+    from evaluation.metrics import accuracy_with_ci, cluster_bootstrap
+    objects = np.repeat(np.arange(20), 50)
+    hits = objects % 2 == 0
+    low, high = cluster_bootstrap(hits, objects, n_boot=4000, seed=2)
+    assert (high - low) / 2 == pytest.approx(1.96 * np.sqrt(0.25 / 20), rel=0.15)
+    wilson = accuracy_with_ci(hits)
+    assert (wilson["ci_high"] - wilson["ci_low"]) / 2 < 0.035
+    boot = accuracy_with_ci(hits, clusters=objects, seed=2)
+    assert boot["value"] == 0.5 and boot["n"] == 1000 and boot["ci_low"] == low
+
+
+def test_27_2_cluster_bootstrap_with_all_candidates():
+    """Trials depending on three objects each (multiway weights): deterministic per seed,
+    the estimate inside, all hits give (1, 1), no trials give NaN, and shapes are checked."""
+    from evaluation.metrics import cluster_bootstrap
+    rng = np.random.default_rng(0)
+    cands = np.array([rng.choice(12, 3, replace=False) for _ in range(600)])
+    hits = rng.random(600) < 0.7
+    a = cluster_bootstrap(hits, cands, seed=5)
+    assert a == cluster_bootstrap(hits, cands, seed=5) and a != cluster_bootstrap(hits, cands, seed=6)
+    assert a[0] < hits.mean() < a[1]
+    # 12 objects, not 600 trials: wider than the independent-trials interval
+    assert a[1] - a[0] > 2 * 1.96 * np.sqrt(0.21 / 600)
+    assert cluster_bootstrap(np.ones(30, bool), cands[:30]) == (1.0, 1.0)
+    assert all(np.isnan(cluster_bootstrap([], np.zeros((0, 3)))))
+    with pytest.raises(ValueError, match="5 cluster rows for 6 trials"):
+        cluster_bootstrap(np.ones(6), np.zeros((5, 3)))
+    ids = np.array([[f"obj{i:02d}" for i in row] for row in cands])   # ids as strings, same order
+    assert cluster_bootstrap(hits, ids, seed=5) == a

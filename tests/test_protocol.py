@@ -55,3 +55,28 @@ def test_random_scorer_gets_a_third_top1():
     rng = np.random.default_rng(0)
     picks = rng.integers(0, 3, len(trials))
     assert abs(np.mean(picks == trials["target_index"].to_numpy()) - 1 / 3) < 0.02
+
+
+def test_27_2_real_probe_trials_are_every_pair_of_other_real_objects():
+    from itertools import combinations
+
+    from evaluation.protocol import real_probe_trials
+    pool = pd.DataFrame({"object_id": [f"r{i}" for i in range(5)], "class": "car"})
+    desc = pd.DataFrame([{"response_id": f"d-{o}-{j}", "object_id": o, "class": "car"}
+                         for o in list(pool["object_id"]) + ["proxy9"] for j in range(2)])
+    trials = real_probe_trials(desc, pool, seed=0)
+    assert len(trials) == 5 * 2 * 6                       # C(4, 2) = 6 distractor pairs each
+    assert "proxy9" not in set(trials["object_id"])      # not a real object: no probe trial
+    for rid, g in trials.groupby("response_id"):
+        oid = g["object_id"].iloc[0]
+        pairs = {tuple(sorted(c for c in cands if c != oid)) for cands in g["candidates"]}
+        assert pairs == set(combinations(sorted(set(pool["object_id"]) - {oid}), 2))
+        for cands, t in zip(g["candidates"], g["target_index"]):
+            assert cands[t] == oid and len(set(cands)) == 3
+    assert set(trials["target_index"]) == {0, 1, 2}
+    again = real_probe_trials(desc.iloc[::-1], pool, seed=0)
+    key = lambda f: sorted(zip(f["response_id"], map(tuple, f["candidates"])))  # noqa: E731
+    assert key(again) == key(trials)                      # independent of row order
+    capped = real_probe_trials(desc, pool, seed=0, max_pairs=4)
+    assert capped.groupby("response_id").size().eq(4).all()
+    assert real_probe_trials(desc, pool.iloc[:2], seed=0).empty   # fewer than three objects
