@@ -1,6 +1,7 @@
 """Benchmark the geometry layer: voxelization and depth rendering throughput.
 
     python bench/bench_geometry.py [--views 20] [--size 128] [--repeats 5] [--copies 40] [--voxels-only]
+                                   [--quick]
 
 (a) 64^3 solid voxelization, ours vs trimesh ``voxelized(pitch).fill()``
     (goal: >= 20x faster), and IoU with ShapeNet's own binvox on the real fixture (>= 0.90);
@@ -14,9 +15,7 @@ Timings are medians of interleaved repeats, because the CPU is shared.
 
 from __future__ import annotations
 
-import argparse
 import statistics
-import sys
 import tempfile
 import time
 from datetime import datetime, timezone
@@ -26,12 +25,12 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from harness import Bench
 
-from dataset.geometry.frames import to_canonical  # noqa: E402
-from dataset.geometry.normalize import normalize  # noqa: E402
-from dataset.geometry.render import build_scene, camera_rays, sample_views  # noqa: E402
-from dataset.geometry.voxelize import voxelize  # noqa: E402
+from dataset.geometry.frames import to_canonical
+from dataset.geometry.normalize import normalize
+from dataset.geometry.render import build_scene, camera_rays, sample_views
+from dataset.geometry.voxelize import voxelize
 
 FIXTURE = (Path(__file__).resolve().parents[1].parent / "shared" / "fixtures/shapenet/v2/02691156"
            / "a0d3a490ee1b74762a4947824596dce3/models/model_normalized.obj")
@@ -77,10 +76,10 @@ def _time(fn) -> float:
     return time.perf_counter() - t
 
 
-def bench_voxels(data, repeats: int) -> None:
+def bench_voxels(bench: Bench, data, repeats: int) -> None:
     print("\n(a) 64^3 solid voxelization")
     print(f"{'mesh':26s} {'faces':>7s} {'ours ms':>9s} {'trimesh ms':>11s} {'speed-up':>9s} {'filled':>7s}")
-    ratios = []
+    ratios, ours_all, theirs_all = [], [], []
     for name, (v, f) in data.items():
         tm = trimesh.Trimesh(v, f, process=False)
         ours, theirs = [], []
@@ -90,9 +89,13 @@ def bench_voxels(data, repeats: int) -> None:
                 theirs.append(_time(lambda: tm.voxelized(1.0 / 64).fill()))
         o, t = statistics.median(ours), statistics.median(theirs)
         ratios.append(t / o)
+        ours_all.append(o)
+        theirs_all.append(t)
         print(f"{name:26s} {len(f):7d} {o * 1e3:9.1f} {t * 1e3:11.1f} {t / o:8.1f}x {int(voxelize(v, f).sum()):7d}")
-    print(f"{'geometric mean speed-up':26s} {'':7s} {'':9s} {'':11s} {np.exp(np.mean(np.log(ratios))):8.1f}x"
-          "   (goal >= 20x)")
+    print(f"{'geometric mean speed-up':26s} {'':7s} {'':9s} {'':11s} {np.exp(np.mean(np.log(ratios))):8.1f}x")
+    geo = lambda xs: float(np.exp(np.mean(np.log(xs))))  # noqa: E731  (of ratios = ratio of these)
+    bench.compare("trimesh voxelized().fill() (geometric mean)", geo(theirs_all), geo(ours_all),
+                  "ours", goal=20, lower_is_better=False)
 
 
 def bench_iou() -> None:
@@ -130,7 +133,7 @@ def _store_with(data, root: Path):
 BARE_OBJECTS = 36
 
 
-def bench_depth(data, views: int, size: int, repeats: int, copies: int = 40) -> None:
+def bench_depth(bench: Bench, data, views: int, size: int, repeats: int, copies: int = 40) -> None:
     """The real job (`dataset render`: blob read, BVH, rays, cast, npz, blob write, rows).
 
     Each mesh appears `copies` times (as distinct objects with their own views) so the job has
@@ -186,23 +189,32 @@ def bench_depth(data, views: int, size: int, repeats: int, copies: int = 40) -> 
         print(f"{'end to end through the store, ' + name:40s} {n / statistics.median(times):9.1f} img/s   "
               f"ratio {statistics.median(r):.2f} (runs {min(r):.2f}-{max(r):.2f})   (goal >= 0.8)")
     print(f"{kib:.0f} KiB per object (float16 depth + cameras, zstd level 1)")
+    e2e_per_image = statistics.median(e2e["process pool (default)"]) / n
+    bench.compare("bare cast_rays per image", statistics.median(bares), e2e_per_image,
+                  "end to end through the store (process pool)", goal=0.8, lower_is_better=False)
+    bench.note(kib_per_object=kib, objects=len(data), views=views, size=size)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    bench = Bench("bench_geometry", __doc__)
+    ap = bench.parser
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--copies", type=int, default=40,
                     help="objects per benchmark mesh in the render job (40 x 9 meshes = the demo's 360)")
     ap.add_argument("--voxels-only", action="store_true", help="run (a) and (a') only, skip the render job")
-    args = ap.parse_args()
+    args = bench.parse(argv)
     data = meshes()
+    if args.quick:  # three small meshes, one repeat, a render job of a few objects
+        data = {k: data[k] for k in ("icosphere s4", "torus", "procedural couch")}
+        args.repeats, args.views, args.size, args.copies = 1, 4, 64, 2
     print(f"open3d {o3d.__version__}, trimesh {trimesh.__version__}, {len(data)} meshes")
-    bench_voxels(data, args.repeats)
+    bench_voxels(bench, data, args.repeats)
     bench_iou()
     if not args.voxels_only:
-        bench_depth(data, args.views, args.size, args.repeats, args.copies)
+        bench_depth(bench, data, args.views, args.size, args.repeats, args.copies)
+    bench.finish()
 
 
 if __name__ == "__main__":

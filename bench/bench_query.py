@@ -1,7 +1,7 @@
 """Latency of one grounding query: one phrase, three depth images, models loaded, on CPU.
 
     python bench/bench_query.py [--store STORE] [--run latest] [--class couch] [--repeats 300]
-                                [--mirror]
+                                [--mirror] [--quick]
 
 End to end is ``Grounder.rank`` (segmentation, crop and resample, HBEONet, both branches of the
 grounding model, cosine, the optional question); the baseline in the same run is the bare
@@ -10,64 +10,83 @@ branch, the text branch on pre-tokenised input). The paper reports under 100 ms 
 goal here is a median at or under 5 ms on 2 cores. Each grounding variant of the run is timed
 (MiniLM variants include the transformer's forward pass for the phrase). ``--mirror`` also
 times each variant with HBEONet averaged over every image and its mirror image (``+mirror``),
-against the same baseline.
+against the same baseline. ``--quick`` without ``--store`` times models of the same
+architecture built in-process, so CI can run it without a trained run.
 """
 from __future__ import annotations
 
-import argparse
 import statistics
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
-import torch
+from harness import Bench, timed
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dataset import snapshot as snapshots  # noqa: E402
-from dataset.core.store import Store  # noqa: E402
-from evaluation.ground import Grounder  # noqa: E402
-from training.artifacts import run_manifest  # noqa: E402
-from training.object.preprocess import preprocess_depth  # noqa: E402
-
-PHRASES = ["the couch with no arms", "a long sleek car", "a jet airliner with two engines"]
+PHRASES = {"couch": "the couch with no arms", "car": "a long sleek car",
+           "airplane": "a jet airliner with two engines"}
 
 
-def timeit(fn, repeats: int) -> list[float]:
-    for _ in range(10):
-        fn()
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return out
+def quick_grounder(class_name: str, mirror: bool):
+    """A grounder of the run's architecture built in-process (``--quick`` without a store):
+    HBEONet untrained, the grounding model fitted for one epoch on a few phrases. Latency
+    depends on the shapes of the networks, not on their weights, so this times the same work."""
+    import torch
+
+    from dataset.core.schema import get_class
+    from evaluation.ground import Grounder
+    from training.config import ARCHS
+    from training.language.joint import GroundingData, GroundingModel
+    from training.object.hbeonet import HBEONet, HBEONetConfig
+    torch.manual_seed(0)
+    k = 40
+    net = HBEONet(HBEONetConfig(**ARCHS["small"], device="cpu"), k).eval()
+    rng = np.random.default_rng(0)
+    texts = [PHRASES[class_name], "a small one", "the big square one", "round and soft"] * 4
+    objects = np.arange(len(texts)) % 8
+    data = GroundingData(texts, objects, rng.standard_normal((8, k)).astype(np.float32),
+                         np.arange(8), (rng.random((8, 6)) > 0.5).astype(np.float32))
+    model = GroundingModel(max_epochs=1, patience=1, progress=False).fit(data, data)
+    schema = get_class(class_name)
+    return Grounder(class_name, net, model, schema.attribute_names, schema.attributes,
+                    mirror=mirror)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--store", default="store")
-    p.add_argument("--run", default="latest")
-    p.add_argument("--class", dest="class_name", default="couch")
+def main(argv: list[str] | None = None) -> None:
+    import torch
+
+    from evaluation.ground import Grounder
+    from training.object.preprocess import preprocess_depth
+    bench = Bench("bench_query", __doc__, store=True)
+    p = bench.parser
+    p.add_argument("--class", dest="class_name", default="couch", choices=sorted(PHRASES))
     p.add_argument("--repeats", type=int, default=300)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--mirror", action="store_true", help="also time the +mirror switch")
-    args = p.parse_args()
+    args = bench.parse(argv)
     torch.set_num_threads(args.threads)
-    store = Store(args.store)
-    manifest = run_manifest(store, args.run)
-    snap = snapshots.load(manifest["snapshot"], store)
-    objects = snap.table("objects")
-    ids = list(objects[objects["class"] == args.class_name]["object_id"][:3])
-    images = [snap.depth_views(o)["depth"][0] for o in ids]
-    text = {"couch": PHRASES[0], "car": PHRASES[1], "airplane": PHRASES[2]}[args.class_name]
-    print(f"run {manifest['run_id']}, class {args.class_name}, {len(images)} images of "
-          f"{images[0].shape}, {args.threads} torch threads, {args.repeats} repeats")
-    print(f"{'variant':28s} {'e2e median ms':>14s} {'p90 ms':>8s} {'bare forward ms':>16s} "
+    text = PHRASES[args.class_name]
+    if args.quick and args.store is None:
+        from bench_hbeonet import depth_images
+        args.repeats = min(args.repeats, 10)
+        images = list(depth_images(3, seed=2))
+        variants = {"wordmean:cosine (untrained, quick)": lambda m: quick_grounder(
+            args.class_name, m)}
+        source = "in-process models (no --store)"
+    else:
+        if args.quick:
+            args.repeats = min(args.repeats, 10)
+        run, store = bench.run(), bench.store()
+        objects = run.snapshot().table("objects")
+        ids = list(objects[objects["class"] == args.class_name]["object_id"][:3])
+        images = [run.snapshot().depth_views(o)["depth"][0] for o in ids]
+        variants = {v: (lambda m, v=v: Grounder.load(store, run.run_id, args.class_name, v,
+                                                       mirror=m))
+                    for v in run.config.joint.variants}
+        source = f"run {run.run_id}"
+    print(f"{source}, class {args.class_name}, {len(images)} images of {images[0].shape}, "
+          f"{args.threads} torch threads, {args.repeats} repeats")
+    print(f"{'variant':36s} {'e2e median ms':>14s} {'p90 ms':>8s} {'bare forward ms':>16s} "
           f"{'ratio':>6s}")
-    for variant in manifest["config"]["joint"]["variants"]:
-        g = Grounder.load(store, manifest["run_id"], args.class_name, variant)
+    for variant, load in variants.items():
+        g = load(False)
         c = g.hbeonet.config
         x = torch.from_numpy(np.concatenate([preprocess_depth(d, c.image_size, c.margin,
                                                               c.depth_scale) for d in images]))
@@ -80,17 +99,17 @@ def main() -> None:
                 g.model.module_["text"](tokens)
 
         phrases = iter(f"{text} {i}" for i in range(10 ** 6))  # a new phrase every query
-        base = timeit(bare, args.repeats)
-        b = statistics.median(base) * 1e3
-        grounders = [(variant, g)]
-        if args.mirror:
-            grounders.append((variant + "+mirror", Grounder.load(
-                store, manifest["run_id"], args.class_name, variant, mirror=True)))
+        warm = 2 if args.quick else 10
+        b = statistics.median(timed(bare, args.repeats, warmup=warm))
+        grounders = [(variant, g)] + ([(variant + "+mirror", load(True))] if args.mirror else [])
         for name, gr in grounders:
-            e2e = timeit(lambda gr=gr: gr.rank(next(phrases), images), args.repeats)
-            med, p90 = statistics.median(e2e) * 1e3, sorted(e2e)[int(0.9 * len(e2e))] * 1e3
-            print(f"{name:28s} {med:14.2f} {p90:8.2f} {b:16.2f} {med / b:6.2f}x")
+            e2e = timed(lambda gr=gr: gr.rank(next(phrases), images), args.repeats, warmup=warm)
+            med, p90 = statistics.median(e2e), sorted(e2e)[int(0.9 * len(e2e))]
+            print(f"{name:36s} {med * 1e3:14.2f} {p90 * 1e3:8.2f} {b * 1e3:16.2f} {med / b:6.2f}x")
+            bench.compare(f"query {name}", med, b, "bare forward passes")
+            bench.note(**{f"{name} median ms": med * 1e3})
     print("\ngoal: median <= 5 ms per query (the paper: < 100 ms)")
+    bench.finish()
 
 
 if __name__ == "__main__":

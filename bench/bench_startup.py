@@ -1,6 +1,6 @@
 """Start-up cost of the store's light commands, against the same query in bare DuckDB.
 
-    python bench/bench_startup.py [--repeats 15] [--store PATH]
+    python bench/bench_startup.py [--repeats 15] [--store PATH] [--quick]
 
 The goal (issue 13): `python -m dataset sql "SELECT count(*) FROM objects"` within 2x of a bare
 `python -c "import duckdb; ..."` doing the same query on the same file. Both are whole
@@ -12,7 +12,6 @@ so the SQL console attaches a snapshot's views as it would in real use.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import subprocess
@@ -21,7 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from harness import REPO, Bench
+
 QUERY = "SELECT count(*) FROM objects"
 
 
@@ -53,11 +53,14 @@ def make_store(root: Path) -> None:
                        capture_output=True)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--repeats", type=int, default=15)
-    p.add_argument("--store", default=None, help="an existing store (default: a small temporary one)")
-    args = p.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    bench = Bench("bench_startup", __doc__)
+    bench.parser.add_argument("--repeats", type=int, default=15)
+    bench.parser.add_argument("--store", default=None,
+                              help="an existing store (default: a small temporary one)")
+    args = bench.parse(argv)
+    if args.quick:
+        args.repeats = 1
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(args.store) if args.store else Path(tmp) / "store"
         if not args.store:
@@ -74,7 +77,7 @@ def main() -> None:
                                              "status"],
             "dataset import-amt --help": [sys.executable, "-m", "dataset", "import-amt", "--help"],
         }
-        for cmd in commands.values():  # warm the page cache and .pyc files
+        for cmd in commands.values() if not args.quick else ():  # warm page cache and .pyc
             timed(cmd, env)
         walls = {name: [] for name in commands}
         rss = {name: 0.0 for name in commands}
@@ -88,9 +91,11 @@ def main() -> None:
     for name in commands:
         med = statistics.median(walls[name])
         print(f"{name:32s} {med:9.3f} {min(walls[name]):7.3f} {rss[name]:8.0f} {med / base:7.2f}x")
-    ratio = statistics.median(walls["dataset sql"]) / base
-    print(f"\n`python -m dataset sql` / bare DuckDB: {ratio:.2f}x (goal <= 2x), "
-          f"{args.repeats} interleaved repeats")
+    print(f"\n{args.repeats} interleaved repeats")
+    bench.compare("`python -m dataset sql`", statistics.median(walls["dataset sql"]), base,
+                  "bare DuckDB process", goal=2)
+    bench.note(repeats=args.repeats, peak_mb=rss)
+    bench.finish()
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Benchmark VBPCA against scikit-learn's randomized PCA on voxel-like data at BEO scale.
 
     python bench/bench_vbpca.py [--n 1000] [--d 262144] [--k 300] [--n-test 200] [--repeats 1]
+                                [--quick]
 
 Data: binary "voxel objects" on a 64^3 grid, a ball whose surface is pushed around by a
 low-rank latent field (random separable cosines with decaying weights) and thresholded, so the
@@ -13,21 +14,13 @@ held-out set plus held-out voxel IoU of the reconstructions. The CPU is shared, 
 """
 from __future__ import annotations
 
-import argparse
 import resource
 import statistics
-import sys
 import time
 import tracemalloc
-from pathlib import Path
 
 import numpy as np
-from sklearn.decomposition import PCA
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from evaluation.metrics import explained_variance, voxel_iou  # noqa: E402
-from training.object.vbpca import VBPCA  # noqa: E402
+from harness import Bench
 
 
 def make_voxels(n: int, d: int, rank: int = 40, seed: int = 0) -> np.ndarray:
@@ -61,14 +54,22 @@ def timed_fit(make, X) -> tuple[object, float, float]:
     return model, seconds, peak / 2**20
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    from sklearn.decomposition import PCA
+
+    from evaluation.metrics import explained_variance, voxel_iou
+    from training.object.vbpca import VBPCA
+    bench = Bench("bench_vbpca", __doc__)
+    ap = bench.parser
     ap.add_argument("--n", type=int, default=1000, help="training objects")
     ap.add_argument("--d", type=int, default=64 ** 3, help="voxels per object")
     ap.add_argument("--k", type=int, default=300, help="components for both methods")
     ap.add_argument("--n-test", type=int, default=200, help="held-out objects")
     ap.add_argument("--repeats", type=int, default=1)
-    args = ap.parse_args()
+    args = bench.parse(argv)
+    if args.quick:  # 16^3 grids, 120 objects: seconds
+        args.n, args.d, args.k, args.n_test = min(args.n, 120), min(args.d, 16 ** 3), \
+            min(args.k, 20), min(args.n_test, 30)
 
     t0 = time.perf_counter()
     data = make_voxels(args.n + args.n_test, args.d)
@@ -101,8 +102,8 @@ def main() -> None:
               f"{explained_variance(model, X):>10.4f}{explained_variance(model, X_test):>9.4f}"
               f"{iou:>10.4f}")
     vb, pca = models["VBPCA"], models["PCA randomized"]
-    ratio = statistics.median(times["VBPCA"]) / statistics.median(times["PCA randomized"])
-    print(f"\ntime ratio VBPCA / PCA: {ratio:.2f} (goal <= 3)")
+    bench.compare("VBPCA fit", statistics.median(times["VBPCA"]),
+                  statistics.median(times["PCA randomized"]), "randomized PCA fit", goal=3)
     print(f"VBPCA: {vb.n_iter_} sweeps, {vb.n_components_}/{min(args.k, args.n - 1)} components "
           f"kept, basis {vb.components_.shape[0]} directions (W and mean), noise var "
           f"{vb.noise_variance_:.4g}")
@@ -110,6 +111,9 @@ def main() -> None:
           f"PCA {pca.explained_variance_ratio_.sum():.4f}")
     print(f"process peak RSS: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB "
           f"(includes the data, {data.nbytes / 2**30:.2f} GiB)")
+    bench.note(n=args.n, d=args.d, k=args.k, vbpca_components=int(vb.n_components_),
+               vbpca_sweeps=int(vb.n_iter_))
+    bench.finish()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,143 @@
+"""The one harness every speed benchmark in bench/ runs on.
+
+    python bench/bench_X.py [--quick] [--out FILE] [--store STORE] [--run RUN]
+
+What it gives each benchmark:
+
+* the common options: ``--quick`` (small inputs and few repeats, seconds; what ``.ci/run`` runs
+  so that a broken benchmark fails CI; its figures are not the benchmark's), ``--out`` (the
+  results file, JSON; default ``bench/out/<name>.json``, git-ignored), and, for those that read
+  a store, ``--store`` and ``--run`` with the run loaded once through the run API
+  (``training.runs.open_run``);
+* :meth:`Bench.compare`: a measurement and its baseline *measured in the same process*, printed
+  as a ratio against the goal, because this machine's speed drifts by +-20% within seconds and a
+  ratio of two interleaved measurements is the only figure that holds still;
+* :func:`timed`: wall-clock seconds of repeated calls after a warm-up.
+
+The results file holds every comparison (value, baseline, ratio, goal, whether it was met), the
+command line and whether it was a quick run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # `python bench/x.py` from a checkout that is not installed
+    sys.path.insert(0, str(REPO))
+
+
+def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> list[float]:
+    """Seconds of ``repeats`` calls of ``fn``, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def median(values: list[float]) -> float:
+    return statistics.median(values)
+
+
+@dataclass
+class Comparison:
+    name: str
+    value: float
+    baseline: float
+    baseline_name: str
+    unit: str
+    ratio: float
+    goal: float | None
+    lower_is_better: bool
+    goal_met: bool | None
+
+
+class Bench:
+    """One benchmark's options, run, comparisons and results file."""
+
+    def __init__(self, name: str, doc: str, store: bool = False):
+        self.name = name
+        self.parser = argparse.ArgumentParser(prog=f"python bench/{name}.py",
+                                              description=doc.strip().split("\n")[0])
+        self.parser.add_argument("--quick", action="store_true",
+                                 help="small inputs, few repeats: checks the benchmark runs "
+                                      "(CI), its figures are not the benchmark's")
+        self.parser.add_argument("--out", default=None, metavar="FILE",
+                                 help=f"results file (default bench/out/{name}.json)")
+        if store:
+            self.parser.add_argument("--store", default=None, metavar="DIR",
+                                     help="store folder (default ./store or $GBEO_STORE)")
+            self.parser.add_argument("--run", default="latest", help="a trained run of the store")
+        self.args: argparse.Namespace | None = None
+        self.comparisons: list[Comparison] = []
+        self.notes: dict = {}
+        self._run = None
+        self._t0 = time.perf_counter()
+
+    def parse(self, argv: list[str] | None = None) -> argparse.Namespace:
+        self.args = self.parser.parse_args(argv)
+        return self.args
+
+    @property
+    def quick(self) -> bool:
+        return bool(self.args and self.args.quick)
+
+    def store(self):
+        from dataset.core.store import Store
+        return Store(self.args.store) if self.args.store else Store()
+
+    def run(self):
+        """The ``--run`` of ``--store``, loaded once (``training.runs.Run``)."""
+        if self._run is None:
+            from training.runs import open_run
+            self._run = open_run(self.store(), self.args.run)
+        return self._run
+
+    def compare(self, name: str, value: float, baseline: float, baseline_name: str,
+                unit: str = "s", goal: float | None = None,
+                lower_is_better: bool = True) -> float:
+        """Record and print ``value / baseline`` (both measured in this process) against
+        ``goal`` (a ratio: at most ``goal`` when lower is better, else at least)."""
+        if not (baseline > 0 and value >= 0):
+            raise ValueError(f"{self.name}: {name}: baseline {baseline!r} and value {value!r} "
+                             f"must be positive numbers")
+        ratio = value / baseline
+        met = None if goal is None else (ratio <= goal if lower_is_better else ratio >= goal)
+        self.comparisons.append(Comparison(name, float(value), float(baseline), baseline_name,
+                                           unit, float(ratio), goal, lower_is_better, met))
+        want = "" if goal is None else f" (goal {'<=' if lower_is_better else '>='} {goal:g}" \
+            f"{'' if met else ', NOT MET'})"
+        print(f"ratio {name} / {baseline_name}: {ratio:.2f}{want}"
+              f"{'   [quick mode: not the benchmark figure]' if self.quick else ''}")
+        return ratio
+
+    def note(self, **values) -> None:
+        """Extra figures for the results file (sizes, counts, versions)."""
+        self.notes.update(values)
+
+    def finish(self) -> Path:
+        """Write the results file; returns its path."""
+        if not self.comparisons:
+            raise RuntimeError(f"{self.name} measured nothing against a baseline")
+        path = Path(self.args.out) if self.args.out else REPO / "bench" / "out" / f"{self.name}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        body = {"benchmark": self.name, "quick": self.quick, "argv": sys.argv[1:],
+                "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "seconds": round(time.perf_counter() - self._t0, 2),
+                "comparisons": [asdict(c) for c in self.comparisons], "notes": self.notes}
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(body, indent=2, default=str))
+        tmp.replace(path)
+        print(f"results: {path}")
+        return path
