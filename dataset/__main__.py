@@ -45,7 +45,8 @@ def _snapshot(args) -> int:
     from dataset import snapshot
     if args.action == "create":
         m = snapshot.create(store, args.version, note=args.note, tie_rule=args.tie_rule,
-                            seed=args.seed, parent=args.parent, class_name=args.class_name)
+                            seed=args.seed, parent=args.parent, class_name=args.class_name,
+                            labels=args.labels)
         print(f"created snapshot {m['version']} (parent {m['parent']}): "
               f"{m['counts']['objects_by_class']}, {m['counts']['responses']} responses, "
               f"{m['blobs']['count']} blobs")
@@ -234,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seed of the random tie rule and splits")
     s.add_argument("--parent", default=None, help="parent version (default: the newest)")
     s.add_argument("--class", dest="class_name", default=None, help="freeze one class only")
+    s.add_argument("--labels", default="mean", choices=["mean", "model"],
+                   help="binarize the plain mean rating, or the worker model's estimate (annotation.workers)")
     s.set_defaults(func=_snapshot)
 
     s = sub.add_parser("import-meshes", help="ingest ShapeNet folders or loose mesh files")

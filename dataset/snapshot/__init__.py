@@ -29,6 +29,7 @@ import pandas as pd
 
 from annotation.agreement import agreement_table, object_stats
 from annotation.binarize import TIE_RULES, binarize
+from annotation.workers import LABEL_SOURCES, MODEL_RULE, fit_worker_model
 from dataset.core.catalog import (MANIFEST, SnapshotError, check_new_version_name, check_version_name,
                              list_versions, read_manifest, version_folders)
 from dataset.core.schema import attribute_order
@@ -94,11 +95,17 @@ def _remove_stale_tmp(snapshots_dir: Path) -> None:
 
 
 def create(store: Store, version: str, note: str = "", tie_rule: str = "random", seed: int = 0,
-           parent: str | None = None, class_name: str | None = None) -> dict:
-    """Freeze the accepted part of the store as `version`; returns the manifest."""
+           parent: str | None = None, class_name: str | None = None, labels: str = "mean") -> dict:
+    """Freeze the accepted part of the store as `version`; returns the manifest.
+
+    ``labels``: binarize the plain mean (`mean`) or the worker model's estimated true rating
+    (`model`, annotation.workers; its per-object and per-worker estimates are frozen beside).
+    """
     check_new_version_name(version, version_folders(store))
     if tie_rule not in TIE_RULES:
         raise SnapshotError(f"--tie-rule must be one of {TIE_RULES}, got {tie_rule!r}")
+    if labels not in LABEL_SOURCES:
+        raise SnapshotError(f"--labels must be one of {LABEL_SOURCES}, got {labels!r}")
     final = store.snapshots_dir / version
     existing = {m["version"] for m in list_versions(store)}
     if final.exists() or version in existing:
@@ -116,7 +123,11 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
     stats_input = tables["ratings"].merge(tables["objects"][["object_id", "class"]], on="object_id")
     tables["object_stats"] = object_stats(stats_input)
     tables["agreement"] = agreement_table(stats_input, attribute_order())
-    tables["labels"] = binarize(tables["object_stats"], tie_rule=tie_rule, seed=seed)
+    if labels == "model":
+        model = fit_worker_model(stats_input)
+        tables["model_stats"], tables["worker_estimates"] = model.objects, model.workers
+    tables["labels"] = binarize(tables["model_stats" if labels == "model" else "object_stats"],
+                                tie_rule=tie_rule, seed=seed)
 
     store.snapshots_dir.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(store.snapshots_dir)
@@ -148,7 +159,8 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
             "created_at": datetime.now(timezone.utc).isoformat(timespec="microseconds"),
             "note": note,
             "code_version": _code_version(),
-            "rules": {"tie_rule": tie_rule, "tie_seed": seed, "binarize": "label = mean > 3",
+            "rules": {"tie_rule": tie_rule, "tie_seed": seed, "labels": labels,
+                      "binarize": MODEL_RULE if labels == "model" else "label = mean > 3",
                       "status": "accepted", "class": class_name,
                       "annotators": "banned ones left out"},
             "counts": {
