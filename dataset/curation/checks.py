@@ -262,8 +262,8 @@ def _feature_vector(feat: Mapping | Sequence) -> np.ndarray:
 
 
 def class_outliers(features: Mapping[str, Mapping | Sequence], z_threshold: float = 5.0, *,
-                   min_objects: int = 30,
-                   min_mad: float = 0.01) -> dict[str, list[CheckResult]]:
+                   min_objects: int = 30, min_mad: float = 0.01,
+                   population: str = "class") -> dict[str, list[CheckResult]]:
     """Flag objects whose shape is far from their class's: [aspect_outlier, scale_outlier] each.
 
     The default threshold (robust z > 5 rather than the textbook 3.5) is because classes are
@@ -273,7 +273,8 @@ def class_outliers(features: Mapping[str, Mapping | Sequence], z_threshold: floa
     and MAD are too unstable to call anything an outlier (8 plausible couches gave z = 12).
 
     ``features`` maps object id to ``shape_features`` output or a tuple (ratio, ..., scale);
-    pass one class at a time. Objects with NaN features are reported but never flagged here
+    pass one population at a time: one class of one source (scales are in source units), named
+    by ``population`` in the reasons. Objects with NaN features are reported but never flagged here
     (the per-object checks already flag them) and are left out of the class statistics.
     """
     ids = list(features)
@@ -288,7 +289,7 @@ def class_outliers(features: Mapping[str, Mapping | Sequence], z_threshold: floa
         for i in ids:
             for name in OUTLIER_NAMES:
                 out[i].append(_result(name, 0.0, z_threshold,
-                                      f"class has {int(usable.sum())} objects with usable "
+                                      f"{population} has {int(usable.sum())} objects with usable "
                                       f"features; {min_objects} needed for robust statistics"))
         return out
     median = np.median(logs[usable], axis=0)
@@ -305,11 +306,11 @@ def class_outliers(features: Mapping[str, Mapping | Sequence], z_threshold: floa
         ratios = ", ".join(f"{r:.3g}" for r in x[k, :-1])
         medians = ", ".join(f"{r:.3g}" for r in typical[:-1])
         out[i].append(_result("aspect_outlier", za.max(), z_threshold,
-                              f"aspect ratios {ratios} vs class median {medians}: robust "
+                              f"aspect ratios {ratios} vs {population} median {medians}: robust "
                               f"z-score {za.max():.2f} (threshold {z_threshold})"))
         zs = z[k, -1]
         out[i].append(_result("scale_outlier", abs(zs), z_threshold,
-                              f"bounding-box diagonal {x[k, -1]:.4g} vs class median "
+                              f"bounding-box diagonal {x[k, -1]:.4g} vs {population} median "
                               f"{typical[-1]:.4g}: robust z-score {zs:+.2f} "
                               f"(threshold {z_threshold})"))
     return out

@@ -32,6 +32,7 @@ import pandas as pd
 from dataset.core.safefile import FileRefused, check_file, read_checked
 from dataset.core.schema import class_for_prefix, load_schema
 from dataset.core.store import Store, atomic_write_bytes
+from dataset.core.text import clean_text, id_problem, parse_ascii_int, terminal_safe
 from dataset.core.errors import Refused
 
 AMT_ANNOTATOR = "amt:anonymous"
@@ -98,7 +99,7 @@ class ImportReport:
             lines.append(f"{len(self.odd_row_counts)} objects without exactly "
                          f"{EXPECTED_ROWS_PER_OBJECT} rows (imported):")
             lines += [f"  {c} {o}: {n} rows" for c, o, n in self.odd_row_counts]
-        return "\n".join(lines)
+        return terminal_safe("\n".join(lines))  # ids and file names may hold ANSI escapes
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
@@ -182,17 +183,18 @@ def _parse_file(path: Path, root: Path, cls: str, split: str, report: ImportRepo
                 f"expected {N_COLUMNS} columns (object_id, attr_1..attr_6, description), "
                 f"got {len(fields)}"))
             continue
-        object_id = fields[0].strip()
-        if not object_id:
-            report.bad_rows.append(BadRow(path.name, line, "empty object_id"))
+        object_id = fields[0].strip(" ")
+        problem = id_problem(object_id)  # the id policy in dataset.core.text
+        if problem:
+            report.bad_rows.append(BadRow(path.name, line, problem))
             continue
         ratings, problem = [], None
         for i, raw in enumerate(fields[1:7], start=1):
-            raw = raw.strip()
-            if not re.fullmatch(r"[+-]?\d+", raw):
-                problem = f"attr_{i} = {raw!r} is not an integer rating 1-5"
+            value = parse_ascii_int(raw)  # ASCII digits only: not ٣, ３, ३ or a no-break space
+            if value is None:
+                problem = (f"attr_{i} = {terminal_safe(repr(raw[:40]))} is not an integer "
+                           f"rating 1-5 (ASCII digits)")
                 break
-            value = int(raw)
             if not 1 <= value <= 5:
                 problem = f"attr_{i} = {value} is outside the rating scale 1-5"
                 break
@@ -200,9 +202,9 @@ def _parse_file(path: Path, root: Path, cls: str, split: str, report: ImportRepo
         if problem:
             report.bad_rows.append(BadRow(path.name, line, problem))
             continue
-        text = fields[7].strip()
-        if not text:
-            report.bad_rows.append(BadRow(path.name, line, "empty description"))
+        text, problem = clean_text(fields[7])
+        if problem:
+            report.bad_rows.append(BadRow(path.name, line, problem))
             continue
         rows.append(_Row(path.name, line, cls, split, object_id, ratings, text))
     return rows

@@ -159,12 +159,17 @@ def _discover_files(root: Path, class_name: str, skip: SkipHandler) -> Iterator[
     found: list[Path] = []
     for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
         here = Path(dirpath)
+        for d in sorted(d for d in dirnames if d.startswith(".")):
+            skip(here / d, "hidden folder (name starts with '.') not searched")
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         for d in dirnames:
             if (here / d).is_symlink():
                 skip(here / d, "symlinked folder not followed")
-        found += [here / f for f in sorted(filenames)
-                  if not f.startswith(".") and Path(f).suffix.lower() in MESH_SUFFIXES]
+        meshes = [f for f in sorted(filenames) if Path(f).suffix.lower() in MESH_SUFFIXES]
+        for f in meshes:
+            if f.startswith("."):
+                skip(here / f, "hidden file (name starts with '.') not imported")
+        found += [here / f for f in meshes if not f.startswith(".")]
     # The id is the path relative to root without its extension: stable as files are added
     # elsewhere, and just the stem for a flat folder. Only same-folder same-stem files
     # (chair.obj + chair.ply) keep their extension to stay distinct.

@@ -30,6 +30,7 @@ from dataset.core.codec import mesh_checksum, pack_mesh
 from dataset.sources.mesh_io import DEFAULT_MAX_BYTES, MeshLoadError, discover, load_mesh
 from dataset.core.safefile import FileRefused, sha256_checked
 from dataset.core.store import Store, atomic_write_bytes
+from dataset.core.text import id_problem, terminal_safe
 
 AUTO = "auto-curation"
 INFORMATIONAL_CHECKS = {"non_watertight"}
@@ -45,7 +46,8 @@ class MeshImportReport:
     unchanged: int = 0
     attached_to_annotated: int = 0
     replaced_proxy: int = 0
-    flagged: int = 0
+    flagged: int = 0  # objects of this import left pending by their checks or as class outliers
+    outliers_elsewhere: int = 0  # objects stored earlier that this import made class outliers
     errors: list[tuple[str, str]] = field(default_factory=list)  # (path, reason)
     skipped: list[tuple[str, str]] = field(default_factory=list)
     seconds: float = 0.0
@@ -58,10 +60,15 @@ class MeshImportReport:
         if self.errors:
             lines.append(f"{len(self.errors)} files refused:")
             lines += [f"  {p}: {r}" for p, r in self.errors]
+        if self.outliers_elsewhere:
+            lines.append(f"{self.outliers_elsewhere} objects stored before this import are now "
+                         f"flagged as class outliers (pending for curation)")
         if self.skipped:
             lines.append(f"{len(self.skipped)} paths skipped:")
             lines += [f"  {p}: {r}" for p, r in self.skipped[:50]]
-        return "\n".join(lines)
+            if len(self.skipped) > 50:
+                lines.append(f"  … and {len(self.skipped) - 50} more (see the JSON report)")
+        return terminal_safe("\n".join(lines))  # file names may hold ANSI escapes
 
 
 @dataclass(frozen=True)
@@ -201,16 +208,25 @@ def _finite(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
-def update_class_outliers(store: Store, classes: list[str]) -> int:
-    """Robust z-scores of aspect ratio and scale within each class; returns objects flagged."""
-    flagged = 0
+def update_class_outliers(store: Store, classes: list[str]) -> set[str]:
+    """Robust z-scores of aspect ratio and scale within each class and source.
+
+    Returns the ids this call moved to `pending` (ones already pending are not counted again,
+    so an import's summary counts each flagged object once)."""
+    flagged: set[str] = set()
     with store.write() as con:
-        for cls in classes:
+        # Like with like: a source's scale is in its own units (ShapeNet v2 normalizes every
+        # model to a unit diagonal, proxies are in metres, loose files in whatever their author
+        # used), so each (class, source) group is its own population.
+        groups = con.execute("SELECT DISTINCT o.class, o.source FROM objects o JOIN meshes m "
+                             "ON m.checksum = o.mesh_checksum WHERE list_contains(?, o.class) "
+                             "ORDER BY 1, 2", [classes]).fetchall()
+        for cls, source in groups:
             rows = con.execute("SELECT o.object_id, o.mesh_checksum, m.features FROM objects o "
-                               "JOIN meshes m ON m.checksum = o.mesh_checksum WHERE o.class = ?",
-                               [cls]).fetchall()
+                               "JOIN meshes m ON m.checksum = o.mesh_checksum "
+                               "WHERE o.class = ? AND o.source = ?", [cls, source]).fetchall()
             feats = {oid: json.loads(f) for oid, _, f in rows if f}
-            results = class_outliers(feats)
+            results = class_outliers(feats, population=f"{source} {cls}s")
             checksum = {oid: c for oid, c, _ in rows}
             for oid, checks in results.items():
                 con.execute("DELETE FROM curation_checks WHERE object_id = ? AND check_name IN "
@@ -223,10 +239,13 @@ def update_class_outliers(store: Store, classes: list[str]) -> int:
                                  _finite(c.threshold), c.flagged, c.reason])
                 bad = [c for c in checks if c.flagged]
                 if bad:
-                    flagged += 1
+                    was = con.execute("SELECT status FROM objects WHERE object_id = ? AND "
+                                      "status_by = ?", [oid, AUTO]).fetchone()
                     con.execute("UPDATE objects SET status = 'pending', status_by = ?, "
                                 "status_reason = ? WHERE object_id = ? AND status_by = ?",
                                 [AUTO, "flagged: " + "; ".join(c.reason for c in bad), oid, AUTO])
+                    if was is not None and was[0] != "pending":
+                        flagged.add(oid)
     return flagged
 
 
@@ -255,6 +274,10 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     stored_class = dict(store.df("SELECT object_id, class FROM objects").values)
     tasks, file_sha = [], {}
     for s in sources:
+        problem = id_problem(s.object_id, folders=s.layout == "files")  # dataset.core.text
+        if problem:
+            report.errors.append((str(s.path), f"{problem} (rename the file or folder)"))
+            continue
         if stored_class.get(s.object_id, s.class_name) != s.class_name:
             report.errors.append((str(s.path), class_conflict(s.object_id,
                                                               stored_class[s.object_id],
@@ -277,6 +300,7 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     executor = executor or LocalExecutor()
     by_key = {t.object_id: t for t in tasks}
     batch: list = []
+    flagged: set[str] = set()
 
     def flush():
         if not batch:
@@ -291,7 +315,8 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
                 report.unchanged += outcome == "unchanged"
                 report.attached_to_annotated += outcome == "attached"
                 report.replaced_proxy += outcome == "replaced_proxy"
-                report.flagged += _status_for(r["checks"])[0] == "pending"
+                if _status_for(r["checks"])[0] == "pending":
+                    flagged.add(task.object_id)
         batch.clear()
         progress.record("import meshes", f"{report.ingested} of {len(tasks)} files stored")
 
@@ -309,7 +334,10 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     flush()
     classes = sorted({t.class_name for t in tasks})
     if classes:
-        report.flagged += update_class_outliers(store, classes)
+        outliers = update_class_outliers(store, classes)
+        flagged |= outliers & set(by_key)
+        report.outliers_elsewhere = len(outliers - set(by_key))
+    report.flagged = len(flagged)
     report.errors.sort()
     report.seconds = time.perf_counter() - t0
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%f")
