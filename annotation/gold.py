@@ -1,0 +1,80 @@
+"""Gold items: known-answer objects, and each worker's accuracy on them.
+
+A curator marks an (object, attribute) as gold with its known answer on the 1..5 scale and a
+tolerance: a rating within ``tolerance`` points of the answer counts as correct (tolerance 0
+asks for the exact point; 1 suits "slightly" vs "very" questions where careful people differ by
+one step). A worker's gold accuracy is the share of their ratings of gold pairs that are correct.
+It is a flag for a person to look at beside agreement (annotation.quality), never a ban by itself:
+a low score over two gold ratings means little, so a worker is flagged only after
+``min_ratings`` gold ratings.
+
+Pure: frames in, frames out. Where the gold table is stored and how the queue mixes gold objects
+in belongs to the store and the app.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+GOLD_COLUMNS = ("object_id", "attribute", "value", "tolerance")
+SCALE = (1, 5)
+MAX_TOLERANCE = 2.0      # wider than two points the "known answer" would accept most of the scale
+MIN_GOLD_RATINGS = 5     # fewer gold ratings: report the accuracy, do not flag
+FLAG_BELOW = 0.6         # flag a worker whose gold accuracy is below this
+
+
+def check_gold(gold: pd.DataFrame) -> pd.DataFrame:
+    """The gold table validated: known answers on the scale, tolerances 0..MAX_TOLERANCE, one row a pair.
+
+    Raises ValueError naming the first bad row (0-based position) and what was expected.
+    Returns the four columns with value and tolerance as floats.
+    """
+    missing = [c for c in GOLD_COLUMNS if c not in gold.columns]
+    if missing:
+        raise ValueError(f"gold table lacks column(s) {missing}; expected {list(GOLD_COLUMNS)}")
+    out = gold[list(GOLD_COLUMNS)].copy()
+    for c in ("object_id", "attribute"):
+        bad = out[c].isna().to_numpy() | (out[c].astype(str).str.strip() == "").to_numpy()
+        if bad.any():
+            raise ValueError(f"gold row {int(np.flatnonzero(bad)[0])}: {c} is empty")
+    for c, lo, hi in (("value", *SCALE), ("tolerance", 0.0, MAX_TOLERANCE)):
+        v = pd.to_numeric(out[c], errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(v) | (v < lo) | (v > hi)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"gold row {row}: {c} {str(gold[c].iloc[row])} is not within {lo:g}..{hi:g}")
+        out[c] = v
+    dup = out.duplicated(["object_id", "attribute"], keep="first").to_numpy()
+    if dup.any():
+        row = int(np.flatnonzero(dup)[0])
+        raise ValueError(f"gold row {row}: ({out['object_id'].iloc[row]}, {out['attribute'].iloc[row]}) "
+                         f"is gold twice; keep one known answer per object and attribute")
+    return out.reset_index(drop=True)
+
+
+def gold_accuracy(ratings: pd.DataFrame, gold: pd.DataFrame, *, worker: str = "annotator_id",
+                  min_ratings: int = MIN_GOLD_RATINGS, flag_below: float = FLAG_BELOW) -> pd.DataFrame:
+    """One row per worker who rated a gold pair: how many, how many correct, accuracy, flag.
+
+    ``ratings`` has object_id, ``worker``, attribute, value. Columns: worker_id, gold_ratings,
+    gold_correct, gold_accuracy, gold_mae (mean |rating - answer|), flagged (accuracy below
+    ``flag_below`` over at least ``min_ratings`` gold ratings). Workers with no gold rating are
+    absent (the caller's join leaves them NaN: unknown, not bad).
+    """
+    gold = check_gold(gold)
+    missing = [c for c in ("object_id", worker, "attribute", "value") if c not in ratings.columns]
+    if missing:
+        raise ValueError(f"ratings lack column(s) {missing}")
+    m = ratings[["object_id", worker, "attribute", "value"]].merge(
+        gold, on=["object_id", "attribute"], suffixes=("", "_gold"))
+    err = np.abs(m["value"].to_numpy(dtype=float) - m["value_gold"].to_numpy(dtype=float))
+    m = m.assign(err=err, correct=err <= m["tolerance"].to_numpy() + 1e-9)
+    cols = ["worker_id", "gold_ratings", "gold_correct", "gold_accuracy", "gold_mae", "flagged"]
+    if m.empty:
+        return pd.DataFrame(columns=cols)
+    out = m.groupby(worker).agg(gold_ratings=("correct", "size"), gold_correct=("correct", "sum"),
+                                gold_mae=("err", "mean")).reset_index().rename(columns={worker: "worker_id"})
+    out["gold_correct"] = out["gold_correct"].astype(int)
+    out["gold_accuracy"] = out["gold_correct"] / out["gold_ratings"]
+    out["flagged"] = (out["gold_ratings"] >= min_ratings) & (out["gold_accuracy"] < flag_below)
+    return out[cols].sort_values("worker_id", ignore_index=True)
