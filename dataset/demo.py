@@ -75,7 +75,7 @@ def _generated_work(arg: tuple[str, int]) -> dict:
 
 def _proxy_work(arg: tuple[str, dict, int]) -> dict:
     class_name, targets, seed = arg
-    return _prepared(generate_from_scores(class_name, targets, seed))
+    return _prepared(generate_from_scores(class_name, targets, seed, realism="real"))
 
 
 def _prepared(shape) -> dict:

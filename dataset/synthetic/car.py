@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from dataset.synthetic import proportions
 from dataset.synthetic.shapes import (
     Manifold, box, cylinder, difference, ellipsoid, hull, lerp, rounded_box, sample_unit,
     score_to_unit, section_ring, union, unit_from_target, unit_to_score,
@@ -37,6 +38,9 @@ SEATS_BY_CATEGORY = {1: (1,), 2: (2,), 3: (4,), 4: (5,), 5: (6, 7, 8)}
 ROWS_BY_CATEGORY = {1: 1, 2: 1, 3: 2, 4: 2, 5: 3}
 CABIN_BY_CATEGORY = {1: 1.45, 2: 1.6, 3: 2.2, 4: 2.5, 5: 3.3}   # greenhouse base length, m
 LENGTH_LONG, LENGTH_SHORT = 5.9, 2.7
+#: Realistic proxies (``realism`` = a proportions table): a real car's metric length range. Only
+#: the detail sizes (wheels, bumpers, mirrors) see metres; proportions come from the table.
+REAL_LENGTH_LONG, REAL_LENGTH_SHORT = 5.0, 3.8
 
 
 # --------------------------------------------------------------------------------------------
@@ -72,7 +76,25 @@ def _emergency_params(e: float, rng: np.random.Generator) -> dict[str, Any]:
             "ambulance": float(np.clip((5.0 - e) / 1.4, 0.0, 1.0))}
 
 
-def params_from_scores(targets: Mapping[str, float], rng: np.random.Generator) -> dict[str, Any]:
+def _emergency_params_real(e: float, p: Mapping[str, Any]) -> dict[str, Any]:
+    """Realistic proxies keep ordinary cars ordinary: a mean rating of 4 ("non-emergency" with
+    two raters unsure) made a box ambulance (5 - 1.4 * ambulance), which is how a rally hatchback
+    got a van as its proxy. Without a light, only 3.5..3.75 grows the ambulance body
+    (3.75 - 0.25 * ambulance); 3.75..5 is the unseen ``calm`` (3.75 + 1.25 * calm). Lit cars
+    are unchanged."""
+    if p["light"]:
+        return {}
+    return {"ambulance": float(np.clip((3.75 - e) / 0.25, 0.0, 1.0)),
+            "calm": float(np.clip((e - 3.75) / 1.25, 0.0, 1.0))}
+
+
+def params_from_scores(targets: Mapping[str, float], rng: np.random.Generator,
+                       realism: str | None = None) -> dict[str, Any]:
+    """Params that follow ``targets``. ``realism`` names a ``proportions`` table: the car is
+    then built around real cars' measured proportions (see ``_dims_real``) instead of the
+    procedural ranges; the draws from ``rng`` are the same either way."""
+    if realism is not None:
+        proportions.table(realism)  # fail early on an unknown name
     p = _nuisance(rng)
     if "seats" in targets:
         k = int(np.clip(math.floor(targets["seats"] + 0.5), 1, 5))
@@ -88,6 +110,11 @@ def params_from_scores(targets: Mapping[str, float], rng: np.random.Generator) -
     p["economy"] = unit_from_target(targets, "luxury_economy", rng)
     e = targets.get("emergency", 5.0 if rng.random() < 0.8 else float(rng.uniform(1, 5)))
     p.update(_emergency_params(e, rng))
+    if realism is not None:
+        p.update(_emergency_params_real(e, p))
+        short = (LENGTH_LONG - p["length"]) / (LENGTH_LONG - LENGTH_SHORT)
+        p["length"] = lerp(REAL_LENGTH_LONG, REAL_LENGTH_SHORT, short)
+        p["realism"] = realism
     return p
 
 
@@ -110,9 +137,16 @@ def _nuisance(rng: np.random.Generator) -> dict[str, Any]:
 def scores(params: Mapping[str, Any]) -> dict[str, float]:
     d = _dims(params)
     amb, size = float(params["ambulance"]), float(params["light_size"])
-    emergency = max(1.0, 3.4 - 1.2 * size - 1.2 * amb) if params["light"] else 5.0 - 1.4 * amb
+    if params["light"]:
+        emergency = max(1.0, 3.4 - 1.2 * size - 1.2 * amb)
+    elif "realism" in params:
+        emergency = 3.75 - 0.25 * amb + 1.25 * float(params["calm"])
+    else:
+        emergency = 5.0 - 1.4 * amb
+    long, short = ((REAL_LENGTH_LONG, REAL_LENGTH_SHORT) if "realism" in params
+                   else (LENGTH_LONG, LENGTH_SHORT))
     return {
-        "long_short": unit_to_score((LENGTH_LONG - d["L"]) / (LENGTH_LONG - LENGTH_SHORT)),
+        "long_short": unit_to_score((long - d["L"]) / (long - short)),
         "curvy_boxy": unit_to_score(params["boxy"]),
         "fast_slow": unit_to_score(params["slow"]),
         "emergency": emergency,
@@ -127,6 +161,8 @@ def scores(params: Mapping[str, Any]) -> dict[str, float]:
 
 def _dims(p: Mapping[str, Any]) -> dict[str, float]:
     """Every derived length of the car, shared by scores() and build()."""
+    if "realism" in p:
+        return _dims_real(p)
     c, f, u = float(p["boxy"]), float(p["slow"]), float(p["economy"])
     k = int(p["seat_category"])
     rows = ROWS_BY_CATEGORY[k]
@@ -162,6 +198,67 @@ def _dims(p: Mapping[str, Any]) -> dict[str, float]:
         "gh_top_half": gh_half - lerp(0.22, 0.05, c) * float(p["tumblehome"]),
         "x_front_axle": L / 2.0 - lerp(0.8, 0.95, u) * min(1.0, hood / 0.9) * 0.95,
         "x_rear_axle": -L / 2.0 + lerp(0.95, 0.7, c) * (0.8 if L < 3.6 else 1.0),
+    }
+
+
+def _real_features(p: Mapping[str, Any]) -> dict[str, float]:
+    """The ``proportions`` features this car is built to (fractions of its length).
+
+    Each is the table's real-car mean plus its real standard deviation times a rating lean in
+    [-2, 2]; the leans are the procedural mapping's directions (slow cars stand taller on
+    higher sills, short cars are relatively wide and tall, luxury cars have long hoods, boxy
+    cars upright sides and longer roofs, more seats a longer cabin), at one sd per half scale.
+    """
+    stats = proportions.table(str(p["realism"]))
+    zs = 2.0 * (REAL_LENGTH_LONG - float(p["length"])) / (REAL_LENGTH_LONG - REAL_LENGTH_SHORT) - 1
+    zf, zu, zc = (2.0 * float(p[k]) - 1.0 for k in ("slow", "economy", "boxy"))
+    zk = float(np.clip((int(p["seat_category"]) + float(p["cabin_offset"]) - 3.0) / 2.0, -1, 1))
+    lean = {"w": 0.8 * zs - 0.4 * zu, "h": zf + 0.5 * zs, "belt": 0.8 * zf + 0.3 * zs,
+            "g": zf, "roof_f": -0.8 * zu - 0.4 * zf - 0.3 * zk,
+            "roof_r": 0.6 * zk + 0.5 * zc + 0.3 * zf, "tumble": zc, "deck": 0.8 * zc + 0.4 * zk}
+    return {k: stats[k][0] + stats[k][1] * float(np.clip(lean[k], -2.0, 2.0))
+            for k in proportions.CAR_FEATURES}
+
+
+def _dims_real(p: Mapping[str, Any]) -> dict[str, float]:
+    """``_dims`` for a realistic proxy: the same keys, placed from ``_real_features``.
+
+    Heights are above the ground (the wheels' contact), as ``car_profile`` measures them; the
+    glass runs are set by the rise and the boxiness, the hood by where the roof starts, the
+    greenhouse's top by the measured tumblehome, and a high tail deck makes a hatchback (the
+    glass runs to the tail). Vans (three rows, ambulances) keep their roof to the tail.
+    """
+    fe = _real_features(p)
+    c, f, u = float(p["boxy"]), float(p["slow"]), float(p["economy"])
+    k = int(p["seat_category"])
+    L = float(p["length"])
+    W = fe["w"] * L + 0.5 * float(p["width_jitter"]) - (0.3 if k == 1 else 0.0)
+    g = max(fe["g"] * L, 0.06)
+    R = lerp(0.36, 0.29, u) * lerp(0.95, 1.05, f)
+    belt = max(fe["belt"] * L, 2.0 * R + 0.08)
+    H = max(fe["h"] * L, belt + 0.3)
+    van = ROWS_BY_CATEGORY[k] == 3 or float(p["ambulance"]) > 0.1
+    ws_run = (H - belt) * lerp(1.6, 0.9, c)
+    hood = max(fe["roof_f"] * L - ws_run + float(p["hood_jitter"]), 0.45)
+    x_cowl = L / 2.0 - hood
+    x_roof_end = min(L / 2.0 - fe["roof_r"] * L, x_cowl - ws_run - 0.45)
+    deck = fe["deck"] * L
+    hatch = van or deck - belt > 0.4 * (H - belt)
+    if hatch:
+        x_rear_base = -L / 2.0 + 0.1
+        rear_run = 0.08 if van else max(x_roof_end - x_rear_base, 0.08)
+    else:
+        x_rear_base = max(x_roof_end - (H - belt) * lerp(1.4, 0.8, c), -L / 2.0 + 0.1)
+        rear_run = max(x_roof_end - x_rear_base, 0.08)
+    roof = (x_cowl - ws_run) - (x_rear_base + rear_run)
+    gh_half = W / 2.0 - (0.05 if k != 1 else 0.2)
+    return {
+        "L": L, "W": W, "H": H, "g": g, "R": R, "belt": belt, "hood": hood,
+        "cabin": x_cowl - x_rear_base, "ws_run": ws_run, "rear_run": rear_run, "roof": roof,
+        "x_cowl": x_cowl, "x_rear_base": x_rear_base, "van": float(van), "gh_half": gh_half,
+        "gh_top_half": min(gh_half, fe["tumble"] * W / 2.0),
+        "tail_top": min(deck, belt - 0.02) if not hatch else belt - lerp(0.12, 0.02, c),
+        "x_front_axle": L / 2.0 - 0.19 * L, "x_rear_axle": -L / 2.0 + 0.22 * L,
     }
 
 
@@ -203,7 +300,7 @@ def _lower_body(p: Mapping[str, Any], d: Mapping[str, float], expo: float) -> Ma
     c = float(p["boxy"])
     L, W, g, belt = d["L"], d["W"], d["g"], d["belt"]
     nose_top = belt - lerp(0.22, 0.06, c) - 0.1 * float(p["nose_drop"]) * (1 - c)
-    tail_top = belt - lerp(0.12, 0.02, c)
+    tail_top = d.get("tail_top", belt - lerp(0.12, 0.02, c))
     n = 14
     xs = np.linspace(-L / 2.0, L / 2.0, n)
     rings = []

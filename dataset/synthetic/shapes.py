@@ -16,6 +16,7 @@ so that a shape rebuilt from its stored JSON params is byte-identical to the gen
 from __future__ import annotations
 
 import importlib
+import inspect
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ import numpy as np
 import trimesh
 
 from dataset.core.schema import class_names, get_class
+from dataset.synthetic.proportions import DEFAULT_TABLES
 
 Manifold = manifold3d.Manifold
 _ADD = manifold3d.OpType.Add
@@ -71,10 +73,14 @@ def generate(class_name: str, seed: int) -> GeneratedShape:
 
 
 def generate_from_scores(class_name: str, target_scores: Mapping[str, float],
-                         seed: int) -> GeneratedShape:
+                         seed: int, realism: str | None = None) -> GeneratedShape:
     """An object whose attribute-linked params follow `target_scores` (missing attributes are
     drawn at random); nuisance params come from the seed. Scores are recomputed from the
-    params actually built, so they show where a target could not be met."""
+    params actually built, so they show where a target could not be met.
+
+    ``realism``: None keeps the procedural proportions (as ``generate`` uses); a
+    ``dataset.synthetic.proportions`` table name builds to real-shape statistics; ``"real"``
+    picks the class's default table, or the procedural proportions where it has none."""
     cls = get_class(class_name)
     unknown = set(target_scores) - set(cls.attribute_names)
     if unknown:
@@ -82,8 +88,15 @@ def generate_from_scores(class_name: str, target_scores: Mapping[str, float],
                        f"expected {cls.attribute_names}")
     targets = {k: float(np.clip(float(v), 1.0, 5.0)) for k, v in target_scores.items()}
     fam = family(class_name)
-    params = _clean_params(fam.params_from_scores(targets, class_rng(class_name, seed, "targets")))
-    return _finish(class_name, seed, params)
+    rng = class_rng(class_name, seed, "targets")
+    if realism == "real":
+        realism = DEFAULT_TABLES.get(class_name)
+    if realism is not None and "realism" not in inspect.signature(fam.params_from_scores).parameters:
+        raise ValueError(f"{class_name} proxies have no real-shape proportions (realism "
+                         f"{realism!r}); classes with a table: {sorted(DEFAULT_TABLES)}")
+    raw = (fam.params_from_scores(targets, rng) if realism is None
+           else fam.params_from_scores(targets, rng, realism=realism))
+    return _finish(class_name, seed, _clean_params(raw))
 
 
 def build(class_name: str, params: Mapping[str, Any]) -> trimesh.Trimesh:
