@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 import trimesh
 
 from conftest import run_cli
@@ -87,3 +88,28 @@ def test_26_5_annotation_only_snapshot_requires_nothing(store, tmp_path):
     _cars(store, tmp_path, 3)
     m = snapshot.create(store, "v1")
     assert m["excluded"] == [] and m["counts"]["objects_by_class"] == {"car": 3}
+
+
+def test_26_11_disk_full_during_snapshot_create_is_one_line(store, tmp_path, monkeypatch, capsys):
+    import pandas as pd
+    from dataset.__main__ import main
+    if not os.path.exists("/dev/full"):
+        pytest.skip("/dev/full (a device that is always full) is absent on this system")
+    _cars(store, tmp_path, 3)
+    real = pd.DataFrame.to_parquet
+
+    def to_full_disk(self, path, *args, **kwargs):  # pyarrow's own ENOSPC, from /dev/full
+        if str(path).endswith("ratings.parquet"):
+            path = "/dev/full"
+        return real(self, path, *args, **kwargs)
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", to_full_disk)
+    monkeypatch.setenv("GBEO_STORE", str(store.root))
+    assert main(["snapshot", "create", "v1"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("error: snapshot 'v1' was not created: the disk holding ")
+    assert "is full (No space left on device)" in err
+    assert not list(store.snapshots_dir.iterdir())  # no temporary folder, no version
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", real)
+    assert snapshot.create(store, "v1")["version"] == "v1"

@@ -176,10 +176,23 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, default=str))
         _fsync_dir(tmp)
         _publish(store, tmp, final, manifest)
+    except OSError as exc:  # disk full, quota, I/O error: one line, not pyarrow's traceback
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise SnapshotError(_write_failed(store, version, exc)) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def _write_failed(store: Store, version: str, exc: OSError) -> str:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        why = (f"the disk holding {store.snapshots_dir} is full "
+               f"({os.strerror(exc.errno)})")
+    else:
+        why = f"writing into {store.snapshots_dir} failed ({exc.strerror or exc})"
+    return (f"snapshot {version!r} was not created: {why}; its partial files were removed and "
+            f"the store is unchanged. Free some space and run the command again")
 
 
 def _exists(store: Store, version: str) -> SnapshotError:
