@@ -19,6 +19,28 @@ import pandas as pd
 from dataset.core.fingerprint import keyed_rng
 
 N_CANDIDATES = 3
+REAL, PROXY, PROCEDURAL = "real", "proxy", "procedural"
+# The objects table's ``source`` (docs/schema.md) as the three kinds the tables are split by:
+# shapes made by people or sensors, proxies built from the ratings, and procedural shapes.
+SOURCE_GROUPS = {"shapenet": REAL, "files": REAL, "amt": REAL, "proxy": PROXY,
+                 "procedural": PROCEDURAL}
+
+
+def object_sources(objects: pd.DataFrame, object_ids) -> np.ndarray:
+    """The source group (``SOURCE_GROUPS``; an unknown source keeps its own name) of each id
+    in ``object_ids``, from an objects table with object_id and source columns."""
+    source = dict(zip(objects["object_id"], objects["source"]))
+    return np.array([SOURCE_GROUPS.get(str(source.get(o)), str(source.get(o)))
+                     for o in object_ids], dtype=object)
+
+
+def source_groups(sources: np.ndarray | None):
+    """(group, boolean selection) per source group of ``sources``, sorted; nothing when there
+    is one group only (the split would repeat the whole table)."""
+    if sources is None:
+        return []
+    groups = sorted(set(sources))
+    return [] if len(groups) < 2 else [(g, sources == g) for g in groups]
 
 
 def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
