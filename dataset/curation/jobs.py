@@ -92,9 +92,10 @@ def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | Non
     (`Store.get_blob`), so rerunning the job is how a corrupt grid or render is repaired.
     """
     if kind == "voxels":
+        from dataset.geometry.binvox import BINVOX_METHOD  # a model's own grid counts as current
         from dataset.geometry.voxelize import VOXEL_METHOD
-        out = ("LEFT JOIN voxels x ON x.object_id = o.object_id AND "
-               f"x.mesh_checksum = o.mesh_checksum AND x.method = '{VOXEL_METHOD}' "
+        out = ("LEFT JOIN voxels x ON x.object_id = o.object_id AND x.mesh_checksum = "
+               f"o.mesh_checksum AND x.method IN ('{VOXEL_METHOD}', '{BINVOX_METHOD}') "
                "AND x.resolution = ?")
     else:
         out = ("LEFT JOIN renders x ON x.object_id = o.object_id AND "

@@ -42,17 +42,32 @@ class Binvox:
         return tuple(int(d) for d in self.grid.shape)
 
 
+# The `method` of voxel grids resampled from a model's own binvox instead of voxelized from its
+# mesh (binvox-only ShapeNet models): the voxelize job keeps them as current.
+BINVOX_METHOD = "binvox-resampled"
+MAX_BINVOX_DIM = 1024  # ShapeNet ships 128^3, ShapeNetVox32 32^3; 1024^3 is already 1 GiB of bools
+
+
 def read_binvox(path: str | Path) -> Binvox:
     """Parse a binvox file (header + run-length (value, count) byte pairs)."""
     with open(path, "rb") as fh:
-        if not fh.readline().startswith(b"#binvox"):
-            raise ValueError(f"{path}: not a binvox file (missing '#binvox' header)")
-        dims = translate = scale = None
-        while True:
-            line = fh.readline()
-            if not line:
-                raise ValueError(f"{path}: header ended before 'data'")
-            key, *vals = line.strip().split()
+        return parse_binvox(fh.read(), path)
+
+
+def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
+    """Parse binvox bytes, refusing before allocating: dims are bounded and the runs must cover
+    exactly the declared grid (a header can claim any size, and runs can expand 127-fold)."""
+    if not data.startswith(b"#binvox"):
+        raise ValueError(f"{name}: not a binvox file (missing '#binvox' header)")
+    dims = translate = scale = None
+    pos = data.index(b"\n") + 1
+    while True:
+        end = data.find(b"\n", pos)
+        if end < 0 or end - pos > 1000:
+            raise ValueError(f"{name}: header ended before 'data'")
+        key, *vals = data[pos:end].strip().split() or [b""]
+        pos = end + 1
+        try:
             if key == b"dim":
                 dims = tuple(int(x) for x in vals)
             elif key == b"translate":
@@ -61,17 +76,60 @@ def read_binvox(path: str | Path) -> Binvox:
                 scale = float(vals[0])
             elif key == b"data":
                 break
-        raw = np.frombuffer(fh.read(), dtype=np.uint8)
+        except (ValueError, IndexError):
+            raise ValueError(f"{name}: malformed header line {key.decode('ascii', 'replace')!r}") \
+                from None
     if dims is None or translate is None or scale is None:
-        raise ValueError(f"{path}: header lacks dim/translate/scale")
+        raise ValueError(f"{name}: header lacks dim/translate/scale")
+    if len(dims) != 3 or not all(1 <= d <= MAX_BINVOX_DIM for d in dims) or len(translate) != 3:
+        raise ValueError(f"{name}: dim {dims} is not three sizes of 1-{MAX_BINVOX_DIM}")
+    if not (np.isfinite(translate).all() and np.isfinite(scale) and scale > 0):
+        raise ValueError(f"{name}: translate/scale must be finite with scale > 0")
+    raw = np.frombuffer(data, dtype=np.uint8, offset=pos)
     if raw.size % 2:
-        raise ValueError(f"{path}: odd number of run-length bytes")
-    flat = np.repeat(raw[0::2].astype(bool), raw[1::2].astype(np.int64))
-    if flat.size != int(np.prod(dims)):
-        raise ValueError(f"{path}: runs cover {flat.size} voxels, header says {dims}")
+        raise ValueError(f"{name}: odd number of run-length bytes")
+    counts = raw[1::2].astype(np.int64)
+    if int(counts.sum()) != int(np.prod(dims)):
+        raise ValueError(f"{name}: runs cover {int(counts.sum())} voxels, header says {dims}")
+    flat = np.repeat(raw[0::2].astype(bool), counts)
     # Stored with x slowest, then z, then y fastest.
     grid = flat.reshape(dims).transpose(0, 2, 1)
     return Binvox(grid=np.ascontiguousarray(grid), translate=translate, scale=scale)
+
+
+def solid_surface(bv: Binvox) -> tuple[np.ndarray, np.ndarray]:
+    """The closed boundary of the occupied voxels as a triangle mesh in source coordinates.
+
+    Every face between an occupied and an empty voxel becomes two triangles, wound so their
+    normals point out of the solid. It is the exact surface of the grid (voxelizing it again on
+    the same lattice gives the grid back), made with numpy alone, so binvox-only models
+    (ShapeNet's `solid.binvox`, ShapeNetVox32) get a mesh for renders without a marching-cubes
+    library. Corners are shared (welded by lattice index).
+    """
+    occ = np.pad(np.asarray(bv.grid, bool), 1)
+    quads = []
+    for a in range(3):
+        b, c = (a + 1) % 3, (a + 2) % 3
+        inside = occ.transpose(a, b, c)
+        for sign in (1, -1):
+            neighbour = np.roll(inside, -sign, axis=0)
+            cells = np.argwhere(inside & ~neighbour)  # (n, 3) in (a, b, c) order, padded coords
+            plane = cells[:, 0] + (sign > 0)
+            corners = []
+            for db, dc in ((0, 0), (1, 0), (1, 1), (0, 1)):  # b x c = a: +a normal when sign > 0
+                p = np.empty_like(cells)
+                p[:, a], p[:, b], p[:, c] = plane, cells[:, 1] + db, cells[:, 2] + dc
+                corners.append(p)
+            q = np.stack(corners, axis=1)
+            quads.append(q if sign > 0 else q[:, ::-1])
+    quads = np.concatenate(quads) - 1  # undo the padding: lattice points 0..dim
+    if len(quads) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    points, index = np.unique(quads.reshape(-1, 3), axis=0, return_inverse=True)
+    index = index.reshape(-1, 4)
+    faces = np.concatenate([index[:, [0, 1, 2]], index[:, [0, 2, 3]]])
+    step = bv.scale / np.asarray(bv.dims, dtype=np.float64)
+    return bv.translate + points * step, faces.astype(np.int64)
 
 
 def _axis_map(transform: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:

@@ -414,7 +414,7 @@ def load(version: str, store: Store | None = None) -> Snapshot:
 
 
 def diff(store: Store, old: str, new: str) -> dict:
-    """Objects and annotations added or removed between two versions."""
+    """Objects and annotations added or removed, labels and geometry changed, between versions."""
     a, b = load(old, store), load(new, store)
     out = {}
     for name, key in (("objects", ["object_id"]), ("sentences", ["response_id"]),
@@ -429,4 +429,26 @@ def diff(store: Store, old: str, new: str) -> dict:
     oa, ob = set(a.table("objects")["object_id"]), set(b.table("objects")["object_id"])
     out["objects_added_ids"] = sorted(ob - oa)[:20]
     out["objects_removed_ids"] = sorted(oa - ob)[:20]
+    out["geometry_changed"], changed = _geometry_diff(a, b, oa & ob)
+    out["geometry_changed_ids"] = sorted(changed)[:20]
     return out
+
+
+def _geometry_diff(a: Snapshot, b: Snapshot, common: set[str]) -> tuple[dict, set[str]]:
+    """Objects in both versions whose mesh, voxel grids or renders differ (by checksum/digest).
+
+    Labels can stay the same while the geometry behind them changes (a proxy replaced by the
+    real ShapeNet model, a re-voxelization): that changes what training sees, so diff says so.
+    """
+    keyed = {"meshes": ("objects", ["object_id"], "mesh_checksum"),
+             "voxels": ("voxels", ["object_id", "resolution"], "blob"),
+             "renders": ("renders", ["object_id", "kind"], "blob")}
+    counts, every = {}, set()
+    for what, (table, key, value) in keyed.items():
+        ta, tb = a.table(table), b.table(table)
+        da, db = ({tuple(k): v if isinstance(v, str) else None  # no mesh: None, not NaN
+                   for *k, v in t[key + [value]].itertuples(index=False)} for t in (ta, tb))
+        ids = {k[0] for k in set(da) | set(db) if da.get(k) != db.get(k)} & common
+        counts[what] = len(ids)
+        every |= ids
+    return counts, every

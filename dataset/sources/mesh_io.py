@@ -143,16 +143,25 @@ def _walk_synsets(synset_dirs: list[Path], want: str | None,
                              f"(classes: {class_names()})")
             continue
         for model_dir in sorted(p for p in synset_dir.iterdir() if p.is_dir()):
-            v2 = model_dir / "models" / "model_normalized.obj"
-            v1 = model_dir / "model.obj"
-            # A symlink counts as present even if broken: load_mesh then says what is wrong.
-            if v2.is_file() or v2.is_symlink():
-                yield MeshSource(model_dir.name, cls.name, v2, "shapenet_v2")
-            elif v1.is_file() or v1.is_symlink():
-                yield MeshSource(model_dir.name, cls.name, v1, "shapenet_v1")
+            # A symlink counts as present even if broken: the loader then says what is wrong.
+            # A mesh wins over voxels; voxels alone (ShapeNet's solid.binvox, ShapeNetVox32's
+            # model.binvox) are imported as they are, with a surface made from them.
+            for layout, path in _model_files(model_dir):
+                if path.is_file() or path.is_symlink():
+                    yield MeshSource(model_dir.name, cls.name, path, layout)
+                    break
             else:
                 skip(model_dir, "model folder has neither model.obj (ShapeNet v1) nor "
-                                "models/model_normalized.obj (ShapeNet v2)")
+                                "models/model_normalized.obj (ShapeNet v2), nor voxels "
+                                "(models/model_normalized.solid.binvox, or model.binvox as in "
+                                "ShapeNetVox32)")
+
+
+def _model_files(model_dir: Path) -> list[tuple[str, Path]]:
+    return [("shapenet_v2", model_dir / "models" / "model_normalized.obj"),
+            ("shapenet_v1", model_dir / "model.obj"),
+            ("shapenet_v2_binvox", model_dir / "models" / "model_normalized.solid.binvox"),
+            ("shapenet_vox32", model_dir / "model.binvox")]
 
 
 def _discover_files(root: Path, class_name: str, skip: SkipHandler) -> Iterator[MeshSource]:
@@ -241,6 +250,22 @@ def load_mesh(path: Path, root: Path, max_bytes: int = DEFAULT_MAX_BYTES) -> Loa
     except _Bad as e:
         raise MeshLoadError(given, str(e)) from None
     return LoadedMesh(vertices, faces, given, file_type)
+
+
+def load_binvox(path: Path, root: Path, max_bytes: int = DEFAULT_MAX_BYTES):
+    """A checked, parsed binvox grid (``geometry.binvox.Binvox``), or ``MeshLoadError``."""
+    from dataset.geometry.binvox import parse_binvox
+    given = Path(path) if Path(path).is_absolute() else Path(root) / path
+    try:
+        data = read_checked(given, Path(root).resolve(), max_bytes)
+        bv = parse_binvox(data, given.name)
+    except FileRefused as exc:
+        raise MeshLoadError(given, exc.reason) from None
+    except ValueError as exc:
+        raise MeshLoadError(given, str(exc).removeprefix(f"{given.name}: ")) from None
+    if not bv.grid.any():
+        raise MeshLoadError(given, "binvox grid has no occupied voxel")
+    return bv
 
 
 class _Bad(Exception):

@@ -24,10 +24,12 @@ import numpy as np
 from dataset.core import progress
 from dataset.curation.checks import CurationConfig, class_outliers, run_checks, shape_features
 from dataset.core.executor import LocalExecutor
+from dataset.geometry.binvox import BINVOX_METHOD
 from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
 from dataset.geometry.normalize import normalize
 from dataset.core.codec import mesh_checksum, pack_mesh
-from dataset.sources.mesh_io import DEFAULT_MAX_BYTES, MeshLoadError, discover, load_mesh
+from dataset.sources.mesh_io import (DEFAULT_MAX_BYTES, MeshLoadError, discover, load_binvox,
+                                     load_mesh)
 from dataset.core.safefile import FileRefused, sha256_checked
 from dataset.core.store import Store, atomic_write_bytes
 from dataset.core.text import id_problem, terminal_safe
@@ -80,6 +82,7 @@ class IngestTask:
     rotation: tuple
     max_bytes: int
     curation: CurationConfig
+    voxel_resolutions: tuple[int, ...] = ()  # grids made at import from a binvox-only model
 
 
 def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray,
@@ -129,11 +132,32 @@ def check_normalized(source: np.ndarray, normalized: np.ndarray) -> None:
 
 
 def _ingest_one(task: IngestTask) -> dict:
+    if task.path.endswith(".binvox"):
+        return _ingest_binvox(task)
     mesh = load_mesh(Path(task.path), Path(task.root), max_bytes=task.max_bytes)
     try:
         return prepare_mesh(mesh.vertices, mesh.faces, np.array(task.rotation), task.curation)
     except NormalizeError as exc:
         raise MeshLoadError(task.path, str(exc)) from None
+
+
+def _ingest_binvox(task: IngestTask) -> dict:
+    """A voxels-only model: its surface becomes the mesh (for renders and checks), and its
+    grid, resampled onto the store's lattice, becomes the voxels (not re-voxelized)."""
+    from dataset.core.codec import pack_voxels
+    from dataset.geometry.binvox import binvox_to_canonical, solid_surface
+    bv = load_binvox(Path(task.path), Path(task.root), max_bytes=task.max_bytes)
+    vertices, faces = solid_surface(bv)
+    try:
+        prepared = prepare_mesh(vertices, faces, np.array(task.rotation), task.curation)
+    except NormalizeError as exc:
+        raise MeshLoadError(task.path, str(exc)) from None
+    transform = np.asarray(prepared["transform"])
+    prepared["voxels"] = []
+    for resolution in task.voxel_resolutions:
+        grid = binvox_to_canonical(bv, transform, "shapenet", resolution)
+        prepared["voxels"].append((resolution, pack_voxels(grid), int(grid.sum())))
+    return prepared
 
 
 def _status_for(checks: list[dict]) -> tuple[str, str]:
@@ -272,6 +296,9 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     known = dict(store.df("SELECT source_path, source_file_sha256 FROM objects "
                           "WHERE source_file_sha256 IS NOT NULL").values)
     stored_class = dict(store.df("SELECT object_id, class FROM objects").values)
+    # Binvox-only models get their grids at import, at every resolution the store holds.
+    voxel_resolutions = tuple(sorted({64} | {int(r) for r in store.df(
+        "SELECT DISTINCT resolution FROM voxels").resolution}))
     tasks, file_sha = [], {}
     for s in sources:
         problem = id_problem(s.object_id, folders=s.layout == "files")  # dataset.core.text
@@ -296,7 +323,8 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
             continue
         file_sha[s.object_id] = digest
         tasks.append(IngestTask(s.object_id, s.class_name, str(s.path), str(root),
-                                tuple(map(tuple, rotation)), max_bytes, curation))
+                                tuple(map(tuple, rotation)), max_bytes, curation,
+                                voxel_resolutions if s.path.suffix == ".binvox" else ()))
     executor = executor or LocalExecutor()
     by_key = {t.object_id: t for t in tasks}
     batch: list = []
@@ -307,10 +335,16 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
             return
         now = datetime.now(timezone.utc).replace(tzinfo=None)
         blobs = [store.put_blob(r["packed"]) for _, r in batch]  # blobs first: rows point at them
+        grids = [[(res, store.put_blob(packed), n) for res, packed, n in r.get("voxels", ())]
+                 for _, r in batch]
         with store.write() as con:
-            for (task, r), blob in zip(batch, blobs):
+            for (task, r), blob, task_grids in zip(batch, blobs, grids):
                 outcome = store_prepared(con, task.object_id, task.class_name, source, task.path,
                                          r, blob, now, file_sha[task.object_id])
+                for res, digest, n in task_grids:
+                    con.execute("INSERT OR REPLACE INTO voxels (object_id, mesh_checksum, "
+                                "resolution, blob, occupied, method) VALUES (?, ?, ?, ?, ?, ?)",
+                                [task.object_id, r["checksum"], res, digest, n, BINVOX_METHOD])
                 report.ingested += outcome != "unchanged"
                 report.unchanged += outcome == "unchanged"
                 report.attached_to_annotated += outcome == "attached"
