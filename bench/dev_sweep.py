@@ -18,8 +18,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 
 def main() -> None:
     from dataset import snapshot as snapshots
@@ -28,11 +26,9 @@ def main() -> None:
     from evaluation.evaluate import build_condition, descriptions_of
     from evaluation.retrieval import model_scores
     from training import config as C
-    from training.artifacts import run_manifest, stage_path
+    from training.runs import open_run, read_grounding
     from training.data import load_class
-    from training.language.joint import GroundingModel
-    from training.language.minilm import SentenceVectors
-    from training.run import fit_joint_stage
+    from training.language.fit import fit_joint_stage
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--store", default="store")
@@ -47,16 +43,17 @@ def main() -> None:
     args = p.parse_args()
 
     store = Store(args.store)
-    manifest = run_manifest(store, args.run)
-    cfg = C.update(C.RunConfig(), manifest["config"])
+    run = open_run(store, args.run)
+    manifest = run.manifest
+    cfg = run.config
     snap = snapshots.load(manifest["snapshot"], store)
     data = load_class(snap, args.cls, max_views=1)
-    coeffs = np.load(stage_path(manifest, args.cls, "beo") / "coefficients.npy")
+    coeffs = run.coefficients(args.cls)
     if args.ratings_oracle:
         coeffs = data.rating_inputs()
     cond = build_condition("full", data, cfg, descriptions_of(data, "dev"), split="dev")
     target = cond.trials["target_index"].to_numpy()
-    vectors = SentenceVectors(Path(store.root) / "cache" / "sentence-vectors")
+    vectors = run.sentence_vectors()
     print(f"{args.cls} {args.variant}: {len(target)} dev trials (run {manifest['run_id']}"
           f"{', ratings oracle' if args.ratings_oracle else ''})")
     print(f"| {args.field} | dev top-1 | epochs | seconds |\n|---|---|---|---|")
@@ -67,7 +64,7 @@ def main() -> None:
             t = time.perf_counter()
             info = fit_joint_stage(run_cfg, data, "full", args.variant, coeffs, None, vectors,
                                    Path(tmp))
-            model = GroundingModel.load(Path(tmp) / "model.pt", sentence_vectors=vectors)
+            model = read_grounding(Path(tmp), vectors)
         scores = model_scores(model, list(cond.trials["text"]), coeffs[cond.object_rows])
         a = metrics.accuracy_with_ci(metrics.topk_hits(scores, target, 1))
         print(f"| {value} | {100 * a['value']:.1f} [{100 * a['ci_low']:.1f}, "

@@ -34,7 +34,7 @@ def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_eval: np.ndarray,
 def main() -> None:
     from dataset import snapshot as snapshots
     from dataset.core.store import Store
-    from training.artifacts import run_manifest, stage_path
+    from training.runs import open_run
     from training.data import load_class
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -45,11 +45,12 @@ def main() -> None:
     args = p.parse_args()
 
     store = Store(args.store)
-    manifest = run_manifest(store, args.run)
+    run = open_run(store, args.run)
+    manifest = run.manifest
     seed = int(manifest["config"].get("seed", 0))
     data = load_class(snapshots.load(manifest["snapshot"], store), args.cls, max_views=None)
-    coeffs = np.load(stage_path(manifest, args.cls, "beo") / "coefficients.npy")
-    predictions = np.load(stage_path(manifest, args.cls, "hbeonet") / "predictions.npy")
+    coeffs = run.coefficients(args.cls)
+    predictions = run.predictions(args.cls)
     ratings = data.soft_labels()
     rated = np.isfinite(ratings).all(axis=1)
     train = data.objects_in("train")

@@ -38,11 +38,9 @@ def main() -> None:
                                      sentence_attribute_probabilities)
     from evaluation.retrieval import model_scores
     from training import config as C
-    from training.artifacts import run_manifest
+    from training.runs import open_run, read_grounding
     from training.data import load_class
-    from training.language.joint import GroundingModel
-    from training.language.minilm import SentenceVectors
-    from training.run import fit_joint_stage
+    from training.language.fit import fit_joint_stage
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--store", default="store")
@@ -53,15 +51,16 @@ def main() -> None:
     args = p.parse_args()
 
     store = Store(args.store)
-    manifest = run_manifest(store, args.run)
+    run = open_run(store, args.run)
+    manifest = run.manifest
     run_id = manifest["run_id"]
-    cfg = C.update(C.RunConfig(), manifest["config"])
+    cfg = run.config
     snap = snapshots.load(manifest["snapshot"], store)
     data = load_class(snap, args.cls, max_views=1)
     cond = build_condition("full", data, cfg, descriptions_of(data, "test"))
     target = cond.trials["target_index"].to_numpy()
     texts = list(cond.trials["text"])
-    vectors = SentenceVectors(Path(store.root) / "cache" / "sentence-vectors")
+    vectors = run.sentence_vectors()
 
     def row(name: str, hits: np.ndarray) -> None:
         a = metrics.accuracy_with_ci(hits)
@@ -99,7 +98,7 @@ def main() -> None:
             t = time.perf_counter()
             info = fit_joint_stage(run_cfg, data, "full", args.variant, ratings, None, vectors,
                                    Path(tmp))
-            model = GroundingModel.load(Path(tmp) / "model.pt", sentence_vectors=vectors)
+            model = read_grounding(Path(tmp), vectors)
         scores = model_scores(model, texts, ratings[cond.object_rows])
         row(f"joint:{args.variant} from the true mean ratings, seed {seed} "
             f"({info['epochs']} epochs, {time.perf_counter() - t:.0f} s)",

@@ -35,10 +35,8 @@ def main() -> None:
     from dataset.core.store import Store
     from evaluation.evaluate import build_condition, descriptions_of
     from training import config as C
-    from training.artifacts import run_manifest, stage_path
+    from training.runs import joint_stage, open_run
     from training.data import load_class
-    from training.language.joint import GroundingModel
-    from training.language.minilm import SentenceVectors
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--store", default="store")
@@ -49,12 +47,13 @@ def main() -> None:
     args = p.parse_args()
 
     store = Store(args.store)
-    manifest = run_manifest(store, args.run)
-    cfg = C.update(C.RunConfig(), manifest["config"])
+    run = open_run(store, args.run)
+    manifest = run.manifest
+    cfg = run.config
     variant = C.parse_variant(args.variant).name
     data = load_class(snapshots.load(manifest["snapshot"], store), args.cls, max_views=None)
-    coeffs = np.load(stage_path(manifest, args.cls, "beo") / "coefficients.npy")
-    predictions = np.load(stage_path(manifest, args.cls, "hbeonet") / "predictions.npy")
+    coeffs = run.coefficients(args.cls)
+    predictions = run.predictions(args.cls)
     sums = np.zeros((len(data.object_ids), predictions.shape[1]))
     np.add.at(sums, data.view_object, predictions)
     averaged = sums / np.bincount(data.view_object, minlength=len(sums))[:, None]
@@ -66,15 +65,14 @@ def main() -> None:
     inputs = {"true coefficients": coeffs[cond.object_rows],
               "HBEONet, one view": predictions[cond.drawn[:, :, 0]],
               "HBEONet, all views": averaged[cond.object_rows]}
-    vectors = SentenceVectors(store.root / "cache" / "sentence-vectors")
+    vectors = run.sentence_vectors()
     print(f"{args.cls} {args.condition} trials on the dev split ({len(texts)}), run "
           f"{manifest['run_id']}, {variant}: top-1 %")
     print("| grounding model trained on | " + " | ".join(inputs) + " |")
     print("|---|" + "---|" * len(inputs))
     for trained in ("full", args.condition):
-        stage = C.joint_stage(trained, variant, "all")
-        model = GroundingModel.load(stage_path(manifest, args.cls, stage) / "model.pt",
-                                    sentence_vectors=vectors)
+        stage = joint_stage(trained, variant, "all")
+        model = run.grounding(args.cls, trained, variant, "all", vectors)
         row = [top1(model, texts, x, target) for x in inputs.values()]
         print(f"| {C.CONDITION_NAMES[trained]} ({stage}) | "
               + " | ".join(f"{v:.1f}" for v in row) + " |")

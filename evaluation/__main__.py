@@ -16,14 +16,23 @@ from dataset.core.cli import add_store_argument, open_store, print_rows
 
 
 def _run(args) -> int:
-    from dataset import snapshot as snapshots
     from evaluation.evaluate import evaluate_run
-    from training import config as C
-    from training.artifacts import run_manifest
+    from training.runs import open_run
     store = open_store(args)
-    manifest = run_manifest(store, args.run)
-    cfg = C.update(C.RunConfig(), manifest["config"], "run config")
-    evaluate_run(store, snapshots.load(manifest["snapshot"], store), manifest, cfg)
+    run = open_run(store, args.run)
+    snap = None
+    if args.snapshot:
+        from dataset import snapshot as snapshots
+        try:
+            snap = snapshots.load(args.snapshot, store)
+        except snapshots.SnapshotError as exc:   # a user's error: the message, no traceback
+            raise ValueError(str(exc)) from None
+    try:
+        evaluate_run(store, run, snap)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: no results were published for run {run.run_id}; rerun "
+              f"`python -m evaluation run --run {run.run_id}`", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -125,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("run", help="evaluate a trained run and publish its result tables")
     s.add_argument("--run", required=True, help="run id (from training.run)")
+    s.add_argument("--snapshot", default=None,
+                   help="score on this snapshot instead of the run's own (nothing retrained; "
+                        "published as SNAPSHOT@RUN)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest")

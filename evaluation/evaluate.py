@@ -19,19 +19,14 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from evaluation import baselines, metrics, results
-from evaluation.protocol import sample_trials
+from evaluation.protocol import REAL, object_sources, real_probe_trials, sample_trials, source_groups
 from evaluation.retrieval import clarify, cosine_scores, draw_views, test_views
-
-CONDITION_NAMES = {"full": "full-view", "partial": "partial-view", "transfer": "view-transfer"}
-FRONTAL = ("front", "front-side")
-TRANSFER_TEST = ("side-rear",)
-VIEW_LABELS = ("front", "front-side", "side", "side-rear", "rear")
+from training.config import CONDITION_NAMES, FRONTAL, TRANSFER_TEST, VIEW_LABELS
 
 
 def model_name(variant: str) -> str:
@@ -51,16 +46,47 @@ class Rows:
                           "value": float(value), "ci_low": float(ci[0]), "ci_high": float(ci[1]),
                           "n": int(n)})
 
-    def accuracy(self, cls, condition, model, hits_by_k: dict[int, np.ndarray]):
+    def accuracy(self, cls, condition, model, hits_by_k: dict[int, np.ndarray], clusters=None):
+        """Top-k rows; with ``clusters`` (the objects each trial shows) the interval is the
+        bootstrap over objects (the real probe's trials share objects)."""
         for k, hits in hits_by_k.items():
-            a = metrics.accuracy_with_ci(hits)
+            a = metrics.accuracy_with_ci(hits, clusters)
             self.add(cls, condition, model, f"top{k}", a["value"], a["n"],
                      (a["ci_low"], a["ci_high"]))
 
 
 # ----------------------------------------------------------------------------- object side
 
-def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log) -> None:
+def snapshot_inputs(run, cls: str, data, own: bool, beo=None) -> tuple[np.ndarray, dict]:
+    """Every object's BEO coefficients and HBEONet's coefficients for every view of ``data``,
+    with the HBEONets the run trained ('all', 'frontal'; none for a full-view-only run).
+
+    On the run's own snapshot (``own``) they are the stages' stored outputs; on any other they
+    are computed with the run's models, since the stored ones are in the training snapshot's
+    row order and a new snapshot's objects (real shapes, say) were never projected."""
+    from training.object.fit import transform_in_batches
+    from training.object.hbeonet import predict
+    from training.runs import hbeonet_stage
+    have = [k for k in ("all", "frontal") if run.has(cls, hbeonet_stage(k))]
+    if own:
+        coeffs = run.coefficients(cls)
+        if len(coeffs) == len(data.object_ids):
+            return coeffs, {k: run.predictions(cls, k) for k in have}
+    beo = beo if beo is not None else run.beo(cls)
+    return (transform_in_batches(beo, data),
+            {k: predict(run.hbeonet(cls, k), data.depth) for k in have})
+
+
+def _split_by_source(out: Rows, cls: str, condition: str, model: str, metric: str,
+                     values: np.ndarray, sources: np.ndarray | None) -> None:
+    """Mean ``values`` per source group (rows '<condition>:source=<group>')."""
+    for group, sel in source_groups(sources):
+        if sel.any():
+            out.add(cls, f"{condition}:source={group}", model, metric, values[sel].mean(), sel.sum())
+
+
+def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
+                   sources: np.ndarray | None = None) -> None:
     from training.object.preprocess import preprocess_depth
     cls = data.class_name
     test, train = data.objects_in("test"), data.objects_in("train")
@@ -74,6 +100,8 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log) -> None:
                 metrics.explained_variance(beo, flat[held].astype(np.float32)), len(held))
     iou = _iou_of(beo, coeffs[test], data.voxels[test])
     out.add(cls, "full-view", "beo", "iou", iou.mean(), len(iou))
+    _split_by_source(out, cls, "full-view", "beo", "iou", iou,
+                     None if sources is None else sources[test])
     hb = cfg.hbeonet.hbeonet(cfg.seed)
     prep = lambda rows: preprocess_depth(data.depth[rows], hb.image_size, hb.margin,  # noqa: E731
                                          hb.depth_scale)
@@ -95,6 +123,8 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log) -> None:
                                    data.voxels[nn_object].reshape(len(te), -1))
         for model, v in (("hbeonet", iou_hb), ("nearest-neighbour", iou_nn)):
             out.add(cls, condition, model, "iou", v.mean(), len(v))
+            _split_by_source(out, cls, condition, model, "iou", v,
+                             None if sources is None else sources[truth])
             for label in VIEW_LABELS:
                 sel = data.view_label[te] == label
                 if sel.any():
@@ -122,13 +152,23 @@ class Condition:
     object_rows: np.ndarray           # (T, C) object rows of the candidates
     distinct: np.ndarray              # (T,) the target's binarized labels differ from each
                                       # distractor's (elsewhere, label-based scorers must tie)
+    source: np.ndarray | None = None  # (T,) the target's source group (real/proxy/procedural)
+    probe: bool = False               # the real probe: intervals by a bootstrap over objects
 
 
 def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame,
-                    split: str = "test") -> Condition | None:
+                    split: str = "test", sources: np.ndarray | None = None,
+                    protocol: str = "paper") -> Condition | None:
     """The trials of one condition over a split's objects (the test split; the dev split when
-    choosing hyper-parameters, as ``bench/dev_sweep.py`` does)."""
+    choosing hyper-parameters, as ``bench/dev_sweep.py`` does). ``sources`` (per object row,
+    ``object_sources``) labels each trial with its target's source; ``protocol='real-probe'``
+    keeps the real objects only and draws every pair of distractors among them
+    (``protocol.real_probe_trials``), named '<condition>:real-probe'."""
     objects = data.objects_in(split)
+    if protocol == "real-probe":
+        objects = objects[sources[objects] == REAL] if sources is not None else objects[:0]
+    elif protocol != "paper":
+        raise ValueError(f"protocol must be 'paper' or 'real-probe', got {protocol!r}")
     ids = data.object_ids
     if condition == "full":
         views = None
@@ -142,13 +182,22 @@ def build_condition(condition: str, data, cfg, descriptions: pd.DataFrame,
     desc = descriptions[descriptions["object_id"].isin(set(pool["object_id"]))]
     if len(pool) < 3 or desc.empty:
         return None
-    trials = sample_trials(desc, pool, seed=cfg.eval.seed)
+    if protocol == "real-probe":
+        trials = real_probe_trials(desc, pool, seed=cfg.eval.seed)
+        if trials.empty:
+            return None
+    else:
+        trials = sample_trials(desc, pool, seed=cfg.eval.seed)
     row_of = {o: i for i, o in enumerate(ids)}
     object_rows = np.array([[row_of[c] for c in cands] for cands in trials["candidates"]])
     drawn = None if views is None else draw_views(trials, row_of, views,
                                                   max(1, cfg.eval.multiview), cfg.eval.seed)
-    return Condition(CONDITION_NAMES[condition], trials, drawn, object_rows,
-                     distinct_labels(data.labels, object_rows, trials["target_index"].to_numpy()))
+    target = trials["target_index"].to_numpy()
+    probe = protocol == "real-probe"
+    return Condition(CONDITION_NAMES[condition] + (":real-probe" if probe else ""), trials, drawn,
+                     object_rows, distinct_labels(data.labels, object_rows, target),
+                     None if sources is None else sources[object_rows[np.arange(len(target)), target]],
+                     probe)
 
 
 def distinct_labels(labels: np.ndarray, object_rows: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -207,32 +256,12 @@ def score_views(out: Rows, trial_rows: list, data, cond: Condition, name: str, m
     return scores, single_attr
 
 
-def mirror_averaged(net_path: Path, depth: np.ndarray, rows: np.ndarray,
-                    predictions: np.ndarray) -> np.ndarray:
-    """HBEONet's predictions, those of the views ``rows`` averaged over the image and its
-    mirror image (the ``+mirror`` switch).
-
-    Why: a left-right symmetric object (most couches, cars and airplanes) mirrored is the same
-    object seen from the mirrored azimuth, so the mirror image gives HBEONet a second look at
-    the same coefficients (on amt-proxy-v1's dev trials with the attribute-weighted HBEONet:
-    2-3% less coefficient error, +0.7 top-1 on average). An asymmetric object (an L-shaped
-    sectional) is averaged with its mirror twin, so the switch is scored beside the plain
-    rows rather than replacing them."""
-    from training.object.hbeonet import load_model, predict
-    net, _ = load_model(net_path)
-    rows = np.unique(rows)
-    out = np.array(predictions, dtype=np.float32, copy=True)
-    if len(rows):
-        mirrored = np.ascontiguousarray(np.asarray(depth)[rows][..., ::-1])
-        out[rows] = (out[rows] + predict(net, mirrored)) / 2
-    return out
-
-
 def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str, model,
                     inputs: np.ndarray, text_emb, text_attr, target_means, cfg, attr_only: bool,
                     mirrored: np.ndarray | None = None):
     """One grounding model in one condition: single image, multi-view, attributes, question;
-    with ``mirrored`` inputs (see :func:`mirror_averaged`) the same again as ``+mirror``."""
+    with ``mirrored`` inputs (``training.object.hbeonet.mirror_averaged``) the same again as
+    ``+mirror``."""
     cls, name = data.class_name, key
     target = cond.trials["target_index"].to_numpy()
     scores, single_attr = score_views(out, trial_rows, data, cond, name, model, inputs, text_emb)
@@ -255,7 +284,10 @@ def _record(out: Rows, trial_rows: list, cls: str, cond: Condition, model: str,
     """Top-1/top-2 rows and one trials row per trial; ``chosen`` agrees with the top-1 hit
     under the same tie rule (the target when it is a hit, else the best other candidate)."""
     hits = {k: metrics.topk_hits(scores, target, k, ties, rng) for k in (1, 2)}
-    out.accuracy(cls, cond.name, model, hits)
+    out.accuracy(cls, cond.name, model, hits, cond.object_rows if cond.probe else None)
+    for group, sel in source_groups(cond.source):
+        out.accuracy(cls, f"{cond.name}:source={group}", model, {k: h[sel] for k, h in hits.items()},
+                     cond.object_rows[sel] if cond.probe else None)
     if cond.distinct.any():
         a = metrics.accuracy_with_ci(hits[1][cond.distinct])
         out.add(cls, cond.name, model, "top1_distinct_labels", a["value"], a["n"],
@@ -274,19 +306,35 @@ def _record(out: Rows, trial_rows: list, cls: str, cond: Condition, model: str,
 
 def attribute_scores(out: Rows, data, condition: str, model, name: str, inputs: np.ndarray,
                      rows: np.ndarray, input_object: np.ndarray, text_attr: np.ndarray,
-                     text_object: np.ndarray) -> None:
-    """F1 per attribute of the object branch (on test inputs) and the text branch."""
+                     text_object: np.ndarray, sources: np.ndarray | None = None) -> None:
+    """F1 per attribute of the object branch (on test inputs) and the text branch; with
+    ``sources`` (per object row) the object branch again per source group, and its accuracy
+    over every known (object, attribute) label ('accuracy:depth')."""
     _, p_obj = model.embed_objects(inputs[rows])
-    for source, p, objs in (("depth", p_obj, input_object), ("language", text_attr, text_object)):
-        for a, attr in enumerate(data.attributes):
-            y = data.labels[objs, a]
-            known = ~np.isnan(y)
-            if not known.any():
-                continue
-            f = metrics.attribute_f1(y[known], p[known, a] > 0.5)
-            for metric in ("f1_weighted", "f1_positive"):
-                out.add(data.class_name, CONDITION_NAMES[condition], name, f"{metric}:{source}",
-                        f[metric], f["n"], attribute=attr)
+    groups = [(CONDITION_NAMES[condition], np.ones(len(input_object), bool))]
+    if sources is not None:
+        groups += [(f"{CONDITION_NAMES[condition]}:source={g}", sel)
+                   for g, sel in source_groups(sources[input_object])]
+    for cond_name, sel in groups:
+        sides = [("depth", p_obj[sel], input_object[sel])]
+        if cond_name == groups[0][0]:   # the language side does not depend on the objects' source
+            sides.append(("language", text_attr, text_object))
+        for side, p, objs in sides:
+            for a, attr in enumerate(data.attributes):
+                y = data.labels[objs, a]
+                known = ~np.isnan(y)
+                if not known.any():
+                    continue
+                f = metrics.attribute_f1(y[known], p[known, a] > 0.5)
+                for metric in ("f1_weighted", "f1_positive"):
+                    out.add(data.class_name, cond_name, name, f"{metric}:{side}", f[metric], f["n"],
+                            attribute=attr)
+        y = data.labels[input_object[sel]]
+        known = ~np.isnan(y)
+        if sources is not None and known.any():
+            right = (p_obj[sel] > 0.5) == (y > 0.5)
+            out.add(data.class_name, cond_name, name, "accuracy:depth", right[known].mean(),
+                    known.sum())
 
 
 def sentence_attribute_probabilities(data, texts: list[str], vectors) -> dict[str, np.ndarray]:
@@ -343,32 +391,36 @@ def human_baseline(out: Rows, trials: pd.DataFrame, cls: str) -> None:
                 (a["ci_low"], a["ci_high"]))
 
 
-def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=print
+def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = None
                    ) -> tuple[list, list]:
-    import joblib
-
-    from training.artifacts import stored_stage
-    from training.config import joint_stage
-    from training.language.joint import GroundingModel
+    """Every row of one class of ``run`` (a ``training.runs.Run``) scored on ``snap``'s test
+    split (any snapshot: see ``snapshot_inputs``); models are read through the run API only.
+    Rows are split by the target's source where the split has several (real / proxy /
+    procedural), and a snapshot with three or more real test objects of the class adds the
+    real probe of each condition ('<condition>:real-probe')."""
+    from training.object.hbeonet import mirror_averaged
     from training.object.preprocess import preprocess_depth
-    cls = data.class_name
-    out, trial_rows = Rows(run_id, []), []
-    beo = joblib.load(Path(stages["beo"]["path"]) / "vbpca.joblib")
-    coeffs = np.load(Path(stages["beo"]["path"]) / "coefficients.npy")
-    net_stages = {k: Path(stages[s]["path"]) for k, s in (("all", "hbeonet"),
-                                                          ("frontal", "hbeonet-frontal"))
-                  if s in stages}
-    nets = {k: np.load(p / "predictions.npy") for k, p in net_stages.items()}
-    net_files = {k: p / "hbeonet.pt" for k, p in net_stages.items()}
-    object_metrics(out, data, beo, coeffs, nets, cfg, log)
+    from training.runs import mono_stage
+    cfg, cls = run.config, data.class_name
+    out, trial_rows = Rows(result_id or run.run_id, []), []
+    beo = run.beo(cls)
+    coeffs, nets = snapshot_inputs(run, cls, data, snap.version == run.snapshot_version, beo)
+    sources = object_sources(snap.table("objects"), data.object_ids)
+    object_metrics(out, data, beo, coeffs, nets, cfg, log, sources)
+    stages = run.stages(cls)
 
     test_sent = data.sentences_in("test")
     descriptions = descriptions_of(data, "test")
     means = data.ratings
     hb = cfg.hbeonet.hbeonet(cfg.seed)
-    conditions = {c: build_condition(c, data, cfg, descriptions) for c in cfg.conditions}
+    conditions = [(c, build_condition(c, data, cfg, descriptions, sources=sources))
+                  for c in cfg.conditions]
+    conditions += [(c, build_condition(c, data, cfg, descriptions, sources=sources,
+                                       protocol="real-probe")) for c in cfg.conditions]
+    conditions = [(c, cond) for i, (c, cond) in enumerate(conditions)
+                  if cond is not None or i < len(cfg.conditions)]   # a probe only where real
     attr_only_at = attribute_only_variant(cfg.joint.variants)
-    for condition, cond in conditions.items():
+    for condition, cond in conditions:
         if cond is None:
             log(f"[{cls}] {condition}: too few test objects or descriptions; not scored")
             continue
@@ -390,23 +442,23 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             inputs = coeffs if source is None else nets[source]
             mirrored = None
             if cfg.eval.mirror and source is not None:
-                mirrored = mirror_averaged(net_files[source], data.depth, cond.drawn, inputs)
+                mirrored = mirror_averaged(run.hbeonet(cls, source), data.depth, inputs,
+                                           cond.drawn)
             for i, variant in enumerate(cfg.joint.variants):
-                stage = stages[stored_stage(stages, joint_stage(condition, variant, source))]
-                model = GroundingModel.load(Path(stage["path"]) / "model.pt",
-                                            sentence_vectors=vectors)
+                model = run.grounding(cls, condition, variant, source or "all", vectors)
                 name = model_name(variant) + suffix
                 text_emb, text_attr = model.embed_texts(list(t["text"]))
                 score_grounding(out, trial_rows, data, cond, name, model, inputs, text_emb,
                                 text_attr, target_means, cfg,
                                 attr_only=(j == 0 and i == attr_only_at), mirrored=mirrored)
                 _, all_attr = model.embed_texts(list(test_sent["text"]))
-                attribute_scores(out, data, condition, model, name, inputs, attr_rows,
-                                 attr_objects, all_attr, test_sent["object"].to_numpy())
-        mono_key = "mono-frontal" if condition == "transfer" else "mono-all"
-        if mono_key in stages:
-            mono = GroundingModel.load(Path(stages[mono_key]["path"]) / "model.pt",
-                                       sentence_vectors=vectors)
+                if not cond.probe:
+                    attribute_scores(out, data, condition, model, name, inputs, attr_rows,
+                                     attr_objects, all_attr, test_sent["object"].to_numpy(),
+                                     sources)
+        mono_views = "frontal" if condition == "transfer" else "all"
+        if run.has(cls, mono_stage(mono_views)):
+            mono = run.monolithic(cls, mono_views, vectors)
             views = cond.drawn if cond.drawn is not None else conditions_views(data, cfg, cond)
             images = preprocess_depth(data.depth[np.unique(views)], hb.image_size, hb.margin,
                                       hb.depth_scale)
@@ -417,7 +469,7 @@ def evaluate_class(cfg, snap, data, stages: dict, vectors, run_id: str, log=prin
             text_emb, _ = mono.embed_texts(list(t["text"]))
             _record(out, trial_rows, cls, cond, "monolithic", cosine_scores(text_emb, cand),
                     t["target_index"].to_numpy())
-        if condition == "full" and "human_trials" in snap.tables:
+        if condition == "full" and not cond.probe and "human_trials" in snap.tables:
             human_baseline(out, snap.table("human_trials"), cls)
         if condition == "full":
             uses_minilm = any(v.startswith("minilm") for v in cfg.joint.variants)
@@ -433,7 +485,8 @@ def _sources(condition: str, stages: dict, cfg) -> list[tuple[str | None, str]]:
     View-transfer has one per ``joint.transfer_hbeonet`` entry whose stages the run holds (a
     run from before the switch holds the frontal one only): the all-view HBEONet's models keep
     the plain name, the frontal one's are '+frontal-hbeonet'."""
-    from training.config import TRANSFER_NETS, joint_stage
+    from training.config import TRANSFER_NETS
+    from training.runs import joint_stage
     if condition == "full":
         return [(None, "")]
     if condition == "partial":
@@ -456,18 +509,27 @@ def conditions_views(data, cfg, cond: Condition) -> np.ndarray:
     return rows
 
 
-def evaluate_run(store, snap, manifest: dict, cfg, data: dict | None = None, log=print) -> dict:
-    """Evaluate every class of a training run, write the result tables and print them."""
+def evaluation_id(run, snap) -> str:
+    """The id a run's results are published under: the run's own on its own snapshot, else
+    '<snapshot>@<run id>' (never a prefix of the run id, so ``--run <id>`` stays unique), so
+    scoring a run on another snapshot never replaces its own results."""
+    return run.run_id if snap.version == run.snapshot_version else f"{snap.version}@{run.run_id}"
+
+
+def evaluate_run(store, run, snap=None, log=print) -> dict:
+    """Evaluate every class of a training run (a ``training.runs.Run``) on its snapshot (or
+    ``snap``: any snapshot, nothing retrained, published as ``evaluation_id``), publish the
+    result tables all together and print them."""
+    from dataset.core.progress import deferred_interrupt
     from evaluation import report
     from training.data import load_class
-    from training.language.minilm import SentenceVectors
     t0 = time.perf_counter()
-    run_id = manifest["run_id"]
-    vectors = SentenceVectors(Path(store.root) / "cache" / "sentence-vectors")
+    snap = snap or run.snapshot()
+    manifest, run_id = run.manifest, evaluation_id(run, snap)
+    vectors = run.sentence_vectors()
     rows, trials = [], []
-    for cls, stages in manifest["classes"].items():
-        d = (data or {}).get(cls) or load_class(snap, cls)
-        r, tr = evaluate_class(cfg, snap, d, stages, vectors, run_id, log)
+    for cls in run.classes:
+        r, tr = evaluate_class(run, snap, load_class(snap, cls), vectors, log, run_id)
         rows += r
         trials += tr
     metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)
@@ -482,8 +544,9 @@ def evaluate_run(store, snap, manifest: dict, cfg, data: dict | None = None, log
                           "stages": json.dumps({c: {n: {"seconds": s["seconds"], "reused": s["reused"]}
                                                     for n, s in st.items()}
                                                 for c, st in manifest["classes"].items()})}])
-    for name, frame in (("metrics", metrics_frame), ("trials", trials_frame), ("runs", runs)):
-        results.write(store, name, run_id, frame)
+    with deferred_interrupt():  # all three tables or none: Ctrl-C waits for the last rename
+        for name, frame in (("metrics", metrics_frame), ("trials", trials_frame), ("runs", runs)):
+            results.write(store, name, run_id, frame)
     log(f"evaluation: {time.perf_counter() - t0:.1f}s")
     print(report.text_report(metrics_frame, runs.iloc[0]))
     print(f"\nrun {run_id}: results in SQL as results.runs / results.metrics / results.trials "

@@ -10,7 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-CONDITIONS = ("full-view", "partial-view", "view-transfer")
+from training.config import CONDITION_NAMES
+
+CONDITIONS = tuple(CONDITION_NAMES.values())
 # Names the retrieval top-1 accuracy may be published under in results.metrics, first match wins.
 TOP1_METRICS = ("top1", "top1_accuracy", "retrieval_top1", "retrieval_accuracy")
 

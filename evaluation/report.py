@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-CONDITIONS = ("full-view", "partial-view", "view-transfer")
+from training.config import CONDITION_NAMES
+
+CONDITIONS = tuple(CONDITION_NAMES.values())
 # The paper's Table I, attributes in the schema's order (for comparison only).
 PAPER_F1 = {"couch": (.87, .87, .80, .64, .83, .67), "car": (.81, .83, .83, .91, .77, .83),
             "airplane": (.88, .91, .94, .93, .73, .88)}
@@ -150,7 +152,8 @@ def text_report(metrics: pd.DataFrame, run: pd.Series) -> str:
 # ----------------------------------------------------------------------------- Markdown + figures
 
 def report_dir(store, run_id: str) -> Path:
-    return Path(store.root) / "reports" / "runs" / run_id
+    from training.runs import reports_dir
+    return reports_dir(store, run_id)
 
 
 def compare_table(a: pd.DataFrame, b: pd.DataFrame, run_a: str, run_b: str) -> pd.DataFrame:
@@ -217,24 +220,20 @@ def _figure_attributes(table: pd.DataFrame, path) -> None:
     plt.close(fig)
 
 
-def _figure_examples(store, snap, manifest: dict, cls: str, path, n: int = 3) -> bool:
+def _figure_examples(run, snap, cls: str, path, n: int = 3) -> bool:
     """The paper's Figure 2: input depth, true voxels, back-projected voxels, attributes."""
-    import joblib
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from training.config import joint_stage
     from training.data import load_class
-    from training.language.joint import GroundingModel
-    stages = manifest["classes"][cls]
-    name = joint_stage("partial", manifest["config"]["joint"]["variants"][0])
-    if "hbeonet" not in stages or name not in stages:
+    from training.runs import HBEONET, joint_stage
+    if not run.has(cls, HBEONET) or not run.has(cls, joint_stage("partial",
+                                                                 run.config.joint.variants[0])):
         return False
     data = load_class(snap, cls)
-    beo = joblib.load(Path(stages["beo"]["path"]) / "vbpca.joblib")
-    pred = np.load(Path(stages["hbeonet"]["path"]) / "predictions.npy")
-    model = GroundingModel.load(Path(stages[name]["path"]) / "model.pt")
+    beo, pred = run.beo(cls), run.predictions(cls)
+    model = run.grounding(cls, "partial")
     stats = snap.table("object_stats")
     means = stats[stats["class"] == cls].pivot(index="object_id", columns="attribute",
                                                values="mean")
@@ -280,7 +279,7 @@ def write_report(store, run_id: str, compare: str | None = None, examples: bool 
     """STORE/reports/runs/<run>/report.md with its PNG figures; returns the Markdown path."""
     from dataset import snapshot as snapshots
     from evaluation import results
-    from training.artifacts import run_manifest
+    from training.runs import open_run
     metrics = results.read(store, "metrics", run_id)
     run = results.read(store, "runs", run_id).iloc[0]
     out = report_dir(store, run_id)
@@ -305,10 +304,10 @@ def write_report(store, run_id: str, compare: str | None = None, examples: bool 
     if not q.empty:
         md += ["## One clarifying question", "", q.to_markdown(index=False), ""]
     if examples:
-        manifest = run_manifest(store, run_id)
+        trained = open_run(store, run_id)
         snap = snapshots.load(run["snapshot"], store)
-        for cls in sorted(manifest["classes"]):
-            if _figure_examples(store, snap, manifest, cls, out / f"examples_{cls}.png"):
+        for cls in sorted(trained.classes):
+            if _figure_examples(trained, snap, cls, out / f"examples_{cls}.png"):
                 md += [f"## Examples: {cls} (as the paper's Figure 2)", "",
                        f"![{cls} examples](examples_{cls}.png)", ""]
     if compare:

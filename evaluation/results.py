@@ -23,7 +23,8 @@ METRIC_COLUMNS = ["run_id", "class", "condition", "model", "metric", "attribute"
 
 
 def table_dir(store, table: str) -> Path:
-    return Path(store.root) / "tables" / "results" / table
+    from training.runs import results_dir
+    return results_dir(store, table)
 
 
 def write(store, table: str, run_id: str, frame: pd.DataFrame) -> Path:
@@ -46,15 +47,14 @@ def read(store, table: str, run_id: str | None = None) -> pd.DataFrame:
 
 
 def resolve_run(store, run: str) -> str:
-    """A run id from ``latest`` (the newest evaluated run) or a unique id prefix."""
+    """A run id from ``latest`` (the newest evaluated run) or a unique id prefix; decided by the
+    run API's one rule (``training.runs.resolve``)."""
+    from training.runs import resolve
     runs = read(store, "runs")
     if runs.empty:
         raise ValueError(f"no evaluated runs in {store.root}; run `python -m training.run "
                          f"--snapshot NAME` first")
-    if run == "latest":
-        return str(runs.sort_values("started")["run_id"].iloc[-1])
-    match = sorted({r for r in runs["run_id"] if str(r).startswith(run)})
-    if len(match) != 1:
-        raise ValueError(f"run {run!r} matches {len(match)} evaluated runs"
-                         + (f": {match[:5]}" if match else f"; known: {sorted(runs['run_id'])[-5:]}"))
-    return match[0]
+    try:
+        return resolve(list(zip(runs["started"], runs["run_id"].astype(str))), run, "evaluated")
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None

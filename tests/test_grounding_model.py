@@ -136,7 +136,7 @@ def test_glove_file_initialises_the_word_table(tmp_path):
     ids = vocab.ids(["long couch", "nothing known"])
     assert ids[0].tolist() == [row["long"], row["couch"]] and ids[1].tolist()[:1] == [1]  # UNK
     m = GroundingModel(word_vectors=str(glove))
-    assert m.word_vectors == str(glove)
+    assert m.config.word_vectors == str(glove)
 
 
 def test_glove_loader_names_bad_lines(tmp_path):
@@ -170,7 +170,7 @@ def test_minilm_vectors_are_cached_per_text(tmp_path):
 
 
 def test_calibrated_noise_is_the_extra_dev_error():
-    from training.run import calibrated_noise
+    from training.language.fit import calibrated_noise
     coeffs = np.zeros((4, 3), np.float32)
     rows = np.array([0, 1, 2, 3])
     train = GroundingData(["a"] * 4, rows, np.array([[1, 0, 2]] * 4, np.float32), rows, np.zeros((4, 6)))

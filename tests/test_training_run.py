@@ -12,12 +12,14 @@ from conftest import run_cli
 from dataset import snapshot
 from dataset.snapshot.sql import run_sql
 from dataset.core.store import Store
-from evaluation.evaluate import mirror_averaged, model_name
+from evaluation.evaluate import model_name
 from training import config as C
-from training import run
-from training.artifacts import load_beo, load_grounding, run_manifest
+from training import run, runs
 from training.data import load_class
-from training.object.hbeonet import load_model, predict
+from training.language.fit import fit_joint_stage, fit_monolithic_stage
+from training.object.fit import fit_hbeonet_stage
+from training.object.hbeonet import mirror_averaged, predict
+from training.runs import load_beo, load_grounding, open_run, run_manifest
 
 FAST = {"beo": {"n_components": 6}, "hbeonet": {"max_epochs": 2},
         "joint": {"max_epochs": 6, "patience": 3, "variants": ["wordmean:cosine", "minilm:infonce"],
@@ -36,7 +38,7 @@ def trained(tiny_demo, tmp_path_factory):
     snap = snapshot.load("demo-v1", store)
     logs = []
     manifest = run.train(cfg, snap, log=logs.append)
-    tables = evaluate_run(store, snap, manifest, cfg, data=manifest.pop("_data"), log=logs.append)
+    tables = evaluate_run(store, open_run(store, manifest["run_id"]), log=logs.append)
     return store, snap, cfg, manifest, tables, logs
 
 
@@ -60,7 +62,7 @@ def test_every_stage_is_trained_and_saved(trained):
         assert set(stages) == expected
         assert not any(s["reused"] for s in stages.values())
         for s in stages.values():
-            stage = json.loads((Path(s["path"]) / "stage.json").read_text())
+            stage = json.loads((Path(s["path"]) / runs.STAGE_META).read_text())
             assert stage["fingerprint"] == s["fingerprint"] and Path(s["path"]).parent.name == cls
     assert run_manifest(store, manifest["run_id"][:6])["run_id"] == manifest["run_id"]
 
@@ -82,13 +84,13 @@ def test_models_load_without_retraining(trained, tiny_demo):
 def test_mirror_switch_averages_an_image_with_its_mirror_image(trained):
     """``+mirror``: HBEONet's prediction for the drawn views, averaged with its prediction for
     the mirror image; other views keep their stored prediction."""
-    _, snap, _, manifest, _, _ = trained
-    stage = Path(manifest["classes"]["car"]["hbeonet"]["path"])
-    net, _ = load_model(stage / "hbeonet.pt")
+    store, snap, _, manifest, _, _ = trained
+    r = open_run(store, manifest["run_id"])
+    net = r.hbeonet("car")
     depth = load_class(snap, "car").depth[:6].astype(np.float32)
-    stored = np.load(stage / "predictions.npy")[:6]
+    stored = r.predictions("car")[:6]
     np.testing.assert_allclose(predict(net, depth), stored, atol=1e-5)
-    out = mirror_averaged(stage / "hbeonet.pt", depth, np.array([[1, 4], [4, 4]]), stored)
+    out = mirror_averaged(net, depth, stored, np.array([[1, 4], [4, 4]]))
     flipped = predict(net, np.ascontiguousarray(depth[[1, 4], :, ::-1]))
     np.testing.assert_allclose(out[[1, 4]], (stored[[1, 4]] + flipped) / 2, atol=1e-5)
     assert not np.allclose(out[[1, 4]], stored[[1, 4]], atol=1e-6)   # a car is not its mirror
@@ -96,8 +98,10 @@ def test_mirror_switch_averages_an_image_with_its_mirror_image(trained):
     # A left-right symmetric image is its own mirror image: the average changes nothing.
     symmetric = np.maximum(depth, depth[..., ::-1])
     plain = predict(net, symmetric)
-    np.testing.assert_allclose(mirror_averaged(stage / "hbeonet.pt", symmetric, np.arange(6), plain),
-                               plain, atol=1e-5)
+    np.testing.assert_allclose(mirror_averaged(net, symmetric, plain, np.arange(6)), plain,
+                               atol=1e-5)
+    # The query's form (a list of images of any size) averages the same way.
+    np.testing.assert_allclose(mirror_averaged(net, list(depth[[1, 4]])), out[[1, 4]], atol=1e-5)
 
 
 def test_results_are_in_the_store_and_answer_sql(trained):
@@ -166,7 +170,7 @@ def test_second_identical_run_trains_nothing(trained):
     for cls, stages in paper["classes"].items():
         assert "hbeonet-frontal" not in stages and all(s["reused"] for s in stages.values())
         assert set(stages) == set(manifest["classes"][cls]) - {
-            "hbeonet-frontal", *(C.joint_stage("transfer", v, "frontal")
+            "hbeonet-frontal", *(runs.joint_stage("transfer", v, "frontal")
                                  for v in cfg.joint.variants)}
 
 
@@ -181,21 +185,22 @@ def test_full_view_noise_variant_is_its_plain_model_trained_once(trained, tmp_pa
     cfg = C.update(trained[2], {"conditions": ["full"], "joint": {
         "variants": ["wordmean:cosine", "wordmean:cosine:noise"]}}).validate()
     snap = snapshot.load("demo-v1", store)
-    assert C.joint_stage("full", "wordmean:cosine:noise") == "joint-full-wordmean-cosine"
-    assert C.joint_stage("partial", "wordmean:cosine:noise") == "joint-partial-wordmean-cosine-noise"
+    assert runs.joint_stage("full", "wordmean:cosine:noise") == "joint-full-wordmean-cosine"
+    assert runs.joint_stage("partial", "wordmean:cosine:noise") == \
+        "joint-partial-wordmean-cosine-noise"
     logs = []
     manifest = run.train(cfg, snap, log=logs.append)
     for cls, stages in manifest["classes"].items():
         assert [n for n in stages if n.startswith("joint-")] == ["joint-full-wordmean-cosine"]
         assert all(s["reused"] for s in stages.values()), cls  # the first run's model, reused
-    evaluate_run(store, snap, manifest, cfg, data=manifest.pop("_data"), log=logs.append)
+    evaluate_run(store, open_run(store, manifest["run_id"]), log=logs.append)
     top1 = run_sql(store, f"SELECT class, model, value FROM results.metrics WHERE run_id = "
                           f"'{manifest['run_id']}' AND metric = 'top1' AND model LIKE 'joint:%'")
     by = top1.pivot(index="class", columns="model", values="value")
     assert len(by) == 3 and (by["joint:wordmean:cosine"] == by["joint:wordmean:cosine:noise"]).all()
 
     # An older run held the same model as 'joint-full-wordmean-cosine-noise'.
-    path = Path(store.root) / "models" / "demo-v1" / "runs" / f"{manifest['run_id']}.json"
+    path = runs.manifest_path(store, "demo-v1", manifest["run_id"])
     old = json.loads(path.read_text())
     for stages in old["classes"].values():
         stages["joint-full-wordmean-cosine-noise"] = stages.pop("joint-full-wordmean-cosine")
@@ -218,7 +223,7 @@ def test_view_transfer_models_are_found_by_the_hbeonet_they_read(trained):
     old = {k: v for k, v in stages.items() if "allviews" not in k}
     assert _sources("transfer", old, cfg) == [("frontal", "+frontal-hbeonet")]
     assert _sources("partial", stages, cfg) == [("all", "")]
-    assert C.joint_stage("transfer", "minilm:cosine:noise", "all") == \
+    assert runs.joint_stage("transfer", "minilm:cosine:noise", "all") == \
         "joint-transfer-allviews-minilm-cosine-noise"
     with pytest.raises(ValueError, match="transfer_hbeonet"):
         C.update(cfg, {"joint": {"transfer_hbeonet": ["side"]}}).validate()
@@ -371,7 +376,7 @@ def test_a_copied_store_loads_its_own_models(trained, tmp_path, monkeypatch):
     store looked for models that were not there."""
     from evaluation.ground import Grounder
     store = trained[0]
-    manifest = json.loads(next((Path(store.root) / "models").glob("*/runs/*.json")).read_text())
+    manifest = json.loads(next(runs.models_dir(store).glob("*/runs/*.json")).read_text())
     on_disk = [s["path"] for st in manifest["classes"].values() for s in st.values()]
     assert on_disk and all(not Path(p).is_absolute() and p.startswith("models/") for p in on_disk)
     copy = Store(tmp_path / "elsewhere" / "store")
@@ -392,10 +397,9 @@ def test_monolithic_cnn_has_its_own_views_per_object_cap(tiny_demo, tmp_path):
     data = load_class(snap, "couch")
     cfg = C.update(C.resolve("demo", {**FAST, "snapshot": "demo-v1"}),
                    {"hbeonet": {"max_views": 0}, "monolithic": {"max_views": 2}})
-    info = run.fit_monolithic_stage(cfg, data, None, SentenceVectors(tmp_path / "cache"),
-                                    tmp_path)
+    info = fit_monolithic_stage(cfg, data, None, SentenceVectors(tmp_path / "cache"), tmp_path)
     assert info["train_images"] == 2 * len(data.objects_in("train"))
-    assert (tmp_path / "model.pt").is_file()
+    assert runs.read_grounding(tmp_path).config.batch_size == cfg.monolithic.batch_size
 
 
 def test_hbeonet_attribute_weight_trains_in_the_attribute_metric(tiny_demo, tmp_path):
@@ -412,13 +416,13 @@ def test_hbeonet_attribute_weight_trains_in_the_attribute_metric(tiny_demo, tmp_
     for bad in (-1.0, float("nan")):  # refused, not silently the plain loss
         with pytest.raises(ValueError, match="attribute_weight"):
             C.resolve("demo", flags={"hbeonet": {"attribute_weight": bad}})
-    run.fit_hbeonet_stage(cfg, data, coeffs, None, tmp_path, "test")
-    net, _ = load_model(tmp_path / "hbeonet.pt", device="cpu")
+    fit_hbeonet_stage(cfg, data, coeffs, None, tmp_path, "test")
+    net, _ = load_model(next(tmp_path.glob("*.pt")), device="cpu")
     train = data.objects_in("train")
     _, inverse = metric_basis(attribute_metric(coeffs[train], data.soft_labels()[train], 1.5), 4)
     np.testing.assert_allclose(net.output_basis.numpy(), inverse, atol=1e-5)
     assert not torch.allclose(net.output_basis, torch.eye(4), atol=1e-3)
-    np.testing.assert_array_equal(np.load(tmp_path / "predictions.npy"),
+    np.testing.assert_array_equal(runs.read_predictions(tmp_path),
                                   predict(net, data.depth).astype(np.float32))
 
 
@@ -455,11 +459,11 @@ def test_soft_variant_trains_on_rescaled_mean_ratings(tiny_demo, tmp_path, monke
     cfg = C.resolve("demo", {**FAST, "snapshot": "demo-v1"})
     coeffs = np.zeros((len(data.object_ids), 3), np.float32)
     for variant in ("wordmean:cosine", "wordmean:cosine:soft"):
-        run.fit_joint_stage(cfg, data, "full", variant, coeffs, None,
+        fit_joint_stage(cfg, data, "full", variant, coeffs, None,
                             SentenceVectors(tmp_path / "cache"), tmp_path / variant)
     assert np.array_equal(seen["[couch] joint full wordmean:cosine"], data.labels, equal_nan=True)
     assert np.array_equal(seen["[couch] joint full wordmean:cosine:soft"], soft, equal_nan=True)
-    assert C.joint_stage("full", "wordmean:cosine:soft") == "joint-full-wordmean-cosine-soft"
+    assert runs.joint_stage("full", "wordmean:cosine:soft") == "joint-full-wordmean-cosine-soft"
 
 
 def test_attribute_only_baseline_reads_a_binarized_variant():
@@ -493,9 +497,6 @@ def test_transfer_inputs_diagnostic_scores_as_the_evaluation_does(trained):
     import sys
 
     from evaluation.evaluate import build_condition, descriptions_of
-    from training.artifacts import stage_path
-    from training.language.joint import GroundingModel
-    from training.language.minilm import SentenceVectors
     store, snap, cfg, manifest, tables, _ = trained
     path = Path(__file__).parents[1] / "bench" / "transfer_inputs.py"
     spec = importlib.util.spec_from_file_location("transfer_inputs", path)
@@ -503,11 +504,9 @@ def test_transfer_inputs_diagnostic_scores_as_the_evaluation_does(trained):
     spec.loader.exec_module(bench)
     data = load_class(snap, "couch")
     cond = build_condition("transfer", data, cfg, descriptions_of(data, "test"))
-    predictions = np.load(stage_path(manifest, "couch", "hbeonet") / "predictions.npy")
-    stage = C.joint_stage("transfer", "wordmean:cosine", "all")
-    model = GroundingModel.load(stage_path(manifest, "couch", stage) / "model.pt",
-                                sentence_vectors=SentenceVectors(store.root / "cache"
-                                                                 / "sentence-vectors"))
+    r = open_run(store, manifest["run_id"])
+    predictions = r.predictions("couch")
+    model = r.grounding("couch", "transfer", "wordmean:cosine", "all")
     got = bench.top1(model, list(cond.trials["text"]), predictions[cond.drawn[:, :, 0]],
                      cond.trials["target_index"].to_numpy())
     m = tables["metrics"]

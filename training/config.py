@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import os
+import stat
 import tomllib
 import types
 import typing
@@ -26,10 +29,9 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from training.object.hbeonet import HBEONetConfig
-
 CONDITIONS = ("full", "partial", "transfer")
 CONDITION_NAMES = {"full": "full-view", "partial": "partial-view", "transfer": "view-transfer"}
+VIEW_LABELS = ("front", "front-side", "side", "side-rear", "rear")  # the renderer's, by azimuth
 ENCODERS = ("wordmean", "minilm")
 LOSSES = ("cosine", "infonce")
 FRONTAL = ("front", "front-side")      # view-transfer trains on these ...
@@ -45,50 +47,186 @@ ARCHS = {
 }
 
 
+# ----------------------------------------------------------------------- ranges, checked once
+
+def setting(default: Any, lo: float | None = None, hi: float | None = None, *,
+            above: bool = False, below: bool = False) -> Any:
+    """A numeric field and the range it must lie in: ``lo <= value <= hi`` (``above``/``below``
+    make the bound strict); ``None`` leaves a side open. Every value must also be finite.
+    Checked by :func:`check_settings` whenever a configuration is built, so a flag, a TOML key
+    and a direct ``HBEONetConfig(lr=...)`` meet the same rule with the field's name."""
+    return field(default=default, metadata={"range": (lo, hi, above, below)})
+
+
+def _same_as(cls, name: str) -> Any:
+    """A field with another dataclass's default and range: the default exists once."""
+    f = cls.__dataclass_fields__[name]
+    return field(default=f.default, metadata=f.metadata)
+
+
+def _describe(lo, hi, above, below) -> str:
+    parts = []
+    if lo is not None:
+        parts.append(f"{'>' if above else '>='} {lo:g}")
+    if hi is not None:
+        parts.append(f"{'<' if below else '<='} {hi:g}")
+    return " and ".join(parts) if parts else "finite"
+
+
+def _check_value(value: Any, hint: Any, name: str) -> None:
+    """Type first (a bool is not a number, though Python says ``True == 1``), then finiteness."""
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            raise ValueError(f"{name} must be a list, got {value!r}")
+        for v in value:
+            _check_value(v, typing.get_args(hint)[0], name)
+        return
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    else:
+        ok = isinstance(value, hint)
+    if not ok:
+        what = {int: "an integer", float: "a finite number", bool: "true or false",
+                str: "a string"}.get(hint, hint.__name__)
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+
+
+def check_settings(cfg, where: str) -> None:
+    """Every field of dataclass ``cfg`` has its type and lies in its ``setting`` range; the
+    error names the field (``joint.max_epochs must be an integer >= 1, got -5``)."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        name = f"{where}.{f.name}" if where else f.name
+        if dataclasses.is_dataclass(value):
+            continue  # a section checks itself when it is built
+        _check_value(value, hints[f.name], name)
+        bounds = f.metadata.get("range")
+        if bounds is None:
+            continue
+        lo, hi, above, below = bounds
+        for v in value if isinstance(value, tuple) else (value,):
+            if ((lo is not None and (v <= lo if above else v < lo))
+                    or (hi is not None and (v >= hi if below else v > hi))):
+                kind = "an integer" if isinstance(v, int) else "a number"
+                raise ValueError(f"{name} must be {kind} {_describe(*bounds)}, got {v!r}")
+
+
+class Checked:
+    """Sections check their own fields when built (also by ``dataclasses.replace``)."""
+
+    section: typing.ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        check_settings(self, self.section)
+
+
+# ----------------------------------------------------------------------- the sections
+
 @dataclass
-class BEOConfig:
-    n_components: int = 300           # capped by the number of training objects - 1
-    max_iter: int = 300               # VBPCA coordinate-ascent sweeps
+class BEOConfig(Checked):
+    section: typing.ClassVar[str] = "beo"
+    n_components: int = setting(300, 1)   # capped by the number of training objects - 1
+    max_iter: int = setting(300, 1)       # VBPCA coordinate-ascent sweeps
 
 
 @dataclass
-class ObjectNetConfig:
-    """HBEONet: which views it sees and its size; the rest is ``HBEONetConfig``."""
+class HBEONetConfig(Checked):
+    """HBEONet (``training.object.hbeonet``): its input, size and training; the one place these
+    defaults live. The run's ``[hbeonet]`` section (:class:`ObjectNetConfig`) exposes the
+    settings a run varies and resolves to one of these (``ObjectNetConfig.hbeonet``)."""
+    section: typing.ClassVar[str] = "hbeonet"
+    # input (also the preprocessing, so query time matches training time)
+    image_size: int = setting(64, 8)
+    margin: float = setting(0.05, 0.0, 0.5, below=True)
+    depth_scale: float = setting(0.5, 0.0, above=True)
+    # architecture: one conv-BN-ReLU-maxpool stage per width, then the fully connected layers
+    conv_widths: tuple[int, ...] = setting(ARCHS["paper"]["conv_widths"], 1)
+    fc_sizes: tuple[int, ...] = setting(ARCHS["paper"]["fc_sizes"], 1)
+    dropout: float = setting(0.2, 0.0, 1.0, below=True)
+    # Slope of the fully connected layers' LeakyReLU; 0 is a plain ReLU. With a plain ReLU one
+    # demo airplane net lost its whole 256-unit layer for two thirds of the views, which then all
+    # got the same prediction (the head's bias); a small slope cannot die that way.
+    fc_slope: float = setting(0.01, 0.0)
+    # optimisation
+    lr: float = setting(1e-3, 0.0, above=True)
+    weight_decay: float = setting(1e-5, 0.0)
+    batch_size: int = setting(64, 1)
+    max_epochs: int = setting(25, 1)
+    patience: int = setting(5, 1)          # epochs without a dev improvement before stopping
+    view_loss_weight: float = setting(0.0, 0.0)  # > 0 adds the viewpoint head and its loss
+    # system
+    seed: int = setting(0, 0)
+    device: str = "auto"  # "auto" -> cuda when available, else cpu
+    num_threads: int = setting(0, 0)  # torch CPU threads during fit; 0 leaves torch's setting alone
+    checkpoint_path: str | None = None
+    progress: bool = True  # progress of the fit: a bar on a terminal, plain lines otherwise
+
+
+@dataclass
+class ObjectNetConfig(Checked):
+    """The run's HBEONet section: which views it sees, its size, the attribute weight, and the
+    training settings a run varies (their defaults are ``HBEONetConfig``'s)."""
+    section: typing.ClassVar[str] = "hbeonet"
     arch: str = "small"               # small | paper (see ARCHS)
-    max_views: int = 0                # views per object to train on, drawn per object; 0: all
-    max_epochs: int = 25
-    patience: int = 5
-    batch_size: int = 64
-    lr: float = 1e-3
+    max_views: int = setting(0, 0)    # views per object to train on, drawn per object; 0: all
+    max_epochs: int = _same_as(HBEONetConfig, "max_epochs")
+    patience: int = _same_as(HBEONetConfig, "patience")
+    batch_size: int = _same_as(HBEONetConfig, "batch_size")
+    lr: float = _same_as(HBEONetConfig, "lr")
     # > 0: the loss also weighs the error in the six attributes a ridge regression reads from
     # the coefficients (training objects' mean ratings), this many times the coefficients' own
     # variance (``training.object.hbeonet.attribute_metric``); 0 is the paper's plain MSE.
-    attribute_weight: float = 0.0
+    attribute_weight: float = setting(0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.arch not in ARCHS:
+            raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.arch!r}")
 
     def hbeonet(self, seed: int) -> HBEONetConfig:
-        return replace(HBEONetConfig(), max_epochs=self.max_epochs, patience=self.patience,
-                       batch_size=self.batch_size, lr=self.lr, seed=seed, progress=True,
-                       **ARCHS[self.arch])
+        """The network this section trains: every field both classes have, by name (none is
+        forwarded by hand), the architecture's widths, and the run's seed."""
+        shared = {f.name for f in fields(HBEONetConfig)} & {f.name for f in fields(self)}
+        return HBEONetConfig(**{n: getattr(self, n) for n in sorted(shared)}, seed=seed,
+                             **ARCHS[self.arch])
 
 
 @dataclass
-class JointConfig:
-    """The grounding model (paper section IV-C) and the switches compared in one run."""
-    hidden: int = 256
-    embed: int = 64
-    leaky_slope: float = 0.2
-    dropout: float = 0.1
-    lr: float = 1e-4                  # the paper's Adam learning rate
-    weight_decay: float = 0.0
-    batch_size: int = 32
-    max_epochs: int = 300
-    patience: int = 30                # epochs without a better dev loss before stopping
-    attr_weight: float = 1.0          # BCE weight, per modality, next to the embedding loss
+class GroundingConfig(Checked):
+    """The grounding model (paper section IV-C, ``training.language.joint.GroundingModel``):
+    its size and training; the one place these defaults live."""
+    section: typing.ClassVar[str] = "joint"
+    hidden: int = setting(256, 1)
+    embed: int = setting(64, 1)
+    leaky_slope: float = setting(0.2, 0.0)
+    dropout: float = setting(0.1, 0.0, 1.0, below=True)
+    lr: float = setting(1e-4, 0.0, above=True)  # the paper's Adam learning rate
+    weight_decay: float = setting(0.0, 0.0)
+    batch_size: int = setting(32, 2)  # a batch pairs each sentence with another item's input
+    max_epochs: int = setting(300, 1)
+    patience: int = setting(30, 1)    # epochs without a better dev loss before stopping
+    attr_weight: float = setting(1.0, 0.0)  # BCE weight, per modality, next to the embedding loss
     # InfoNCE. 0.2, chosen on amt-proxy-v1's dev trials (full-view top-1, wordmean): couch
     # 52.4 / 62.1 / 61.0 / 60.2 at 0.1 / 0.2 / 0.3 / 0.5, airplane 70.8 / 71.1 at 0.2 / 0.3.
-    temperature: float = 0.2
+    temperature: float = setting(0.2, 0.0, above=True)
     hard_negatives: bool = True       # InfoNCE batches pair each object with its nearest neighbour
-    views_per_object: int = 5         # partial-view / transfer: HBEONet vectors per training object
+    word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
+
+
+@dataclass
+class JointConfig(GroundingConfig):
+    """The run's grounding section: the model's settings and the switches compared in one run."""
+    views_per_object: int = setting(5, 1)  # partial-view / transfer: HBEONet vectors per object
     # Each variant is "<encoder>:<loss>[:noise][:soft]"; the first is the paper's recipe.
     # ":noise" adds Gaussian noise to HBEONet inputs while training, as large per coefficient as
     # HBEONet's extra error on dev views over training views (partial-view and view-transfer
@@ -97,37 +235,51 @@ class JointConfig:
     # description tells them apart, and so can the shape.
     variants: tuple[str, ...] = ("wordmean:cosine", "wordmean:infonce", "minilm:cosine",
                                  "minilm:infonce", "wordmean:cosine:noise", "minilm:cosine:noise")
-    word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
     transfer_hbeonet: tuple[str, ...] = TRANSFER_NETS  # view-transfer: see TRANSFER_NETS
 
+    def model(self, **changes: Any) -> GroundingConfig:
+        """The model's part of this section (``changes`` applied), as the model takes it."""
+        return GroundingConfig(**{**{f.name: getattr(self, f.name)
+                                     for f in fields(GroundingConfig)}, **changes})
+
 
 @dataclass
-class MonolithicConfig:
-    """The baseline without the BEO subspace: a CNN from depth straight into the joint space."""
+class MonolithicConfig(Checked):
+    """The baseline without the BEO subspace: a CNN from depth straight into the joint space.
+    Its size, dropout and attribute weight are the grounding model's (``[joint]``)."""
+    section: typing.ClassVar[str] = "monolithic"
     enabled: bool = True
-    max_views: int = 0                # views per object to train on, drawn per object; 0: all
-    max_epochs: int = 30
-    patience: int = 6
-    batch_size: int = 64
-    lr: float = 1e-3
+    max_views: int = setting(0, 0)    # views per object to train on, drawn per object; 0: all
+    max_epochs: int = setting(30, 1)
+    patience: int = setting(6, 1)
+    batch_size: int = setting(64, 2)
+    lr: float = setting(1e-3, 0.0, above=True)
     encoder: str = "wordmean"         # which sentence encoder its language branch uses
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"monolithic.encoder must be one of {ENCODERS}, got {self.encoder!r}")
+
 
 @dataclass
-class EvalConfig:
-    seed: int = 0                      # the retrieval trials (candidates, views)
-    views_per_object: int = 10         # depth images per test object; one drawn per trial
-    multiview: int = 5                 # views averaged per candidate by the multi-view switch
+class EvalConfig(Checked):
+    """How a run is scored. Part of the run's configuration (and so of its id) because a run's
+    published results mean these trials: the evaluation reads it from the run it scores."""
+    section: typing.ClassVar[str] = "eval"
+    seed: int = setting(0, 0)                # the retrieval trials (candidates, views)
+    views_per_object: int = setting(10, 1)   # depth images per test object; one drawn per trial
+    multiview: int = setting(5, 1)           # views averaged per candidate by the multi-view switch
     mirror: bool = True                # also score HBEONet averaged with the mirror image (+mirror)
-    question_margin: float = 0.05      # ask a clarifying question when top-2 scores are this close
+    question_margin: float = setting(0.05, 0.0, 2.0)  # ask when top-2 cosines are this close
 
 
 @dataclass
-class RunConfig:
+class RunConfig(Checked):
     snapshot: str = ""
     classes: tuple[str, ...] = ()      # empty: every class in the snapshot
     conditions: tuple[str, ...] = CONDITIONS
-    seed: int = 0
+    seed: int = setting(0, 0)
     beo: BEOConfig = field(default_factory=BEOConfig)
     hbeonet: ObjectNetConfig = field(default_factory=ObjectNetConfig)
     joint: JointConfig = field(default_factory=JointConfig)
@@ -135,14 +287,10 @@ class RunConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def validate(self) -> "RunConfig":
+        """What no single field can check: combinations, variants, files."""
         bad = [c for c in self.conditions if c not in CONDITIONS]
         if bad or not self.conditions:
             raise ValueError(f"conditions must be a subset of {CONDITIONS}, got {self.conditions}")
-        if self.hbeonet.arch not in ARCHS:
-            raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.hbeonet.arch!r}")
-        w = self.hbeonet.attribute_weight
-        if not (w >= 0 and w < float("inf")):  # NaN fails too
-            raise ValueError(f"hbeonet.attribute_weight must be a finite number >= 0, got {w}")
         names = tuple(parse_variant(v).name for v in self.joint.variants)
         twice = sorted({n for n in names if names.count(n) > 1})
         if twice:
@@ -155,23 +303,9 @@ class RunConfig:
         if bad or ("transfer" in self.conditions and not self.joint.transfer_hbeonet):
             raise ValueError(f"joint.transfer_hbeonet must be a non-empty subset of "
                              f"{TRANSFER_NETS}, got {self.joint.transfer_hbeonet}")
-        if self.monolithic.encoder not in ENCODERS:
-            raise ValueError(f"monolithic.encoder must be one of {ENCODERS}")
         if self.joint.word_vectors and not Path(self.joint.word_vectors).is_file():
             raise ValueError(f"joint.word_vectors: no such file {self.joint.word_vectors!r}")
         return self
-
-
-def joint_stage(condition: str, variant: str, net: str | None = None) -> str:
-    """The stage name of one grounding model: 'joint-partial-wordmean-cosine'.
-
-    The name is that of the model actually trained (``trained_variant``), so two variants that
-    train the same model share one stage. View-transfer names which HBEONet it read (``net``,
-    see TRANSFER_NETS): the frontal one keeps the plain name, which runs from before the switch
-    used for it, so their manifests still mean what they meant; the all-view one is
-    'joint-transfer-allviews-...'."""
-    tag = "allviews-" if condition == "transfer" and net == "all" else ""
-    return f"joint-{condition}-{tag}{trained_variant(condition, variant).replace(':', '-')}"
 
 
 def trained_variant(condition: str, variant: str) -> str:
@@ -182,14 +316,6 @@ def trained_variant(condition: str, variant: str) -> str:
     benchmark variants hold both 'minilm:cosine' and 'minilm:cosine:noise')."""
     v = parse_variant(variant)
     return (v._replace(noise=False) if condition == "full" else v).name
-
-
-def legacy_stage_alias(name: str) -> str | None:
-    """Today's name of a stage that runs from before ``trained_variant`` trained separately:
-    'joint-full-minilm-cosine-noise' -> 'joint-full-minilm-cosine'; None for any other name."""
-    if name.startswith("joint-full-") and "-noise" in name:
-        return name.replace("-noise", "", 1)
-    return None
 
 
 def transfer_nets(cfg: "RunConfig") -> tuple[str, ...]:
@@ -286,6 +412,8 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, bool):
             raise ValueError(f"{where}: expected true or false, got {value!r}")
         return value
+    if hint in (int, float) and isinstance(value, bool):  # TOML `max_epochs = true` is not 1
+        raise ValueError(f"{where}: expected {hint.__name__}, got {value!r}")
     if hint in (int, float, str):
         try:
             if hint is int and isinstance(value, float) and not value.is_integer():
@@ -311,17 +439,37 @@ def update(cfg, values: dict, where: str = "config"):
             changes[key] = update(current, value, f"{where}.{key}")
         else:
             changes[key] = _coerce(value, hints[key], f"{where}.{key}")
-    return replace(cfg, **changes)
+    try:
+        return replace(cfg, **changes)
+    except ValueError as exc:  # a range: name where the value came from, once
+        source = where.split(".")[0]
+        raise ValueError(str(exc) if str(exc).startswith(source) else f"{source}: {exc}") from None
+
+
+MAX_TOML_BYTES = 1 << 20  # a run's settings are a few hundred bytes
 
 
 def load_toml(path: str | Path) -> dict:
+    """The settings of a TOML file, checked (a regular file, at most 1 MiB) before it is read."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ValueError(f"--config: no such file {path}") from None
+    except OSError as exc:
+        raise ValueError(f"--config {path}: cannot be examined ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise ValueError(f"--config {path}: {kind}; expected a TOML file")
+    if st.st_size > MAX_TOML_BYTES:
+        raise ValueError(f"--config {path}: {st.st_size:,} bytes; a settings file is at most "
+                         f"{MAX_TOML_BYTES:,}")
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"--config: no such file {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--config {path}: cannot be read ({exc})") from None
 
 
 ALIASES = {"classes": ("--class",)}  # `--class couch` reads better than `--classes couch`

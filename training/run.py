@@ -18,13 +18,16 @@ unchanged; see ``training.stages``):
                      meshes) and from the frontal one (``joint.transfer_hbeonet``).
   5. mono-*          the monolithic baseline: a CNN from depth straight into the joint space.
 
-Then the evaluation stage (``evaluation.evaluate``) scores everything on the test split and
-publishes the result tables (SQL: results.runs, results.metrics, results.trials).
+Then the evaluation, ``python -m evaluation run --run RUN_ID`` on the same store, scores
+everything on the test split and publishes the result tables (SQL: results.runs,
+results.metrics, results.trials). It runs as a child process because evaluation sits above
+training: training knows nothing of it, and the evaluation reads the run only through the run
+API (``training.runs``), as it does for any run evaluated later.
 """
 from __future__ import annotations
 
 import argparse
-import json
+import subprocess
 import sys
 import time
 from dataclasses import asdict
@@ -34,234 +37,187 @@ from pathlib import Path
 import numpy as np
 
 from dataset import snapshot as snapshots
-from dataset.core.fingerprint import (code_fingerprint, fingerprint, snapshot_identity,
-                                 source_digest)
-from dataset.core.store import ChecksumError, Store, atomic_write_bytes
+from dataset.core.errors import EXIT_INTERRUPTED, GroundingError
+from dataset.core.fingerprint import code_fingerprint, fingerprint, snapshot_identity, source_digest
+from dataset.core.store import ChecksumError, Store
 from training import config as C
+from training import runs
 from training.data import ClassData, load_class
+from training.language.fit import fit_joint_stage, fit_monolithic_stage, monolithic_model_config
+from training.object.fit import fit_beo, fit_hbeonet_stage
 from training.stages import Stage, StageStore
 
-
-# ----------------------------------------------------------------------------- stages
-
-def fit_beo(cfg: C.RunConfig, data: ClassData, out) -> dict:
-    import joblib
-
-    from training.object.vbpca import VBPCA
-    train = data.objects_in("train")
-    k = min(cfg.beo.n_components, len(train) - 1)
-    beo = VBPCA(n_components=k, max_iter=cfg.beo.max_iter, random_state=cfg.seed)
-    beo.fit(data.X()[train])
-    joblib.dump(beo, out / "vbpca.joblib")
-    np.save(out / "coefficients.npy", transform_in_batches(beo, data))
-    return {"n_components": int(beo.n_components_), "n_basis": int(beo.components_.shape[0]),
-            "n_iter": int(beo.n_iter_), "train_objects": int(len(train))}
+# Each kind of stage and the function that builds it: its fingerprint hashes the source of
+# every package that function runs (derived from the imports, ``code_fingerprint``).
+BUILDERS = {"beo": fit_beo, "hbeonet": fit_hbeonet_stage, "joint": fit_joint_stage,
+            "mono": fit_monolithic_stage}
 
 
-def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
-    """o' = W'^T o for every object, without a float copy of all voxel grids at once."""
-    flat = data.voxels.reshape(len(data.voxels), -1)
-    return np.concatenate([beo.transform(flat[i:i + batch].astype(np.float32))
-                           for i in range(0, len(flat), batch)]).astype(np.float32)
+def stage_code() -> dict[str, dict]:
+    return {kind: code_fingerprint([build]) for kind, build in BUILDERS.items()}
 
 
-def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
-                      labels: tuple[str, ...] | None, out, desc: str) -> dict:
-    from training.object.hbeonet import attribute_metric, fit_hbeonet, predict, save_model
-    tr = data.views_of("train", labels, cfg.hbeonet.max_views, cfg.seed)
-    dv = data.views_of("dev", labels, cfg.hbeonet.max_views, cfg.seed)
-    if len(tr) == 0:
-        raise ValueError(f"{data.class_name}: no training views for {desc}")
-    if len(dv) == 0:
-        dv = tr  # tiny snapshots: early stopping on training views
-    metric = None
-    if cfg.hbeonet.attribute_weight > 0:
-        train = data.objects_in("train")
-        metric = attribute_metric(coeffs[train], data.soft_labels()[train],
-                                  cfg.hbeonet.attribute_weight)
-    net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
-                               coeffs[data.view_object[tr]], data.depth[dv],
-                               coeffs[data.view_object[dv]], log=None, desc=desc,
-                               target_metric=metric)
-    save_model(out / "hbeonet.pt", net, {"class": data.class_name, "views": list(labels or [])})
-    np.save(out / "predictions.npy", predict(net, data.depth).astype(np.float32))
-    return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
-            "best_epoch": int(history["best_epoch"]),
-            "best_dev_loss": float(history["best_dev_loss"])}
-
-
-def object_inputs(condition: str, data: ClassData, split: str, coeffs: np.ndarray,
-                  net: Stage | None, per_object: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(inputs, object rows) the grounding model sees for a split under a condition: the BEO
-    coefficients (full-view), or ``net``'s HBEONet vectors of sampled views of every object
-    (partial-view: any view; view-transfer: frontal views)."""
-    if condition == "full":
-        objs = data.objects_in(split)
-        return coeffs[objs], objs
-    labels = None if condition == "partial" else C.FRONTAL
-    views = data.views_of(split, labels, per_object, seed)
-    return np.load(net.file("predictions.npy"))[views], data.view_object[views]
-
-
-def grounding_data(data: ClassData, split: str, inputs: np.ndarray, rows: np.ndarray,
-                   soft: bool = False):
-    """Sentences of a split paired with object inputs; attribute targets are the binarized
-    labels, or (``soft``) the mean ratings rescaled to [0, 1] (``ClassData.soft_labels``)."""
-    from training.language.joint import GroundingData
-    s = data.sentences_in(split)
-    return GroundingData(list(s["text"]), s["object"].to_numpy(), inputs, rows,
-                         data.soft_labels() if soft else data.labels)
-
-
-def fit_joint_stage(cfg: C.RunConfig, data: ClassData, condition: str, variant: str,
-                    coeffs: np.ndarray, net: Stage | None, sentence_vectors, out) -> dict:
-    from training.language.joint import GroundingModel
-    j = cfg.joint
-    v = C.parse_variant(variant)
-    per = j.views_per_object
-    train = grounding_data(data, "train", *object_inputs(condition, data, "train", coeffs, net,
-                                                          per, cfg.seed), soft=v.soft)
-    dev = grounding_data(data, "dev", *object_inputs(condition, data, "dev", coeffs, net, per,
-                                                      cfg.seed + 1), soft=v.soft)
-    noise = calibrated_noise(train, dev, coeffs) if v.noise and condition != "full" else None
-    model = GroundingModel(
-        encoder=v.encoder, loss=v.loss, hidden=j.hidden, embed=j.embed, leaky_slope=j.leaky_slope,
-        dropout=j.dropout, lr=j.lr, weight_decay=j.weight_decay, batch_size=j.batch_size,
-        max_epochs=j.max_epochs, patience=j.patience, attr_weight=j.attr_weight,
-        temperature=j.temperature, hard_negatives=j.hard_negatives, word_vectors=j.word_vectors,
-        random_state=cfg.seed, desc=f"[{data.class_name}] joint {condition} {variant}")
-    model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
-              sentence_vectors=sentence_vectors, input_noise=noise)
-    model.save(out / "model.pt", {"class": data.class_name, "condition": condition,
-                                  "variant": variant})
-    h = model.history_
-    return {"train_sentences": len(train.texts), "train_inputs": int(len(train.inputs)),
-            "epochs": len(h["train_loss"]), "best_epoch": int(h["best_epoch"]),
-            "best_dev_loss": float(h["best_dev_loss"])}
-
-
-def calibrated_noise(train, dev, coeffs: np.ndarray) -> np.ndarray:
-    """Per coefficient: how much worse HBEONet is on dev views than on training views.
-
-    The grounding model learns from HBEONet's predictions for *training* views, which are
-    closer to the truth than its predictions for new views will be; noise of the size of the
-    difference (measured on dev, never on test) shows it the error it will meet.
-    """
-    def err_var(d):
-        return ((d.inputs - coeffs[d.input_object]) ** 2).mean(axis=0)
-    return np.sqrt(np.maximum(err_var(dev) - err_var(train), 0.0)).astype(np.float32)
-
-
-def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, ...] | None,
-                         sentence_vectors, out) -> dict:
-    from training.language.joint import GroundingModel
-    from training.object.preprocess import preprocess_depth
-    m, hb = cfg.monolithic, cfg.hbeonet.hbeonet(cfg.seed)
-
-    def split_data(split):
-        views = data.views_of(split, labels, m.max_views, cfg.seed)
-        images = preprocess_depth(data.depth[views], hb.image_size, hb.margin, hb.depth_scale)
-        return grounding_data(data, split, images, data.view_object[views])
-
-    train, dev = split_data("train"), split_data("dev")
-    model = GroundingModel(
-        encoder=m.encoder, loss="cosine", object_input="image", hidden=cfg.joint.hidden,
-        embed=cfg.joint.embed, leaky_slope=cfg.joint.leaky_slope, dropout=cfg.joint.dropout,
-        lr=m.lr, batch_size=m.batch_size, max_epochs=m.max_epochs, patience=m.patience,
-        attr_weight=cfg.joint.attr_weight, word_vectors=cfg.joint.word_vectors, cnn=hb,
-        random_state=cfg.seed, desc=f"[{data.class_name}] monolithic {'frontal' if labels else 'all'}")
-    model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
-              sentence_vectors=sentence_vectors)
-    model.save(out / "model.pt", {"class": data.class_name, "views": list(labels or [])})
-    h = model.history_
-    return {"train_images": int(len(train.inputs)), "epochs": len(h["train_loss"]),
-            "best_epoch": int(h["best_epoch"]), "best_dev_loss": float(h["best_dev_loss"])}
-
-
-# What each stage's result depends on, for its fingerprint: the functions that build it here
-# and the modules they call into.
-STAGE_CODE = {
-    "beo": ([fit_beo, transform_in_batches], ["training.object.vbpca"]),
-    "hbeonet": ([fit_hbeonet_stage],
-                ["training.object.hbeonet", "training.object.preprocess"]),
-    "joint": ([fit_joint_stage, object_inputs, grounding_data, calibrated_noise],
-              ["training.language"]),
-    "mono": ([fit_monolithic_stage, grounding_data],
-             ["training.language", "training.object.hbeonet", "training.object.preprocess"]),
-}
+def hbeonet_inputs(cfg: C.RunConfig, base: dict, code: dict, beo: str,
+                   labels: tuple[str, ...] | None) -> dict:
+    """What an HBEONet stage is made from: the BEO stage, the run's section and the resolved
+    network (``ObjectNetConfig.hbeonet``: the architecture's widths included), its views, code."""
+    return {**base, "code": code["hbeonet"], "beo": beo, "hbeonet": asdict(cfg.hbeonet),
+            "network": asdict(cfg.hbeonet.hbeonet(cfg.seed)),
+            "views": list(labels) if labels else "all"}
 
 
 # ----------------------------------------------------------------------------- the run
 
-def train_class(cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
-                sentence_vectors) -> dict[str, Stage]:
-    """Every stage of one class, in order; returns them by name."""
-    cls = data.class_name
-    base = {"snapshot": snapshot_identity(snap.manifest), "class": cls, "seed": cfg.seed}
-    code = {name: code_fingerprint(fns, ["training.data", *mods]) for name, (fns, mods) in
-            STAGE_CODE.items()}
-    out: dict[str, Stage] = {}
-    out["beo"] = stages.run(cls, "beo", {**base, "code": code["beo"], "beo": asdict(cfg.beo)},
-                            lambda d: fit_beo(cfg, data, d))
-    coeffs = np.load(out["beo"].file("coefficients.npy"))
-    hb = {**base, "code": code["hbeonet"], "beo": out["beo"].fingerprint,
-          "hbeonet": asdict(cfg.hbeonet)}
-    nets: dict[str, Stage] = {}
-    transfer = C.transfer_nets(cfg)
-    if "partial" in cfg.conditions or cfg.monolithic.enabled or "all" in transfer:
-        nets["all"] = out["hbeonet"] = stages.run(
-            cls, "hbeonet", {**hb, "views": "all"},
-            lambda d: fit_hbeonet_stage(cfg, data, coeffs, None, d, f"[{cls}] HBEONet all views"))
-    if "frontal" in transfer:
-        nets["frontal"] = out["hbeonet-frontal"] = stages.run(
-            cls, "hbeonet-frontal", {**hb, "views": list(C.FRONTAL)},
-            lambda d: fit_hbeonet_stage(cfg, data, coeffs, C.FRONTAL, d,
-                                        f"[{cls}] HBEONet frontal views"))
-    joint = {k: v for k, v in asdict(cfg.joint).items() if k not in ("variants",
-                                                                        "transfer_hbeonet")}
-    for condition in cfg.conditions:
-        sources = {"full": [None], "partial": ["all"]}.get(condition, transfer)
+class ClassTraining:
+    """Every stage of one class, in order (``run``), each built or reused by fingerprint."""
+
+    def __init__(self, cfg: C.RunConfig, snap, data: ClassData, stages: StageStore,
+                 sentence_vectors, code: dict):
+        self.cfg, self.data, self.stages, self.vectors, self.code = (cfg, data, stages,
+                                                                     sentence_vectors, code)
+        self.cls = data.class_name
+        self.base = {"snapshot": snapshot_identity(snap.manifest), "class": self.cls,
+                     "seed": cfg.seed}
+        self.out: dict[str, Stage] = {}
+
+    def stage(self, name: str, inputs: dict, build) -> Stage:
+        self.out[name] = self.stages.run(self.cls, name, inputs, build)
+        return self.out[name]
+
+    def run(self) -> dict[str, Stage]:
+        cfg = self.cfg
+        beo = self.stage(runs.BEO, {**self.base, "code": self.code["beo"], "beo": asdict(cfg.beo)},
+                         lambda d: fit_beo(cfg, self.data, d))
+        coeffs = runs.read_coefficients(beo.path)
+        nets = self.hbeonets(beo, coeffs)
+        for condition in cfg.conditions:
+            self.joint(condition, beo, coeffs, nets)
+        if cfg.monolithic.enabled:
+            self.monolithic()
+        return self.out
+
+    def hbeonets(self, beo: Stage, coeffs: np.ndarray) -> dict[str, Stage]:
+        """The HBEONets some condition reads: 'all' views and/or 'frontal' ones."""
+        cfg, nets = self.cfg, {}
+        transfer = C.transfer_nets(cfg)
+        wanted = {"all": "partial" in cfg.conditions or cfg.monolithic.enabled or "all" in transfer,
+                  "frontal": "frontal" in transfer}
+        for net, labels in (("all", None), ("frontal", C.FRONTAL)):
+            if wanted[net]:
+                views = "frontal views" if labels else "all views"
+                nets[net] = self.stage(
+                    runs.hbeonet_stage(net), hbeonet_inputs(cfg, self.base, self.code,
+                                                            beo.fingerprint, labels),
+                    lambda d, lb=labels, v=views: fit_hbeonet_stage(
+                        cfg, self.data, coeffs, lb, d, f"[{self.cls}] HBEONet {v}"))
+        return nets
+
+    def joint(self, condition: str, beo: Stage, coeffs: np.ndarray, nets: dict) -> None:
+        """One grounding model per variant (and per HBEONet, for view-transfer)."""
+        cfg = self.cfg
+        joint = {k: v for k, v in asdict(cfg.joint).items() if k not in ("variants",
+                                                                            "transfer_hbeonet")}
+        sources = {"full": [None], "partial": ["all"]}.get(condition, C.transfer_nets(cfg))
         for source, variant in ((s, v) for s in sources for v in cfg.joint.variants):
             net = nets[source] if source else None
-            name, variant = (C.joint_stage(condition, variant, source),
-                             C.trained_variant(condition, variant))
-            if name in out:
+            name = runs.joint_stage(condition, variant, source)
+            variant = C.trained_variant(condition, variant)
+            if name in self.out:
                 continue  # another variant's model (full-view 'X:noise' is 'X')
-            out[name] = stages.run(
-                cls, name, {**base, "code": code["joint"],
-                            "upstream": (net or out["beo"]).fingerprint, "joint": joint,
-                            "condition": condition, "variant": variant},
-                lambda d, c=condition, v=variant, n=net: fit_joint_stage(
-                    cfg, data, c, v, coeffs, n, sentence_vectors, d))
-    if cfg.monolithic.enabled:
-        mono = {**base, "code": code["mono"], "monolithic": asdict(cfg.monolithic),
-                "hbeonet": asdict(cfg.hbeonet),
-                "joint": {k: joint[k] for k in ("hidden", "embed", "leaky_slope", "dropout",
-                                                "attr_weight", "word_vectors")}}
+            self.stage(name, {**self.base, "code": self.code["joint"],
+                              "upstream": (net or beo).fingerprint, "joint": joint,
+                              "condition": condition, "variant": variant},
+                       lambda d, c=condition, v=variant, n=net: fit_joint_stage(
+                           cfg, self.data, c, v, coeffs, n, self.vectors, d))
+
+    def monolithic(self) -> None:
+        cfg = self.cfg
+        mono = {**self.base, "code": self.code["mono"], "monolithic": asdict(cfg.monolithic),
+                "network": asdict(cfg.hbeonet.hbeonet(cfg.seed)),
+                "model": asdict(monolithic_model_config(cfg))}
         wanted = [("all", None)] if {"full", "partial"} & set(cfg.conditions) else []
         if "transfer" in cfg.conditions:
             wanted.append(("frontal", C.FRONTAL))
         for tag, labels in wanted:
-            out[f"mono-{tag}"] = stages.run(
-                cls, f"mono-{tag}", {**mono, "views": list(labels or ["all"])},
-                lambda d, lb=labels: fit_monolithic_stage(cfg, data, lb, sentence_vectors, d))
-    return out
-
-
-def stored_form(manifest: dict, store: Store) -> dict:
-    """The manifest as written: stage paths relative to the store's root, so a store opened
-    from another folder, or moved, still finds its models (``training.artifacts`` resolves
-    them against the store it reads from)."""
-    root = Path(store.root).resolve()
-    out = dict(manifest, classes={})
-    for cls, stages in manifest["classes"].items():
-        out["classes"][cls] = {n: dict(s, path=Path(s["path"]).resolve().relative_to(root)
-                                       .as_posix()) for n, s in stages.items()}
-    return out
+            self.stage(runs.mono_stage(tag), {**mono, "views": list(labels or ["all"])},
+                       lambda d, lb=labels: fit_monolithic_stage(cfg, self.data, lb,
+                                                                 self.vectors, d))
 
 
 def run_id_for(cfg: C.RunConfig, snap) -> str:
     return fingerprint(snapshot_identity(snap.manifest), C.to_dict(cfg), source_digest("training"))
+
+
+def train(cfg: C.RunConfig, snap, log=print) -> dict:
+    """Train (or reuse) every stage for every class; write and return the run manifest."""
+    from training.language.minilm import SentenceVectors
+    store = snap.store
+    have = snap.manifest["counts"]["objects_by_class"]
+    classes = cfg.classes or tuple(sorted(have))
+    unknown = set(classes) - set(have)
+    if unknown:
+        raise ValueError(f"snapshot {snap.version} has no class {sorted(unknown)}; it has "
+                         f"{sorted(have)}")
+    run_id = run_id_for(cfg, snap)
+    t0 = time.perf_counter()
+    stages = StageStore(runs.models_dir(store, snap.version), log)
+    vectors = SentenceVectors(runs.sentence_vectors_dir(store))
+    manifest = {"run_id": run_id, "snapshot": snap.version,
+                "snapshot_identity": snapshot_identity(snap.manifest),
+                "code_version": source_digest("training"), "config": C.to_dict(cfg),
+                "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "classes": {}}
+    code = stage_code()
+    for cls in classes:
+        data = _load(snap, cls, log)
+        done = ClassTraining(cfg, snap, data, stages, vectors, code).run()
+        manifest["classes"][cls] = {n: {"fingerprint": s.fingerprint,
+                                        "path": str(Path(s.path).resolve()),
+                                        "reused": s.reused, "seconds": round(s.seconds, 2),
+                                        "info": s.info} for n, s in done.items()}
+    manifest["train_wall_seconds"] = round(time.perf_counter() - t0, 1)
+    trained = sum(not s["reused"] for c in manifest["classes"].values() for s in c.values())
+    total = sum(len(c) for c in manifest["classes"].values())
+    log(f"run {run_id}: {total - trained} of {total} stages reused, {trained} trained "
+        f"({manifest['train_wall_seconds']}s)" + ("; nothing to train" if trained == 0 else ""))
+    runs.write_manifest(store, manifest)
+    return manifest
+
+
+def _load(snap, cls: str, log) -> ClassData:
+    t = time.perf_counter()
+    data = load_class(snap, cls)
+    log(f"[{cls}] {len(data.object_ids)} objects, {len(data.depth)} views, "
+        f"{len(data.sentences)} sentences loaded in {time.perf_counter() - t:.1f}s")
+    if len(data.objects_in("train")) < 2 or len(data.objects_in("test")) == 0:
+        raise ValueError(f"{cls}: need train and test objects, got "
+                         f"{len(data.objects_in('train'))} train / "
+                         f"{len(data.objects_in('test'))} test")
+    return data
+
+
+# ----------------------------------------------------------------------------- the command
+
+def evaluate(store: Store, run_id: str) -> int:
+    """The command's last stage: ``python -m evaluation run --run RUN_ID`` on the same store, in
+    a child process (its output is this command's). Ctrl-C reaches it too; it publishes a run's
+    result tables all together or not at all, and the trained run is kept either way."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    child = subprocess.Popen([sys.executable, "-m", "evaluation", "--store",
+                              str(Path(store.root).resolve()), "run", "--run", run_id])
+    try:
+        return child.wait()
+    except KeyboardInterrupt:
+        try:
+            child.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+        print(f"\ninterrupted during the evaluation: the trained run {run_id} is kept; evaluate "
+              f"it with `python -m evaluation --store {store.root} run --run {run_id}`",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -282,66 +238,16 @@ def main(argv: list[str] | None = None) -> int:
         if not cfg.snapshot:
             p.error("--snapshot is required")
         store = Store(args._store) if args._store else Store()
-        snap = snapshots.load(cfg.snapshot, store)
-        result = train(cfg, snap)
-        if not args._no_eval:
-            # The last stage of the command: evaluation scores what was just trained.
-            from evaluation.evaluate import evaluate_run
-            evaluate_run(store, snap, result, cfg, data=result.pop("_data"))
-    except (ValueError, snapshots.SnapshotError, ChecksumError, FileNotFoundError) as exc:
+        manifest = train(cfg, snapshots.load(cfg.snapshot, store))
+    except (ValueError, GroundingError, snapshots.SnapshotError, ChecksumError,
+            FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("\ninterrupted: finished stages are kept; rerun the same command to resume",
               file=sys.stderr)
-        return 130
-    return 0
-
-
-def train(cfg: C.RunConfig, snap, log=print) -> dict:
-    """Train (or reuse) every stage for every class; write and return the run manifest."""
-    from training.language.minilm import SentenceVectors
-    store = snap.store
-    classes = cfg.classes or tuple(sorted(snap.manifest["counts"]["objects_by_class"]))
-    unknown = set(classes) - set(snap.manifest["counts"]["objects_by_class"])
-    if unknown:
-        raise ValueError(f"snapshot {snap.version} has no class {sorted(unknown)}; it has "
-                         f"{sorted(snap.manifest['counts']['objects_by_class'])}")
-    run_id = run_id_for(cfg, snap)
-    started = datetime.now(timezone.utc)
-    t0 = time.perf_counter()
-    stages = StageStore(store.root / "models" / snap.version, log)
-    vectors = SentenceVectors(store.root / "cache" / "sentence-vectors")
-    manifest = {"run_id": run_id, "snapshot": snap.version,
-                "snapshot_identity": snapshot_identity(snap.manifest),
-                "code_version": source_digest("training"), "config": C.to_dict(cfg),
-                "started": started.isoformat(timespec="seconds"), "classes": {}}
-    data_by_class = {}
-    for cls in classes:
-        t = time.perf_counter()
-        data = load_class(snap, cls)
-        log(f"[{cls}] {len(data.object_ids)} objects, {len(data.depth)} views, "
-            f"{len(data.sentences)} sentences loaded in {time.perf_counter() - t:.1f}s")
-        if len(data.objects_in("train")) < 2 or len(data.objects_in("test")) == 0:
-            raise ValueError(f"{cls}: need train and test objects, got "
-                             f"{len(data.objects_in('train'))} train / "
-                             f"{len(data.objects_in('test'))} test")
-        done = train_class(cfg, snap, data, stages, vectors)
-        manifest["classes"][cls] = {n: {"fingerprint": s.fingerprint,
-                                        "path": str(Path(s.path).resolve()),
-                                        "reused": s.reused, "seconds": round(s.seconds, 2),
-                                        "info": s.info} for n, s in done.items()}
-        data_by_class[cls] = data
-    manifest["train_wall_seconds"] = round(time.perf_counter() - t0, 1)
-    trained = sum(not s["reused"] for c in manifest["classes"].values() for s in c.values())
-    total = sum(len(c) for c in manifest["classes"].values())
-    log(f"run {run_id}: {total - trained} of {total} stages reused, {trained} trained "
-        f"({manifest['train_wall_seconds']}s)" + ("; nothing to train" if trained == 0 else ""))
-    path = store.root / "models" / snap.version / "runs" / f"{run_id}.json"
-    atomic_write_bytes(path, json.dumps(stored_form(manifest, store), indent=2,
-                                        default=str).encode())
-    manifest["_data"] = data_by_class
-    return manifest
+        return EXIT_INTERRUPTED
+    return 0 if args._no_eval else evaluate(store, manifest["run_id"])
 
 
 if __name__ == "__main__":

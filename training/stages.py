@@ -1,9 +1,9 @@
 """Stages of a training run, each stored under the fingerprint of what it was made from.
 
-``STORE/models/<snapshot>/<class>/<stage>-<fingerprint>/`` holds a finished stage's files and
-``stage.json`` (its inputs, configuration, code version and wall time). A stage is built in a
-hidden temporary folder and appears by one rename, so an interrupted run leaves nothing that
-looks finished; the next identical run reuses every finished stage and rebuilds only the rest.
+``STORE/models/<snapshot>/<class>/<stage>-<fingerprint>/`` holds a finished stage's files and its
+metadata (``training.runs.STAGE_META``: inputs, configuration, code version, wall time). A
+stage is built in a hidden temporary folder and appears by one rename, so an interrupted run
+leaves nothing that looks finished; the next identical run reuses every finished stage and rebuilds only the rest.
 """
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 from dataset.core.fingerprint import fingerprint
 from dataset.core.store import pid_alive
+from training.runs import STAGE_META
 
 
 @dataclass
@@ -45,12 +46,12 @@ class StageStore:
         """The stage for ``inputs`` (its fingerprint), built by ``build(folder)`` if missing.
 
         ``build`` writes its files into the folder it is given and may return a JSON-able
-        summary (epochs, losses) that is stored in stage.json.
+        summary (epochs, losses) that is stored in the stage's metadata.
         """
         fp = fingerprint(inputs)
         parent = self.root / class_name
         final = parent / f"{name}-{fp}"
-        done = final / "stage.json"
+        done = final / STAGE_META
         if done.exists():
             meta = json.loads(done.read_text())
             self.log(f"[{class_name}] {name}: reused {final.name} (built in {meta['seconds']:.1f}s)")
@@ -67,7 +68,7 @@ class StageStore:
         try:
             info = build(tmp) or {}
             seconds = time.perf_counter() - t
-            (tmp / "stage.json").write_text(json.dumps(
+            (tmp / STAGE_META).write_text(json.dumps(
                 {"class": class_name, "stage": name, "fingerprint": fp, "inputs": inputs,
                  "seconds": seconds, "info": info}, indent=2, default=str))
             try:

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
 from threadpoolctl import ThreadpoolController
-from tqdm import tqdm
+
+from dataset.core.progress import Progress
 
 
 @dataclass
@@ -152,7 +153,7 @@ class LocalExecutor:
 
     def map(self, fn: Callable, items: Iterable[tuple[Any, Any]], total: int | None = None,
             desc: str = "") -> Iterator[Outcome]:
-        with tqdm(total=total, desc=desc, unit="item", disable=None) as bar:
+        with Progress(total, desc or "items", "item") as bar:
             if self.workers == 1:
                 for key, arg in items:
                     with _POOLS.limit(limits=1, user_api="blas"):  # items are small numpy work
@@ -207,7 +208,7 @@ class RayExecutor:
         fn_ref = ray.put(fn)
         submit = lambda key, arg: self._remote.remote(fn_ref, key, arg)  # noqa: E731
         wait_some = lambda refs: ray.wait(refs, num_returns=1)[0]  # noqa: E731
-        with tqdm(total=total, desc=desc, unit="item", disable=None) as bar:
+        with Progress(total, desc or "items", "item") as bar:
             for key, ref in _bounded(items, submit, wait_some, self.max_in_flight,
                                      cancel=lambda r: ray.cancel(r, force=True)):
                 try:

@@ -42,14 +42,59 @@ def source_digest(module: str) -> str:
     return h.hexdigest()[:LENGTH]
 
 
-def code_fingerprint(functions: list, modules: list[str]) -> dict:
-    """The code a derived result depends on: the source of the functions that build it and of
-    the modules they call into (Hugging Face datasets hashes its transforms the same way).
-    Editing anything else — a report, a log line — leaves the result reusable."""
-    import inspect
-    return {"functions": {f.__qualname__: hashlib.sha256(inspect.getsource(f).encode())
-                          .hexdigest()[:LENGTH] for f in functions},
-            "modules": {m: source_digest(m) for m in modules}}
+def _imports(module: str, everywhere: bool) -> set[str]:
+    """The modules ``module``'s source imports (absolute imports): at its top level, or
+    ``everywhere`` (inside functions too). ``from pkg import name`` counts ``pkg.name`` when
+    that is a module."""
+    import ast
+    from importlib.util import find_spec
+    path = Path(import_module(module).__file__)
+    tree = ast.parse(path.read_text(), str(path))
+    nodes = ast.walk(tree) if everywhere else iter(tree.body)
+    out: set[str] = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+            for a in node.names:
+                name = f"{node.module}.{a.name}"
+                try:
+                    if find_spec(name) is not None:
+                        out.add(name)
+                except (ImportError, ValueError):  # a name in a module, not a submodule
+                    pass
+    return out
+
+
+def _unit(module: str, root: str) -> str | None:
+    """What is hashed for a module of ``root``: its whole subpackage (``training.object`` for
+    ``training.object.hbeonet``), or the module itself when it sits directly in ``root``."""
+    parts = module.split(".")
+    if parts[0] != root or len(parts) == 1:
+        return None
+    return ".".join(parts[:2])
+
+
+def code_fingerprint(functions: list, root: str = "training") -> dict:
+    """The code a derived result depends on, derived rather than listed: the modules that
+    define ``functions``, every ``root`` module they import (inside functions too), and what
+    those import at their top level, recursively; each hashed as its whole subpackage (or as
+    the module, directly under ``root``). A changed network size in ``training/config.py`` or
+    an edit anywhere in ``training/object/`` makes a new fingerprint; editing an unrelated
+    package (a report, the app) leaves the result reusable."""
+    start = {f.__module__ for f in functions}
+    todo = [(m, True) for m in sorted(start)]
+    seen: set[str] = set()
+    while todo:
+        module, everywhere = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        todo += [(m, False) for m in _imports(module, everywhere)
+                 if _unit(m, root) and m not in seen]
+    units = sorted({u for m in seen if (u := _unit(m, root))})
+    return {u: source_digest(u) for u in units}
 
 
 def keyed_rng(seed: int, key: str) -> np.random.Generator:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 from contextlib import contextmanager
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 _finished: dict[str, str] = {}
 _stop = threading.Event()
@@ -65,3 +65,125 @@ def reset() -> None:
     """Forget everything (for a new command in the same process)."""
     _finished.clear()
     _stop.clear()
+
+
+@contextmanager
+def deferred_interrupt() -> Iterator[None]:
+    """Ctrl-C waits until the block is done (then raises KeyboardInterrupt as usual): for a few
+    renames that publish together, so an interrupt leaves all of them or none. Main thread
+    only; elsewhere the block runs unchanged."""
+    import signal
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+# ----------------------------------------------------------------------------- long stages
+
+def _duration(seconds: float) -> str:
+    s = int(round(max(seconds, 0.0)))
+    h, rest = divmod(s, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+
+
+class Progress:
+    """The progress of one long stage (epochs, sweeps, job items), shown as the output allows.
+
+    On a terminal: one tqdm bar per stage. Otherwise (a log file, ``nohup``, CI, a cluster job)
+    tqdm would show nothing at all for the whole stage, so plain lines are printed instead, at a
+    bounded rate: when another ``every_fraction`` of the work is done or ``every_seconds`` have
+    passed since the last line, whichever comes first, and once at the end::
+
+        [couch] HBEONet all views: epoch 12/20 (60%), train 0.1234, dev 0.2345, elapsed 3m12s, ETA 2m08s
+
+    ``values`` given to :meth:`update` (losses) appear in the line and the bar's postfix.
+    ``clock`` and ``stream`` exist for tests (a fake clock, a StringIO); ``terminal`` overrides
+    the detection (default: ``stream.isatty()``). ``enabled=False`` shows nothing.
+    """
+
+    def __init__(self, total: int | None, desc: str, unit: str = "step", *, enabled: bool = True,
+                 stream=None, terminal: bool | None = None,
+                 clock: Callable[[], float] | None = None, every_seconds: float = 30.0,
+                 every_fraction: float = 0.1):
+        import sys
+        import time
+        self.total, self.desc, self.unit, self.enabled = total, desc, unit, enabled
+        self.stream = stream if stream is not None else sys.stderr
+        self.clock = clock or time.monotonic
+        self.every_seconds, self.every_fraction = every_seconds, every_fraction
+        self.done, self.values, self.lines, self._printed = 0, {}, 0, None
+        self.start = self.last = self.clock()
+        self._next_fraction = every_fraction
+        self.bar = None
+        if terminal is None:
+            isatty = getattr(self.stream, "isatty", None)
+            terminal = bool(isatty and isatty())
+        self.terminal = terminal
+        if enabled and terminal:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc=desc, unit=unit, file=self.stream)
+
+    def update(self, n: int = 1, **values: Any) -> None:
+        if not self.enabled:
+            return
+        self.done += n
+        self.values.update(values)
+        if self.bar is not None:
+            if values:
+                self.bar.set_postfix({k: _shown(v) for k, v in values.items()}, refresh=False)
+            self.bar.update(n)
+            return
+        now = self.clock()
+        fraction = self.done / self.total if self.total else None
+        due = now - self.last >= self.every_seconds
+        if fraction is not None and fraction + 1e-12 >= self._next_fraction:
+            due = True
+            while self._next_fraction <= fraction + 1e-12:
+                self._next_fraction += self.every_fraction
+        if due:
+            self._line(now)
+
+    def _line(self, now: float, note: str = "") -> None:
+        elapsed = now - self.start
+        count = f"{self.unit} {self.done}" + (f"/{self.total}" if self.total else "")
+        parts = [count + (f" ({100 * self.done / self.total:.0f}%)" if self.total else "")]
+        parts += [f"{k} {_shown(v)}" for k, v in self.values.items()]
+        parts.append(f"elapsed {_duration(elapsed)}")
+        if self.total and 0 < self.done < self.total:
+            parts.append(f"ETA {_duration(elapsed / self.done * (self.total - self.done))}")
+        if note:
+            parts.append(note)
+        print(f"{self.desc}: " + ", ".join(parts), file=self.stream, flush=True)
+        self.last, self._printed = now, self.done
+        self.lines += 1
+
+    def close(self, note: str = "") -> None:
+        """End of the stage (early stopping included): the bar closes, or a last line says
+        where it ended, unless the previous line already did."""
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        elif note or self._printed != self.done:
+            self._line(self.clock(), note)
+        self.enabled = False
+
+    def __enter__(self) -> "Progress":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _shown(value: Any) -> str:
+    return f"{value:.4f}" if isinstance(value, float) else str(value)

@@ -25,7 +25,7 @@ from __future__ import annotations
 import copy
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from training.config import GroundingConfig
 from training.language.minilm import DIM as MINILM_DIM
 from training.language.minilm import SentenceVectors
 from training.language.text import Vocabulary, build_vocabulary
@@ -118,30 +119,19 @@ class GroundingModel:
     monolithic baseline, a CNN (HBEONet's trunk, ``cnn`` an ``HBEONetConfig``) from depth.
     """
 
-    def __init__(self, encoder: str = "wordmean", loss: str = "cosine", object_input: str = "vector",
-                 hidden: int = 256, embed: int = 64, leaky_slope: float = 0.2, dropout: float = 0.1,
-                 lr: float = 1e-4, weight_decay: float = 0.0, batch_size: int = 32,
-                 max_epochs: int = 300, patience: int = 30, attr_weight: float = 1.0,
-                 temperature: float = 0.2, hard_negatives: bool = True, word_vectors: str = "",
-                 cnn=None, num_threads: int | None = None, random_state: int = 0,
-                 progress: bool = True,
-                 desc: str = "grounding"):
+    def __init__(self, config: GroundingConfig | None = None, *, encoder: str = "wordmean",
+                 loss: str = "cosine", object_input: str = "vector", cnn=None,
+                 num_threads: int | None = None, random_state: int = 0, progress: bool = True,
+                 desc: str = "grounding", **settings):
+        """``config`` holds the model's size and training (``training.config.GroundingConfig``,
+        the one place their defaults live); ``settings`` change single fields of it
+        (``GroundingModel(lr=3e-3)``), checked like a flag. The rest says which model this is
+        (``encoder``, ``loss``, ``object_input``, ``cnn``) and how it runs."""
+        self.config = replace(config or GroundingConfig(), **settings) if settings else \
+            (config or GroundingConfig())
         self.encoder = encoder
         self.loss = loss
         self.object_input = object_input
-        self.hidden = hidden
-        self.embed = embed
-        self.leaky_slope = leaky_slope
-        self.dropout = dropout
-        self.lr = lr
-        self.weight_decay = weight_decay
-        self.batch_size = batch_size
-        self.max_epochs = max_epochs
-        self.patience = patience
-        self.attr_weight = attr_weight
-        self.temperature = temperature
-        self.hard_negatives = hard_negatives
-        self.word_vectors = word_vectors
         self.cnn = cnn
         self.num_threads = num_threads
         self.random_state = random_state
@@ -161,19 +151,17 @@ class GroundingModel:
 
     def _build(self, obj_shape: tuple[int, ...], n_attr: int, obj_mean, obj_std,
                table: np.ndarray | None) -> nn.Module:
+        c = self.config
+        size = (c.hidden, c.embed, n_attr, c.leaky_slope, c.dropout)
         if self.object_input == "vector":
-            obj = Branch(Standardize(obj_mean, obj_std), obj_shape[0], self.hidden, self.embed,
-                         n_attr, self.leaky_slope, self.dropout)
+            obj = Branch(Standardize(obj_mean, obj_std), obj_shape[0], *size)
         else:
             from training.object.hbeonet import HBEONet
-            obj = Branch(HBEONet(self.cnn, self.hidden), self.hidden, self.hidden, self.embed,
-                         n_attr, self.leaky_slope, self.dropout)
+            obj = Branch(HBEONet(self.cnn, c.hidden), c.hidden, *size)
         if self.encoder == "wordmean":
-            text = Branch(WordMean(table), table.shape[1], self.hidden, self.embed, n_attr,
-                          self.leaky_slope, self.dropout)
+            text = Branch(WordMean(table), table.shape[1], *size)
         else:
-            text = Branch(nn.Identity(), MINILM_DIM, self.hidden, self.embed, n_attr,
-                          self.leaky_slope, self.dropout)
+            text = Branch(nn.Identity(), MINILM_DIM, *size)
         return nn.ModuleDict({"object": obj, "text": text})
 
     def text_inputs(self, texts: list[str]) -> torch.Tensor:
@@ -212,12 +200,12 @@ class GroundingModel:
             torch.set_num_threads(saved_threads)
 
     def _fit(self, train, dev, vocabulary_texts, sentence_vectors, log) -> "GroundingModel":
-        from tqdm.auto import tqdm
+        from dataset.core.progress import Progress
         torch.manual_seed(self.random_state)
         rng = np.random.default_rng(self.random_state)
         if self.encoder == "wordmean":
             self.vocabulary_, table = build_vocabulary(list(vocabulary_texts or train.texts),
-                                                       self.word_vectors)
+                                                       self.config.word_vectors)
         else:
             self.sentence_vectors_ = sentence_vectors or SentenceVectors(None)
             table = None
@@ -226,8 +214,8 @@ class GroundingModel:
         std = inputs.std(axis=0) + 1e-6 if self.object_input == "vector" else None
         self.n_attributes_ = train.labels.shape[1]
         self.module_ = self._build(inputs.shape[1:], self.n_attributes_, mean, std, table)
-        opt = torch.optim.Adam(self.module_.parameters(), lr=self.lr,
-                               weight_decay=self.weight_decay, foreach=True)
+        opt = torch.optim.Adam(self.module_.parameters(), lr=self.config.lr,
+                               weight_decay=self.config.weight_decay, foreach=True)
 
         tr = _Prepared(self, train)
         dv = _Prepared(self, dev) if dev is not None else None
@@ -236,9 +224,8 @@ class GroundingModel:
         self.history_ = {"train_loss": [], "dev_loss": [], "best_epoch": -1,
                          "best_dev_loss": math.inf, "stopped_early": False}
         best, bad = None, 0
-        bar = tqdm(total=self.max_epochs, desc=self.desc, unit="epoch",
-                   disable=None if self.progress else True)
-        for epoch in range(self.max_epochs):
+        bar = Progress(self.config.max_epochs, self.desc, "epoch", enabled=self.progress)
+        for epoch in range(self.config.max_epochs):
             self.module_.train()
             total, count = 0.0, 0
             for batch in self._batches(tr, rng):
@@ -250,9 +237,7 @@ class GroundingModel:
             self.history_["train_loss"].append(total / max(count, 1))
             dev_loss = self._dev_loss(dv, dev_batches) if dv is not None else math.nan
             self.history_["dev_loss"].append(dev_loss)
-            bar.set_postfix(train=f"{total / max(count, 1):.4f}", dev=f"{dev_loss:.4f}",
-                            refresh=False)
-            bar.update()
+            bar.update(train=total / max(count, 1), dev=dev_loss)
             if dv is None:
                 continue
             if dev_loss < self.history_["best_dev_loss"] - 1e-6:
@@ -260,10 +245,11 @@ class GroundingModel:
                 best, bad = copy.deepcopy(self.module_.state_dict()), 0
             else:
                 bad += 1
-                if bad >= self.patience:
+                if bad >= self.config.patience:
                     self.history_["stopped_early"] = True
                     break
-        bar.close()
+        bar.close(f"early stop, best epoch {self.history_['best_epoch']}"
+                  if self.history_["stopped_early"] else "")
         if best is not None:
             self.module_.load_state_dict(best)
         log(f"{self.desc}: {len(self.history_['train_loss'])} epochs, best dev loss "
@@ -273,7 +259,7 @@ class GroundingModel:
 
     def _batches(self, data: "_Prepared", rng: np.random.Generator):
         """Index batches for one epoch: (sentence rows, positive input rows, negative rows)."""
-        b = self.batch_size
+        b = self.config.batch_size
         if self.loss == "cosine":
             order = rng.permutation(len(data.text_object))
             for s in range(0, len(order), b):
@@ -288,7 +274,7 @@ class GroundingModel:
         # InfoNCE: distinct objects per batch, each anchor next to its nearest neighbour; as
         # many batches as the cosine loss takes, so both see every sentence once per epoch.
         objects = data.objects_with_text
-        step = b // 2 if self.hard_negatives and data.neighbour is not None else b
+        step = b // 2 if self.config.hard_negatives and data.neighbour is not None else b
         step = min(step, len(objects))
         for _ in range(math.ceil(len(data.text_object) / b)):
             objs = list(rng.choice(objects, size=step, replace=False))
@@ -326,10 +312,10 @@ class GroundingModel:
             match = F.cosine_embedding_loss(emb, torch.cat([obj_emb, neg_emb]), target)
         else:
             logits = F.normalize(text_emb, dim=1) @ F.normalize(obj_emb, dim=1).T
-            logits = logits / self.temperature
+            logits = logits / self.config.temperature
             diag = torch.arange(len(sent))
             match = 0.5 * (F.cross_entropy(logits, diag) + F.cross_entropy(logits.T, diag))
-        return match + self.attr_weight * attr
+        return match + self.config.attr_weight * attr
 
     @torch.no_grad()
     def _dev_loss(self, data: "_Prepared", batches: list) -> float:
@@ -358,13 +344,15 @@ class GroundingModel:
             embs.append(F.normalize(emb, dim=1))
             attrs.append(torch.sigmoid(attr))
         if not embs:
-            return np.zeros((0, self.embed), np.float32), np.zeros((0, self.n_attributes_))
+            return np.zeros((0, self.config.embed), np.float32), np.zeros((0, self.n_attributes_))
         return torch.cat(embs).numpy(), torch.cat(attrs).numpy()
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike, meta: dict | None = None) -> None:
         """Weights, hyper-parameters and vocabulary in one file, written atomically."""
-        params = {k: v for k, v in vars(self).items() if not k.endswith("_") and k != "cnn"}
+        # Flat, as before the config dataclass: older checkpoints load the same way.
+        params = {**asdict(self.config), **{k: v for k, v in vars(self).items()
+                                            if not k.endswith("_") and k not in ("cnn", "config")}}
         payload = {"format": FORMAT, "params": params, "meta": dict(meta or {}),
                    "cnn": None if self.cnn is None else _plain_config(self.cnn),
                    "n_attributes": self.n_attributes_,
@@ -391,7 +379,10 @@ class GroundingModel:
             from training.object.hbeonet import HBEONetConfig
             cnn = HBEONetConfig(**{k: tuple(v) if isinstance(v, list) else v
                                    for k, v in payload["cnn"].items()})
-        model = cls(**payload["params"], cnn=cnn)
+        params = dict(payload["params"])
+        own = {f.name for f in fields(GroundingConfig)}
+        config = GroundingConfig(**{k: params.pop(k) for k in list(params) if k in own})
+        model = cls(config, cnn=cnn, **params)
         model.n_attributes_ = payload["n_attributes"]
         model.history_ = payload["history"]
         state = payload["state_dict"]
@@ -414,7 +405,6 @@ class GroundingModel:
 
 
 def _plain_config(cfg) -> dict:
-    from dataclasses import asdict
     return asdict(cfg)
 
 

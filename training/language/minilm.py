@@ -1,10 +1,11 @@
 """The frozen all-MiniLM-L6-v2 sentence encoder, with embeddings cached per sentence text.
 
 Encoding 87k sentences takes minutes on two CPU cores, and the model never changes, so each
-text is encoded once per store: vectors are kept in ``STORE/cache/sentence-vectors/<model>/``
-as shards (``keys``: SHA-256 of the text as (n, 32) bytes, ``vectors``: unit-norm float32), each written
-atomically; a second run over the same sentences encodes nothing. Loading the model (torch and
-transformers) costs seconds, so it happens only when some text is missing from the cache.
+text is encoded once per store: vectors are kept in the store's cache
+(``training.runs.sentence_vectors_dir``, one folder per model) as shards (``keys``: SHA-256 of
+the text as (n, 32) bytes, ``vectors``: unit-norm float32), each written atomically; a second
+run over the same sentences encodes nothing. Loading the model (torch and transformers) costs
+seconds, so it happens only when some text is missing from the cache.
 """
 from __future__ import annotations
 
@@ -78,11 +79,10 @@ class SentenceVectors:
         return np.stack([cache[k] for k in keys]).astype(np.float32, copy=False)
 
     def _encode_with_model(self, texts: list[str]) -> np.ndarray:
-        from tqdm.auto import tqdm
+        from dataset.core.progress import Progress
         model = self.model()
         out = []
-        with tqdm(total=len(texts), desc="MiniLM sentences", unit="text",
-                  disable=None if self.progress else True) as bar:
+        with Progress(len(texts), "MiniLM sentences", "text", enabled=self.progress) as bar:
             for i in range(0, len(texts), self.batch_size):
                 chunk = texts[i:i + self.batch_size]
                 out.append(model.encode(chunk, batch_size=self.batch_size,

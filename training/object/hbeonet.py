@@ -17,7 +17,7 @@ import copy
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Callable
 
@@ -25,40 +25,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm.auto import tqdm
 
+from dataset.core.progress import Progress
+from training.config import HBEONetConfig
 from training.object.preprocess import N_CHANNELS, preprocess_depth
 
+__all__ = ["HBEONet", "HBEONetConfig", "fit_hbeonet", "predict", "mirror_averaged", "save_model",
+           "load_model", "attribute_metric", "metric_basis", "encode_views"]
+
 FORMAT = "hbeonet/1"
-
-
-@dataclass
-class HBEONetConfig:
-    # input (also the preprocessing, so query time matches training time)
-    image_size: int = 64
-    margin: float = 0.05
-    depth_scale: float = 0.5
-    # architecture
-    conv_widths: tuple[int, ...] = (32, 64, 128, 256)  # one conv-BN-ReLU-maxpool stage each
-    fc_sizes: tuple[int, ...] = (512, 256)
-    dropout: float = 0.2
-    # Slope of the fully connected layers' LeakyReLU; 0 is a plain ReLU. With a plain ReLU one
-    # demo airplane net lost its whole 256-unit layer for two thirds of the views, which then all
-    # got the same prediction (the head's bias); a small slope cannot die that way.
-    fc_slope: float = 0.01
-    # optimisation
-    lr: float = 1e-3
-    weight_decay: float = 1e-5
-    batch_size: int = 64
-    max_epochs: int = 100
-    patience: int = 10  # epochs without a dev improvement before stopping
-    view_loss_weight: float = 0.0  # > 0 adds the viewpoint head and its auxiliary loss
-    # system
-    seed: int = 0
-    device: str = "auto"  # "auto" -> cuda when available, else cpu
-    num_threads: int = 0  # torch CPU threads during fit; 0 leaves torch's setting alone
-    checkpoint_path: str | None = None
-    progress: bool = True  # one tqdm bar for the whole fit (shown on a terminal only)
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -231,9 +206,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                    "best_dev_loss": math.inf, "stopped_early": False}
         best_state, bad_epochs = None, 0
 
-        # One bar per fit, advancing per epoch; tqdm hides it when output is not a terminal,
-        # so a log piped to a file holds only the log lines.
-        bar = tqdm(total=c.max_epochs, desc=desc, unit="epoch", disable=None if c.progress else True)
+        # One bar per fit on a terminal; plain lines at a bounded rate in a log file.
+        bar = Progress(c.max_epochs, desc, "epoch", enabled=c.progress)
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
             model.train()
@@ -255,8 +229,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
             history["seconds"].append(time.perf_counter() - t0)
             log(f"epoch {epoch}: train {total / n:.4f}  dev {dev:.4f}  "
                 f"({history['seconds'][-1]:.1f}s)")
-            bar.set_postfix(train=f"{total / n:.4f}", dev=f"{dev:.4f}", refresh=False)
-            bar.update()
+            bar.update(train=total / n, dev=dev)
 
             if not has_dev:
                 continue
@@ -275,7 +248,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                         f"{history['best_epoch']})")
                     break
 
-        bar.close()
+        bar.close(f"early stop, best epoch {history['best_epoch']}" if history["stopped_early"]
+                  else "")
         if best_state is not None:
             model.load_state_dict(best_state)
         elif c.checkpoint_path:
@@ -338,6 +312,42 @@ def predict(model: HBEONet, images: np.ndarray, batch_size: int = 256) -> np.nda
     out = [model(x[i:i + batch_size].to(device)).cpu() for i in range(0, len(x), batch_size)]
     model.train(was_training)
     return torch.cat(out).numpy() if out else np.zeros((0, model.n_outputs), np.float32)
+
+
+def mirror_averaged(model: HBEONet, images, predictions: np.ndarray | None = None,
+                    rows: np.ndarray | None = None) -> np.ndarray:
+    """HBEONet's coefficients averaged over each image and its mirror image (the ``+mirror``
+    switch of the evaluation and the query): the rows ``rows`` (default every image) of
+    ``predictions`` (default ``predict(model, images)``), each averaged with the prediction for
+    its left-right mirror image; other rows are returned as given.
+
+    Why: a left-right symmetric object (most couches, cars and airplanes) mirrored is the same
+    object seen from the mirrored azimuth, so the mirror image gives HBEONet a second look at
+    the same coefficients (on amt-proxy-v1's dev trials with the attribute-weighted HBEONet:
+    2-3% less coefficient error, +0.7 top-1 on average). An asymmetric object (an L-shaped
+    sectional) is averaged with its mirror twin, so the switch is scored beside the plain
+    rows rather than replacing them.
+
+    ``images`` is raw depth (N, H, W) or a list of 2-D depth images of any sizes (a query's);
+    the raw image is mirrored, then preprocessed, as a view rendered from the mirrored side."""
+    def inputs(arrays):
+        if not isinstance(arrays, list):
+            return arrays
+        c = model.config
+        return np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
+                               for d in arrays]) if arrays else \
+            np.zeros((0, N_CHANNELS, c.image_size, c.image_size), np.float32)
+
+    many = isinstance(images, (list, tuple))
+    images = [np.asarray(d) for d in images] if many else np.asarray(images)
+    out = predict(model, inputs(images)) if predictions is None else \
+        np.array(predictions, dtype=np.float32, copy=True)
+    rows = np.arange(len(out)) if rows is None else np.unique(rows)
+    if len(rows):
+        flipped = [np.ascontiguousarray(images[r][..., ::-1]) for r in rows] if many else \
+            np.ascontiguousarray(images[rows][..., ::-1])
+        out[rows] = (out[rows] + predict(model, inputs(flipped))) / 2
+    return out
 
 
 def save_model(path: str | os.PathLike, model: HBEONet, meta: dict | None = None) -> None:

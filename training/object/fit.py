@@ -1,0 +1,60 @@
+"""The object side's stages of a run: the BEO subspace (VBPCA) and HBEONet.
+
+Each ``fit_*`` function builds one stage into the folder it is given (``training.stages``) and
+writes only through the run API (``training.runs``); it returns the stage's summary. What a
+stage's fingerprint hashes of the code is derived from these modules' imports
+(``training.run.stage_code``): editing this package, the configuration or the data loader
+retrains the stages built from them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from training import config as C
+from training import runs
+from training.data import ClassData
+
+
+def fit_beo(cfg: C.RunConfig, data: ClassData, out: Path) -> dict:
+    from training.object.vbpca import VBPCA
+    train = data.objects_in("train")
+    k = min(cfg.beo.n_components, len(train) - 1)
+    beo = VBPCA(n_components=k, max_iter=cfg.beo.max_iter, random_state=cfg.seed)
+    beo.fit(data.X()[train])
+    runs.save_beo(out, beo, transform_in_batches(beo, data))
+    return {"n_components": int(beo.n_components_), "n_basis": int(beo.components_.shape[0]),
+            "n_iter": int(beo.n_iter_), "train_objects": int(len(train))}
+
+
+def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
+    """o' = W'^T o for every object, without a float copy of all voxel grids at once."""
+    flat = data.voxels.reshape(len(data.voxels), -1)
+    return np.concatenate([beo.transform(flat[i:i + batch].astype(np.float32))
+                           for i in range(0, len(flat), batch)]).astype(np.float32)
+
+
+def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
+                      labels: tuple[str, ...] | None, out: Path, desc: str) -> dict:
+    from training.object.hbeonet import attribute_metric, fit_hbeonet, predict
+    tr = data.views_of("train", labels, cfg.hbeonet.max_views, cfg.seed)
+    dv = data.views_of("dev", labels, cfg.hbeonet.max_views, cfg.seed)
+    if len(tr) == 0:
+        raise ValueError(f"{data.class_name}: no training views for {desc}")
+    if len(dv) == 0:
+        dv = tr  # tiny snapshots: early stopping on training views
+    metric = None
+    if cfg.hbeonet.attribute_weight > 0:
+        train = data.objects_in("train")
+        metric = attribute_metric(coeffs[train], data.soft_labels()[train],
+                                  cfg.hbeonet.attribute_weight)
+    net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
+                               coeffs[data.view_object[tr]], data.depth[dv],
+                               coeffs[data.view_object[dv]], log=None, desc=desc,
+                               target_metric=metric)
+    runs.save_hbeonet(out, net, {"class": data.class_name, "views": list(labels or [])},
+                      predict(net, data.depth).astype(np.float32))
+    return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
+            "best_epoch": int(history["best_epoch"]),
+            "best_dev_loss": float(history["best_dev_loss"])}
