@@ -186,3 +186,20 @@ def test_clean_preset_is_the_identity_and_parameters_are_validated():
         corrupt_depth(np.ones((2, 4, 4)), np.ones((3, 3, 3)), SensorNoise(), np.random.default_rng())
     with pytest.raises(TypeError, match="Generator"):
         corrupt_depth(np.ones((4, 4)), _K(4), SensorNoise(), 0)
+
+
+def test_rough_mask_lets_a_strip_of_clutter_in():
+    from dataset.geometry.sensor import rough_mask
+    depth, _ = _sphere()
+    rng = np.random.default_rng(4)
+    out, m = corrupt_depth(depth, _K(fx=SPHERE_FX), _only(clutter_prob=1.0), rng, return_masks=True)
+    grown = rough_mask(m["object"], rng, grow_px=(3, 3))
+    assert (grown & m["object"]).sum() == m["object"].sum()
+    ring = grown & ~m["object"]
+    assert ring.any() and (out[ring] > 0).mean() > 0.3   # clutter in the strip
+    masked = out * grown
+    assert not masked[~grown].any()
+    shrunk = rough_mask(m["object"], rng, grow_px=(-2, -2))
+    assert shrunk.sum() < m["object"].sum() and not (shrunk & ~m["object"]).any()
+    with pytest.raises(ValueError, match="grow_px"):
+        rough_mask(m["object"], rng, grow_px=(3, 1))

@@ -252,6 +252,29 @@ def _occlude(d: np.ndarray, n: int, size: float, rng: np.random.Generator) -> tu
     return out, hit
 
 
+def rough_mask(mask: np.ndarray, rng: np.random.Generator, grow_px: tuple[int, int] = (-1, 3)
+               ) -> np.ndarray:
+    """A segmentation mask as people draw or detectors give them: the object mask (H, W) or
+    (N, H, W) grown (or, for negative values, shrunk) by a random whole number of pixels in
+    ``grow_px`` per image, so a strip of floor or clutter leaks in as in the shared Kinect
+    sofa's hand-drawn mask. Multiply a ``corrupt_depth`` output by it for a masked query."""
+    from scipy import ndimage
+    m = np.asarray(mask, dtype=bool)
+    lo, hi = (int(x) for x in grow_px)
+    if lo > hi or max(abs(lo), abs(hi)) > 64:
+        raise ValueError(f"grow_px must be (low, high) with low <= high within +-64, got {grow_px}")
+    out = []
+    for img in (m[None] if m.ndim == 2 else m):
+        k = int(rng.integers(lo, hi + 1))
+        if k > 0:
+            img = ndimage.binary_dilation(img, iterations=k)
+        elif k < 0:
+            img = ndimage.binary_erosion(img, iterations=-k)
+        out.append(img)
+    res = np.stack(out)
+    return res[0] if m.ndim == 2 else res
+
+
 def corrupt_depth(depth: np.ndarray, K: np.ndarray, params: SensorNoise,
                   rng: np.random.Generator, return_masks: bool = False):
     """Sensor-like depth from clean renders: (H, W) or (N, H, W) float, scene units, 0 = none.
