@@ -43,6 +43,14 @@ def source_groups(sources: np.ndarray | None):
     return [] if len(groups) < 2 else [(g, sources == g) for g in groups]
 
 
+def _check_columns(descriptions: pd.DataFrame, pool: pd.DataFrame) -> None:
+    for name, frame, cols in (("descriptions", descriptions, {"response_id", "object_id", "class"}),
+                              ("pool", pool, {"object_id", "class"})):
+        missing = cols - set(frame.columns)
+        if missing:
+            raise ValueError(f"{name} lacks columns {sorted(missing)}")
+
+
 def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
                   n_candidates: int = N_CANDIDATES) -> pd.DataFrame:
     """One trial per description.
@@ -54,12 +62,7 @@ def sample_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int = 0,
     Descriptions whose class has fewer than ``n_candidates`` objects in the pool, or whose
     object is not in the pool, raise ValueError: a trial with fewer candidates is not the task.
     """
-    need = {"response_id", "object_id", "class"}
-    for name, frame, cols in (("descriptions", descriptions, need),
-                              ("pool", pool, {"object_id", "class"})):
-        missing = cols - set(frame.columns)
-        if missing:
-            raise ValueError(f"{name} lacks columns {sorted(missing)}")
+    _check_columns(descriptions, pool)
     by_class = {c: np.array(sorted(set(g["object_id"]))) for c, g in pool.groupby("class")}
     out_candidates, out_index = [], []
     for rid, oid, cls in descriptions[["response_id", "object_id", "class"]].itertuples(
@@ -92,12 +95,7 @@ def real_probe_trials(descriptions: pd.DataFrame, pool: pd.DataFrame, seed: int 
     fewer than ``n_candidates`` pool objects. Columns as ``sample_trials``'s; candidates are
     shuffled per trial by (seed, response id, distractors)."""
     from itertools import combinations
-    need = {"response_id", "object_id", "class"}
-    for name, frame, cols in (("descriptions", descriptions, need),
-                              ("pool", pool, {"object_id", "class"})):
-        missing = cols - set(frame.columns)
-        if missing:
-            raise ValueError(f"{name} lacks columns {sorted(missing)}")
+    _check_columns(descriptions, pool)
     if max_pairs < 1:
         raise ValueError(f"max_pairs must be >= 1, got {max_pairs}")
     by_class = {c: sorted(set(g["object_id"])) for c, g in pool.groupby("class")}
