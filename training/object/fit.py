@@ -21,7 +21,7 @@ def fit_beo(cfg: C.RunConfig, data: ClassData, out: Path) -> dict:
     from training.object.vbpca import VBPCA
     train = data.objects_in("train")
     k = min(cfg.beo.n_components, len(train) - 1)
-    beo = VBPCA(n_components=k, max_iter=cfg.beo.max_iter, random_state=cfg.seed)
+    beo = VBPCA(n_components=k, max_iter=cfg.beo.max_iter, random_state=cfg.seed, verbose=True)
     beo.fit(data.X()[train])
     runs.save_beo(out, beo, transform_in_batches(beo, data))
     return {"n_components": int(beo.n_components_), "n_basis": int(beo.components_.shape[0]),

@@ -48,6 +48,8 @@ from sklearn.base import BaseEstimator, ClassNamePrefixFeaturesOutMixin, Transfo
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from dataset.core.progress import Progress
+
 _LOG_2PI = np.log(2.0 * np.pi)
 _BLOCK_BYTES = 64 * 2**20  # float64 working block of X for the two passes over the data
 
@@ -104,6 +106,9 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         ``random_state`` (slower to converge; useful to check the optimum does not depend on it).
     random_state : int, RandomState instance or None, default=None
         Seed for ``init="random"``; the ``"pca"`` start is deterministic.
+    verbose : bool, default=False
+        Report the sweeps (``dataset.core.progress.Progress``: a bar on a terminal, a plain line
+        every 10 % or 30 s otherwise), so a long fit in a log file shows life.
 
     Attributes
     ----------
@@ -140,7 +145,7 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
     def __init__(self, n_components: int = 300, *, max_iter: int = 1000, tol: float = 1e-8,
                  alpha_shape: float = 1e-3, alpha_rate: float = 1e-3, noise_shape: float = 1e-3,
                  noise_rate: float = 1e-3, mean_precision: float = 1e-3, prune_tol: float = 0.1,
-                 init: str = "pca", random_state=None):
+                 init: str = "pca", random_state=None, verbose: bool = False):
         self.n_components = n_components
         self.max_iter = max_iter
         self.tol = tol
@@ -152,6 +157,7 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         self.prune_tol = prune_tol
         self.init = init
         self.random_state = random_state
+        self.verbose = verbose
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
@@ -178,6 +184,8 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
                 fail(name, "a finite float >= 0" if low_ok else "a finite float > 0")
         if not isinstance(self.init, str) or self.init not in ("pca", "random"):
             fail("init", "'pca' or 'random'")
+        if not isinstance(self.verbose, (bool, Integral)):
+            fail("verbose", "a bool")
         try:
             check_random_state(self.random_state)
         except ValueError:
@@ -318,6 +326,7 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
         active = np.ones(M_W.shape[1], dtype=bool)
         EWW = d * Sigma_w + M_W.T @ M_W                              # E[W^T W]
         bounds: list[float] = []
+        bar = Progress(self.max_iter, "VBPCA", "sweep", enabled=bool(self.verbose))
         for it in range(self.max_iter):
             k = M_W.shape[1]
             # q(z_n) = N(B^T (y_n - mu), Sigma_z); only the sums over n are ever needed.
@@ -358,6 +367,7 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
                      + _gamma_cross(self.noise_shape, self.noise_rate, a_tau_post, b_tau_post)
                      + _gamma_entropy(a_tau_post, b_tau_post))
             bounds.append(float(bound))
+            bar.update(components=k, bound=float(bound))
 
             keep = col_sq >= self.prune_tol * d * np.diag(Sigma_w)
             if not keep.any():  # keep the strongest column so the basis is never empty
@@ -370,6 +380,7 @@ class VBPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
             elif it > 0 and bounds[-1] - bounds[-2] <= self.tol * n * d:
                 break
         self.n_iter_ = it + 1
+        bar.close(f"stopped after {self.n_iter_} sweeps" if self.n_iter_ < self.max_iter else "")
         st.update(M_W=M_W, Sigma_w=Sigma_w, alpha=alpha, m_mu=m_mu, tau=tau)
         return np.asarray(bounds), active
 
