@@ -174,6 +174,11 @@ def test_bad_worker_pool_injects_exactly_the_share():
     assert len(spam) == 30 and len(moved) == 30
     assert not spam & {b.worker_id for _, b in moved}
     assert all(abs(abs(b.bias - a.bias) - 1.0) < 1e-12 for a, b in moved)
+    up, none = bad_worker_pool(4, 0.1, "biased-up")
+    shifts = [b.bias - a.bias for a, b in zip(base, up.workers) if a.bias != b.bias]
+    assert not none and len(shifts) == 30 and np.allclose(shifts, 1.0)
+    with pytest.raises(ValueError, match="kind"):
+        bad_worker_pool(4, 0.1, "none")
 
 
 def test_study_model_beats_mean_with_30_percent_spammers(tmp_path):

@@ -8,7 +8,9 @@ pool is then made bad:
 * ``spammer``: every rating uniform on 1..5, whatever the object;
 * ``biased``: the worker's offset moved by +1 or -1 (sign drawn per worker) before rounding, so
   they read every scale a point high or low (clipped to the scale like everyone's);
-* ``mixed``: half of the bad workers of each kind.
+* ``mixed``: half of the bad workers of each kind;
+* ``biased-up``: as ``biased`` but every one +1, so the crowd's level moves (the case a mean
+  anchor of the biases would get wrong: the model anchors on their median).
 
 The true label of an (object, attribute) is true score > 3 (scores are continuous, so never a
 tie). Accuracy is the share of pairs whose label matches it: the mean's label is
@@ -17,7 +19,7 @@ on `annotation.workers.fit_worker_model`'s estimated true rating. Each (share, k
 several seeds (a new pool, new objects and new bad workers each); the table gives mean ± sd over
 seeds and the paired difference with a t interval.
 
-Run: ``python -m evaluation.studies.worker_model [--seeds 0 1 2 3 4] [--out reports/worker-model]``.
+Run: ``python -m evaluation study worker-model [--seeds 0 1 2 3 4] [--out runs/studies/worker-model]``.
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-KINDS = ("spammer", "biased", "mixed")
+KINDS = ("spammer", "biased", "mixed", "biased-up")
 SHARES = (0.0, 0.1, 0.2, 0.3)
 CLASSES = ("couch", "car", "airplane")
 
@@ -51,10 +53,11 @@ def bad_worker_pool(seed: int, share: float, kind: str, n_workers: int = 300):
     rng = np.random.default_rng([seed, 0xBAD])
     n_bad = round(share * n_workers)
     bad = rng.choice(n_workers, size=n_bad, replace=False)
-    n_spam = {"spammer": n_bad, "biased": 0, "mixed": n_bad // 2, "none": 0}[kind]
+    n_spam = {"spammer": n_bad, "mixed": n_bad // 2}.get(kind, 0)
     spam_idx, biased_idx = bad[:n_spam], bad[n_spam:]
     workers = list(pool.workers)
-    signs = rng.choice([-1.0, 1.0], size=len(biased_idx))
+    signs = (np.ones(len(biased_idx)) if kind == "biased-up"
+             else rng.choice([-1.0, 1.0], size=len(biased_idx)))
     for i, s in zip(biased_idx, signs):
         workers[i] = replace(workers[i], bias=workers[i].bias + s)
     spammers = {workers[i].worker_id for i in spam_idx}
@@ -158,12 +161,12 @@ def run_study(seeds: Sequence[int], shares: Sequence[float] = SHARES, kinds: Seq
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m evaluation.studies.worker_model", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m evaluation study worker-model", description=__doc__.split("\n")[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--shares", type=float, nargs="+", default=list(SHARES))
     p.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
     p.add_argument("--objects", type=int, default=200, help="objects per class (1..2000)")
-    p.add_argument("--out", type=Path, default=Path("reports/worker-model"),
+    p.add_argument("--out", type=Path, default=Path("runs/studies/worker-model"),
                    help="folder for runs.csv, summary.csv, table.md and config.json")
     args = p.parse_args(argv)
     if not 1 <= args.objects <= 2000 or len(args.seeds) > 50 or any(not 0 <= s <= 1 for s in args.shares):
