@@ -272,7 +272,7 @@ def score_grounding(out: Rows, trial_rows: list, data, cond: Condition, key: str
                 baselines.attribute_agreement(text_attr, single_attr), target)
     q = clarify(scores, single_attr, target_means, cfg.eval.question_margin)
     hits = q["choice"] == target
-    a = metrics.accuracy_with_ci(hits)
+    a = metrics.accuracy_with_ci(hits, cond.object_rows if cond.probe else None)
     out.add(cls, cond.name, name, "top1_after_question", a["value"], a["n"],
             (a["ci_low"], a["ci_high"]))
     out.add(cls, cond.name, name, "question_rate", q["asked"].mean(), len(hits))
@@ -289,7 +289,8 @@ def _record(out: Rows, trial_rows: list, cls: str, cond: Condition, model: str,
         out.accuracy(cls, f"{cond.name}:source={group}", model, {k: h[sel] for k, h in hits.items()},
                      cond.object_rows[sel] if cond.probe else None)
     if cond.distinct.any():
-        a = metrics.accuracy_with_ci(hits[1][cond.distinct])
+        a = metrics.accuracy_with_ci(hits[1][cond.distinct],
+                                     cond.object_rows[cond.distinct] if cond.probe else None)
         out.add(cls, cond.name, model, "top1_distinct_labels", a["value"], a["n"],
                 (a["ci_low"], a["ci_high"]))
     others = np.asarray(scores, dtype=np.float64).copy()

@@ -127,15 +127,22 @@ def cluster_bootstrap(hits, clusters, n_boot: int = 2000, confidence: float = 0.
     _, codes = np.unique(c.ravel(), return_inverse=True)
     codes = codes.reshape(c.shape)
     n_obj = int(codes.max()) + 1
+    # A trial's weight depends only on its set of objects: sum hits per set once (13 real cars
+    # make 8,580 probe trials but 858 sets), then weigh the sets.
+    sets, inverse = np.unique(np.sort(codes, axis=1), axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    set_hits = np.bincount(inverse, weights=h, minlength=len(sets))
+    set_trials = np.bincount(inverse, minlength=len(sets)).astype(np.float64)
     rng = np.random.default_rng(seed)
     stats = []
-    for start in range(0, n_boot, 100):   # batches bound memory at 100 x T trial weights
-        b = min(100, n_boot - start)
+    batch = int(max(1, min(100, 2**24 // sets.size)))   # bounds memory at ~128 MiB a batch
+    for start in range(0, n_boot, batch):
+        b = min(batch, n_boot - start)
         counts = rng.multinomial(n_obj, np.full(n_obj, 1.0 / n_obj), size=b).astype(np.float64)
-        w = np.prod(counts[:, codes], axis=2)            # (b, T)
-        total = w.sum(axis=1)
+        w = np.prod(counts[:, sets], axis=2)             # (b, sets)
+        total = w @ set_trials
         ok = total > 0
-        stats.append((w[ok] @ h) / total[ok])
+        stats.append((w[ok] @ set_hits) / total[ok])
     stats = np.concatenate(stats)
     alpha = (1.0 - confidence) / 2
     low, high = np.quantile(stats, [alpha, 1.0 - alpha])
