@@ -84,7 +84,7 @@ def _check(ratings: pd.DataFrame, worker: str) -> None:
         raise ValueError(f"ratings lack column(s) {missing}; expected object_id, {worker}, attribute, value")
     if ratings.empty:
         raise ValueError("no ratings to fit a worker model to")
-    for c in ("object_id", worker, "attribute"):
+    for c in ("object_id", worker, "attribute", *(["class"] if "class" in ratings.columns else [])):
         if ratings[c].isna().any():
             row = int(np.flatnonzero(ratings[c].isna().to_numpy())[0])
             raise ValueError(f"ratings row {row}: {c} is missing")

@@ -163,6 +163,8 @@ def test_missing_column_and_empty_input_are_refused():
         fit_worker_model(pd.DataFrame({"object_id": ["o"], "value": [3]}))
     with pytest.raises(ValueError, match="no ratings"):
         fit_worker_model(_frame([]))
+    with pytest.raises(ValueError, match="row 1: class is missing"):
+        fit_worker_model(_frame([("o1", "w", "x", 3), ("o2", "w", "x", 4)]).assign(**{"class": ["c", None]}))
 
 
 def test_bad_worker_pool_injects_exactly_the_share():
