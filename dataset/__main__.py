@@ -159,7 +159,8 @@ def _sql(args) -> int:
     store = open_store(args)
     notes: list[str] = []
     try:
-        columns, rows = sql.query(store, args.query, notes)
+        columns, rows = sql.query(store, args.query, notes,
+                                  sql.limits("cli", args.timeout, args.memory_limit))
     except sql.WriteRefused as exc:
         print(exc, file=sys.stderr)
         return EXIT_REFUSED
@@ -306,6 +307,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = s.add_mutually_exclusive_group()
     g.add_argument("--csv", action="store_true")
     g.add_argument("--json", action="store_true")
+    s.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                   help="stop the query after this long (default $GBEO_SQL_TIMEOUT or 300)")
+    s.add_argument("--memory-limit", default=None, metavar="SIZE",
+                   help="DuckDB memory limit, e.g. 512MB (default $GBEO_SQL_MEMORY or 4GB)")
     s.set_defaults(func=_sql)
     return p
 

@@ -181,7 +181,12 @@ def test_console_reads_nothing_outside_the_stores_tables(attacked, tmp_path, stm
 
 
 def test_cli_read_of_a_system_file_is_refused(filled):
+    # read_text is refused by name before anything runs (issue 26.1: no file readers at all) ...
     proc = run_cli("dataset", "sql", "SELECT content FROM read_text('/etc/passwd')", store=filled)
+    assert proc.returncode == 2 and "read_text is not available" in proc.stderr
+    assert "root:" not in proc.stdout and "Traceback" not in proc.stderr
+    # ... and DuckDB's own file fence still holds for the functions that may run
+    proc = run_cli("dataset", "sql", "SELECT * FROM read_parquet('/etc/passwd')", store=filled)
     assert proc.returncode == 1 and "disabled by configuration" in proc.stderr
     assert "root:" not in proc.stdout and "Traceback" not in proc.stderr
 
@@ -252,3 +257,25 @@ def test_broken_and_colliding_snapshots_do_not_break_the_console(filled):
         assert f"snapshot {name!r} is not reachable in SQL" in text
     proc = run_cli("dataset", "sql", "SELECT count(*) AS n FROM v1.labels", store=filled)
     assert proc.returncode == 0 and "demo-v1" in proc.stderr, proc.stderr
+
+
+def test_26_7_sql_csv_neutralizes_formula_leading_cells(filled):
+    sql = ("SELECT '=HYPERLINK(\"http://evil.example\",\"x\")' AS \"=head\", '+cmd|'' /C calc''!A0' "
+           "AS b, '=1+1' AS id, '@SUM(A1)' AS c, '-2+3' AS d, -3 AS n, 'plain' AS e")
+    out = run_cli("dataset", "sql", sql, "--csv", store=filled, check=True).stdout
+    import csv
+    import io
+    header, row = list(csv.reader(io.StringIO(out)))
+    assert header == ["'=head", "b", "id", "c", "d", "n", "e"]
+    assert row == ["'=HYPERLINK(\"http://evil.example\",\"x\")", "'+cmd|' /C calc'!A0", "'=1+1",
+                   "'@SUM(A1)", "'-2+3", "-3", "plain"]  # a number stays a number
+
+
+def test_26_7_sql_output_never_prints_raw_ansi_escapes(filled):
+    sql = "SELECT 'a' || chr(27) || ']0;owned' || chr(7) || chr(27) || '[31mred' AS \"t\x1b[2J\", 1 AS n"
+    for flags in ([], ["--csv"], ["--json"]):
+        proc = run_cli("dataset", "sql", sql, *flags, store=filled, check=True)
+        assert "\x1b" not in proc.stdout and "\x07" not in proc.stdout, flags
+        assert "red" in proc.stdout
+    table = run_cli("dataset", "sql", sql, store=filled, check=True).stdout
+    assert "a\\x1b]0;owned\\x07\\x1b[31mred" in table  # shown, visibly, as escapes

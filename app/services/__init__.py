@@ -29,7 +29,7 @@ from app.services.auditing import audit, ban, live_ratings
 from app.services.baseline import (BASELINE_SPLITS, Trial, TrialResult, baseline_table,
                                    baseline_trials, candidate_turntables, next_trial, submit_trial)
 from app.services.common import TOKEN_RE, load_snapshot, new_token, open_store
-from app.services.console import HIDDEN_TABLES, run_query
+from app.services.console import run_query
 from app.services.curation import (FLAG_FILTERS, STATUSES, check_names, create_snapshot,
                                    curation_queue, decide, decision_log, object_checks,
                                    snapshot_versions)
@@ -52,7 +52,7 @@ __all__ = [
     "live_ratings", "audit", "ban",
     "BASELINE_SPLITS", "Trial", "TrialResult", "baseline_trials", "next_trial",
     "candidate_turntables", "submit_trial", "baseline_table",
-    "results_table", "run_reports", "report_parts", "HIDDEN_TABLES", "run_query",
+    "results_table", "run_reports", "report_parts", "run_query",
     "NO_RUN", "grounding_runs", "load_grounder", "run_classes", "cached_grounder", "split_objects",
     "object_depth", "read_depth_upload", "depth_preview",
 ]

@@ -1,4 +1,11 @@
-"""The SQL box of the Results page (curators): `dataset.snapshot.sql`'s console for the app."""
+"""The SQL box of the Results page (curators): `dataset.snapshot.sql`'s console for the app.
+
+The fences are the console's own (one owner, the same for `python -m dataset sql`): read-only
+statements, an allow-list of table functions, no file but the store's Parquet, no credentials
+(they are not in the store's database at all), and a time and memory limit, here the app's
+tighter ones (`dataset.snapshot.sql.limits("app")`: 10 s and 1GB unless $GBEO_APP_SQL_TIMEOUT /
+$GBEO_APP_SQL_MEMORY say otherwise). Only the rows shown are kept in memory; the rest is counted.
+"""
 from __future__ import annotations
 
 import pandas as pd
@@ -7,28 +14,18 @@ from app.services.common import released
 from dataset.core.store import Store
 
 
-HIDDEN_TABLES = ("curator_credentials",)
-
-
 def run_query(store: Store, sql: str, max_rows: int = 1000) -> tuple[pd.DataFrame, int]:
-    """The SQL box: `dataset.snapshot.sql.run_sql`'s guard (read-only, no files outside the store).
+    """The first `max_rows` rows of a console query and its total row count.
 
-    The credentials table is refused on top of that: even salted hashes are not for display.
-    Returns the first `max_rows` rows and the total row count.
+    WriteRefused for what the console refuses (DuckDB's file sandbox included), QueryLimitError
+    when the query runs past the app's time or memory limit.
     """
     import duckdb
 
-    from dataset.snapshot.sql import WriteRefused, run_sql
-    try:
-        tables = {t.lower().rsplit(".", 1)[-1] for t in duckdb.get_table_names(sql)}
-    except duckdb.Error:
-        tables = set()  # run_sql reports the parse error itself
-    if tables & set(HIDDEN_TABLES) or any(h in sql.lower() for h in HIDDEN_TABLES):
-        raise WriteRefused("refused: curator credentials are not readable from the app")
+    from dataset.snapshot.sql import WriteRefused, limits, preview
     with released(store):
         try:
-            df = run_sql(store, sql)
+            return preview(store, sql, max_rows, limits("app"))
         except duckdb.PermissionException as exc:  # DuckDB's sandbox: files outside the store
             raise WriteRefused(f"refused: this console reads only the store's tables ({exc})") \
                 from None
-    return df.head(max_rows), len(df)

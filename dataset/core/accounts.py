@@ -158,8 +158,7 @@ def session_key(store: Store) -> bytes:
     file of the right size.
     """
     import stat
-    folder = store.root / "secrets"
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    folder = credentials.secrets_dir(store.root)  # 0700, and refused if it is not a folder
     path = folder / "session.key"
     if not os.path.lexists(path):
         tmp = folder / f".session.key.{os.getpid()}.{os.urandom(4).hex()}"

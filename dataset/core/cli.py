@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from dataset.core import progress
 from dataset.core.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, GroundingError
-from dataset.core.text import terminal_safe
+from dataset.core.text import spreadsheet_safe, terminal_safe
 from dataset.core.store import STORE_ENV, Store, default_store_path
 
 if TYPE_CHECKING:
@@ -68,18 +68,29 @@ def _cell(value: Any, floatfmt: str) -> str:
         return "NULL"
     if isinstance(value, float):
         return "NaN" if math.isnan(value) else floatfmt.format(value)
-    text = str(value)
+    text = terminal_safe(str(value))
     return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _csv_cell(value: Any) -> Any:
+    """A CSV cell a spreadsheet shows as text and a terminal as characters (issue 26.7)."""
+    value = _plain(value)
+    return spreadsheet_safe(terminal_safe(value)) if isinstance(value, str) else value
 
 
 def print_rows(columns: Sequence[str], rows: Sequence[Sequence[Any]], fmt: str = "table",
                floatfmt: str = "{:.4f}", out=None) -> None:
-    """Print query results as an aligned table, CSV or a JSON list of records."""
+    """Print query results as an aligned table, CSV or a JSON list of records.
+
+    Stored text is someone's input: control characters are shown as escapes, never sent to the
+    terminal (JSON escapes them itself), and a CSV cell that a spreadsheet would run as a
+    formula (`=`, `+`, `-`, `@`, tab, CR first) gets a leading `'`, headers included.
+    """
     out = out or sys.stdout
     if fmt == "csv":
         w = csv.writer(out, lineterminator="\n")
-        w.writerow(columns)
-        w.writerows([["" if v is None else _plain(v) for v in r] for r in rows])
+        w.writerow([_csv_cell(str(c)) for c in columns])
+        w.writerows([["" if v is None else _csv_cell(v) for v in r] for r in rows])
     elif fmt == "json":
         print(json.dumps([{c: _plain(v) for c, v in zip(columns, r)} for r in rows], indent=2,
                          default=str), file=out)
@@ -89,11 +100,12 @@ def print_rows(columns: Sequence[str], rows: Sequence[Sequence[Any]], fmt: str =
         cells = [[_cell(_plain(v), floatfmt) for v in r] for r in rows]
         numeric = [all(isinstance(_plain(r[i]), (int, float)) or r[i] is None for r in rows)
                    for i in range(len(columns))]
-        widths = [max(len(str(c)), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)]
+        widths = [max(len(terminal_safe(str(c))), *(len(r[i]) for r in cells))
+                  for i, c in enumerate(columns)]
         def line(values):
             return "  ".join(v.rjust(w) if num else v.ljust(w)
                              for v, w, num in zip(values, widths, numeric)).rstrip()
-        print(line([str(c) for c in columns]), file=out)
+        print(line([terminal_safe(str(c)) for c in columns]), file=out)
         for r in cells:
             print(line(r), file=out)
 

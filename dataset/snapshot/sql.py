@@ -4,8 +4,8 @@ Live tables are reachable by their plain names (`objects`, `ratings`, …); snap
 `<version>.<table>` (quote versions that are not plain identifiers: `"demo-v1".labels`); result
 tables of training and evaluation runs as `results.<table>` (e.g. `results.beo_metrics`).
 
-The console will sit behind a web app, so `query` and `run_sql` are its only entries and both
-hold two independent fences:
+The console sits behind a web app, so `query`, `run_sql` and `preview` are its only entries and
+all hold the same fences:
 
 * **Statements.** DuckDB's own parser classifies each statement; only SELECT, EXPLAIN of a
   statement that passes this same check (`EXPLAIN ANALYZE` runs what it explains) and a few
@@ -15,7 +15,16 @@ hold two independent fences:
   its snapshots and result tables and nothing else on disk: they are DuckDB's `allowed_paths`,
   external access is then switched off (no other file, folder, URL or extension can be read or
   loaded) and the configuration is locked so no statement can switch it back on. Content blobs
-  and manifests are not readable from SQL (the Python API serves them, verified).
+  and manifests are not readable from SQL (the Python API serves them, verified). DuckDB still
+  lets any table function open an allowed path, the database file included, so only the table
+  functions in ALLOWED_TABLE_FUNCTIONS may be called (no `read_blob`, `query_table`, ...), and a
+  file named as a table must be Parquet.
+* **Secrets.** Curator credentials are not in the store's database at all (they live in
+  STORE/secrets/, see `dataset.core.credentials`, never attached nor allowed); a store that
+  still holds the old table is migrated before it is attached, or the query is refused.
+* **Time and memory.** Every query runs under `Limits`: a timer interrupts it after so many
+  seconds and DuckDB's `memory_limit` (no spilling) stops it when it needs more; the command
+  line's defaults are looser than the app's (`limits("cli")`, `limits("app")`).
 
 The write fence matters even with the file fence: DuckDB lets an allowed path be written as well
 as read, so the statement check is what keeps a snapshot's Parquet files immutable.
@@ -23,8 +32,12 @@ as read, so the statement check is what keeps a snapshot's Parquet files immutab
 from __future__ import annotations
 
 import json
+import math
+import os
 import re
+import threading
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator
 
@@ -33,7 +46,8 @@ import duckdb
 from dataset.core import progress
 from dataset.core.catalog import RESERVED_NAMES, scan_versions
 from dataset.core.store import Store
-from dataset.core.errors import Refused
+from dataset.core.credentials import LEGACY_TABLE
+from dataset.core.errors import GroundingError, Refused
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -44,10 +58,82 @@ READ_ONLY_PRAGMAS = {"show_tables", "show_tables_expanded", "table_info", "datab
 # UPDATE_QUERY_NODE, INSERT_QUERY_NODE, …) is a write, wherever in the statement it sits.
 READ_NODES = {"SELECT_NODE", "SET_OPERATION_NODE", "RECURSIVE_CTE_NODE", "CTE_NODE"}
 STORE_CATALOG = "store"
+# Table functions a query may call: generators, Parquet (the only files the console reads) and
+# the catalog's own listings. Anything else is refused by name before it runs, because DuckDB
+# lets every table function open any allowed path, and the store's database file is one: the
+# file readers (`read_blob`, `read_text`, `read_csv`, `read_duckdb`, `glob`, ...) would return
+# its raw bytes, `query`/`query_table` run SQL built at run time that no check can see, and
+# others start logging, checkpoint, or scan Python objects. An allow-list, so that a function
+# added by a later DuckDB is refused until someone has looked at it.
+ALLOWED_TABLE_FUNCTIONS = frozenset({
+    "range", "generate_series", "unnest", "repeat", "repeat_row", "json_each", "json_tree",
+    "read_parquet", "parquet_scan", "parquet_metadata", "parquet_schema", "parquet_file_metadata",
+    "parquet_kv_metadata", "duckdb_columns", "duckdb_constraints", "duckdb_databases",
+    "duckdb_dependencies", "duckdb_functions", "duckdb_indexes", "duckdb_keywords",
+    "duckdb_schemas", "duckdb_sequences", "duckdb_tables", "duckdb_types", "duckdb_views",
+    "pragma_table_info", "pragma_show", "pragma_database_size", "pragma_storage_info",
+    "pragma_version", "pragma_collations", "pg_timezone_names", "icu_calendar_names"})
+# Scalar functions refused: the session's settings name the server's files and folders.
+REFUSED_FUNCTIONS = frozenset({"current_setting"})
+# Names a query may not mention even though they no longer exist (clearer than "not found").
+SECRET_TABLES = frozenset({"curator_credentials"})
 
 
 class WriteRefused(Refused, ValueError):
     pass
+
+
+class QueryLimitError(GroundingError):
+    """A console query ran past its time or memory limit and was stopped (nothing changed)."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """How long and how much memory one console query may use, and how the user changes them.
+
+    The timer interrupts the query (DuckDB's `interrupt`) when `seconds` have passed, whatever
+    it is doing: an endless recursive CTE, a cross join, or fetching a huge result. `memory` is
+    DuckDB's `memory_limit` with spilling to disk switched off, so a query that needs more stops
+    with an out-of-memory error instead of filling the machine.
+    """
+    seconds: float = 300.0
+    memory: str = "4GB"
+    seconds_hint: str = "--timeout SECONDS or $GBEO_SQL_TIMEOUT"
+    memory_hint: str = "--memory-limit SIZE or $GBEO_SQL_MEMORY"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.seconds, (int, float)) or isinstance(self.seconds, bool) \
+                or not math.isfinite(self.seconds) or self.seconds <= 0:
+            raise ValueError(f"SQL time limit ({self.seconds_hint}) must be a positive number of "
+                             f"seconds, got {self.seconds!r}")
+        if not isinstance(self.memory, str) or not MEMORY_RE.match(self.memory):
+            raise ValueError(f"SQL memory limit ({self.memory_hint}) must be a size such as 512MB "
+                             f"or 4GB, got {self.memory!r}")
+
+
+MEMORY_RE = re.compile(r"^\s*[0-9]+(\.[0-9]+)?\s*(KB|MB|GB|TB|KiB|MiB|GiB|TiB)\s*$", re.I)
+# name: (time env var, default seconds, memory env var, default memory, how to change them)
+LIMIT_PRESETS = {
+    "cli": ("GBEO_SQL_TIMEOUT", 300.0, "GBEO_SQL_MEMORY", "4GB",
+            "--timeout SECONDS or $GBEO_SQL_TIMEOUT", "--memory-limit SIZE or $GBEO_SQL_MEMORY"),
+    "app": ("GBEO_APP_SQL_TIMEOUT", 10.0, "GBEO_APP_SQL_MEMORY", "1GB",
+            "$GBEO_APP_SQL_TIMEOUT where the app runs", "$GBEO_APP_SQL_MEMORY where the app runs"),
+}
+
+
+def limits(preset: str = "cli", seconds: float | None = None, memory: str | None = None) -> Limits:
+    """The console limits of `preset` (cli: 300 s, 4GB; app: 10 s, 1GB), overridden by its
+    environment variables and then by the explicit arguments (the CLI's flags)."""
+    t_env, t_default, m_env, m_default, t_hint, m_hint = LIMIT_PRESETS[preset]
+    if seconds is None:
+        raw = os.environ.get(t_env, "").strip()
+        try:
+            seconds = float(raw) if raw else t_default
+        except ValueError:
+            raise ValueError(f"${t_env} must be a positive number of seconds, got {raw!r}") from None
+    if memory is None:
+        memory = os.environ.get(m_env, "").strip() or m_default
+    return Limits(float(seconds), memory, t_hint, m_hint)
 
 
 def check_read_only(sql: str, con: duckdb.DuckDBPyConnection | None = None) -> None:
@@ -85,10 +171,25 @@ def _check_statement(con: duckdb.DuckDBPyConnection, kind: str, text: str) -> No
         _check_statement(con, statements[0].type.name, statements[0].query.strip())
         return
     if kind == "PRAGMA":
-        name = re.match(r"(?is)pragma\s+([a-z_]+)\s*(\(.*\))?\s*;?\s*$", text)
+        name = re.match(r"(?is)pragma\s+([a-z_]+)\s*(\(.*\))?\s*;?\s*$",
+                        _without_comments(text).strip())
         if not name or name.group(1).lower() not in READ_ONLY_PRAGMAS:
             raise WriteRefused(f"refused: only the read-only PRAGMAs {sorted(READ_ONLY_PRAGMAS)} "
                                f"are allowed here: {text[:80]!r}")
+        return
+    if kind == "MULTI" and _pivots(text):
+        # PIVOT without `IN (...)` values: DuckDB runs a first pass for the values, so it is not
+        # one SELECT and has no syntax tree. The same PIVOT with a placeholder value list has
+        # one, holding every table, function and subquery of the original: that is checked.
+        checked = _pivot_with_values(text)
+        try:
+            statements = _parse(con, checked)
+        except ValueError:
+            statements = []
+        if len(statements) != 1 or statements[0].type.name != "SELECT":
+            raise WriteRefused(f"refused: cannot check this PIVOT as read-only; name its values "
+                               f"(PIVOT t ON col IN ('a', 'b') USING count(*)): {text[:80]!r}")
+        _check_statement(con, "SELECT", checked)
         return
     if kind not in READ_ONLY_TYPES:
         raise WriteRefused(f"refused: this is read-only SQL; a {kind} statement "
@@ -103,6 +204,118 @@ def _check_statement(con: duckdb.DuckDBPyConnection, kind: str, text: str) -> No
         verbs = ", ".join(t.removesuffix("_QUERY_NODE").removesuffix("_NODE") for t in writes)
         raise WriteRefused(f"refused: this is read-only SQL; the statement contains a {verbs} "
                            f"(e.g. inside a WITH clause) that would change data: {text[:80]!r}")
+    _check_reads(tree, text)
+
+
+def _check_reads(tree: Any, text: str) -> None:
+    """Refuse what a read-only statement must not read: see ALLOWED_TABLE_FUNCTIONS."""
+    tables, functions, names = _references(tree)
+    secret = sorted(n for n in names if n.lower().rsplit(".", 1)[-1] in SECRET_TABLES)
+    if secret:
+        raise WriteRefused("refused: curator credentials are not readable from any console (they "
+                           "are kept outside the store's database)")
+    bad = sorted(tables - ALLOWED_TABLE_FUNCTIONS)
+    if bad:
+        raise WriteRefused(f"refused: table function {', '.join(bad)} is not available in this "
+                           f"console, which offers generators (range, unnest, ...), read_parquet "
+                           f"and the catalog listings (duckdb_tables, ...), not file readers, "
+                           f"SQL built at run time, or settings; use the store's tables, "
+                           f"`<version>.<table>` or `results.<table>`: {text[:80]!r}")
+    bad = sorted(functions & REFUSED_FUNCTIONS)
+    if bad:
+        raise WriteRefused(f"refused: {', '.join(bad)}() is not available in this console (the "
+                           f"settings name the server's files): {text[:80]!r}")
+    files = sorted(n for n in names if _looks_like_file(n))
+    if files:
+        raise WriteRefused(f"refused: this console reads files only as Parquet (the snapshots' "
+                           f"and result tables'); {files[0]!r} is not one: {text[:80]!r}")
+
+
+def _looks_like_file(name: str) -> bool:
+    """A table name that DuckDB would open as a file (`FROM 'x.csv'`, `FROM 'store.duckdb'`)."""
+    return any(c in name for c in "./\\:") and not name.lower().endswith(".parquet")
+
+
+def _references(tree: Any) -> tuple[set[str], set[str], set[str]]:
+    """(table function names, every function name, base table names) in a syntax tree."""
+    tables: set[str] = set()
+    functions: set[str] = set()
+    names: set[str] = set()
+    for node in _nodes(tree):
+        kind = node.get("type")
+        if kind == "TABLE_FUNCTION" and isinstance(node.get("function"), dict):
+            tables.add(str(node["function"].get("function_name", "")).lower())
+        elif kind == "BASE_TABLE":
+            names.add(str(node.get("table_name", "")))
+        if node.get("class") == "FUNCTION" and "function_name" in node:
+            functions.add(str(node["function_name"]).lower())
+    return tables, functions, names
+
+
+def _spans(text: str) -> list[tuple[str, Any]]:
+    """The statement as (text, kind) per DuckDB token, each with the blanks that follow it."""
+    tokens = duckdb.tokenize(text)
+    return [(text[off:(tokens[i + 1][0] if i + 1 < len(tokens) else len(text))], kind)
+            for i, (off, kind) in enumerate(tokens)]
+
+
+def _without_comments(text: str) -> str:
+    """`text` with every comment (`/* */`, `--`) a blank, found by DuckDB's tokenizer."""
+    return "".join(" " if kind == duckdb.token_type.comment else part
+                   for part, kind in _spans(text))
+
+
+PIVOT_WORDS = {"PIVOT", "PIVOT_WIDER"}
+PIVOT_ENDS = {"USING", "GROUP", "ORDER", "LIMIT", "OFFSET", ";"}
+
+
+def _pivots(text: str) -> bool:
+    return any(part.strip().upper() in PIVOT_WORDS for part, _ in _spans(text))
+
+
+def _pivot_with_values(text: str) -> str:
+    """`text` with each PIVOT ... ON entry that lists no values as `(entry) IN ('?')`.
+
+    Only text is added, never removed, so the result still holds every part of the original.
+    """
+    spans = [(part, part.strip().upper(), kind) for part, kind in _spans(text)]
+    insert_before: set[int] = set()
+    insert_after: set[int] = set()
+    depth_at = []
+    depth = 0
+    for part, word, kind in spans:
+        depth_at.append(depth)
+        if kind == duckdb.token_type.operator:
+            depth += word.count("(") - word.count(")")
+    for i, (_, word, kind) in enumerate(spans):
+        if word not in PIVOT_WORDS or kind == duckdb.token_type.comment:
+            continue
+        d = depth_at[i]
+        j = i + 1
+        while j < len(spans) and not (depth_at[j] == d and spans[j][1] == "ON"):
+            if depth_at[j] < d:
+                break
+            j += 1
+        if j >= len(spans) or spans[j][1] != "ON":
+            continue
+        has_in, j = False, j + 1
+        start = j
+        while j <= len(spans):
+            end = j == len(spans) or depth_at[j] < d or (depth_at[j] == d and (
+                spans[j][1] in PIVOT_ENDS or spans[j][1].startswith(")")))
+            if end or (depth_at[j] == d and spans[j][1] == ","):
+                if not has_in and j > start:
+                    insert_before.add(start)
+                    insert_after.add(j - 1)
+                has_in, start = False, j + 1
+                if end:
+                    break
+            elif depth_at[j] == d and spans[j][1] == "IN":
+                has_in = True
+            j += 1
+    return "".join(("(" if i in insert_before else "")
+                   + (part.rstrip() + ") IN ('?') " if i in insert_after else part)
+                   for i, (part, _, _) in enumerate(spans))
 
 
 def _explained(text: str) -> str:
@@ -123,20 +336,21 @@ def _explained(text: str) -> str:
     return text[words[i][0]:] if i < len(words) else ""
 
 
-def _node_types(tree: Any) -> set[str]:
-    """Every query-node type anywhere in a serialized syntax tree."""
-    out: set[str] = set()
+def _nodes(tree: Any) -> Iterator[dict]:
+    """Every object (dict) anywhere in a serialized syntax tree."""
     stack = [tree]
     while stack:
         node = stack.pop()
         if isinstance(node, dict):
-            t = node.get("type")
-            if isinstance(t, str) and t.endswith("_NODE"):
-                out.add(t)
+            yield node
             stack.extend(node.values())
         elif isinstance(node, list):
             stack.extend(node)
-    return out
+
+
+def _node_types(tree: Any) -> set[str]:
+    """Every query-node type anywhere in a serialized syntax tree."""
+    return {t for node in _nodes(tree) if isinstance(t := node.get("type"), str) and t.endswith("_NODE")}
 
 
 def _quote_ident(name: str) -> str:
@@ -148,25 +362,52 @@ def _quote_str(text: str) -> str:
 
 
 @contextmanager
-def _session(store: Store, sql: str, notes: list[str] | None) -> Iterator[duckdb.DuckDBPyConnection]:
+def _session(store: Store, sql: str, notes: list[str] | None,
+             limit: Limits | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
     """An in-memory session that has checked `sql`, attached everything and been locked down.
 
     A store that exists is attached as it is: a read-only console does not migrate tables, and
-    skipping the write connection that would take halves the start-up of a query.
+    skipping the write connection that would take halves the start-up of a query. The one
+    exception is an old store that still holds curator credentials: they are moved out first
+    (`dataset.core.credentials`), and if that cannot be done the query is refused.
     """
     notes = notes if notes is not None else []
+    limit = limit or limits()
     con = duckdb.connect(":memory:")
     try:
         check_read_only(sql, con)
         if not store.db_path.exists():
             store.ensure_schema()
         _attach_store(con, store)
+        _without_credentials(con, store)
         files = _attach_snapshots(con, store, notes) + _attach_tables(con, store, notes)
-        _lock_down(con, files)
+        _lock_down(con, files, limit)
         con.execute(f"USE {STORE_CATALOG}")
         yield con
     finally:
         con.close()
+
+
+def _has_legacy_credentials(con: duckdb.DuckDBPyConnection) -> bool:
+    return bool(con.execute("SELECT count(*) FROM duckdb_tables() WHERE database_name = ? AND "
+                            "table_name = ?", [STORE_CATALOG, LEGACY_TABLE]).fetchone()[0])
+
+
+def _without_credentials(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+    """Never attach a store database that still holds curator credentials (a store from before
+    they moved to STORE/secrets/): let the store move them, or refuse."""
+    if not _has_legacy_credentials(con):
+        return
+    con.execute(f"DETACH {STORE_CATALOG}")
+    try:
+        Store(store.root, lock_timeout=min(store.lock_timeout, 5.0)).ensure_schema()
+    except Exception:  # a busy or read-only store: the check below refuses
+        pass
+    _attach_store(con, store)
+    if _has_legacy_credentials(con):
+        raise WriteRefused(f"refused: {store.db_path} still holds curator credentials, which no "
+                           f"console may read; run any `python -m dataset` command with write "
+                           f"access to the store once to move them to STORE/secrets/")
 
 
 def _attach_store(con: duckdb.DuckDBPyConnection, store: Store) -> None:
@@ -246,29 +487,95 @@ def _attach_tables(con: duckdb.DuckDBPyConnection, store: Store, notes: list[str
     return files
 
 
-def _lock_down(con: duckdb.DuckDBPyConnection, files: list[Path]) -> None:
-    """From here on DuckDB opens only `files` (and the attached store), and nobody can change that."""
+def _lock_down(con: duckdb.DuckDBPyConnection, files: list[Path], limit: Limits) -> None:
+    """From here on DuckDB opens only `files` (and the attached store), and nobody can change that.
+
+    The settings that would name the server's folders (home, secrets, extensions) are emptied,
+    and the memory limit is set; spilling to disk is off (no temp directory).
+    """
     paths = ", ".join(_quote_str(str(f)) for f in files)
     for setting in (f"allowed_paths = [{paths}]", "allowed_directories = []",
                     "temp_directory = ''",  # else DuckDB allows ./.tmp/ for spilling
+                    "home_directory = ''", "secret_directory = ''", "extension_directory = ''",
+                    f"memory_limit = {_quote_str(limit.memory.strip())}",
                     "autoinstall_known_extensions = false", "autoload_known_extensions = false",
                     "enable_external_access = false", "lock_configuration = true"):
         con.execute(f"SET {setting}")
 
 
-def query(store: Store, sql: str, notes: list[str] | None = None
+@contextmanager
+def _bounded(con: duckdb.DuckDBPyConnection, limit: Limits) -> Iterator[None]:
+    """Ctrl-C and the time limit both interrupt the query; the limits' errors say which."""
+    fired = threading.Event()
+
+    def stop() -> None:
+        fired.set()
+        con.interrupt()
+
+    timer = threading.Timer(limit.seconds, stop)
+    timer.daemon = True
+    try:
+        with progress.stoppable(con.interrupt):
+            timer.start()
+            yield
+    except Exception as exc:  # DuckDB's own errors, or the same wrapped by Arrow (OSError)
+        if fired.is_set() and not progress.stop_requested():
+            raise QueryLimitError(f"query stopped after {limit.seconds:g} s (limit "
+                                  f"{limit.seconds_hint}); nothing was changed") from None
+        if isinstance(exc, duckdb.OutOfMemoryException) or "Out of Memory Error" in str(exc):
+            raise QueryLimitError(f"query stopped: it needs more than {limit.memory.strip()} of "
+                                  f"memory (limit {limit.memory_hint}); nothing was changed") \
+                from None
+        raise
+    finally:
+        timer.cancel()
+
+
+def query(store: Store, sql: str, notes: list[str] | None = None, limit: Limits | None = None
           ) -> tuple[list[str], list[tuple[Any, ...]]]:
     """Column names and rows of a read-only query (no pandas: the CLI path stays light).
 
     Snapshots or result schemas that cannot be shown (broken manifest, colliding name) are
-    skipped and described in `notes`, when a list is given.
+    skipped and described in `notes`, when a list is given. `limit` bounds time and memory
+    (default: `limits("cli")`); QueryLimitError when either is hit.
     """
-    with _session(store, sql, notes) as con, progress.stoppable(con.interrupt):
+    limit = limit or limits()
+    with _session(store, sql, notes, limit) as con, _bounded(con, limit):
         cur = con.execute(sql)
         return [d[0] for d in cur.description or []], cur.fetchall()
 
 
-def run_sql(store: Store, sql: str, notes: list[str] | None = None) -> "pd.DataFrame":
+def run_sql(store: Store, sql: str, notes: list[str] | None = None,
+            limit: Limits | None = None) -> "pd.DataFrame":
     """The same query as a DataFrame, for code that goes on computing with the result."""
-    with _session(store, sql, notes) as con, progress.stoppable(con.interrupt):
+    limit = limit or limits()
+    with _session(store, sql, notes, limit) as con, _bounded(con, limit):
         return con.execute(sql).df()
+
+
+PREVIEW_BATCH = 1 << 16  # rows per Arrow batch while counting a preview's rows
+
+
+def preview(store: Store, sql: str, max_rows: int, limit: Limits | None = None,
+            notes: list[str] | None = None) -> tuple["pd.DataFrame", int]:
+    """The first `max_rows` rows as a DataFrame and the total row count, keeping no more than
+    that in memory: the rest is counted batch by batch (the app's SQL box)."""
+    import pyarrow as pa
+    limit = limit or limits()
+    with _session(store, sql, notes, limit) as con, _bounded(con, limit):
+        rel = con.sql(sql)
+        if rel is None:  # a statement without a result
+            return _empty_frame(), 0
+        reader = rel.to_arrow_reader(PREVIEW_BATCH)
+        kept, total = [], 0
+        for batch in reader:
+            if total < max_rows:
+                kept.append(batch.slice(0, max_rows - total))
+            total += batch.num_rows
+        table = pa.Table.from_batches(kept, schema=reader.schema)
+        return table.to_pandas(), total
+
+
+def _empty_frame() -> "pd.DataFrame":
+    import pandas as pd
+    return pd.DataFrame()
