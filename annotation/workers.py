@@ -179,3 +179,24 @@ def fit_worker_model(ratings: pd.DataFrame, *, worker: str = "annotator_id",
                        workers=workers.sort_values("worker_id", ignore_index=True),
                        questions=qs.sort_values(q_cols, ignore_index=True),
                        bias_prior_sd=float(np.sqrt(tau2)), iterations=it, converged=converged)
+
+
+MIN_RELIABILITY = 0.3  # a weight under 0.3 of the typical worker's: noise about twice theirs or more
+MAX_ABS_BIAS = 0.5     # half a scale point off the crowd on every question
+
+
+def flag_workers(workers: pd.DataFrame, *, min_reliability: float = MIN_RELIABILITY,
+                 max_abs_bias: float = MAX_ABS_BIAS) -> pd.DataFrame:
+    """``WorkerModel.workers`` with a ``flag`` column: why a curator should look at a worker, or "".
+
+    Only estimated workers are flagged. Like annotation.quality's and annotation.gold's flags
+    this decides nothing: a careful worker with an unusual reading of the scale is worth a talk,
+    not a ban, and the model already weighs and corrects them.
+    """
+    out = workers.copy()
+    low = out["estimated"] & (out["reliability"] < min_reliability)
+    off = out["estimated"] & (out["bias"].abs() >= max_abs_bias)
+    out["flag"] = [("; ".join(r for r, on in ((f"ratings weigh {rel:.2f} of a typical worker's", lo),
+                                             (f"reads {b:+.2f} points off the crowd", of)) if on))
+                   for rel, b, lo, of in zip(out["reliability"], out["bias"], low, off)]
+    return out

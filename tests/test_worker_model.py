@@ -193,3 +193,25 @@ def test_study_model_beats_mean_with_30_percent_spammers(tmp_path):
                  "--objects", "20", "--out", str(tmp_path / "out")]) == 0
     table = (tmp_path / "out" / "table.md").read_text()
     assert "| biased | 10% | 2 |" in table and "| none | 0% | 2 |" in table
+
+
+def test_flags_find_the_injected_workers_and_spare_the_rest():
+    """20 % bad workers, half uniform spammers, half ±1: the model's flags name most of them and
+    few of the demo pool's ordinary workers."""
+    from annotation.workers import flag_workers
+    from dataset.synthetic.annotators import WorkerPool
+    from evaluation.studies.worker_model import bad_worker_pool, simulate_crowd
+    ratings, _ = simulate_crowd(1, 0.2, "mixed", n_objects=200)
+    pool, spam = bad_worker_pool(1, 0.2, "mixed")
+    base = {w.worker_id: w for w in WorkerPool(300, seed=1).workers}
+    shifted = {w.worker_id for w in pool.workers if w.bias != base[w.worker_id].bias}
+    ordinary = {w for w, x in base.items() if x.careless_rate == 0} - spam - shifted
+    f = flag_workers(fit_worker_model(ratings).workers)
+    f = f[f["estimated"]].set_index("worker_id")["flag"]
+
+    def share(ids):
+        got = f[f.index.isin(ids)]
+        assert len(got) >= 20
+        return float((got != "").mean())
+    assert share(spam) > 0.9 and f[f.index.isin(spam)].str.contains("weigh").all()
+    assert share(shifted) > 0.6 and share(ordinary) < 0.05
