@@ -227,3 +227,28 @@ def test_27_4_cli_ranks_a_sparse_lidar_frame_with_intrinsics(crafted_store, imag
     assert json.loads(proc.stdout)["best"] == 1
     proc = run_cli(*args, "--size", "1.5", "--cy", "nan", store=crafted_store)
     assert proc.returncode == 1 and "--cy: must be a finite number" in proc.stderr
+
+
+def test_27_4_shared_frames_go_through_the_cli(crafted_store):
+    """The two shared real frames end to end: KITTI cars 1 and 3 (sparse LiDAR, point masks,
+    KITTI's intrinsics) are filled and ranked; car 4 is refused as too sparse, by name; the
+    Kinect sofa is answered masked and as the whole room. (The crafted model knows round and
+    square, so only that each answers, or refuses, is checked here.)"""
+    from conftest import SHARED, require_shared
+    real = require_shared(SHARED / "real" / "depth")
+    kitti, sofa = real / "kitti_000008", real / "kinect2_sofa"
+    intrinsics = ["--fx", "721.5377", "--fy", "721.5377", "--cx", "609.5593", "--cy", "172.854"]
+    base = ["evaluation", "query", "--run", RUN[:6], "--class", "couch", "--text", "a car", "--json"]
+    depth = str(kitti / "depth_lidar_mm.png")
+    proc = run_cli(*base, depth, depth, "--mask", str(kitti / "mask_car1_z7.9m.png"),
+                   "--mask", str(kitti / "mask_car3_z14.4m.png"), *intrinsics, store=crafted_store)
+    assert proc.returncode == 0, proc.stderr
+    assert len(json.loads(proc.stdout)["scores"]) == 2
+    proc = run_cli(*base, depth, "--mask", str(kitti / "mask_car4_z33.2m.png"), *intrinsics,
+                   store=crafted_store)
+    assert proc.returncode == 1 and "depth too sparse to fill: 41 measured pixels" in proc.stderr
+    proc = run_cli(*base, str(sofa / "depth.png"), "--mask", str(sofa / "mask.png"),
+                   store=crafted_store)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli(*base, str(sofa / "depth.png"), store=crafted_store)   # the whole room
+    assert proc.returncode == 0, proc.stderr
