@@ -185,3 +185,97 @@ def mesh(store_, object_id: str, key: str, height: int = 360) -> None:
     st.plotly_chart(media.mesh_figure(v, f, height=height), key=key,
                     config={"displaylogo": False})
     st.caption(f"interactive: drag to turn, scroll to zoom ({len(f)} triangles shown)")
+
+
+DEFAULT_TARGET = 20
+
+
+def session_target() -> int:
+    """Responses to aim for in this session: `?target=N` (a crowd task's link sets it), else 20."""
+    raw = st.query_params.get("target", "")
+    return int(raw) if raw.isdigit() and 1 <= int(raw) <= 1000 else DEFAULT_TARGET
+
+
+# Installed once into the page itself (not the component's iframe, which is replaced with every
+# object): keys act only on the Annotate form (the container keyed "annotate-form-<token>").
+_HOTKEYS_JS = r"""
+(function () {
+  if (window.__gbeoHotkeys) return;
+  window.__gbeoHotkeys = true;
+  const form = (token) => document.querySelector(token ? '.st-key-annotate-form-' + token
+                                                      : '[class*="st-key-annotate-form-"]');
+  const groups = (f) => Array.from(f.querySelectorAll('[role="radiogroup"]'));
+  function focusAt(f, j) {
+    const gs = groups(f);
+    if (j >= gs.length) {
+      const t = f.querySelector('textarea');
+      if (t) t.focus();
+      return;
+    }
+    j = Math.max(0, j);
+    const g = gs[j];
+    if (!g) return;
+    const inp = g.querySelector('input[type="radio"]:checked') || g.querySelector('input[type="radio"]');
+    if (inp) { inp.focus({preventScroll: true}); g.scrollIntoView({block: 'nearest'}); }
+  }
+  window.__gbeoNewObject = function (token) {
+    document.querySelectorAll('[data-testid="stMain"], [data-testid="stAppViewContainer"], section.main')
+      .forEach((el) => { el.scrollTop = 0; });
+    window.scrollTo(0, 0);
+    let tries = 0;
+    const wait = setInterval(() => {
+      const f = form(token);
+      if ((f && groups(f).length) || ++tries > 50) { clearInterval(wait); if (f) focusAt(f, 0); }
+    }, 100);
+  };
+  document.addEventListener('keydown', (e) => {
+    const f = form();
+    if (!f || e.altKey || e.metaKey || e.isComposing) return;
+    const t = e.target, tag = t && t.tagName;
+    if (!(t === document.body || f.contains(t))) return;  // the sidebar, a popover: untouched
+    const typing = tag === 'TEXTAREA' || (tag === 'INPUT' && t.type !== 'radio');
+    if (e.key === 'Enter' && !e.shiftKey) {
+      if (tag === 'BUTTON' || (typing && tag !== 'TEXTAREA')) return;
+      e.preventDefault(); e.stopPropagation();
+      if (typing) t.blur();  // Streamlit takes a text area's value when it loses focus
+      setTimeout(() => {
+        const b = Array.from(f.querySelectorAll('button')).find((x) => x.innerText.trim() === 'Submit');
+        if (b) b.click();
+      }, typing ? 200 : 0);
+      return;
+    }
+    if (typing || e.ctrlKey) return;
+    const gs = groups(f);
+    const i = gs.findIndex((g) => g.contains(t));
+    if (e.key >= '1' && e.key <= '5') {
+      const g = gs[i < 0 ? 0 : i];
+      const inp = g && g.querySelectorAll('input[type="radio"]')[Number(e.key) - 1];
+      if (!inp) return;
+      e.preventDefault();
+      inp.click();
+      focusAt(f, (i < 0 ? 0 : i) + 1);
+    } else if (e.key === 'ArrowDown' || e.key === 'ArrowUp') {
+      if (i < 0 && t !== document.body) return;
+      e.preventDefault();
+      focusAt(f, i + (e.key === 'ArrowDown' ? 1 : -1));
+    }
+  }, true);
+  const style = document.createElement('style');
+  style.textContent = '[class*="st-key-annotate-form-"] [data-testid="stRadio"]:focus-within {' +
+    'outline: 2px solid #ff4b4b; outline-offset: 4px; border-radius: 4px; }';
+  document.head.appendChild(style);
+})();
+"""
+
+
+def hotkeys(token: str) -> None:
+    """The Annotate page's keys, and a scroll to the top with the first question focused for
+    each new object (the component is keyed by the form's token, so it runs once per object)."""
+    import json
+
+    import streamlit.components.v1 as components
+    components.html(
+        "<script>const d = window.parent.document;"
+        "if (!window.parent.__gbeoHotkeys) { const s = d.createElement('script');"
+        f"s.textContent = {json.dumps(_HOTKEYS_JS)}; d.head.appendChild(s); }}"
+        f"window.parent.__gbeoNewObject({json.dumps(token)});</script>", height=0)

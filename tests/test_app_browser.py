@@ -196,7 +196,9 @@ def test_browser_curator_sees_the_curate_page(browser, server):
 def test_browser_one_human_baseline_trial(browser, server):
     page = _page(browser, server)
     _sign_in_worker(page, "browser-p1")
-    _go(page, "Curate", "Refused:")  # typed or clicked, a curator page refuses an annotator
+    assert page.get_by_role("link", name="Curate", exact=True).count() == 0  # no curator links
+    page.goto(f"{server['url']}/Curate")  # typed, a curator page refuses an annotator
+    page.get_by_text("Refused:").first.wait_for()
     assert "objects match the filter" not in page.inner_text("body")
     _go(page, "Human baseline", "Which of these three objects")
     page.get_by_role("radiogroup", name="Your answer").get_by_text("Object 2", exact=True).click()

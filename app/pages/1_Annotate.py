@@ -1,4 +1,10 @@
-"""Annotate: the next object you have not rated, its 360° views, six questions, a description."""
+"""Annotate: the next object you have not rated, its 360° views, six questions, a description.
+
+The form is kept on the server as it is filled (`annotation.save_draft`), so a reload shows the
+same object with the same answers; the questions live in a fragment, so answering one does not
+redraw the views. Keys (see `ui.hotkeys`): 1-5 answer the highlighted question, ↑/↓ or Tab
+move, Enter submits.
+"""
 import sys
 from pathlib import Path
 
@@ -16,13 +22,28 @@ p = ui.require_signed_in()
 store = ui.store()
 st.title("Annotate")
 
+target = ui.session_target()
+s = ui.session()
+done = (annotation.session_progress(store, p.annotator_id, s.started) if s is not None
+        else annotation.annotation_progress(store, p.annotator_id)["submitted"])
+st.progress(min(done / target, 1.0),
+            text=f"{done} of {target} this session" +
+                 (" — target reached, thank you! You may go on or stop." if done >= target else ""))
+
 flash = st.session_state.pop("annotate_flash", None)
 if flash:
     st.success(flash)
 
 a = st.session_state.get("assignment")
 if a is None:
-    a = annotation.next_object(store, p.annotator_id)
+    got = annotation.open_draft(store, p.annotator_id)
+    if got is not None:  # a reload, or a new tab: the same object, the answers given so far
+        a, saved, saved_text = got
+        for attr, label in saved.items():
+            st.session_state.setdefault(f"{a.token}-{attr}", label)
+        st.session_state.setdefault(f"{a.token}-description", saved_text)
+    else:
+        a = annotation.new_assignment(store, p)
     st.session_state["assignment"] = a
 if a is None:
     st.info("Nothing left for you to rate: you have rated every object that is open for "
@@ -30,38 +51,118 @@ if a is None:
     st.stop()
 
 cls = get_class(a.class_name)
-views, questions = st.columns([1, 2], gap="large")
+guide, placeholder = annotation.class_guide(a.class_name)
+views, questions = st.columns([5, 6], gap="large")
 with views:
     st.write(f"This object is a **{a.class_name}**. Look at it from all sides, then answer the "
              f"questions about it.")
+    with st.expander(f"How to answer for a {a.class_name}", expanded=done == 0):
+        st.markdown(guide)
     st.markdown("**360° view**")
-    ui.turntable(media.turntable(store, a.object_id), width=300)
+    ui.turntable(media.turntable(store, a.object_id), width=420)
     st.markdown("**3D view**")
-    ui.mesh(store, a.object_id, key=f"mesh-{a.token}", height=300)
+    ui.mesh(store, a.object_id, key=f"mesh-{a.token}", height=380)
 
-with questions, st.form(f"rate-{a.token}"):
-    answers = {attr.name: st.radio(attr.question, attr.labels, index=None, horizontal=True,
-                                   key=f"{a.token}-{attr.name}")
-               for attr in cls.attributes}
-    text = st.text_area("Describe the object", key=f"{a.token}-description",
-                        max_chars=annotation.MAX_CHARS, help=annotation.DESCRIPTION_GUIDE,
-                        placeholder="e.g. a long, low couch with thin square arms and three "
-                                    "seat cushions on short legs")
-    st.caption(annotation.DESCRIPTION_GUIDE)
-    submitted = st.form_submit_button("Submit", type="primary")
 
-if submitted:
-    result = annotation.submit_annotation(store, p, a, answers, text)
+def _answers() -> dict:
+    return {x.name: st.session_state.get(f"{a.token}-{x.name}") for x in cls.attributes}
+
+
+def _text() -> str:
+    return st.session_state.get(f"{a.token}-description") or ""
+
+
+def _save_draft() -> None:
+    annotation.save_draft(store, p, a, _answers(), _text())
+
+
+def _submit() -> None:
+    result = annotation.submit_annotation(store, p, a, _answers(), _text())
+    st.session_state[f"{a.token}-errors"] = result.errors
     if result.stored or result.duplicate:
         st.session_state["assignment"] = None
         st.session_state["annotate_flash"] = (
             "Stored — thank you." if result.stored else "That form was already stored once.")
-        st.rerun()
-    for name, message in result.errors.items():
-        st.error(message)
-    if "form" in result.errors:  # the form itself is unusable (object withdrawn, rated, ...)
+        st.session_state["annotate_next"] = True
+    elif "form" in result.errors:  # the form itself is unusable (object withdrawn, rated, ...)
         st.session_state["assignment"] = None
-        st.button("Next object")
 
-st.caption(f"You have submitted {annotation.annotation_progress(store, p.annotator_id)['submitted']} "
-           f"responses.")
+
+def _skip(kind: str) -> None:
+    note = st.session_state.get(f"{a.token}-broken-note", "")
+    try:
+        annotation.skip_object(store, p, a, kind, note)
+    except (ValueError, KeyError, PermissionError) as exc:
+        st.session_state[f"{a.token}-errors"] = {"form": str(exc)}
+        return
+    st.session_state["assignment"] = None
+    st.session_state["annotate_flash"] = ("Reported — a curator will look at this mesh. Here is "
+                                          "the next object." if kind == "broken" else
+                                          "Skipped. Here is the next object.")
+    st.session_state["annotate_next"] = True
+
+
+@st.fragment
+def _questions() -> None:
+    if st.session_state.pop("annotate_next", False):
+        st.rerun()  # a new object: the whole page, views included
+    errors = st.session_state.get(f"{a.token}-errors", {})
+    with st.container(key=f"annotate-form-{a.token}"):
+        for attr in cls.attributes:
+            st.radio(attr.question, attr.labels, index=None, horizontal=True,
+                     key=f"{a.token}-{attr.name}", on_change=_save_draft)
+            if attr.name in errors:
+                st.error(errors[attr.name])
+        st.text_area("Describe the object", key=f"{a.token}-description",
+                     max_chars=annotation.MAX_CHARS, help=annotation.DESCRIPTION_GUIDE,
+                     placeholder=placeholder, on_change=_save_draft)
+        if "description" in errors:
+            st.error(errors["description"])
+        st.caption(annotation.DESCRIPTION_GUIDE)
+        if "form" in errors:
+            st.error(errors["form"])
+        submit, skip, broken = st.columns([1, 1, 2])
+        submit.button("Submit", type="primary", on_click=_submit)
+        skip.button("Skip", on_click=_skip, args=("skip",), help="not sure: show me another object")
+        with broken.popover("Report a broken mesh"):
+            st.text_input("What is wrong? (optional)", key=f"{a.token}-broken-note",
+                          placeholder="e.g. missing parts, not a " + a.class_name)
+            st.button("Report and skip", on_click=_skip, args=("broken",))
+        st.caption("Keys: **1–5** answer the highlighted question and move to the next, **↑/↓** "
+                   "or **Tab** move between questions, **Enter** submits.")
+    if "form" in errors and st.session_state.get("assignment") is None:
+        if st.button("Next object"):
+            st.rerun()
+
+
+with questions:
+    _questions()
+
+
+@st.fragment
+def _edit_last() -> None:
+    last = annotation.last_response(store, p.annotator_id)
+    if last is None:
+        return
+    with st.expander(f"Change your last answer (object {last['object_id']})"):
+        lcls = get_class(last["class_name"])
+        with st.form(f"edit-{last['response_id']}"):
+            answers = {x.name: st.radio(x.question, x.labels, horizontal=True,
+                                        index=x.labels.index(last["answers"][x.name])
+                                        if x.name in last["answers"] else None,
+                                        key=f"edit-{last['response_id']}-{x.name}")
+                       for x in lcls.attributes}
+            text = st.text_area("Description", value=last["text"], max_chars=annotation.MAX_CHARS,
+                                key=f"edit-{last['response_id']}-description")
+            if st.form_submit_button("Save changes"):
+                result = annotation.edit_last_response(store, p, last["response_id"], answers, text)
+                if result.stored:
+                    st.success("Your last answer was changed.")
+                for message in result.errors.values():
+                    st.error(message)
+
+
+with questions:
+    _edit_last()
+
+ui.hotkeys(a.token)

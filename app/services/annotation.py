@@ -221,11 +221,8 @@ def open_draft(store: Store, annotator_id: str) -> tuple[Assignment, dict[str, s
     return Assignment(row[0], row[1], row[2], shown), json.loads(row[4]), row[5]
 
 
-def next_assignment(store: Store, principal: Principal) -> Assignment | None:
-    """The open form if there is one, else the next object (recorded as the open form)."""
-    got = open_draft(store, principal.annotator_id)
-    if got is not None:
-        return got[0]
+def new_assignment(store: Store, principal: Principal) -> Assignment | None:
+    """The next object, recorded at once as the worker's open form (so a reload keeps it)."""
     a = next_object(store, principal.annotator_id)
     if a is not None:
         save_draft(store, principal, a, {}, "")
