@@ -61,13 +61,14 @@ def test_an_ordinary_rating_no_longer_makes_an_ambulance():
     assert abs(real.scores["emergency"] - 4.0) < 0.01
 
 
-def test_realistic_proxies_keep_their_target_scores():
+@pytest.mark.parametrize("name", sorted(proportions.RECIPES))
+def test_realistic_proxies_keep_their_target_scores(name):
     names = get_class("car").attribute_names
     rng = np.random.default_rng(3)
     errors = []
     for i in range(20):
         targets = {n: float(rng.uniform(1.0, 5.0)) for n in names}
-        g = generate_from_scores("car", targets, seed=i, realism="real-cars-v1")
+        g = generate_from_scores("car", targets, seed=i, realism=name)
         assert g.mesh.is_watertight
         assert int(np.floor(g.scores["seats"] + 0.5)) == int(np.floor(targets["seats"] + 0.5))
         errors += [abs(g.scores[n] - targets[n]) for n in names if n != "seats"]
@@ -75,13 +76,14 @@ def test_realistic_proxies_keep_their_target_scores():
     assert (errors <= 0.05).mean() >= 0.95 and errors.max() <= 0.25
 
 
-def test_realistic_proxies_measure_closer_to_the_real_table():
+@pytest.mark.parametrize("name", sorted(proportions.RECIPES))
+def test_realistic_proxies_measure_closer_to_the_real_table(name):
     """On mid-range ratings (where real cars' means lie), realistic proxies' measured profiles
     are nearer the table's means, in the table's standard deviations, than procedural ones."""
     names = get_class("car").attribute_names
-    stats = proportions.table("real-cars-v1")
+    stats = proportions.table(name)["stats"]
     rng = np.random.default_rng(8)
-    dist = {None: [], "real-cars-v1": []}
+    dist = {None: [], name: []}
     for i in range(8):
         targets = {n: float(rng.uniform(2.0, 4.0)) for n in names}
         targets["emergency"] = float(rng.uniform(3.8, 5.0))
@@ -89,7 +91,7 @@ def test_realistic_proxies_measure_closer_to_the_real_table():
             prof = proportions.car_profile(_grid(generate_from_scores("car", targets, i,
                                                                       realism=realism)))
             dist[realism].append([abs(prof[k] - m) / s for k, (m, s) in stats.items()])
-    legacy, real = np.mean(dist[None], axis=0), np.mean(dist["real-cars-v1"], axis=0)
+    legacy, real = np.mean(dist[None], axis=0), np.mean(dist[name], axis=0)
     assert real.mean() < 0.6 * legacy.mean(), (legacy.round(2), real.round(2))
     for k in ("w", "h", "tumble"):
         j = proportions.CAR_FEATURES.index(k)
@@ -112,9 +114,13 @@ def test_tables_are_immutable_and_validated():
         proportions.register("real-cars-v1", proportions.table("real-cars-v1"))
     with pytest.raises(ValueError, match="lacks features"):
         proportions.register("test-partial", {"w": (0.4, 0.02)})
-    bad = dict(proportions.table("real-cars-v1"), w=(float("nan"), 0.02))
+    good = proportions.table("real-cars-v1")
+    bad = {"stats": dict(good["stats"], w=(float("nan"), 0.02)), "slopes": good["slopes"]}
     with pytest.raises(ValueError, match="finite"):
         proportions.register("test-nan", bad)
+    with pytest.raises(ValueError, match="5 finite slopes"):
+        proportions.register("test-slopes", {"stats": good["stats"],
+                                             "slopes": dict(good["slopes"], h=(1.0, 2.0))})
     with pytest.raises(KeyError, match="unknown proportion table"):
         generate_from_scores("car", CAR_TARGETS, 1, realism="no-such-table")
     with pytest.raises(ValueError, match="no real-shape proportions"):
@@ -124,13 +130,18 @@ def test_tables_are_immutable_and_validated():
 
 
 @NEEDS_SHARED
-def test_frozen_table_is_the_fit_on_the_shared_cars():
-    from evaluation.studies.proxy_realism import load_real
+def test_frozen_tables_are_the_fits_on_the_shared_cars():
+    from evaluation.studies.proxy_realism import load_real, mean_ratings
     cars = [r for r in load_real(SHARED) if r.class_name == "car"]
+    ratings = mean_ratings(SHARED, "car")
     assert len(cars) >= 6
-    refit = proportions.fit([proportions.car_profile(r.grid) for r in cars])
-    for k, v in refit.items():
-        assert np.allclose(v, proportions.table("real-cars-v1")[k], atol=1e-4), k
+    profiles = [proportions.car_profile(r.grid) for r in cars]
+    leans = [proportions.lean_inputs(ratings[r.object_id]) for r in cars]
+    for name, recipe in proportions.RECIPES.items():
+        refit = proportions.fit(profiles, leans if recipe == "fitted slopes" else None)
+        for part in ("stats", "slopes"):
+            for k, v in refit[part].items():
+                assert np.allclose(v, proportions.table(name)[part][k], atol=1e-4), (name, k)
 
 
 @NEEDS_SHARED
@@ -140,11 +151,13 @@ def test_study_before_after_on_the_shared_cars(capsys):
     car = result["classes"]["car"]
     mean = {row: np.mean([v["own"] for v in res.values()]) for row, res in car["rows"].items()}
     real_real = np.mean(list(car["real_real"].values()))
-    assert car["refit_matches"]
-    assert mean["after, in-sample"] > mean["before"] + 0.02
-    assert mean["after, leave-one-out"] > mean["before"]
-    assert mean["after, leave-one-out"] > real_real
+    assert car["refits"] and all(car["refits"].values())
+    default = next(r for r in mean if "default" in r and r.endswith("in-sample"))
+    held_out = default.replace("in-sample", "leave-one-out")
+    assert mean[default] > mean["before"] + 0.02
+    assert mean[held_out] > mean["before"]
+    assert mean[held_out] > real_real
     text = format_report(result)
-    assert "| car | after, leave-one-out | 6 |" in text and "airplane" in text
+    assert f"| car | {held_out} | 6 |" in text and "airplane" in text
     assert main(["--shared", str(SHARED), "--pool", "-1"]) == 1
     assert "--pool must be within" in capsys.readouterr().err

@@ -476,7 +476,7 @@ def test_attribute_only_baseline_reads_a_binarized_variant():
 
 
 def test_dev_trials_for_choosing_hyper_parameters_never_touch_test(tiny_demo):
-    """bench/dev_sweep.py scores on the evaluation's protocol over the dev split only."""
+    """The dev-sweep study scores on the evaluation's protocol over the dev split only."""
     from evaluation.evaluate import build_condition, descriptions_of
     store, _ = tiny_demo
     data = load_class(snapshot.load("demo-v1", store), "couch")
@@ -489,70 +489,8 @@ def test_dev_trials_for_choosing_hyper_parameters_never_touch_test(tiny_demo):
     assert set(dev.trials["object_id"]) <= dev_ids and len(dev.trials) > 0
 
 
-def test_transfer_inputs_diagnostic_scores_as_the_evaluation_does(trained):
-    """bench/transfer_inputs.py's top-1 of a model on HBEONet's one-view inputs is the
-    evaluation's view-transfer row on the same trials; its own table reads the dev split."""
-    import importlib.util
-    import subprocess
-    import sys
-
-    from evaluation.evaluate import build_condition, descriptions_of
-    store, snap, cfg, manifest, tables, _ = trained
-    path = Path(__file__).parents[1] / "bench" / "transfer_inputs.py"
-    spec = importlib.util.spec_from_file_location("transfer_inputs", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    data = load_class(snap, "couch")
-    cond = build_condition("transfer", data, cfg, descriptions_of(data, "test"))
-    r = open_run(store, manifest["run_id"])
-    predictions = r.predictions("couch")
-    model = r.grounding("couch", "transfer", "wordmean:cosine", "all")
-    got = bench.top1(model, list(cond.trials["text"]), predictions[cond.drawn[:, :, 0]],
-                     cond.trials["target_index"].to_numpy())
-    m = tables["metrics"]
-    want = m[(m["class"] == "couch") & (m["condition"] == "view-transfer")
-             & (m["model"] == "joint:wordmean:cosine") & (m["metric"] == "top1")]["value"]
-    assert len(want) == 1 and np.isclose(got, 100 * want.iloc[0])
-
-    out = subprocess.run([sys.executable, str(path), "--store", str(store.root), "--run",
-                          manifest["run_id"], "--class", "couch"], capture_output=True,
-                         text=True, check=True).stdout
-    rows = [line for line in out.splitlines() if line.startswith("| ") and "trained on" not in line]
-    assert len(rows) == 2, out
-    cells = [float(c) for r in rows for c in r.strip("| ").split(" | ")[1:]]
-    assert len(cells) == 6 and all(0 <= c <= 100 for c in cells), out
-
-
-def test_ratings_ceiling_scores_the_evaluations_own_test_trials(trained):
-    """bench/ratings_ceiling.py reproduces the run's yardstick rows (so it scores the same test
-    trials under the same tie rules) and adds the ratings oracle for each seed asked."""
-    import re
-    import subprocess
-    import sys
-    store, snap, cfg, manifest, tables, _ = trained
-    path = Path(__file__).parents[1] / "bench" / "ratings_ceiling.py"
-    out = subprocess.run([sys.executable, str(path), "--store", str(store.root), "--run",
-                          manifest["run_id"], "--class", "couch", "--variant", "wordmean:cosine",
-                          "--seeds", "0,1"], capture_output=True, text=True, check=True).stdout
-    top1 = {name: float(value) for name, value in
-            re.findall(r"^\| (.+?) \| ([\d.]+) \[", out, flags=re.MULTILINE)}
-    m = tables["metrics"]
-    full = m[(m["class"] == "couch") & (m["condition"] == "full-view") & (m["metric"] == "top1")]
-    for features, model in (("MiniLM-LR", "minilm-lr"), ("TF-IDF-LR", "tfidf-lr")):
-        for rule, suffix in (("ties random", ""), ("ties win (the issue's rule)", ":ties-win")):
-            want = full[full["model"] == f"yardstick:{model}+true-labels{suffix}"]["value"]
-            assert len(want) == 1, full["model"].tolist()
-            got = top1[f"yardstick {features}, binary labels, {rule}"]
-            assert abs(got - 100 * want.iloc[0]) < 0.051, (features, rule, out)
-        assert 0 <= top1[f"yardstick {features}, mean ratings in [0, 1]"] <= 100
-    oracle = [k for k in top1 if k.startswith("joint:wordmean:cosine from the true mean ratings")]
-    assert [k.split(", seed ")[1].split(" ")[0] for k in oracle] == ["0", "1"], out
-    shape = full[full["model"] == "joint:wordmean:cosine"]["value"].iloc[0]
-    assert f"run's top1 from shapes: {100 * shape:.1f}" in out
-
-
 def test_rating_inputs_fill_an_unknown_rating_with_its_attribute_mean(tiny_demo):
-    """The ratings oracle's object input (bench/dev_sweep.py, bench/ratings_ceiling.py)."""
+    """The ratings oracle's object input (the dev-sweep and ceiling studies)."""
     import dataclasses
     store, _ = tiny_demo
     data = load_class(snapshot.load("demo-v1", store), "couch")

@@ -202,22 +202,13 @@ def _dims(p: Mapping[str, Any]) -> dict[str, float]:
 
 
 def _real_features(p: Mapping[str, Any]) -> dict[str, float]:
-    """The ``proportions`` features this car is built to (fractions of its length).
-
-    Each is the table's real-car mean plus its real standard deviation times a rating lean in
-    [-2, 2]; the leans are the procedural mapping's directions (slow cars stand taller on
-    higher sills, short cars are relatively wide and tall, luxury cars have long hoods, boxy
-    cars upright sides and longer roofs, more seats a longer cabin), at one sd per half scale.
-    """
-    stats = proportions.table(str(p["realism"]))
+    """The ``proportions`` features this car is built to (fractions of its length), from its
+    table and its rating leans (the z-scores of ``proportions.lean_inputs``, here from the
+    params, which carry the same scores)."""
     zs = 2.0 * (REAL_LENGTH_LONG - float(p["length"])) / (REAL_LENGTH_LONG - REAL_LENGTH_SHORT) - 1
     zf, zu, zc = (2.0 * float(p[k]) - 1.0 for k in ("slow", "economy", "boxy"))
     zk = float(np.clip((int(p["seat_category"]) + float(p["cabin_offset"]) - 3.0) / 2.0, -1, 1))
-    lean = {"w": 0.8 * zs - 0.4 * zu, "h": zf + 0.5 * zs, "belt": 0.8 * zf + 0.3 * zs,
-            "g": zf, "roof_f": -0.8 * zu - 0.4 * zf - 0.3 * zk,
-            "roof_r": 0.6 * zk + 0.5 * zc + 0.3 * zf, "tumble": zc, "deck": 0.8 * zc + 0.4 * zk}
-    return {k: stats[k][0] + stats[k][1] * float(np.clip(lean[k], -2.0, 2.0))
-            for k in proportions.CAR_FEATURES}
+    return proportions.features(str(p["realism"]), (zs, zc, zf, zu, zk))
 
 
 def _dims_real(p: Mapping[str, Any]) -> dict[str, float]:

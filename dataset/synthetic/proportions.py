@@ -10,8 +10,13 @@ table's means and lets the ratings move each feature by about one real standard 
 half scale. A table is never edited after it is used: stored params name their table, so a
 proxy rebuilt from its JSON params is the same shape; a refit gets a new name.
 
-Only the means and spreads are fitted; which rating moves which feature, and in which direction,
-comes from the generator's own score mapping (six real cars cannot support fitted slopes).
+Each feature is ``mean + sd * clip(leans . slopes, -2, 2)``: ``leans`` are five rating
+z-scores in [-1, 1] (``lean_inputs``: shorter, boxier, slower, more economy, more seats), and the
+slopes start from a prior, the generator's own score mapping (slow cars stand taller on higher
+sills, short cars are relatively wide and tall, luxury cars have long hoods, boxy cars upright
+sides and longer roofs, more seats a longer cabin, at one sd per half scale). ``fit`` with the
+cars' ratings moves the slopes toward the data by ridge regression shrunk to that prior (six
+cars cannot pin five slopes per feature alone); without ratings the slopes stay the prior.
 """
 from __future__ import annotations
 
@@ -22,49 +27,115 @@ import numpy as np
 #: Features of ``car_profile``, as fractions of the car's length (tumble: of its width).
 CAR_FEATURES = ("w", "h", "belt", "deck", "g", "roof_f", "roof_r", "tumble")
 
+#: The rating z-scores a car's features lean on (see ``lean_inputs``).
+LEAN_INPUTS = ("short", "boxy", "slow", "economy", "seats")
+
+#: Prior slopes (per feature, over LEAN_INPUTS), in sds per unit lean.
+PRIOR_SLOPES = {
+    "w": (0.8, 0.0, 0.0, -0.4, 0.0), "h": (0.5, 0.0, 1.0, 0.0, 0.0),
+    "belt": (0.3, 0.0, 0.8, 0.0, 0.0), "deck": (0.0, 0.8, 0.0, 0.0, 0.4),
+    "g": (0.0, 0.0, 1.0, 0.0, 0.0), "roof_f": (0.0, 0.0, -0.4, -0.8, -0.3),
+    "roof_r": (0.0, 0.5, 0.3, 0.0, 0.6), "tumble": (0.0, 1.0, 0.0, 0.0, 0.0),
+}
+
+#: Ridge strength pulling fitted slopes to the prior (in units of the sum of squared leans).
+RIDGE = 2.0
+
 #: Floors on the fitted spreads: a feature that happens to agree on a few cars still varies.
 _MIN_SD = {"w": 0.015, "h": 0.02, "belt": 0.015, "deck": 0.03, "g": 0.008, "roof_f": 0.03,
            "roof_r": 0.04, "tumble": 0.04}
 
-#: Frozen tables. ``real-cars-v1``: ``fit`` over ``car_profile`` of the six real cars in
-#: ../shared/real (four ShapeNet v2 cars, two via their solid binvox, two remeshed cars), all in
-#: the AMT train split, at 64^3: IN-SAMPLE for those six cars (the proxy-realism study reports a
+#: Frozen tables: per feature ``stats`` (mean, sd) and ``slopes`` (over LEAN_INPUTS).
+#: ``real-cars-v1``: ``fit`` over ``car_profile`` of the six real cars in ../shared/real (four
+#: ShapeNet v2 cars, two via their solid binvox, two remeshed cars), all in the AMT train split,
+#: at 64^3, prior slopes: IN-SAMPLE for those six cars (the proxy-realism study reports a
 #: leave-one-out figure next to it). Recomputed by ``python -m evaluation.studies.proxy_realism``.
-TABLES: dict[str, dict[str, tuple[float, float]]] = {
+TABLES: dict[str, dict[str, dict[str, tuple[float, ...]]]] = {
     "real-cars-v1": {
-        "w": (0.4323, 0.0235), "h": (0.3385, 0.0491), "belt": (0.2135, 0.0352),
-        "deck": (0.3021, 0.071), "g": (0.0286, 0.0183), "roof_f": (0.4167, 0.0554),
-        "roof_r": (0.8333, 0.0781), "tumble": (0.6982, 0.0549),
+        "stats": {
+            "w": (0.4323, 0.0235), "h": (0.3385, 0.0491), "belt": (0.2135, 0.0352),
+            "deck": (0.3021, 0.071), "g": (0.0286, 0.0183), "roof_f": (0.4167, 0.0554),
+            "roof_r": (0.8333, 0.0781), "tumble": (0.6982, 0.0549),
+        },
+        "slopes": PRIOR_SLOPES,
+    },
+    # The same cars and stats, slopes fitted to their mean AMT ratings (ridge to the prior):
+    # IN-SAMPLE in both; the study's leave-one-out row says what the slopes are worth.
+    "real-cars-v2": {
+        "stats": {
+            "w": (0.4323, 0.0235), "h": (0.3385, 0.0491), "belt": (0.2135, 0.0352),
+            "deck": (0.3021, 0.071), "g": (0.0286, 0.0183), "roof_f": (0.4167, 0.0554),
+            "roof_r": (0.8333, 0.0781), "tumble": (0.6982, 0.0549),
+        },
+        "slopes": {
+            "w": (0.9907, 0.3428, 0.0535, -0.5206, -0.2255),
+            "h": (0.7868, 0.5697, 0.9001, 0.1534, -0.1258),
+            "belt": (0.6062, 0.5842, 0.7449, 0.1694, -0.1279),
+            "deck": (0.1161, 1.0682, -0.0123, 0.1061, 0.3823),
+            "g": (0.5303, 0.3222, 0.7252, 0.1321, -0.4149),
+            "roof_f": (-0.0528, -0.4071, -0.1211, -0.7143, -0.2832),
+            "roof_r": (-0.1011, 0.7677, 0.2619, 0.2024, 0.6172),
+            "tumble": (-0.154, 1.2048, 0.1976, 0.0267, 0.2205),
+        },
     },
 }
 
-#: The table ``realism="real"`` means, per class (``build-amt-proxy`` asks for it). Classes
+#: How each frozen table was fitted: ``fit(profiles)`` ("prior slopes") or
+#: ``fit(profiles, leans)`` ("fitted slopes"); the study refits both ways, leaving one out.
+RECIPES = {"real-cars-v1": "prior slopes", "real-cars-v2": "fitted slopes"}
+
+#: The table ``realism="real"`` means, per class (``build-amt-proxy`` asks for it): for cars
+#: the fitted slopes, which did better than the prior ones left out one car at a time (own IoU
+#: 0.729 vs 0.725, median own rank 46 vs 53 of 101, 5 vs 4 of 6 above real-real). Classes
 #: without one (no real couch is at hand; one real airplane gives no spread and no holdout)
 #: keep their procedural proportions.
-DEFAULT_TABLES = {"car": "real-cars-v1"}
+DEFAULT_TABLES = {"car": "real-cars-v2"}
 
 
-def table(name: str) -> dict[str, tuple[float, float]]:
+def table(name: str) -> dict[str, dict[str, tuple[float, ...]]]:
     """A registered table, by name; a clear error for an unknown one."""
     if name not in TABLES:
         raise KeyError(f"unknown proportion table {name!r}; known: {sorted(TABLES)}")
     return TABLES[name]
 
 
-def register(name: str, stats: Mapping[str, Sequence[float]]) -> None:
+def register(name: str, fitted: Mapping[str, Mapping[str, Sequence[float]]]) -> None:
     """Add a table (e.g. a leave-one-out fit) under a new name; existing names are immutable."""
     if name in TABLES:
         raise ValueError(f"proportion table {name!r} exists and is never redefined")
-    missing = set(CAR_FEATURES) - set(stats)
+    stats, slopes = fitted.get("stats", {}), fitted.get("slopes", PRIOR_SLOPES)
+    missing = (set(CAR_FEATURES) - set(stats)) | (set(CAR_FEATURES) - set(slopes))
     if missing:
         raise ValueError(f"table {name!r} lacks features {sorted(missing)}")
-    clean = {}
+    clean_stats, clean_slopes = {}, {}
     for k in CAR_FEATURES:
         mean, sd = (float(x) for x in stats[k])
+        slope = tuple(float(x) for x in slopes[k])
         if not (np.isfinite(mean) and np.isfinite(sd) and sd >= 0):
             raise ValueError(f"table {name!r}: feature {k!r} needs a finite mean and sd >= 0")
-        clean[k] = (mean, sd)
-    TABLES[name] = clean
+        if len(slope) != len(LEAN_INPUTS) or not np.isfinite(slope).all():
+            raise ValueError(f"table {name!r}: feature {k!r} needs {len(LEAN_INPUTS)} finite "
+                             f"slopes over {LEAN_INPUTS}")
+        clean_stats[k], clean_slopes[k] = (mean, sd), slope
+    TABLES[name] = {"stats": clean_stats, "slopes": clean_slopes}
+
+
+def lean_inputs(scores: Mapping[str, float]) -> np.ndarray:
+    """The car's rating z-scores in [-1, 1], over LEAN_INPUTS, from its 1..5 attribute scores
+    (``seats`` 1..5 is centred on 3, two rows of seats)."""
+    def unit(name: str) -> float:
+        return float(np.clip((float(scores[name]) - 1.0) / 4.0, 0.0, 1.0))
+    return np.array([2 * unit("long_short") - 1, 2 * unit("curvy_boxy") - 1,
+                     2 * unit("fast_slow") - 1, 2 * unit("luxury_economy") - 1,
+                     float(np.clip((float(scores["seats"]) - 3.0) / 2.0, -1.0, 1.0))])
+
+
+def features(name: str, leans: Sequence[float]) -> dict[str, float]:
+    """The features a car with these leans is built to: mean + sd * clip(leans . slopes, +-2)."""
+    t = table(name)
+    x = np.asarray(leans, dtype=float)
+    return {k: t["stats"][k][0] + t["stats"][k][1]
+            * float(np.clip(x @ np.asarray(t["slopes"][k]), -2.0, 2.0)) for k in CAR_FEATURES}
 
 
 def car_profile(grid: np.ndarray) -> dict[str, float]:
@@ -111,12 +182,27 @@ def car_profile(grid: np.ndarray) -> dict[str, float]:
             "tumble": float(np.median(gh)) / w if gh and w else 1.0}
 
 
-def fit(profiles: Sequence[Mapping[str, float]]) -> dict[str, tuple[float, float]]:
-    """Per-feature (mean, sample sd floored by ``_MIN_SD``) over measured profiles, rounded."""
+def fit(profiles: Sequence[Mapping[str, float]],
+        leans: Sequence[Sequence[float]] | None = None) -> dict[str, dict[str, tuple[float, ...]]]:
+    """A table from measured profiles: per feature (mean, sample sd floored by ``_MIN_SD``)
+    and, when the cars' ``leans`` are given, slopes fitted by ridge regression of the
+    standardized feature on the leans, shrunk toward ``PRIOR_SLOPES`` with strength ``RIDGE``;
+    otherwise the prior slopes. Rounded to 4 decimals, as tables are frozen."""
     if len(profiles) < 2:
         raise ValueError(f"need at least 2 profiles to fit a spread, got {len(profiles)}")
-    out = {}
+    if leans is not None and len(leans) != len(profiles):
+        raise ValueError(f"{len(leans)} lean vectors for {len(profiles)} profiles")
+    stats, slopes = {}, {}
     for k in CAR_FEATURES:
         v = np.array([float(p[k]) for p in profiles])
-        out[k] = (round(float(v.mean()), 4), round(max(float(v.std(ddof=1)), _MIN_SD[k]), 4))
-    return out
+        mean, sd = float(v.mean()), max(float(v.std(ddof=1)), _MIN_SD[k])
+        stats[k] = (round(mean, 4), round(sd, 4))
+        prior = np.asarray(PRIOR_SLOPES[k], dtype=float)
+        if leans is None:
+            slopes[k] = tuple(prior)
+            continue
+        X = np.asarray(leans, dtype=float)
+        y = (v - mean) / sd
+        beta = np.linalg.solve(X.T @ X + RIDGE * np.eye(X.shape[1]), X.T @ y + RIDGE * prior)
+        slopes[k] = tuple(round(float(b), 4) for b in beta)
+    return {"stats": stats, "slopes": slopes}

@@ -166,6 +166,16 @@ def evaluate(reals: Sequence[RealObject], ratings: dict[str, dict], pool: list[s
     return out
 
 
+def _tables_of(class_name: str) -> list[str]:
+    """The frozen tables fitted for a class: the default and its siblings (same prefix)."""
+    from dataset.synthetic import proportions
+    default = proportions.DEFAULT_TABLES.get(class_name)
+    if default is None:
+        return []
+    prefix = default.rsplit("-", 1)[0]
+    return sorted(n for n in proportions.RECIPES if n.startswith(prefix + "-"))
+
+
 def run(shared: Path, n_pool: int = 100, log=print) -> dict:
     """All numbers of the study, as plain data (see ``format_report``)."""
     from dataset.synthetic import proportions
@@ -187,25 +197,35 @@ def run(shared: Path, n_pool: int = 100, log=print) -> dict:
         rows = {"before": evaluate(objs, ratings, pool, {r.object_id: None for r in objs})}
         log(f"{cls}: before done")
         default = proportions.DEFAULT_TABLES.get(cls)
-        entry = {"objects": objs, "real_real": rr, "rows": rows, "table": default}
+        entry = {"objects": objs, "real_real": rr, "rows": rows, "table": default, "refits": {}}
         if default is not None:
             profiles = {r.object_id: proportions.car_profile(r.grid) for r in objs}
-            refit = proportions.fit(list(profiles.values()))
-            entry["refit_matches"] = all(
-                np.allclose(refit[k], proportions.table(default)[k], atol=1e-4) for k in refit)
-            entry["refit"] = refit
-            rows["after, in-sample"] = evaluate(objs, ratings, pool,
-                                                {r.object_id: default for r in objs})
-            log(f"{cls}: in-sample done")
-            loo = {}
-            for r in objs:
-                name = f"{default}-without-{r.object_id}"
-                if name not in proportions.TABLES:
-                    proportions.register(name, proportions.fit(
-                        [p for o, p in profiles.items() if o != r.object_id]))
-                loo[r.object_id] = evaluate([r], ratings, pool, {r.object_id: name})[r.object_id]
-            rows["after, leave-one-out"] = loo
-            log(f"{cls}: leave-one-out done")
+            leans = {r.object_id: proportions.lean_inputs(ratings[r.object_id]) for r in objs}
+
+            def refit(ids: list[str], recipe: str) -> dict:
+                return proportions.fit([profiles[o] for o in ids],
+                                       [leans[o] for o in ids] if recipe == "fitted slopes"
+                                       else None)
+
+            for name in _tables_of(cls):
+                recipe = proportions.RECIPES[name]
+                again = refit([r.object_id for r in objs], recipe)
+                frozen = proportions.table(name)
+                entry["refits"][name] = all(
+                    np.allclose(again[part][k], frozen[part][k], atol=1e-4)
+                    for part in ("stats", "slopes") for k in proportions.CAR_FEATURES)
+                label = f"{name} ({recipe}{', default' if name == default else ''})"
+                rows[f"{label}, in-sample"] = evaluate(objs, ratings, pool,
+                                                       {r.object_id: name for r in objs})
+                loo = {}
+                for r in objs:
+                    held = f"{name}-without-{r.object_id}"
+                    if held not in proportions.TABLES:
+                        proportions.register(held, refit([o.object_id for o in objs if o is not r],
+                                                         recipe))
+                    loo[r.object_id] = evaluate([r], ratings, pool, {r.object_id: held})[r.object_id]
+                rows[f"{label}, leave-one-out"] = loo
+                log(f"{cls}: {name} done")
         result["classes"][cls] = entry
     return result
 
@@ -239,10 +259,9 @@ def format_report(result: dict) -> str:
         if e["table"] is None:
             lines.append(f"| {cls} | after | – | no real-shape table for {cls} (too few real "
                          f"shapes); proxies keep procedural proportions | | | |")
-        else:
-            lines.append(f"| {cls} | table `{e['table']}` | | refit on these objects "
-                         f"{'matches' if e['refit_matches'] else 'DIFFERS FROM'} the frozen table"
-                         " (in-sample) | | | |")
+        for name, same in e["refits"].items():
+            lines.append(f"| {cls} | table `{name}` | | refit on these objects "
+                         f"{'matches' if same else 'DIFFERS FROM'} the frozen table | | | |")
     return "\n".join(lines + per_obj) + "\n"
 
 
