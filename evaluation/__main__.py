@@ -5,6 +5,7 @@
     python -m evaluation report --docs docs/results [--figures]   # the generated results pages
     python -m evaluation query --run latest --class couch --text "the couch with no arms" a.png b.png c.png
     python -m evaluation human-baseline [--snapshot V] [--split test|any]
+    python -m evaluation study ceiling|transfer-inputs|dev-sweep|hbeonet-attributes|... [OPTIONS]
 """
 from __future__ import annotations
 
@@ -180,7 +181,25 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "(default test, the paper's; 'any' for all)")
     s.add_argument("--csv", action="store_true")
     s.set_defaults(func=human_baseline)
+    from evaluation.studies import names
+    s = sub.add_parser("study", help="a maintained research study (evaluation/studies/)",
+                       description="Run a study; its own options follow its name "
+                                   "(python -m evaluation study NAME --help).")
+    s.add_argument("name", choices=names())
+    s.add_argument("options", nargs=argparse.REMAINDER, help="the study's own options")
+    s.set_defaults(func=_study)
     return p
+
+
+def _study(args) -> int:
+    """Import the study's module and hand it its options (and the store given before the
+    command, for the studies that read one)."""
+    import importlib
+    import inspect
+    module = importlib.import_module(f"evaluation.studies.{args.name.replace('-', '_')}")
+    if "store" in inspect.signature(module.main).parameters:
+        return module.main(args.options, store=open_store(args) if args.store else None)
+    return module.main(args.options)
 
 
 def main(argv: list[str] | None = None) -> int:

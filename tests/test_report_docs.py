@@ -1,4 +1,5 @@
-"""The generated results pages (evaluation.docs) and the checked-in experiment files."""
+"""The generated results pages (evaluation.docs), the checked-in experiment files, and the
+maintained studies (evaluation.studies), on one real tiny run trained by the CLI."""
 from __future__ import annotations
 
 import argparse
@@ -105,29 +106,34 @@ def test_seeds_table_means_spreads_and_per_seed_drops():
     assert t1.loc["joint:x", "full → transfer"] == "-5.0"
 
 
-def test_pages_are_regenerated_from_a_real_tiny_run(tiny_demo, tmp_path):
-    """CI's quick mode of the results pages: train experiments/ci-tiny.toml with the real CLI on
-    the tiny demo, generate the pages, and check that they name the run, the command that
-    reproduces it, and exactly the numbers in results.metrics; regenerating gives the same bytes."""
+@pytest.fixture(scope="module")
+def ci_run(tiny_demo, tmp_path_factory):
+    """experiments/ci-tiny.toml trained and evaluated by the real CLI on a copy of the tiny demo."""
     from dataset.core.store import Store
     from evaluation import results
     src, _ = tiny_demo
-    store = Store(tmp_path / "store")
+    store = Store(tmp_path_factory.mktemp("ci-run") / "store")
     shutil.copytree(src.root, store.root)
     run_cli("training.run", "--config", "experiments/ci-tiny.toml", store=store, check=True,
             timeout=900)
+    return store, results.read(store, "runs").iloc[0], results.read(store, "metrics")
+
+
+def test_pages_are_regenerated_from_a_real_tiny_run(ci_run, tmp_path):
+    """CI's quick mode of the results pages: generate them from the ci-tiny run and check that
+    they name the run, the command that reproduces it, and exactly the numbers in
+    results.metrics; regenerating gives the same bytes."""
+    store, run, m = ci_run
     out = tmp_path / "docs"
     proc = run_cli("evaluation", "report", "--docs", str(out), "--figures", store=store,
                    check=True)
     assert "wrote" in proc.stdout
-    run = results.read(store, "runs").iloc[0]
     page = (out / "ci-tiny.md").read_text()
     assert page.startswith(docs.HEADER)
     command = "python -m training.run --config experiments/ci-tiny.toml"
     assert f"| {run['run_id']} |" in page and f"`{command}`" in page
-    assert parse_command(command) == json.loads(run["config"])
+    assert parse_command(command) == docs._resolved(json.loads(run["config"]))
     assert (out / "figures" / f"{run['run_id']}.png").stat().st_size > 1000
-    m = results.read(store, "metrics")
     want = m[(m["class"] == "couch") & (m["model"] == "joint:wordmean:cosine")
              & (m["condition"] == "full-view") & (m["metric"] == "top1")].iloc[0]
     row = next(line for line in page.splitlines()
@@ -137,7 +143,7 @@ def test_pages_are_regenerated_from_a_real_tiny_run(tiny_demo, tmp_path):
     assert "[ci-tiny](ci-tiny.md) | `experiments/ci-tiny.toml` | 1 | demo-v1 |" in index
     assert "No run of this experiment" in (out / "amt-proxy-benchmark.md").read_text()
     before = {p.name: p.read_bytes() for p in out.glob("*.md")}
-    run_cli("evaluation", "report", "--docs", str(out), store=store, check=True)
+    run_cli("evaluation", "report", "--docs", str(out), "--figures", store=store, check=True)
     assert {p.name: p.read_bytes() for p in out.glob("*.md")} == before
 
 
@@ -149,3 +155,70 @@ def test_docs_of_an_empty_store_is_a_clear_error(store):
 
 def test_seed_spread_uses_the_sample_standard_deviation():
     assert docs._mean_sd(np.array([1.0, 2.0, 3.0])) == "2.0 ± 1.0"
+
+
+# ----------------------------------------------------------------------------- studies
+
+def _cells(out: str, first: str) -> list[str]:
+    """The cells after the first column of the Markdown row starting with ``first``."""
+    for line in out.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells and cells[0] == first:
+            return cells[1:]
+    raise AssertionError(f"no row {first!r} in:\n{out}")
+
+
+def test_every_study_is_a_command():
+    from evaluation.studies import names
+    assert {"ceiling", "transfer-inputs", "dev-sweep", "hbeonet-attributes"} <= set(names())
+    proc = run_cli("evaluation", "study", "nonesuch")
+    assert proc.returncode != 0 and "invalid choice" in proc.stderr
+
+
+def test_transfer_inputs_scores_as_the_evaluation_does(ci_run):
+    """The study's top-1 of the view-transfer model on HBEONet's one-view inputs, on the test
+    trials, is the evaluation's own view-transfer row; its command reads the dev split."""
+    from evaluation.studies import common, transfer_inputs
+    store, run, m = ci_run
+    args = common.parser("transfer-inputs", "x").parse_args(["--run", run["run_id"],
+                                                             "--class", "couch"])
+    ctx = common.open_context(args, store)
+    table = transfer_inputs.transfer_inputs(ctx, "wordmean:cosine", split="test")
+    want = m[(m["class"] == "couch") & (m["condition"] == "view-transfer")
+             & (m["model"] == "joint:wordmean:cosine") & (m["metric"] == "top1")]["value"]
+    got = table.set_index("grounding model trained on").loc["view-transfer", "HBEONet, one view"]
+    assert len(want) == 1 and got == f"{100 * want.iloc[0]:.1f}"
+    out = run_cli("evaluation", "study", "transfer-inputs", "--run", run["run_id"], "--class",
+                  "couch", store=store, check=True).stdout
+    assert "dev split" in out
+    for model in ("full-view", "view-transfer"):
+        cells = [float(c) for c in _cells(out, model)]
+        assert len(cells) == 3 and all(0 <= c <= 100 for c in cells), out
+
+
+def test_ceiling_reads_the_runs_own_rows_and_adds_the_oracle_per_seed(ci_run):
+    """The shape and yardstick rows are the run's results.metrics rows (read, not recomputed);
+    the ratings oracle is trained once per seed asked."""
+    store, run, m = ci_run
+    out = run_cli("evaluation", "study", "ceiling", "--run", run["run_id"], "--class", "couch",
+                  "--variant", "wordmean:cosine", "--seeds", "0,1", store=store, check=True).stdout
+    full = m[(m["class"] == "couch") & (m["condition"] == "full-view") & (m["metric"] == "top1")]
+    for model in ("joint:wordmean:cosine", "yardstick:tfidf-lr+true-labels",
+                  "yardstick:tfidf-lr+true-labels:ties-win"):
+        want = full[full["model"] == model].iloc[0]
+        assert _cells(out, f"{model} (results.metrics)")[0] == f"{100 * want['value']:.1f}", out
+    oracle = [line for line in out.splitlines() if "from the true mean ratings, seed" in line]
+    assert [re.search(r"seed (\d)", line).group(1) for line in oracle] == ["0", "1"], out
+    assert _cells(out, "yardstick TF-IDF-LR, mean ratings in [0, 1] (no ties)")
+
+
+def test_dev_sweep_and_hbeonet_attributes_run_on_the_dev_split(ci_run):
+    store, run, _ = ci_run
+    out = run_cli("evaluation", "study", "dev-sweep", "--run", run["run_id"], "--class", "car",
+                  "--field", "dropout", "--values", "0.1,0.3", store=store, check=True).stdout
+    assert "dev trials" in out
+    assert [float(_cells(out, v)[0]) <= 100 for v in ("0.1", "0.3")] == [True, True], out
+    out = run_cli("evaluation", "study", "hbeonet-attributes", "--run", run["run_id"], "--class",
+                  "car", store=store, check=True).stdout
+    for name in ("true coefficients", "HBEONet, one view", "HBEONet, all views"):
+        assert len(_cells(out, name)) == 7, out   # six attributes and their mean
