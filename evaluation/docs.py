@@ -250,9 +250,10 @@ def study_page(study: Study, metrics: pd.DataFrame, root: Path | None, out: Path
 def index_page(studies: list[Study], root: Path | None) -> str:
     lines = [HEADER, "", "# Results", "",
              "Generated from the result tables of one store by `python -m evaluation --store "
-             "STORE report --docs docs/results`; `.ci/run` regenerates them from a tiny run so "
-             "the generator cannot rot. Hand-written history from earlier sessions (runs whose "
-             "stores are gone) is in [history.md](history.md).", "",
+             "STORE report --docs docs/results [--figures]`; the test suite (so CI) regenerates "
+             "them from a real tiny run (`experiments/ci-tiny.toml`, tests/test_report_docs.py), "
+             "so the generator cannot rot. Hand-written history from earlier sessions (runs "
+             "whose stores are gone) is in [history.md](history.md).", "",
              "| study | experiment file | runs | snapshot |", "|---|---|---|---|"]
     for s in studies:
         shown = (s.path.relative_to(root).as_posix() if s.path and root and s.path.is_relative_to(root)
