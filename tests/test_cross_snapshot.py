@@ -133,3 +133,27 @@ def test_27_2_unknown_snapshot_is_named(full_only):
     store, run_id, _ = full_only
     proc = run_cli("evaluation", "run", "--run", run_id, "--snapshot", "nope-v9", store=store)
     assert proc.returncode == 1 and "nope-v9" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_27_2_a_partial_view_run_predicts_the_new_snapshots_views(full_only):
+    """With an HBEONet, the new snapshot's views are HBEONet's own predictions (the stored ones
+    are the training snapshot's views), and the partial-view probe is scored."""
+    from evaluation.evaluate import snapshot_inputs
+    from training.data import load_class
+    from training.object.hbeonet import predict
+    store, _, _ = full_only
+    cfg = C.resolve("demo", {**FULL_ONLY, "snapshot": "demo-v2", "conditions": ["partial"],
+                             "hbeonet": {"max_epochs": 1}})
+    manifest = run.train(cfg, snapshot.load("demo-v2", store), log=lambda *a: None)
+    r = open_run(store, manifest["run_id"])
+    other = load_class(snapshot.load("real-v1", store), "couch")
+    coeffs, nets = snapshot_inputs(r, "couch", other, own=False)
+    assert set(nets) == {"all"} and len(nets["all"]) == len(other.depth)
+    np.testing.assert_allclose(nets["all"], predict(r.hbeonet("couch"), other.depth), rtol=1e-4,
+                               atol=1e-5)
+    proc = run_cli("evaluation", "run", "--run", r.run_id, "--snapshot", "real-v1", store=store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = results.read(store, "metrics", f"real-v1@{r.run_id}")
+    conds = set(m.loc[m["metric"] == "top1", "condition"])
+    assert {"partial-view:real-probe", "partial-view:source=real"} <= conds, conds
+    assert "partial-view:source=real" in set(m.loc[m["metric"] == "iou", "condition"])

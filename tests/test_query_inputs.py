@@ -336,7 +336,7 @@ def test_27_4_shared_kinect_sofa_masked_and_whole():
     assert room_mask.mean() == pytest.approx(0.95, abs=0.02)
 
 
-def test_27_4_ground_module_bounds_are_documented():
+def test_26_10_bounds_are_documented():
     """The README's query paragraph states the bounds the code enforces."""
     text = (REPO / "README.md").read_text()
     assert f"{MAX_SIDE} × {MAX_SIDE}" in text and f"{ground.MAX_FILE_BYTES // 2**20} MiB" in text
