@@ -161,3 +161,26 @@ def test_study_before_after_on_the_shared_cars(capsys):
     assert f"| car | {held_out} | 6 |" in text and "airplane" in text
     assert main(["--shared", str(SHARED), "--pool", "-1"]) == 1
     assert "--pool must be within" in capsys.readouterr().err
+
+
+def test_the_builder_hits_the_requested_proportions():
+    """Measured like the real cars, realistic proxies land on the features they were built
+    to: the arched glass once made roofs measure 0.8 sd long at the front (before _BUILD_BIAS)."""
+    from dataset.synthetic import car
+    names = get_class("car").attribute_names
+    name = proportions.DEFAULT_TABLES["car"]
+    sd = np.array([proportions.table(name)["stats"][k][1] for k in proportions.CAR_FEATURES])
+    rng = np.random.default_rng(0)
+    diffs = []
+    for i in range(16):
+        targets = {n: float(rng.uniform(2.0, 4.0)) for n in names}
+        targets["emergency"] = float(rng.uniform(3.8, 5.0))
+        g = generate_from_scores("car", targets, i, realism=name)
+        want = car._real_features(g.params)
+        got = proportions.car_profile(_grid(g))
+        diffs.append([got[k] - want[k] for k in proportions.CAR_FEATURES])
+    bias = np.abs(np.mean(diffs, axis=0)) / sd
+    # The tail deck of a hatchback follows from its glass, not set directly: the loosest.
+    assert (bias < 0.5).all(), dict(zip(proportions.CAR_FEATURES, bias.round(2)))
+    for k in ("h", "roof_f", "roof_r", "tumble"):
+        assert bias[proportions.CAR_FEATURES.index(k)] < 0.2, (k, bias.round(2))

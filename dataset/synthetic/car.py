@@ -211,6 +211,13 @@ def _real_features(p: Mapping[str, Any]) -> dict[str, float]:
     return proportions.features(str(p["realism"]), (zs, zc, zf, zu, zk))
 
 
+#: What this builder adds to a requested feature, as ``proportions.car_profile`` measures the
+#: voxelized result (mean over mid-range proxies, generated shapes only; no real data): the
+#: arched glass reaches the roof line early, so roofs measured long. Subtracted before building;
+#: tests/test_proxy_realism.py checks the remaining bias.
+_BUILD_BIAS = {"h": 0.006, "belt": -0.008, "deck": -0.032, "roof_f": -0.05, "roof_r": 0.053, "tumble": 0.044}
+
+
 def _dims_real(p: Mapping[str, Any]) -> dict[str, float]:
     """``_dims`` for a realistic proxy: the same keys, placed from ``_real_features``.
 
@@ -219,7 +226,7 @@ def _dims_real(p: Mapping[str, Any]) -> dict[str, float]:
     greenhouse's top by the measured tumblehome, and a high tail deck makes a hatchback (the
     glass runs to the tail). Vans (three rows, ambulances) keep their roof to the tail.
     """
-    fe = _real_features(p)
+    fe = {k: v - _BUILD_BIAS.get(k, 0.0) for k, v in _real_features(p).items()}
     c, f, u = float(p["boxy"]), float(p["slow"]), float(p["economy"])
     k = int(p["seat_category"])
     L = float(p["length"])
