@@ -196,7 +196,11 @@ def _shadow(d_m: np.ndarray, fx: float, baseline_units_px: float, max_shift: int
     out = np.zeros_like(d_m, dtype=bool)
     with np.errstate(divide="ignore"):
         inv = np.where(d_m > 0, 1.0 / d_m, 0.0)
-    for k in range(1, min(max_shift, w - 1) + 1):
+    if not (d_m > 0).any():
+        return out
+    # No shadow is wider than the largest disparity difference in the image.
+    widest = int(np.ceil(baseline_units_px * (inv.max() - inv[d_m > 0].min())))
+    for k in range(1, min(max_shift, widest, w - 1) + 1):
         near = np.zeros_like(inv)
         near[:, :-k] = inv[:, k:]
         hides = (d_m > 0) & (near > inv) & (k < baseline_units_px * (near - inv))
