@@ -15,7 +15,7 @@ from conftest import run_cli
 from dataset.core import accounts, credentials
 from dataset.core.store import Store
 from dataset.snapshot import sql as console
-from dataset.snapshot.sql import Limits, QueryLimitError, WriteRefused
+from dataset.snapshot.sql import WriteRefused
 from test_sql import _filled
 
 PASSWORD = "correct-horse-battery"
@@ -176,7 +176,7 @@ def test_26_2_the_memory_limit_stops_a_huge_string_agg(secret_store, capsys):
     store, _, _ = secret_store
     sql = "SELECT length(string_agg(repeat('x', 1000000), '')) FROM range(3000)"  # ~3 GB
     start = time.monotonic()
-    with pytest.raises(QueryLimitError, match=r"more than 1GB of memory \(limit \$GBEO_APP_SQL_MEMORY"):
+    with pytest.raises(console.QueryLimitError, match=r"more than 1GB of memory \(limit \$GBEO_APP_SQL_MEMORY"):
         _app(store, sql)
     code, out = _cli(store, sql, capsys, "--memory-limit", "300MB")
     assert code == 1 and "query stopped: it needs more than 300MB of memory (limit --memory-limit" \
@@ -196,7 +196,7 @@ def test_26_2_the_timer_stops_endless_and_huge_queries(secret_store, sql, capsys
     assert time.monotonic() - start < 10
     monkeypatch.setenv("GBEO_APP_SQL_TIMEOUT", "1")
     start = time.monotonic()
-    with pytest.raises(QueryLimitError, match=r"query stopped after 1 s \(limit \$GBEO_APP_SQL_TIMEOUT"):
+    with pytest.raises(console.QueryLimitError, match=r"query stopped after 1 s \(limit \$GBEO_APP_SQL_TIMEOUT"):
         _app(store, sql)
     assert time.monotonic() - start < 10
 
@@ -210,9 +210,9 @@ def test_26_2_limit_defaults_the_app_tighter_and_bad_values_named(monkeypatch, c
     assert console.limits("cli").seconds == 42 and console.limits("cli", 7).seconds == 7
     for bad in [0, -1, float("nan"), float("inf")]:
         with pytest.raises(ValueError, match="--timeout"):
-            Limits(bad, "1GB")
+            console.Limits(bad, "1GB")
     with pytest.raises(ValueError, match="--memory-limit"):
-        Limits(5, "1GB; SET lock_configuration = false")
+        console.Limits(5, "1GB; SET lock_configuration = false")
     store, _, _ = secret_store
     code, out = _cli(store, "SELECT 1", capsys, "--memory-limit", "lots")
     assert code == 1 and "must be a size" in out
