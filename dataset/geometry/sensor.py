@@ -59,18 +59,24 @@ class SensorNoise:
     ``dataclasses.replace`` what differs. A zero probability or scale switches its step off.
     """
 
-    scene_scale_m: float = 1.0
+    scene_scale_m: float = 1.0       # metres per scene unit
+
+    # Axial noise: sigma = a + b (z - z0)^2 + angle term, times noise_scale (0 = off).
     sigma_a_m: float = 0.0012
     sigma_b: float = 0.0019          # metres of sigma per m^2 of (z - z0)^2
     sigma_z0_m: float = 0.4
     sigma_angle_m: float = 0.0001
     noise_scale: float = 1.0
+
+    # Quantization (disparity_step_px = 0: none) and the working range.
     focal_px: float = 580.0          # the sensor's focal length, for disparity
     baseline_m: float = 0.075
     disparity_step_px: float = 0.125
     output_step_m: float = 0.001
     min_range_m: float = 0.4
     max_range_m: float = 4.5
+
+    # Missing pixels.
     grazing_deg: float = 75.0
     grazing_width_deg: float = 3.0
     grazing_prob: float = 1.0
@@ -78,6 +84,8 @@ class SensorNoise:
     edge_jump_m: float = 0.05
     edge_prob: float = 0.3
     dropout: float = 0.005
+
+    # Scene around the object.
     occluders: float = 0.5           # mean number of occluder blobs per image (Poisson)
     occluder_size: float = 0.15      # blob radius, as a fraction of the object's pixel extent
     clutter_prob: float = 0.8
