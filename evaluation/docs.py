@@ -210,6 +210,9 @@ def _runs_table(study: Study, root: Path | None) -> pd.DataFrame:
         cfg = _resolved(json.loads(run["config"]))
         command = (command_for(cfg, study if study.path else None, root) if cfg is not None
                    else "(configuration from an older code version: see results.runs)")
+        snapshot, at, trained_run = str(run["run_id"]).partition("@")
+        if at:  # 'V@RUN': RUN scored on snapshot V, not the one it was trained on
+            command += f"`, then `python -m evaluation run --run {trained_run} --snapshot {snapshot}"
         rows.append({"run": run["run_id"], "snapshot": run["snapshot"], "seed": _seed(run),
                      "started": str(run["started"]), "wall s": f"{run['wall_seconds']:.0f}",
                      "command": f"`{command}`"})

@@ -106,6 +106,15 @@ def test_seeds_table_means_spreads_and_per_seed_drops():
     assert t1.loc["joint:x", "full → transfer"] == "-5.0"
 
 
+def test_a_run_scored_on_another_snapshot_names_both_commands():
+    """'V@RUN' rows come from `evaluation run --run RUN --snapshot V` after the training."""
+    run = pd.Series(_run("real-v1@r1", 0, "2026-01-01"))
+    table = docs._runs_table(docs.Study("s", None, runs=[run]), None)
+    command = table.iloc[0]["command"]
+    assert command.startswith("`python -m training.run --preset demo --snapshot demo-v1")
+    assert command.endswith("`, then `python -m evaluation run --run r1 --snapshot real-v1`")
+
+
 @pytest.fixture(scope="module")
 def ci_run(tiny_demo, tmp_path_factory):
     """experiments/ci-tiny.toml trained and evaluated by the real CLI on a copy of the tiny demo."""
