@@ -44,14 +44,7 @@ CREATE TABLE IF NOT EXISTS credentials (
 def secrets_dir(root: str | Path) -> Path:
     """STORE/secrets: what no console may read (created 0700, tightened if it is wider)."""
     folder = Path(root) / SECRETS_DIR
-    if os.path.lexists(folder):
-        info = os.lstat(folder)
-        if not stat.S_ISDIR(info.st_mode):
-            raise PermissionError(f"{folder}: expected a folder for the store's secrets, found "
-                                  f"{_kind(info.st_mode)}")
-        if info.st_mode & 0o077:
-            os.chmod(folder, 0o700)
-    else:
+    if not _existing(folder, "a folder for the store's secrets", folder=True):
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     return folder
 
@@ -69,17 +62,23 @@ def _kind(mode: int) -> str:
     return "not a plain file"
 
 
-def _checked(path: Path) -> bool:
-    """Whether the credentials file exists; PermissionError if it is anything but a plain file."""
+def _existing(path: Path, what: str, folder: bool = False) -> bool:
+    """Whether `path` exists as `what` (a folder, else a plain file), made private to its owner
+    if it was wider; PermissionError if it is anything else. Checked by lstat: nothing opened."""
     if not os.path.lexists(path):
         return False
     info = os.lstat(path)
-    if not stat.S_ISREG(info.st_mode):
-        raise PermissionError(f"{path}: expected the curators' credentials file (a plain SQLite "
-                              f"file), found {_kind(info.st_mode)}; nothing was read")
+    if not (stat.S_ISDIR if folder else stat.S_ISREG)(info.st_mode):
+        raise PermissionError(f"{path}: expected {what}, found {_kind(info.st_mode)}; nothing "
+                              f"was read")
     if info.st_mode & 0o077:
-        os.chmod(path, 0o600)
+        os.chmod(path, 0o700 if folder else 0o600)
     return True
+
+
+def _checked(path: Path) -> bool:
+    """Whether the credentials file exists; PermissionError if it is anything but a plain file."""
+    return _existing(path, "the curators' credentials file (a plain SQLite file)")
 
 
 @contextmanager
