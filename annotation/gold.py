@@ -78,3 +78,21 @@ def gold_accuracy(ratings: pd.DataFrame, gold: pd.DataFrame, *, worker: str = "a
     out["gold_accuracy"] = out["gold_correct"] / out["gold_ratings"]
     out["flagged"] = (out["gold_ratings"] >= min_ratings) & (out["gold_accuracy"] < flag_below)
     return out[cols].sort_values("worker_id", ignore_index=True)
+
+
+def gold_due(worker_id: str, served: int, gold_served: int, rate: float, seed: int = 0) -> bool:
+    """Whether the next object served to ``worker_id`` should be a gold one, for a gold ``rate``.
+
+    Keeps every worker's gold share at ``rate`` (after n objects, floor(rate · n + u) of them are
+    gold, so the share is off by less than one item at any point) with a per-worker phase u in
+    [0, 1) from a hash of (seed, worker), so gold does not sit at the same positions for everyone
+    (the 10th, 20th, … object would be easy to learn). ``served`` counts every object already
+    served to the worker, ``gold_served`` the gold ones among them.
+    """
+    import hashlib
+    if not 0.0 <= rate <= 1.0 or not np.isfinite(rate):
+        raise ValueError(f"gold rate must be within 0..1, got {rate}")
+    if served < 0 or not 0 <= gold_served <= served:
+        raise ValueError(f"need 0 <= gold_served <= served, got {gold_served} of {served}")
+    u = int.from_bytes(hashlib.sha256(f"{seed}\x1f{worker_id}".encode()).digest()[:8], "big") / 2.0**64
+    return int(np.floor(rate * (served + 1) + u)) > gold_served

@@ -70,3 +70,26 @@ def test_gold_flags_injected_spammers_in_the_simulated_crowd():
     assert is_spam.sum() >= 20 and (~is_spam).sum() >= 100
     assert out.loc[is_spam, "flagged"].mean() > 0.7
     assert out.loc[~is_spam, "flagged"].mean() < 0.1
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.05, 0.1, 1 / 3, 1.0])
+def test_gold_due_keeps_each_workers_share_at_the_rate(rate):
+    from annotation.gold import gold_due
+    firsts = set()
+    for w in ("ann-1", "ann-2", "ann-3", "ann-4"):
+        gold, first = 0, None
+        for n in range(200):
+            if gold_due(w, n, gold, rate):
+                gold += 1
+                first = n if first is None else first
+            assert abs(gold - rate * (n + 1)) < 1.0     # never a whole item off the rate
+        firsts.add(first)
+    if 0 < rate < 0.5:
+        assert len(firsts) > 1                           # workers meet gold at different places
+
+
+def test_gold_due_refuses_impossible_counts():
+    from annotation.gold import gold_due
+    for args in [("w", 3, 4, 0.1), ("w", -1, 0, 0.1), ("w", 3, 0, 1.5), ("w", 3, 0, float("nan"))]:
+        with pytest.raises(ValueError):
+            gold_due(*args)
