@@ -29,7 +29,7 @@ def _run(args) -> int:
         except snapshots.SnapshotError as exc:   # a user's error: the message, no traceback
             raise ValueError(str(exc)) from None
     try:
-        evaluate_run(store, run, snap)
+        evaluate_run(store, run, snap, split=args.split)
     except KeyboardInterrupt:
         print(f"\ninterrupted: no results were published for run {run.run_id}; rerun "
               f"`python -m evaluation run --run {run.run_id}`", file=sys.stderr)
@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--snapshot", default=None,
                    help="score on this snapshot instead of the run's own (nothing retrained; "
                         "published as SNAPSHOT@RUN)")
+    s.add_argument("--split", default="test", choices=["test", "dev", "train"],
+                   help="score this split's objects as the test split's (default test; published "
+                        "as SNAPSHOT:SPLIT@RUN; the shared real cars are in AMT's train split)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest")

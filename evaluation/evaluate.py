@@ -28,6 +28,8 @@ from evaluation.protocol import REAL, object_sources, real_probe_trials, sample_
 from evaluation.retrieval import clarify, cosine_scores, draw_views, test_views
 from training.config import CONDITION_NAMES, FRONTAL, TRANSFER_TEST, VIEW_LABELS
 
+SPLITS = ("test", "dev", "train")   # what ``evaluate_run(split=...)`` may score
+
 
 def model_name(variant: str) -> str:
     """'wordmean:cosine' -> 'joint:wordmean:cosine' (the paper's recipe is the first)."""
@@ -86,10 +88,10 @@ def _split_by_source(out: Rows, cls: str, condition: str, model: str, metric: st
 
 
 def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
-                   sources: np.ndarray | None = None) -> None:
+                   sources: np.ndarray | None = None, split: str = "test") -> None:
     from training.object.preprocess import preprocess_depth
     cls = data.class_name
-    test, train = data.objects_in("test"), data.objects_in("train")
+    test, train = data.objects_in(split), data.objects_in("train")
     flat = data.voxels.reshape(len(data.voxels), -1)
     out.add(cls, "subspace", "beo", "n_components", beo.n_components_, 1)
     out.add(cls, "subspace", "beo", "explained_variance_train",
@@ -392,13 +394,14 @@ def human_baseline(out: Rows, trials: pd.DataFrame, cls: str) -> None:
                 (a["ci_low"], a["ci_high"]))
 
 
-def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = None
-                   ) -> tuple[list, list]:
+def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = None,
+                   split: str = "test") -> tuple[list, list]:
     """Every row of one class of ``run`` (a ``training.runs.Run``) scored on ``snap``'s test
     split (any snapshot: see ``snapshot_inputs``); models are read through the run API only.
     Rows are split by the target's source where the split has several (real / proxy /
     procedural), and a snapshot with three or more real test objects of the class adds the
-    real probe of each condition ('<condition>:real-probe')."""
+    real probe of each condition ('<condition>:real-probe'). ``split`` scores another split's
+    objects as the test split's (the shared real cars are all in AMT's train split)."""
     from training.object.hbeonet import mirror_averaged
     from training.object.preprocess import preprocess_depth
     from training.runs import mono_stage
@@ -407,17 +410,17 @@ def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = 
     beo = run.beo(cls)
     coeffs, nets = snapshot_inputs(run, cls, data, snap.version == run.snapshot_version, beo)
     sources = object_sources(snap.table("objects"), data.object_ids)
-    object_metrics(out, data, beo, coeffs, nets, cfg, log, sources)
+    object_metrics(out, data, beo, coeffs, nets, cfg, log, sources, split)
     stages = run.stages(cls)
 
-    test_sent = data.sentences_in("test")
-    descriptions = descriptions_of(data, "test")
+    test_sent = data.sentences_in(split)
+    descriptions = descriptions_of(data, split)
     means = data.ratings
     hb = cfg.hbeonet.hbeonet(cfg.seed)
-    conditions = [(c, build_condition(c, data, cfg, descriptions, sources=sources))
+    conditions = [(c, build_condition(c, data, cfg, descriptions, split, sources))
                   for c in cfg.conditions]
-    conditions += [(c, build_condition(c, data, cfg, descriptions, sources=sources,
-                                       protocol="real-probe")) for c in cfg.conditions]
+    conditions += [(c, build_condition(c, data, cfg, descriptions, split, sources, "real-probe"))
+                   for c in cfg.conditions]
     conditions = [(c, cond) for i, (c, cond) in enumerate(conditions)
                   if cond is not None or i < len(cfg.conditions)]   # a probe only where real
     attr_only_at = attribute_only_variant(cfg.joint.variants)
@@ -434,7 +437,7 @@ def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = 
             out.add(cls, cond.name, "chance", f"top{k}", chance, n, (chance, chance))
         # Test inputs for attribute F1: every test object (full) or every test image.
         if cond.drawn is None:
-            attr_rows = data.objects_in("test")
+            attr_rows = data.objects_in(split)
             attr_objects = attr_rows
         else:
             attr_rows = np.unique(cond.drawn)
@@ -460,7 +463,7 @@ def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = 
         mono_views = "frontal" if condition == "transfer" else "all"
         if run.has(cls, mono_stage(mono_views)):
             mono = run.monolithic(cls, mono_views, vectors)
-            views = cond.drawn if cond.drawn is not None else conditions_views(data, cfg, cond)
+            views = cond.drawn if cond.drawn is not None else conditions_views(data, cfg, cond, split)
             images = preprocess_depth(data.depth[np.unique(views)], hb.image_size, hb.margin,
                                       hb.depth_scale)
             emb, _ = mono.embed_objects(images)
@@ -497,9 +500,9 @@ def _sources(condition: str, stages: dict, cfg) -> list[tuple[str | None, str]]:
             if joint_stage(condition, first, net) in stages]
 
 
-def conditions_views(data, cfg, cond: Condition) -> np.ndarray:
+def conditions_views(data, cfg, cond: Condition, split: str = "test") -> np.ndarray:
     """Full-view for a depth-only model: every test image of each candidate, averaged."""
-    test = data.objects_in("test")
+    test = data.objects_in(split)
     views = test_views(data.view_object, data.view_label, test, data.object_ids,
                        cfg.eval.views_per_object, cfg.eval.seed)
     k = max(len(v) for v in views.values())
@@ -510,14 +513,18 @@ def conditions_views(data, cfg, cond: Condition) -> np.ndarray:
     return rows
 
 
-def evaluation_id(run, snap) -> str:
-    """The id a run's results are published under: the run's own on its own snapshot, else
-    '<snapshot>@<run id>' (never a prefix of the run id, so ``--run <id>`` stays unique), so
-    scoring a run on another snapshot never replaces its own results."""
-    return run.run_id if snap.version == run.snapshot_version else f"{snap.version}@{run.run_id}"
+def evaluation_id(run, snap, split: str = "test") -> str:
+    """The id a run's results are published under: the run's own on its own snapshot's test
+    split, else '<snapshot>@<run id>' ('<snapshot>:<split>@<run id>' for another split; never a
+    prefix of the run id, so ``--run <id>`` stays unique), so scoring a run elsewhere never
+    replaces its own results."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    where = snap.version if split == "test" else f"{snap.version}:{split}"
+    return run.run_id if where == run.snapshot_version else f"{where}@{run.run_id}"
 
 
-def evaluate_run(store, run, snap=None, log=print) -> dict:
+def evaluate_run(store, run, snap=None, log=print, split: str = "test") -> dict:
     """Evaluate every class of a training run (a ``training.runs.Run``) on its snapshot (or
     ``snap``: any snapshot, nothing retrained, published as ``evaluation_id``), publish the
     result tables all together and print them."""
@@ -526,11 +533,11 @@ def evaluate_run(store, run, snap=None, log=print) -> dict:
     from training.data import load_class
     t0 = time.perf_counter()
     snap = snap or run.snapshot()
-    manifest, run_id = run.manifest, evaluation_id(run, snap)
+    manifest, run_id = run.manifest, evaluation_id(run, snap, split)
     vectors = run.sentence_vectors()
     rows, trials = [], []
     for cls in run.classes:
-        r, tr = evaluate_class(run, snap, load_class(snap, cls), vectors, log, run_id)
+        r, tr = evaluate_class(run, snap, load_class(snap, cls), vectors, log, run_id, split)
         rows += r
         trials += tr
     metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)

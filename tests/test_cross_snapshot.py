@@ -157,3 +157,18 @@ def test_27_2_a_partial_view_run_predicts_the_new_snapshots_views(full_only):
     conds = set(m.loc[m["metric"] == "top1", "condition"])
     assert {"partial-view:real-probe", "partial-view:source=real"} <= conds, conds
     assert "partial-view:source=real" in set(m.loc[m["metric"] == "iou", "condition"])
+
+
+def test_27_2_another_split_is_scored_and_published_apart(full_only):
+    """`--split train` scores the training split's objects as the test split's (the shared
+    real cars are all in AMT's train split), published as real-v1:train@R."""
+    from training.data import load_class
+    store, run_id, _ = full_only
+    proc = run_cli("evaluation", "run", "--run", run_id, "--snapshot", "real-v1", "--split", "train",
+                   store=store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = results.read(store, "metrics", f"real-v1:train@{run_id}")
+    row = m[(m["class"] == "couch") & (m["condition"] == "full-view") & (m["metric"] == "top1")
+            & (m["model"] == "joint:wordmean:cosine")]
+    couch = load_class(snapshot.load("real-v1", store), "couch")
+    assert row["n"].tolist() == [len(couch.sentences_in("train"))]
