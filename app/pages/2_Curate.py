@@ -38,8 +38,15 @@ queue = curation.curation_queue(store, classes, statuses, check, flag, min_score
 st.caption(f"{len(queue)} objects match the filter")
 st.dataframe(queue, hide_index=True, height=240)
 
+ids = queue["object_id"].tolist()
+advance = st.session_state.pop("curate_advance", None)
+if advance is not None:  # after a decision: the next object, an empty decision form
+    for k in ("one_status", "one_reason"):
+        st.session_state.pop(k, None)
+    if advance in ids:
+        st.session_state["curate_object"] = advance
 if not queue.empty:
-    oid = st.selectbox("Object", queue["object_id"].tolist())
+    oid = st.selectbox("Object", ids, key="curate_object")
     left, right = st.columns(2)
     with left:
         st.markdown("**Renders**")
@@ -54,22 +61,28 @@ if not queue.empty:
     with one, st.form("decide_one"):
         st.markdown(f"**Decide `{oid}`**")
         status = st.radio("Decision", ["accepted", "rejected", "pending"], horizontal=True,
-                          key="one_status")
+                          index=None, key="one_status")
         reason = st.text_input("Reason (required to reject)", key="one_reason")
         go_one = st.form_submit_button("Record decision")
     with bulk, st.form("decide_bulk"):
         st.markdown(f"**Decide all {len(queue)} objects in the filter**")
         b_status = st.radio("Decision", ["accepted", "rejected", "pending"], horizontal=True,
-                            key="bulk_status")
+                            index=None, key="bulk_status")
         b_reason = st.text_input("Reason (required to reject)", key="bulk_reason")
         sure = st.checkbox(f"yes, apply to all {len(queue)} objects", key="bulk_sure")
         go_bulk = st.form_submit_button("Record for all")
     try:
         if go_one:
+            if status is None:
+                raise ValueError("choose a decision: accepted, rejected or pending")
             n = curation.decide(store, p, [oid], status, reason)
             st.session_state["curate_flash"] = f"{oid}: {status}"
+            rest = ids[ids.index(oid) + 1:] + ids[:ids.index(oid)]
+            st.session_state["curate_advance"] = rest[0] if rest else ""
             st.rerun()
         if go_bulk:
+            if b_status is None:
+                raise ValueError("choose a decision: accepted, rejected or pending")
             if not sure:
                 st.error("tick the confirmation to apply the decision to every object in the filter")
             else:

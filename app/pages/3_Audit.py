@@ -39,7 +39,7 @@ if not dist.empty:
     chart = (alt.Chart(dist).mark_bar()
              .encode(x=alt.X("value:O", title="rating"), y=alt.Y("count:Q", title="ratings"),
                      tooltip=["class", "attribute", "value", "count"])
-             .properties(width=120, height=90)
+             .properties(width=90, height=80)
              .facet(column=alt.Column("attribute:N", title=None),
                     row=alt.Row("class:N", title=None))
              .resolve_scale(x="independent"))
@@ -74,3 +74,12 @@ else:
                 st.rerun()
             except (ValueError, KeyError, PermissionError) as exc:
                 st.error(str(exc))
+
+st.subheader("Sentences")
+s1, s2 = st.columns(2)
+writer = s1.text_input("Annotator (worker id)", key="audit_writer").strip() or None
+contains = s2.text_input("Containing", key="audit_contains")
+texts = auditing.sentences(store, p, cls, writer, contains)
+st.caption(f"{len(texts)} sentences, newest first (at most {auditing.MAX_SENTENCES})")
+st.dataframe(texts, hide_index=True, height=260,
+             column_config={"text": st.column_config.TextColumn("text", width="large")})

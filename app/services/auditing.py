@@ -42,3 +42,37 @@ def audit(store: Store, principal: Principal | None, class_name: str | None = No
 
 def ban(store: Store, principal: Principal | None, annotator_id: str, reason: str) -> None:
     accounts.ban(store, principal, annotator_id, reason)
+
+
+MAX_SENTENCES = 500
+
+
+def sentences(store: Store, principal: Principal | None, class_name: str | None = None,
+              annotator: str | None = None, contains: str = "",
+              limit: int = MAX_SENTENCES) -> pd.DataFrame:
+    """Descriptions for review (curators only), newest first: who wrote what about which object.
+
+    At most `limit` rows (the page shows a bounded table, not the whole store); `contains`
+    matches case-insensitively as plain text (no pattern syntax). The text column is made
+    spreadsheet-safe, since the table's download button writes a CSV.
+    """
+    from dataset.core.text import spreadsheet_safe
+    check_curator(store, principal)
+    where, params = [], []
+    if class_name:
+        where.append("o.class = ?")
+        params.append(class_name)
+    if annotator:
+        where.append("s.annotator_id = ?")
+        params.append(annotator)
+    if contains.strip():
+        where.append("strpos(lower(s.text), lower(?)) > 0")
+        params.append(contains.strip()[:200])
+    df = store.df("SELECT s.submitted_at, s.object_id, o.class, s.annotator_id, s.text, "
+                  "s.annotator_id IN (SELECT annotator_id FROM bans) AS banned, s.batch "
+                  "FROM sentences s JOIN objects o USING (object_id) "
+                  + ("WHERE " + " AND ".join(where) if where else "")
+                  + f" ORDER BY s.submitted_at DESC, s.response_id LIMIT {max(1, min(int(limit), MAX_SENTENCES))}",
+                  params)
+    df["text"] = df["text"].map(spreadsheet_safe)
+    return df
