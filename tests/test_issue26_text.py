@@ -50,7 +50,8 @@ def test_26_8_description_is_nfc_normalized_and_loses_format_characters(store, t
 
 @pytest.mark.parametrize("oid, expected", [
     ("a/b", "character '/'"), ("..", "starting with '.'"), (".hidden", "starting with '.'"),
-    ("a\tb", "character '\\t'"), ("x" * 10_000, "10,000 characters long, over the limit of 128"),
+    ("a\tb", "character '\\t'"),
+    pytest.param("x" * 10_000, "10,000 characters long, over the limit of 128", id="10k-chars"),
     ("sof\u00e1", "character '\u00e1'"),
 ])
 def test_26_8_bad_object_ids_are_refused(store, tmp_path, oid, expected):

@@ -5,9 +5,11 @@ test fails (TimeoutExpired) instead of hanging the suite.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
+import threading
 import time
 
 import pytest
@@ -61,10 +63,24 @@ def test_26_3_gltf_buffer_that_is_a_fifo_is_refused(tmp_path):
         os.mkfifo(tmp_path / f"b{i}.bin")
         buffer["uri"] = f"b{i}.bin"
     (tmp_path / "model.gltf").write_text(json.dumps(doc))
-    t0 = time.perf_counter()
-    with pytest.raises(MeshLoadError, match="referenced file 'b0.bin' is a FIFO"):
-        load_mesh(tmp_path / "model.gltf", tmp_path)
-    assert time.perf_counter() - t0 < 10
+    outcome = []
+
+    def load():
+        try:
+            load_mesh(tmp_path / "model.gltf", tmp_path)
+        except MeshLoadError as exc:
+            outcome.append(str(exc))
+
+    worker = threading.Thread(target=load, daemon=True)
+    worker.start()
+    worker.join(HANG)
+    hung = worker.is_alive()
+    if hung:  # free the blocked reader: a writer that opens and closes gives it end-of-file
+        for i in range(len(doc["buffers"])):
+            with contextlib.suppress(OSError):
+                os.close(os.open(tmp_path / f"b{i}.bin", os.O_WRONLY | os.O_NONBLOCK))
+    assert not hung, "load_mesh blocked on a FIFO buffer"
+    assert outcome and "referenced file 'b0.bin' is a FIFO" in outcome[0]
 
 
 def test_26_3_sparse_3gb_file_refused_by_size_before_reading(store, tmp_path):
