@@ -33,6 +33,16 @@ SECRET_BYPASSES = [
     ("EXPLAIN ANALYZE SELECT * FROM query_table('curator_credentials')", "refused"),
     ("WITH x AS (SELECT * FROM query('SELECT 1')) SELECT * FROM x", "refused"),
     ("SELECT (SELECT count(*) FROM query_table('annotators'))", "refused"),
+    ("SELECT list_transform([1], x -> (SELECT count(*) FROM query_table('annotators')))",
+     "refused"),
+    ("SELECT * FROM (FROM query_table('annotators'))", "refused"),
+    ("SELECT 1; SELECT * FROM query_table('annotators')", "refused"),
+    ("DESCRIBE SELECT * FROM query_table('annotators')", "refused"),
+    ("PIVOT annotators ON role USING first((SELECT count(*) FROM query_table('annotators')))",
+     "refused"),
+    ("UNPIVOT (SELECT * FROM read_blob('{db}')) ON COLUMNS(*) INTO NAME k VALUE v", "refused"),
+    ("SELECT * FROM range(3) t, LATERAL (SELECT * FROM read_blob('{db}'))", "refused"),
+    ('SELECT * FROM "store.duckdb"', "refused"),
     ("SELECT * FROM read_blob('{db}')", "refused"),
     ("SELECT * FROM read_blob('{db}.wal')", "refused"),
     ("SELECT * FROM read_text('{db}')", "refused"),
@@ -224,7 +234,8 @@ def test_26_2_limit_defaults_the_app_tighter_and_bad_values_named(monkeypatch, c
 def test_26_2_settings_do_not_show_the_servers_folders(secret_store, capsys):
     store, _, _ = secret_store
     for sql in ["SELECT * FROM duckdb_settings()", "SELECT current_setting('home_directory')",
-                "SELECT * FROM duckdb_extensions()"]:
+                "SELECT * FROM duckdb_extensions()", "SELECT * FROM pg_catalog.pg_settings",
+                "FROM duckdb_logs"]:
         with pytest.raises(WriteRefused, match="not available"):
             console.query(store, sql)
         code, out = _cli(store, sql, capsys)

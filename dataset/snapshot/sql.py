@@ -75,6 +75,8 @@ ALLOWED_TABLE_FUNCTIONS = frozenset({
     "pragma_version", "pragma_collations", "pg_timezone_names", "icu_calendar_names"})
 # Scalar functions refused: the session's settings name the server's files and folders.
 REFUSED_FUNCTIONS = frozenset({"current_setting"})
+# DuckDB's own views over refused table functions (settings, logs).
+REFUSED_VIEWS = frozenset({"pg_settings", "duckdb_settings", "duckdb_logs"})
 # Names a query may not mention even though they no longer exist (clearer than "not found").
 SECRET_TABLES = frozenset({"curator_credentials"})
 
@@ -221,10 +223,11 @@ def _check_reads(tree: Any, text: str) -> None:
                            f"and the catalog listings (duckdb_tables, ...), not file readers, "
                            f"SQL built at run time, or settings; use the store's tables, "
                            f"`<version>.<table>` or `results.<table>`: {text[:80]!r}")
-    bad = sorted(functions & REFUSED_FUNCTIONS)
+    bad = sorted(functions & REFUSED_FUNCTIONS
+                 | {f"{n}" for n in names if n.lower() in REFUSED_VIEWS})
     if bad:
-        raise WriteRefused(f"refused: {', '.join(bad)}() is not available in this console (the "
-                           f"settings name the server's files): {text[:80]!r}")
+        raise WriteRefused(f"refused: {', '.join(bad)} is not available in this console (the "
+                           f"settings and logs name the server's files): {text[:80]!r}")
     files = sorted(n for n in names if _looks_like_file(n))
     if files:
         raise WriteRefused(f"refused: this console reads files only as Parquet (the snapshots' "
