@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -40,13 +41,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server(app_template, tmp_path_factory):
-    """`streamlit run app/Home.py` on a copy of the app store; stopped (its process group)
-    after the module."""
-    work = tmp_path_factory.mktemp("browser")
-    root = work / "store"
-    shutil.copytree(app_template, root)
+@contextmanager
+def serve(root: Path, work: Path):
+    """`streamlit run app/Home.py` on the store at `root` until the block ends; then its process
+    group is stopped and nothing is left behind. Yields the base URL."""
     port = _free_port()
     log = open(work / "streamlit.log", "w")
     cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "app" / "Home.py"),
@@ -55,7 +53,6 @@ def server(app_template, tmp_path_factory):
            "--server.fileWatcherType", "none", "--", "--store", str(root)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                             env={**os.environ, "GBEO_STORE": str(root)}, start_new_session=True)
-    _flag_one_object(Store(root))
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -68,7 +65,7 @@ def server(app_template, tmp_path_factory):
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"streamlit did not start:\n{(work / 'streamlit.log').read_text()}")
             time.sleep(0.25)
-        yield {"url": url, "store": Store(root), "shots": work / "screenshots", "log": work}
+        yield url
     finally:
         try:
             os.killpg(proc.pid, signal.SIGTERM)
@@ -80,6 +77,17 @@ def server(app_template, tmp_path_factory):
             proc.wait(timeout=15)
         log.close()
     assert proc.poll() is not None  # no server left behind
+
+
+@pytest.fixture(scope="module")
+def server(app_template, tmp_path_factory):
+    """The app on a copy of the app store (one object flagged), for the module."""
+    work = tmp_path_factory.mktemp("browser")
+    root = work / "store"
+    shutil.copytree(app_template, root)
+    _flag_one_object(Store(root))
+    with serve(root, work) as url:
+        yield {"url": url, "store": Store(root), "shots": work / "screenshots", "log": work}
 
 
 def _flag_one_object(store) -> None:

@@ -50,8 +50,10 @@ if source.startswith("objects"):
         depths.append(grounding.object_depth(store, version, oid, int(view)))
         previews.append(media.turntable(store, oid))
 else:
-    files = st.file_uploader("Depth images (.npy, one (H, W) float array each, background 0)",
-                             type=["npy"], accept_multiple_files=True)
+    # no type filter: Streamlit's own refusal is a red chip without text; ours names the file
+    files = st.file_uploader("Depth images", accept_multiple_files=True,
+                             help=f"each {grounding.UPLOAD_FORMATS}")
+    st.caption(f"Each file: {grounding.UPLOAD_FORMATS}.")
     for f in files or []:
         try:
             d = grounding.read_depth_upload(f.name, f.getvalue())
@@ -66,7 +68,7 @@ if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
     try:
         result = grounder.rank(phrase.strip(), depths)
     except ValueError as exc:  # the query API's QueryError: a bad image, mask or phrase
-        st.error(str(exc))
+        st.error(grounding.name_images(str(exc), names))
         st.stop()
     if result.question:
         st.info(f"The model asks: {result.question}")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -66,17 +67,53 @@ def object_depth(store: Store, version: str, object_id: str, view: int = 0) -> n
     return d[int(view) % len(d)]
 
 
+UPLOAD_FORMATS = "a 16-bit PNG in millimetres (as a Kinect writes, the query command's format) " \
+                 "or a .npy (H, W) float array in scene units, background 0"
+
+
 def read_depth_upload(name: str, data: bytes) -> np.ndarray:
-    """A depth image from an uploaded .npy (H, W) float array: background 0, finite, >= 0."""
+    """A depth image from an upload, in scene units: a 16-bit PNG in millimetres (converted as
+    `python -m evaluation query` converts it: segmented, divided by the estimated object size)
+    or a .npy (H, W) float array already in scene units. Every message names the file."""
     import io
 
     from evaluation.ground import read_npy   # the query's own bounds: header checked first
-    if not name.lower().endswith(".npy"):
-        raise ValueError(f"{name}: upload a .npy file holding one (H, W) depth array")
-    arr = read_npy(io.BytesIO(data), name).astype(np.float32)
+    shown = str(name)[:120]
+    suffix = Path(shown).suffix.lower()
+    if suffix == ".png":
+        return _png_upload(shown, data)
+    if suffix != ".npy":
+        raise ValueError(f"{shown}: not a depth image; upload {UPLOAD_FORMATS}")
+    arr = read_npy(io.BytesIO(data), shown).astype(np.float32)
     if not np.isfinite(arr).all() or (arr < 0).any():
         raise ValueError(f"{name}: depth must be finite and non-negative (background 0)")
     return arr
+
+
+def _png_upload(name: str, data: bytes) -> np.ndarray:
+    """`evaluation.ground.load_depth` on the upload written to a private temporary file (the
+    query's own checks and conversion, not a copy of them); its messages name the upload."""
+    import tempfile
+
+    from evaluation.ground import QueryError, load_depth
+    with tempfile.TemporaryDirectory(prefix="gbeo-upload-") as tmp:
+        path = Path(tmp) / "upload.png"
+        path.write_bytes(data)
+        try:
+            depth, _ = load_depth(path)
+        except QueryError as exc:
+            raise ValueError(str(exc).replace(str(path), name)) from None
+    return depth
+
+
+def name_images(message: str, names: list[str]) -> str:
+    """A query message with "image 3" (the query API's zero-based position) as the file's name."""
+    import re
+
+    def named(m: re.Match) -> str:
+        i = int(m.group(1))
+        return names[i] if 0 <= i < len(names) else m.group(0)
+    return re.sub(r"\bimage (\d+)\b", named, str(message))
 
 
 def depth_preview(depth: np.ndarray) -> np.ndarray:
