@@ -249,6 +249,16 @@ def test_26_2_settings_do_not_show_the_servers_folders(secret_store, capsys):
         assert home not in str(values.get(name, "")), (name, values.get(name))
 
 
+def test_26_2_a_huge_result_is_stopped_by_the_memory_limit_not_the_machine(secret_store, capsys):
+    import resource
+    store, _, _ = secret_store
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    code, out = _cli(store, "SELECT * FROM range(50000000)", capsys, "--memory-limit", "200MB")
+    assert code == 1 and "its result needs more than 200MB of memory" in out
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mb < 1000  # the whole result as Python tuples would be about 4.6 GB
+
+
 def test_26_2_the_app_keeps_only_the_rows_it_shows(secret_store):
     store, _, _ = secret_store
     df, total = _app(store, "SELECT * FROM range(3000000)")

@@ -35,6 +35,7 @@ import json
 import math
 import os
 import re
+import sys
 import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -103,6 +104,14 @@ class Limits:
     seconds_hint: str = "--timeout SECONDS or $GBEO_SQL_TIMEOUT"
     memory_hint: str = "--memory-limit SIZE or $GBEO_SQL_MEMORY"
 
+    @property
+    def memory_bytes(self) -> int:
+        """`memory` in bytes, as DuckDB reads it (KB = 1000, KiB = 1024)."""
+        m = MEMORY_RE.match(self.memory)
+        unit = m.group(2).upper()
+        base = 1024 if "I" in unit else 1000
+        return int(float(m.group(1)) * base ** ("KMGT".index(unit[0]) + 1))
+
     def __post_init__(self) -> None:
         if not isinstance(self.seconds, (int, float)) or isinstance(self.seconds, bool) \
                 or not math.isfinite(self.seconds) or self.seconds <= 0:
@@ -113,7 +122,7 @@ class Limits:
                              f"or 4GB, got {self.memory!r}")
 
 
-MEMORY_RE = re.compile(r"^\s*[0-9]+(\.[0-9]+)?\s*(KB|MB|GB|TB|KiB|MiB|GiB|TiB)\s*$", re.I)
+MEMORY_RE = re.compile(r"^\s*([0-9]+(?:\.[0-9]+)?)\s*(KB|MB|GB|TB|KiB|MiB|GiB|TiB)\s*$", re.I)
 # name: (time env var, default seconds, memory env var, default memory, how to change them)
 LIMIT_PRESETS = {
     "cli": ("GBEO_SQL_TIMEOUT", 300.0, "GBEO_SQL_MEMORY", "4GB",
@@ -545,7 +554,27 @@ def query(store: Store, sql: str, notes: list[str] | None = None, limit: Limits 
     limit = limit or limits()
     with _session(store, sql, notes, limit) as con, _bounded(con, limit):
         cur = con.execute(sql)
-        return [d[0] for d in cur.description or []], cur.fetchall()
+        columns = [d[0] for d in cur.description or []]
+        rows: list[tuple[Any, ...]] = []
+        held, budget = 0, limit.memory_bytes
+        while batch := cur.fetchmany(FETCH_BATCH):
+            rows += batch
+            # DuckDB's memory_limit does not see the Python objects the rows become: count them
+            held += len(batch) * _row_bytes(batch)
+            if held > budget:
+                raise QueryLimitError(
+                    f"query stopped: its result needs more than {limit.memory.strip()} of memory "
+                    f"(limit {limit.memory_hint}); add a LIMIT or an aggregate") from None
+        return columns, rows
+
+
+FETCH_BATCH = 1 << 14
+
+
+def _row_bytes(batch: list[tuple[Any, ...]], sample: int = 16) -> int:
+    """Python's size of a row of `batch` (mean of a few rows): tuple, values, list slot."""
+    rows = batch[:: max(1, len(batch) // sample)][:sample]
+    return sum(sys.getsizeof(r) + 8 + sum(sys.getsizeof(v) for v in r) for r in rows) // len(rows)
 
 
 def run_sql(store: Store, sql: str, notes: list[str] | None = None,
