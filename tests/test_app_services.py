@@ -503,7 +503,9 @@ def test_depth_uploads_are_checked(app_store):
     buf = io.BytesIO()
     np.save(buf, np.ones((8, 8), np.float16))
     assert services.read_depth_upload("d.npy", buf.getvalue()).dtype == np.float32
-    for name, data, fragment in [("d.png", b"x", "upload a .npy"), ("d.npy", b"junk", "not a .npy"),
+    for name, data, fragment in [("d.png", b"x", "d.png: not a readable PNG"),
+                                 ("d.txt", b"x", "d.txt: not a depth image; upload a 16-bit PNG"),
+                                 ("d.npy", b"junk", "not a .npy"),
                                  ("d.npy", _npy(np.ones((2, 2, 2))), "(H, W)"),
                                  ("d.npy", _npy(np.array([[np.nan]])), "finite")]:
         with pytest.raises(ValueError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
