@@ -93,18 +93,10 @@ def _query(args) -> int:
     return 0
 
 
-def _results_table(store, name: str):
-    """`results.<name>` as a DataFrame, or None when no run has published it."""
-    from dataset.snapshot.sql import run_sql
-    folder = store.root / "tables" / "results" / name
-    if not folder.is_dir() or not any(folder.glob("*.parquet")):
-        return None
-    return run_sql(store, f"SELECT * FROM results.{name}")
-
-
 def human_baseline(args) -> int:
     """Human retrieval accuracy ± s.e. per class beside the best model's top-1 (Table II)."""
     from evaluation.human import accuracy_by_class, format_table, side_by_side
+    from evaluation.results import published
     store = open_store(args)
     where, params = [], []
     if args.snapshot:
@@ -119,8 +111,8 @@ def human_baseline(args) -> int:
         print("no human-baseline trials yet (participants take them on the app's Human baseline "
               "page: `streamlit run app/Home.py`)")
         return 0
-    table = side_by_side(accuracy_by_class(trials), _results_table(store, "metrics"),
-                         _results_table(store, "runs"))
+    table = side_by_side(accuracy_by_class(trials), published(store, "metrics"),
+                         published(store, "runs"))
     cols, rows = format_table(table)
     if args.csv:
         cols = list(table.columns)

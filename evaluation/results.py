@@ -13,6 +13,7 @@ Writing a run's tables again (the same run evaluated twice) replaces its files a
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -36,6 +37,18 @@ def write(store, table: str, run_id: str, frame: pd.DataFrame) -> Path:
     frame.to_parquet(tmp, index=False)
     os.replace(tmp, path)
     return path
+
+
+def published(store, table: str) -> pd.DataFrame | None:
+    """``results.<table>`` as the SQL console shows it (every run's file, columns matched by
+    name), or None when no run has published it: what the app and the reports display."""
+    from dataset.snapshot.sql import run_sql
+    if not re.fullmatch(r"[a-z_][a-z0-9_]*", table):
+        raise ValueError(f"invalid result table name {table!r}")
+    folder = table_dir(store, table)
+    if not folder.is_dir() or not any(folder.glob("*.parquet")):
+        return None
+    return run_sql(store, f"SELECT * FROM results.{table}")
 
 
 def read(store, table: str, run_id: str | None = None) -> pd.DataFrame:

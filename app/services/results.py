@@ -11,15 +11,10 @@ from dataset.core.store import Store
 
 
 def results_table(store: Store, name: str) -> pd.DataFrame | None:
-    """`results.<name>` (Parquet under STORE/tables/results/<name>/), or None if unpublished."""
-    from dataset.snapshot.sql import run_sql
-    if not re.fullmatch(r"[a-z_][a-z0-9_]*", name):
-        raise ValueError(f"invalid result table name {name!r}")
-    folder = store.root / "tables" / "results" / name
-    if not folder.is_dir() or not any(folder.glob("*.parquet")):
-        return None
+    """`results.<name>` (`evaluation.results.published`), or None if unpublished."""
+    from evaluation.results import published
     with released(store):
-        return run_sql(store, f"SELECT * FROM results.{name}")
+        return published(store, name)
 
 
 
