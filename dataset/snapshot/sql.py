@@ -522,7 +522,10 @@ def _bounded(con: duckdb.DuckDBPyConnection, limit: Limits) -> Iterator[None]:
 
     def stop() -> None:
         fired.set()
-        con.interrupt()
+        try:
+            con.interrupt()
+        except duckdb.Error:
+            pass  # the query ended and the session closed in the meantime
 
     timer = threading.Timer(limit.seconds, stop)
     timer.daemon = True
