@@ -172,3 +172,10 @@ def test_26_3_import_amt_follows_a_link_inside_the_folder(store, tmp_path):
     (folder / "car_train.csv").symlink_to(folder / "src" / "cars.csv")
     report = import_amt(folder, store)
     assert report.rows_valid == 10 and not report.bad_rows
+
+
+def test_26_3_import_amt_on_a_fifo_instead_of_a_folder_is_one_line(store, tmp_path):
+    os.mkfifo(tmp_path / "amt")
+    proc = _amt(store, tmp_path / "amt")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert "amt: is a FIFO (named pipe), not a folder" in proc.stderr

@@ -19,6 +19,7 @@ import csv
 import hashlib
 import io
 import json
+import os
 import re
 import stat
 from collections import Counter
@@ -29,7 +30,7 @@ from typing import Iterator
 
 import pandas as pd
 
-from dataset.core.safefile import FileRefused, check_file, read_checked
+from dataset.core.safefile import FileRefused, check_file, kind_of, read_checked
 from dataset.core.schema import class_for_prefix, load_schema
 from dataset.core.store import Store, atomic_write_bytes
 from dataset.core.text import clean_text, id_problem, parse_ascii_int, terminal_safe
@@ -211,6 +212,15 @@ def _parse_file(path: Path, root: Path, cls: str, split: str, report: ImportRepo
 
 
 def _collect(directory: Path, report: ImportReport) -> list[_Row]:
+    if not directory.is_dir():
+        if not os.path.lexists(directory):
+            what = "does not exist"
+        elif not directory.exists():
+            what = "is a broken symbolic link"
+        else:
+            what = f"is {kind_of(os.stat(directory).st_mode)}, not a folder"
+        raise FileNotFoundError(f"{directory}: {what}; import-amt takes the folder that holds "
+                                f"the <prefix>_<split>.csv files")
     files = []
     for p in sorted(directory.iterdir()):
         if stat.S_ISDIR(p.lstat().st_mode):  # lstat: a link is checked where it is read
