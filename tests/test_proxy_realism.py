@@ -157,6 +157,7 @@ def test_study_before_after_on_the_shared_cars(capsys):
     assert mean[default] > mean["before"] + 0.02
     assert mean[held_out] > mean["before"]
     assert mean[held_out] > real_real
+    assert all(v["peer_rank"] is not None for res in car["rows"].values() for v in res.values())
     text = format_report(result)
     assert f"| car | {held_out} | 6 |" in text and "airplane" in text
     assert main(["--shared", str(SHARED), "--pool", "-1"]) == 1

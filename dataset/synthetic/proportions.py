@@ -86,7 +86,7 @@ RECIPES = {"real-cars-v1": "prior slopes", "real-cars-v2": "fitted slopes"}
 
 #: The table ``realism="real"`` means, per class (``build-amt-proxy`` asks for it): for cars
 #: the fitted slopes, which did better than the prior ones left out one car at a time (own IoU
-#: 0.729 vs 0.725, median own rank 46 vs 53 of 101, 5 vs 4 of 6 above real-real). Classes
+#: 0.738 vs 0.732, median own rank 28 vs 42 of 101, 5 vs 4 of 6 above real-real). Classes
 #: without one (no real couch is at hand; one real airplane gives no spread and no holdout)
 #: keep their procedural proportions.
 DEFAULT_TABLES = {"car": "real-cars-v2"}

@@ -147,8 +147,9 @@ def pool_ids(ratings: dict[str, dict], exclude: set[str], n: int) -> list[str]:
 
 
 def evaluate(reals: Sequence[RealObject], ratings: dict[str, dict], pool: list[str],
-             tables: dict[str, str | None]) -> dict[str, dict]:
-    """Per real object: own IoU and own rank, under ``tables`` (real id -> realism name)."""
+             tables: dict[str, str | None], peers: Sequence[str] = ()) -> dict[str, dict]:
+    """Per real object: own IoU, own rank among the pool's proxies and among the proxies of
+    ``peers`` (the other real objects), under ``tables`` (real id -> realism name)."""
     cache: dict[tuple[str, str | None], np.ndarray] = {}
 
     def grid(oid: str, realism: str | None) -> np.ndarray:
@@ -162,7 +163,9 @@ def evaluate(reals: Sequence[RealObject], ratings: dict[str, dict], pool: list[s
         realism = tables[r.object_id]
         own = iou(r.grid, grid(r.object_id, realism))
         others = [iou(r.grid, grid(o, realism)) for o in pool]
-        out[r.object_id] = {"own": own, "rank": 1 + sum(x > own for x in others) if pool else None}
+        rivals = [iou(r.grid, grid(o, realism)) for o in peers if o != r.object_id]
+        out[r.object_id] = {"own": own, "rank": 1 + sum(x > own for x in others) if pool else None,
+                            "peer_rank": 1 + sum(x > own for x in rivals) if rivals else None}
     return out
 
 
@@ -194,7 +197,8 @@ def run(shared: Path, n_pool: int = 100, log=print) -> dict:
         pool = pool_ids(ratings, {r.object_id for r in objs}, n_pool)
         rr = {r.object_id: float(np.mean([iou(r.grid, o.grid) for o in objs if o is not r]))
               if len(objs) > 1 else None for r in objs}
-        rows = {"before": evaluate(objs, ratings, pool, {r.object_id: None for r in objs})}
+        ids = [r.object_id for r in objs]
+        rows = {"before": evaluate(objs, ratings, pool, {r.object_id: None for r in objs}, ids)}
         log(f"{cls}: before done")
         default = proportions.DEFAULT_TABLES.get(cls)
         entry = {"objects": objs, "real_real": rr, "rows": rows, "table": default, "refits": {}}
@@ -216,14 +220,15 @@ def run(shared: Path, n_pool: int = 100, log=print) -> dict:
                     for part in ("stats", "slopes") for k in proportions.CAR_FEATURES)
                 label = f"{name} ({recipe}{', default' if name == default else ''})"
                 rows[f"{label}, in-sample"] = evaluate(objs, ratings, pool,
-                                                       {r.object_id: name for r in objs})
+                                                       {r.object_id: name for r in objs}, ids)
                 loo = {}
                 for r in objs:
                     held = f"{name}-without-{r.object_id}"
                     if held not in proportions.TABLES:
                         proportions.register(held, refit([o.object_id for o in objs if o is not r],
                                                          recipe))
-                    loo[r.object_id] = evaluate([r], ratings, pool, {r.object_id: held})[r.object_id]
+                    loo[r.object_id] = evaluate([r], ratings, pool, {r.object_id: held},
+                                                ids)[r.object_id]
                 rows[f"{label}, leave-one-out"] = loo
                 log(f"{cls}: {name} done")
         result["classes"][cls] = entry
@@ -234,11 +239,14 @@ def format_report(result: dict) -> str:
     """Markdown tables: the summary per class and row, then per object."""
     lines = ["# Proxy realism", "",
              f"Voxel IoU at {RESOLUTION}^3, canonical frame; rank among the own proxy and "
-             f"{result['pool']} other annotated objects' proxies (1 = nearest).", "",
+             f"{result['pool']} other annotated objects' proxies (1 = nearest; a proxy that "
+             f"knew nothing of its object would rank {result['pool'] // 2 + 1} on average), and "
+             "among the other real objects' proxies (same table).", "",
              "| class | proxies | n | own IoU (mean) | real-real IoU (mean) | own IoU > real-real "
-             "| own rank (median) |", "|---|---|---|---|---|---|---|"]
-    per_obj = ["", "| class | object | source | row | own IoU | real-real IoU | own rank |",
-               "|---|---|---|---|---|---|---|"]
+             "| own rank in pool (median) | own rank among real objects' proxies (mean) |",
+             "|---|---|---|---|---|---|---|---|"]
+    per_obj = ["", "| class | object | source | row | own IoU | real-real IoU | own rank | "
+               "rank among real |", "|---|---|---|---|---|---|---|---|"]
     for cls, e in result["classes"].items():
         rr = e["real_real"]
         rr_vals = [v for v in rr.values() if v is not None]
@@ -248,20 +256,23 @@ def format_report(result: dict) -> str:
             beats = sum(1 for o, v in res.items() if rr[o] is not None and v["own"] > rr[o])
             rr_text = f"{np.mean(rr_vals):.3f} | {beats} of {len(own)}" if rr_vals else "– | –"
             rank_text = f"{np.median(ranks):.0f} of {result['pool'] + 1}" if ranks else "–"
+            peer = [v["peer_rank"] for v in res.values() if v["peer_rank"] is not None]
+            peer_text = f"{np.mean(peer):.1f} of {len(e['objects'])}" if peer else "–"
             lines.append(f"| {cls} | {row} | {len(own)} | {np.mean(own):.3f} | {rr_text} | "
-                         f"{rank_text} |")
+                         f"{rank_text} | {peer_text} |")
             for o in e["objects"]:
                 v = res[o.object_id]
                 per_obj.append(f"| {cls} | {o.object_id[:12]} | {o.source} | {row} | "
                                f"{v['own']:.3f} | "
                                + (f"{rr[o.object_id]:.3f}" if rr[o.object_id] is not None else "–")
-                               + f" | {v['rank'] if v['rank'] is not None else '–'} |")
+                               + f" | {v['rank'] if v['rank'] is not None else '–'} | "
+                               f"{v['peer_rank'] if v['peer_rank'] is not None else '–'} |")
         if e["table"] is None:
             lines.append(f"| {cls} | after | – | no real-shape table for {cls} (too few real "
-                         f"shapes); proxies keep procedural proportions | | | |")
+                         f"shapes); proxies keep procedural proportions | | | | |")
         for name, same in e["refits"].items():
             lines.append(f"| {cls} | table `{name}` | | refit on these objects "
-                         f"{'matches' if same else 'DIFFERS FROM'} the frozen table | | | |")
+                         f"{'matches' if same else 'DIFFERS FROM'} the frozen table | | | | |")
     return "\n".join(lines + per_obj) + "\n"
 
 
