@@ -27,7 +27,9 @@ so ``corrupt_depth`` adds, in this order, each switchable in ``SensorNoise``:
    at depth jumps (mixed pixels) and a small uniform rate.
 
 Depth is converted to metres with ``scene_scale_m`` (metres per scene unit; a normalized object
-is 1 unit long, so 1.0 means a 1 m object seen from 2.2-2.8 m) and back. Everything random comes
+is 1 unit long, so 1.0 means a 1 m object seen from 2.2-2.8 m) and back. It sets how far away the
+sensor sees the render, not the object's true size: keep the render's 2.2-2.8 units inside the
+sensor's range (Kinect 0.4-4.5 m: scale up to about 1.5), or every pixel is out of range. Everything random comes
 from the numpy ``Generator`` passed in, so a seed reproduces a batch exactly. Normals come from
 the depth image itself (back-projected with the view's intrinsics), as a sensor's would.
 """
