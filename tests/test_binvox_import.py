@@ -15,7 +15,8 @@ from conftest import SHARED, require_shared
 from dataset import snapshot
 from dataset.core.codec import unpack_voxels
 from dataset.core.executor import LocalExecutor
-from dataset.curation.jobs import voxelize_all
+from dataset.core.codec import load_npz
+from dataset.curation.jobs import RenderConfig, render_all, voxelize_all
 from dataset.geometry.binvox import BINVOX_METHOD, Binvox, parse_binvox, solid_surface
 from dataset.geometry.frames import SOURCE_ROTATIONS
 from dataset.sources.amt import import_amt
@@ -104,6 +105,12 @@ def test_27_1_binvox_only_model_is_imported_with_its_own_voxels(store, tmp_path,
     assert np.flatnonzero(top.any(axis=1)).mean() < 32  # cabin towards -x (the rear)
     # The voxelize job keeps the model's own grid; nothing is re-voxelized.
     assert voxelize_all(store, resolution=64, executor=ONE)["todo"] == 0
+    # The surface made from the grid renders: depth views see the object.
+    stats = render_all(store, RenderConfig(n_views=2, width=32, height=32), executor=ONE)
+    assert stats["done"] == 1 and not stats["errors"]
+    blob = store.df("SELECT blob FROM renders WHERE object_id = 'toycar'").iloc[0, 0]
+    depth = load_npz(store.get_blob(blob))["depth"]
+    assert (depth > 0).mean() > 0.05
 
 
 def test_27_1_corrupt_binvox_is_refused_by_name(store, tmp_path):
