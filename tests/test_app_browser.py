@@ -126,6 +126,15 @@ def _sign_in_worker(page, worker: str) -> None:
     page.get_by_text(f"Signed in as {worker} (annotator).").wait_for()
 
 
+def _sign_in_curator(page) -> None:
+    """The curator tab of Home with the right password (the tab may already be open)."""
+    page.get_by_role("tab", name="Curator").click()
+    page.get_by_role("textbox", name="Curator name").fill(APP_CURATOR)
+    page.get_by_role("textbox", name="Password").fill(APP_PASSWORD)
+    page.locator("button:visible", has_text="Sign in").click()
+    page.get_by_text(f"Signed in as {APP_CURATOR} (curator).").wait_for()
+
+
 def _go(page, link: str, wait_text: str) -> None:
     page.get_by_role("link", name=link, exact=True).click()
     page.get_by_text(wait_text).first.wait_for()
@@ -188,9 +197,7 @@ def test_browser_curator_sees_the_curate_page(browser, server):
     page.get_by_role("textbox", name="Password").fill(APP_PASSWORD + "-wrong")
     page.locator("button:visible", has_text="Sign in").click()
     page.get_by_text("unknown curator name or wrong password").wait_for()
-    page.get_by_role("textbox", name="Password").fill(APP_PASSWORD)
-    page.locator("button:visible", has_text="Sign in").click()
-    page.get_by_text(f"Signed in as {APP_CURATOR} (curator).").wait_for()
+    _sign_in_curator(page)
     _go(page, "Curate", "objects match the filter")
     page.get_by_role("radiogroup", name="Flag").get_by_text("flagged", exact=True).click()
     page.get_by_text("1 objects match the filter").wait_for()

@@ -12,11 +12,12 @@ import time
 
 import pytest
 
-from conftest import APP_CURATOR, APP_PASSWORD
+from conftest import APP_CURATOR
 from dataset.core import accounts
 from dataset.core.accounts import Principal
 from dataset.core.schema import class_names, get_class
-from test_app_browser import CHROMIUM, DESCRIPTION, _go, _page, _sign_in_worker, _store_df
+from test_app_browser import (CHROMIUM, DESCRIPTION, _go, _page, _sign_in_curator, _sign_in_worker,
+                              _store_df)
 from test_app_browser import browser, server  # noqa: F401  (fixtures)
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
@@ -193,11 +194,7 @@ def test_skip_and_report_broken_flag_the_mesh_for_curators(browser, server):  # 
     page.context.close()
 
     cur = _page(browser, server)
-    cur.get_by_role("tab", name="Curator").click()
-    cur.get_by_role("textbox", name="Curator name").fill(APP_CURATOR)
-    cur.get_by_role("textbox", name="Password").fill(APP_PASSWORD)
-    cur.locator("button:visible", has_text="Sign in").click()
-    cur.get_by_text(f"Signed in as {APP_CURATOR} (curator).").wait_for()
+    _sign_in_curator(cur)
     _go(cur, "Curate", "objects match the filter")
     cur.get_by_role("radiogroup", name="Flag").get_by_text("flagged", exact=True).click()
     # the fixture's fragmented couch and the reported object; the grid draws on a canvas, its

@@ -58,16 +58,10 @@ def sentences(store: Store, principal: Principal | None, class_name: str | None 
     """
     from dataset.core.text import spreadsheet_safe
     check_curator(store, principal)
-    where, params = [], []
-    if class_name:
-        where.append("o.class = ?")
-        params.append(class_name)
-    if annotator:
-        where.append("s.annotator_id = ?")
-        params.append(annotator)
-    if contains.strip():
-        where.append("strpos(lower(s.text), lower(?)) > 0")
-        params.append(contains.strip()[:200])
+    given = [(cond, value) for cond, value in [
+        ("o.class = ?", class_name), ("s.annotator_id = ?", annotator),
+        ("strpos(lower(s.text), lower(?)) > 0", contains.strip()[:200])] if value]
+    where, params = [c for c, _ in given], [v for _, v in given]
     df = store.df("SELECT s.submitted_at, s.object_id, o.class, s.annotator_id, s.text, "
                   "s.annotator_id IN (SELECT annotator_id FROM bans) AS banned, s.batch "
                   "FROM sentences s JOIN objects o USING (object_id) "
