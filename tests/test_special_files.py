@@ -179,3 +179,14 @@ def test_26_3_import_amt_on_a_fifo_instead_of_a_folder_is_one_line(store, tmp_pa
     proc = _amt(store, tmp_path / "amt")
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert "amt: is a FIFO (named pipe), not a folder" in proc.stderr
+
+
+def test_26_3_fifo_as_shapenet_model_file_is_refused_by_name(store, tmp_path):
+    model = tmp_path / "ShapeNet" / "02958343" / "m1" / "models"
+    model.mkdir(parents=True)
+    os.mkfifo(model / "model_normalized.obj")
+    proc = run_cli("dataset", "import-meshes", str(tmp_path / "ShapeNet"), "--layout", "shapenet",
+                   "--workers", "1", store=store, timeout=HANG)
+    assert proc.returncode == 3, proc.stderr
+    assert "model_normalized.obj: is a FIFO (named pipe), not a regular file; not read" \
+        in proc.stdout

@@ -143,11 +143,12 @@ def _walk_synsets(synset_dirs: list[Path], want: str | None,
                              f"(classes: {class_names()})")
             continue
         for model_dir in sorted(p for p in synset_dir.iterdir() if p.is_dir()):
-            # A symlink counts as present even if broken: the loader then says what is wrong.
+            # Anything by that name counts as present (a broken link, a FIFO, a folder): the
+            # loader then refuses it by name and says what it is.
             # A mesh wins over voxels; voxels alone (ShapeNet's solid.binvox, ShapeNetVox32's
             # model.binvox) are imported as they are, with a surface made from them.
             for layout, path in _model_files(model_dir):
-                if path.is_file() or path.is_symlink():
+                if os.path.lexists(path):
                     yield MeshSource(model_dir.name, cls.name, path, layout)
                     break
             else:
