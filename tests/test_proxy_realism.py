@@ -185,3 +185,40 @@ def test_the_builder_hits_the_requested_proportions():
     assert (bias < 0.5).all(), dict(zip(proportions.CAR_FEATURES, bias.round(2)))
     for k in ("h", "roof_f", "roof_r", "tumble"):
         assert bias[proportions.CAR_FEATURES.index(k)] < 0.2, (k, bias.round(2))
+
+
+def _fake_shared(tmp_path: Path, binvox: bytes, csv_text: str) -> Path:
+    model = tmp_path / "real" / "shapenet" / "02958343" / "abc" / "models"
+    model.mkdir(parents=True)
+    (model / "model_normalized.solid.binvox").write_bytes(binvox)
+    (tmp_path / "amt").mkdir()
+    (tmp_path / "amt" / "car_train.csv").write_text(csv_text)
+    return tmp_path
+
+
+def test_study_inputs_fail_with_the_file_named(tmp_path):
+    from evaluation.studies.proxy_realism import mean_ratings, run
+    box = np.zeros((32, 32, 32), bool)
+    box[4:28, 10:22, 8:16] = True
+    flat = box.transpose(0, 2, 1).ravel()   # binvox order: x, z, y
+    runs = bytearray()
+    i = 0
+    while i < len(flat):
+        j = i
+        while j < len(flat) and flat[j] == flat[i] and j - i < 255:
+            j += 1
+        runs += bytes([int(flat[i]), j - i])
+        i = j
+    good = b"#binvox 1\ndim 32 32 32\ntranslate -0.5 -0.5 -0.5\nscale 1\ndata\n" + bytes(runs)
+    shared = _fake_shared(tmp_path / "a", good, "abc,3,3,3,5,3,3,a car\nabc,3,x,3,5,3,3,bad\n")
+    with pytest.raises(ValueError, match=r"car_train.csv:2: expected object_id, six ratings"):
+        mean_ratings(shared, "car")
+    shared = _fake_shared(tmp_path / "b", good[:-8], "abc,3,3,3,5,3,3,a car\n")
+    with pytest.raises(ValueError, match=r"model_normalized.solid.binvox: runs cover"):
+        run(shared, n_pool=0, log=lambda m: None)
+    shared = _fake_shared(tmp_path / "d", good, "abc,3,3,3,5,3,3,a car\n")
+    result = run(shared, n_pool=0, log=lambda m: None)   # one real car: no refit, before only
+    assert list(result["classes"]["car"]["rows"]) == ["before"]
+    shared = _fake_shared(tmp_path / "c", good, "xyz,3,3,3,5,3,3,another car\n")
+    with pytest.raises(ValueError, match=r"without AMT ratings: \['abc'\]"):
+        run(shared, n_pool=0, log=lambda m: None)

@@ -202,7 +202,10 @@ def run(shared: Path, n_pool: int = 100, log=print) -> dict:
         log(f"{cls}: before done")
         default = proportions.DEFAULT_TABLES.get(cls)
         entry = {"objects": objs, "real_real": rr, "rows": rows, "table": default, "refits": {}}
-        if default is not None:
+        if default is not None and len(objs) < 3:   # a leave-one-out fit needs two left
+            entry["table"] = None
+            log(f"{cls}: {len(objs)} real object(s), too few to refit {default}; before only")
+        elif default is not None:
             profiles = {r.object_id: proportions.car_profile(r.grid) for r in objs}
             leans = {r.object_id: proportions.lean_inputs(ratings[r.object_id]) for r in objs}
 
