@@ -385,7 +385,7 @@ def _check_ply_ascii_body(data: bytes) -> None:
                 re.findall(rb"(?m)^element[ \t]+(\S+)[ \t]+(\d+)", header)]
     declared = sum(n for _, n in elements)
     body = data[end.end():]
-    records = sum(1 for line in body.splitlines() if line.strip())
+    records = sum(1 for _ in re.finditer(rb"(?m)^[ \t]*\S", body))  # non-blank lines, no list
     if elements and records > declared:
         counts = ", ".join(f"{n} {name}" for name, n in elements)
         first_extra = header.count(b"\n") + 1 + declared + 1
