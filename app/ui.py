@@ -88,11 +88,10 @@ def _cookie_script(token: str | None) -> None:
     from the server, and the cookie is what lets a page opened by its bare address resume."""
     import json
 
-    import streamlit.components.v1 as components
     value = json.dumps(f"{sessions.COOKIE}={token}; path=/; SameSite=Strict; max-age="
                        f"{sessions.SESSION_HOURS * 3600}" if token else
                        f"{sessions.COOKIE}=; path=/; SameSite=Strict; max-age=0")
-    components.html(f"<script>window.parent.document.cookie = {value};</script>", height=0)
+    st.iframe(f"<script>window.parent.document.cookie = {value};</script>", height=1)
 
 
 def _nav(p: signin.Principal | None, s: sessions.Session | None) -> None:
@@ -272,10 +271,8 @@ def hotkeys(token: str) -> None:
     """The Annotate page's keys, and a scroll to the top with the first question focused for
     each new object (the component is keyed by the form's token, so it runs once per object)."""
     import json
-
-    import streamlit.components.v1 as components
-    components.html(
+    st.iframe(
         "<script>const d = window.parent.document;"
         "if (!window.parent.__gbeoHotkeys) { const s = d.createElement('script');"
         f"s.textContent = {json.dumps(_HOTKEYS_JS)}; d.head.appendChild(s); }}"
-        f"window.parent.__gbeoNewObject({json.dumps(token)});</script>", height=0)
+        f"window.parent.__gbeoNewObject({json.dumps(token)});</script>", height=1)

@@ -153,20 +153,21 @@ def test_median_time_per_submission_with_hotkeys(browser, server):  # noqa: F811
     page = _page(browser, server)
     _sign_in_worker(page, "keys-w2")
     _go(page, "Annotate", "Describe the object")
-    times = []
+    times, stored_after = [], []
     for n in range(10):
         cls = get_class(_shown_class(page))
         start = time.perf_counter()
         keys = "".join(str((n + i) % 5 + 1) for i in range(len(cls.attributes)))
         _rate_by_keys(page, cls, keys, DESCRIPTION.format(cls.name))
         page.get_by_text(f"{n + 1} of 20 this session").wait_for()
+        stored_after.append(time.perf_counter() - start)
         page.wait_for_function("() => document.activeElement && document.activeElement.type === 'radio'")
         times.append(time.perf_counter() - start)
     stored = _store_df(server, "SELECT count(*) AS n FROM sentences WHERE annotator_id = 'keys-w2'")
     assert stored["n"][0] == 10
     print(f"\nseconds per submission with hotkeys (form shown to next form ready, typing at "
           f"playwright speed): median {statistics.median(times):.2f}, all "
-          f"{[round(t, 2) for t in times]}")
+          f"{[round(t, 2) for t in times]}; stored after (median) {statistics.median(stored_after):.2f}")
     page.context.close()
 
 
