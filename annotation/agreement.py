@@ -33,6 +33,12 @@ def object_stats(ratings: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+# The agreement table's columns, also when there is nothing to agree on: an empty table must
+# still be a table (Parquet cannot store a frame without columns, and the SQL console reads it).
+AGREEMENT_COLUMNS = ("class", "attribute", "n_objects", "n_ratings", "alpha_ordinal",
+                     "alpha_interval", "mean", "std", "share_mean_3", "share_label_1")
+
+
 def agreement_table(ratings: pd.DataFrame,
                     attributes: Mapping[str, Sequence[str]] | None = None) -> pd.DataFrame:
     """Per class and attribute: alpha (ordinal, interval), mean, std, share of means == 3, balance.
@@ -60,7 +66,7 @@ def agreement_table(ratings: pd.DataFrame,
                 "share_mean_3": float((means == 3).mean()),
                 "share_label_1": float((decided > 3).mean()) if len(decided) else float("nan"),
             })
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=list(AGREEMENT_COLUMNS))
 
 
 def _alpha(m: np.ndarray, level: str) -> float:

@@ -87,3 +87,18 @@ def test_binarize_rules():
     assert len(seeds) > 1  # ties really depend on the seed
     with pytest.raises(ValueError, match="tie rule"):
         binarize(stats, "coin")
+
+
+def test_agreement_of_no_ratings_is_an_empty_table_with_its_columns(tmp_path):
+    """Regression: a snapshot without ratings wrote a Parquet file with no columns, and the SQL
+    console then failed for the whole store ("Need at least one non-root column")."""
+    import duckdb
+    import pandas as pd
+
+    from annotation.agreement import AGREEMENT_COLUMNS, agreement_table
+    empty = pd.DataFrame({"object_id": [], "class": [], "attribute": [], "value": []})
+    table = agreement_table(empty)
+    assert table.empty and tuple(table.columns) == AGREEMENT_COLUMNS
+    path = tmp_path / "agreement.parquet"
+    table.to_parquet(path)
+    assert duckdb.sql(f"SELECT count(*) FROM '{path}'").fetchall() == [(0,)]
