@@ -175,6 +175,22 @@ def turntable(images, caption: str | None = None, width: int = 260) -> None:
     st.image(media.gif_bytes(images, width=width), caption=caption)
 
 
+def pole_examples(store_, cls) -> None:
+    """For each question, the object annotators rated lowest and highest on it (one view each),
+    captioned with the scale's two end labels."""
+    from app.services import annotation
+    ends = annotation.pole_examples(store_, cls.name)
+    for attr in cls.attributes:
+        low, high = ends[attr.name]
+        if low is None:
+            continue
+        st.caption(f"**{attr.question}**")
+        for col, oid, label in zip(st.columns(2), (low, high), (attr.labels[0], attr.labels[-1])):
+            images = media.turntable(store_, oid)
+            if images is not None:
+                col.image(images[0], caption=f"{label} ({oid})", width=150)
+
+
 def mesh(store_, object_id: str, key: str, height: int = 360) -> None:
     got = media.view_mesh(store_, object_id)
     if got is None:

@@ -252,3 +252,24 @@ def test_audit_shows_the_sentences(app_store):
     assert set(at.dataframe[-1].value["annotator_id"]) == {who}
     with pytest.raises(PermissionError):
         auditing.sentences(app_store, Principal("W1", "annotator"))
+
+
+def test_annotate_shows_real_examples_of_each_scales_ends(app_store):
+    w = signin.sign_in_annotator(app_store, "X1")
+    at = page("1_Annotate", w)
+    assert len(at.image) == 1  # examples only on request
+    at.toggle(key="annotate_examples").set_value(True)
+    at.run()
+    cls = get_class(at.session_state["assignment"].class_name)
+    assert len(at.image) == 1 + 2 * len(cls.attributes)
+    ends = annotation.pole_examples(app_store, cls.name)
+    means = app_store.df("SELECT attribute, object_id, avg(value) AS v FROM ratings GROUP BY ALL")
+    mean = {(r.attribute, r.object_id): r.v for r in means.itertuples()}
+    for attr in cls.attributes:
+        low, high = ends[attr.name]
+        assert mean[(attr.name, low)] < mean[(attr.name, high)]
+    shown = [str(c) for im in at.image for c in (im.captions or [])]
+    first = cls.attributes[0]
+    low, high = ends[first.name]
+    assert any(f"{first.labels[0]} ({low})" in s for s in shown)
+    assert any(f"{first.labels[-1]} ({high})" in s for s in shown)

@@ -58,6 +58,8 @@ with views:
              f"questions about it.")
     with st.expander(f"How to answer for a {a.class_name}", expanded=done == 0):
         st.markdown(guide)
+        if st.toggle("Show examples of each scale's two ends", key="annotate_examples"):
+            ui.pole_examples(store, cls)
     st.markdown("**360° view**")
     ui.turntable(media.turntable(store, a.object_id), width=420)
     st.markdown("**3D view**")

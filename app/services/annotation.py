@@ -347,3 +347,18 @@ def class_guide(class_name: str) -> tuple[str, str]:
     """(instructions, description placeholder) for the class's form; the generic text else."""
     get_class(class_name)
     return CLASS_GUIDES.get(class_name, (DESCRIPTION_GUIDE, f"e.g. a {class_name} with ..."))
+
+
+def pole_examples(store: Store, class_name: str) -> dict[str, tuple[str | None, str | None]]:
+    """Per attribute, the accepted object rated lowest and the one rated highest on average
+    (at least 3 ratings, banned workers left out): real examples of each scale's two ends."""
+    get_class(class_name)
+    rows = store.df(
+        "WITH m AS (SELECT r.attribute, r.object_id, avg(r.value) AS v FROM ratings r JOIN objects "
+        "o USING (object_id) JOIN renders x ON x.object_id = o.object_id AND x.kind = 'shaded' "
+        "AND x.mesh_checksum = o.mesh_checksum WHERE o.class = ? AND o.status = 'accepted' AND "
+        "r.annotator_id NOT IN (SELECT annotator_id FROM bans) GROUP BY ALL HAVING count(*) >= 3) "
+        "SELECT attribute, arg_min(object_id, v) AS low, arg_max(object_id, v) AS high FROM m "
+        "GROUP BY attribute", [class_name])
+    got = {r.attribute: (r.low, r.high) for r in rows.itertuples()}
+    return {a.name: got.get(a.name, (None, None)) for a in get_class(class_name).attributes}
