@@ -150,3 +150,23 @@ def test_watchdog_alone_ends_a_worker_whose_parent_died():
     parent.kill()
     parent.wait()
     assert _gone_within({child}, 3) == set()
+
+
+def test_ctrl_c_while_results_are_published_waits_for_the_last_rename():
+    """The evaluation publishes its three result tables together: Ctrl-C in the middle is held
+    until the block ends, then raised (nothing half-published), and the handler is restored."""
+    from dataset.core.progress import deferred_interrupt
+    written = []
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupt():
+            for name in ("metrics", "trials", "runs"):
+                if name == "trials":
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.05)
+                written.append(name)
+    assert written == ["metrics", "trials", "runs"]
+    assert signal.getsignal(signal.SIGINT) is before
+    with deferred_interrupt():          # no signal: nothing raised
+        written.append("again")
+    assert written[-1] == "again"

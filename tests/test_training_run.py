@@ -504,3 +504,28 @@ def test_rating_inputs_fill_an_unknown_rating_with_its_attribute_mean(tiny_demo)
     assert np.isclose(got[2, 0], (5.0 + (n - 2) * 1.0) / (n - 1))
     assert np.isclose(got[1, 5], 2.0) and np.array_equal(got[1, :5], ratings[1, :5])
     assert np.array_equal(got[3], ratings[3])
+
+
+def test_a_full_view_only_run_loads_for_scoring_and_querying(trained, tmp_path):
+    """Regression (issue 27.2): load_beo and Grounder.load raised KeyError: no stage 'hbeonet'
+    for a run trained full-view only. It loads now; a query says plainly why it cannot rank
+    depth images. Also `--no-eval`: the command trains and publishes nothing."""
+    from evaluation import results
+    from evaluation.ground import Grounder, QueryError
+    store = Store(tmp_path / "store")
+    shutil.copytree(trained[0].root, store.root)
+    proc = run_cli("training.run", "--snapshot", "demo-v1", "--class", "couch", "--conditions",
+                   "full", "--monolithic.enabled", "false", "--no-eval", "--beo.n-components", "6",
+                   "--hbeonet.max-epochs", "2", "--joint.max-epochs", "6", "--joint.patience", "3",
+                   "--joint.variants", "wordmean:cosine", store=store)
+    assert proc.returncode == 0, proc.stderr
+    manifest = run_manifest(store)
+    assert set(manifest["classes"]["couch"]) == {"beo", "joint-full-wordmean-cosine"}
+    assert all(s["reused"] for s in manifest["classes"]["couch"].values())
+    assert manifest["run_id"] not in set(results.read(store, "runs").get("run_id", []))
+    beo, net, m = load_beo(store, "couch", manifest["run_id"])
+    assert net is None and m["run_id"] == manifest["run_id"] and beo.components_.shape[0] > 0
+    g = Grounder.load(store, manifest["run_id"], "couch")
+    assert g.hbeonet is None and g.model.encoder == "wordmean"
+    with pytest.raises(QueryError, match="full-view only"):
+        g.rank("a long couch", [np.ones((32, 32), np.float32)])

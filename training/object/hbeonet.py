@@ -172,17 +172,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
     has_dev = dev_images is not None and dev_targets is not None
 
     with _reproducible(c):
-        # The preprocessed set is 32 KiB per 64x64 image, so it lives on the device whole.
-        x_tr = _as_input(train_images, c).to(device)
-        if len(x_tr) != len(y_tr):
-            raise ValueError(f"{len(x_tr)} train images but {len(y_tr)} targets")
-        # One scale for every coefficient, not one each: W' is orthonormal, so the squared error
-        # in coefficient units *is* the squared voxel reconstruction error, and per-coefficient
-        # scaling would make the network spend itself on the near-noise trailing components.
-        mean = y_tr.mean(axis=0)
-        scale = float(np.sqrt(y_tr.var(axis=0).mean()))
-        std = np.full(y_tr.shape[1], scale if scale > 1e-8 else 1.0, dtype=np.float32)
-        z_tr = torch.from_numpy((y_tr - mean) / std).to(device)
+        x_tr, z_tr, mean, std = _training_set(c, device, train_images, y_tr)
         v_tr = torch.from_numpy(encode_views(train_views)).to(device) if use_views else None
         if has_dev:
             x_dev = _as_input(dev_images, c).to(device)
@@ -210,19 +200,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
         bar = Progress(c.max_epochs, desc, "epoch", enabled=c.progress)
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
-            model.train()
-            perm = torch.randperm(n, generator=gen).to(device)
-            total = 0.0
-            for i in range(0, n, c.batch_size):
-                idx = perm[i:i + c.batch_size]
-                pred, view = model.forward_standardized(x_tr[idx])
-                loss = F.mse_loss(pred, z_tr[idx])
-                if use_views:
-                    loss = loss + c.view_loss_weight * F.mse_loss(view, v_tr[idx])
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += loss.item() * len(idx)
+            total = _train_epoch(model, opt, x_tr, z_tr, v_tr,
+                                 torch.randperm(n, generator=gen).to(device), c)
             history["train_loss"].append(total / n)
             dev = _dev_loss(model, x_dev, z_dev, 4 * c.batch_size) if has_dev else math.nan
             history["dev_loss"].append(dev)
@@ -256,6 +235,40 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
             save_model(c.checkpoint_path, model, {**(meta or {}), "epoch": epoch})
     model.eval()
     return model, history
+
+
+def _training_set(c: HBEONetConfig, device, images: np.ndarray, y: np.ndarray):
+    """(inputs, standardised targets, mean, std) of the training set, on the device.
+
+    The preprocessed set is 32 KiB per 64x64 image, so it lives on the device whole. One scale
+    for every coefficient, not one each: W' is orthonormal, so the squared error in coefficient
+    units *is* the squared voxel reconstruction error, and per-coefficient scaling would make
+    the network spend itself on the near-noise trailing components."""
+    x = _as_input(images, c).to(device)
+    if len(x) != len(y):
+        raise ValueError(f"{len(x)} train images but {len(y)} targets")
+    mean = y.mean(axis=0)
+    scale = float(np.sqrt(y.var(axis=0).mean()))
+    std = np.full(y.shape[1], scale if scale > 1e-8 else 1.0, dtype=np.float32)
+    return x, torch.from_numpy((y - mean) / std).to(device), mean, std
+
+
+def _train_epoch(model: HBEONet, opt, x: torch.Tensor, z: torch.Tensor, views, perm: torch.Tensor,
+                 c: HBEONetConfig) -> float:
+    """One pass over the training set in ``perm``'s order; the summed loss."""
+    model.train()
+    total = 0.0
+    for i in range(0, len(x), c.batch_size):
+        idx = perm[i:i + c.batch_size]
+        pred, view = model.forward_standardized(x[idx])
+        loss = F.mse_loss(pred, z[idx])
+        if views is not None:
+            loss = loss + c.view_loss_weight * F.mse_loss(view, views[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += loss.item() * len(idx)
+    return total
 
 
 def metric_basis(metric: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
