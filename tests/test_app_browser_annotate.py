@@ -106,13 +106,24 @@ def test_reload_keeps_the_session_and_the_form(browser, server):  # noqa: F811
     page.context.close()
 
 
-def _rate_by_keys(page, cls, keys: str, text: str) -> None:
+# how far the page is scrolled down: the largest offset of the elements that may scroll it
+SCROLLED = """() => Math.max(...[document.scrollingElement,
+    ...document.querySelectorAll('[data-testid="stMain"], [data-testid="stAppViewContainer"]')]
+    .filter(Boolean).map((e) => e.scrollTop))"""
+
+
+def _rate_by_keys(page, cls, keys: str, text: str, scroll_down: bool = False) -> None:
     """Answer every question and submit with the keyboard only (the page focuses question 1)."""
     page.wait_for_function("() => document.activeElement && document.activeElement.type === 'radio'")
     for k in keys:
         page.keyboard.press(k)
     page.wait_for_function("() => document.activeElement && document.activeElement.tagName === 'TEXTAREA'")
     page.keyboard.type(text)
+    if scroll_down:  # as after a long form: the next object must not start down there
+        page.evaluate("""() => [document.scrollingElement, ...document.querySelectorAll(
+            '[data-testid="stMain"], [data-testid="stAppViewContainer"]')].filter(Boolean)
+            .forEach((e) => { e.scrollTop = 100000; })""")
+        assert page.evaluate(SCROLLED) > 0
     page.keyboard.press("Enter")
 
 
@@ -122,7 +133,8 @@ def test_hotkeys_rate_and_submit_an_object_without_the_mouse(browser, server):  
     _go(page, "Annotate", "Describe the object")
     cls = get_class(_shown_class(page))
     token = _draft(server, "keys-w1")["token"]
-    _rate_by_keys(page, cls, "152341", DESCRIPTION.format(cls.name))
+    page.set_viewport_size({"width": 1280, "height": 500})  # short enough to scroll
+    _rate_by_keys(page, cls, "152341", DESCRIPTION.format(cls.name), scroll_down=True)
     page.get_by_text("Stored — thank you.").wait_for()
     rat = _store_df(server, "SELECT attribute, value FROM ratings WHERE response_id = ?", [token])
     assert dict(zip(rat["attribute"], rat["value"])) == dict(zip(cls.attribute_names,
@@ -131,7 +143,8 @@ def test_hotkeys_rate_and_submit_an_object_without_the_mouse(browser, server):  
                      [token])["text"].tolist() == [DESCRIPTION.format(cls.name)]
     page.get_by_text("1 of 20 this session").wait_for()
     # the next object: scrolled to the top, nothing answered, question 1 focused again
-    assert page.evaluate("() => document.querySelector('[data-testid=\"stMain\"]').scrollTop") == 0
+    page.wait_for_function("() => document.activeElement && document.activeElement.type === 'radio'")
+    assert page.evaluate(SCROLLED) == 0
     nxt = get_class(_shown_class(page))
     for attr in nxt.attributes:
         assert page.get_by_role("radiogroup", name=attr.question).get_by_role(
