@@ -529,3 +529,42 @@ def test_a_full_view_only_run_loads_for_scoring_and_querying(trained, tmp_path):
     assert g.hbeonet is None and g.model.encoder == "wordmean"
     with pytest.raises(QueryError, match="full-view only"):
         g.rank("a long couch", [np.ones((32, 32), np.float32)])
+
+
+def test_ctrl_c_during_the_evaluation_exits_130_and_publishes_nothing(trained, tmp_path):
+    """`python -m training.run` evaluates in a child process; Ctrl-C there (a terminal sends it
+    to the whole group) stops both with exit 130, keeps the trained run, publishes no table."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import REPO
+    from test_interrupts import _children
+    store = Store(tmp_path / "store")
+    shutil.copytree(trained[0].root, store.root, ignore=shutil.ignore_patterns("results"))
+    toml = tmp_path / "run.toml"
+    toml.write_text('[beo]\nn_components = 6\n[hbeonet]\nmax_epochs = 2\n[joint]\nmax_epochs = 6\n'
+                    'patience = 3\nvariants = ["wordmean:cosine", "minilm:infonce"]\n'
+                    'transfer_hbeonet = ["all", "frontal"]\n[monolithic]\nmax_epochs = 1\n')
+    proc = subprocess.Popen([sys.executable, "-m", "training.run", "--store", str(store.root),
+                             "--snapshot", "demo-v1", "--config", str(toml)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:   # the evaluation has started
+        if _children(proc.pid):
+            break
+        time.sleep(0.1)
+    time.sleep(3)
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("Ctrl-C did not stop the evaluation")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "is kept" in err and "python -m evaluation" in err, err
+    assert not (Path(store.root) / "tables" / "results").exists()
+    assert run_manifest(store)["run_id"] == trained[3]["run_id"]     # the run itself is kept
