@@ -231,3 +231,17 @@ def test_dev_sweep_and_hbeonet_attributes_run_on_the_dev_split(ci_run):
                   "car", store=store, check=True).stdout
     for name in ("true coefficients", "HBEONet, one view", "HBEONet, all views"):
         assert len(_cells(out, name)) == 7, out   # six attributes and their mean
+
+
+def test_checked_in_results_pages_are_the_generators():
+    """docs/results/ holds generated pages only (and the labelled hand-written history): each
+    starts with the generator's header, and there is one page per experiment file, so a new
+    experiment without its page, or a hand-edited page, shows here."""
+    folder = REPO / "docs" / "results"
+    pages = {p.stem for p in folder.glob("*.md")} - {"history"}
+    assert {"index"} | {p.stem for p in EXPERIMENTS.glob("*.toml")} <= pages
+    for name in pages:
+        assert (folder / f"{name}.md").read_text().startswith(docs.HEADER), name
+        assert name in {"index"} | {p.stem for p in EXPERIMENTS.glob("*.toml")} \
+            or name.startswith("other-"), name
+    assert "hand-written" in (folder / "history.md").read_text().split("\n")[0]
