@@ -233,14 +233,38 @@ _HOTKEYS_JS = r"""
     const inp = g.querySelector('input[type="radio"]:checked') || g.querySelector('input[type="radio"]');
     if (inp) { inp.focus({preventScroll: true}); g.scrollIntoView({block: 'nearest'}); }
   }
+  // The description as typed, kept in this tab until the server has it: Streamlit sends a text
+  // area's value only when it loses focus, so F5 in mid-sentence would otherwise lose it.
+  const KEPT = 'gbeo-description-';
+  function restore(f, token) {
+    const t = f.querySelector('textarea');
+    const kept = sessionStorage.getItem(KEPT + token);
+    if (!t || kept === null || kept === t.value) return;  // this tab typed after the last save
+    const set = Object.getOwnPropertyDescriptor(HTMLTextAreaElement.prototype, 'value').set;
+    t.focus();
+    set.call(t, kept);
+    t.dispatchEvent(new Event('input', {bubbles: true}));
+    t.blur();  // Streamlit takes the value now, and saves the draft
+  }
+  document.addEventListener('input', (e) => {
+    const f = form(window.__gbeoToken);
+    if (f && e.target.tagName === 'TEXTAREA' && f.contains(e.target)) {
+      try { sessionStorage.setItem(KEPT + window.__gbeoToken, e.target.value); } catch (err) { }
+    }
+  }, true);
   window.__gbeoNewObject = function (token) {
+    if (window.__gbeoToken && window.__gbeoToken !== token) sessionStorage.removeItem(KEPT + window.__gbeoToken);
+    window.__gbeoToken = token;
     document.querySelectorAll('[data-testid="stMain"], [data-testid="stAppViewContainer"], section.main')
       .forEach((el) => { el.scrollTop = 0; });
     window.scrollTo(0, 0);
     let tries = 0;
     const wait = setInterval(() => {
       const f = form(token);
-      if ((f && groups(f).length) || ++tries > 50) { clearInterval(wait); if (f) focusAt(f, 0); }
+      if ((f && groups(f).length) || ++tries > 50) {
+        clearInterval(wait);
+        if (f) { restore(f, token); focusAt(f, 0); }
+      }
     }, 100);
   };
   document.addEventListener('keydown', (e) => {

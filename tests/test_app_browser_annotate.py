@@ -79,6 +79,18 @@ def test_reload_keeps_the_session_and_the_form(browser, server):  # noqa: F811
         DESCRIPTION.format(cls.name)
     assert before.count("This object is a") == 1
 
+    # F5 in mid-sentence (the text area never lost focus, so the server never had the words)
+    longer = DESCRIPTION.format(cls.name) + " and short legs"
+    box = page.get_by_role("textbox", name="Describe the object")
+    box.click()
+    page.keyboard.press("End")
+    page.keyboard.type(" and short legs")
+    page.reload()
+    page.get_by_text("Signed in as reload-w1 (annotator)").wait_for()
+    _wait_for(lambda: page.get_by_role("textbox", name="Describe the object").input_value() == longer,
+              "the typed words back in the box")
+    _wait_for(lambda: _draft(server, "reload-w1")["text"] == longer, "the words in the draft")
+
     # the page opened by its bare address in a new tab of the same browser: the cookie resumes
     other = page.context.new_page()
     other.goto(server["url"] + "/Annotate")
