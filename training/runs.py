@@ -50,6 +50,7 @@ _HBEONET = "hbeonet.pt"
 _PREDICTIONS = "predictions.npy"
 _MODEL = "model.pt"
 _SENTENCE_VECTORS = "sentence-vectors"
+_MODELS = "models"
 
 
 class StageError(GroundingError, ValueError):
@@ -94,7 +95,7 @@ def legacy_stage_alias(name: str) -> str | None:
 
 def models_dir(store: Store, snapshot: str | None = None) -> Path:
     """``STORE/models`` (or one snapshot's folder in it): every trained stage and manifest."""
-    root = Path(store.root) / "models"
+    root = Path(store.root) / _MODELS
     return root / snapshot if snapshot else root
 
 
@@ -116,6 +117,11 @@ def reports_dir(store: Store, run_id: str | None = None) -> Path:
     """``STORE/reports/runs`` (or one run's report folder in it)."""
     root = Path(store.root) / "reports" / "runs"
     return root / run_id if run_id else root
+
+
+def stage_dir(snapshot_models: Path, class_name: str, stage: str, fingerprint: str) -> Path:
+    """A finished stage's folder under a snapshot's ``models_dir``."""
+    return Path(snapshot_models) / class_name / f"{stage}-{fingerprint}"
 
 
 def manifest_path(store: Store, snapshot: str, run_id: str) -> Path:
@@ -227,8 +233,8 @@ def _located(manifest: dict, root: Path) -> dict:
             given = Path(s.get("path", ""))
             places = []
             if "fingerprint" in s:
-                places.append(root / "models" / manifest.get("snapshot", "") / cls /
-                              f"{name}-{s['fingerprint']}")
+                places.append(stage_dir(root / _MODELS / manifest.get("snapshot", ""), cls, name,
+                                        s["fingerprint"]))
             if not given.is_absolute():
                 places.append(root / given)
             places.append(given)

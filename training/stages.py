@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 from dataset.core.fingerprint import fingerprint
 from dataset.core.store import pid_alive
-from training.runs import STAGE_META
+from training.runs import STAGE_META, stage_dir
 
 
 @dataclass
@@ -49,8 +49,8 @@ class StageStore:
         summary (epochs, losses) that is stored in the stage's metadata.
         """
         fp = fingerprint(inputs)
-        parent = self.root / class_name
-        final = parent / f"{name}-{fp}"
+        final = stage_dir(self.root, class_name, name, fp)
+        parent = final.parent
         done = final / STAGE_META
         if done.exists():
             meta = json.loads(done.read_text())
