@@ -290,12 +290,12 @@ _HOTKEYS_JS = r"""
       const g = gs[i < 0 ? 0 : i];
       const inp = g && g.querySelectorAll('input[type="radio"]')[Number(e.key) - 1];
       if (!inp) return;
-      e.preventDefault();
+      e.preventDefault(); e.stopPropagation();  // not the radio group's own key handling
       inp.click();
       focusAt(f, (i < 0 ? 0 : i) + 1);
     } else if (e.key === 'ArrowDown' || e.key === 'ArrowUp') {
       if (i < 0 && t !== document.body) return;
-      e.preventDefault();
+      e.preventDefault(); e.stopPropagation();
       focusAt(f, i + (e.key === 'ArrowDown' ? 1 : -1));
     }
   }, true);

@@ -161,6 +161,16 @@ def test_hotkeys_rate_and_submit_an_object_without_the_mouse(browser, server):  
     for attr in nxt.attributes:
         assert page.get_by_role("radiogroup", name=attr.question).get_by_role(
             "radio", checked=True).count() == 0
+    # arrows move between questions: ↓ ↓ ↑ ↓ then 4 answers the third question only
+    for key in ("ArrowDown", "ArrowDown", "ArrowUp", "ArrowDown", "4"):
+        page.keyboard.press(key)
+    third = nxt.attributes[2]
+    page.get_by_role("radiogroup", name=third.question).get_by_role(
+        "radio", name=third.labels[3], exact=True).wait_for(state="attached")
+    _wait_for(lambda: page.get_by_role("radiogroup", name=third.question).get_by_role(
+        "radio", name=third.labels[3], exact=True).is_checked(), "the third question answered")
+    assert sum(page.get_by_role("radiogroup", name=x.question).get_by_role("radio", checked=True)
+               .count() for x in nxt.attributes) == 1
     # Enter with questions unanswered: the errors appear at the fields, nothing is stored
     page.keyboard.press("Enter")
     page.get_by_text(f"{nxt.attributes[0].question}: choose one of the five answers").wait_for()
