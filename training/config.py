@@ -185,8 +185,10 @@ class ObjectNetConfig(Checked):
     lr: float = _same_as(HBEONetConfig, "lr")
     # > 0: the loss also weighs the error in the six attributes a ridge regression reads from
     # the coefficients (training objects' mean ratings), this many times the coefficients' own
-    # variance (``training.object.hbeonet.attribute_metric``); 0 is the paper's plain MSE.
-    attribute_weight: float = setting(0.0, 0.0)
+    # variance (``training.object.hbeonet.attribute_metric``); 0 is the paper's plain MSE. 1 by
+    # default: the best measured (AMT-proxy, seeds 0-2: view transfer +3.1 couch, +2.6 car, +0.7
+    # airplane over the plain loss; docs/results/); `--preset paper` sets 0.
+    attribute_weight: float = setting(1.0, 0.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -199,6 +201,10 @@ class ObjectNetConfig(Checked):
         shared = {f.name for f in fields(HBEONetConfig)} & {f.name for f in fields(self)}
         return HBEONetConfig(**{n: getattr(self, n) for n in sorted(shared)}, seed=seed,
                              **ARCHS[self.arch])
+
+
+# The paper's grounding recipe (section IV-C): mean of word embeddings, cosine embedding loss.
+PAPER_VARIANT = "wordmean:cosine"
 
 
 @dataclass
@@ -227,14 +233,16 @@ class GroundingConfig(Checked):
 class JointConfig(GroundingConfig):
     """The run's grounding section: the model's settings and the switches compared in one run."""
     views_per_object: int = setting(5, 1)  # partial-view / transfer: HBEONet vectors per object
-    # Each variant is "<encoder>:<loss>[:noise][:soft]"; the first is the paper's recipe.
+    # Each variant is "<encoder>:<loss>[:noise][:soft]". The first is the run's own model (the
+    # one `evaluation query`, the Ground page and the report's figures use unless told); by
+    # default the best measured, with the paper's recipe ('wordmean:cosine') beside it as the
+    # baseline row of every run.
     # ":noise" adds Gaussian noise to HBEONet inputs while training, as large per coefficient as
     # HBEONet's extra error on dev views over training views (partial-view and view-transfer
     # only). ":soft" trains the attribute heads on each object's mean human rating rescaled to
     # [0, 1] instead of its binarized label: 3.4 and 5.0 are both "1" once binarized, but a
     # description tells them apart, and so can the shape.
-    variants: tuple[str, ...] = ("wordmean:cosine", "wordmean:infonce", "minilm:cosine",
-                                 "minilm:infonce", "wordmean:cosine:noise", "minilm:cosine:noise")
+    variants: tuple[str, ...] = ("wordmean:infonce:soft", PAPER_VARIANT)
     transfer_hbeonet: tuple[str, ...] = TRANSFER_NETS  # view-transfer: see TRANSFER_NETS
 
     def model(self, **changes: Any) -> GroundingConfig:
@@ -356,14 +364,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The README's main job on 2 CPU cores, within 10 minutes: the embedded default (160 objects
     # per class). HBEONet sees all 16 views of each training object for 20 epochs (on 8 views,
     # airplane view-transfer top-1 was 38.8 at seed 0; on 16, 44.2); the monolithic CNN sees 8.
-    # The grounding model takes bigger batches at a proportionally larger step, and compares the
-    # paper's recipe with the MiniLM encoder trained with calibrated noise (the AMT-proxy
-    # benchmark compares them all). View transfer reads the all-view HBEONet, as the
+    # The grounding model takes bigger batches at a proportionally larger step; the variants are
+    # the defaults (the best measured on the AMT-proxy benchmark, and the paper's recipe beside
+    # it). View transfer reads the all-view HBEONet, as the
     # paper does; the stricter frontal-HBEONet comparison (`--joint.transfer-hbeonet
     # all,frontal`) would take the job past 10 minutes.
     "demo": {"hbeonet": {"max_epochs": 20},
              "joint": {"batch_size": 128, "lr": 3e-4, "max_epochs": 200, "patience": 20,
-                       "variants": ["wordmean:cosine", "minilm:cosine:noise"],
                        "transfer_hbeonet": ["all"]},
              "monolithic": {"max_views": 8, "max_epochs": 10, "patience": 3}},
     # The AMT-proxy benchmark (8,699 objects, 87k sentences) on 2 CPU cores in a few hours:
@@ -371,14 +378,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     # (the paper's learning rate), the paper's recipe against each switch, a short monolithic fit.
     "benchmark": {"hbeonet": {"max_views": 10, "max_epochs": 20, "patience": 4},
                   "joint": {"batch_size": 128, "max_epochs": 60, "patience": 6,
-                            "variants": ["wordmean:cosine", "wordmean:infonce", "minilm:cosine",
-                                         "minilm:cosine:noise", "wordmean:cosine:soft",
-                                         "wordmean:infonce:soft"]},
+                            "variants": ["wordmean:infonce:soft", "wordmean:cosine",
+                                         "wordmean:infonce", "minilm:cosine",
+                                         "minilm:cosine:noise", "wordmean:cosine:soft"]},
                   "monolithic": {"max_views": 10, "max_epochs": 4, "patience": 2,
                                  "batch_size": 128}},
     # The paper's scale: bigger HBEONet, longer training.
-    "paper": {"hbeonet": {"arch": "paper", "max_epochs": 60, "patience": 10},
-              "joint": {"max_epochs": 500, "patience": 40, "batch_size": 64},
+    # The paper's recipe alone: plain-MSE HBEONet, the paper's grounding model, no +mirror rows.
+    "paper": {"hbeonet": {"arch": "paper", "max_epochs": 60, "patience": 10,
+                          "attribute_weight": 0.0},
+              "joint": {"max_epochs": 500, "patience": 40, "batch_size": 64,
+                        "variants": [PAPER_VARIANT]},
+              "eval": {"mirror": False},
               "monolithic": {"max_epochs": 40, "patience": 8}},
 }
 

@@ -47,8 +47,14 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
     metric = None
     if cfg.hbeonet.attribute_weight > 0:
         train = data.objects_in("train")
-        metric = attribute_metric(coeffs[train], data.soft_labels()[train],
-                                  cfg.hbeonet.attribute_weight)
+        try:
+            metric = attribute_metric(coeffs[train], data.soft_labels()[train],
+                                      cfg.hbeonet.attribute_weight)
+        except ValueError as exc:
+            raise ValueError(f"{data.class_name}: hbeonet.attribute_weight "
+                             f"{cfg.hbeonet.attribute_weight} trains HBEONet on the training "
+                             f"objects' ratings: {exc}; `--hbeonet.attribute-weight 0` (or "
+                             f"`--preset paper`) trains the paper's plain loss") from exc
     net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
                                coeffs[data.view_object[tr]], data.depth[dv],
                                coeffs[data.view_object[dv]], log=None, desc=desc,
