@@ -141,6 +141,11 @@ def require_signed_in() -> signin.Principal:
         st.warning("Sign in on the Home page first (annotators with a worker id, curators with "
                    "their password).")
         st.stop()
+    try:
+        signin.check_not_banned(store(), p)
+    except PermissionError as exc:
+        st.error(f"Refused: {exc}.")
+        st.stop()
     return p
 
 

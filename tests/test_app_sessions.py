@@ -84,6 +84,16 @@ def test_a_banned_worker_is_refused_at_sign_in(app_store):
     assert "principal" not in at.session_state and "banned" in at.error[0].value
 
 
+def test_a_worker_banned_while_signed_in_is_refused_on_the_next_page(app_store):
+    w = signin.sign_in_annotator(app_store, "B2")
+    at = page("1_Annotate", w)
+    assert at.radio
+    accounts.ban(app_store, CURATOR, "B2", "straight-lining")
+    for name in ("1_Annotate", "4_Human_baseline", "6_Ground"):
+        at = page(name, w)
+        assert any("has been banned" in e.value for e in at.error) and not at.radio, name
+
+
 def test_fifteen_wrong_passwords_in_twelve_seconds_meet_a_lockout(app_store):
     t0 = 2_000_000.0
     messages = []

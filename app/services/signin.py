@@ -81,6 +81,16 @@ def sign_in_curator(store: Store, name: str, password: str, client: str | None =
     return principal
 
 
+def check_not_banned(store: Store, principal: Principal) -> None:
+    """PermissionError if an annotator was banned after signing in (every page checks)."""
+    if principal.is_curator:
+        return
+    with store.read() as con:
+        if accounts.is_banned(con, principal.annotator_id):
+            raise PermissionError(f"worker {principal.annotator_id!r} has been banned from this "
+                                  f"project and can no longer annotate")
+
+
 def check_curator(store: Store, principal: Principal | None) -> None:
     """PermissionError unless `principal` is a curator now (pages call it before anything)."""
     with store.read() as con:
