@@ -283,3 +283,18 @@ def test_annotate_shows_real_examples_of_each_scales_ends(app_store):
     low, high = ends[first.name]
     assert any(f"{first.labels[0]} ({low})" in s for s in shown)
     assert any(f"{first.labels[-1]} ({high})" in s for s in shown)
+
+
+def test_the_session_target_comes_from_the_address(app_store):
+    from streamlit.testing.v1 import AppTest
+
+    from conftest import REPO
+    w = signin.sign_in_annotator(app_store, "T1")
+    shown = []
+    for target in ("3", "0", "abc", "5000"):
+        at = AppTest.from_file(str(REPO / "app" / "pages" / "1_Annotate.py"), default_timeout=60)
+        at.session_state["principal"] = w
+        at.query_params["target"] = target
+        at.run()
+        shown.append(at.get("progress")[0].proto.text)
+    assert shown == ["0 of 3 this session"] + ["0 of 20 this session"] * 3  # bad values: 20
