@@ -56,14 +56,14 @@ views, questions = st.columns([5, 6], gap="large")
 with views:
     st.write(f"This object is a **{a.class_name}**. Look at it from all sides, then answer the "
              f"questions about it.")
-    with st.expander(f"How to answer for a {a.class_name}", expanded=done == 0):
-        st.markdown(guide)
-        if st.toggle("Show examples of each scale's two ends", key="annotate_examples"):
-            ui.pole_examples(store, cls)
     st.markdown("**360° view**")
     ui.turntable(media.turntable(store, a.object_id), width=420)
     st.markdown("**3D view**")
     ui.mesh(store, a.object_id, key=f"mesh-{a.token}", height=380)
+    with st.expander(f"How to answer for a {a.class_name}", expanded=done == 0):
+        st.markdown(guide)
+        if st.toggle("Show examples of each scale's two ends", key="annotate_examples"):
+            ui.pole_examples(store, cls)
 
 
 def _answers() -> dict:
