@@ -29,6 +29,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+from dataset.core.cli import command_parser
+
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # `python bench/x.py` from a checkout that is not installed
     sys.path.insert(0, str(REPO))
@@ -68,16 +70,14 @@ class Bench:
 
     def __init__(self, name: str, doc: str, store: bool = False):
         self.name = name
-        self.parser = argparse.ArgumentParser(prog=f"python bench/{name}.py",
-                                              description=doc.strip().split("\n")[0])
+        self.parser = command_parser(f"python bench/{name}.py", doc.strip().split("\n")[0],
+                                     store=store)
         self.parser.add_argument("--quick", action="store_true",
                                  help="small inputs, few repeats: checks the benchmark runs "
                                       "(CI), its figures are not the benchmark's")
         self.parser.add_argument("--out", default=None, metavar="FILE",
                                  help=f"results file (default bench/out/{name}.json)")
         if store:
-            self.parser.add_argument("--store", default=None, metavar="DIR",
-                                     help="store folder (default ./store or $GBEO_STORE)")
             self.parser.add_argument("--run", default="latest", help="a trained run of the store")
         self.args: argparse.Namespace | None = None
         self.comparisons: list[Comparison] = []

@@ -13,7 +13,7 @@ import argparse
 import json
 import sys
 
-from dataset.core.cli import add_store_argument, open_store, print_rows
+from dataset.core.cli import command_parser, open_store, print_rows, run_command
 
 
 def _run(args) -> int:
@@ -122,8 +122,7 @@ def human_baseline(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m evaluation", description=__doc__.split("\n")[0])
-    add_store_argument(p)
+    p = command_parser("python -m evaluation", __doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("run", help="evaluate a trained run and publish its result tables")
     s.add_argument("--run", required=True, help="run id (from training.run)")
@@ -197,14 +196,13 @@ def _study(args) -> int:
     return module.main(args.options)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    from evaluation.ground import QueryError
-    try:
-        return args.func(args)
-    except (QueryError, ValueError, FileNotFoundError, KeyError, PermissionError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    return args.func(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(_main, argv, "evaluation")
 
 
 if __name__ == "__main__":

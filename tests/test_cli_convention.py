@@ -17,6 +17,10 @@ from dataset.core.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REFUSED, Grou
     ("dataset", ["no-such-command"]),
     ("dataset", ["render", "--views", "many"]),
     ("annotation", ["agreement", "--bogus"]),
+    ("evaluation", ["query"]),
+    ("evaluation", ["study"]),
+    ("training.run", ["--joint.max-epochs", "many"]),
+    ("training.run", []),                      # --snapshot is required
 ])
 def test_26_9_argparse_errors_exit_1_not_the_refused_code(module, args, store):
     proc = run_cli(module, *args, store=store)

@@ -26,7 +26,7 @@ API (``training.runs``), as it does for any run evaluated later.
 """
 from __future__ import annotations
 
-import argparse
+import signal
 import subprocess
 import sys
 import time
@@ -37,9 +37,10 @@ from pathlib import Path
 import numpy as np
 
 from dataset import snapshot as snapshots
-from dataset.core.errors import EXIT_INTERRUPTED, GroundingError
+from dataset.core.cli import add_store_argument, command_parser, run_command
+from dataset.core.errors import EXIT_INTERRUPTED
 from dataset.core.fingerprint import code_fingerprint, fingerprint, snapshot_identity, source_digest
-from dataset.core.store import ChecksumError, Store
+from dataset.core.store import Store
 from training import config as C
 from training import runs
 from training.data import ClassData, load_class
@@ -209,6 +210,7 @@ def evaluate(store: Store, run_id: str) -> int:
     try:
         return child.wait()
     except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # one Ctrl-C is enough: let the child finish
         try:
             child.wait(timeout=60)
         except subprocess.TimeoutExpired:
@@ -221,9 +223,12 @@ def evaluate(store: Store, run_id: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m training.run", description=__doc__.split("\n")[0])
-    p.add_argument("--store", dest="_store", default=None, metavar="DIR",
-                   help="store folder (default ./store)")
+    return run_command(_main, argv, "training.run")
+
+
+def _main(argv: list[str]) -> int:
+    p = command_parser("python -m training.run", __doc__.split("\n")[0], store=False)
+    add_store_argument(p, dest="_store")  # flags named after config fields share the namespace
     p.add_argument("--preset", dest="_preset", default="demo", choices=sorted(C.PRESETS),
                    help="named settings applied before --config and the flags (default demo)")
     p.add_argument("--config", dest="_config", default=None, metavar="FILE",
@@ -232,21 +237,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="train only; evaluate later with `python -m evaluation run`")
     C.add_flags(p)
     args = p.parse_args(argv)
-    try:
-        cfg = C.resolve(args._preset, C.load_toml(args._config) if args._config else None,
-                        C.flag_values(args))
-        if not cfg.snapshot:
-            p.error("--snapshot is required")
-        store = Store(args._store) if args._store else Store()
-        manifest = train(cfg, snapshots.load(cfg.snapshot, store))
-    except (ValueError, GroundingError, snapshots.SnapshotError, ChecksumError,
-            FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("\ninterrupted: finished stages are kept; rerun the same command to resume",
-              file=sys.stderr)
-        return EXIT_INTERRUPTED
+    cfg = C.resolve(args._preset, C.load_toml(args._config) if args._config else None,
+                    C.flag_values(args))
+    if not cfg.snapshot:
+        p.error("--snapshot is required")
+    store = Store(args._store) if args._store else Store()
+    manifest = train(cfg, snapshots.load(cfg.snapshot, store))
     return 0 if args._no_eval else evaluate(store, manifest["run_id"])
 
 

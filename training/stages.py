@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from dataset.core import progress
 from dataset.core.fingerprint import fingerprint
 from dataset.core.store import pid_alive
 from training.runs import STAGE_META, stage_dir
@@ -79,4 +80,5 @@ class StageStore:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         self.log(f"[{class_name}] {name}: trained in {seconds:.1f}s")
+        progress.record(f"{class_name} {name}", f"trained in {seconds:.1f}s, kept for the rerun")
         return Stage(class_name, name, fp, final, False, seconds, info)

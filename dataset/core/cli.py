@@ -31,8 +31,9 @@ if TYPE_CHECKING:
 FORMATS = ("table", "csv", "json")
 
 
-def add_store_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--store", default=None,
+def add_store_argument(parser: argparse.ArgumentParser, dest: str = "store") -> None:
+    """The one `--store` option (every command's; `dest` where a namespace needs another name)."""
+    parser.add_argument("--store", dest=dest, default=None, metavar="DIR",
                         help=f"store folder (default: ${STORE_ENV} or ./store; now "
                              f"{default_store_path()})")
 

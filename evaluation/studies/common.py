@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dataset.core.cli import command_parser
+
 
 def parser(name: str, doc: str, variant: str | None = "wordmean:cosine") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"python -m evaluation study {name}",
-                                description=doc.strip().split("\n")[0])
-    p.add_argument("--store", default=None, help="store folder (default: $GBEO_STORE or ./store)")
+    p = command_parser(f"python -m evaluation study {name}", doc.strip().split("\n")[0])
     p.add_argument("--run", default="latest", help="a trained run of the store")
     p.add_argument("--class", dest="cls", required=True)
     if variant is not None:

@@ -23,7 +23,6 @@ Run: ``python -m evaluation study worker-model [--seeds 0 1 2 3 4] [--out runs/s
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
@@ -32,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from dataset.core.cli import command_parser
 
 KINDS = ("spammer", "biased", "mixed", "biased-up")
 SHARES = (0.0, 0.1, 0.2, 0.3)
@@ -161,7 +162,7 @@ def run_study(seeds: Sequence[int], shares: Sequence[float] = SHARES, kinds: Seq
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m evaluation study worker-model", description=__doc__.split("\n")[0])
+    p = command_parser("python -m evaluation study worker-model", __doc__.split("\n")[0], store=False)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--shares", type=float, nargs="+", default=list(SHARES))
     p.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
