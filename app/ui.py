@@ -165,6 +165,18 @@ def require_curator() -> signin.Principal:
 _MARKDOWN_SPECIAL = re.compile(r"([\\`*_{}\[\]()#+\-.!|<>~$:@&])")
 
 
+def page(title: str, heading: str | None = None, curator: bool = False
+         ) -> tuple[signin.Principal, AppStore]:
+    """A page's first lines, the same on every page: its config, the sidebar, the role check (on
+    the server, every run) and the store."""
+    st.set_page_config(page_title=title, layout="wide")
+    sidebar()
+    principal_ = require_curator() if curator else require_signed_in()
+    store_ = store()
+    st.title(heading or title)
+    return principal_, store_
+
+
 def plain(text: str) -> str:
     """Stored text shown as Markdown, every Markdown character escaped: a description is
     someone's input and must not become a link, an image fetched from elsewhere, a heading or

@@ -16,11 +16,7 @@ from app import ui  # noqa: E402
 from app.services import annotation, media  # noqa: E402
 from dataset.core.schema import get_class  # noqa: E402
 
-st.set_page_config(page_title="Annotate", layout="wide")
-ui.sidebar()
-p = ui.require_signed_in()
-store = ui.store()
-st.title("Annotate")
+p, store = ui.page("Annotate")
 
 target = ui.session_target()
 s = ui.session()

@@ -10,11 +10,7 @@ from app import ui  # noqa: E402
 from app.services import curation, media  # noqa: E402
 from dataset.core.schema import class_names  # noqa: E402
 
-st.set_page_config(page_title="Curate", layout="wide")
-ui.sidebar()
-p = ui.require_curator()
-store = ui.store()
-st.title("Curate")
+p, store = ui.page("Curate", curator=True)
 
 flash = st.session_state.pop("curate_flash", None)
 if flash:

@@ -11,11 +11,7 @@ from app import ui  # noqa: E402
 from app.services import auditing  # noqa: E402
 from dataset.core.schema import class_names  # noqa: E402
 
-st.set_page_config(page_title="Audit", layout="wide")
-ui.sidebar()
-p = ui.require_curator()
-store = ui.store()
-st.title("Audit")
+p, store = ui.page("Audit", curator=True)
 
 flash = st.session_state.pop("audit_flash", None)
 if flash:

@@ -10,11 +10,7 @@ from app import ui  # noqa: E402
 from app.services import baseline, curation  # noqa: E402
 from dataset.core.schema import class_names  # noqa: E402
 
-st.set_page_config(page_title="Human baseline", layout="wide")
-ui.sidebar()
-p = ui.require_signed_in()
-store = ui.store()
-st.title("Human retrieval baseline")
+p, store = ui.page("Human baseline", "Human retrieval baseline")
 
 versions = curation.snapshot_versions(store)
 if not versions:

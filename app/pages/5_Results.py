@@ -10,11 +10,7 @@ import streamlit as st  # noqa: E402
 from app import ui  # noqa: E402
 from app.services import console, results  # noqa: E402
 
-st.set_page_config(page_title="Results", layout="wide")
-ui.sidebar()
-p = ui.require_signed_in()
-store = ui.store()
-st.title("Results")
+p, store = ui.page("Results")
 
 runs = results.results_table(store, "runs")
 metrics = results.results_table(store, "metrics")

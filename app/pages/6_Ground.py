@@ -9,11 +9,7 @@ import streamlit as st  # noqa: E402
 from app import ui  # noqa: E402
 from app.services import grounding, media  # noqa: E402
 
-st.set_page_config(page_title="Ground", layout="wide")
-ui.sidebar()
-p = ui.require_signed_in()
-store = ui.store()
-st.title("Ground a phrase")
+p, store = ui.page("Ground", "Ground a phrase")
 
 runs = grounding.grounding_runs(store)
 if runs is None:

@@ -20,7 +20,8 @@ def results_table(store: Store, name: str) -> pd.DataFrame | None:
 
 def run_reports(store: Store) -> dict[str, Path]:
     """run_id → report.md for every run that published a report."""
-    root = store.root / "reports" / "runs"
+    from training.runs import reports_dir
+    root = reports_dir(store)
     if not root.is_dir():
         return {}
     return {p.parent.name: p for p in sorted(root.glob("*/report.md"))}
