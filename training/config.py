@@ -41,6 +41,9 @@ TRANSFER_TEST = ("side-rear",)         # ... and is tested on these (the paper's
 # only the language-annotated depth images are frontal. "frontal": the object network too saw
 # frontal views only, so neither half has seen a side-rear view (stricter than the paper).
 TRANSFER_NETS = ("all", "frontal")
+# Depth-sensor models HBEONet can train on (``hbeonet.sensor_noise``, presets of
+# ``dataset.geometry.sensor.SensorNoise``); "none" trains on the clean renders, as the paper.
+SENSOR_NOISE = ("none", "kinect_v1", "kinect_v2", "realsense_d435")
 ARCHS = {
     "small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(256,)),  # demo scale on a laptop
     "paper": dict(conv_widths=(32, 64, 128, 256), fc_sizes=(512, 256)),
@@ -121,6 +124,12 @@ def check_settings(cfg, where: str) -> None:
                 raise ValueError(f"{name} must be {kind} {_describe(*bounds)}, got {v!r}")
 
 
+def check_sensor_noise(value: str) -> None:
+    if value not in SENSOR_NOISE:
+        raise ValueError(f"hbeonet.sensor_noise must be one of {', '.join(SENSOR_NOISE)}, "
+                         f"got {value!r}")
+
+
 class Checked:
     """Sections check their own fields when built (also by ``dataclasses.replace``)."""
 
@@ -164,12 +173,19 @@ class HBEONetConfig(Checked):
     max_epochs: int = setting(25, 1)
     patience: int = setting(5, 1)          # epochs without a dev improvement before stopping
     view_loss_weight: float = setting(0.0, 0.0)  # > 0 adds the viewpoint head and its loss
+    # Train on depth corrupted like this sensor's (SENSOR_NOISE), fresh noise per epoch and batch
+    # (``training.object.sensor``); "none": the clean renders.
+    sensor_noise: str = "none"
     # system
     seed: int = setting(0, 0)
     device: str = "auto"  # "auto" -> cuda when available, else cpu
     num_threads: int = setting(0, 0)  # torch CPU threads during fit; 0 leaves torch's setting alone
     checkpoint_path: str | None = None
     progress: bool = True  # progress of the fit: a bar on a terminal, plain lines otherwise
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_sensor_noise(self.sensor_noise)
 
 
 @dataclass
@@ -189,11 +205,13 @@ class ObjectNetConfig(Checked):
     # default: the best measured (AMT-proxy, seeds 0-2: view transfer +3.1 couch, +2.6 car, +0.7
     # airplane over the plain loss; docs/results/); `--preset paper` sets 0.
     attribute_weight: float = setting(1.0, 0.0)
+    sensor_noise: str = _same_as(HBEONetConfig, "sensor_noise")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.arch not in ARCHS:
             raise ValueError(f"hbeonet.arch must be one of {sorted(ARCHS)}, got {self.arch!r}")
+        check_sensor_noise(self.sensor_noise)
 
     def hbeonet(self, seed: int) -> HBEONetConfig:
         """The network this section trains: every field both classes have, by name (none is

@@ -30,6 +30,9 @@ class ClassData:
     labels: np.ndarray         # (N, 6) float32 binarized labels, NaN where a tie was dropped
     sentences: pd.DataFrame    # response_id, object (row in object_ids), text
     ratings: np.ndarray        # (N, 6) float32 mean human rating, 1..5, NaN where none
+    # (M, 3, 3) float32 camera intrinsics of each view, as rendered (what ``hbeonet.sensor_noise``
+    # corrupts the depth with); None where a blob holds none
+    intrinsics: np.ndarray | None = None
 
     def soft_labels(self) -> np.ndarray:
         """Mean ratings rescaled to [0, 1] (1 -> 0, 3 -> 0.5, 5 -> 1): the targets of a
@@ -106,12 +109,16 @@ def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> Class
     splits = snap.table("splits").set_index("object_id")["split"]
     _, voxels = snap.voxels(ids)
     views = snap.table("views").set_index(["object_id", "view_index"]).sort_index()
-    depth, vobj, vlab, vang = [], [], [], []
+    depth, vobj, vlab, vang, intr = [], [], [], [], []
     for i, oid in enumerate(ids):
-        d = snap.depth_views(oid, dtype=np.float16)["depth"]
+        blob = snap.depth_views(oid, dtype=np.float16)
+        d = blob["depth"]
         v = views.loc[oid]
         n = len(d) if max_views is None else min(max_views, len(d))
         depth.append(d[:n])
+        k = blob.get("intrinsics")
+        intr.append(np.asarray(k, dtype=np.float32)[:n] if k is not None and np.shape(k) == (len(d), 3, 3)
+                    else None)
         vobj += [i] * n
         vlab += list(v["view_label"].to_numpy()[:n])
         vang.append(v[["azimuth", "elevation"]].to_numpy()[:n])
@@ -131,7 +138,7 @@ def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> Class
     return ClassData(class_name, ids, splits.loc[ids].to_numpy(), voxels, np.array(vobj),
                      np.array(vlab), np.concatenate(vang).astype(np.float32),
                      np.concatenate(depth), attributes, labels, sentences.reset_index(drop=True),
-                     ratings)
+                     ratings, None if any(k is None for k in intr) else np.concatenate(intr))
 
 
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:

@@ -55,12 +55,21 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
                              f"{cfg.hbeonet.attribute_weight} trains HBEONet on the training "
                              f"objects' ratings: {exc}; `--hbeonet.attribute-weight 0` (or "
                              f"`--preset paper`) trains the paper's plain loss") from exc
+    noisy = cfg.hbeonet.sensor_noise != "none"
+    if noisy and data.intrinsics is None:
+        raise ValueError(f"{data.class_name}: hbeonet.sensor_noise {cfg.hbeonet.sensor_noise!r} "
+                         f"needs each depth view's intrinsics, and this snapshot's depth-view "
+                         f"blobs lack them; re-render (`python -m dataset render`) and snapshot "
+                         f"again, or train with `--hbeonet.sensor-noise none`")
+    k = {"train_intrinsics": data.intrinsics[tr], "dev_intrinsics": data.intrinsics[dv]} if noisy else {}
     net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
                                coeffs[data.view_object[tr]], data.depth[dv],
                                coeffs[data.view_object[dv]], log=None, desc=desc,
-                               target_metric=metric)
+                               target_metric=metric, **k)
     runs.save_hbeonet(out, net, {"class": data.class_name, "views": list(labels or [])},
                       predict(net, data.depth).astype(np.float32))
     return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
             "best_epoch": int(history["best_epoch"]),
-            "best_dev_loss": float(history["best_dev_loss"])}
+            "best_dev_loss": float(history["best_dev_loss"]),
+            **({"sensor_noise": cfg.hbeonet.sensor_noise,
+                "sensor_fallbacks": int(history["sensor_fallbacks"])} if noisy else {})}

@@ -143,6 +143,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
                 train_views: np.ndarray | None = None, dev_views: np.ndarray | None = None,
                 log: Callable[[str], None] | None = print, meta: dict | None = None,
                 desc: str = "HBEONet", target_metric: np.ndarray | None = None,
+                train_intrinsics: np.ndarray | None = None, dev_intrinsics: np.ndarray | None = None,
                 ) -> tuple[HBEONet, dict]:
     """Train HBEONet; returns the model with the best dev weights restored, and the history.
 
@@ -156,6 +157,10 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
     that metric, (y_hat - y)^T G (y_hat - y), instead of the plain one (G = I): the network is
     trained on targets in the basis L = G^(1/2) and the model maps its output back with L^-1,
     so ``model(x)`` still answers in BEO coefficients. (:func:`attribute_metric` builds one.)
+
+    ``config.sensor_noise`` other than "none" trains on raw depth corrupted per batch like that
+    sensor's (``training.object.sensor``: fresh noise per epoch and batch, seeded; dev views
+    corrupted once); it needs raw (N, H, W) images and their (N, 3, 3) ``*_intrinsics``.
     """
     c, log = config, (log or (lambda _: None))
     device = resolve_device(c.device)
@@ -171,11 +176,13 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
         raise ValueError("view_loss_weight > 0 needs train_views (N, 2)")
     has_dev = dev_images is not None and dev_targets is not None
 
+    sensor = _sensor_inputs(c, device, train_images, train_intrinsics)
     with _reproducible(c):
         x_tr, z_tr, mean, std = _training_set(c, device, train_images, y_tr)
         v_tr = torch.from_numpy(encode_views(train_views)).to(device) if use_views else None
         if has_dev:
-            x_dev = _as_input(dev_images, c).to(device)
+            x_dev = _as_input(dev_images, c).to(device) if sensor is None else \
+                sensor.dev(dev_images, dev_intrinsics)
             y_dev = np.asarray(dev_targets, dtype=np.float32)
             if y_dev.shape != (len(x_dev), y_tr.shape[1]):
                 raise ValueError(f"dev_targets must be ({len(x_dev)}, {y_tr.shape[1]}), "
@@ -201,7 +208,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
             total = _train_epoch(model, opt, x_tr, z_tr, v_tr,
-                                 torch.randperm(n, generator=gen).to(device), c)
+                                 torch.randperm(n, generator=gen).to(device), c,
+                                 None if sensor is None else sensor.epoch(epoch))
             history["train_loss"].append(total / n)
             dev = _dev_loss(model, x_dev, z_dev, 4 * c.batch_size) if has_dev else math.nan
             history["dev_loss"].append(dev)
@@ -229,6 +237,8 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
 
         bar.close(f"early stop, best epoch {history['best_epoch']}" if history["stopped_early"]
                   else "")
+        if sensor is not None:
+            history["sensor_fallbacks"] = sensor.fallbacks
         if best_state is not None:
             model.load_state_dict(best_state)
         elif c.checkpoint_path:
@@ -253,14 +263,64 @@ def _training_set(c: HBEONetConfig, device, images: np.ndarray, y: np.ndarray):
     return x, torch.from_numpy((y - mean) / std).to(device), mean, std
 
 
+class _SensorInputs:
+    """Sensor-like inputs of one fit (``config.sensor_noise``): per batch for training, once for
+    dev; counts the images that fell back to their clean view."""
+
+    def __init__(self, c: HBEONetConfig, device, images: np.ndarray, intrinsics):
+        from training.object.sensor import check_intrinsics, sensor_params
+        self.c, self.device, self.params, self.fallbacks = c, device, sensor_params(c.sensor_noise), 0
+        self.images = np.asarray(images)
+        if self.images.ndim != 3:
+            raise ValueError(f"hbeonet.sensor_noise {c.sensor_noise!r} corrupts raw depth: train "
+                             f"images must be (N, H, W), got {self.images.shape}")
+        self.intrinsics = check_intrinsics(intrinsics, len(self.images), "training")
+
+    def _make(self, images, intrinsics, rng) -> torch.Tensor:
+        from training.object.sensor import noisy_inputs
+        c = self.c
+        x, fell = noisy_inputs(images, intrinsics, self.params, rng, c.image_size, c.margin,
+                               c.depth_scale)
+        self.fallbacks += fell
+        return torch.from_numpy(x).to(self.device)
+
+    def epoch(self, epoch: int) -> Callable[[int, torch.Tensor], torch.Tensor]:
+        from training.object.sensor import batch_rng
+
+        def inputs(batch: int, idx: torch.Tensor) -> torch.Tensor:
+            rows = idx.cpu().numpy()
+            return self._make(self.images[rows], self.intrinsics[rows],
+                              batch_rng(self.c.seed, epoch, batch))
+        return inputs
+
+    def dev(self, images: np.ndarray, intrinsics) -> torch.Tensor:
+        """The dev views corrupted once (the same every epoch, so dev losses compare)."""
+        from training.object.sensor import DEV_EPOCH, batch_rng, check_intrinsics
+        d = np.asarray(images)
+        if d.ndim != 3:
+            raise ValueError(f"hbeonet.sensor_noise: dev images must be raw (N, H, W) depth, "
+                             f"got {d.shape}")
+        k = check_intrinsics(intrinsics, len(d), "dev")
+        step = 4 * self.c.batch_size
+        return torch.cat([self._make(d[i:i + step], k[i:i + step],
+                                     batch_rng(self.c.seed, DEV_EPOCH, i // step))
+                          for i in range(0, len(d), step)])
+
+
+def _sensor_inputs(c: HBEONetConfig, device, images, intrinsics) -> _SensorInputs | None:
+    return None if c.sensor_noise == "none" else _SensorInputs(c, device, images, intrinsics)
+
+
 def _train_epoch(model: HBEONet, opt, x: torch.Tensor, z: torch.Tensor, views, perm: torch.Tensor,
-                 c: HBEONetConfig) -> float:
-    """One pass over the training set in ``perm``'s order; the summed loss."""
+                 c: HBEONetConfig, inputs: Callable[[int, torch.Tensor], torch.Tensor] | None = None
+                 ) -> float:
+    """One pass over the training set in ``perm``'s order; the summed loss. ``inputs(batch,
+    idx)``, when given, makes each batch's inputs (sensor noise) instead of ``x[idx]``."""
     model.train()
     total = 0.0
-    for i in range(0, len(x), c.batch_size):
+    for b, i in enumerate(range(0, len(x), c.batch_size)):
         idx = perm[i:i + c.batch_size]
-        pred, view = model.forward_standardized(x[idx])
+        pred, view = model.forward_standardized(x[idx] if inputs is None else inputs(b, idx))
         loss = F.mse_loss(pred, z[idx])
         if views is not None:
             loss = loss + c.view_loss_weight * F.mse_loss(view, views[idx])
