@@ -64,6 +64,7 @@ def _report(args) -> int:
 
 def _query(args) -> int:
     from evaluation.ground import MAX_IMAGES, Grounder, QueryError, check_options, load_depth
+    from evaluation.familiarity import warning as familiarity_warning
     store = open_store(args)
     if args.masks and len(args.masks) != len(args.images):
         raise ValueError(f"{len(args.masks)} masks for {len(args.images)} images")
@@ -82,14 +83,25 @@ def _query(args) -> int:
     if args.json:
         print(json.dumps({"best": r.best, "best_image": args.images[r.best],
                           "scores": [float(s) for s in r.scores], "attributes": r.attributes,
-                          "text_attributes": r.text_attributes, "question": r.question}, indent=2))
+                          "text_attributes": r.text_attributes, "question": r.question,
+                          "familiarity": r.familiarity, "unfamiliar": r.unfamiliar,
+                          "familiarity_threshold": r.familiarity_threshold, "warning": r.warning},
+                         indent=2))
         return 0
     for rank, i in enumerate(r.order, 1):
         attrs = ", ".join(f"{k} {v:.2f}" for k, v in r.attributes[i].items())
-        print(f"{rank}. {args.images[i]}  score {r.scores[i]:+.3f}  ({attrs})")
+        fam = "" if r.familiarity is None else \
+            f"  familiarity {r.familiarity[i]:.1f}{' UNFAMILIAR' if r.unfamiliar[i] else ''}"
+        print(f"{rank}. {args.images[i]}  score {r.scores[i]:+.3f}{fam}  ({attrs})")
     print(f"best: {args.images[r.best]}")
     if r.question:
         print(f"not sure — ask: {r.question}")
+    if r.familiarity is None:
+        print(g.familiarity_note)
+    for i in (i for i in r.order if r.unfamiliar and r.unfamiliar[i]):
+        print(f"warning: {args.images[i]}: {familiarity_warning(args.class_name)} (familiarity "
+              f"{r.familiarity[i]:.1f} > {r.familiarity_threshold:.1f}, the threshold chosen on the "
+              f"run's dev renders)")
     return 0
 
 

@@ -53,6 +53,13 @@ class RankResult:
     text_attributes: dict[str, float]     # the same, predicted from the phrase
     question: str | None = None           # asked when the top two are within the margin
     order: list[int] = field(default_factory=list)
+    # familiarity per image (``evaluation.familiarity``; higher = less like the training
+    # objects), and whether it is above the run's dev threshold; None when the run has no
+    # reference (``Grounder.familiarity_note`` says why)
+    familiarity: list[float] | None = None
+    unfamiliar: list[bool] | None = None
+    familiarity_threshold: float | None = None
+    warning: str | None = None            # "this does not look like a couch I know" (image i: ...)
 
 
 class Grounder:
@@ -67,6 +74,8 @@ class Grounder:
         self.schema_attributes = schema_attributes
         self.margin = margin
         self.mirror = mirror   # average HBEONet over each image and its mirror image (+mirror)
+        self.familiarity = None        # evaluation.familiarity.Reference, set by load
+        self.familiarity_note = "no familiarity reference"
 
     @classmethod
     def load(cls, store, run: str = "latest", class_name: str = "couch",
@@ -90,6 +99,8 @@ class Grounder:
         grounder = cls(class_name, net, model, schema.attribute_names, schema.attributes,
                        r.config.eval.question_margin, mirror)
         grounder.run_id = r.run_id
+        if net is not None:
+            grounder.familiarity, grounder.familiarity_note = _familiarity_reference(r, class_name, net)
         return grounder
 
     def rank(self, text: str, depth_images: list[np.ndarray],
@@ -135,7 +146,36 @@ class Grounder:
         return RankResult(scores=scores, best=order[0],
                           attributes=[dict(zip(self.attributes, map(float, p))) for p in obj_attr],
                           text_attributes=dict(zip(self.attributes, map(float, text_attr[0]))),
-                          question=question, order=order)
+                          question=question, order=order, **self._familiarity(images))
+
+    def _familiarity(self, images: list[np.ndarray]) -> dict:
+        """RankResult's familiarity fields for the segmented images: HBEONet's features of each
+        and of its mirror image scored against the run's dev threshold (``evaluation.familiarity``)."""
+        from evaluation import familiarity
+        ref = self.familiarity
+        if ref is None:
+            return {}
+        s = familiarity.score(ref, *familiarity.feature_pair(self.hbeonet, images))
+        flags = [bool(v > ref.threshold) for v in s]
+        which = [i for i, f in enumerate(flags) if f]
+        warn = None
+        if which:
+            warn = (f"{familiarity.warning(self.class_name)} (image{'s' if len(which) > 1 else ''} "
+                    f"{', '.join(map(str, which))}: familiarity {', '.join(f'{s[i]:.1f}' for i in which)}"
+                    f" > threshold {ref.threshold:.1f})")
+        return {"familiarity": [float(v) for v in s], "unfamiliar": flags,
+                "familiarity_threshold": float(ref.threshold), "warning": warn}
+
+
+def _familiarity_reference(run, class_name: str, net):
+    """(reference, note): the run's familiarity reference for the class, or None and why not
+    (a run without a BEO stage or a snapshot with dev renders still answers, without the
+    check, and says so)."""
+    from evaluation import familiarity
+    try:
+        return familiarity.reference(run, class_name, net), "dev-calibrated"
+    except (GroundingError, KeyError, FileNotFoundError, ValueError) as exc:  # FamiliarityError too
+        return None, "familiarity not available: " + str(exc).strip("'\"")
 
 
 def check_options(size: float | None = None, fx: float | None = None, fy: float | None = None,

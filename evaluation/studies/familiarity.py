@@ -1,0 +1,164 @@
+"""Study `familiarity`: how well the familiarity score (``evaluation.familiarity``) tells the
+class's test renders from inputs it should not answer, and what setting flagged inputs aside
+does to top-1 (issue 27.5).
+
+    python -m evaluation --store STORE study familiarity --run RUN --class couch \
+        [--variant wordmean:cosine] [--real ../shared/real]
+
+Each row is a set of inputs scored against the class's *test* renders (in distribution):
+AUROC (``sklearn.metrics.roc_auc_score``; 1 = every input scores above every test render) and
+the share flagged by the threshold chosen on the dev renders. Sets: every other class's test
+renders; whole-room-like inputs built here (each test render composited onto a background
+plane three times its size, and depth images of an empty box room seen from inside); and,
+when ``--real`` holds ``../shared/real``, the Kinect v2 frame unmasked (the whole room) and
+masked (the sofa), and KITTI's masked cars (those dense enough to fill). Then partial-view
+top-1 on the test trials (the grounding model on HBEONet's predictions, as the evaluation
+scores it): all trials, and the trials whose candidates' images are all familiar.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evaluation.studies.common import open_context, parser, print_table, top1
+
+MAX_SET = 64                 # images per built set (bounds the time)
+KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/real/README.md
+
+
+def on_plane(renders: np.ndarray, factor: int = 3) -> list[np.ndarray]:
+    """Each render placed in the middle of a background plane ``factor`` times its size, just
+    behind the object: the object is there, but so is a wall (an unmasked frame)."""
+    out = []
+    for d in renders[:MAX_SET]:
+        d = np.asarray(d, np.float32)
+        h, w = d.shape
+        plane = np.full((h * factor, w * factor), float(d[d > 0].max()) + 0.5, np.float32)
+        inner = plane[h:2 * h, w:2 * w]
+        plane[h:2 * h, w:2 * w] = np.where(d > 0, d, inner)
+        out.append(plane)
+    return out
+
+
+def box_room(width: float, depth: float, eye: float, size: int = 128, fx: float = 100.0
+             ) -> np.ndarray:
+    """Z-depth of an empty box room (walls ``width`` apart, back wall ``depth`` away, floor
+    ``eye`` below the camera, ceiling 2.5 - eye above), in units of the room's width (as the
+    query would scale a frame by its estimated size)."""
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+    x, y = (u - (size - 1) / 2) / fx, (v - (size - 1) / 2) / fx
+    with np.errstate(divide="ignore"):
+        side = np.where(np.abs(x) > 0, width / 2 / np.abs(x), np.inf)
+        floor = np.where(y > 0, eye / np.maximum(y, 1e-12), np.inf)
+        ceiling = np.where(y < 0, (2.5 - eye) / np.maximum(-y, 1e-12), np.inf)
+    return (np.minimum.reduce([np.full_like(x, depth), side, floor, ceiling]) / width).astype(np.float32)
+
+
+def real_frames(real: Path, class_name: str) -> tuple[dict[str, list[np.ndarray]], list[str]]:
+    """The shared real frames as the query reads them (``load_depth``): {set name: images}, and
+    notes on frames the query refuses (too sparse)."""
+    from evaluation.ground import QueryError, load_depth
+    sets, notes = {}, []
+    sofa = real / "depth" / "kinect2_sofa"
+    if (sofa / "depth.png").is_file():
+        sets["real: Kinect frame, unmasked (whole room)"] = [load_depth(sofa / "depth.png")[0]]
+        sets["real: Kinect sofa, masked"] = [load_depth(sofa / "depth.png", sofa / "mask.png")[0]]
+    kitti = real / "depth" / "kitti_000008"
+    cars = []
+    for mask in sorted(kitti.glob("mask_car*.png")):
+        try:
+            cars.append(load_depth(kitti / "depth_lidar_mm.png", mask, **KITTI)[0])
+        except QueryError as exc:
+            notes.append(f"{mask.name}: {exc}")
+    if cars:
+        sets[f"real: KITTI cars, masked ({len(cars)})"] = cars
+    return sets, notes
+
+
+def auroc_table(ref, net, familiar: np.ndarray, sets: dict[str, object]) -> pd.DataFrame:
+    """One row per set: its size, AUROC against the familiar scores, the share flagged."""
+    from sklearn.metrics import roc_auc_score
+
+    from evaluation import familiarity as F
+    rows = [{"inputs": "test renders (in distribution)", "n": len(familiar), "AUROC": "",
+             "median score": f"{np.median(familiar):.2f}",
+             "flagged %": f"{100 * np.mean(familiar > ref.threshold):.1f}"}]
+    for name, images in sets.items():
+        s = F.score(ref, *F.feature_pair(net, images))
+        y = np.r_[np.zeros(len(familiar)), np.ones(len(s))]
+        rows.append({"inputs": name, "n": len(s),
+                     "AUROC": f"{roc_auc_score(y, np.r_[familiar, s]):.3f}",
+                     "median score": f"{np.median(s):.2f}",
+                     "flagged %": f"{100 * np.mean(s > ref.threshold):.1f}"})
+    return pd.DataFrame(rows)
+
+
+def accuracy_table(ctx, variant: str, ref, net) -> pd.DataFrame:
+    """Partial-view top-1 on the test trials: all, and with trials that show an unfamiliar
+    candidate image set aside."""
+    from evaluation import familiarity as F
+    from evaluation import metrics
+    from evaluation.evaluate import build_condition, descriptions_of
+    from evaluation.retrieval import model_scores
+    from training import config as C
+    data, cls = ctx.data, ctx.data.class_name
+    cond = build_condition("partial", data, ctx.cfg, descriptions_of(data, "test"), split="test")
+    if cond is None:
+        return pd.DataFrame()
+    views = cond.drawn[:, :, 0]
+    used = np.unique(views)
+    flag = np.zeros(len(data.depth), bool)
+    flag[used] = F.score(ref, *F.feature_pair(net, data.depth[used].astype(np.float32))) > ref.threshold
+    model = ctx.run.grounding(cls, "partial", C.parse_variant(variant).name, "all", ctx.vectors)
+    texts, target = list(cond.trials["text"]), cond.trials["target_index"].to_numpy()
+    hits = metrics.topk_hits(model_scores(model, texts, ctx.run.predictions(cls)[views]), target, 1)
+    keep = ~flag[views].any(axis=1)
+    rows = [{"trials": "all", **top1(hits)},
+            {"trials": "all candidates familiar", **top1(hits[keep])} if keep.any() else
+            {"trials": "all candidates familiar", "top-1": "", "ci": "", "n": 0}]
+    if (~keep).any():
+        rows.append({"trials": "set aside (an unfamiliar candidate)", **top1(hits[~keep])})
+    return pd.DataFrame(rows)
+
+
+def main(argv: list[str] | None = None, store=None) -> int:
+    from evaluation import familiarity as F
+    from training.data import load_class
+    p = parser("familiarity", __doc__)
+    p.add_argument("--real", default=None, metavar="DIR",
+                   help="the shared real data (../shared/real): adds the Kinect and KITTI frames")
+    args = p.parse_args(argv)
+    ctx = open_context(args, store)
+    cls, run = args.cls, ctx.run
+    net = run.hbeonet(cls)
+    ref = F.reference(run, cls, net)
+    test = ctx.data.depth[ctx.data.views_of("test")].astype(np.float32)
+    if not len(test):
+        raise ValueError(f"{cls}: no test renders in snapshot {run.snapshot_version}")
+    familiar = F.score(ref, *F.feature_pair(net, test))
+    snap = run.snapshot()
+    sets: dict[str, object] = {}
+    for other in run.classes:
+        if other != cls:
+            od = load_class(snap, other)
+            rows = F.spaced(od.views_of("test"), MAX_SET)
+            sets[f"other class: {other} test renders"] = od.depth[rows].astype(np.float32)
+    sets["whole-room-like: test render on a background plane"] = on_plane(test)
+    sets["whole-room-like: empty box room"] = [box_room(w, d, e) for w in (3.0, 4.0, 5.0)
+                                               for d in (3.0, 6.0) for e in (0.8, 1.4)]
+    notes = []
+    if args.real:
+        real_sets, notes = real_frames(Path(args.real), cls)
+        sets.update(real_sets)
+    print(f"familiarity, run {run.run_id}, class {cls}: threshold {ref.threshold:.2f} (the "
+          f"{100 * ref.quantile:.0f}th percentile of {ref.n_dev} dev renders' scores; reference "
+          f"from {ref.n_train} train views)")
+    print_table("\nAUROC against the class's test renders (higher score = less familiar)",
+                auroc_table(ref, net, familiar, sets))
+    for note in notes:
+        print(f"  not scored: {note}")
+    print_table(f"\npartial-view top-1 % on the test trials, {args.variant}",
+                accuracy_table(ctx, args.variant, ref, net))
+    return 0

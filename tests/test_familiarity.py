@@ -1,0 +1,164 @@
+"""Issue 27.5, "know when not to answer": the familiarity score (``evaluation.familiarity``),
+its dev-chosen threshold, and the warning in the API, the CLI and the study.
+
+The score is checked against hand-computed values; the warning on a tiny run trained on a copy
+of the tiny demo (couch only): a large unmasked depth image (a render on a background plane
+three times its size, the way a whole frame looks to the query) is flagged, a test render is
+not."""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import SHARED, run_cli
+from dataset import snapshot
+from dataset.core.store import Store
+from evaluation import familiarity as F
+from evaluation.ground import Grounder
+from evaluation.studies.familiarity import box_room, on_plane
+from training import config as C
+from training import run
+from training.data import load_class
+from training.runs import open_run
+
+TINY = {"snapshot": "demo-v1", "classes": ["couch"], "conditions": ["partial"],
+        "beo": {"n_components": 6}, "hbeonet": {"max_epochs": 4},
+        "joint": {"max_epochs": 4, "patience": 2, "variants": ["wordmean:cosine"]},
+        "monolithic": {"enabled": False}}
+WARNING = "this does not look like a couch I know"
+
+
+def test_score_known_answer():
+    """f2 = |(h+h')/2 - mu|^2_P / d, r2 = |(h-h')/2|^2_D / d, score = max(f2/f2_dev, r2/r2_dev)."""
+    ref = F.Reference(mean=np.array([1.0, 0.0]), precision=np.diag([1.0, 4.0]),
+                      precision_diff=np.diag([2.0, 1.0]), f2_dev=0.25, r2_dev=1.0, threshold=1.5)
+    h, hm = np.array([[3.0, 0.0], [1.0, 0.5]]), np.array([[1.0, 0.0], [1.0, 0.5]])
+    f2, r2 = F.signals(h, hm, ref)
+    # image 0: mean (2, 0) - mu = (1, 0) -> 1/2; half-difference (1, 0) -> 2/2
+    # image 1: mean (1, .5) - mu = (0, .5) -> 4 * .25 / 2; its own mirror image -> 0
+    np.testing.assert_allclose(f2, [0.5, 0.5])
+    np.testing.assert_allclose(r2, [1.0, 0.0])
+    np.testing.assert_allclose(F.score(ref, h, hm), [max(0.5 / 0.25, 1.0), 0.5 / 0.25])
+
+
+def test_reference_threshold_is_the_dev_quantile():
+    """The dev medians scale each signal to 1, and the threshold is an observed dev score at the
+    99th percentile: of 300 dev scores, the 298th smallest (two are above it, under 1 %)."""
+    rng = np.random.default_rng(0)
+    h_train = rng.normal(size=(400, 3))
+    h_train_m = h_train + rng.normal(scale=0.1, size=h_train.shape)
+    h_dev = rng.normal(size=(300, 3))
+    h_dev_m = h_dev + rng.normal(scale=0.1, size=h_dev.shape)
+    ref = F.fit_reference(h_train, h_train_m, h_dev, h_dev_m)
+    f2, r2 = F.signals(h_dev, h_dev_m, ref)
+    assert np.median(f2 / ref.f2_dev) == pytest.approx(1.0)
+    assert np.median(r2 / ref.r2_dev) == pytest.approx(1.0)
+    s = F.score(ref, h_dev, h_dev_m)
+    assert ref.threshold == np.sort(s)[297] and int((s > ref.threshold).sum()) == 2
+    far = h_dev[:1] + 10.0
+    assert F.score(ref, far, far)[0] > ref.threshold   # far from every training view
+    with pytest.raises(F.FamiliarityError, match="dev renders"):
+        F.fit_reference(h_train, h_train_m, h_dev[:0], h_dev_m[:0])
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_demo, tmp_path_factory):
+    """(store, run) of a partial-view couch run trained in seconds on a copy of the tiny demo."""
+    src, _ = tiny_demo
+    store = Store(tmp_path_factory.mktemp("familiarity") / "store")
+    shutil.copytree(src.root, store.root)
+    manifest = run.train(C.resolve("demo", TINY), snapshot.load("demo-v1", store),
+                         log=lambda *a: None)
+    return store, open_run(store, manifest["run_id"])
+
+
+@pytest.fixture(scope="module")
+def couch(tiny_run):
+    return load_class(tiny_run[1].snapshot(), "couch")
+
+
+def test_features_are_what_the_coefficient_head_reads(tiny_run, couch):
+    """``features`` reproduces HBEONet's own forward pass up to its last layer."""
+    import torch
+
+    from training.object.hbeonet import _as_input
+    net = tiny_run[1].hbeonet("couch")
+    x = couch.depth[:4].astype(np.float32)
+    with torch.inference_mode():
+        head = net.coef_head(torch.from_numpy(F.features(net, x).astype(np.float32))).numpy()
+        own = net.forward_standardized(_as_input(x, net.config))[0].numpy()
+    np.testing.assert_allclose(head, own, rtol=1e-4, atol=1e-5)
+
+
+def test_warning_fires_on_a_whole_frame_not_on_a_test_render(tiny_run, couch):
+    store, r = tiny_run
+    g = Grounder.load(store, r.run_id, "couch")
+    assert g.familiarity is not None, g.familiarity_note
+    assert np.isfinite(g.familiarity.threshold) and g.familiarity.n_dev == len(couch.views_of("dev"))
+    test = couch.depth[couch.views_of("test")].astype(np.float32)
+    frame = on_plane(test[:1])[0]                 # a large unmasked depth image
+    room = box_room(4.0, 6.0, 1.2)
+    res = g.rank("a couch with arms", [test[0], frame, room])
+    assert res.unfamiliar == [False, True, True], (res.familiarity, res.familiarity_threshold)
+    assert res.familiarity[1] > res.familiarity_threshold > res.familiarity[0]
+    assert res.warning and WARNING in res.warning and "images 1, 2" in res.warning
+    # a typical test render is familiar: most of them under the dev threshold
+    flags = g.rank("a couch", list(test[:8])).unfamiliar
+    assert sum(flags) <= 2, flags
+    assert g.rank("a couch", [test[0]]).warning is None
+    # the reference is cached in the store and read back unchanged
+    cached = list((store.root / "cache" / "familiarity").glob(f"{r.run_id}-couch.npz"))
+    assert len(cached) == 1
+    again = Grounder.load(store, r.run_id, "couch").familiarity
+    assert again.threshold == g.familiarity.threshold
+    np.testing.assert_array_equal(again.precision, g.familiarity.precision)
+
+
+def test_a_damaged_cache_is_rebuilt(tiny_run):
+    store, r = tiny_run
+    Grounder.load(store, r.run_id, "couch")
+    path = store.root / "cache" / "familiarity" / f"{r.run_id}-couch.npz"
+    expected = F.Reference.from_file(path).threshold
+    path.write_bytes(b"not an npz")
+    assert F.Reference.from_file(path) is None
+    assert Grounder.load(store, r.run_id, "couch").familiarity.threshold == expected
+
+
+def test_cli_query_prints_the_warning(tiny_run, couch, tmp_path):
+    store, r = tiny_run
+    test = couch.depth[couch.views_of("test")].astype(np.float32)
+    np.save(tmp_path / "render.npy", test[0])
+    np.save(tmp_path / "frame.npy", on_plane(test[:1])[0])
+    proc = run_cli("evaluation", "query", "--run", r.run_id, "--class", "couch", "--text",
+                   "a couch", str(tmp_path / "render.npy"), str(tmp_path / "frame.npy"),
+                   "--units", "scene", store=store)
+    assert proc.returncode == 0, proc.stderr
+    warnings = [line for line in proc.stdout.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "frame.npy" in warnings[0] and WARNING in warnings[0], proc.stdout
+    assert "familiarity" in proc.stdout and "UNFAMILIAR" in proc.stdout
+    proc = run_cli("evaluation", "query", "--run", r.run_id, "--class", "couch", "--text",
+                   "a couch", str(tmp_path / "render.npy"), "--units", "scene", "--json",
+                   store=store)
+    out = json.loads(proc.stdout)
+    assert out["unfamiliar"] == [False] and out["warning"] is None
+    assert out["familiarity"][0] <= out["familiarity_threshold"]
+
+
+def test_study_prints_the_auroc_table(tiny_run):
+    store, r = tiny_run
+    args = ["study", "familiarity", "--run", r.run_id, "--class", "couch"]
+    if (SHARED / "real" / "depth").is_dir():
+        args += ["--real", str(SHARED / "real")]
+    proc = run_cli("evaluation", *args, store=store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = {m.group(1).strip(): float(m.group(2)) for m in
+            re.finditer(r"^\| ([^|]+?)\s+\| \d+\s+\| ([0-9.]+)\s+\|", proc.stdout, re.M)}
+    assert rows["whole-room-like: test render on a background plane"] >= 0.9, proc.stdout
+    assert rows["whole-room-like: empty box room"] >= 0.9, proc.stdout
+    assert "partial-view top-1" in proc.stdout and "| all " in proc.stdout
+    if "--real" in args:
+        assert rows["real: Kinect frame, unmasked (whole room)"] >= 0.9, proc.stdout
