@@ -68,6 +68,10 @@ if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
         st.stop()
     if result.question:
         st.info(f"The model asks: {result.question}")
+    for line in grounding.familiarity_warnings(result, names, cls):
+        st.warning(line)
+    if result.familiarity is None:
+        st.caption(grounder.familiarity_note)
     order = sorted(range(len(names)), key=lambda i: -float(result.scores[i]))
     for rank, i in enumerate(order, 1):
         c_img, c_txt = st.columns([1, 2])
@@ -80,4 +84,5 @@ if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
             best = " — best match" if i == int(result.best) else ""
             st.markdown(f"**{rank}. {names[i]}** score {float(result.scores[i]):.3f}{best}")
             attrs = sorted(result.attributes[i].items(), key=lambda kv: -kv[1])
-            st.caption(", ".join(f"{a} {v:.2f}" for a, v in attrs))
+            fam = "" if result.familiarity is None else f" · familiarity {result.familiarity[i]:.1f}"
+            st.caption(", ".join(f"{a} {v:.2f}" for a, v in attrs) + fam)

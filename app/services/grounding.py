@@ -116,6 +116,17 @@ def name_images(message: str, names: list[str]) -> str:
     return re.sub(r"\bimage (\d+)\b", named, str(message))
 
 
+def familiarity_warnings(result, names: list[str], class_name: str) -> list[str]:
+    """One plain warning per candidate the query API flags as unfamiliar (``RankResult.unfamiliar``,
+    issue 27.5), named by file or object, in rank order; none when the run has no reference."""
+    from evaluation.familiarity import warning
+    if not result.unfamiliar:
+        return []
+    return [f"{names[i]}: {warning(class_name)} (familiarity {result.familiarity[i]:.1f} > "
+            f"{result.familiarity_threshold:.1f}, the threshold chosen on the run's dev renders)"
+            for i in result.order if result.unfamiliar[i]]
+
+
 def depth_preview(depth: np.ndarray) -> np.ndarray:
     """A depth image as uint8 for display: near is bright, background black."""
     d = np.asarray(depth, float)
