@@ -144,3 +144,7 @@ def test_tiny_demo_stage_with_sensor_noise(tiny_demo, tmp_path):
         summary = fit_hbeonet_stage(cfg, data, coeffs, None, out, "couch")
         assert np.isfinite(np.load(out / "predictions.npy")).all()
         assert ("sensor_fallbacks" in summary) == (noise != "none")
+    # a snapshot whose depth-view blobs hold no intrinsics: the switch says what to do
+    with pytest.raises(ValueError, match="couch: hbeonet.sensor_noise 'kinect_v1' needs each depth "
+                                         "view's intrinsics.*--hbeonet.sensor-noise none"):
+        fit_hbeonet_stage(cfg, replace(data, intrinsics=None), coeffs, None, tmp_path, "couch")
