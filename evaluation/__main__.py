@@ -99,9 +99,8 @@ def _query(args) -> int:
     if r.familiarity is None:
         print(g.familiarity_note)
     for i in (i for i in r.order if r.unfamiliar and r.unfamiliar[i]):
-        print(f"warning: {args.images[i]}: {familiarity_warning(args.class_name)} (familiarity "
-              f"{r.familiarity[i]:.1f} > {r.familiarity_threshold:.1f}, the threshold chosen on the "
-              f"run's dev renders)")
+        print(f"warning: {args.images[i]}: "
+              f"{familiarity_warning(args.class_name, r.familiarity[i], r.familiarity_threshold)}")
     return 0
 
 

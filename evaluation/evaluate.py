@@ -134,6 +134,36 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
     log(f"[{cls}] object side scored")
 
 
+def familiarity_metrics(out: Rows, run, data, log, sources: np.ndarray | None = None,
+                        split: str = "test") -> None:
+    """Issue 27.5: each test object's familiarity (``evaluation.familiarity``: its fixed test
+    views' mean score) and the share of objects whose views are all under the run's dev
+    threshold, as 'partial-view' rows of model 'familiarity' (split by source: real objects
+    should read as familiar as the generated ones). A run whose reference cannot be built
+    (no dev renders in its snapshot) gets no rows, and the log says why."""
+    from evaluation import familiarity as F
+    cls, cfg = data.class_name, run.config
+    try:
+        ref = F.reference(run, cls)
+    except (F.FamiliarityError, KeyError, FileNotFoundError, ValueError) as exc:
+        log(f"[{cls}] no familiarity rows: {exc}")
+        return
+    fixed = test_views(data.view_object, data.view_label, data.objects_in(split), data.object_ids,
+                       cfg.eval.views_per_object, cfg.eval.seed)
+    if not fixed:
+        return
+    objects = np.array(list(fixed))
+    views = np.concatenate([fixed[o] for o in objects])
+    scores = F.score(ref, *F.feature_pair(run.hbeonet(cls), data.depth[views].astype(np.float32)))
+    owner = np.repeat(np.arange(len(objects)), [len(fixed[o]) for o in objects])
+    mean = np.bincount(owner, scores) / np.bincount(owner)
+    familiar = (np.bincount(owner, scores > ref.threshold) == 0).astype(float)
+    src = None if sources is None else sources[objects]
+    for metric, v in (("familiarity", mean), ("familiar", familiar)):
+        out.add(cls, "partial-view", "familiarity", metric, v.mean(), len(v))
+        _split_by_source(out, cls, "partial-view", "familiarity", metric, v, src)
+
+
 def _iou_of(beo, coefficients: np.ndarray, truth: np.ndarray, batch: int = 128) -> np.ndarray:
     """Per-row IoU of back-projected coefficients with the true grids, in batches (memory)."""
     out = []
@@ -411,6 +441,8 @@ def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = 
     coeffs, nets = snapshot_inputs(run, cls, data, snap.version == run.snapshot_version, beo)
     sources = object_sources(snap.table("objects"), data.object_ids)
     object_metrics(out, data, beo, coeffs, nets, cfg, log, sources, split)
+    if "all" in nets:
+        familiarity_metrics(out, run, data, log, sources, split)
     stages = run.stages(cls)
 
     test_sent = data.sentences_in(split)

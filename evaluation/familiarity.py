@@ -222,6 +222,10 @@ def reference(run, class_name: str, net=None) -> Reference:
     return ref
 
 
-def warning(class_name: str) -> str:
-    """The plain warning every surface shows for an unfamiliar image."""
-    return f"this does not look like a {class_name} I know"
+def warning(class_name: str, score: float | None = None, threshold: float | None = None) -> str:
+    """The plain warning every surface (CLI, API, Ground page) shows for an unfamiliar image,
+    with its score and the threshold when given."""
+    text = f"this does not look like a {class_name} I know"
+    if score is None or threshold is None:
+        return text
+    return f"{text} (familiarity {score:.1f} > {threshold:.1f}, the threshold chosen on the run's dev renders)"

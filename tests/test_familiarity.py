@@ -202,3 +202,18 @@ def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
             assert body.count("familiarity") >= 2
         finally:
             browser.close()
+
+
+def test_evaluation_publishes_per_object_familiarity(tiny_run):
+    """``evaluate_run`` adds 'partial-view' rows of model 'familiarity': the test objects' mean
+    score and the share of them whose views are all under the dev threshold."""
+    from evaluation import results
+    from evaluation.evaluate import evaluate_run
+    store, r = tiny_run
+    evaluate_run(store, r, log=lambda *a: None)
+    m = results.read(store, "metrics", r.run_id)
+    rows = m[(m["model"] == "familiarity") & (m["condition"] == "partial-view")].set_index("metric")
+    n_test = len(load_class(r.snapshot(), "couch").objects_in("test"))
+    assert rows.loc["familiar", "n"] == rows.loc["familiarity", "n"] == n_test
+    assert 0.0 <= rows.loc["familiar", "value"] <= 1.0
+    assert 0.0 < rows.loc["familiarity", "value"] < 10.0   # dev-typical scale (a dev render ~ 1)

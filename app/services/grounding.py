@@ -122,8 +122,7 @@ def familiarity_warnings(result, names: list[str], class_name: str) -> list[str]
     from evaluation.familiarity import warning
     if not result.unfamiliar:
         return []
-    return [f"{names[i]}: {warning(class_name)} (familiarity {result.familiarity[i]:.1f} > "
-            f"{result.familiarity_threshold:.1f}, the threshold chosen on the run's dev renders)"
+    return [f"{names[i]}: {warning(class_name, result.familiarity[i], result.familiarity_threshold)}"
             for i in result.order if result.unfamiliar[i]]
 
 
