@@ -27,10 +27,11 @@ about 1.
 
 Why features and not the predicted BEO coefficients (the first idea, kept measurable as
 ``coefficient_distance``): a weakly trained HBEONet maps anything unfamiliar toward the *mean*
-shape, so under the training coefficients' distribution a whole room looked *more* typical than
-a test render (tiny demo run: AUROC 0.0-0.23 for whole-room frames); in feature space the same
-inputs are far from every training view (AUROC 1.0). See ``python -m evaluation study
-familiarity``.
+shape, so under the training coefficients' distribution a whole room looked as typical as, or
+*more* typical than, a test render (tiny demo run, 6 HBEONet epochs: AUROC 0.00-0.52 for
+whole-room-like inputs and the whole Kinect frame); in feature space the same inputs are far
+from every training view (AUROC 1.0 there). ``python -m evaluation study familiarity`` prints
+both.
 
 Threshold: the ``QUANTILE`` (99th) percentile of the dev renders' scores (an observed score,
 ``method='higher'``), so about 1 % of familiar images are flagged by construction; chosen on

@@ -7,7 +7,8 @@ does to top-1 (issue 27.5).
 
 Each row is a set of inputs scored against the class's *test* renders (in distribution):
 AUROC (``sklearn.metrics.roc_auc_score``; 1 = every input scores above every test render) and
-the share flagged by the threshold chosen on the dev renders. Sets: every other class's test
+the share flagged by the threshold chosen on the dev renders (and, for comparison, the AUROC of
+the predicted coefficients' distance alone, ``familiarity.coefficient_distance``). Sets: every other class's test
 renders; whole-room-like inputs built here (each test render composited onto a background
 plane three times its size, and depth images of an empty box room seen from inside); and,
 when ``--real`` holds ``../shared/real``, the Kinect v2 frame unmasked (the whole room) and
@@ -77,21 +78,36 @@ def real_frames(real: Path, class_name: str) -> tuple[dict[str, list[np.ndarray]
     return sets, notes
 
 
-def auroc_table(ref, net, familiar: np.ndarray, sets: dict[str, object]) -> pd.DataFrame:
-    """One row per set: its size, AUROC against the familiar scores, the share flagged."""
+def coefficient_scores(net, images, train_coefficients: np.ndarray) -> np.ndarray:
+    """The rejected first idea, for comparison: HBEONet's mirror-averaged predicted coefficients'
+    distance under the training objects' coefficient distribution (``coefficient_distance``)."""
+    from evaluation import familiarity as F
+    from training.object.hbeonet import mirror_averaged
+    return F.coefficient_distance(mirror_averaged(net, images), train_coefficients)
+
+
+def auroc_table(ref, net, test: np.ndarray, sets: dict[str, object],
+                train_coefficients: np.ndarray) -> pd.DataFrame:
+    """One row per set: its size, AUROC against the test renders' scores, the share flagged;
+    and the AUROC the coefficient-space distance alone would reach."""
     from sklearn.metrics import roc_auc_score
 
     from evaluation import familiarity as F
+    familiar = F.score(ref, *F.feature_pair(net, test))
+    familiar_c = coefficient_scores(net, test, train_coefficients)
     rows = [{"inputs": "test renders (in distribution)", "n": len(familiar), "AUROC": "",
              "median score": f"{np.median(familiar):.2f}",
-             "flagged %": f"{100 * np.mean(familiar > ref.threshold):.1f}"}]
+             "flagged %": f"{100 * np.mean(familiar > ref.threshold):.1f}",
+             "AUROC, coefficients only": ""}]
     for name, images in sets.items():
         s = F.score(ref, *F.feature_pair(net, images))
+        c = coefficient_scores(net, images, train_coefficients)
         y = np.r_[np.zeros(len(familiar)), np.ones(len(s))]
         rows.append({"inputs": name, "n": len(s),
                      "AUROC": f"{roc_auc_score(y, np.r_[familiar, s]):.3f}",
                      "median score": f"{np.median(s):.2f}",
-                     "flagged %": f"{100 * np.mean(s > ref.threshold):.1f}"})
+                     "flagged %": f"{100 * np.mean(s > ref.threshold):.1f}",
+                     "AUROC, coefficients only": f"{roc_auc_score(y, np.r_[familiar_c, c]):.3f}"})
     return pd.DataFrame(rows)
 
 
@@ -137,7 +153,6 @@ def main(argv: list[str] | None = None, store=None) -> int:
     test = ctx.data.depth[ctx.data.views_of("test")].astype(np.float32)
     if not len(test):
         raise ValueError(f"{cls}: no test renders in snapshot {run.snapshot_version}")
-    familiar = F.score(ref, *F.feature_pair(net, test))
     snap = run.snapshot()
     sets: dict[str, object] = {}
     for other in run.classes:
@@ -156,7 +171,8 @@ def main(argv: list[str] | None = None, store=None) -> int:
           f"{100 * ref.quantile:.0f}th percentile of {ref.n_dev} dev renders' scores; reference "
           f"from {ref.n_train} train views)")
     print_table("\nAUROC against the class's test renders (higher score = less familiar)",
-                auroc_table(ref, net, familiar, sets))
+                auroc_table(ref, net, test, sets,
+                            run.coefficients(cls)[ctx.data.objects_in("train")]))
     for note in notes:
         print(f"  not scored: {note}")
     print_table(f"\npartial-view top-1 % on the test trials, {args.variant}",
