@@ -33,6 +33,19 @@ def ground_server(crafted_store, tmp_path_factory):  # noqa: F811
         yield {"url": url, "store": crafted_store}
 
 
+def upload_on_ground(browser, server, worker: str, phrase: str, files: list):  # noqa: F811
+    """A signed-in worker's Ground page with ``phrase`` typed and ``files`` uploaded; the page."""
+    page = _page(browser, server)
+    _sign_in_worker(page, worker)
+    page.get_by_role("link", name="Ground", exact=True).click()
+    page.get_by_text("Ground a phrase").first.wait_for()
+    page.get_by_role("textbox", name="Phrase").fill(phrase)
+    page.get_by_role("textbox", name="Phrase").press("Enter")
+    page.get_by_text("uploaded depth images", exact=True).click()
+    page.locator("input[type=file]").set_input_files([str(f) for f in files])
+    return page
+
+
 @needs_chromium
 def test_a_16_bit_png_upload_on_ground_ranks(browser, ground_server, images, tmp_path):  # noqa: F811
     rgb = tmp_path / "photo.png"
@@ -41,16 +54,9 @@ def test_a_16_bit_png_upload_on_ground_ranks(browser, ground_server, images, tmp
     notes.write_text("not an image")
     with Image.open(images / "square.png") as im:
         assert im.mode.startswith("I;16") or im.mode == "I"  # the file really is 16-bit
-    page = _page(browser, ground_server)
-    _sign_in_worker(page, "ground-w1")
-    page.get_by_role("link", name="Ground", exact=True).click()
-    page.get_by_text("Ground a phrase").first.wait_for()
-    page.get_by_role("textbox", name="Phrase").fill("the round couch")
-    page.get_by_role("textbox", name="Phrase").press("Enter")
-    page.get_by_text("uploaded depth images", exact=True).click()
-    page.locator("input[type=file]").set_input_files(
-        [str(images / "square.png"), str(images / "round.npy"), str(images / "square.npy"),
-         str(rgb), str(notes)])
+    page = upload_on_ground(browser, ground_server, "ground-w1", "the round couch",
+                            [images / "square.png", images / "round.npy", images / "square.npy",
+                             rgb, notes])
     page.get_by_text("photo.png: a depth PNG must be 16-bit greyscale").wait_for()
     page.get_by_text("notes.txt: not a depth image").wait_for()
     page.get_by_role("button", name="Rank").click()

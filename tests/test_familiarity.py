@@ -168,14 +168,14 @@ def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
     """The Ground page, in a real browser, on the tiny run published by the evaluation: a whole
     frame uploaded beside a test render gets the plain warning, naming the file."""
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-    from test_app_browser import CHROMIUM, _page, _sign_in_worker, serve
+    from test_app_browser import ARGS, CHROMIUM, serve
+    from test_app_browser_ground import upload_on_ground
     if not CHROMIUM.exists():
         pytest.skip("Debian chromium is not installed at /usr/bin/chromium")
     from playwright.sync_api import sync_playwright
 
     from app.services.common import open_store
     from evaluation.evaluate import evaluate_run
-    from test_app_browser import ARGS
     store, r = tiny_run
     evaluate_run(store, r, log=lambda *a: None)   # publishes results.runs: the page lists it
     open_store(store.root)                        # the app's own tables
@@ -185,15 +185,8 @@ def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
     with serve(store.root, tmp_path) as url, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
         try:
-            page = _page(browser, {"url": url})
-            _sign_in_worker(page, "fam-w1")
-            page.get_by_role("link", name="Ground", exact=True).click()
-            page.get_by_text("Ground a phrase").first.wait_for()
-            page.get_by_role("textbox", name="Phrase").fill("a couch with arms")
-            page.get_by_role("textbox", name="Phrase").press("Enter")
-            page.get_by_text("uploaded depth images", exact=True).click()
-            page.locator("input[type=file]").set_input_files(
-                [str(tmp_path / "render.npy"), str(tmp_path / "whole-frame.npy")])
+            page = upload_on_ground(browser, {"url": url}, "fam-w1", "a couch with arms",
+                                    [tmp_path / "render.npy", tmp_path / "whole-frame.npy"])
             page.get_by_role("button", name="Rank").click()
             page.get_by_text("best match").wait_for()
             page.get_by_text(f"whole-frame.npy: {WARNING}").wait_for()
