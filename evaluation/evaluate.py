@@ -141,11 +141,12 @@ def familiarity_metrics(out: Rows, run, data, log, sources: np.ndarray | None = 
     threshold, as 'partial-view' rows of model 'familiarity' (split by source: real objects
     should read as familiar as the generated ones). A run whose reference cannot be built
     (no dev renders in its snapshot) gets no rows, and the log says why."""
+    from dataset.core.errors import GroundingError
     from evaluation import familiarity as F
     cls, cfg = data.class_name, run.config
     try:
         ref = F.reference(run, cls)
-    except (F.FamiliarityError, KeyError, FileNotFoundError, ValueError) as exc:
+    except (GroundingError, KeyError, FileNotFoundError, ValueError) as exc:  # a missing snapshot too
         log(f"[{cls}] no familiarity rows: {exc}")
         return
     fixed = test_views(data.view_object, data.view_label, data.objects_in(split), data.object_ids,

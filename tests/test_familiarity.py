@@ -210,3 +210,16 @@ def test_evaluation_publishes_per_object_familiarity(tiny_run):
     assert rows.loc["familiar", "n"] == rows.loc["familiarity", "n"] == n_test
     assert 0.0 <= rows.loc["familiar", "value"] <= 1.0
     assert 0.0 < rows.loc["familiarity", "value"] < 10.0   # dev-typical scale (a dev render ~ 1)
+
+
+def test_evaluation_without_a_reference_logs_and_goes_on(tiny_run, couch):
+    """A run whose own snapshot is gone (the reference cannot be built) gets no familiarity
+    rows and a log line saying why, instead of an evaluation that fails."""
+    from evaluation.evaluate import Rows, familiarity_metrics
+    from training.runs import Run
+    store, r = tiny_run
+    gone = Run(store, {**r.manifest, "snapshot": "gone-v9", "run_id": "f" * 16})
+    out, logs = Rows(gone.run_id, []), []
+    familiarity_metrics(out, gone, couch, logs.append)
+    assert out.rows == [] and len(logs) == 1 and "no familiarity rows" in logs[0]
+    assert "gone-v9" in logs[0], logs
