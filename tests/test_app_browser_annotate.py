@@ -34,6 +34,21 @@ def _wait_for(check, what: str, timeout: float = 20.0):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def _open_popover(page, button: str, field: str, tries: int = 3) -> None:
+    """Open a popover and wait for its field. A click that lands while Streamlit is still
+    redrawing the page (a loaded machine, after the previous answer) can be lost with the old
+    page, so the click is repeated, a few times at most, until the field is there."""
+    box = page.get_by_role("textbox", name=field)
+    for _ in range(tries):
+        page.get_by_role("button", name=button).click()
+        try:
+            box.wait_for(timeout=10_000)
+            return
+        except Exception:  # playwright's TimeoutError: the popover did not open
+            continue
+    raise AssertionError(f"the {button!r} popover did not open after {tries} clicks")
+
+
 def _shown_class(page) -> str:
     page.get_by_text("Describe the object").first.wait_for()
     body = page.inner_text("body")
@@ -216,7 +231,7 @@ def test_skip_and_report_broken_flag_the_mesh_for_curators(browser, server):  # 
     page.get_by_text("Skipped. Here is the next object.").wait_for()
     second = _wait_for(lambda: (d := _draft(server, "skip-w1")) is not None
                        and d["object_id"] != first and d["object_id"], "the next object")
-    page.get_by_role("button", name="Report a broken mesh").click()
+    _open_popover(page, "Report a broken mesh", "What is wrong? (optional)")
     page.get_by_role("textbox", name="What is wrong? (optional)").fill("the seat is missing")
     page.get_by_role("button", name="Report and skip").click()
     page.get_by_text("Reported — a curator will look at this mesh.").wait_for()
