@@ -24,6 +24,7 @@ import pandas as pd
 
 from dataset.curation import jobs
 from dataset.core import progress
+from dataset.core.errors import GroundingError
 from dataset import snapshot
 from dataset.snapshot.agreement import compute_and_store
 from dataset.sources.amt import import_amt
@@ -224,6 +225,10 @@ def build_amt_proxy(store: Store, directory: str | Path, executor=None, strict: 
     (the files' own), agreement and the snapshot ``version``. Rerunning resumes."""
     t = {"start": time.perf_counter()}
     report = import_amt(directory, store, strict=strict)
+    if report.rows_valid == 0 and not store.df("SELECT 1 FROM ratings WHERE batch LIKE 'amt:%' LIMIT 1").shape[0]:
+        first = "; ".join(str(b) for b in report.bad_rows[:3]) or "no <class>_<split>.csv files"
+        raise GroundingError(f"build-amt-proxy: no annotation rows could be read from {directory} "
+                             f"({first}); expected the AMT folder of car_train.csv and the like")
     means = store.df("""
         SELECT r.object_id, o.class, r.attribute, avg(r.value) AS mean
         FROM ratings r JOIN objects o USING (object_id)

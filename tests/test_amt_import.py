@@ -273,3 +273,31 @@ def test_upper_case_names_are_imported_and_other_entries_listed(tmp_path):
     assert dict(report.skipped_files) == {"notes.txt": "not a .csv file",
                                           "old": "a folder (import-amt does not look inside)"}
     assert "notes.txt: not a .csv file" in report.summary()
+
+
+def test_a_relative_folder_with_dotdot_is_imported(tmp_path):
+    """Regression: `import-amt ../shared/amt` reported every file 'does not exist' (the
+    listed path, already spelled from the folder, was joined to the folder a second time)."""
+    import os
+    from conftest import REPO
+    d = tmp_path / "amt"
+    _write(d, "car_train.csv", GOOD)
+    store = Store(tmp_path / "store")
+    rel = os.path.relpath(d, REPO)
+    assert rel.startswith("..")
+    proc = run_cli("dataset", "import-amt", rel, store=store)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    assert "does not exist" not in proc.stdout + proc.stderr
+    assert store.df("SELECT count(*) FROM sentences").iloc[0, 0] == GOOD.count("\n")
+
+
+def test_build_amt_proxy_on_a_folder_without_annotations_is_one_clear_error(tmp_path):
+    """Regression: it went on to shapes and renders and ended in 'no accepted objects'."""
+    from dataset.core.errors import GroundingError
+    from dataset.demo import build_amt_proxy
+    _write(tmp_path / "bad", "car_train.csv", "carB,3,2,9,3,3,3,bad\n")
+    store = Store(tmp_path / "store")
+    with pytest.raises(GroundingError, match=r"no annotation rows could be read from .*bad "
+                                             r"\(car_train.csv:1: attr_3 = 9"):
+        build_amt_proxy(store, tmp_path / "bad")
+    assert store.df("SELECT count(*) FROM objects").iloc[0, 0] == 0

@@ -41,6 +41,15 @@ def _size_text(n: int) -> str:
     return f"{n:,} bytes ({n / 2**20:.1f} MiB)"
 
 
+def _given(path: Path | str, root: Path | str) -> Path:
+    """The path as given: absolute; already spelled from ``root`` (``../amt/a.csv`` under the
+    root ``../amt``, as a folder listing yields); else a name relative to ``root``."""
+    p = Path(path)
+    if p.is_absolute() or (not Path(root).is_absolute() and p.is_relative_to(root)):
+        return p
+    return Path(root) / p
+
+
 def check_file(path: Path | str, root: Path | str,
                max_bytes: int | None = None) -> tuple[Path, os.stat_result]:
     """(real path, stat) of a regular file inside ``root``, or ``FileRefused``; reads nothing.
@@ -49,7 +58,7 @@ def check_file(path: Path | str, root: Path | str,
     ``root``; the size limit is checked on the stat, before any byte is read.
     """
     root_real = Path(os.path.realpath(root))
-    given = Path(path) if Path(path).is_absolute() else Path(root) / path
+    given = _given(path, root)
     try:
         st = os.lstat(given)
     except FileNotFoundError:
@@ -82,7 +91,7 @@ def open_checked(path: Path | str, root: Path | str,
     Returns a binary file object (the caller closes it) and the opened file's ``fstat``.
     """
     real, st = check_file(path, root, max_bytes)
-    given = Path(path) if Path(path).is_absolute() else Path(root) / path
+    given = _given(path, root)
     flags = os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
     try:
         fd = os.open(real, flags)
