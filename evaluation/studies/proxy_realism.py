@@ -47,17 +47,17 @@ class RealObject:
     grid: np.ndarray
 
 
-def _voxel_mesh(path: Path, root: Path) -> np.ndarray:
+def _voxel_mesh(path: Path, root: Path, resolution: int = RESOLUTION) -> np.ndarray:
     from dataset.geometry.frames import to_canonical
     from dataset.geometry.normalize import normalize
     from dataset.geometry.voxelize import voxelize
     from dataset.sources.mesh_io import load_mesh
     mesh = load_mesh(path, root, max_bytes=MAX_FILE_BYTES)
     normalized, _ = normalize(to_canonical(mesh.vertices, "shapenet"))
-    return voxelize(normalized, mesh.faces, RESOLUTION)
+    return voxelize(normalized, mesh.faces, resolution)
 
 
-def _voxel_binvox(path: Path, root: Path) -> np.ndarray:
+def _voxel_binvox(path: Path, root: Path, resolution: int = RESOLUTION) -> np.ndarray:
     """ShapeNet's solid grid on our centred lattice, normalized by its occupied voxels' box."""
     from dataset.core.safefile import check_file
     from dataset.geometry.binvox import binvox_to_canonical, read_binvox
@@ -71,11 +71,13 @@ def _voxel_binvox(path: Path, root: Path) -> np.ndarray:
     step = bv.scale / bv.dims[0]
     corners = np.stack([bv.translate + idx.min(0) * step, bv.translate + (idx.max(0) + 1) * step])
     _, transform = normalize(corners @ SOURCE_ROTATIONS["shapenet"].T)
-    return binvox_to_canonical(bv, transform, "shapenet", RESOLUTION)
+    return binvox_to_canonical(bv, transform, "shapenet", resolution)
 
 
-def load_real(shared: Path) -> list[RealObject]:
-    """Every real shape under ``shared/real`` whose class is in the schema, as solid grids."""
+def load_real(shared: Path, resolution: int = RESOLUTION) -> list[RealObject]:
+    """Every real shape under ``shared/real`` whose class is in the schema, as solid
+    ``resolution``^3 grids made as the store makes them (``import-meshes``' frame and
+    normalization, then the voxelize job; a binvox-only model resampled as its import does)."""
     from dataset.core.schema import load_schema
     real = (shared / "real").resolve()
     synsets = {c.shapenet_synset: c.name for c in load_schema().values()}
@@ -85,14 +87,14 @@ def load_real(shared: Path) -> list[RealObject]:
         for model in sorted(syn_dir.glob("*")) if cls else []:
             obj = model / "models" / "model_normalized.obj"
             if obj.is_file():
-                out.append(RealObject(model.name, cls, "mesh", _voxel_mesh(obj, real)))
+                out.append(RealObject(model.name, cls, "mesh", _voxel_mesh(obj, real, resolution)))
             elif (model / "models" / "model_normalized.solid.binvox").is_file():
                 out.append(RealObject(model.name, cls, "binvox", _voxel_binvox(
-                    model / "models" / "model_normalized.solid.binvox", real)))
+                    model / "models" / "model_normalized.solid.binvox", real, resolution)))
     for syn_dir in sorted((real / "remeshed").glob("*")):
         cls = synsets.get(syn_dir.name)
         for obj in sorted(syn_dir.glob("*.obj")) if cls else []:
-            out.append(RealObject(obj.stem, cls, "remeshed", _voxel_mesh(obj, real)))
+            out.append(RealObject(obj.stem, cls, "remeshed", _voxel_mesh(obj, real, resolution)))
     return out
 
 

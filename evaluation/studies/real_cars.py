@@ -1,0 +1,271 @@
+"""Study `real-cars`: a trained run on the shared real cars against their own proxies, on the
+same trials (issue 27's table).
+
+    python -m evaluation --store STORE study real-cars --run R[,R2,R3] --shared ../shared \
+        [--class car] [--variant wordmean:infonce:soft]
+
+The real shapes are ``../shared/real``'s (``proxy_realism.load_real``: voxelized, or for a
+binvox-only model resampled, as the store's import and voxelize job make them, at the run's
+grid); each must be an object of the run's snapshot, where its id holds its proxy (the AMT
+proxy store builds one for every annotated object). Per run, nothing retrained:
+
+* ``top-1 among 3``: the run's full-view grounding model (``--variant``) on the real probe's
+  trials (``protocol.real_probe_trials``: every sentence of a real car against every pair of
+  other real cars), the candidates given once as the real shapes' BEO vectors (the run's BEO
+  ``transform`` of their voxels) and once as their proxies' (the run's stored coefficients),
+  with the bootstrap over objects (``metrics.cluster_bootstrap``);
+* ``attribute accuracy``: the grounding model's object-side attribute probabilities
+  (``embed_objects``) > 0.5 against the snapshot's binarized human labels, over every known
+  (object, attribute) label of the real cars;
+* ``voxel IoU``: a real car with its own proxy, and with each other real car (the bar);
+* ``own proxy rank``: the own proxy's place (1 = nearest) among all the class's objects of the
+  snapshot by Euclidean distance of BEO coefficients to the real car's;
+* ``VBPCA reconstruction IoU``: voxel IoU of the back-projected BEO vector with its grid.
+
+Several runs (seeds): each run's row, then the mean and the spread (sd, min-max) over runs.
+The shared cars are all in AMT's train split, so the models saw their sentences and proxies:
+the proxy column is an in-sample figure, and the real column measures the shape gap alone.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evaluation.studies.common import print_table
+
+VARIANT = "wordmean:infonce:soft"
+CONDITION = "full"
+
+
+@dataclass
+class RunResult:
+    """What one run measures: summary (metric -> {real, proxy}) and per-object rows."""
+    run_id: str
+    summary: dict
+    objects: pd.DataFrame
+    trials: int
+    pool: int
+
+
+def _top1(hits: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
+    from evaluation import metrics
+    a = metrics.accuracy_with_ci(hits, clusters, seed=seed)
+    return {"value": 100 * a["value"], "ci": (100 * a["ci_low"], 100 * a["ci_high"]), "n": a["n"]}
+
+
+def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True) -> RunResult:
+    """Every figure of one run on one class's real objects ``reals`` (``RealObject``s whose ids
+    are objects of ``data``: the class data of the run's snapshot (``own``), or of another
+    snapshot, whose objects' BEO vectors are then computed with the run's BEO)."""
+    from evaluation import metrics
+    from evaluation.evaluate import descriptions_of, snapshot_inputs
+    from evaluation.protocol import real_probe_trials
+    from evaluation.retrieval import cosine_scores
+    cls, cfg = data.class_name, run.config
+    beo = run.beo(cls)
+    proxy_coeffs, _ = snapshot_inputs(run, cls, data, own, beo)
+    row_of = {o: i for i, o in enumerate(data.object_ids)}
+    ids = [r.object_id for r in reals]
+    rows = np.array([row_of[o] for o in ids])
+    grids = np.stack([r.grid for r in reals])
+    if grids.shape[1:] != data.voxels.shape[1:]:
+        raise ValueError(f"real grids are {grids.shape[1:]}, the snapshot's {data.voxels.shape[1:]}")
+    real_coeffs = beo.transform(grids.reshape(len(grids), -1).astype(np.float32)).astype(np.float32)
+    own_coeffs = np.asarray(proxy_coeffs[rows], dtype=np.float32)
+
+    # Retrieval: every sentence of a real car, every pair of other real cars, in all splits.
+    desc = pd.concat([descriptions_of(data, s) for s in ("train", "dev", "test")], ignore_index=True)
+    desc = desc[desc["object_id"].isin(set(ids))].sort_values("response_id")
+    pool = pd.DataFrame({"object_id": ids, "class": cls})
+    trials = real_probe_trials(desc, pool, seed=cfg.eval.seed)
+    if trials.empty:
+        raise ValueError(f"{cls}: no real-probe trials (need 3 real objects with sentences)")
+    local = {o: i for i, o in enumerate(ids)}
+    cand = np.array([[local[c] for c in cs] for cs in trials["candidates"]])
+    target = trials["target_index"].to_numpy()
+    model = run.grounding(cls, CONDITION, variant, "all", vectors)
+    text_emb, _ = model.embed_texts(list(trials["text"]))
+    out: dict[str, dict] = {}
+    hits, p_attr = {}, {}
+    for side, coeffs in (("real", real_coeffs), ("proxy", own_coeffs)):
+        emb, p_attr[side] = model.embed_objects(coeffs)
+        hits[side] = metrics.topk_hits(cosine_scores(text_emb, emb[cand]), target, 1)
+        out.setdefault("top1", {})[side] = _top1(hits[side], cand, cfg.eval.seed)
+
+    labels = data.labels[rows]
+    known = ~np.isnan(labels)
+    for side in ("real", "proxy"):
+        right = (p_attr[side] > 0.5) == (labels > 0.5)
+        out.setdefault("attribute_accuracy", {})[side] = {"value": 100 * right[known].mean(),
+                                                          "n": int(known.sum())}
+        p_attr[side] = np.where(known, right, np.nan)
+
+    own_iou = np.array([metrics.iou(g, data.voxels[r]) for g, r in zip(grids, rows)])
+    peer_iou = np.array([np.mean([metrics.iou(g, h) for j, h in enumerate(grids) if j != i])
+                         if len(grids) > 1 else np.nan for i, g in enumerate(grids)])
+    out["iou_own_proxy"] = {"real": {"value": float(own_iou.mean()), "n": len(own_iou)}}
+    out["iou_other_real"] = {"real": {"value": float(np.nanmean(peer_iou)), "n": len(peer_iou)}}
+
+    all_coeffs = np.asarray(proxy_coeffs, dtype=np.float32)
+    rank = np.empty(len(reals), dtype=np.int64)
+    for i, (c, r) in enumerate(zip(real_coeffs, rows)):
+        d = np.linalg.norm(all_coeffs - c, axis=1)
+        rank[i] = 1 + int(np.sum(d < d[r]))
+    out["own_proxy_rank"] = {"real": {"value": float(np.median(rank)), "n": len(rank)}}
+
+    recon = {side: metrics.voxel_iou(truth.reshape(len(truth), -1),
+                                     beo.inverse_transform(c))
+             for side, c, truth in (("real", real_coeffs, grids), ("proxy", own_coeffs,
+                                                                   data.voxels[rows]))}
+    out["reconstruction_iou"] = {s: {"value": float(v.mean()), "n": len(v)} for s, v in recon.items()}
+
+    as_target = cand[np.arange(len(cand)), target]
+    per_object = pd.DataFrame({
+        "object": [o[:12] for o in ids], "source": [r.source for r in reals],
+        "split": data.split[rows], "IoU own proxy": own_iou.round(3),
+        "IoU other real (mean)": peer_iou.round(3), "own proxy rank": rank,
+        "recon IoU real": recon["real"].round(3), "recon IoU proxy": recon["proxy"].round(3),
+        "attr acc real %": (100 * np.nanmean(p_attr["real"], axis=1)).round(1),
+        "attr acc proxy %": (100 * np.nanmean(p_attr["proxy"], axis=1)).round(1),
+        "top-1 as target real %": [round(100 * hits["real"][as_target == i].mean(), 1)
+                                   for i in range(len(ids))],
+        "top-1 as target proxy %": [round(100 * hits["proxy"][as_target == i].mean(), 1)
+                                    for i in range(len(ids))]})
+    return RunResult(run.run_id, out, per_object, len(trials), len(all_coeffs))
+
+
+METRICS = (("top1", "top-1 among 3 %, full-view " + "{variant}" + ", real probe"),
+           ("attribute_accuracy", "object-side attribute accuracy % vs binarized human labels"),
+           ("iou_own_proxy", "voxel IoU real vs own proxy"),
+           ("iou_other_real", "voxel IoU real vs other real (mean)"),
+           ("own_proxy_rank", "rank of own proxy by BEO distance (median)"),
+           ("reconstruction_iou", "VBPCA reconstruction IoU"))
+
+
+def _cell(entry: dict | None, key: str, pool: int | None = None) -> str:
+    if entry is None:
+        return ""
+    v = entry["value"]
+    if key == "top1":
+        return f"{v:.1f} ({entry['ci'][0]:.1f}-{entry['ci'][1]:.1f})"
+    if key == "attribute_accuracy":
+        return f"{v:.1f}"
+    if key == "own_proxy_rank":
+        return f"{v:.0f} of {pool}"
+    return f"{v:.3f}"
+
+
+def run_table(results: list[RunResult], variant: str) -> pd.DataFrame:
+    """One row per (run, metric): real and proxy side by side."""
+    rows = []
+    for r in results:
+        for key, label in METRICS:
+            e = r.summary[key]
+            rows.append({"run": r.run_id, "metric": label.format(variant=variant),
+                         "real shapes": _cell(e.get("real"), key, r.pool),
+                         "their proxies": _cell(e.get("proxy"), key, r.pool)})
+    return pd.DataFrame(rows)
+
+
+def summary_table(results: list[RunResult], variant: str) -> pd.DataFrame:
+    """Mean over runs, with sd and min-max (one run: its value, no spread)."""
+    rows = []
+    fmt = {"top1": "{:.1f}", "attribute_accuracy": "{:.1f}", "own_proxy_rank": "{:.0f}"}
+    for key, label in METRICS:
+        row = {"metric": label.format(variant=variant)}
+        for side, col in (("real", "real shapes"), ("proxy", "their proxies")):
+            vals = np.array([r.summary[key][side]["value"] for r in results
+                             if side in r.summary[key]])
+            if not len(vals):
+                row[col] = ""
+                continue
+            f = fmt.get(key, "{:.3f}")
+            text = f.format(vals.mean())
+            if len(vals) > 1:
+                text += (f" (sd {f.format(vals.std(ddof=1))}, {f.format(vals.min())}-"
+                         f"{f.format(vals.max())})")
+            row[col] = text
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def real_objects(shared: Path, cls: str, data):
+    """The shared real objects of ``cls`` that are objects of ``data`` (ids outside it are named
+    and left out); at least three are needed for a trial among three."""
+    from evaluation.studies.proxy_realism import load_real
+    real_dir = shared / "real"
+    if not real_dir.is_dir():
+        raise FileNotFoundError(f"{shared} has no real/ folder (the shared data: ../shared)")
+    reals = [r for r in load_real(shared, data.resolution) if r.class_name == cls]
+    known = set(data.object_ids)
+    missing = [r.object_id for r in reals if r.object_id not in known]
+    reals = [r for r in reals if r.object_id in known]
+    if len(reals) < 3:
+        raise ValueError(f"{len(reals)} shared real {cls} object(s) are in the run's snapshot "
+                         f"(need 3; not in it: {missing})")
+    return reals, missing
+
+
+def main(argv: list[str] | None = None, store=None) -> int:
+    from dataset.core.cli import command_parser
+    from dataset.core.store import Store
+    from training.data import load_class
+    from training.runs import joint_stage, open_run
+    p = command_parser("python -m evaluation study real-cars", __doc__.strip().split("\n")[0])
+    p.add_argument("--run", default="latest", help="trained run(s), comma-separated (seeds)")
+    p.add_argument("--shared", type=Path, default=Path("../shared"),
+                   help="the shared data folder (with real/)")
+    p.add_argument("--class", dest="cls", default="car")
+    p.add_argument("--variant", default=VARIANT, help="the full-view grounding variant")
+    p.add_argument("--per-object", action="store_true", help="also print each object's figures")
+    p.add_argument("--out", type=Path, default=None, help="also write the tables here (.md)")
+    args = p.parse_args(argv)
+    store = store if store is not None else (Store(args.store) if args.store else Store())
+    names = [r.strip() for r in args.run.split(",") if r.strip()]
+    if not names:
+        raise ValueError("--run names no run")
+    runs = [open_run(store, n) for n in names]
+    if len({r.run_id for r in runs}) < len(runs):
+        raise ValueError(f"--run names a run twice: {[r.run_id for r in runs]}")
+    data_of, results, notes = {}, [], []
+    for run in runs:
+        if args.cls not in run.classes:
+            raise ValueError(f"run {run.run_id} has no {args.cls!r} models; it has {run.classes}")
+        if not run.has(args.cls, joint_stage(CONDITION, args.variant)):
+            raise ValueError(f"run {run.run_id} has no full-view {args.variant} model for "
+                             f"{args.cls}; it has {sorted(run.stages(args.cls))}")
+        if run.snapshot_version not in data_of:
+            data = load_class(run.snapshot(), args.cls, max_views=1)
+            data_of[run.snapshot_version] = (data, *real_objects(args.shared, args.cls, data))
+        data, reals, missing = data_of[run.snapshot_version]
+        if missing:
+            notes.append(f"snapshot {run.snapshot_version} lacks shared real {args.cls} ids "
+                         f"{missing}; left out")
+        print(f"run {run.run_id} (seed {run.config.seed}, snapshot {run.snapshot_version}): "
+              f"scoring {len(reals)} real {args.cls}s", file=sys.stderr)
+        results.append(measure(run, data, reals, run.sentence_vectors(), args.variant))
+    first = results[0]
+    head = (f"real {args.cls}s vs their own proxies, same {first.trials} trials "
+            f"({len(first.objects)} real objects: "
+            + ", ".join(f"{o} {s}" for o, s in zip(first.objects["object"], first.objects["source"]))
+            + f"; splits {sorted(set(first.objects['split']))}); top-1 interval: 95% bootstrap "
+              f"over objects")
+    parts = [(f"{head}\n\nper run", run_table(results, args.variant))]
+    parts.append((f"\nover {len(results)} run(s): mean (sd, min-max)",
+                  summary_table(results, args.variant)))
+    if args.per_object:
+        for r in results:
+            parts.append((f"\nper object, run {r.run_id}", r.objects))
+    for title, table in parts:
+        print_table(title, table)
+    for note in notes:
+        print(f"  note: {note}")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text("\n\n".join(f"{t.strip()}\n\n{tb.to_markdown(index=False, disable_numparse=True)}"
+                                        for t, tb in parts) + "\n")
+    return 0
