@@ -85,13 +85,16 @@ class Scorer:
 
 
 def learning_curve(ctx, variant: str, policy: str, seed: int, counts: list[int],
-                   diversity: float, scorer: Scorer, log=print) -> list[dict]:
-    """One policy's points for one seed: (objects, top-1) at each count, from the seed's 10 %."""
+                   diversity: float, scorer: Scorer, log=print, start: tuple | None = None
+                   ) -> list[dict]:
+    """One policy's points for one seed: (objects, top-1) at each count, from the seed's start
+    share. ``start`` is (row, model) of the start point when already trained (every policy
+    starts from the same objects, so it is trained once per seed)."""
     from training import config as C
     data, coeffs = ctx.data, ctx.run.coefficients(ctx.data.class_name)
     cfg = C.update(ctx.cfg, {"seed": seed}, "--seeds").validate()
     train = data.objects_in("train")
-    order = np.random.default_rng([seed, 0x51]).permutation(train)
+    order = seed_order(data, seed)
     chosen = order[:counts[0]]
     rows, model = [], None
     for n in counts:
@@ -111,14 +114,32 @@ def learning_curve(ctx, variant: str, policy: str, seed: int, counts: list[int],
                               features=coeffs, annotated=annotated, exclude=exclude,
                               diversity=diversity, seed=seed)
                 chosen = np.concatenate([chosen, pick])
-        t0 = time.perf_counter()
-        model, info = fit_full_view(cfg, annotated_subset(data, chosen), variant, coeffs, ctx.vectors)
-        rows.append({"class": data.class_name, "policy": policy, "seed": seed, "objects": int(n),
-                     "fraction": n / len(train), "top1": 100 * scorer.top1(model),
-                     "epochs": info["epochs"], "seconds": round(time.perf_counter() - t0, 1)})
-        log(f"[{data.class_name}] {policy} seed {seed}: {n} objects, top-1 {rows[-1]['top1']:.1f} "
-            f"({info['epochs']} epochs, {rows[-1]['seconds']} s)")
+        if start is not None and n == counts[0]:
+            row, model = start
+        else:
+            row, model = _point(ctx, cfg, variant, policy, seed, chosen, scorer, log)
+        rows.append({**row, "policy": policy})
     return rows
+
+
+def seed_order(data, seed: int) -> np.ndarray:
+    """The training objects in the seed's random order; every policy starts from its head."""
+    return np.random.default_rng([seed, 0x51]).permutation(data.objects_in("train"))
+
+
+def _point(ctx, cfg, variant: str, policy: str, seed: int, chosen: np.ndarray, scorer: Scorer,
+           log) -> tuple[dict, object]:
+    """One point of a curve: the model trained on the ``chosen`` objects, and its test top-1."""
+    data, coeffs = ctx.data, ctx.run.coefficients(ctx.data.class_name)
+    t0 = time.perf_counter()
+    model, info = fit_full_view(cfg, annotated_subset(data, chosen), variant, coeffs, ctx.vectors)
+    n = len(chosen)
+    row = {"class": data.class_name, "policy": policy, "seed": seed, "objects": int(n),
+           "fraction": n / len(data.objects_in("train")), "top1": 100 * scorer.top1(model),
+           "epochs": info["epochs"], "seconds": round(time.perf_counter() - t0, 1)}
+    log(f"[{data.class_name}] {policy} seed {seed}: {n} objects, top-1 {row['top1']:.1f} "
+        f"({info['epochs']} epochs, {row['seconds']} s)")
+    return row, model
 
 
 def run_study(ctx, variant: str, policies: list[str], seeds: list[int], fractions: list[float],
@@ -137,8 +158,11 @@ def run_study(ctx, variant: str, policies: list[str], seeds: list[int], fraction
                      "fraction": 1.0, "top1": 100 * scorer.top1(model), "epochs": info["epochs"],
                      "seconds": np.nan})
         log(f"[{data.class_name}] full data seed {seed}: top-1 {rows[-1]['top1']:.1f}")
+        start = _point(ctx, cfg, variant, "start", seed, seed_order(data, seed)[:counts[0]],
+                       scorer, log)
         for policy in policies:
-            rows += learning_curve(ctx, variant, policy, seed, counts, diversity, scorer, log)
+            rows += learning_curve(ctx, variant, policy, seed, counts, diversity, scorer, log,
+                                   start)
     return pd.DataFrame(rows)
 
 
