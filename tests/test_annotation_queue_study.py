@@ -92,3 +92,33 @@ def test_bad_options_are_refused(full_view_run, args, msg):
     proc = run_cli("evaluation", "study", "annotation-queue", "--class", "couch", *args,
                    store=full_view_run)
     assert proc.returncode == 1 and msg in proc.stderr, proc.stderr
+
+
+def test_label_source_study_trains_on_each_source(full_view_run):
+    """label-source: the mean, the worker model and the truth as training targets; truth's
+    labels are exact and, with 30 % spammers, the mean's are not."""
+    proc = run_cli("evaluation", "study", "label-source", "--run", "latest", "--class", "couch",
+                   "--seeds", "0,1", store=full_view_run, check=True, timeout=600)
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+             for line in proc.stdout.splitlines() if line.startswith("| ")}
+    assert {"mean", "model", "truth", "model − mean, top1"} <= set(cells), proc.stdout
+    assert cells["truth"][1].startswith("100.0")
+    assert float(cells["mean"][1].split("±")[0]) < 100.0
+
+
+def test_label_source_needs_true_scores(full_view_run, tmp_path):
+    from evaluation.studies.label_source import true_scores
+    from training.data import load_class
+    from training.runs import open_run
+    snap = open_run(full_view_run, "latest").snapshot()
+    data = load_class(snap, "couch", max_views=1)
+    assert len(true_scores(data, snap)) == len(data.object_ids)
+
+    class NoTruth:
+        version = "x"
+
+        def table(self, name):
+            return snap.table(name).drop(columns="true_scores")
+
+    with pytest.raises(ValueError, match="stores no true scores"):
+        true_scores(data, NoTruth())

@@ -69,20 +69,28 @@ def simulate_crowd(seed: int, share: float, kind: str, n_objects: int = 200, n_r
                    n_workers: int = 300, classes: Sequence[str] = CLASSES) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(ratings, truth): ratings has object_id, class, annotator_id, attribute, value, response_id;
     truth has object_id, attribute, score (the true score) and label (score > 3)."""
-    from dataset.synthetic.annotators import object_rng, sample_true_scores, simulate_annotations
-    pool, spammers = bad_worker_pool(seed, share, kind, n_workers)
-    rows, truth = [], []
+    from dataset.synthetic.annotators import sample_true_scores
+    objects = {}
     for ci, cls in enumerate(classes):
         scores = sample_true_scores(cls, n_objects, np.random.default_rng([seed, 0x7E, ci]))
-        for i, ts in enumerate(scores):
-            oid = f"{cls}-{i:04d}"
-            rng = object_rng(seed, oid)
-            for k, ann in enumerate(simulate_annotations(cls, ts, pool, n_ratings, rng)):
-                vals = ann.ratings
-                if ann.worker_id in spammers:
-                    vals = dict(zip(vals, (int(x) for x in rng.integers(1, 6, size=len(vals)))))
-                rows += [(oid, cls, ann.worker_id, a, v, f"{oid}/{k}") for a, v in vals.items()]
-            truth += [(oid, a, s) for a, s in ts.items()]
+        objects.update({f"{cls}-{i:04d}": (cls, ts) for i, ts in enumerate(scores)})
+    return crowd_ratings(objects, seed, share, kind, n_ratings, n_workers)
+
+
+def crowd_ratings(objects: dict, seed: int, share: float, kind: str, n_ratings: int = 10,
+                  n_workers: int = 300) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``simulate_crowd`` for given objects: {object_id: (class, {attribute: true score})}."""
+    from dataset.synthetic.annotators import object_rng, simulate_annotations
+    pool, spammers = bad_worker_pool(seed, share, kind, n_workers)
+    rows, truth = [], []
+    for oid, (cls, ts) in objects.items():
+        rng = object_rng(seed, oid)
+        for k, ann in enumerate(simulate_annotations(cls, ts, pool, n_ratings, rng)):
+            vals = ann.ratings
+            if ann.worker_id in spammers:
+                vals = dict(zip(vals, (int(x) for x in rng.integers(1, 6, size=len(vals)))))
+            rows += [(oid, cls, ann.worker_id, a, v, f"{oid}/{k}") for a, v in vals.items()]
+        truth += [(oid, a, s) for a, s in ts.items()]
     ratings = pd.DataFrame(rows, columns=["object_id", "class", "annotator_id", "attribute", "value",
                                           "response_id"])
     truth_df = pd.DataFrame(truth, columns=["object_id", "attribute", "score"])
