@@ -10,11 +10,12 @@ as all its attributes are settled. A label agrees when it equals the label from 
 object's ratings (``annotation.binarize`` of the full mean, the snapshot's tie rule); a tie at
 the stop (only when every response was asked) takes the same rule, so it agrees.
 
-The rule's settings (z, minimum responses, sd floor) are chosen on the *train* split's objects:
-the setting with the largest saving whose agreement, averaged over seeds, is at least
-``--agreement``. The test split then reports what that choice saves and keeps, per class and
-overall, mean ± sd over seeds. Saving counts responses not asked (each response rates all of
-an object's attributes and brings one sentence, so the sentences shrink in the same proportion).
+The rule's settings (z, minimum responses, sd floor) are chosen on the *train* split's objects,
+per class (``--one-rule``: one for all): the setting with the largest saving whose agreement,
+pooled over seeds, is at least ``--agreement``. The test split then reports what that choice
+saves and keeps, per class and overall, mean ± sd over seeds. Saving counts responses not
+asked (each response rates all of an object's attributes and brings one sentence, so the
+sentences shrink in the same proportion).
 """
 from __future__ import annotations
 
@@ -83,49 +84,66 @@ def evaluate_rule(cubes: dict, full: dict, rule: StoppingRule, split: str) -> li
     return rows
 
 
-def run_study(ratings: pd.DataFrame, objects: pd.DataFrame, seeds: list[int], agreement: float,
-              tie_rule: str = "random", tie_seed: int = 0) -> dict:
+def choose_rule(per_seed: list, agreement: float, cls: str | None) -> tuple[StoppingRule, pd.DataFrame]:
+    """The grid's setting with the largest saving on train (of one class, or all) whose label
+    agreement, pooled over seeds, is at least ``agreement``; and the whole grid's figures."""
     rules = [StoppingRule(z, m, s) for z, m, s in itertools.product(*GRID.values())]
+    grid = []
+    for rule in rules:
+        rows = [r for cubes, full in per_seed for r in evaluate_rule(cubes, full, rule, "train")
+                if cls is None or r["class"] == cls]
+        d = pd.DataFrame(rows)
+        grid.append({"class": cls or "all", **rule.__dict__,
+                     "train_agreement": d["agree"].sum() / d["labels"].sum(),
+                     "train_saved": 1 - d["asked"].sum() / d["responses"].sum()})
+    grid = pd.DataFrame(grid)
+    ok = grid[grid["train_agreement"] >= agreement]
+    if ok.empty:
+        raise ValueError(f"no setting of the grid reaches {agreement:.1%} agreement on train"
+                         + (f" for {cls}" if cls else ""))
+    best = ok.sort_values(["train_saved", "z"], ascending=[False, False]).iloc[0]
+    return StoppingRule(float(best["z"]), int(best["min_ratings"]), float(best["sd_floor"])), grid
+
+
+def run_study(ratings: pd.DataFrame, objects: pd.DataFrame, seeds: list[int], agreement: float,
+              tie_rule: str = "random", tie_seed: int = 0, per_class: bool = True) -> dict:
     per_seed = []
     for seed in seeds:
         cubes = class_cubes(ratings, objects, seed)
         full = {k: full_labels(*v, tie_rule, tie_seed) for k, v in cubes.items()}
         per_seed.append((cubes, full))
-    grid = []
-    for rule in rules:
-        rows = [r for cubes, full in per_seed for r in evaluate_rule(cubes, full, rule, "train")]
-        d = pd.DataFrame(rows)
-        grid.append({**rule.__dict__, "train_agreement": d["agree"].sum() / d["labels"].sum(),
-                     "train_saved": 1 - d["asked"].sum() / d["responses"].sum()})
-    grid = pd.DataFrame(grid)
-    ok = grid[grid["train_agreement"] >= agreement]
-    if ok.empty:
-        raise ValueError(f"no setting of the grid reaches {agreement:.1%} agreement on train")
-    best = ok.sort_values(["train_saved", "z"], ascending=[False, False]).iloc[0]
-    rule = StoppingRule(float(best["z"]), int(best["min_ratings"]), float(best["sd_floor"]))
+    classes = sorted({c for c, _ in per_seed[0][0]}) if per_class else [None]
+    chosen = {c: choose_rule(per_seed, agreement, c) for c in classes}
+    grid = pd.concat([g for _, g in chosen.values()], ignore_index=True)
     test = []
     for seed, (cubes, full) in zip(seeds, per_seed):
-        for r in evaluate_rule(cubes, full, rule, "test"):
-            test.append({**r, "seed": seed, "agreement": r["agree"] / r["labels"],
-                         "saved": 1 - r["asked"] / r["responses"]})
+        for c, (rule, _) in chosen.items():
+            for r in evaluate_rule(cubes, full, rule, "test"):
+                if c is None or r["class"] == c:
+                    test.append({**r, "seed": seed, "agreement": r["agree"] / r["labels"],
+                                 "saved": 1 - r["asked"] / r["responses"], **rule.__dict__})
     test = pd.DataFrame(test)
     overall = test.groupby("seed")[["asked", "responses", "agree", "labels"]].sum()
     overall = overall.assign(agreement=overall["agree"] / overall["labels"],
                              saved=1 - overall["asked"] / overall["responses"])
-    return {"rule": rule, "grid": grid, "test": test, "overall": overall}
+    return {"rules": {c or "all": r for c, (r, _) in chosen.items()}, "grid": grid, "test": test,
+            "overall": overall}
 
 
 def markdown(res: dict, meta: dict) -> str:
-    rule, test, overall = res["rule"], res["test"], res["overall"]
-    lines = [f"Snapshot `{meta['snapshot']}`, seeds {meta['seeds']}; rule chosen on train for "
-             f"≥ {meta['agreement']:.0%} agreement: z = {rule.z:g}, at least {rule.min_ratings} "
-             f"responses, sd floor {rule.sd_floor:g}. Test split, mean ± sd over seeds.", "",
-             "| class | objects | responses (all) | saved | agreement |", "|---|---:|---:|---:|---:|"]
+    test, overall = res["test"], res["overall"]
+    scope = "per class" if meta["per_class"] else "for all classes at once"
+    lines = [f"Snapshot `{meta['snapshot']}`, seeds {meta['seeds']}; the rule is chosen on the train "
+             f"split {scope}, the largest saving with ≥ {meta['agreement']:.0%} label agreement there. "
+             "Test split, mean ± sd over seeds.", "",
+             "| class | rule (z, min responses, sd floor) | objects | responses (all) | saved | agreement |",
+             "|---|---|---:|---:|---:|---:|"]
     for cls, g in test.groupby("class"):
-        lines.append(f"| {cls} | {g['objects'].iloc[0]} | {g['responses'].iloc[0]} | "
+        rule = (f"{g['z'].iloc[0]:g}, {g['min_ratings'].iloc[0]}, {g['sd_floor'].iloc[0]:g}")
+        lines.append(f"| {cls} | {rule} | {g['objects'].iloc[0]} | {g['responses'].iloc[0]} | "
                      f"{100 * g['saved'].mean():.1f} ± {100 * g['saved'].std(ddof=1):.1f} % | "
                      f"{100 * g['agreement'].mean():.2f} ± {100 * g['agreement'].std(ddof=1):.2f} % |")
-    lines.append(f"| all | {int(test.groupby('seed')['objects'].sum().iloc[0])} | "
+    lines.append(f"| all | | {int(test.groupby('seed')['objects'].sum().iloc[0])} | "
                  f"{int(overall['responses'].iloc[0])} | "
                  f"{100 * overall['saved'].mean():.1f} ± {100 * overall['saved'].std(ddof=1):.1f} % | "
                  f"{100 * overall['agreement'].mean():.2f} ± {100 * overall['agreement'].std(ddof=1):.2f} % |")
@@ -137,6 +155,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--snapshot", required=True, help="snapshot whose ratings play the crowd")
     p.add_argument("--seeds", default="0,1,2,3,4", help="comma-separated response-order seeds")
     p.add_argument("--agreement", type=float, default=0.98, help="label agreement to keep, 0.5..1")
+    p.add_argument("--one-rule", action="store_true", help="one rule for every class")
     p.add_argument("--out", type=Path, default=Path("runs/studies/adaptive-redundancy"))
     args = p.parse_args(argv)
     try:
@@ -154,9 +173,11 @@ def main(argv: list[str] | None = None, store=None) -> int:
     rules = snap.manifest.get("rules", {})
     objects = snap.table("objects").merge(snap.table("splits")[["object_id", "split"]], on="object_id")
     res = run_study(snap.table("ratings"), objects, seeds, args.agreement,
-                    rules.get("tie_rule", "random"), int(rules.get("tie_seed", 0)))
+                    rules.get("tie_rule", "random"), int(rules.get("tie_seed", 0)),
+                    per_class=not args.one_rule)
     meta = {"snapshot": args.snapshot, "seeds": seeds, "agreement": args.agreement,
-            "rule": res["rule"].__dict__}
+            "per_class": not args.one_rule,
+            "rules": {c: r.__dict__ for c, r in res["rules"].items()}}
     args.out.mkdir(parents=True, exist_ok=True)
     res["grid"].to_csv(args.out / "grid.csv", index=False)
     res["test"].to_csv(args.out / "test.csv", index=False)
