@@ -39,7 +39,11 @@ if a is None:
             st.session_state.setdefault(f"{a.token}-{attr}", label)
         st.session_state.setdefault(f"{a.token}-description", saved_text)
     else:
-        a = annotation.new_assignment(store, p)
+        try:
+            a = annotation.new_assignment(store, p)
+        except annotation.QueueConfigError as exc:  # $GBEO_QUEUE_POLICY or $GBEO_GOLD_RATE
+            st.error(f"The annotation queue cannot serve objects: {exc}. Ask the app's operator.")
+            st.stop()
     st.session_state["assignment"] = a
 if a is None:
     st.info("Nothing left for you to rate: you have rated every object that is open for "

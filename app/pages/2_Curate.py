@@ -8,9 +8,82 @@ import streamlit as st  # noqa: E402
 
 from app import ui  # noqa: E402
 from app.services import curation, media  # noqa: E402
-from dataset.core.schema import class_names  # noqa: E402
+from dataset.core.schema import class_names, get_class  # noqa: E402
 
 p, store = ui.page("Curate", curator=True)
+
+
+def _gold_form(oid: str) -> None:
+    """Mark some of this object's questions as gold: a known answer (prefilled from the stored
+    gold answer, else the object's mean rating) and a tolerance in points."""
+    cls = get_class(queue.loc[queue["object_id"] == oid, "class"].iloc[0])
+    start = curation.gold_prefill(store, oid)
+    with st.expander(f"Gold items of `{oid}`", expanded=any(v["gold"] for v in start.values())):
+        st.caption("A gold question has a known answer: a rating within the tolerance counts as "
+                   "correct, and Audit shows each annotator's share of correct gold ratings. "
+                   "Gold objects are mixed into annotators' queues without telling them.")
+        with st.form(f"gold-{oid}"):
+            marked, answers, tolerances = {}, {}, {}
+            for attr in cls.attributes:
+                v = start[attr.name]
+                c1, c2, c3 = st.columns([2, 5, 2])
+                mean = "" if v["mean"] is None else f" (mean rating {v['mean']:.1f})"
+                marked[attr.name] = c1.checkbox(f"gold: {attr.name}", value=v["gold"],
+                                                key=f"gold-{oid}-{attr.name}-on", help=mean or None)
+                answers[attr.name] = c2.radio(
+                    f"{attr.question}{mean}", attr.labels, horizontal=True,
+                    index=None if v["value"] is None else int(round(v["value"])) - 1,
+                    key=f"gold-{oid}-{attr.name}-value")
+                tolerances[attr.name] = c3.number_input(
+                    f"tolerance ({attr.name})", min_value=0.0, max_value=2.0, step=0.5,
+                    value=float(v["tolerance"]), key=f"gold-{oid}-{attr.name}-tolerance")
+            save = st.form_submit_button("Save gold items")
+        if save:
+            try:
+                items = {}
+                for attr in cls.attributes:
+                    if not marked[attr.name]:
+                        continue
+                    if answers[attr.name] is None:
+                        raise curation.GoldError(attr.name, f"{attr.name}: choose the known answer")
+                    items[attr.name] = (attr.labels.index(answers[attr.name]) + 1,
+                                        tolerances[attr.name])
+                if items:
+                    n = curation.mark_gold(store, p, oid, items, replace=True)
+                    done = f"{n} gold item{'s' * (n != 1)} saved"
+                elif any(v["gold"] for v in start.values()):
+                    n = curation.remove_gold(store, p, oid)
+                    done = f"{n} gold item{'s' * (n != 1)} removed"
+                else:
+                    raise curation.GoldError("attribute", "tick a question to mark it as gold")
+                st.session_state["curate_flash"] = f"{oid}: {done}"
+                st.rerun()
+            except (ValueError, KeyError, PermissionError) as exc:
+                st.error(str(exc))
+
+
+def _gold_list() -> None:
+    st.subheader("Gold items")
+    gold = curation.gold_items(store)
+    if gold.empty:
+        st.info("no gold items yet: open an object above and mark some of its questions as gold")
+        return
+    st.dataframe(gold, hide_index=True, height=200)
+    with st.form("gold_remove"):
+        gone = st.multiselect("Remove gold items", list(zip(gold["object_id"], gold["attribute"])),
+                              format_func=lambda pair: f"{pair[0]} · {pair[1]}",
+                              key="gold_remove_pairs")
+        if st.form_submit_button("Remove"):
+            try:
+                if not gone:
+                    raise ValueError("choose the gold items to remove")
+                n = sum(curation.remove_gold(store, p, o, [a for o2, a in gone if o2 == o])
+                        for o in sorted({o for o, _ in gone}))
+                st.session_state["curate_flash"] = f"{n} gold item{'s' * (n != 1)} removed"
+                st.rerun()
+            except (ValueError, KeyError, PermissionError) as exc:
+                st.error(str(exc))
+
 
 flash = st.session_state.pop("curate_flash", None)
 if flash:
@@ -52,6 +125,7 @@ if not queue.empty:
         ui.mesh(store, oid, key=f"mesh-{oid}")
     st.markdown("**Checks**")
     st.dataframe(curation.object_checks(store, oid), hide_index=True)
+    _gold_form(oid)
 
     one, bulk = st.columns(2)
     with one, st.form("decide_one"):
@@ -87,6 +161,8 @@ if not queue.empty:
                 st.rerun()
     except (ValueError, KeyError, PermissionError) as exc:
         st.error(str(exc))
+
+_gold_list()
 
 st.subheader("Decision log")
 st.dataframe(curation.decision_log(store), hide_index=True, height=200)

@@ -46,13 +46,24 @@ q = t["annotators"]
 if q.empty:
     st.info("no annotators with ratings yet")
 else:
-    only = st.checkbox("only flagged (straight-lining or too fast)")
-    shown = q[q["straight_lining"] | q["too_fast"]] if only else q
+    only = st.checkbox("only flagged (straight-lining, too fast or low gold accuracy)")
+    shown = q[q["straight_lining"] | q["too_fast"] | q["gold_flagged"]] if only else q
     st.caption("loo_r / loo_mae: correlation and mean absolute difference with the mean of the "
-               "other annotators of the same object and attribute; straight_share: responses "
-               "with one value everywhere; too_fast: median time on task under "
-               "10 s.")
+               "other annotators of the same object and attribute; gold_ratings / "
+               "gold_accuracy / gold_mae: their ratings of gold questions (Curate), the share "
+               "within the known answer's tolerance and the mean distance from it; gold_flagged: "
+               f"accuracy under {auditing.GOLD_FLAG_BELOW:.0%} over at least "
+               f"{auditing.GOLD_MIN_RATINGS} gold ratings, a reason to look, not a ban; "
+               "straight_share: responses with one value everywhere; too_fast: median time on "
+               "task under 10 s.")
     st.dataframe(shown, hide_index=True, height=260)
+
+    st.markdown("**Gold accuracy** (annotators who rated gold questions, lowest first)")
+    gold = auditing.gold_summary(q)
+    if gold.empty:
+        st.caption("no gold ratings yet: mark known answers on the Curate page")
+    else:
+        st.table(gold)
 
     st.subheader("Ban an annotator")
     st.caption("Their ratings and sentences stay in the store; snapshots created after the ban "

@@ -7,9 +7,11 @@ imports Streamlit. One module per page concern:
 * `common`: the store handle, form tokens, the snapshot cache (and the concurrency story);
 * `signin`: annotator and curator sign-in, the curator guard;
 * `annotation`: the next object, validating and storing one response (Annotate page);
+* `queueing`: the queue's policy and gold rate (their one configuration), the active policy's
+  model scores (Annotate page);
 * `media`: turntable GIFs and the decimated 3D view (every page that shows an object);
-* `curation`: the curator's queue, decisions, decision log and snapshots (Curate page);
-* `auditing`: agreement, distributions, annotator quality and bans (Audit page);
+* `curation`: the curator's queue, decisions, decision log, snapshots and gold items (Curate page);
+* `auditing`: agreement, distributions, annotator quality and gold accuracy, bans (Audit page);
 * `baseline`: the human retrieval baseline's trials and table (Human baseline page);
 * `results`: published result tables and run reports (Results page);
 * `console`: the read-only SQL box (Results page);

@@ -8,7 +8,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
+from app.services import queueing
 from app.services.common import TOKEN_RE, new_token
+from app.services.queueing import QueueConfigError  # noqa: F401  (the pages catch it from here)
 from dataset.core import accounts
 from dataset.core.accounts import Principal
 from dataset.core.schema import get_class
@@ -52,39 +54,56 @@ WITH counts AS (
     UNION SELECT object_id FROM ratings WHERE annotator_id = $who
     UNION SELECT object_id FROM annotation_skips WHERE annotator_id = $who
 )
-SELECT o.object_id, o.class, coalesce(c.n, 0) AS n
+SELECT o.object_id, o.class, coalesce(c.n, 0) AS n,
+       o.object_id IN (SELECT object_id FROM mine) AS mine,
+       o.object_id IN (SELECT object_id FROM gold_items) AS gold
 FROM objects o
 JOIN renders r ON r.object_id = o.object_id AND r.kind = 'shaded'
               AND r.mesh_checksum = o.mesh_checksum
 LEFT JOIN counts c ON c.object_id = o.object_id
-WHERE o.status = 'accepted' AND o.object_id NOT IN (SELECT object_id FROM mine) {cls}
-ORDER BY coalesce(c.n, 0) >= $target,
-         CASE WHEN coalesce(c.n, 0) < $target THEN coalesce(c.n, 0) ELSE 0 END,
-         md5($who || chr(31) || o.object_id)
-LIMIT 1
+WHERE o.status = 'accepted' {cls}
+ORDER BY o.object_id
+"""
+
+# every object a worker was served and finished (rated or skipped), and the gold ones among them
+SERVED_SQL = """
+WITH mine AS (
+    SELECT object_id FROM sentences WHERE annotator_id = $who
+    UNION SELECT object_id FROM ratings WHERE annotator_id = $who
+    UNION SELECT object_id FROM annotation_skips WHERE annotator_id = $who
+)
+SELECT count(*), count(*) FILTER (WHERE object_id IN (SELECT object_id FROM gold_items)) FROM mine
 """
 
 
 def next_object(store: Store, annotator_id: str, class_name: str | None = None,
-                target: int = TARGET_RATINGS) -> Assignment | None:
+                target: int = TARGET_RATINGS, settings=None) -> Assignment | None:
     """The next object this person has not rated, or None when there is none.
 
-    Objects with fewer than `target` responses come first, fewest first; the rest after them.
-    Ties are broken by a hash of (person, object), so people working at the same time start on
-    different objects. Only accepted objects with a shaded turntable are shown, never one the
-    person skipped or reported broken, and banned annotators' responses do not count toward
-    `target`.
+    Only accepted objects with a shaded turntable are candidates, never one the person rated,
+    skipped or reported broken, and banned annotators' responses do not count toward `target`.
+    Among them the queue's policy chooses (`app.services.queueing`: `$GBEO_QUEUE_POLICY`,
+    default least-annotated: objects with fewer than `target` responses first, fewest first,
+    ties by a hash of (person, object) so people working at the same time start on different
+    objects), and gold objects come in at the gold rate (`$GBEO_GOLD_RATE`). Nothing in the
+    assignment says whether the object is gold. `settings`: a `queueing.QueueSettings`
+    (default: from the environment; a bad value raises `queueing.QueueConfigError`).
     """
-    params = {"who": annotator_id, "target": target}
+    settings = queueing.queue_settings() if settings is None else settings
+    params = {"who": annotator_id}
     cls = ""
     if class_name:
         get_class(class_name)
         cls, params["cls"] = "AND o.class = $cls", class_name
     with store.read() as con:
-        row = con.execute(NEXT_OBJECT_SQL.format(cls=cls), params).fetchone()
+        candidates = con.execute(NEXT_OBJECT_SQL.format(cls=cls), params).df()
+        served, gold_served = con.execute(SERVED_SQL, {"who": annotator_id}).fetchone()
+    row = queueing.pick(store, candidates, annotator_id, target, int(served), int(gold_served),
+                        settings)
     if row is None:
         return None
-    return Assignment(row[0], row[1], new_token("app"), time.time())
+    return Assignment(str(candidates["object_id"].iloc[row]), str(candidates["class"].iloc[row]),
+                      new_token("app"), time.time())
 
 
 def clean_description(text: str | None) -> str:

@@ -1,8 +1,10 @@
-"""Audit (curators): agreement, rating distributions, annotator quality, bans."""
+"""Audit (curators): agreement, rating distributions, annotator quality and gold accuracy, bans."""
 from __future__ import annotations
 
 import pandas as pd
 
+from annotation.gold import FLAG_BELOW, MIN_GOLD_RATINGS
+from app.services.curation import gold_items
 from app.services.signin import check_curator
 from dataset.core import accounts
 from dataset.core.accounts import Principal
@@ -34,10 +36,54 @@ def audit(store: Store, principal: Principal | None, class_name: str | None = No
             if len(ratings) else pd.DataFrame(columns=["class", "attribute", "value", "count"]))
     quality = annotator_quality(ratings, times) if len(ratings) else pd.DataFrame()
     if len(quality):
+        quality = with_gold_accuracy(quality, ratings, gold_items(store, class_name))
         bans = store.df("SELECT annotator_id, banned_by, banned_at, reason AS ban_reason FROM bans")
         quality = quality.merge(bans, on="annotator_id", how="left")
         quality["banned"] = quality["banned_at"].notna()
     return {"agreement": agreement, "distributions": dist, "annotators": quality}
+
+
+GOLD_COLUMNS = ["gold_ratings", "gold_accuracy", "gold_mae", "gold_flagged"]
+GOLD_FLAG_BELOW, GOLD_MIN_RATINGS = FLAG_BELOW, MIN_GOLD_RATINGS  # annotation.gold's flag rule
+
+
+def with_gold_accuracy(quality: pd.DataFrame, ratings: pd.DataFrame,
+                       gold: pd.DataFrame) -> pd.DataFrame:
+    """The annotator table with each worker's gold accuracy (annotation.gold.gold_accuracy)
+    placed beside their agreement (after loo_mae): gold_ratings (their ratings of gold
+    questions), gold_accuracy (share within tolerance), gold_mae, gold_flagged (low accuracy
+    over enough gold ratings). A flag for a curator to look at; nothing is banned by it. A
+    worker who rated no gold question has 0 gold ratings and NaN accuracy (unknown, not bad)."""
+    from annotation.gold import gold_accuracy
+    acc = gold_accuracy(ratings, gold) if len(gold) else pd.DataFrame(
+        columns=["worker_id", "gold_ratings", "gold_accuracy", "gold_mae", "flagged"])
+    acc = acc.rename(columns={"worker_id": "annotator_id", "flagged": "gold_flagged"})
+    out = quality.merge(acc[["annotator_id", *GOLD_COLUMNS]], on="annotator_id", how="left")
+    out["gold_ratings"] = out["gold_ratings"].fillna(0).astype(int)
+    out["gold_accuracy"] = out["gold_accuracy"].astype(float)
+    out["gold_mae"] = out["gold_mae"].astype(float)
+    out["gold_flagged"] = out["gold_flagged"].astype("boolean").fillna(False).astype(bool)
+    cols = [c for c in out.columns if c not in GOLD_COLUMNS]
+    at = cols.index("loo_mae") + 1 if "loo_mae" in cols else len(cols)
+    return out[cols[:at] + GOLD_COLUMNS + cols[at:]]
+
+
+def gold_summary(annotators: pd.DataFrame, limit: int = 50) -> pd.DataFrame:
+    """The Audit page's gold table: the annotators with gold ratings, lowest accuracy first,
+    accuracy beside agreement, as display text (at most ``limit`` rows)."""
+    cols = ["annotator_id", "gold_ratings", "gold_accuracy", "gold_mae", "gold_flagged",
+            "loo_r", "loo_mae", "responses", "banned"]
+    if annotators.empty or "gold_ratings" not in annotators:
+        return pd.DataFrame(columns=cols)
+    g = annotators[annotators["gold_ratings"] > 0].sort_values(
+        ["gold_accuracy", "annotator_id"]).head(limit)
+    out = g[[c for c in cols if c in g.columns]].copy()
+    out["gold_accuracy"] = out["gold_accuracy"].map(lambda x: f"{x:.0%}")
+    for c in ("gold_mae", "loo_r", "loo_mae"):
+        if c in out:
+            out[c] = out[c].map(lambda x: "" if pd.isna(x) else f"{x:.2f}")
+    out["gold_flagged"] = out["gold_flagged"].map({True: "flagged", False: ""})
+    return out.reset_index(drop=True)
 
 
 def ban(store: Store, principal: Principal | None, annotator_id: str, reason: str) -> None:

@@ -224,6 +224,15 @@ CREATE TABLE IF NOT EXISTS annotation_skips (
     skipped_at   TIMESTAMP NOT NULL,
     PRIMARY KEY (annotator_id, object_id)
 );
+CREATE TABLE IF NOT EXISTS gold_items (
+    object_id  VARCHAR NOT NULL,             -- a curator's known answer to one question about an
+    attribute  VARCHAR NOT NULL,             -- object (annotation.gold): a rating within
+    value      DOUBLE NOT NULL CHECK (value BETWEEN 1 AND 5),       -- `tolerance` points of
+    tolerance  DOUBLE NOT NULL CHECK (tolerance BETWEEN 0 AND 2),   -- `value` is correct
+    curator    VARCHAR NOT NULL,
+    created_at TIMESTAMP NOT NULL,
+    PRIMARY KEY (object_id, attribute)
+);
 CREATE TABLE IF NOT EXISTS sign_in_failures (
     key       VARCHAR NOT NULL,              -- 'name:<curator name>' or 'client:<address>'
     failed_at TIMESTAMP NOT NULL

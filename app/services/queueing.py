@@ -1,0 +1,218 @@
+"""The app's annotation queue: which policy picks a worker's next object, gold items mixed in at
+a set rate, and the model scores the ``active`` policy reads.
+
+The one owner of the queue's configuration (``queue_settings``): ``$GBEO_QUEUE_POLICY`` (one of
+``annotation.queue.POLICIES``; default ``least-annotated``, the app's order before policies
+existed) and ``$GBEO_GOLD_RATE`` (the share of a worker's objects that are gold, 0..1, default
+0.1). A bad value is refused with an error naming the variable, never silently replaced.
+
+The choosing itself is ``annotation.queue.choose`` and ``annotation.gold.gold_due`` (pure);
+this module only gathers their inputs: the candidates (``annotation.NEXT_OBJECT_SQL``'s rules),
+and for ``active`` the latest trained run's uncertainty about each object: the mean binary
+entropy of its full-view grounding model's object-side attribute probabilities, with the BEO
+coefficients as the features of the diversity term. Those are computed once per run id and
+kept (a new run gets a new key); torch and the models load only when ``active`` is chosen.
+Objects the run has not seen have no score (NaN: after the scored ones). Without a run,
+``active`` orders as ``least-annotated`` and says so once in the log.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from annotation.gold import gold_due
+from annotation.queue import POLICIES, attribute_entropy, choose
+from dataset.core.errors import GroundingError
+
+POLICY_ENV = "GBEO_QUEUE_POLICY"
+GOLD_RATE_ENV = "GBEO_GOLD_RATE"
+DEFAULT_POLICY = "least-annotated"
+DEFAULT_GOLD_RATE = 0.1
+GOLD_SEED = "gold"          # the per-worker phase of gold_due, and the order among gold objects
+FULL_VIEW = "full"          # the grounding model whose object side scores an object's voxels
+
+log = logging.getLogger("app.queue")
+
+
+class QueueConfigError(ValueError):
+    """A queue setting that cannot be used; the message names the variable and what it takes."""
+
+
+@dataclass(frozen=True)
+class QueueSettings:
+    policy: str = DEFAULT_POLICY
+    gold_rate: float = DEFAULT_GOLD_RATE
+
+
+def queue_settings(environ: Mapping[str, str] | None = None) -> QueueSettings:
+    """The queue's settings from the environment (``environ``: for tests), validated."""
+    env = os.environ if environ is None else environ
+    raw_policy = env.get(POLICY_ENV)
+    policy = DEFAULT_POLICY if raw_policy is None or not raw_policy.strip() else raw_policy.strip()
+    if policy not in POLICIES:
+        raise QueueConfigError(f"{POLICY_ENV}={raw_policy!r}: the annotation queue's policy must "
+                               f"be one of {', '.join(POLICIES)} (unset: {DEFAULT_POLICY})")
+    raw_rate = env.get(GOLD_RATE_ENV)
+    if raw_rate is None or not raw_rate.strip():
+        rate = DEFAULT_GOLD_RATE
+    else:
+        try:
+            rate = float(raw_rate.strip())
+        except ValueError:
+            rate = math.nan
+        if not math.isfinite(rate) or not 0.0 <= rate <= 1.0:
+            raise QueueConfigError(f"{GOLD_RATE_ENV}={raw_rate!r}: the share of gold objects must "
+                                   f"be a number within 0..1, e.g. 0.1 (unset: "
+                                   f"{DEFAULT_GOLD_RATE})")
+    return QueueSettings(policy, rate)
+
+
+# --------------------------------------------------------------------- the active policy's scores
+
+@dataclass
+class ModelScores:
+    """One run's view of the objects it trained on: uncertainty and BEO features by object."""
+    run_id: str
+    uncertainty: dict[str, float] = field(default_factory=dict)
+    features: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+_SCORES: dict[tuple[str, str], ModelScores] = {}
+_LOCK = threading.Lock()
+_TOLD: set[tuple[str, str]] = set()
+
+
+def _say_once(key: tuple[str, str], message: str) -> None:
+    if key not in _TOLD:
+        _TOLD.add(key)
+        log.warning(message)
+
+
+def _snapshot_object_ids(snap, class_name: str) -> list[str]:
+    """A class's objects in the row order of ``Run.coefficients`` (``training.data.ClassData``:
+    the snapshot's objects of the class with voxels and depth views, sorted), read from the
+    snapshot's small tables so that no voxel or depth blob is loaded."""
+    objects = snap.table("objects")
+    renders = snap.table("renders")
+    ids = set(objects.loc[objects["class"] == class_name, "object_id"])
+    ids &= set(snap.table("voxels")["object_id"])
+    ids &= set(renders.loc[renders["kind"] == "depth", "object_id"])
+    return sorted(ids)
+
+
+def _compute_scores(run) -> ModelScores:
+    out = ModelScores(run.run_id)
+    snap = None
+    for cls in run.classes:
+        try:
+            coeffs = np.asarray(run.coefficients(cls), dtype=np.float64)
+            if snap is None:
+                snap = run.snapshot()
+            ids = _snapshot_object_ids(snap, cls)
+            if len(ids) != len(coeffs):
+                raise ValueError(f"{len(coeffs)} coefficient rows for {len(ids)} objects of "
+                                 f"snapshot {snap.version}")
+            model = run.grounding(cls, condition=FULL_VIEW,
+                                  vectors=run.sentence_vectors(cache=False, progress=False))
+            _, probs = model.embed_objects(coeffs.astype(np.float32))
+        except (OSError, KeyError, ValueError, RuntimeError, GroundingError) as exc:
+            _say_once((run.run_id, cls), f"annotation queue: run {run.run_id[:12]} gives no "
+                                         f"{cls} scores ({exc}); those objects are ordered as "
+                                         f"least-annotated")
+            continue
+        entropy = attribute_entropy(probs)
+        for oid, h, x in zip(ids, entropy, coeffs):
+            out.uncertainty[oid] = float(h)
+            out.features[oid] = x
+    return out
+
+
+def model_scores(store) -> ModelScores | None:
+    """The latest trained run's scores (cached per run id), or None without a run."""
+    from training.runs import open_run
+    root = str(Path(store.root).resolve())
+    try:
+        run = open_run(store, "latest")
+    except FileNotFoundError as exc:
+        _say_once((root, ""), f"annotation queue: policy active has no trained run to ask "
+                              f"({exc}); ordering as least-annotated until there is one")
+        return None
+    key = (root, run.run_id)
+    with _LOCK:
+        if key not in _SCORES:
+            _SCORES[key] = _compute_scores(run)
+        return _SCORES[key]
+
+
+# ------------------------------------------------------------------------------ choosing
+
+def _active_pick(c: pd.DataFrame, allowed: np.ndarray, scores: ModelScores, target: int,
+                 who: str) -> int:
+    """The active policy over candidates of several classes: per class (BEO spaces differ by
+    class) ``choose('active')`` with that class's features, then among the classes' picks the
+    one the model is least sure of (scored picks under ``target`` first, by entropy; the rest
+    in least-annotated order)."""
+    ids = c["object_id"].tolist()
+    u = np.array([scores.uncertainty.get(o, np.nan) for o in ids])
+    n = c["n"].to_numpy(dtype=np.int64)
+    picks = []
+    for cls in sorted(set(c.loc[allowed, "class"])):
+        rows = np.flatnonzero(c["class"].to_numpy() == cls)
+        have = [scores.features.get(ids[i]) for i in rows]
+        width = max((len(x) for x in have if x is not None), default=0)
+        feats = np.array([x if x is not None and len(x) == width else np.zeros(width)
+                          for x in have]) if width else None
+        known = np.array([x is not None and len(x) == width for x in have])
+        got = choose("active", [ids[i] for i in rows], 1, counts=n[rows], target=target,
+                     uncertainty=np.where(known, u[rows], np.nan), features=feats,
+                     annotated=known & (n[rows] >= target), exclude=~allowed[rows],
+                     seed=0, worker=who)
+        if len(got):
+            picks.append(int(rows[got[0]]))
+    if len(picks) == 1:
+        return picks[0]
+    scored = [i for i in picks if np.isfinite(u[i]) and n[i] < target]
+    if scored:
+        return max(scored, key=lambda i: (u[i], -i))
+    order = choose("least-annotated", [ids[i] for i in picks], 1, counts=n[picks],
+                   target=target, seed=0, worker=who)
+    return picks[int(order[0])]
+
+
+def pick(store, candidates: pd.DataFrame, who: str, target: int, served: int, gold_served: int,
+         settings: QueueSettings) -> int | None:
+    """The row of ``candidates`` (object_id, class, n responses, mine, gold) to serve ``who``
+    next, or None when every candidate is theirs already.
+
+    A gold object comes when ``gold_due`` says the worker's share of gold is behind the rate
+    (``served`` objects so far, ``gold_served`` of them gold), else the policy chooses among
+    the other objects; when one kind runs out the other is served. Never one of ``mine``."""
+    if candidates.empty:
+        return None
+    ids = candidates["object_id"].tolist()
+    mine = candidates["mine"].to_numpy(dtype=bool)
+    gold = candidates["gold"].to_numpy(dtype=bool)
+    n = candidates["n"].to_numpy(dtype=np.int64)
+    gold_open, plain_open = ~mine & gold, ~mine & ~gold
+    if not (gold_open.any() or plain_open.any()):
+        return None
+    if gold_open.any() and (not plain_open.any() or (
+            settings.gold_rate > 0 and gold_due(who, served, gold_served, settings.gold_rate,
+                                                seed=GOLD_SEED))):
+        return int(choose("random", ids, 1, exclude=~gold_open, seed=GOLD_SEED, worker=who)[0])
+    policy = settings.policy
+    if policy == "active":
+        scores = model_scores(store)
+        if scores is not None:
+            return _active_pick(candidates, plain_open, scores, target, who)
+        policy = "least-annotated"
+    return int(choose(policy, ids, 1, counts=n, target=target, exclude=~plain_open, seed=0,
+                      worker=who)[0])
