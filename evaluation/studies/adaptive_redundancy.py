@@ -157,6 +157,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--agreement", type=float, default=0.98, help="label agreement to keep, 0.5..1")
     p.add_argument("--one-rule", action="store_true", help="one rule for every class")
     p.add_argument("--out", type=Path, default=Path("runs/studies/adaptive-redundancy"))
+    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -184,6 +185,11 @@ def main(argv: list[str] | None = None, store=None) -> int:
     (args.out / "config.json").write_text(json.dumps(meta, indent=2))
     table = markdown(res, meta)
     (args.out / "table.md").write_text(table)
+    if args.docs is not None:
+        from evaluation.studies.common import study_command, write_page
+        cmd = study_command("adaptive-redundancy", argv)
+        write_page(args.docs, "adaptive-redundancy", "adaptive-redundancy",
+                   "Adaptive redundancy", f"Command: `{cmd}`.\n\n{table}")
     print(table, end="")
     return 0
 

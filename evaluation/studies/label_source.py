@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -120,6 +121,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--share", type=float, default=0.3, help="share of bad workers, 0..1")
     p.add_argument("--kind", default="spammer", choices=KINDS)
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (2 to 20)")
+    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
     if not 0.0 <= args.share <= 1.0:
         p.error(f"--share must be within 0..1, got {args.share}")
@@ -132,8 +134,16 @@ def main(argv: list[str] | None = None, store=None) -> int:
     ctx = open_context(args, store, max_views=1)
     points = run_study(ctx, args.variant, args.share, args.kind, seeds,
                        log=lambda m: print(m, file=sys.stderr, flush=True))
-    print_table(f"{args.cls}: {args.share:.0%} {args.kind} workers, run {ctx.run.run_id} (snapshot "
-                f"{ctx.run.snapshot_version}), variant {args.variant}; test split, %, mean ± sd "
-                "over seeds (label_acc: training labels vs truth; attr_acc: object-side heads vs "
-                "truth; top1: full-view test trials)", summarize(points))
+    title = (f"{args.cls}: {args.share:.0%} {args.kind} workers, run {ctx.run.run_id} (snapshot "
+             f"{ctx.run.snapshot_version}), variant {args.variant}; test split, %, mean ± sd "
+             "over seeds (label_acc: training labels vs truth; attr_acc: object-side heads vs "
+             "truth; top1: full-view test trials)")
+    summary = summarize(points)
+    print_table(title, summary)
+    if args.docs is not None:
+        from evaluation.studies.common import study_command, write_page
+        cmd = study_command("label-source", argv)
+        write_page(args.docs, f"label-source-{args.cls}", "label-source",
+                   f"Label source: {args.cls}", f"{title}. Command: `{cmd}`.\n\n"
+                   + summary.to_markdown(index=False, disable_numparse=True) + "\n")
     return 0
