@@ -443,3 +443,46 @@ def test_a_class_the_run_cannot_score_is_left_unscored_and_said_once(active_stor
     assert set(scores.uncertainty) == set(objects(store, "couch"))
     said = [m.getMessage() for m in caplog.records if m.name == "app.queue"]
     assert len(said) == 1 and "gives no car scores" in said[0]
+
+
+# ------------------------------------------------------------------------ the pages (AppTest)
+
+def test_curate_page_marks_gold_and_refuses_a_question_without_an_answer(app_store):
+    from test_app_pages import click, page
+    store, cur = app_store, curator(app_store)
+    oid = objects(store, "airplane")[0]  # the page opens on the first object (airplanes first)
+    with store.write() as con:  # no ratings: nothing to prefill the known answers from
+        con.execute("DELETE FROM ratings WHERE object_id = ?", [oid])
+    attrs = get_class("airplane").attribute_names
+    at = page("2_Curate", cur)
+    assert at.selectbox(key="curate_object").value == oid
+    at.checkbox(key=f"gold-{oid}-{attrs[0]}-on").check()
+    at = click(at, "Save gold items")
+    assert any(e.value == f"{attrs[0]}: choose the known answer" for e in at.error)
+    assert gold_rows(store).empty
+    at.checkbox(key=f"gold-{oid}-{attrs[0]}-on").check()
+    at.radio(key=f"gold-{oid}-{attrs[0]}-value").set_value(get_class("airplane").attributes[0].labels[1])
+    at.number_input(key=f"gold-{oid}-{attrs[0]}-tolerance").set_value(0.5)
+    at = click(at, "Save gold items")
+    assert f"{oid}: 1 gold item saved" in [s.value for s in at.success]
+    assert gold_rows(store)[["attribute", "value", "tolerance"]].values.tolist() == \
+        [[attrs[0], 2.0, 0.5]]
+    # unticking every question of a gold object removes its gold items
+    at.checkbox(key=f"gold-{oid}-{attrs[0]}-on").uncheck()
+    at = click(at, "Save gold items")
+    assert f"{oid}: 1 gold item removed" in [s.value for s in at.success]
+    assert gold_rows(store).empty
+
+
+def test_audit_page_shows_the_gold_table(app_store):
+    from test_app_pages import page
+    store, cur = app_store, curator(app_store)
+    at = page("3_Audit", cur)
+    assert any("no gold ratings yet" in c.value for c in at.caption)
+    oid = objects(store, "couch")[0]
+    curation.mark_gold(store, cur, oid, {first_attribute(store, oid): (3, 1)})
+    at = page("3_Audit", cur)
+    shown = at.table[0].value
+    assert len(shown) == store.df("SELECT count(DISTINCT annotator_id) AS n FROM ratings WHERE "
+                                  "object_id = ?", [oid])["n"][0]
+    assert {"gold_ratings", "gold_accuracy", "loo_r"} <= set(shown.columns)
