@@ -56,6 +56,11 @@ def _available(n: int, exclude: np.ndarray | None) -> np.ndarray:
                 raise ValueError(f"exclude mask has shape {ex.shape}, expected ({n},)")
             ok &= ~ex
         elif ex.size:
+            if not np.issubdtype(ex.dtype, np.integer):
+                raise ValueError(f"exclude must be a bool mask or integer indices, got {ex.dtype}")
+            bad = ex[(ex < 0) | (ex >= n)]
+            if bad.size:
+                raise ValueError(f"exclude index {int(bad[0])} is outside 0..{n - 1}")
             ok[ex.astype(np.int64)] = False
     return ok
 
@@ -102,15 +107,15 @@ def choose(policy: str, object_ids: Sequence[str], k: int = 1, *,
     order = order[ok[order]]
     if policy == "least-annotated" or uncertainty is None:
         return order[:k]
-    return _active(order, counts < target, np.asarray(uncertainty, dtype=np.float64), features,
-                   annotated, k, diversity)
+    u = np.asarray(uncertainty, dtype=np.float64)
+    if u.shape != (n,):
+        raise ValueError(f"uncertainty has shape {u.shape}, expected ({n},)")
+    return _active(order, counts < target, u, features, annotated, k, diversity)
 
 
 def _active(order: np.ndarray, open_: np.ndarray, u: np.ndarray, features, annotated, k: int,
             diversity: float) -> np.ndarray:
     n = len(u)
-    if u.shape != (n,):
-        raise ValueError(f"uncertainty has shape {u.shape}, expected ({n},)")
     scored = order[np.isfinite(u[order]) & open_[order]]
     rest = order[~np.isin(order, scored)]
     if not len(scored) or k == 0:

@@ -152,19 +152,12 @@ def test_bad_arguments_are_refused(kwargs, match):
         choose(args.pop("policy"), args.pop("object_ids"), args.pop("k"), **args)
 
 
-@pytest.mark.xfail(strict=True, reason="defect in annotation.queue._available: exclude indices are not "
-                          "checked; -1 silently excludes the last object and 5 of 5 objects "
-                          "raises a bare IndexError instead of a ValueError naming exclude")
 @pytest.mark.parametrize("bad", [[-1], [5]])
 def test_exclude_indices_out_of_range_are_refused(bad):
     with pytest.raises(ValueError, match="exclude"):
         choose("random", IDS[:5], 5, exclude=np.array(bad))
 
 
-@pytest.mark.xfail(strict=True, reason="defect in annotation.queue._active: the uncertainty's "
-                   "shape is checked against its own length (n = len(u)), not the number of "
-                   "objects, so a shorter array raises a bare IndexError and a longer one is "
-                   "silently accepted")
 @pytest.mark.parametrize("length", [3, 7])
 def test_uncertainty_of_the_wrong_length_is_refused(length):
     with pytest.raises(ValueError, match="uncertainty has shape"):
