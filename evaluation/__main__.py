@@ -44,8 +44,9 @@ def _report(args) -> int:
         from pathlib import Path
 
         from evaluation.docs import write_docs
+        only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
         for page in write_docs(store, Path(args.docs), Path(args.experiments).resolve(),
-                               figures=args.figures, root=Path.cwd().resolve()):
+                               figures=args.figures, root=Path.cwd().resolve(), only=only):
             print(f"wrote {page}")
         return 0
     run_id = results.resolve_run(store, args.run)
@@ -154,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--experiments", default="experiments", metavar="DIR",
                    help="with --docs: the experiment TOML files runs are matched to")
     s.add_argument("--figures", action="store_true", help="with --docs: a top-1 figure per run")
+    s.add_argument("--only", default=None, metavar="STUDY,...",
+                   help="with --docs: write only these studies' pages and index rows (the "
+                        "other pages, from other stores, are left as they are)")
     s.set_defaults(func=_report)
     s = sub.add_parser("query", help="rank depth images by how well they fit a phrase")
     s.add_argument("--run", default="latest")

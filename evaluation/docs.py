@@ -250,15 +250,23 @@ def study_page(study: Study, metrics: pd.DataFrame, root: Path | None, out: Path
     return "\n".join(lines)
 
 
-def index_page(studies: list[Study], root: Path | None) -> str:
+def index_page(studies: list[Study], root: Path | None, kept: dict[str, str] | None = None) -> str:
+    """The index; ``kept`` (study name -> its row as written before) keeps the rows of the
+    studies whose pages were not regenerated (``write_docs(only=...)``)."""
+    kept = kept or {}
     lines = [HEADER, "", "# Results", "",
-             "Generated from the result tables of one store by `python -m evaluation --store "
-             "STORE report --docs docs/results [--figures]`; the test suite (so CI) regenerates "
-             "them from a real tiny run (`experiments/ci-tiny.toml`, tests/test_report_docs.py), "
-             "so the generator cannot rot. Hand-written history from earlier sessions (runs "
-             "whose stores are gone) is in [history.md](history.md).", "",
+             "Each page is generated from the result tables of one store by `python -m evaluation "
+             "--store STORE report --docs docs/results [--figures] [--only STUDY,...]` (`--only`: "
+             "those studies' pages and index rows from STORE, the others left as they are); the "
+             "test suite (so CI) regenerates them from a real tiny run "
+             "(`experiments/ci-tiny.toml`, tests/test_report_docs.py), so the generator cannot "
+             "rot. Hand-written history from earlier sessions (runs whose stores are gone) is in "
+             "[history.md](history.md).", "",
              "| study | experiment file | runs | snapshot |", "|---|---|---|---|"]
     for s in studies:
+        if s.name in kept:
+            lines.append(kept[s.name])
+            continue
         shown = (s.path.relative_to(root).as_posix() if s.path and root and s.path.is_relative_to(root)
                  else (str(s.path) if s.path else ""))
         snaps = ", ".join(sorted({str(r["snapshot"]) for r in s.runs}))
@@ -267,11 +275,25 @@ def index_page(studies: list[Study], root: Path | None) -> str:
     return "\n".join(lines + [""])
 
 
+def _index_rows(path: Path) -> dict[str, str]:
+    """Study name -> its row in an index page written before (none when there is no page)."""
+    if not path.is_file():
+        return {}
+    rows = {}
+    for line in path.read_text().splitlines():
+        if line.startswith("| [") and "](" in line:
+            rows[line[3:line.index("](")]] = line
+    return rows
+
+
 def write_docs(store, out: Path, experiments: Path, figures: bool = False,
-               root: Path | None = None) -> list[Path]:
+               root: Path | None = None, only: list[str] | None = None) -> list[Path]:
     """Write index.md and one page per study under ``out``; returns the pages written.
 
-    ``root`` is the folder experiment paths are shown relative to (the repository)."""
+    ``root`` is the folder experiment paths are shown relative to (the repository). ``only``
+    (study names) writes those studies' pages and index rows alone, keeping every other page
+    and index row as ``out`` holds it: the pages of studies whose runs are in another store
+    (or whose store is gone) are not emptied by a store that lacks them."""
     from evaluation import results
     runs = results.read(store, "runs")
     if runs.empty:
@@ -280,10 +302,20 @@ def write_docs(store, out: Path, experiments: Path, figures: bool = False,
     metrics = results.read(store, "metrics")
     studies = assign_runs(runs, load_experiments(experiments))
     out = Path(out)
+    kept: dict[str, str] = {}
+    if only is not None:
+        names = [s.name for s in studies]
+        unknown = sorted(set(only) - set(names))
+        if unknown or not only:
+            raise ValueError(f"--only: no study {unknown or only} in {store.root} and "
+                             f"{experiments}; the studies are {names}")
+        before = _index_rows(out / "index.md")
+        kept = {n: before[n] for n in names if n not in only and n in before}
     out.mkdir(parents=True, exist_ok=True)
-    pages = {"index.md": index_page(studies, root)}
+    pages = {"index.md": index_page(studies, root, kept)}
     for s in studies:
-        pages[f"{s.name}.md"] = study_page(s, metrics, root, out, figures)
+        if only is None or s.name in only:
+            pages[f"{s.name}.md"] = study_page(s, metrics, root, out, figures)
     written = []
     for name, text in pages.items():
         path = out / name
