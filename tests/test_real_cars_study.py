@@ -55,13 +55,19 @@ def tiny_amt(tmp_path_factory):
 
 
 @NEEDS_SHARED
-def test_study_prints_the_issue_table_on_the_same_trials(tiny_amt, capsys):
+def test_study_prints_the_issue_table_on_the_same_trials(tiny_amt, capsys, tmp_path):
     from evaluation.studies import names
+    from evaluation.studies.common import page_header
     from evaluation.studies.real_cars import main
     store, run_id, reals = tiny_amt
     assert "real-cars" in names()
-    assert main(["--run", run_id[:10], "--shared", str(SHARED), "--per-object"], store=store) == 0
+    assert main(["--run", run_id[:10], "--shared", str(SHARED), "--per-object",
+                 "--docs", str(tmp_path / "studies")], store=store) == 0
     out = capsys.readouterr().out
+    page = (tmp_path / "studies" / "real-cars.md").read_text()
+    assert page.startswith(page_header("real-cars")) and "# Real cars vs their proxies" in page
+    assert f"study real-cars --run {run_id[:10]} --shared" in page
+    assert "[Real cars vs their proxies](real-cars.md)" in (tmp_path / "studies" / "index.md").read_text()
     n_sent = 10 * len(reals)          # ten AMT sentences per object
     n_trials = n_sent * (len(reals) - 1) * (len(reals) - 2) // 2
     assert f"same {n_trials} trials" in out, out[:400]

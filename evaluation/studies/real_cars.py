@@ -222,7 +222,8 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--class", dest="cls", default="car")
     p.add_argument("--variant", default=VARIANT, help="the full-view grounding variant")
     p.add_argument("--per-object", action="store_true", help="also print each object's figures")
-    p.add_argument("--out", type=Path, default=None, help="also write the tables here (.md)")
+    p.add_argument("--docs", type=Path, default=None,
+                   help="also write the generated page here (docs/studies/real-cars.md)")
     args = p.parse_args(argv)
     store = store if store is not None else (Store(args.store) if args.store else Store())
     names = [r.strip() for r in args.run.split(",") if r.strip()]
@@ -264,8 +265,11 @@ def main(argv: list[str] | None = None, store=None) -> int:
         print_table(title, table)
     for note in notes:
         print(f"  note: {note}")
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text("\n\n".join(f"{t.strip()}\n\n{tb.to_markdown(index=False, disable_numparse=True)}"
-                                        for t, tb in parts) + "\n")
+    if args.docs is not None:
+        from evaluation.studies.common import study_command, write_page
+        body = f"Command: `{study_command('real-cars', argv)}`.\n\n" + "\n\n".join(
+            f"{t.strip()}\n\n{tb.to_markdown(index=False, disable_numparse=True)}" for t, tb in parts)
+        body += "".join(f"\n\nNote: {n}" for n in notes) + "\n"
+        print(f"wrote {write_page(args.docs, 'real-cars', 'real-cars', f'Real {args.cls}s vs their proxies', body)}",
+              file=sys.stderr)
     return 0
