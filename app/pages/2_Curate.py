@@ -26,10 +26,10 @@ def _gold_form(oid: str) -> None:
             marked, answers, tolerances = {}, {}, {}
             for attr in cls.attributes:
                 v = start[attr.name]
-                c1, c2, c3 = st.columns([2, 5, 2])
+                c1, c2, c3 = st.columns([3, 6, 2])
                 mean = "" if v["mean"] is None else f" (mean rating {v['mean']:.1f})"
                 marked[attr.name] = c1.checkbox(f"gold: {attr.name}", value=v["gold"],
-                                                key=f"gold-{oid}-{attr.name}-on", help=mean or None)
+                                                key=f"gold-{oid}-{attr.name}-on")
                 answers[attr.name] = c2.radio(
                     f"{attr.question}{mean}", attr.labels, horizontal=True,
                     index=None if v["value"] is None else int(round(v["value"])) - 1,
