@@ -85,6 +85,26 @@ def view_mesh(store: Store, object_id: str,
     return _decimated(store, row[0][0], max_faces)
 
 
+FIT_DIAGONAL = 1.7   # the aspect box's diagonal that fills the view at the camera below (tried in Chromium)
+
+
+def fit_aspect(vertices: np.ndarray) -> dict[str, float]:
+    """The scene's aspect ratio: the object's true proportions, scaled to fill the view.
+
+    Plotly's ``aspectmode="data"`` scales the box by the cube root of the ranges' product, so a
+    long object (a limousine, an airliner) gets a side well over its share and runs out of the
+    view at a fixed camera distance. Scaling the box to a fixed diagonal keeps any proportions
+    inside the view of the fixed camera, as large as it allows.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    span = v.max(axis=0) - v.min(axis=0) if len(v) else np.zeros(3)
+    if not np.isfinite(span).all() or span.max() <= 0:
+        span = np.ones(3)
+    span = np.maximum(span / span.max(), 0.02)     # a flat object keeps a visible thickness
+    span = span * FIT_DIAGONAL / np.linalg.norm(span)
+    return {"x": float(span[0]), "y": float(span[1]), "z": float(span[2])}
+
+
 def mesh_figure(vertices: np.ndarray, faces: np.ndarray, height: int = 360):
     """A plotly Mesh3d the person can turn with the mouse (canonical frame: +Z up, front +X)."""
     import plotly.graph_objects as go
@@ -94,7 +114,8 @@ def mesh_figure(vertices: np.ndarray, faces: np.ndarray, height: int = 360):
                               lighting={"ambient": 0.45, "diffuse": 0.8, "specular": 0.1},
                               lightposition={"x": 2, "y": 1, "z": 3}, hoverinfo="skip"))
     fig.update_layout(height=height, margin=dict(l=0, r=0, t=0, b=0),
-                      scene=dict(aspectmode="data", xaxis_visible=False, yaxis_visible=False,
+                      scene=dict(aspectmode="manual", aspectratio=fit_aspect(vertices),
+                                 xaxis_visible=False, yaxis_visible=False,
                                  zaxis_visible=False,
                                  camera=dict(eye=dict(x=1.9, y=1.1, z=0.8), up=dict(x=0, y=0, z=1))))
     return fig
