@@ -96,13 +96,20 @@ def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) ->
         raise ValueError(str(exc)) from exc
 
 
-def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> ClassData:
+def class_object_ids(snap: Snapshot, class_name: str) -> list[str]:
+    """The objects a run trains on for a class of a snapshot, in the row order of every array
+    (``ClassData.object_ids``, the BEO coefficients): those with both voxels and depth views,
+    sorted. Reads only the snapshot's small tables."""
     objects = snap.table("objects")
     objects = objects[objects["class"] == class_name]
     with_vox = set(snap.table("voxels")["object_id"])
     renders = snap.table("renders")
     with_depth = set(renders[renders["kind"] == "depth"]["object_id"])
-    ids = sorted(set(objects["object_id"]) & with_vox & with_depth)
+    return sorted(set(objects["object_id"]) & with_vox & with_depth)
+
+
+def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> ClassData:
+    ids = class_object_ids(snap, class_name)
     if not ids:
         raise ValueError(f"snapshot {snap.version} has no {class_name} objects with both voxels "
                          f"and depth views; run the voxelize/render jobs before snapshotting")

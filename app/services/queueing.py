@@ -96,19 +96,8 @@ def _say_once(key: tuple[str, str], message: str) -> None:
         log.warning(message)
 
 
-def _snapshot_object_ids(snap, class_name: str) -> list[str]:
-    """A class's objects in the row order of ``Run.coefficients`` (``training.data.ClassData``:
-    the snapshot's objects of the class with voxels and depth views, sorted), read from the
-    snapshot's small tables so that no voxel or depth blob is loaded."""
-    objects = snap.table("objects")
-    renders = snap.table("renders")
-    ids = set(objects.loc[objects["class"] == class_name, "object_id"])
-    ids &= set(snap.table("voxels")["object_id"])
-    ids &= set(renders.loc[renders["kind"] == "depth", "object_id"])
-    return sorted(ids)
-
-
 def _compute_scores(run) -> ModelScores:
+    from training.data import class_object_ids
     out = ModelScores(run.run_id)
     snap = None
     for cls in run.classes:
@@ -116,7 +105,7 @@ def _compute_scores(run) -> ModelScores:
             coeffs = np.asarray(run.coefficients(cls), dtype=np.float64)
             if snap is None:
                 snap = run.snapshot()
-            ids = _snapshot_object_ids(snap, cls)
+            ids = class_object_ids(snap, cls)
             if len(ids) != len(coeffs):
                 raise ValueError(f"{len(coeffs)} coefficient rows for {len(ids)} objects of "
                                  f"snapshot {snap.version}")
