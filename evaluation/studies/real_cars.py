@@ -255,6 +255,16 @@ def main(argv: list[str] | None = None, store=None) -> int:
             + ", ".join(f"{o} {s}" for o, s in zip(first.objects["object"], first.objects["source"]))
             + f"; splits {sorted(set(first.objects['split']))}); top-1 interval: 95% bootstrap "
               f"over objects")
+    splits = set(first.objects["split"])
+    if splits == {"train"}:
+        head += ("\n\nEvery real object is in the train split: the model was trained on these "
+                 "sentences with these proxies, so the proxy column is an in-sample figure and the "
+                 "gap to the real column is what the shapes alone cost.")
+    beo_side = ("iou_own_proxy", "own_proxy_rank", "reconstruction_iou")
+    if len(results) > 1 and all(len({str(r.summary[k]) for r in results}) == 1 for k in beo_side):
+        head += ("\n\nThe BEO-side figures (IoU, rank, reconstruction) are the same in every run: "
+                 "the runs' BEO subspaces agree (VBPCA starts from PCA, not from the seed); only "
+                 "the grounding model differs by seed.")
     parts = [(f"{head}\n\nper run", run_table(results, args.variant))]
     parts.append((f"\nover {len(results)} run(s): mean (sd, min-max)",
                   summary_table(results, args.variant)))
