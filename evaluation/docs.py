@@ -250,9 +250,11 @@ def study_page(study: Study, metrics: pd.DataFrame, root: Path | None, out: Path
     return "\n".join(lines)
 
 
-def index_page(studies: list[Study], root: Path | None, kept: dict[str, str] | None = None) -> str:
-    """The index; ``kept`` (study name -> its row as written before) keeps the rows of the
-    studies whose pages were not regenerated (``write_docs(only=...)``)."""
+def index_page(studies: list[Study], root: Path | None, kept: dict[str, str] | None = None,
+               only: list[str] | None = None) -> str:
+    """The index; with ``only`` (``write_docs(only=...)``) the rows of the other studies are
+    ``kept`` (study name -> its row as written before), and a study with neither a row before
+    nor a page now gets none (its page was not written)."""
     kept = kept or {}
     lines = [HEADER, "", "# Results", "",
              "Each page is generated from the result tables of one store by `python -m evaluation "
@@ -266,6 +268,8 @@ def index_page(studies: list[Study], root: Path | None, kept: dict[str, str] | N
     for s in studies:
         if s.name in kept:
             lines.append(kept[s.name])
+            continue
+        if only is not None and s.name not in only:
             continue
         shown = (s.path.relative_to(root).as_posix() if s.path and root and s.path.is_relative_to(root)
                  else (str(s.path) if s.path else ""))
@@ -312,7 +316,7 @@ def write_docs(store, out: Path, experiments: Path, figures: bool = False,
         before = _index_rows(out / "index.md")
         kept = {n: before[n] for n in names if n not in only and n in before}
     out.mkdir(parents=True, exist_ok=True)
-    pages = {"index.md": index_page(studies, root, kept)}
+    pages = {"index.md": index_page(studies, root, kept, only)}
     for s in studies:
         if only is None or s.name in only:
             pages[f"{s.name}.md"] = study_page(s, metrics, root, out, figures)

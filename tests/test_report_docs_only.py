@@ -62,6 +62,14 @@ def test_only_rewrites_one_study_and_keeps_the_others(tmp_path, experiments):
     assert "| [demo](demo.md) | `experiments/demo.toml` | 1 | demo-v1 |" in index
     assert "| [amt-proxy-real-cars](amt-proxy-real-cars.md) | `experiments/amt-proxy-real-cars.toml` " \
            "| 2 | amt-proxy-v1 |" in index
+    # a run that matches no experiment: its 'other-' study is outside --only, so no index row
+    # links to a page that was not written
+    _publish(amt, "odd0000cccccccc", "demo", seed=5)
+    results.write(amt, "runs", "odd0000cccccccc", results.read(amt, "runs", "odd0000cccccccc")
+                  .assign(config=lambda f: f["config"].str.replace('"lr": 0.001', '"lr": 0.003')))
+    docs.write_docs(amt, out, experiments, only=["amt-proxy-real-cars"], root=tmp_path)
+    assert "other-" not in (out / "index.md").read_text()
+    assert not list(out.glob("other-*.md"))
     # the same again gives the same bytes
     before = {p.name: p.read_bytes() for p in out.glob("*.md")}
     docs.write_docs(amt, out, experiments, only=["amt-proxy-real-cars"], root=tmp_path)
@@ -71,6 +79,7 @@ def test_only_rewrites_one_study_and_keeps_the_others(tmp_path, experiments):
     # without --only the whole folder is the one store's: the demo page is emptied
     docs.write_docs(amt, out, experiments)
     assert "No run of this experiment" in (out / "demo.md").read_text()
+    assert "odd0000cccccccc" in (out / "other-demo-v1.md").read_text()   # the odd run is other
 
 
 def test_only_on_the_command_line(tmp_path, experiments):
