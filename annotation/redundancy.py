@@ -24,7 +24,10 @@ BOUNDARY = 3.0
 
 @dataclass(frozen=True)
 class StoppingRule:
-    z: float = 2.0
+    """The defaults are the setting that kept ≥ 98.8 % of the labels on the train split of
+    every class of the real AMT ratings (study ``adaptive-redundancy``, 5 response orders),
+    saving 21-27 % of the responses there; the study's per-class choices save more."""
+    z: float = 1.0
     min_ratings: int = 3
     sd_floor: float = 0.5
 
@@ -47,6 +50,32 @@ def ratings_cube(object_index: np.ndarray, order: np.ndarray, attribute_index: n
     return cube
 
 
+def _settled_steps(cube: np.ndarray, rule: StoppingRule):
+    """(have, running means, (objects, responses) bool: every attribute settled after k)."""
+    have = ~np.isnan(cube)
+    k = np.cumsum(have, axis=1)                                  # ratings so far per attribute
+    s1 = np.cumsum(np.nan_to_num(cube), axis=1)
+    s2 = np.cumsum(np.nan_to_num(cube) ** 2, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m = s1 / k
+        var = (s2 - k * m ** 2) / np.maximum(k - 1, 1)
+        sd = np.sqrt(np.maximum(var, 0.0))
+        se = np.maximum(sd, rule.sd_floor) / np.sqrt(k)
+        settled = (np.abs(m - BOUNDARY) >= rule.z * se) & (m != BOUNDARY) & (k >= rule.min_ratings)
+    return have, m, settled.all(axis=2) & have.any(axis=2)
+
+
+def is_settled(cube: np.ndarray, rule: StoppingRule) -> np.ndarray:
+    """Per object: whether the rule would have stopped asking by now (at some response so far).
+
+    For a live queue, where responses arrive in any order and concurrent workers may add some
+    after the stop point: once settled, an object stays settled."""
+    cube = np.asarray(cube, dtype=np.float64)
+    if cube.shape[1] == 0:
+        return np.zeros(len(cube), dtype=bool)
+    return _settled_steps(cube, rule)[2].any(axis=1)
+
+
 def stop_points(cube: np.ndarray, rule: StoppingRule) -> tuple[np.ndarray, np.ndarray]:
     """(responses asked per object, labels at the stop (objects, attributes) as 0/1).
 
@@ -58,18 +87,8 @@ def stop_points(cube: np.ndarray, rule: StoppingRule) -> tuple[np.ndarray, np.nd
     """
     cube = np.asarray(cube, dtype=np.float64)
     n_obj, n_resp, n_attr = cube.shape
-    have = ~np.isnan(cube)
-    k = np.cumsum(have, axis=1)                                  # ratings so far per attribute
-    s1 = np.cumsum(np.nan_to_num(cube), axis=1)
-    s2 = np.cumsum(np.nan_to_num(cube) ** 2, axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        m = s1 / k
-        var = (s2 - k * m ** 2) / np.maximum(k - 1, 1)
-        sd = np.sqrt(np.maximum(var, 0.0))
-        se = np.maximum(sd, rule.sd_floor) / np.sqrt(k)
-        settled = (np.abs(m - BOUNDARY) >= rule.z * se) & (m != BOUNDARY) & (k >= rule.min_ratings)
+    have, m, all_settled = _settled_steps(cube, rule)
     n_have = have.any(axis=2).sum(axis=1)                         # responses each object has
-    all_settled = settled.all(axis=2) & have.any(axis=2)          # (objects, responses)
     first = np.where(all_settled.any(axis=1), all_settled.argmax(axis=1) + 1, n_have)
     asked = np.minimum(first, n_have)
     idx = np.clip(asked - 1, 0, max(n_resp - 1, 0))

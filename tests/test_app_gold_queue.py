@@ -486,3 +486,47 @@ def test_audit_page_shows_the_gold_table(app_store):
     assert len(shown) == store.df("SELECT count(DISTINCT annotator_id) AS n FROM ratings WHERE "
                                   "object_id = ?", [oid])["n"][0]
     assert {"gold_ratings", "gold_accuracy", "loo_r"} <= set(shown.columns)
+
+
+# ------------------------------------------------------------- adaptive redundancy in the queue
+
+def test_redundancy_setting_is_validated():
+    assert not queue_settings({}).redundancy
+    assert queue_settings({"GBEO_QUEUE_REDUNDANCY": "on"}).redundancy
+    assert not queue_settings({"GBEO_QUEUE_REDUNDANCY": "OFF"}).redundancy
+    with pytest.raises(QueueConfigError, match="GBEO_QUEUE_REDUNDANCY='maybe'"):
+        queue_settings({"GBEO_QUEUE_REDUNDANCY": "maybe"})
+
+
+def test_settled_objects_follow_the_stopping_rule(app_store):
+    """Known answer: a fresh object with three identical extreme responses is settled (mean 5 or
+    1, sd floored at 0.5: 4.6 standard errors from 3); with a split first attribute it is not."""
+    from dataset.core.store import Store  # noqa: F401  (the fixture's store type)
+    store = app_store
+    ids = objects(store, "couch")[:2]
+    attrs = get_class("couch").attribute_names
+    with store.write() as con:
+        con.execute("DELETE FROM ratings WHERE object_id IN (SELECT unnest($i))", {"i": ids})
+        for k in range(3):
+            for j, a in enumerate(attrs):
+                first = 5 if j % 2 == 0 else 1
+                split = (5 if k % 2 == 0 else 1) if j == 0 else first
+                for oid, v in ((ids[0], first), (ids[1], split)):
+                    con.execute("INSERT INTO ratings (response_id, object_id, annotator_id, attribute,"
+                                " value, submitted_at, batch) VALUES (?, ?, ?, ?, ?, now(), 'test')",
+                                [f"{oid}-r{k}", oid, f"w{k}", a, v])
+    with store.read() as con:
+        assert queueing.settled_objects(con, ids) == {ids[0]}
+        assert queueing.settled_objects(con, []) == set()
+
+
+def test_redundancy_on_asks_about_unsettled_objects_first(app_store):
+    store = app_store
+    couch = objects(store, "couch")
+    with store.read() as con:
+        settled = queueing.settled_objects(con, couch)
+    assert 0 < len(settled) < len(couch), "the tiny crowd should leave some objects unsettled"
+    on = QueueSettings("least-annotated", 0.0, redundancy=True)
+    served = [annotation.next_object(store, f"fresh-{i}", "couch", target=20, settings=on).object_id
+              for i in range(8)]
+    assert not set(served) & settled, (served, settled)

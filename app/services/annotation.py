@@ -85,7 +85,9 @@ def next_object(store: Store, annotator_id: str, class_name: str | None = None,
     Among them the queue's policy chooses (`app.services.queueing`: `$GBEO_QUEUE_POLICY`,
     default least-annotated: objects with fewer than `target` responses first, fewest first,
     ties by a hash of (person, object) so people working at the same time start on different
-    objects), and gold objects come in at the gold rate (`$GBEO_GOLD_RATE`). Nothing in the
+    objects), and gold objects come in at the gold rate (`$GBEO_GOLD_RATE`). With
+    `$GBEO_QUEUE_REDUNDANCY=on`, an object whose labels are settled (`annotation.redundancy`)
+    counts as having `target` responses, so people are asked about unsettled ones first. Nothing in the
     assignment says whether the object is gold. `settings`: a `queueing.QueueSettings`
     (default: from the environment; a bad value raises `queueing.QueueConfigError`).
     """
@@ -98,6 +100,10 @@ def next_object(store: Store, annotator_id: str, class_name: str | None = None,
     with store.read() as con:
         candidates = con.execute(NEXT_OBJECT_SQL.format(cls=cls), params).df()
         served, gold_served = con.execute(SERVED_SQL, {"who": annotator_id}).fetchone()
+        if settings.redundancy:   # settled objects go behind the others, as full ones do
+            open_ = candidates[(candidates["n"] > 0) & (candidates["n"] < target)]
+            settled = queueing.settled_objects(con, open_["object_id"].tolist())
+            candidates.loc[candidates["object_id"].isin(settled), "n"] = target
     row = queueing.pick(store, candidates, annotator_id, target, int(served), int(gold_served),
                         settings)
     if row is None:

@@ -34,6 +34,7 @@ from dataset.core.errors import GroundingError
 
 POLICY_ENV = "GBEO_QUEUE_POLICY"
 GOLD_RATE_ENV = "GBEO_GOLD_RATE"
+REDUNDANCY_ENV = "GBEO_QUEUE_REDUNDANCY"
 DEFAULT_POLICY = "least-annotated"
 DEFAULT_GOLD_RATE = 0.1
 GOLD_SEED = "gold"          # the per-worker phase of gold_due, and the order among gold objects
@@ -50,6 +51,7 @@ class QueueConfigError(ValueError):
 class QueueSettings:
     policy: str = DEFAULT_POLICY
     gold_rate: float = DEFAULT_GOLD_RATE
+    redundancy: bool = False    # adaptive redundancy: settled objects count as fully annotated
 
 
 def queue_settings(environ: Mapping[str, str] | None = None) -> QueueSettings:
@@ -72,7 +74,45 @@ def queue_settings(environ: Mapping[str, str] | None = None) -> QueueSettings:
             raise QueueConfigError(f"{GOLD_RATE_ENV}={raw_rate!r}: the share of gold objects must "
                                    f"be a number within 0..1, e.g. 0.1 (unset: "
                                    f"{DEFAULT_GOLD_RATE})")
-    return QueueSettings(policy, rate)
+    raw_red = (env.get(REDUNDANCY_ENV) or "").strip().lower()
+    if raw_red not in ("", "on", "off"):
+        raise QueueConfigError(f"{REDUNDANCY_ENV}={env.get(REDUNDANCY_ENV)!r}: adaptive redundancy "
+                               f"is 'on' or 'off' (unset: off)")
+    return QueueSettings(policy, rate, raw_red == "on")
+
+
+SETTLED_SQL = """
+SELECT r.object_id, o.class, r.response_id, min(r.submitted_at) AS at, r.attribute, r.value
+FROM ratings r JOIN objects o USING (object_id)
+WHERE r.object_id IN (SELECT unnest($ids)) AND r.annotator_id NOT IN (SELECT annotator_id FROM bans)
+GROUP BY ALL
+"""
+
+
+def settled_objects(con, object_ids: list[str]) -> set[str]:
+    """The objects among ``object_ids`` whose binarized labels are settled by their ratings so
+    far (``annotation.redundancy``, the default ``StoppingRule``; banned workers left out), in
+    the order the responses came."""
+    from annotation.redundancy import StoppingRule, is_settled, ratings_cube
+    from dataset.core.schema import get_class
+    if not object_ids:
+        return set()
+    r = con.execute(SETTLED_SQL, {"ids": list(object_ids)}).df()
+    out: set[str] = set()
+    for cls, g in r.groupby("class"):
+        attrs = list(get_class(cls).attribute_names)
+        g = g[g["attribute"].isin(attrs)]
+        resp = g[["object_id", "response_id", "at"]].drop_duplicates(["object_id", "response_id"])
+        resp = resp.sort_values(["object_id", "at", "response_id"])
+        resp["order"] = resp.groupby("object_id").cumcount()
+        g = g.merge(resp[["object_id", "response_id", "order"]], on=["object_id", "response_id"])
+        ids = sorted(g["object_id"].unique())
+        row = {o: i for i, o in enumerate(ids)}
+        cube = ratings_cube(g["object_id"].map(row).to_numpy(), g["order"].to_numpy(),
+                            g["attribute"].map(attrs.index).to_numpy(),
+                            g["value"].to_numpy(float), len(ids), len(attrs))
+        out |= {o for o, s in zip(ids, is_settled(cube, StoppingRule())) if s}
+    return out
 
 
 # --------------------------------------------------------------------- the active policy's scores
