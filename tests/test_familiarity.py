@@ -160,6 +160,10 @@ def test_study_prints_the_auroc_table(tiny_run):
     assert rows["whole-room-like: test render on a background plane"] >= 0.9, proc.stdout
     assert rows["whole-room-like: empty box room"] >= 0.9, proc.stdout
     assert "partial-view top-1" in proc.stdout and "| all " in proc.stdout
+    # the run trained couches only; the snapshot's other classes are still inputs to refuse
+    # (they were left out: the study read the run's classes, not the snapshot's)
+    for other in ("airplane", "car"):
+        assert 0.0 <= rows[f"other class: {other} test renders"] <= 1.0, proc.stdout
     if "--real" in args:
         assert rows["real: Kinect frame, unmasked (whole room)"] >= 0.9, proc.stdout
 

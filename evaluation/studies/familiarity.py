@@ -155,18 +155,25 @@ def main(argv: list[str] | None = None, store=None) -> int:
         raise ValueError(f"{cls}: no test renders in snapshot {run.snapshot_version}")
     snap = run.snapshot()
     sets: dict[str, object] = {}
-    for other in run.classes:
-        if other != cls:
+    notes = []
+    # Every other class of the snapshot, whether the run trained it or not: a one-class run
+    # (couch only) has to refuse car renders as well.
+    for other in sorted(set(snap.table("objects")["class"]) - {cls}):
+        try:
             od = load_class(snap, other)
-            rows = F.spaced(od.views_of("test"), MAX_SET)
+        except ValueError as exc:   # no voxels or renders of that class in the snapshot
+            notes.append(f"other class {other}: {exc}")
+            continue
+        rows = F.spaced(od.views_of("test"), MAX_SET)
+        if len(rows):
             sets[f"other class: {other} test renders"] = od.depth[rows].astype(np.float32)
     sets["whole-room-like: test render on a background plane"] = on_plane(test)
     sets["whole-room-like: empty box room"] = [box_room(w, d, e) for w in (3.0, 4.0, 5.0)
                                                for d in (3.0, 6.0) for e in (0.8, 1.4)]
-    notes = []
     if args.real:
-        real_sets, notes = real_frames(Path(args.real), cls)
+        real_sets, real_notes = real_frames(Path(args.real), cls)
         sets.update(real_sets)
+        notes += real_notes
     print(f"familiarity, run {run.run_id}, class {cls}: threshold {ref.threshold:.2f} (the "
           f"{100 * ref.quantile:.0f}th percentile of {ref.n_dev} dev renders' scores; reference "
           f"from {ref.n_train} train views)")
