@@ -7,6 +7,8 @@ published as `results.runs` so the page lists it.
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -61,6 +63,10 @@ def test_a_16_bit_png_upload_on_ground_ranks(browser, ground_server, images, tmp
     page.get_by_text("notes.txt: not a depth image").wait_for()
     page.get_by_role("button", name="Rank").click()
     page.get_by_text("best match").wait_for()
+    # the ranks are drawn one element at a time: on a loaded machine the body was read while
+    # only the first was there (CI: ['1. round.npy score 1.000 — best match']); wait for the
+    # last rank a correct page shows, then read (a page with fewer still fails, by timeout)
+    page.get_by_text(re.compile(r"^3\. .* score ")).wait_for()
     body = page.inner_text("body")
     ranked = [line for line in body.splitlines() if " score " in line]
     assert len(ranked) == 3, ranked
