@@ -30,6 +30,7 @@ import pandas as pd
 from annotation.binarize import binarize
 from annotation.redundancy import StoppingRule, ratings_cube, stop_points
 from dataset.core.cli import command_parser
+from evaluation.studies.common import parse_seeds
 
 GRID = {"z": (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0), "min_ratings": (2, 3, 4, 5),
         "sd_floor": (0.5, 1.0)}
@@ -159,12 +160,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--out", type=Path, default=Path("runs/studies/adaptive-redundancy"))
     p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    if not 2 <= len(seeds) <= 50:
-        p.error("--seeds: 2 to 50 seeds (the spread needs two)")
+    seeds = parse_seeds(p, args.seeds, 2, 50)
     if not 0.5 <= args.agreement <= 1.0:
         p.error(f"--agreement must be within 0.5..1, got {args.agreement}")
     from dataset import snapshot as snapshots

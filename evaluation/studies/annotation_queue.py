@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 
 from annotation.queue import POLICIES, attribute_entropy, choose
-from evaluation.studies.common import fit_full_view, open_context, parser, study_command, write_page
+from evaluation.studies.common import fit_full_view, open_context, parser, study_command, write_page, parse_seeds
 
 UNANNOTATED = "unannotated"   # the split of training objects nobody has annotated yet
 
@@ -291,12 +291,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     bad = [x for x in policies if x not in POLICIES]
     if bad or not policies:
         p.error(f"--policies must be a comma-separated subset of {POLICIES}, got {args.policies!r}")
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    if not 1 <= len(seeds) <= 20:
-        p.error("--seeds: 1 to 20 seeds")
+    seeds = parse_seeds(p, args.seeds, 1, 20)
     fractions = _floats(args.fractions, "--fractions", 0.0, 1.0)
     if not 0.0 <= args.diversity <= 1.0:
         p.error(f"--diversity must be within 0..1, got {args.diversity}")

@@ -111,3 +111,14 @@ def study_command(study: str, argv) -> str:
     import sys
     return f"python -m evaluation --store STORE study {study} " + " ".join(
         sys.argv[1:] if argv is None else argv)
+
+
+def parse_seeds(p: argparse.ArgumentParser, text: str, least: int, most: int) -> list[int]:
+    """``--seeds`` as comma-separated integers, ``least``..``most`` of them, or a usage error."""
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds must be comma-separated integers, got {text!r}")
+    if not least <= len(seeds) <= most:
+        p.error(f"--seeds: {least} to {most} seeds" + (" (the spread needs two)" if least == 2 else ""))
+    return seeds

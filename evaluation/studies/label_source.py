@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import fit_full_view, open_context, parser, print_table
+from evaluation.studies.common import fit_full_view, open_context, parser, print_table, parse_seeds
 
 SOURCES = ("mean", "model", "truth")
 
@@ -125,12 +125,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     args = p.parse_args(argv)
     if not 0.0 <= args.share <= 1.0:
         p.error(f"--share must be within 0..1, got {args.share}")
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    if not 2 <= len(seeds) <= 20:
-        p.error("--seeds: 2 to 20 seeds")
+    seeds = parse_seeds(p, args.seeds, 2, 20)
     ctx = open_context(args, store, max_views=1)
     points = run_study(ctx, args.variant, args.share, args.kind, seeds,
                        log=lambda m: print(m, file=sys.stderr, flush=True))
