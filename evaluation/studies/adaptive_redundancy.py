@@ -61,7 +61,7 @@ def full_labels(ids, attrs, cube: np.ndarray, tie_rule: str, tie_seed: int) -> n
     mean = np.nanmean(cube, axis=1)
     stats = pd.DataFrame({"object_id": np.repeat(ids, len(attrs)), "attribute": np.tile(attrs, len(ids)),
                           "mean": mean.ravel()})
-    lab = binarize(stats.dropna(), "random" if tie_rule == "drop" else tie_rule, tie_seed)
+    lab = binarize(stats.dropna(), tie_rule, tie_seed)  # "drop": a tie has no label, not scored
     out = np.full(mean.shape, np.nan)
     pos = {(o, a): (i, j) for i, o in enumerate(ids) for j, a in enumerate(attrs)}
     for o, a, v in lab[["object_id", "attribute", "label"]].itertuples(index=False):

@@ -266,13 +266,14 @@ def markdown(summary: pd.DataFrame, needed: pd.DataFrame, gap: pd.DataFrame, met
     return "\n".join(lines) + "\n"
 
 
-def _floats(text: str, what: str, lo: float, hi: float) -> list[float]:
+def _floats(p, text: str, what: str, lo: float, hi: float) -> list[float]:
+    """Comma-separated numbers within (lo, hi], or ``p``'s usage error naming the option."""
     try:
         v = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise SystemExit(f"error: {what} must be comma-separated numbers, got {text!r}") from None
+        p.error(f"{what} must be comma-separated numbers, got {text!r}")
     if not v or any(not lo < x <= hi for x in v):
-        raise SystemExit(f"error: {what} must be within ({lo:g}, {hi:g}], got {text!r}")
+        p.error(f"{what} must be within ({lo:g}, {hi:g}], got {text!r}")
     return v
 
 
@@ -292,7 +293,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     if bad or not policies:
         p.error(f"--policies must be a comma-separated subset of {POLICIES}, got {args.policies!r}")
     seeds = parse_seeds(p, args.seeds, 1, 20)
-    fractions = _floats(args.fractions, "--fractions", 0.0, 1.0)
+    fractions = _floats(p, args.fractions, "--fractions", 0.0, 1.0)
     if not 0.0 <= args.diversity <= 1.0:
         p.error(f"--diversity must be within 0..1, got {args.diversity}")
     ctx = open_context(args, store, max_views=1)
