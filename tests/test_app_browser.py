@@ -124,6 +124,26 @@ def _sign_in_worker(page, worker: str) -> None:
     page.get_by_role("textbox", name="Worker id").fill(worker)
     page.get_by_role("button", name="Sign in").first.click()
     page.get_by_text(f"Signed in as {worker} (annotator).").wait_for()
+    _wait_for_session_cookie(page)
+
+
+def _wait_for_session_cookie(page) -> None:
+    """Wait until the page has set the session cookie to the token in its URL. The server cannot
+    set a cookie; an iframe in the signed-in page's sidebar does, a moment after the sign-in
+    shows. An address typed before then opens signed out (the page is refused and shows only
+    Home), which is what a test that types an address right after signing in ran into."""
+    from urllib.parse import parse_qs, urlparse
+
+    from app.services.sessions import COOKIE, QUERY_PARAM
+    deadline = time.monotonic() + TIMEOUT_MS / 1000
+    while True:
+        token = parse_qs(urlparse(page.url).query).get(QUERY_PARAM, [None])[0]
+        cookie = {c["name"]: c["value"] for c in page.context.cookies()}.get(COOKIE)
+        if token and cookie == token:
+            return
+        assert time.monotonic() < deadline, \
+            f"the session cookie was not set to the URL's token: cookie {cookie!r}, URL {page.url}"
+        time.sleep(0.1)
 
 
 def _sign_in_curator(page) -> None:
@@ -133,6 +153,7 @@ def _sign_in_curator(page) -> None:
     page.get_by_role("textbox", name="Password").fill(APP_PASSWORD)
     page.locator("button:visible", has_text="Sign in").click()
     page.get_by_text(f"Signed in as {APP_CURATOR} (curator).").wait_for()
+    _wait_for_session_cookie(page)
 
 
 def _go(page, link: str, wait_text: str) -> None:
@@ -214,7 +235,9 @@ def test_browser_one_human_baseline_trial(browser, server):
     assert page.get_by_role("link", name="Curate", exact=True).count() == 0  # no curator links
     page.goto(f"{server['url']}/Curate")  # typed, a curator page refuses an annotator
     page.get_by_text("Refused:").first.wait_for()
-    assert "objects match the filter" not in page.inner_text("body")
+    body = page.inner_text("body")
+    assert "objects match the filter" not in body
+    assert "Signed in as browser-p1 (annotator)" in body  # refused as the annotator, still signed in
     _go(page, "Human baseline", "Which of these three objects")
     page.get_by_role("radiogroup", name="Your answer").get_by_text("Object 2", exact=True).click()
     _shot(page, server, "human_baseline")
