@@ -33,36 +33,62 @@ WARNING = "this does not look like a couch I know"
 
 
 def test_score_known_answer():
-    """f2 = |(h+h')/2 - mu|^2_P / d, r2 = |(h-h')/2|^2_D / d, score = max(f2/f2_dev, r2/r2_dev)."""
-    ref = F.Reference(mean=np.array([1.0, 0.0]), precision=np.diag([1.0, 4.0]),
-                      precision_diff=np.diag([2.0, 1.0]), f2_dev=0.25, r2_dev=1.0, threshold=1.5)
+    """f2 = |(h+h')/2 - mu|^2_P / d, r2 = |(h-h')/2|^2_D / d, a layer's score =
+    max(f2/f2_dev, r2/r2_dev), the score = the max over layers."""
+    layer = F.Layer(mean=np.array([1.0, 0.0]), precision=np.diag([1.0, 4.0]),
+                    precision_diff=np.diag([2.0, 1.0]), f2_dev=0.25, r2_dev=1.0)
     h, hm = np.array([[3.0, 0.0], [1.0, 0.5]]), np.array([[1.0, 0.0], [1.0, 0.5]])
-    f2, r2 = F.signals(h, hm, ref)
+    f2, r2 = F.signals(h, hm, layer)
     # image 0: mean (2, 0) - mu = (1, 0) -> 1/2; half-difference (1, 0) -> 2/2
     # image 1: mean (1, .5) - mu = (0, .5) -> 4 * .25 / 2; its own mirror image -> 0
     np.testing.assert_allclose(f2, [0.5, 0.5])
     np.testing.assert_allclose(r2, [1.0, 0.0])
-    np.testing.assert_allclose(F.score(ref, h, hm), [max(0.5 / 0.25, 1.0), 0.5 / 0.25])
+    ref = F.Reference([layer], threshold=1.5)
+    np.testing.assert_allclose(F.score(ref, [h], [hm]), [max(0.5 / 0.25, 1.0), 0.5 / 0.25])
+    # a second, one-feature layer: image 0 reads 3 there (3 / 1), image 1 reads 0; the max wins
+    second = F.Layer(mean=np.zeros(1), precision=np.eye(1), precision_diff=np.eye(1))
+    ref2 = F.Reference([layer, second], threshold=1.5)
+    g, gm = np.array([[np.sqrt(3.0)], [0.0]]), np.array([[np.sqrt(3.0)], [0.0]])
+    np.testing.assert_allclose(F.layer_scores(ref2, [h, g], [hm, gm]), [[2.0, 3.0], [2.0, 0.0]])
+    np.testing.assert_allclose(F.score(ref2, [h, g], [hm, gm]), [3.0, 2.0])
+    with pytest.raises(F.FamiliarityError, match="2 layers"):
+        F.score(ref2, [h], [hm])
 
 
 def test_reference_threshold_is_the_dev_quantile():
-    """The dev medians scale each signal to 1, and the threshold is an observed dev score at the
-    99th percentile: of 300 dev scores, the 298th smallest (two are above it, under 1 %)."""
+    """The dev medians scale each layer's signals to 1, and the threshold is an observed dev
+    score at the 99th percentile: of 300 dev scores, the 298th smallest (two are above it,
+    under 1 %)."""
     rng = np.random.default_rng(0)
-    h_train = rng.normal(size=(400, 3))
-    h_train_m = h_train + rng.normal(scale=0.1, size=h_train.shape)
-    h_dev = rng.normal(size=(300, 3))
-    h_dev_m = h_dev + rng.normal(scale=0.1, size=h_dev.shape)
-    ref = F.fit_reference(h_train, h_train_m, h_dev, h_dev_m)
-    f2, r2 = F.signals(h_dev, h_dev_m, ref)
-    assert np.median(f2 / ref.f2_dev) == pytest.approx(1.0)
-    assert np.median(r2 / ref.r2_dev) == pytest.approx(1.0)
-    s = F.score(ref, h_dev, h_dev_m)
+    def layers(n):
+        h = [rng.normal(size=(n, 3)), rng.normal(size=(n, 5))]
+        return h, [x + rng.normal(scale=0.1, size=x.shape) for x in h]
+    train, train_m = layers(400)
+    dev, dev_m = layers(300)
+    ref = F.fit_reference(train, train_m, dev, dev_m)
+    assert len(ref.layers) == 2 and ref.n_train == 400 and ref.n_dev == 300
+    for layer, h, hm in zip(ref.layers, dev, dev_m):
+        f2, r2 = F.signals(h, hm, layer)
+        assert np.median(f2 / layer.f2_dev) == pytest.approx(1.0)
+        assert np.median(r2 / layer.r2_dev) == pytest.approx(1.0)
+    s = F.score(ref, dev, dev_m)
     assert ref.threshold == np.sort(s)[297] and int((s > ref.threshold).sum()) == 2
-    far = h_dev[:1] + 10.0
-    assert F.score(ref, far, far)[0] > ref.threshold   # far from every training view
+    far = [dev[0][:1], dev[1][:1] + 10.0]          # far from every training view in one layer
+    assert F.score(ref, far, far)[0] > ref.threshold
     with pytest.raises(F.FamiliarityError, match="dev renders"):
-        F.fit_reference(h_train, h_train_m, h_dev[:0], h_dev_m[:0])
+        F.fit_reference(train, train_m, [d[:0] for d in dev], [d[:0] for d in dev_m])
+
+
+def test_a_reference_is_read_back_as_written(tmp_path):
+    rng = np.random.default_rng(1)
+    h = [rng.normal(size=(50, 2)), rng.normal(size=(50, 4))]
+    ref = F.fit_reference(h, [x + 0.1 for x in h], h, [x - 0.1 for x in h])
+    (tmp_path / "r.npz").write_bytes(ref.to_bytes())
+    back = F.Reference.from_file(tmp_path / "r.npz")
+    assert back.threshold == ref.threshold and len(back.layers) == 2
+    for a, b in zip(back.layers, ref.layers):
+        np.testing.assert_array_equal(a.precision, b.precision)
+        assert (a.f2_dev, a.r2_dev) == (b.f2_dev, b.r2_dev)
 
 
 @pytest.fixture(scope="module")
@@ -89,9 +115,12 @@ def test_features_are_what_the_coefficient_head_reads(tiny_run, couch):
     net = tiny_run[1].hbeonet("couch")
     x = couch.depth[:4].astype(np.float32)
     with torch.inference_mode():
-        head = net.coef_head(torch.from_numpy(F.features(net, x).astype(np.float32))).numpy()
+        feats = F.features(net, x)
+        head = net.coef_head(torch.from_numpy(feats[-1].astype(np.float32))).numpy()
         own = net.forward_standardized(_as_input(x, net.config))[0].numpy()
     np.testing.assert_allclose(head, own, rtol=1e-4, atol=1e-5)
+    # and before it, one (mean, std) per channel after each conv stage
+    assert [f.shape for f in feats[:-1]] == [(4, 2 * w) for w in net.config.conv_widths]
 
 
 def test_warning_fires_on_a_whole_frame_not_on_a_test_render(tiny_run, couch):
@@ -115,7 +144,13 @@ def test_warning_fires_on_a_whole_frame_not_on_a_test_render(tiny_run, couch):
     assert len(cached) == 1
     again = Grounder.load(store, r.run_id, "couch").familiarity
     assert again.threshold == g.familiarity.threshold
-    np.testing.assert_array_equal(again.precision, g.familiarity.precision)
+    assert len(again.layers) == len(g.familiarity.layers) == len(net_widths(g)) + 1
+    for a, b in zip(again.layers, g.familiarity.layers):
+        np.testing.assert_array_equal(a.precision, b.precision)
+
+
+def net_widths(g):
+    return g.hbeonet.config.conv_widths
 
 
 def test_a_damaged_cache_is_rebuilt(tiny_run):
@@ -148,9 +183,10 @@ def test_cli_query_prints_the_warning(tiny_run, couch, tmp_path):
     assert out["familiarity"][0] <= out["familiarity_threshold"]
 
 
-def test_study_prints_the_auroc_table(tiny_run):
+def test_study_prints_the_auroc_table(tiny_run, tmp_path):
     store, r = tiny_run
-    args = ["study", "familiarity", "--run", r.run_id, "--class", "couch"]
+    args = ["study", "familiarity", "--run", r.run_id, "--class", "couch",
+            "--docs", str(tmp_path / "docs")]
     if (SHARED / "real" / "depth").is_dir():
         args += ["--real", str(SHARED / "real")]
     proc = run_cli("evaluation", *args, store=store)
@@ -166,6 +202,18 @@ def test_study_prints_the_auroc_table(tiny_run):
         assert 0.0 <= rows[f"other class: {other} test renders"] <= 1.0, proc.stdout
     if "--real" in args:
         assert rows["real: Kinect frame, unmasked (whole room)"] >= 0.9, proc.stdout
+    # the generated page holds the same tables, and the index lists it
+    page = (tmp_path / "docs" / "familiarity-couch.md").read_text()
+    assert page.startswith("<!-- generated by `python -m evaluation study familiarity")
+    assert f"## Run {r.run_id}" in page and "AUROC, last layer only" in page
+    assert "whole-room-like: empty box room" in page and "partial-view top-1" in page
+    assert "familiarity-couch.md" in (tmp_path / "docs" / "index.md").read_text()
+
+
+def test_study_without_a_run_id_is_a_usage_error(tiny_run):
+    proc = run_cli("evaluation", "study", "familiarity", "--run", ",", "--class", "couch",
+                   store=tiny_run[0])
+    assert proc.returncode != 0 and "--run: at least one run id" in proc.stderr
 
 
 def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):

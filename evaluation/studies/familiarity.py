@@ -2,19 +2,23 @@
 class's test renders from inputs it should not answer, and what setting flagged inputs aside
 does to top-1 (issue 27.5).
 
-    python -m evaluation --store STORE study familiarity --run RUN --class couch \
-        [--variant wordmean:cosine] [--real ../shared/real]
+    python -m evaluation --store STORE study familiarity --run RUN[,RUN...] --class couch \
+        [--variant wordmean:cosine] [--real ../shared/real] [--docs docs/studies]
 
 Each row is a set of inputs scored against the class's *test* renders (in distribution):
 AUROC (``sklearn.metrics.roc_auc_score``; 1 = every input scores above every test render) and
 the share flagged by the threshold chosen on the dev renders (and, for comparison, the AUROC of
-the predicted coefficients' distance alone, ``familiarity.coefficient_distance``). Sets: every other class's test
+HBEONet's last layer alone, the score before the conv stages were read too, and of the predicted
+coefficients' distance alone, ``familiarity.coefficient_distance``). Sets: every other class's test
 renders; whole-room-like inputs built here (each test render composited onto a background
 plane three times its size, and depth images of an empty box room seen from inside); and,
 when ``--real`` holds ``../shared/real``, the Kinect v2 frame unmasked (the whole room) and
 masked (the sofa), and KITTI's masked cars (those dense enough to fill). Then partial-view
 top-1 on the test trials (the grounding model on HBEONet's predictions, as the evaluation
 scores it): all trials, and the trials whose candidates' images are all familiar.
+
+Several runs (``--run A,B``, e.g. HBEONet trained on clean and on sensor-like depth) are scored
+one after the other; ``--docs DIR`` writes every table to ``DIR/familiarity-CLASS.md``.
 """
 from __future__ import annotations
 
@@ -89,24 +93,28 @@ def coefficient_scores(net, images, train_coefficients: np.ndarray) -> np.ndarra
 def auroc_table(ref, net, test: np.ndarray, sets: dict[str, object],
                 train_coefficients: np.ndarray) -> pd.DataFrame:
     """One row per set: its size, AUROC against the test renders' scores, the share flagged;
-    and the AUROC the coefficient-space distance alone would reach."""
+    and the AUROC HBEONet's last layer alone and the coefficient-space distance alone reach."""
     from sklearn.metrics import roc_auc_score
 
     from evaluation import familiarity as F
-    familiar = F.score(ref, *F.feature_pair(net, test))
+    layers = F.layer_scores(ref, *F.feature_pair(net, test))
+    familiar, familiar_last = layers.max(axis=1), layers[:, -1]
     familiar_c = coefficient_scores(net, test, train_coefficients)
     rows = [{"inputs": "test renders (in distribution)", "n": len(familiar), "AUROC": "",
              "median score": f"{np.median(familiar):.2f}",
              "flagged %": f"{100 * np.mean(familiar > ref.threshold):.1f}",
-             "AUROC, coefficients only": ""}]
+             "AUROC, last layer only": "", "AUROC, coefficients only": ""}]
     for name, images in sets.items():
-        s = F.score(ref, *F.feature_pair(net, images))
+        ls = F.layer_scores(ref, *F.feature_pair(net, images))
+        s = ls.max(axis=1)
         c = coefficient_scores(net, images, train_coefficients)
         y = np.r_[np.zeros(len(familiar)), np.ones(len(s))]
         rows.append({"inputs": name, "n": len(s),
                      "AUROC": f"{roc_auc_score(y, np.r_[familiar, s]):.3f}",
                      "median score": f"{np.median(s):.2f}",
                      "flagged %": f"{100 * np.mean(s > ref.threshold):.1f}",
+                     "AUROC, last layer only":
+                         f"{roc_auc_score(y, np.r_[familiar_last, ls[:, -1]]):.3f}",
                      "AUROC, coefficients only": f"{roc_auc_score(y, np.r_[familiar_c, c]):.3f}"})
     return pd.DataFrame(rows)
 
@@ -139,14 +147,13 @@ def accuracy_table(ctx, variant: str, ref, net) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def main(argv: list[str] | None = None, store=None) -> int:
+def study_run(args, store, run_id: str) -> tuple[str, list[str]]:
+    """One run's tables as Markdown (printed as they are made), and notes on inputs not scored."""
+    import argparse
+
     from evaluation import familiarity as F
     from training.data import load_class
-    p = parser("familiarity", __doc__)
-    p.add_argument("--real", default=None, metavar="DIR",
-                   help="the shared real data (../shared/real): adds the Kinect and KITTI frames")
-    args = p.parse_args(argv)
-    ctx = open_context(args, store)
+    ctx = open_context(argparse.Namespace(**{**vars(args), "run": run_id}), store)
     cls, run = args.cls, ctx.run
     net = run.hbeonet(cls)
     ref = F.reference(run, cls, net)
@@ -174,14 +181,46 @@ def main(argv: list[str] | None = None, store=None) -> int:
         real_sets, real_notes = real_frames(Path(args.real), cls)
         sets.update(real_sets)
         notes += real_notes
-    print(f"familiarity, run {run.run_id}, class {cls}: threshold {ref.threshold:.2f} (the "
-          f"{100 * ref.quantile:.0f}th percentile of {ref.n_dev} dev renders' scores; reference "
-          f"from {ref.n_train} train views)")
-    print_table("\nAUROC against the class's test renders (higher score = less familiar)",
-                auroc_table(ref, net, test, sets,
-                            run.coefficients(cls)[ctx.data.objects_in("train")]))
+    hb = ctx.cfg.hbeonet
+    parts = [f"## Run {run.run_id} (snapshot {run.snapshot_version}, seed {ctx.cfg.seed}, HBEONet "
+             f"sensor_noise {hb.sensor_noise})",
+             f"threshold {ref.threshold:.2f}: the {100 * ref.quantile:.0f}th percentile of "
+             f"{ref.n_dev} dev renders' scores; reference from {ref.n_train} train views, "
+             f"{len(ref.layers)} layers"]
+    for title, table in (
+            ("AUROC against the class's test renders (higher score = less familiar)",
+             auroc_table(ref, net, test, sets, run.coefficients(cls)[ctx.data.objects_in("train")])),
+            (f"partial-view top-1 % on the test trials, {args.variant}",
+             accuracy_table(ctx, args.variant, ref, net))):
+        print_table(f"\n{title}", table)
+        parts.append(f"{title}\n\n" + (table.to_markdown(index=False, disable_numparse=True)
+                                        if not table.empty else "(no rows)"))
     for note in notes:
         print(f"  not scored: {note}")
-    print_table(f"\npartial-view top-1 % on the test trials, {args.variant}",
-                accuracy_table(ctx, args.variant, ref, net))
+    return "\n\n".join(parts), notes
+
+
+def main(argv: list[str] | None = None, store=None) -> int:
+    from dataset.core.store import Store
+    p = parser("familiarity", __doc__)
+    p.add_argument("--real", default=None, metavar="DIR",
+                   help="the shared real data (../shared/real): adds the Kinect and KITTI frames")
+    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
+    args = p.parse_args(argv)
+    run_ids = [r.strip() for r in args.run.split(",") if r.strip()]
+    if not run_ids:
+        p.error("--run: at least one run id")
+    store = store if store is not None else (Store(args.store) if args.store else Store())
+    bodies, notes = [], []
+    for run_id in run_ids:
+        print(f"familiarity, run {run_id}, class {args.cls}")
+        body, run_notes = study_run(args, store, run_id)
+        bodies.append(body)
+        notes += [n for n in run_notes if n not in notes]
+    if args.docs is not None:
+        from evaluation.studies.common import study_command, write_page
+        text = (f"Command: `{study_command('familiarity', argv)}`.\n\n" + __doc__.strip() +
+                "\n\n" + "\n\n".join(bodies) +
+                "".join(f"\n\nnot scored: {n}" for n in notes) + "\n")
+        print(f"wrote {write_page(args.docs, f'familiarity-{args.cls}', 'familiarity', f'Familiarity: {args.cls}', text)}")
     return 0
