@@ -81,8 +81,13 @@ def _query(args) -> int:
         masks.append(mask)
     g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
     r = g.rank(args.text, images, masks, fill=args.fill)
+    # One frame with several masks (the cars of a street scene) is several candidates: each is
+    # named by its image and its mask, or the lines would not say which object is which.
+    names = [f"{path} [mask {args.masks[i]}]" if args.masks else path
+             for i, path in enumerate(args.images)]
     if args.json:
         print(json.dumps({"best": r.best, "best_image": args.images[r.best],
+                          "best_mask": args.masks[r.best] if args.masks else None,
                           "scores": [float(s) for s in r.scores], "attributes": r.attributes,
                           "text_attributes": r.text_attributes, "question": r.question,
                           "familiarity": r.familiarity, "unfamiliar": r.unfamiliar,
@@ -93,14 +98,14 @@ def _query(args) -> int:
         attrs = ", ".join(f"{k} {v:.2f}" for k, v in r.attributes[i].items())
         fam = "" if r.familiarity is None else \
             f"  familiarity {r.familiarity[i]:.1f}{' UNFAMILIAR' if r.unfamiliar[i] else ''}"
-        print(f"{rank}. {args.images[i]}  score {r.scores[i]:+.3f}{fam}  ({attrs})")
-    print(f"best: {args.images[r.best]}")
+        print(f"{rank}. {names[i]}  score {r.scores[i]:+.3f}{fam}  ({attrs})")
+    print(f"best: {names[r.best]}")
     if r.question:
         print(f"not sure — ask: {r.question}")
     if r.familiarity is None:
         print(g.familiarity_note)
     for i in (i for i in r.order if r.unfamiliar and r.unfamiliar[i]):
-        print(f"warning: {args.images[i]}: "
+        print(f"warning: {names[i]}: "
               f"{familiarity_warning(args.class_name, r.familiarity[i], r.familiarity_threshold)}")
     return 0
 

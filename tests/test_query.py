@@ -4,6 +4,7 @@ Then every bad input gets its own message."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -243,7 +244,16 @@ def test_27_4_shared_frames_go_through_the_cli(crafted_store):
     proc = run_cli(*base, depth, depth, "--mask", str(kitti / "mask_car1_z7.9m.png"),
                    "--mask", str(kitti / "mask_car3_z14.4m.png"), *intrinsics, store=crafted_store)
     assert proc.returncode == 0, proc.stderr
-    assert len(json.loads(proc.stdout)["scores"]) == 2
+    out = json.loads(proc.stdout)
+    assert len(out["scores"]) == 2
+    assert out["best_mask"] == str(kitti / ("mask_car1_z7.9m.png", "mask_car3_z14.4m.png")[out["best"]])
+    # one frame, two masks: each ranked line names its mask, or the two would read alike
+    proc = run_cli(*base[:-1], depth, depth, "--mask", str(kitti / "mask_car1_z7.9m.png"),
+                   "--mask", str(kitti / "mask_car3_z14.4m.png"), *intrinsics, store=crafted_store)
+    assert proc.returncode == 0, proc.stderr
+    ranked = [line for line in proc.stdout.splitlines() if re.match(r"^[12]\. ", line)]
+    assert len(ranked) == 2 and {"car1" in ranked[0], "car1" in ranked[1]} == {True, False}, proc.stdout
+    assert all(f"{depth} [mask " in line for line in ranked)
     proc = run_cli(*base, depth, "--mask", str(kitti / "mask_car4_z33.2m.png"), *intrinsics,
                    store=crafted_store)
     assert proc.returncode == 1 and "depth too sparse to fill: 41 measured pixels" in proc.stderr
