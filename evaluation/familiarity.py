@@ -91,7 +91,7 @@ class Reference:
         arrays = {f"{k}_{j}": getattr(layer, k) for j, layer in enumerate(self.layers)
                   for k in _ARRAYS}
         np.savez(buf, **arrays,
-                 medians=np.array([[l.f2_dev, l.r2_dev] for l in self.layers], np.float64),
+                 medians=np.array([[layer.f2_dev, layer.r2_dev] for layer in self.layers], np.float64),
                  scalars=np.array([self.threshold, self.n_train, self.n_dev, self.quantile,
                                    VERSION], np.float64))
         return buf.getvalue()

@@ -68,9 +68,14 @@ def top1(hits: np.ndarray) -> dict:
                                                       f"{100 * a['ci_high']:.1f}]", "n": a["n"]}
 
 
+def markdown(table: pd.DataFrame) -> str:
+    """A study table as Markdown, as printed and as written to a page."""
+    return table.to_markdown(index=False, disable_numparse=True) if not table.empty else "(no rows)"
+
+
 def print_table(title: str, table: pd.DataFrame) -> None:
     print(title)
-    print(table.to_markdown(index=False, disable_numparse=True) if not table.empty else "(no rows)")
+    print(markdown(table))
 
 
 def page_header(study: str) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import open_context, parser, print_table, top1
+from evaluation.studies.common import markdown, open_context, parser, print_table, top1
 
 MAX_SET = 64                 # images per built set (bounds the time)
 KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/real/README.md
@@ -193,8 +193,7 @@ def study_run(args, store, run_id: str) -> tuple[str, list[str]]:
             (f"partial-view top-1 % on the test trials, {args.variant}",
              accuracy_table(ctx, args.variant, ref, net))):
         print_table(f"\n{title}", table)
-        parts.append(f"{title}\n\n" + (table.to_markdown(index=False, disable_numparse=True)
-                                        if not table.empty else "(no rows)"))
+        parts.append(f"{title}\n\n{markdown(table)}")
     for note in notes:
         print(f"  not scored: {note}")
     return "\n\n".join(parts), notes
@@ -222,5 +221,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
         text = (f"Command: `{study_command('familiarity', argv)}`.\n\n" + __doc__.strip() +
                 "\n\n" + "\n\n".join(bodies) +
                 "".join(f"\n\nnot scored: {n}" for n in notes) + "\n")
-        print(f"wrote {write_page(args.docs, f'familiarity-{args.cls}', 'familiarity', f'Familiarity: {args.cls}', text)}")
+        page = write_page(args.docs, f"familiarity-{args.cls}", "familiarity",
+                          f"Familiarity: {args.cls}", text)
+        print(f"wrote {page}")
     return 0

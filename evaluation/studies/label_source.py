@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import fit_full_view, open_context, parser, print_table, parse_seeds
+from evaluation.studies.common import (fit_full_view, markdown, open_context, parse_seeds, parser,
+                                       print_table)
 
 SOURCES = ("mean", "model", "truth")
 
@@ -140,5 +141,5 @@ def main(argv: list[str] | None = None, store=None) -> int:
         cmd = study_command("label-source", argv)
         write_page(args.docs, f"label-source-{args.cls}", "label-source",
                    f"Label source: {args.cls}", f"{title}. Command: `{cmd}`.\n\n"
-                   + summary.to_markdown(index=False, disable_numparse=True) + "\n")
+                   + markdown(summary) + "\n")
     return 0

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import print_table
+from evaluation.studies.common import markdown, print_table
 
 VARIANT = "wordmean:infonce:soft"
 CONDITION = "full"
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     if args.docs is not None:
         from evaluation.studies.common import study_command, write_page
         body = f"Command: `{study_command('real-cars', argv)}`.\n\n" + "\n\n".join(
-            f"{t.strip()}\n\n{tb.to_markdown(index=False, disable_numparse=True)}" for t, tb in parts)
+            f"{t.strip()}\n\n{markdown(tb)}" for t, tb in parts)
         body += "".join(f"\n\nNote: {n}" for n in notes) + "\n"
         print(f"wrote {write_page(args.docs, 'real-cars', 'real-cars', f'Real {args.cls}s vs their proxies', body)}",
               file=sys.stderr)
