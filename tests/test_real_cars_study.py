@@ -129,6 +129,31 @@ def test_study_refuses_what_it_cannot_measure(tiny_amt, tmp_path, capsys):
         main(["--run", run_id, "--shared", str(tmp_path / "few")], store=store)
 
 
+@NEEDS_SHARED
+def test_held_out_real_cars_are_scored_as_unseen(tiny_amt, tmp_path, capsys):
+    """A run with the shared real cars in ``holdout``: its page (``--page``) says both columns
+    are out-of-sample and lists their split as held out; mixed with a run that trained on them,
+    the study refuses (one summary would average in-sample and out-of-sample figures)."""
+    from dataset import snapshot
+    from evaluation.studies.real_cars import main
+    from training import config as C
+    from training import run
+    store, run_id, reals = tiny_amt
+    cfg = C.resolve("demo", {**TINY, "holdout": [r.object_id for r in reals]})
+    held = run.train(cfg, snapshot.load("amt-proxy-v1", store), log=lambda *a: None)["run_id"]
+    assert main(["--run", held, "--shared", str(SHARED), "--per-object", "--docs",
+                 str(tmp_path), "--page", "real-cars-holdout"], store=store) == 0
+    page = (tmp_path / "real-cars-holdout.md").read_text()
+    assert "splits ['holdout']" in page and "both columns are out-of-sample" in page
+    assert "in-sample" not in page and not (tmp_path / "real-cars.md").exists()
+    with pytest.raises(ValueError, match="mixes runs that held the real objects out"):
+        main(["--run", f"{run_id},{held}", "--shared", str(SHARED)], store=store)
+    with pytest.raises(SystemExit):
+        main(["--run", held, "--shared", str(SHARED), "--docs", str(tmp_path), "--page", "../x"],
+             store=store)
+    assert "--page '../x': expected a page name" in capsys.readouterr().err
+
+
 def test_summary_is_the_mean_and_spread_over_runs():
     from evaluation.studies.real_cars import METRICS, RunResult, summary_table
 

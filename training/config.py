@@ -304,6 +304,9 @@ class EvalConfig(Checked):
 class RunConfig(Checked):
     snapshot: str = ""
     classes: tuple[str, ...] = ()      # empty: every class in the snapshot
+    # object ids no stage trains or early-stops on (``training.data.hold_out``), e.g. the real
+    # cars a study then scores as unseen; objects of the test split are never trained on anyway
+    holdout: tuple[str, ...] = ()
     conditions: tuple[str, ...] = CONDITIONS
     seed: int = setting(0, 0)
     beo: BEOConfig = field(default_factory=BEOConfig)

@@ -5,7 +5,7 @@ exact, hash-verified data it saw.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -81,6 +81,28 @@ class ClassData:
 
     def sentences_in(self, split: str) -> pd.DataFrame:
         return self.sentences[np.isin(self.sentences["object"], self.objects_in(split))]
+
+
+#: The split of a train or dev object named in a run's ``holdout``: no stage reads it.
+HOLDOUT = "holdout"
+
+
+def hold_out(data: ClassData, ids) -> ClassData:
+    """``data`` with the train and dev objects among ``ids`` moved to the ``HOLDOUT`` split, so
+    that no stage trains or early-stops on them (BEO, HBEONet and grounding all read their
+    objects by split) while they stay in every array, scored like any object. Test objects
+    keep their split: they are never trained on. Ids of other classes are ignored here;
+    ``unknown_holdout`` checks that each names some object."""
+    move = np.isin(np.asarray(data.object_ids, dtype=object), list(ids)) & (data.split != "test")
+    if not move.any():
+        return data
+    return replace(data, split=np.where(move, HOLDOUT, data.split))  # widens a short "<U5" dtype
+
+
+def unknown_holdout(ids, object_ids) -> list[str]:
+    """The ids of ``ids`` that are not among ``object_ids`` (those of every class trained)."""
+    known = set(object_ids)
+    return sorted(i for i in set(ids) if i not in known)
 
 
 def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) -> ClassData:

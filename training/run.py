@@ -43,7 +43,7 @@ from dataset.core.fingerprint import code_fingerprint, fingerprint, snapshot_ide
 from dataset.core.store import Store
 from training import config as C
 from training import runs
-from training.data import ClassData, load_class
+from training.data import HOLDOUT, ClassData, class_object_ids, hold_out, load_class, unknown_holdout
 from training.language.fit import fit_joint_stage, fit_monolithic_stage, monolithic_model_config
 from training.object.fit import fit_beo, fit_hbeonet_stage
 from training.stages import Stage, StageStore
@@ -79,6 +79,9 @@ class ClassTraining:
         self.cls = data.class_name
         self.base = {"snapshot": snapshot_identity(snap.manifest), "class": self.cls,
                      "seed": cfg.seed}
+        held = sorted(np.asarray(data.object_ids, dtype=object)[data.objects_in(HOLDOUT)])
+        if held:   # only then: the stages of a run without a holdout keep their fingerprints
+            self.base["holdout"] = held
         self.out: dict[str, Stage] = {}
 
     def stage(self, name: str, inputs: dict, build) -> Stage:
@@ -169,8 +172,14 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
                 "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "classes": {}}
     code = stage_code()
+    if cfg.holdout:
+        unknown = unknown_holdout(cfg.holdout, (o for c in classes
+                                                for o in class_object_ids(snap, c)))
+        if unknown:
+            raise ValueError(f"holdout: {len(unknown)} id(s) are no object of the classes "
+                             f"{list(classes)} in snapshot {snap.version}: {unknown[:5]}")
     for cls in classes:
-        data = _load(snap, cls, log)
+        data = _load(snap, cls, log, cfg.holdout)
         done = ClassTraining(cfg, snap, data, stages, vectors, code).run()
         manifest["classes"][cls] = {n: {"fingerprint": s.fingerprint,
                                         "path": str(Path(s.path).resolve()),
@@ -185,11 +194,13 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
     return manifest
 
 
-def _load(snap, cls: str, log) -> ClassData:
+def _load(snap, cls: str, log, holdout: tuple[str, ...] = ()) -> ClassData:
     t = time.perf_counter()
-    data = load_class(snap, cls)
+    data = hold_out(load_class(snap, cls), holdout)
     log(f"[{cls}] {len(data.object_ids)} objects, {len(data.depth)} views, "
         f"{len(data.sentences)} sentences loaded in {time.perf_counter() - t:.1f}s")
+    if holdout:
+        log(f"[{cls}] held out of training: {len(data.objects_in(HOLDOUT))} objects")
     if len(data.objects_in("train")) < 2 or len(data.objects_in("test")) == 0:
         raise ValueError(f"{cls}: need train and test objects, got "
                          f"{len(data.objects_in('train'))} train / "

@@ -318,6 +318,12 @@ class Run:
         from dataset import snapshot as snapshots
         return snapshots.load(self.snapshot_version, self.store)
 
+    def class_data(self, class_name: str, max_views: int | None = None):
+        """One class of the run's snapshot as the run trained on it: its ``holdout`` objects in
+        the held-out split (``training.data.hold_out``)."""
+        from training.data import hold_out, load_class
+        return hold_out(load_class(self.snapshot(), class_name, max_views), self.config.holdout)
+
     def stages(self, class_name: str) -> dict:
         """Stage name -> {fingerprint, path, reused, seconds, info} of one class."""
         if class_name not in self.manifest["classes"]:

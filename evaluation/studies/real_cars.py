@@ -28,6 +28,7 @@ the proxy column is an in-sample figure, and the real column measures the shape 
 """
 from __future__ import annotations
 
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,8 +78,9 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
     real_coeffs = beo.transform(grids.reshape(len(grids), -1).astype(np.float32)).astype(np.float32)
     own_coeffs = np.asarray(proxy_coeffs[rows], dtype=np.float32)
 
-    # Retrieval: every sentence of a real car, every pair of other real cars, in all splits.
-    desc = pd.concat([descriptions_of(data, s) for s in ("train", "dev", "test")], ignore_index=True)
+    # Retrieval: every sentence of a real car, every pair of other real cars, in all splits
+    # (a run's held-out objects too).
+    desc = pd.concat([descriptions_of(data, s) for s in sorted(set(data.split))], ignore_index=True)
     desc = desc[desc["object_id"].isin(set(ids))].sort_values("response_id")
     pool = pd.DataFrame({"object_id": ids, "class": cls})
     trials = real_probe_trials(desc, pool, seed=cfg.eval.seed)
@@ -213,7 +215,6 @@ def real_objects(shared: Path, cls: str, data):
 def main(argv: list[str] | None = None, store=None) -> int:
     from dataset.core.cli import command_parser
     from dataset.core.store import Store
-    from training.data import load_class
     from training.runs import joint_stage, open_run
     p = command_parser("python -m evaluation study real-cars", __doc__.strip().split("\n")[0])
     p.add_argument("--run", default="latest", help="trained run(s), comma-separated (seeds)")
@@ -224,7 +225,12 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--per-object", action="store_true", help="also print each object's figures")
     p.add_argument("--docs", type=Path, default=None,
                    help="also write the generated page here (docs/studies/real-cars.md)")
+    p.add_argument("--page", default="real-cars",
+                   help="the page's name under --docs (e.g. real-cars-holdout)")
     args = p.parse_args(argv)
+    if not re.fullmatch(r"[a-z0-9][a-z0-9-]{0,63}", args.page):
+        p.error(f"--page {args.page!r}: expected a page name of lowercase letters, digits and "
+                f"dashes (written as DOCS/NAME.md)")
     store = store if store is not None else (Store(args.store) if args.store else Store())
     names = [r.strip() for r in args.run.split(",") if r.strip()]
     if not names:
@@ -239,10 +245,11 @@ def main(argv: list[str] | None = None, store=None) -> int:
         if not run.has(args.cls, joint_stage(CONDITION, args.variant)):
             raise ValueError(f"run {run.run_id} has no full-view {args.variant} model for "
                              f"{args.cls}; it has {sorted(run.stages(args.cls))}")
-        if run.snapshot_version not in data_of:
-            data = load_class(run.snapshot(), args.cls, max_views=1)
-            data_of[run.snapshot_version] = (data, *real_objects(args.shared, args.cls, data))
-        data, reals, missing = data_of[run.snapshot_version]
+        key = (run.snapshot_version, tuple(sorted(run.config.holdout)))
+        if key not in data_of:
+            data = run.class_data(args.cls, max_views=1)
+            data_of[key] = (data, *real_objects(args.shared, args.cls, data))
+        data, reals, missing = data_of[key]
         if missing:
             notes.append(f"snapshot {run.snapshot_version} lacks shared real {args.cls} ids "
                          f"{missing}; left out")
@@ -255,8 +262,14 @@ def main(argv: list[str] | None = None, store=None) -> int:
             + ", ".join(f"{o} {s}" for o, s in zip(first.objects["object"], first.objects["source"]))
             + f"; splits {sorted(set(first.objects['split']))}); top-1 interval: 95% bootstrap "
               f"over objects")
-    splits = set(first.objects["split"])
-    if splits == {"train"}:
+    splits = {s for r in results for s in r.objects["split"]}
+    if len({tuple(r.objects["split"]) for r in results}) > 1:
+        raise ValueError("--run mixes runs that held the real objects out of training with runs "
+                         "that did not: score them separately (--page names the second page)")
+    if splits == {"holdout"}:
+        head += ("\n\nEvery real object was held out of training (the runs' `holdout`): no stage "
+                 "saw their sentences or proxies, so both columns are out-of-sample figures.")
+    elif splits == {"train"}:
         head += ("\n\nEvery real object is in the train split: the model was trained on these "
                  "sentences with these proxies, so the proxy column is an in-sample figure and the "
                  "gap to the real column is what the shapes alone cost.")
@@ -280,6 +293,6 @@ def main(argv: list[str] | None = None, store=None) -> int:
         body = f"Command: `{study_command('real-cars', argv)}`.\n\n" + "\n\n".join(
             f"{t.strip()}\n\n{markdown(tb)}" for t, tb in parts)
         body += "".join(f"\n\nNote: {n}" for n in notes) + "\n"
-        print(f"wrote {write_page(args.docs, 'real-cars', 'real-cars', f'Real {args.cls}s vs their proxies', body)}",
+        print(f"wrote {write_page(args.docs, args.page, 'real-cars', f'Real {args.cls}s vs their proxies', body)}",
               file=sys.stderr)
     return 0
