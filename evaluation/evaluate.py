@@ -155,7 +155,7 @@ def familiarity_metrics(out: Rows, run, data, log, sources: np.ndarray | None = 
         return
     objects = np.array(list(fixed))
     views = np.concatenate([fixed[o] for o in objects])
-    scores = F.score(ref, *F.feature_pair(run.hbeonet(cls), data.depth[views].astype(np.float32)))
+    scores = F.image_scores(ref, run.hbeonet(cls), data.depth[views].astype(np.float32))
     owner = np.repeat(np.arange(len(objects)), [len(fixed[o]) for o in objects])
     mean = np.bincount(owner, scores) / np.bincount(owner)
     familiar = (np.bincount(owner, scores > ref.threshold) == 0).astype(float)

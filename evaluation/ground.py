@@ -149,13 +149,13 @@ class Grounder:
                           question=question, order=order, **self._familiarity(images))
 
     def _familiarity(self, images: list[np.ndarray]) -> dict:
-        """RankResult's familiarity fields for the segmented images: HBEONet's features of each
-        and of its mirror image scored against the run's dev threshold (``evaluation.familiarity``)."""
+        """RankResult's familiarity fields for the segmented images: each scored by HBEONet's
+        features against the run's reference and its dev threshold (``evaluation.familiarity``)."""
         from evaluation import familiarity
         ref = self.familiarity
         if ref is None:
             return {}
-        s = familiarity.score(ref, *familiarity.feature_pair(self.hbeonet, images))
+        s = familiarity.image_scores(ref, self.hbeonet, images)
         flags = [bool(v > ref.threshold) for v in s]
         which = [i for i, f in enumerate(flags) if f]
         warn = None

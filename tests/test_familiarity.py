@@ -33,62 +33,70 @@ WARNING = "this does not look like a couch I know"
 
 
 def test_score_known_answer():
-    """f2 = |(h+h')/2 - mu|^2_P / d, r2 = |(h-h')/2|^2_D / d, a layer's score =
-    max(f2/f2_dev, r2/r2_dev), the score = the max over layers."""
-    layer = F.Layer(mean=np.array([1.0, 0.0]), precision=np.diag([1.0, 4.0]),
-                    precision_diff=np.diag([2.0, 1.0]), f2_dev=0.25, r2_dev=1.0)
-    h, hm = np.array([[3.0, 0.0], [1.0, 0.5]]), np.array([[1.0, 0.0], [1.0, 0.5]])
-    f2, r2 = F.signals(h, hm, layer)
-    # image 0: mean (2, 0) - mu = (1, 0) -> 1/2; half-difference (1, 0) -> 2/2
-    # image 1: mean (1, .5) - mu = (0, .5) -> 4 * .25 / 2; its own mirror image -> 0
-    np.testing.assert_allclose(f2, [0.5, 0.5])
-    np.testing.assert_allclose(r2, [1.0, 0.0])
-    ref = F.Reference([layer], threshold=1.5)
-    np.testing.assert_allclose(F.score(ref, [h], [hm]), [max(0.5 / 0.25, 1.0), 0.5 / 0.25])
-    # a second, one-feature layer: image 0 reads 3 there (3 / 1), image 1 reads 0; the max wins
-    second = F.Layer(mean=np.zeros(1), precision=np.eye(1), precision_diff=np.eye(1))
-    ref2 = F.Reference([layer, second], threshold=1.5)
-    g, gm = np.array([[np.sqrt(3.0)], [0.0]]), np.array([[np.sqrt(3.0)], [0.0]])
-    np.testing.assert_allclose(F.layer_scores(ref2, [h, g], [hm, gm]), [[2.0, 3.0], [2.0, 0.0]])
-    np.testing.assert_allclose(F.score(ref2, [h, g], [hm, gm]), [3.0, 2.0])
-    with pytest.raises(F.FamiliarityError, match="2 layers"):
-        F.score(ref2, [h], [hm])
+    """score = (cosine distance to the k-th nearest bank row) / dev median, on unit rows."""
+    bank = F.unit_rows(np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
+    q = np.array([[2.0, 0.0], [0.0, -3.0]])
+    # query 0 is bank row 0 (distance 0), then row 2 (1 - cos 45 deg), then row 1 (1)
+    # query 1 (pointing -y): cosines 0, -1, -0.707 with rows 0, 1, 2 -> distances 1, 2, 1.707
+    np.testing.assert_allclose(F.knn_distance(bank, q, 1), [0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(F.knn_distance(bank, q, 2), [1 - np.sqrt(0.5), 1 + np.sqrt(0.5)],
+                               atol=1e-6)
+    np.testing.assert_allclose(F.knn_distance(bank, q, 3), [1.0, 2.0], atol=1e-6)
+    assert F.knn_distance(bank, q, 10)[1] == pytest.approx(2.0)   # k capped at the bank's size
+    ref = F.Reference(bank, k=2, dev_median=0.5, threshold=1.0)
+    np.testing.assert_allclose(F.score(ref, q), [(1 - np.sqrt(0.5)) / 0.5, (1 + np.sqrt(0.5)) / 0.5],
+                               atol=1e-6)
+    # an all-zero feature row is at distance 1 from every bank row, not NaN
+    assert F.knn_distance(bank, np.zeros((1, 2)), 1)[0] == pytest.approx(1.0)
+    with pytest.raises(F.FamiliarityError, match=r"shape \(1, 3\) against a bank of 2 features"):
+        F.score(ref, np.ones((1, 3)))
+    with pytest.raises(F.FamiliarityError, match="empty"):
+        F.knn_distance(np.zeros((0, 2), np.float32), q)
+
+
+def test_knn_distance_blocks_agree_with_one_pass(monkeypatch):
+    """The blocked computation (bounded memory) gives the brute-force answer."""
+    rng = np.random.default_rng(3)
+    bank, q = F.unit_rows(rng.normal(size=(300, 8))), rng.normal(size=(70, 8))
+    brute = np.sort(1 - F.unit_rows(q) @ bank.T, axis=1)[:, 4]
+    monkeypatch.setattr(F, "BATCH", 16)
+    np.testing.assert_allclose(F.knn_distance(bank, q, 5), brute, atol=1e-6)
 
 
 def test_reference_threshold_is_the_dev_quantile():
-    """The dev medians scale each layer's signals to 1, and the threshold is an observed dev
-    score at the 99th percentile: of 300 dev scores, the 298th smallest (two are above it,
-    under 1 %)."""
+    """The dev median scales the score to 1, and the threshold is an observed dev score at the
+    99th percentile: of 300 dev scores, the 298th smallest (two are above it, under 1 %)."""
     rng = np.random.default_rng(0)
-    def layers(n):
-        h = [rng.normal(size=(n, 3)), rng.normal(size=(n, 5))]
-        return h, [x + rng.normal(scale=0.1, size=x.shape) for x in h]
-    train, train_m = layers(400)
-    dev, dev_m = layers(300)
-    ref = F.fit_reference(train, train_m, dev, dev_m)
-    assert len(ref.layers) == 2 and ref.n_train == 400 and ref.n_dev == 300
-    for layer, h, hm in zip(ref.layers, dev, dev_m):
-        f2, r2 = F.signals(h, hm, layer)
-        assert np.median(f2 / layer.f2_dev) == pytest.approx(1.0)
-        assert np.median(r2 / layer.r2_dev) == pytest.approx(1.0)
-    s = F.score(ref, dev, dev_m)
+    train, dev = rng.normal(size=(400, 6)), rng.normal(size=(300, 6))
+    train[:, 5] = dev[:, 5] = 0.0                 # the familiar features never use the 6th axis
+    ref = F.fit_reference(train, dev)
+    assert ref.n_train == 400 and ref.n_dev == 300 and ref.k == F.K
+    s = F.score(ref, dev)
+    assert np.median(s) == pytest.approx(1.0)
     assert ref.threshold == np.sort(s)[297] and int((s > ref.threshold).sum()) == 2
-    far = [dev[0][:1], dev[1][:1] + 10.0]          # far from every training view in one layer
-    assert F.score(ref, far, far)[0] > ref.threshold
+    far = np.eye(6)[5:]                           # along it: at distance 1 from every bank row
+    assert F.score(ref, far)[0] > ref.threshold
+    assert F.knn_distance(ref.bank, far)[0] == pytest.approx(1.0)
     with pytest.raises(F.FamiliarityError, match="dev renders"):
-        F.fit_reference(train, train_m, [d[:0] for d in dev], [d[:0] for d in dev_m])
+        F.fit_reference(train, dev[:0])
+    with pytest.raises(F.FamiliarityError, match="2 training views"):
+        F.fit_reference(train[:1], dev)
 
 
 def test_a_reference_is_read_back_as_written(tmp_path):
     rng = np.random.default_rng(1)
-    h = [rng.normal(size=(50, 2)), rng.normal(size=(50, 4))]
-    ref = F.fit_reference(h, [x + 0.1 for x in h], h, [x - 0.1 for x in h])
+    ref = F.fit_reference(rng.normal(size=(50, 4)), rng.normal(size=(20, 4)), k=3)
     (tmp_path / "r.npz").write_bytes(ref.to_bytes())
     back = F.Reference.from_file(tmp_path / "r.npz")
-    assert back.threshold == ref.threshold and len(back.layers) == 2
-    for a, b in zip(back.layers, ref.layers):
-        np.testing.assert_array_equal(a.precision, b.precision)
-        assert (a.f2_dev, a.r2_dev) == (b.f2_dev, b.r2_dev)
+    np.testing.assert_array_equal(back.bank, ref.bank)
+    assert (back.k, back.dev_median, back.threshold, back.n_train, back.n_dev) == \
+        (3, ref.dev_median, ref.threshold, 50, 20)
+    # a reference of another version (or a damaged file) is not read back
+    with np.load(tmp_path / "r.npz") as z:
+        scalars = z["scalars"].copy()
+    scalars[-1] = F.VERSION - 1
+    np.savez(tmp_path / "old.npz", bank=ref.bank, scalars=scalars)
+    assert F.Reference.from_file(tmp_path / "old.npz") is None
 
 
 @pytest.fixture(scope="module")
@@ -144,13 +152,9 @@ def test_warning_fires_on_a_whole_frame_not_on_a_test_render(tiny_run, couch):
     assert len(cached) == 1
     again = Grounder.load(store, r.run_id, "couch").familiarity
     assert again.threshold == g.familiarity.threshold
-    assert len(again.layers) == len(g.familiarity.layers) == len(net_widths(g)) + 1
-    for a, b in zip(again.layers, g.familiarity.layers):
-        np.testing.assert_array_equal(a.precision, b.precision)
-
-
-def net_widths(g):
-    return g.hbeonet.config.conv_widths
+    np.testing.assert_array_equal(again.bank, g.familiarity.bank)
+    # the bank holds the last conv stage's per-channel mean and sd of every train view
+    assert again.bank.shape == (len(couch.views_of("train")), 2 * g.hbeonet.config.conv_widths[-1])
 
 
 def test_a_damaged_cache_is_rebuilt(tiny_run):
@@ -205,7 +209,7 @@ def test_study_prints_the_auroc_table(tiny_run, tmp_path):
     # the generated page holds the same tables, and the index lists it
     page = (tmp_path / "docs" / "familiarity-couch.md").read_text()
     assert page.startswith("<!-- generated by `python -m evaluation study familiarity")
-    assert f"## Run {r.run_id}" in page and "AUROC, last layer only" in page
+    assert f"## Run {r.run_id}" in page and "AUROC, Mahalanobis, same features" in page
     assert "whole-room-like: empty box room" in page and "partial-view top-1" in page
     assert "familiarity-couch.md" in (tmp_path / "docs" / "index.md").read_text()
 
@@ -275,3 +279,4 @@ def test_evaluation_without_a_reference_logs_and_goes_on(tiny_run, couch):
     familiarity_metrics(out, gone, couch, logs.append)
     assert out.rows == [] and len(logs) == 1 and "no familiarity rows" in logs[0]
     assert "gone-v9" in logs[0], logs
+

@@ -7,9 +7,12 @@ does to top-1 (issue 27.5).
 
 Each row is a set of inputs scored against the class's *test* renders (in distribution):
 AUROC (``sklearn.metrics.roc_auc_score``; 1 = every input scores above every test render) and
-the share flagged by the threshold chosen on the dev renders (and, for comparison, the AUROC of
-HBEONet's last layer alone, the score before the conv stages were read too, and of the predicted
-coefficients' distance alone, ``familiarity.coefficient_distance``). Sets: every other class's test
+the share flagged by the threshold chosen on the dev renders. For comparison, in the same run:
+the AUROC of the same nearest-neighbour distance at k = 1 and k = 20 (the score uses
+``familiarity.K``), of the same features under a Mahalanobis distance (the bank's mean and
+shrunk covariance: the Gaussian score this module's ``VERSION`` 3 used, there over several
+layers), and of the predicted coefficients' distance alone (``familiarity.coefficient_distance``).
+Sets: every other class's test
 renders; whole-room-like inputs built here (each test render composited onto a background
 plane three times its size, and depth images of an empty box room seen from inside); and,
 when ``--real`` holds ``../shared/real``, the Kinect v2 frame unmasked (the whole room) and
@@ -29,7 +32,7 @@ import pandas as pd
 
 from evaluation.studies.common import markdown, open_context, parser, print_table, top1
 
-MAX_SET = 64                 # images per built set (bounds the time)
+MAX_SET = 256                # images per built set (bounds the time)
 KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/real/README.md
 
 
@@ -92,30 +95,31 @@ def coefficient_scores(net, images, train_coefficients: np.ndarray) -> np.ndarra
 
 def auroc_table(ref, net, test: np.ndarray, sets: dict[str, object],
                 train_coefficients: np.ndarray) -> pd.DataFrame:
-    """One row per set: its size, AUROC against the test renders' scores, the share flagged;
-    and the AUROC HBEONet's last layer alone and the coefficient-space distance alone reach."""
+    """One row per set: its size, AUROC against the test renders' scores, the median score and
+    the share flagged; then the comparisons' AUROCs (the module docstring)."""
     from sklearn.metrics import roc_auc_score
 
     from evaluation import familiarity as F
-    layers = F.layer_scores(ref, *F.feature_pair(net, test))
-    familiar, familiar_last = layers.max(axis=1), layers[:, -1]
-    familiar_c = coefficient_scores(net, test, train_coefficients)
-    rows = [{"inputs": "test renders (in distribution)", "n": len(familiar), "AUROC": "",
-             "median score": f"{np.median(familiar):.2f}",
-             "flagged %": f"{100 * np.mean(familiar > ref.threshold):.1f}",
-             "AUROC, last layer only": "", "AUROC, coefficients only": ""}]
+    gauss = F.distribution(ref.bank)
+
+    def scores(images) -> dict[str, np.ndarray]:
+        h = F.layer_features(net, images)
+        return {"score": F.score(ref, h),
+                **{f"AUROC, k = {k}": F.knn_distance(ref.bank, h, k) for k in (1, 20)},
+                "AUROC, Mahalanobis, same features": F.mahalanobis2(F.unit_rows(h), *gauss),
+                "AUROC, coefficients only": coefficient_scores(net, images, train_coefficients)}
+    familiar = scores(test)
+    rows = [{"inputs": "test renders (in distribution)", "n": len(familiar["score"]), "AUROC": "",
+             "median score": f"{np.median(familiar['score']):.2f}",
+             "flagged %": f"{100 * np.mean(familiar['score'] > ref.threshold):.1f}",
+             **{k: "" for k in familiar if k != "score"}}]
     for name, images in sets.items():
-        ls = F.layer_scores(ref, *F.feature_pair(net, images))
-        s = ls.max(axis=1)
-        c = coefficient_scores(net, images, train_coefficients)
-        y = np.r_[np.zeros(len(familiar)), np.ones(len(s))]
-        rows.append({"inputs": name, "n": len(s),
-                     "AUROC": f"{roc_auc_score(y, np.r_[familiar, s]):.3f}",
-                     "median score": f"{np.median(s):.2f}",
-                     "flagged %": f"{100 * np.mean(s > ref.threshold):.1f}",
-                     "AUROC, last layer only":
-                         f"{roc_auc_score(y, np.r_[familiar_last, ls[:, -1]]):.3f}",
-                     "AUROC, coefficients only": f"{roc_auc_score(y, np.r_[familiar_c, c]):.3f}"})
+        s = scores(images)
+        y = np.r_[np.zeros(len(familiar["score"])), np.ones(len(s["score"]))]
+        auc = {k: f"{roc_auc_score(y, np.r_[familiar[k], s[k]]):.3f}" for k in s}
+        rows.append({"inputs": name, "n": len(s["score"]), "AUROC": auc.pop("score"),
+                     "median score": f"{np.median(s['score']):.2f}",
+                     "flagged %": f"{100 * np.mean(s['score'] > ref.threshold):.1f}", **auc})
     return pd.DataFrame(rows)
 
 
@@ -134,7 +138,7 @@ def accuracy_table(ctx, variant: str, ref, net) -> pd.DataFrame:
     views = cond.drawn[:, :, 0]
     used = np.unique(views)
     flag = np.zeros(len(data.depth), bool)
-    flag[used] = F.score(ref, *F.feature_pair(net, data.depth[used].astype(np.float32))) > ref.threshold
+    flag[used] = F.image_scores(ref, net, data.depth[used].astype(np.float32)) > ref.threshold
     model = ctx.run.grounding(cls, "partial", C.parse_variant(variant).name, "all", ctx.vectors)
     texts, target = list(cond.trials["text"]), cond.trials["target_index"].to_numpy()
     hits = metrics.topk_hits(model_scores(model, texts, ctx.run.predictions(cls)[views]), target, 1)
@@ -185,8 +189,9 @@ def study_run(args, store, run_id: str) -> tuple[str, list[str]]:
     parts = [f"## Run {run.run_id} (snapshot {run.snapshot_version}, seed {ctx.cfg.seed}, HBEONet "
              f"sensor_noise {hb.sensor_noise})",
              f"threshold {ref.threshold:.2f}: the {100 * ref.quantile:.0f}th percentile of "
-             f"{ref.n_dev} dev renders' scores; reference from {ref.n_train} train views, "
-             f"{len(ref.layers)} layers"]
+             f"{ref.n_dev} dev renders' scores; score: the cosine distance to the {ref.k}th "
+             f"nearest of {ref.n_train} train views at HBEONet's last conv stage, over the dev "
+             f"renders' median"]
     for title, table in (
             ("AUROC against the class's test renders (higher score = less familiar)",
              auroc_table(ref, net, test, sets, run.coefficients(cls)[ctx.data.objects_in("train")])),
