@@ -13,31 +13,33 @@ nearest of the same features of the run's *train* views (the ``bank``)::
     score = d_K(image) / median over dev renders of d_K
 
 so a typical dev render scores about 1. Nothing is assumed about the shape of the training
-features' distribution, which is why it beats the Gaussian (Mahalanobis) scores this module
-used before (``VERSION`` 3: per layer a mean and shrunk covariance, Lee et al. 2018): a couch
-model's features of car renders lie inside the couch features' ellipsoid but away from every
-couch view. On the amt-proxy-v1 couch run ``cff2f02c5ea915eb``, car test renders against couch
-test renders: AUROC 0.57 with the multi-layer Mahalanobis score, 0.94 with this one
-(``python -m evaluation study familiarity``, whose page also shows k = 1 and 20, the same
-features under a Mahalanobis distance, and the predicted coefficients' distance).
+features' distribution, which is why it beats the Gaussian (Mahalanobis) scores this module used
+before (``VERSION`` 3: per layer a mean and shrunk covariance, Lee et al. 2018): a couch model's
+features of car renders lie inside the couch features' ellipsoid but away from every couch view.
+On the amt-proxy-v1 couch run ``cff2f02c5ea915eb``, car test renders against couch test renders:
+AUROC 0.55 with the multi-layer Mahalanobis score, 0.94 with this one (``python -m evaluation
+study familiarity``, whose page also shows k = 1 and 20, the same features under a Mahalanobis
+distance, and the predicted coefficients' distance).
 
 Why the last conv stage and not the penultimate features ``h`` the coefficient head reads (Sun et
 al.'s choice): ``h`` keeps what the coefficients need and discards the rest, and a car seen
-through it resembles some couch (AUROC 0.80-0.82 there on the run above); the conv stage still
-sees the car's wheels, windows and proportions, and the wall and floor of a whole room.
+through it resembles some couch (prototype on the run above: AUROC 0.79-0.82 there for k = 1,
+10, 50); the conv stage still sees the car's wheels, windows and proportions, and the wall and
+floor of a whole room.
 
 Why ``K`` = 5 and up to ``MAX_TRAIN_VIEWS`` train views: the denser the bank, the tighter the
-familiar images sit and the further an unfamiliar one stands out (car vs couch 0.88 with 1,024
-views, 0.94 with 16,384); k = 1 separates cars even better (0.97) but flags the shared real
-Kinect sofa, masked, as unfamiliar, k = 5 does not. Both choices were made looking at those sets
-(the study reports k = 1 and 20 beside it, so the choice is visible).
+familiar images sit and the further an unfamiliar one stands out (couch run ``8873106b8d2a8744``,
+car renders, k = 5: 0.80 with 1,024 views, 0.94 with 16,384); k = 1 separates cars even better
+(0.97) but flagged the shared real Kinect sofa, masked, as unfamiliar on runs
+``8873106b8d2a8744`` and ``eb685b1e5643682b``; k = 5 does not. Both choices were made looking at
+those very sets (the study reports k = 1 and 20 beside it, so the choice is visible).
 
 A run trained with ``hbeonet.sensor_noise`` is measured against its clean train and dev renders
 too. Adding one sensor-corrupted copy of each (``training.object.sensor``) to the bank and the
 dev set was tried and is worse: the dev scores spread, the threshold rose with them, and on the
 Kinect-trained couch run ``eb685b1e5643682b`` no car render and not the whole Kinect frame was
-flagged any more (car renders 0 % flagged against 15 % without the copies, at about the same
-AUROC, 0.945 vs 0.949).
+flagged any more (car renders 0 % flagged against 19.5 % without the copies, at about the same
+AUROC, 0.945 and 0.950; the whole frame 2.25 under a threshold of 2.59, against 2.90 over 2.71).
 
 Threshold: the ``QUANTILE`` (99th) percentile of the dev renders' scores (an observed score,
 ``method='higher'``), so about 1 % of familiar images are flagged by construction; chosen on
