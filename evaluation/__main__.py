@@ -97,7 +97,7 @@ def _query(args) -> int:
     for rank, i in enumerate(r.order, 1):
         attrs = ", ".join(f"{k} {v:.2f}" for k, v in r.attributes[i].items())
         fam = "" if r.familiarity is None else \
-            f"  familiarity {r.familiarity[i]:.1f}{' UNFAMILIAR' if r.unfamiliar[i] else ''}"
+            f"  familiarity {r.familiarity[i]:.2f}{' UNFAMILIAR' if r.unfamiliar[i] else ''}"
         print(f"{rank}. {names[i]}  score {r.scores[i]:+.3f}{fam}  ({attrs})")
     print(f"best: {names[r.best]}")
     if r.question:

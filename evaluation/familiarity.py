@@ -274,4 +274,4 @@ def warning(class_name: str, score: float | None = None, threshold: float | None
     text = f"this does not look like a {class_name} I know"
     if score is None or threshold is None:
         return text
-    return f"{text} (familiarity {score:.1f} > {threshold:.1f}, the threshold chosen on the run's dev renders)"
+    return f"{text} (familiarity {score:.2f} > {threshold:.2f}, the threshold chosen on the run's dev renders)"

@@ -161,8 +161,8 @@ class Grounder:
         warn = None
         if which:
             warn = (f"{familiarity.warning(self.class_name)} (image{'s' if len(which) > 1 else ''} "
-                    f"{', '.join(map(str, which))}: familiarity {', '.join(f'{s[i]:.1f}' for i in which)}"
-                    f" > threshold {ref.threshold:.1f})")
+                    f"{', '.join(map(str, which))}: familiarity {', '.join(f'{s[i]:.2f}' for i in which)}"
+                    f" > threshold {ref.threshold:.2f})")
         return {"familiarity": [float(v) for v in s], "unfamiliar": flags,
                 "familiarity_threshold": float(ref.threshold), "warning": warn}
 

@@ -84,5 +84,5 @@ if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
             best = " — best match" if i == int(result.best) else ""
             st.markdown(f"**{rank}. {names[i]}** score {float(result.scores[i]):.3f}{best}")
             attrs = sorted(result.attributes[i].items(), key=lambda kv: -kv[1])
-            fam = "" if result.familiarity is None else f" · familiarity {result.familiarity[i]:.1f}"
+            fam = "" if result.familiarity is None else f" · familiarity {result.familiarity[i]:.2f}"
             st.caption(", ".join(f"{a} {v:.2f}" for a, v in attrs) + fam)
