@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import shutil
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -101,6 +102,7 @@ def test_real_side_equals_proxy_side_when_the_real_shapes_are_the_proxies(tiny_a
     assert s["top1"]["proxy"] == res.summary["top1"]["proxy"]      # the proxy side is fixed
     assert s["attribute_accuracy"]["real"] == s["attribute_accuracy"]["proxy"]
     assert s["iou_own_proxy"]["real"]["value"] == 1.0 and s["own_proxy_rank"]["real"]["value"] == 1
+    assert s["iou_best_proxy"]["real"]["value"] == 1.0 and s["own_proxy_iou_rank"]["real"]["value"] == 1
     assert s["reconstruction_iou"]["real"]["value"] == pytest.approx(
         s["reconstruction_iou"]["proxy"]["value"], abs=1e-3)
     # the real shapes measured: IoU and ranks in range, the interval around the value
@@ -108,6 +110,8 @@ def test_real_side_equals_proxy_side_when_the_real_shapes_are_the_proxies(tiny_a
     assert t["ci"][0] <= t["value"] <= t["ci"][1] and t["n"] == res.trials
     assert 0 < res.summary["iou_own_proxy"]["real"]["value"] < 1
     assert 1 <= res.summary["own_proxy_rank"]["real"]["value"] <= res.pool
+    assert 1 <= res.summary["own_proxy_iou_rank"]["real"]["value"] <= res.pool
+    assert res.summary["iou_best_proxy"]["real"]["value"] >= res.summary["iou_own_proxy"]["real"]["value"]
 
 
 @NEEDS_SHARED
@@ -173,3 +177,20 @@ def test_summary_is_the_mean_and_spread_over_runs():
     assert table.loc["voxel IoU real vs own proxy", "their proxies"] == ""
     one = summary_table([result("a", 40.0, 10)], VARIANT)
     assert one.iloc[0]["real shapes"] == "40.0"
+
+
+def test_best_and_rank_known_answer():
+    """IoU of a grid with each of three: 1/2, 1 (itself), 0; the best is 1, and the row with
+    IoU 1/2 is second, the one with 0 third; chunks do not change the answer."""
+    from evaluation.studies.real_cars import best_and_rank
+    g = np.zeros((2, 2, 2), bool)
+    g[0, 0, :] = True                            # two voxels
+    half = np.zeros_like(g)
+    half[0, 0, 0] = True                         # one of them: IoU 1/2
+    far = np.zeros_like(g)
+    far[1, 1, 1] = True                          # none: IoU 0
+    vox = np.stack([half, g, far])
+    for chunk in (1, 2, 256):
+        assert best_and_rank(vox, g, 0, chunk) == (1.0, 2)
+        assert best_and_rank(vox, g, 1, chunk) == (1.0, 1)
+        assert best_and_rank(vox, g, 2, chunk) == (1.0, 3)

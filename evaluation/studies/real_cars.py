@@ -20,6 +20,9 @@ proxy store builds one for every annotated object). Per run, nothing retrained:
 * ``voxel IoU``: a real car with its own proxy, and with each other real car (the bar);
 * ``own proxy rank``: the own proxy's place (1 = nearest) among all the class's objects of the
   snapshot by Euclidean distance of BEO coefficients to the real car's;
+* ``best proxy IoU`` and ``own proxy rank by IoU``: the best voxel IoU of the real car with any
+  of the class's proxies (what the proxy generator's family can reach for this shape at all)
+  and the own proxy's place by IoU among them (whether the ratings picked that shape);
 * ``VBPCA reconstruction IoU``: voxel IoU of the back-projected BEO vector with its grid.
 
 Several runs (seeds): each run's row, then the mean and the spread (sd, min-max) over runs.
@@ -111,6 +114,9 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
                          if len(grids) > 1 else np.nan for i, g in enumerate(grids)])
     out["iou_own_proxy"] = {"real": {"value": float(own_iou.mean()), "n": len(own_iou)}}
     out["iou_other_real"] = {"real": {"value": float(np.nanmean(peer_iou)), "n": len(peer_iou)}}
+    best_iou, iou_rank = np.array([best_and_rank(data.voxels, g, r) for g, r in zip(grids, rows)]).T
+    out["iou_best_proxy"] = {"real": {"value": float(best_iou.mean()), "n": len(best_iou)}}
+    out["own_proxy_iou_rank"] = {"real": {"value": float(np.median(iou_rank)), "n": len(iou_rank)}}
 
     all_coeffs = np.asarray(proxy_coeffs, dtype=np.float32)
     rank = np.empty(len(reals), dtype=np.int64)
@@ -129,7 +135,8 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
     per_object = pd.DataFrame({
         "object": [o[:12] for o in ids], "source": [r.source for r in reals],
         "split": data.split[rows], "IoU own proxy": own_iou.round(3),
-        "IoU other real (mean)": peer_iou.round(3), "own proxy rank": rank,
+        "IoU other real (mean)": peer_iou.round(3), "IoU best proxy": best_iou.round(3),
+        "own proxy rank": rank, "own proxy rank by IoU": iou_rank.astype(int),
         "recon IoU real": recon["real"].round(3), "recon IoU proxy": recon["proxy"].round(3),
         "attr acc real %": (100 * np.nanmean(p_attr["real"], axis=1)).round(1),
         "attr acc proxy %": (100 * np.nanmean(p_attr["proxy"], axis=1)).round(1),
@@ -140,11 +147,29 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
     return RunResult(run.run_id, out, per_object, len(trials), len(all_coeffs))
 
 
+def best_and_rank(voxels: np.ndarray, grid: np.ndarray, own: int, chunk: int = 256
+                  ) -> tuple[float, int]:
+    """(the best voxel IoU of ``grid`` with any of ``voxels`` (N, R, R, R), the place of row
+    ``own`` by IoU, 1 = best): what the proxy family can reach for this real shape at all, and
+    whether ratings picked that shape. In chunks of ``chunk`` grids (bounded memory)."""
+    g = np.asarray(grid, bool).reshape(-1)
+    flat = np.asarray(voxels).reshape(len(voxels), -1)
+    iou = np.empty(len(flat))
+    for i in range(0, len(flat), chunk):
+        block = flat[i:i + chunk].astype(bool)
+        inter = np.count_nonzero(block & g, axis=1)
+        union = np.count_nonzero(block | g, axis=1)
+        iou[i:i + chunk] = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    return float(iou.max()), 1 + int(np.sum(iou > iou[own]))
+
+
 METRICS = (("top1", "top-1 among 3 %, full-view " + "{variant}" + ", real probe"),
            ("attribute_accuracy", "object-side attribute accuracy % vs binarized human labels"),
            ("iou_own_proxy", "voxel IoU real vs own proxy"),
            ("iou_other_real", "voxel IoU real vs other real (mean)"),
+           ("iou_best_proxy", "voxel IoU real vs best proxy of all (mean)"),
            ("own_proxy_rank", "rank of own proxy by BEO distance (median)"),
+           ("own_proxy_iou_rank", "rank of own proxy by voxel IoU (median)"),
            ("reconstruction_iou", "VBPCA reconstruction IoU"))
 
 
@@ -156,7 +181,7 @@ def _cell(entry: dict | None, key: str, pool: int | None = None) -> str:
         return f"{v:.1f} ({entry['ci'][0]:.1f}-{entry['ci'][1]:.1f})"
     if key == "attribute_accuracy":
         return f"{v:.1f}"
-    if key == "own_proxy_rank":
+    if key in ("own_proxy_rank", "own_proxy_iou_rank"):
         return f"{v:.0f} of {pool}"
     return f"{v:.3f}"
 
@@ -176,7 +201,8 @@ def run_table(results: list[RunResult], variant: str) -> pd.DataFrame:
 def summary_table(results: list[RunResult], variant: str) -> pd.DataFrame:
     """Mean over runs, with sd and min-max (one run: its value, no spread)."""
     rows = []
-    fmt = {"top1": "{:.1f}", "attribute_accuracy": "{:.1f}", "own_proxy_rank": "{:.0f}"}
+    fmt = {"top1": "{:.1f}", "attribute_accuracy": "{:.1f}", "own_proxy_rank": "{:.0f}",
+           "own_proxy_iou_rank": "{:.0f}"}
     for key, label in METRICS:
         row = {"metric": label.format(variant=variant)}
         for side, col in (("real", "real shapes"), ("proxy", "their proxies")):
