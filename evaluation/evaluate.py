@@ -88,7 +88,12 @@ def _split_by_source(out: Rows, cls: str, condition: str, model: str, metric: st
 
 
 def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
-                   sources: np.ndarray | None = None, split: str = "test") -> None:
+                   sources: np.ndarray | None = None, split: str = "test",
+                   shape_ref=None) -> None:
+    """The object side's rows: the BEO subspace, reconstruction IoU (and, given the run's
+    ``shape_ref``, each test object's shape familiarity: 'full-view' rows of model
+    'familiarity'), HBEONet's and the nearest neighbour's IoU per condition."""
+    from evaluation import familiarity
     from training.object.preprocess import preprocess_depth
     cls = data.class_name
     test, train = data.objects_in(split), data.objects_in("train")
@@ -104,6 +109,12 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
     out.add(cls, "full-view", "beo", "iou", iou.mean(), len(iou))
     _split_by_source(out, cls, "full-view", "beo", "iou", iou,
                      None if sources is None else sources[test])
+    if shape_ref is not None and len(iou):
+        score = familiarity.shape_scores(shape_ref, iou)
+        for metric, v in (("familiarity", score), ("familiar", (score <= shape_ref.threshold) * 1.0)):
+            out.add(cls, "full-view", "familiarity", metric, v.mean(), len(v))
+            _split_by_source(out, cls, "full-view", "familiarity", metric, v,
+                             None if sources is None else sources[test])
     hb = cfg.hbeonet.hbeonet(cfg.seed)
     prep = lambda rows: preprocess_depth(data.depth[rows], hb.image_size, hb.margin,  # noqa: E731
                                          hb.depth_scale)
@@ -132,6 +143,19 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
                 if sel.any():
                     out.add(cls, f"{condition}:{label}", model, "iou", v[sel].mean(), sel.sum())
     log(f"[{cls}] object side scored")
+
+
+def shape_familiarity(run, cls: str, log, data=None):
+    """The run's full-view familiarity reference (``familiarity.shape_reference``; ``data``:
+    the run's own snapshot's class data, when that is what is evaluated), or None with the
+    reason logged (no dev objects, or the run's snapshot gone)."""
+    from dataset.core.errors import GroundingError
+    from evaluation import familiarity as F
+    try:
+        return F.shape_reference(run, cls, _iou_of, data)
+    except (GroundingError, KeyError, FileNotFoundError, ValueError) as exc:
+        log(f"[{cls}] no full-view familiarity rows: {exc}")
+        return None
 
 
 def familiarity_metrics(out: Rows, run, data, log, sources: np.ndarray | None = None,
@@ -441,7 +465,9 @@ def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = 
     beo = run.beo(cls)
     coeffs, nets = snapshot_inputs(run, cls, data, snap.version == run.snapshot_version, beo)
     sources = object_sources(snap.table("objects"), data.object_ids)
-    object_metrics(out, data, beo, coeffs, nets, cfg, log, sources, split)
+    own = data if snap.version == run.snapshot_version else None
+    object_metrics(out, data, beo, coeffs, nets, cfg, log, sources, split,
+                   shape_familiarity(run, cls, log, own))
     if "all" in nets:
         familiarity_metrics(out, run, data, log, sources, split)
     stages = run.stages(cls)

@@ -268,6 +268,52 @@ def reference(run, class_name: str, net=None) -> Reference:
     return ref
 
 
+@dataclass
+class ShapeReference:
+    """Full-view familiarity: how well the run's BEO subspace reconstructs a voxel grid.
+
+    A full-view model reads a shape's BEO coefficients, which say nothing about what the
+    subspace could not hold; a shape unlike the training objects is what the subspace
+    reconstructs badly (issue 27.5's "BEO reconstruction error"). Score ``(1 - IoU) / median
+    over the run's dev objects of (1 - IoU)``, threshold the ``QUANTILE`` of the dev objects'
+    scores, as for images."""
+    dev_median: float = 1.0
+    threshold: float = np.inf
+    n_dev: int = 0
+    quantile: float = QUANTILE
+
+
+def shape_scores(ref: ShapeReference, reconstruction_iou: np.ndarray) -> np.ndarray:
+    """Familiarity of shapes from their reconstruction IoU (1 = a typical dev object's)."""
+    return (1.0 - np.asarray(reconstruction_iou, np.float64)) / max(ref.dev_median, 1e-12)
+
+
+def fit_shape_reference(dev_iou: np.ndarray, quantile: float = QUANTILE) -> ShapeReference:
+    """The shape reference from the dev objects' reconstruction IoUs."""
+    dev_iou = np.asarray(dev_iou, np.float64)
+    if not len(dev_iou):
+        raise FamiliarityError("no dev objects to choose the shape familiarity threshold on")
+    ref = ShapeReference(float(np.median(1.0 - dev_iou)), np.inf, len(dev_iou), quantile)
+    ref.threshold = float(np.quantile(shape_scores(ref, dev_iou), quantile, method="higher"))
+    return ref
+
+
+def shape_reference(run, class_name: str, reconstruction_iou, data=None) -> ShapeReference:
+    """The shape reference of a run's class: its own snapshot's dev objects, their stored BEO
+    coefficients reconstructed (``reconstruction_iou(beo, coefficients, voxels)``, the
+    evaluation's batched IoU). ``data``: that snapshot's class data when already loaded."""
+    from training.data import hold_out
+    data = (run.class_data(class_name, max_views=1) if data is None
+            else hold_out(data, run.config.holdout))
+    dev = data.objects_in("dev")
+    coeffs = run.coefficients(class_name)
+    if len(coeffs) != len(data.object_ids):
+        raise FamiliarityError(f"{class_name}: {len(coeffs)} stored coefficients for "
+                               f"{len(data.object_ids)} objects of snapshot {run.snapshot_version}")
+    return fit_shape_reference(reconstruction_iou(run.beo(class_name), coeffs[dev],
+                                                  data.voxels[dev]))
+
+
 def warning(class_name: str, score: float | None = None, threshold: float | None = None) -> str:
     """The plain warning every surface (CLI, API, Ground page) shows for an unfamiliar image,
     with its score and the threshold when given."""

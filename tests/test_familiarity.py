@@ -255,7 +255,8 @@ def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
 
 def test_evaluation_publishes_per_object_familiarity(tiny_run):
     """``evaluate_run`` adds 'partial-view' rows of model 'familiarity': the test objects' mean
-    score and the share of them whose views are all under the dev threshold."""
+    score and the share of them whose views are all under the dev threshold; and 'full-view'
+    ones for their shapes' reconstruction."""
     from evaluation import results
     from evaluation.evaluate import evaluate_run
     store, r = tiny_run
@@ -266,6 +267,11 @@ def test_evaluation_publishes_per_object_familiarity(tiny_run):
     assert rows.loc["familiar", "n"] == rows.loc["familiarity", "n"] == n_test
     assert 0.0 <= rows.loc["familiar", "value"] <= 1.0
     assert 0.0 < rows.loc["familiarity", "value"] < 10.0   # dev-typical scale (a dev render ~ 1)
+    # and 'full-view' rows: the test objects' shape familiarity (BEO reconstruction error)
+    shape = m[(m["model"] == "familiarity") & (m["condition"] == "full-view")].set_index("metric")
+    assert shape.loc["familiar", "n"] == shape.loc["familiarity", "n"] == n_test
+    assert 0.0 <= shape.loc["familiar", "value"] <= 1.0
+    assert 0.0 < shape.loc["familiarity", "value"] < 10.0
 
 
 def test_evaluation_without_a_reference_logs_and_goes_on(tiny_run, couch):
@@ -279,4 +285,17 @@ def test_evaluation_without_a_reference_logs_and_goes_on(tiny_run, couch):
     familiarity_metrics(out, gone, couch, logs.append)
     assert out.rows == [] and len(logs) == 1 and "no familiarity rows" in logs[0]
     assert "gone-v9" in logs[0], logs
+
+
+
+def test_shape_reference_known_answer():
+    """Full-view familiarity: score = (1 - IoU) / the dev objects' median (1 - IoU), threshold
+    the 99th percentile of the dev scores (an observed one)."""
+    dev = np.array([0.99, 0.98, 0.97, 0.96, 0.90])     # 1 - IoU: .01 .02 .03 .04 .10
+    ref = F.fit_shape_reference(dev)
+    assert ref.dev_median == pytest.approx(0.03) and ref.n_dev == 5
+    np.testing.assert_allclose(F.shape_scores(ref, [0.97, 0.7, 1.0]), [1.0, 10.0, 0.0])
+    assert ref.threshold == pytest.approx(0.10 / 0.03)   # the worst dev object, with 5 of them
+    with pytest.raises(F.FamiliarityError, match="no dev objects"):
+        F.fit_shape_reference(np.zeros(0))
 

@@ -103,6 +103,7 @@ def test_real_side_equals_proxy_side_when_the_real_shapes_are_the_proxies(tiny_a
     assert s["attribute_accuracy"]["real"] == s["attribute_accuracy"]["proxy"]
     assert s["iou_own_proxy"]["real"]["value"] == 1.0 and s["own_proxy_rank"]["real"]["value"] == 1
     assert s["iou_best_proxy"]["real"]["value"] == 1.0 and s["own_proxy_iou_rank"]["real"]["value"] == 1
+    assert s["shape_familiar"]["real"] == s["shape_familiar"]["proxy"]
     assert s["reconstruction_iou"]["real"]["value"] == pytest.approx(
         s["reconstruction_iou"]["proxy"]["value"], abs=1e-3)
     # the real shapes measured: IoU and ranks in range, the interval around the value

@@ -23,7 +23,9 @@ proxy store builds one for every annotated object). Per run, nothing retrained:
 * ``best proxy IoU`` and ``own proxy rank by IoU``: the best voxel IoU of the real car with any
   of the class's proxies (what the proxy generator's family can reach for this shape at all)
   and the own proxy's place by IoU among them (whether the ratings picked that shape);
-* ``VBPCA reconstruction IoU``: voxel IoU of the back-projected BEO vector with its grid.
+* ``VBPCA reconstruction IoU``: voxel IoU of the back-projected BEO vector with its grid, and
+  the share of shapes the run calls familiar by it (``familiarity.shape_reference``: within the
+  99th percentile of its dev objects' reconstruction error).
 
 Several runs (seeds): each run's row, then the mean and the spread (sd, min-max) over runs.
 The shared cars are all in AMT's train split, so the models saw their sentences and proxies:
@@ -65,8 +67,8 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
     """Every figure of one run on one class's real objects ``reals`` (``RealObject``s whose ids
     are objects of ``data``: the class data of the run's snapshot (``own``), or of another
     snapshot, whose objects' BEO vectors are then computed with the run's BEO)."""
-    from evaluation import metrics
-    from evaluation.evaluate import descriptions_of, snapshot_inputs
+    from evaluation import familiarity, metrics
+    from evaluation.evaluate import _iou_of, descriptions_of, snapshot_inputs
     from evaluation.protocol import real_probe_trials
     from evaluation.retrieval import cosine_scores
     cls, cfg = data.class_name, run.config
@@ -130,6 +132,10 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
              for side, c, truth in (("real", real_coeffs, grids), ("proxy", own_coeffs,
                                                                    data.voxels[rows]))}
     out["reconstruction_iou"] = {s: {"value": float(v.mean()), "n": len(v)} for s, v in recon.items()}
+    shape_ref = familiarity.shape_reference(run, cls, _iou_of, data if own else None)
+    shape = {side: familiarity.shape_scores(shape_ref, v) for side, v in recon.items()}
+    out["shape_familiar"] = {side: {"value": 100 * float(np.mean(v <= shape_ref.threshold)),
+                                    "n": len(v)} for side, v in shape.items()}
 
     as_target = cand[np.arange(len(cand)), target]
     per_object = pd.DataFrame({
@@ -138,6 +144,7 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
         "IoU other real (mean)": peer_iou.round(3), "IoU best proxy": best_iou.round(3),
         "own proxy rank": rank, "own proxy rank by IoU": iou_rank.astype(int),
         "recon IoU real": recon["real"].round(3), "recon IoU proxy": recon["proxy"].round(3),
+        "shape familiarity real": shape["real"].round(2),
         "attr acc real %": (100 * np.nanmean(p_attr["real"], axis=1)).round(1),
         "attr acc proxy %": (100 * np.nanmean(p_attr["proxy"], axis=1)).round(1),
         "top-1 as target real %": [round(100 * hits["real"][as_target == i].mean(), 1)
@@ -170,7 +177,8 @@ METRICS = (("top1", "top-1 among 3 %, full-view " + "{variant}" + ", real probe"
            ("iou_best_proxy", "voxel IoU real vs best proxy of all (mean)"),
            ("own_proxy_rank", "rank of own proxy by BEO distance (median)"),
            ("own_proxy_iou_rank", "rank of own proxy by voxel IoU (median)"),
-           ("reconstruction_iou", "VBPCA reconstruction IoU"))
+           ("reconstruction_iou", "VBPCA reconstruction IoU"),
+           ("shape_familiar", "familiar shape % (reconstruction within the dev threshold)"))
 
 
 def _cell(entry: dict | None, key: str, pool: int | None = None) -> str:
@@ -179,7 +187,7 @@ def _cell(entry: dict | None, key: str, pool: int | None = None) -> str:
     v = entry["value"]
     if key == "top1":
         return f"{v:.1f} ({entry['ci'][0]:.1f}-{entry['ci'][1]:.1f})"
-    if key == "attribute_accuracy":
+    if key in ("attribute_accuracy", "shape_familiar"):
         return f"{v:.1f}"
     if key in ("own_proxy_rank", "own_proxy_iou_rank"):
         return f"{v:.0f} of {pool}"
@@ -201,7 +209,8 @@ def run_table(results: list[RunResult], variant: str) -> pd.DataFrame:
 def summary_table(results: list[RunResult], variant: str) -> pd.DataFrame:
     """Mean over runs, with sd and min-max (one run: its value, no spread)."""
     rows = []
-    fmt = {"top1": "{:.1f}", "attribute_accuracy": "{:.1f}", "own_proxy_rank": "{:.0f}",
+    fmt = {"top1": "{:.1f}", "attribute_accuracy": "{:.1f}", "shape_familiar": "{:.1f}",
+           "own_proxy_rank": "{:.0f}",
            "own_proxy_iou_rank": "{:.0f}"}
     for key, label in METRICS:
         row = {"metric": label.format(variant=variant)}
