@@ -146,9 +146,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--snapshot", default=None,
                    help="score on this snapshot instead of the run's own (nothing retrained; "
                         "published as SNAPSHOT@RUN)")
-    s.add_argument("--split", default="test", choices=["test", "dev", "train"],
+    s.add_argument("--split", default="test", choices=["test", "dev", "train", "holdout"],
                    help="score this split's objects as the test split's (default test; published "
-                        "as SNAPSHOT:SPLIT@RUN; the shared real cars are in AMT's train split)")
+                        "as SNAPSHOT:SPLIT@RUN; the shared real cars are in AMT's train split; "
+                        "holdout: the run's held-out objects)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest")

@@ -27,8 +27,9 @@ from evaluation import baselines, metrics, results
 from evaluation.protocol import REAL, object_sources, real_probe_trials, sample_trials, source_groups
 from evaluation.retrieval import clarify, cosine_scores, draw_views, test_views
 from training.config import CONDITION_NAMES, FRONTAL, TRANSFER_TEST, VIEW_LABELS
+from training.data import HOLDOUT
 
-SPLITS = ("test", "dev", "train")   # what ``evaluate_run(split=...)`` may score
+SPLITS = ("test", "dev", "train", HOLDOUT)   # what ``evaluate_run(split=...)`` may score
 
 
 def model_name(variant: str) -> str:
@@ -182,7 +183,7 @@ def familiarity_metrics(out: Rows, run, data, log, sources: np.ndarray | None = 
     scores = F.image_scores(ref, run.hbeonet(cls), data.depth[views].astype(np.float32))
     owner = np.repeat(np.arange(len(objects)), [len(fixed[o]) for o in objects])
     mean = np.bincount(owner, scores) / np.bincount(owner)
-    familiar = (np.bincount(owner, scores > ref.threshold) == 0).astype(float)
+    familiar = (np.bincount(owner, ~(scores <= ref.threshold)) == 0).astype(float)  # NaN: not
     src = None if sources is None else sources[objects]
     for metric, v in (("familiarity", mean), ("familiar", familiar)):
         out.add(cls, "partial-view", "familiarity", metric, v.mean(), len(v))
@@ -589,14 +590,17 @@ def evaluate_run(store, run, snap=None, log=print, split: str = "test") -> dict:
     result tables all together and print them."""
     from dataset.core.progress import deferred_interrupt
     from evaluation import report
-    from training.data import load_class
+    from training.data import hold_out, load_class
     t0 = time.perf_counter()
     snap = snap or run.snapshot()
     manifest, run_id = run.manifest, evaluation_id(run, snap, split)
     vectors = run.sentence_vectors()
     rows, trials = [], []
     for cls in run.classes:
-        r, tr = evaluate_class(run, snap, load_class(snap, cls), vectors, log, run_id, split)
+        # the run's held-out objects are in HOLDOUT on any snapshot (same ids, same objects):
+        # never scored as train or dev, and scored as the test split's with split=HOLDOUT
+        data = hold_out(load_class(snap, cls), run.config.holdout)
+        r, tr = evaluate_class(run, snap, data, vectors, log, run_id, split)
         rows += r
         trials += tr
     metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)

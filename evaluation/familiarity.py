@@ -57,11 +57,16 @@ import numpy as np
 QUANTILE = 0.99          # dev renders above this score are the ~1 % false alarms we accept
 K = 5                    # the neighbour whose distance is the score (see the module docstring)
 MAX_DEV_VIEWS = 512      # dev renders used for the calibration (evenly spaced), bounds the cost
-MAX_TRAIN_VIEWS = 16384  # train views in the bank (evenly spaced): 16 MiB of float32 at d = 256
+MAX_TRAIN_VIEWS = 16384  # train views in the bank (evenly spaced): 16-32 MiB of float32 (d 256-512)
 LAYER = -2               # of ``features``' layers: the last conv stage (-1 is the fc features)
 BATCH = 512              # query rows per distance block: bounds memory at BATCH x bank rows
 VERSION = 4              # bump when the formula changes: cached references are recomputed
 _CACHE = "familiarity"
+
+
+def settings() -> tuple[float, ...]:
+    """What a cached reference was built with, beside ``VERSION``: a change to any rebuilds it."""
+    return (K, LAYER, MAX_TRAIN_VIEWS, MAX_DEV_VIEWS, QUANTILE)
 
 
 class FamiliarityError(ValueError):
@@ -84,20 +89,26 @@ class Reference:
         buf = io.BytesIO()
         np.savez(buf, bank=np.asarray(self.bank, np.float32),
                  scalars=np.array([self.k, self.dev_median, self.threshold, self.n_train,
-                                   self.n_dev, self.quantile, VERSION], np.float64))
+                                   self.n_dev, self.quantile, VERSION], np.float64),
+                 settings=np.array(settings(), np.float64))
         return buf.getvalue()
 
     @classmethod
     def from_file(cls, path: Path) -> "Reference | None":
-        """The cached reference, or None when absent, damaged or of another ``VERSION``."""
+        """The cached reference, or None when absent, damaged, of another ``VERSION`` or built
+        with other settings (``settings``: K, LAYER, the view caps, QUANTILE)."""
         try:
             with np.load(path, allow_pickle=False) as z:
                 scalars = z["scalars"]
                 if scalars.shape != (7,) or int(scalars[-1]) != VERSION:
                     return None
+                if z["settings"].tolist() != [float(v) for v in settings()]:
+                    return None
                 k, med, thr, n_train, n_dev, q, _ = scalars.tolist()
                 bank = np.asarray(z["bank"], np.float32)
             if bank.ndim != 2 or len(bank) < 1 or not np.isfinite(bank).all():
+                return None
+            if not (np.isfinite(med) and med > 0 and np.isfinite(thr)):
                 return None
             return cls(bank, int(k), med, thr, int(n_train), int(n_dev), q)
         except (OSError, ValueError, KeyError, IndexError):
@@ -143,6 +154,9 @@ def fit_reference(bank_feats: np.ndarray, dev_feats: np.ndarray, k: int = K,
         raise FamiliarityError(f"need at least 2 training views, got shape {bank.shape}")
     if not len(dev_feats):
         raise FamiliarityError("no dev renders to choose the familiarity threshold on")
+    if not (np.isfinite(bank_feats).all() and np.isfinite(dev_feats).all()):
+        raise FamiliarityError("non-finite HBEONet features (a conv stage of 1x1 pixels has no "
+                               "spread): no familiarity reference for this network")
     ref = Reference(bank, int(k), 1.0, np.inf, len(bank), len(dev_feats), quantile)
     d = knn_distance(bank, dev_feats, ref.k)
     ref.dev_median = float(np.median(d))
@@ -239,8 +253,16 @@ def build_reference(net, data) -> Reference:
     if not len(dev):
         raise FamiliarityError(f"{data.class_name}: no dev renders to choose the familiarity "
                                f"threshold on")
-    return fit_reference(layer_features(net, data.depth[train].astype(np.float32)),
-                         layer_features(net, data.depth[dev].astype(np.float32)))
+    return fit_reference(features_of_rows(net, data.depth, train),
+                         features_of_rows(net, data.depth, dev))
+
+
+def features_of_rows(net, depth: np.ndarray, rows: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """``layer_features`` of ``depth[rows]``, ``chunk`` images at a time (bounded memory: the
+    bank's 16,384 renders would be gigabytes as float32 at once)."""
+    out = [layer_features(net, np.asarray(depth[rows[i:i + chunk]], np.float32))
+           for i in range(0, len(rows), chunk)]
+    return np.concatenate(out) if out else np.zeros((0, 0), np.float32)
 
 
 def coefficient_distance(coefficients: np.ndarray, train_coefficients: np.ndarray) -> np.ndarray:

@@ -95,8 +95,27 @@ def test_a_reference_is_read_back_as_written(tmp_path):
     with np.load(tmp_path / "r.npz") as z:
         scalars = z["scalars"].copy()
     scalars[-1] = F.VERSION - 1
-    np.savez(tmp_path / "old.npz", bank=ref.bank, scalars=scalars)
+    np.savez(tmp_path / "old.npz", bank=ref.bank, scalars=scalars, settings=F.settings())
     assert F.Reference.from_file(tmp_path / "old.npz") is None
+
+
+def test_a_reference_built_with_other_settings_is_not_reused(tmp_path, monkeypatch):
+    """The cache is keyed by the settings a reference was built with (review finding: a new K
+    or LAYER silently reused the old bank), and a reference with a non-finite median is
+    rebuilt; non-finite features get a clear error instead of a NaN bank."""
+    rng = np.random.default_rng(2)
+    ref = F.fit_reference(rng.normal(size=(30, 4)), rng.normal(size=(10, 4)))
+    (tmp_path / "r.npz").write_bytes(ref.to_bytes())
+    assert F.Reference.from_file(tmp_path / "r.npz") is not None
+    for name, value in (("K", F.K + 1), ("LAYER", F.LAYER - 1), ("MAX_TRAIN_VIEWS", 5)):
+        with monkeypatch.context() as m:
+            m.setattr(F, name, value)
+            assert F.Reference.from_file(tmp_path / "r.npz") is None, name
+    bad = F.Reference(ref.bank, ref.k, float("nan"), ref.threshold)
+    (tmp_path / "bad.npz").write_bytes(bad.to_bytes())
+    assert F.Reference.from_file(tmp_path / "bad.npz") is None
+    with pytest.raises(F.FamiliarityError, match="non-finite HBEONet features"):
+        F.fit_reference(np.full((5, 4), np.nan), rng.normal(size=(3, 4)))
 
 
 @pytest.fixture(scope="module")

@@ -78,3 +78,34 @@ def test_an_unknown_holdout_id_is_refused_before_training(store):
                                          r"\['couch'\] in snapshot demo-v1: \['not-an-object'\]"):
         run.train(C.resolve("demo", {**TINY, "holdout": ["not-an-object"]}), snap,
                   log=lambda *a: None)
+
+
+def test_a_holdout_that_empties_dev_is_refused(store):
+    snap = snapshot.load("demo-v1", store)
+    couch = load_class(snap, "couch")
+    dev = [couch.object_ids[i] for i in couch.objects_in("dev")]
+    with pytest.raises(ValueError, match="couch: the holdout leaves no dev objects"):
+        run.train(C.resolve("demo", {**TINY, "holdout": dev}), snap, log=lambda *a: None)
+
+
+def test_the_evaluation_scores_held_out_objects_only_when_asked(store):
+    """The evaluation reads the run's data as it trained (review finding: it loaded the
+    snapshot without the holdout, so held-out objects counted as train and dev); with
+    split='holdout' it scores exactly them."""
+    from evaluation import results
+    from evaluation.evaluate import evaluate_run, evaluation_id
+    snap = snapshot.load("demo-v1", store)
+    couch = load_class(snap, "couch")
+    held = [couch.object_ids[i] for i in couch.objects_in("train")[:4]]
+    m = run.train(C.resolve("demo", {**TINY, "holdout": held}), snap, log=lambda *a: None)
+    r = open_run(store, m["run_id"])
+    evaluate_run(store, r, log=lambda *a: None, split=HOLDOUT)
+    rows = results.read(store, "metrics", evaluation_id(r, snap, HOLDOUT))
+    assert evaluation_id(r, snap, HOLDOUT) == f"demo-v1:holdout@{r.run_id}"
+    iou = rows[(rows["condition"] == "full-view") & (rows["model"] == "beo") & (rows["metric"] == "iou")]
+    assert int(iou["n"].iloc[0]) == 4
+    # on the test split, the beo's explained variance on train counts the train objects it fit
+    evaluate_run(store, r, log=lambda *a: None)
+    rows = results.read(store, "metrics", r.run_id)
+    ev = rows[(rows["metric"] == "explained_variance_train")]
+    assert int(ev["n"].iloc[0]) == len(couch.objects_in("train")) - 4

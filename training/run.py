@@ -196,11 +196,15 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
 
 def _load(snap, cls: str, log, holdout: tuple[str, ...] = ()) -> ClassData:
     t = time.perf_counter()
-    data = hold_out(load_class(snap, cls), holdout)
+    loaded = load_class(snap, cls)
+    data = hold_out(loaded, holdout)
     log(f"[{cls}] {len(data.object_ids)} objects, {len(data.depth)} views, "
         f"{len(data.sentences)} sentences loaded in {time.perf_counter() - t:.1f}s")
     if holdout:
         log(f"[{cls}] held out of training: {len(data.objects_in(HOLDOUT))} objects")
+        if len(data.objects_in("dev")) == 0 < len(loaded.objects_in("dev")):
+            raise ValueError(f"{cls}: the holdout leaves no dev objects (early stopping and "
+                             f"the familiarity threshold need some); hold out fewer")
     if len(data.objects_in("train")) < 2 or len(data.objects_in("test")) == 0:
         raise ValueError(f"{cls}: need train and test objects, got "
                          f"{len(data.objects_in('train'))} train / "

@@ -28,8 +28,10 @@ proxy store builds one for every annotated object). Per run, nothing retrained:
   99th percentile of its dev objects' reconstruction error).
 
 Several runs (seeds): each run's row, then the mean and the spread (sd, min-max) over runs.
-The shared cars are all in AMT's train split, so the models saw their sentences and proxies:
-the proxy column is an in-sample figure, and the real column measures the shape gap alone.
+The shared cars are all in AMT's train split: a run that trained on them saw their sentences and
+proxies, so its proxy column is an in-sample figure; a run that holds them out (``holdout``,
+``experiments/amt-proxy-real-cars-holdout.toml``) scores both columns out-of-sample. The page
+says which.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ import numpy as np
 import pandas as pd
 
 from evaluation.studies.common import markdown, print_table
+from training.data import HOLDOUT
 
 VARIANT = "wordmean:infonce:soft"
 CONDITION = "full"
@@ -132,10 +135,16 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
              for side, c, truth in (("real", real_coeffs, grids), ("proxy", own_coeffs,
                                                                    data.voxels[rows]))}
     out["reconstruction_iou"] = {s: {"value": float(v.mean()), "n": len(v)} for s, v in recon.items()}
-    shape_ref = familiarity.shape_reference(run, cls, _iou_of, data if own else None)
-    shape = {side: familiarity.shape_scores(shape_ref, v) for side, v in recon.items()}
-    out["shape_familiar"] = {side: {"value": 100 * float(np.mean(v <= shape_ref.threshold)),
-                                    "n": len(v)} for side, v in shape.items()}
+    try:
+        shape_ref = familiarity.shape_reference(run, cls, _iou_of, data if own else None)
+    except familiarity.FamiliarityError as exc:   # no dev objects: no threshold to judge by
+        print(f"  note: no shape familiarity for run {run.run_id}: {exc}", file=sys.stderr)
+        shape_ref = None
+    shape = {side: (familiarity.shape_scores(shape_ref, v) if shape_ref is not None
+                    else np.full(len(v), np.nan)) for side, v in recon.items()}
+    out["shape_familiar"] = {side: {"value": 100 * float(np.mean(v <= shape_ref.threshold))
+                                    if shape_ref is not None else float("nan"), "n": len(v)}
+                             for side, v in shape.items()}
 
     as_target = cand[np.arange(len(cand)), target]
     per_object = pd.DataFrame({
@@ -298,10 +307,14 @@ def main(argv: list[str] | None = None, store=None) -> int:
             + f"; splits {sorted(set(first.objects['split']))}); top-1 interval: 95% bootstrap "
               f"over objects")
     splits = {s for r in results for s in r.objects["split"]}
-    if len({tuple(r.objects["split"]) for r in results}) > 1:
+    held = {bool((r.objects["split"] == HOLDOUT).any()) for r in results}
+    if len(held) > 1:
         raise ValueError("--run mixes runs that held the real objects out of training with runs "
                          "that did not: score them separately (--page names the second page)")
-    if splits == {"holdout"}:
+    if HOLDOUT in splits and splits != {HOLDOUT}:
+        head += ("\n\nSome real objects were held out of training and others were not (see the "
+                 "split column): the proxy column mixes out-of-sample and in-sample figures.")
+    if splits == {HOLDOUT}:
         head += ("\n\nEvery real object was held out of training (the runs' `holdout`): no stage "
                  "saw their sentences or proxies, so both columns are out-of-sample figures.")
     elif splits == {"train"}:
