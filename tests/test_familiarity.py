@@ -318,3 +318,17 @@ def test_shape_reference_known_answer():
     with pytest.raises(F.FamiliarityError, match="no dev objects"):
         F.fit_shape_reference(np.zeros(0))
 
+
+
+def test_on_plane_takes_evenly_spaced_renders():
+    """The study's whole-room-like set: at most MAX_SET renders, spread over all of them (review
+    finding: the first ones were a few objects' lowest views), each centred on a plane 3x its
+    size just behind the object."""
+    from evaluation.studies.familiarity import MAX_SET
+    renders = np.zeros((MAX_SET + 100, 4, 4), np.float32)
+    renders[:, 1:3, 1:3] = np.arange(len(renders), dtype=np.float32)[:, None, None] + 1.0
+    out = on_plane(renders)
+    assert len(out) == MAX_SET and out[0].shape == (12, 12)
+    centres = [float(o[5, 5]) for o in out]
+    assert centres[0] == 1.0 and centres[-1] == float(len(renders))
+    assert out[0][0, 0] == pytest.approx(1.5)       # the plane: 0.5 behind the object

@@ -38,9 +38,12 @@ KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/re
 
 def on_plane(renders: np.ndarray, factor: int = 3) -> list[np.ndarray]:
     """Each render placed in the middle of a background plane ``factor`` times its size, just
-    behind the object: the object is there, but so is a wall (an unmasked frame)."""
+    behind the object: the object is there, but so is a wall (an unmasked frame). At most
+    ``MAX_SET`` renders, evenly spaced (the first ones would be a few objects' lowest views)."""
+    from evaluation.familiarity import spaced
     out = []
-    for d in renders[:MAX_SET]:
+    renders = np.asarray(renders)
+    for d in renders[spaced(np.arange(len(renders)), MAX_SET)]:
         d = np.asarray(d, np.float32)
         h, w = d.shape
         plane = np.full((h * factor, w * factor), float(d[d > 0].max()) + 0.5, np.float32)
