@@ -112,7 +112,8 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
                      None if sources is None else sources[test])
     if shape_ref is not None and len(iou):
         score = familiarity.shape_scores(shape_ref, iou)
-        for metric, v in (("familiarity", score), ("familiar", (score <= shape_ref.threshold) * 1.0)):
+        familiar = 1.0 - familiarity.unfamiliar(score, shape_ref.threshold)
+        for metric, v in (("familiarity", score), ("familiar", familiar)):
             out.add(cls, "full-view", "familiarity", metric, v.mean(), len(v))
             _split_by_source(out, cls, "full-view", "familiarity", metric, v,
                              None if sources is None else sources[test])
@@ -183,7 +184,7 @@ def familiarity_metrics(out: Rows, run, data, log, sources: np.ndarray | None = 
     scores = F.image_scores(ref, run.hbeonet(cls), data.depth[views].astype(np.float32))
     owner = np.repeat(np.arange(len(objects)), [len(fixed[o]) for o in objects])
     mean = np.bincount(owner, scores) / np.bincount(owner)
-    familiar = (np.bincount(owner, ~(scores <= ref.threshold)) == 0).astype(float)  # NaN: not
+    familiar = (np.bincount(owner, F.unfamiliar(scores, ref.threshold)) == 0).astype(float)
     src = None if sources is None else sources[objects]
     for metric, v in (("familiarity", mean), ("familiar", familiar)):
         out.add(cls, "partial-view", "familiarity", metric, v.mean(), len(v))

@@ -45,7 +45,7 @@ Threshold: the ``QUANTILE`` (99th) percentile of the dev renders' scores (an obs
 ``method='higher'``), so about 1 % of familiar images are flagged by construction; chosen on
 dev only, test renders never enter it. The reference (the bank, the dev median, the threshold)
 is computed from the run's snapshot at first use and cached in ``STORE/cache/familiarity/``
-(keyed by run, class and this module's ``VERSION``).
+(by run and class; rebuilt when this module's ``VERSION`` or ``settings`` differ).
 """
 from __future__ import annotations
 
@@ -62,6 +62,12 @@ LAYER = -2               # of ``features``' layers: the last conv stage (-1 is t
 BATCH = 512              # query rows per distance block: bounds memory at BATCH x bank rows
 VERSION = 4              # bump when the formula changes: cached references are recomputed
 _CACHE = "familiarity"
+
+
+def unfamiliar(scores: np.ndarray, threshold: float) -> np.ndarray:
+    """The one flag rule, for images and shapes: above the threshold, or not a number (a score
+    that cannot be computed is no sign of familiarity)."""
+    return ~(np.asarray(scores, np.float64) <= threshold)
 
 
 def settings() -> tuple[float, ...]:

@@ -156,7 +156,7 @@ class Grounder:
         if ref is None:
             return {}
         s = familiarity.image_scores(ref, self.hbeonet, images)
-        flags = [not bool(v <= ref.threshold) for v in s]   # a NaN score is not familiar
+        flags = [bool(f) for f in familiarity.unfamiliar(s, ref.threshold)]
         which = [i for i, f in enumerate(flags) if f]
         warn = None
         if which:

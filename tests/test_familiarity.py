@@ -332,3 +332,8 @@ def test_on_plane_takes_evenly_spaced_renders():
     centres = [float(o[5, 5]) for o in out]
     assert centres[0] == 1.0 and centres[-1] == float(len(renders))
     assert out[0][0, 0] == pytest.approx(1.5)       # the plane: 0.5 behind the object
+
+
+def test_the_flag_rule_counts_a_nan_score_as_unfamiliar():
+    """``unfamiliar``: above the threshold or not a number; at the threshold is familiar."""
+    assert F.unfamiliar(np.array([1.0, 2.0, 3.0, np.nan]), 2.0).tolist() == [False, False, True, True]

@@ -114,7 +114,7 @@ def auroc_table(ref, net, test: np.ndarray, sets: dict[str, object],
     familiar = scores(test)
     rows = [{"inputs": "test renders (in distribution)", "n": len(familiar["score"]), "AUROC": "",
              "median score": f"{np.median(familiar['score']):.2f}",
-             "flagged %": f"{100 * np.mean(familiar['score'] > ref.threshold):.1f}",
+             "flagged %": f"{100 * np.mean(F.unfamiliar(familiar['score'], ref.threshold)):.1f}",
              **{k: "" for k in familiar if k != "score"}}]
     for name, images in sets.items():
         s = scores(images)
@@ -122,7 +122,8 @@ def auroc_table(ref, net, test: np.ndarray, sets: dict[str, object],
         auc = {k: f"{roc_auc_score(y, np.r_[familiar[k], s[k]]):.3f}" for k in s}
         rows.append({"inputs": name, "n": len(s["score"]), "AUROC": auc.pop("score"),
                      "median score": f"{np.median(s['score']):.2f}",
-                     "flagged %": f"{100 * np.mean(s['score'] > ref.threshold):.1f}", **auc})
+                     "flagged %": f"{100 * np.mean(F.unfamiliar(s['score'], ref.threshold)):.1f}",
+                     **auc})
     return pd.DataFrame(rows)
 
 
@@ -141,7 +142,8 @@ def accuracy_table(ctx, variant: str, ref, net) -> pd.DataFrame:
     views = cond.drawn[:, :, 0]
     used = np.unique(views)
     flag = np.zeros(len(data.depth), bool)
-    flag[used] = F.image_scores(ref, net, data.depth[used].astype(np.float32)) > ref.threshold
+    flag[used] = F.unfamiliar(F.image_scores(ref, net, data.depth[used].astype(np.float32)),
+                              ref.threshold)
     model = ctx.run.grounding(cls, "partial", C.parse_variant(variant).name, "all", ctx.vectors)
     texts, target = list(cond.trials["text"]), cond.trials["target_index"].to_numpy()
     hits = metrics.topk_hits(model_scores(model, texts, ctx.run.predictions(cls)[views]), target, 1)

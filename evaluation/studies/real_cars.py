@@ -142,7 +142,8 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
         shape_ref = None
     shape = {side: (familiarity.shape_scores(shape_ref, v) if shape_ref is not None
                     else np.full(len(v), np.nan)) for side, v in recon.items()}
-    out["shape_familiar"] = {side: {"value": 100 * float(np.mean(v <= shape_ref.threshold))
+    out["shape_familiar"] = {side: {"value": 100 * float(np.mean(
+                                        ~familiarity.unfamiliar(v, shape_ref.threshold)))
                                     if shape_ref is not None else float("nan"), "n": len(v)}
                              for side, v in shape.items()}
 
@@ -170,12 +171,9 @@ def best_and_rank(voxels: np.ndarray, grid: np.ndarray, own: int, chunk: int = 2
     whether ratings picked that shape. In chunks of ``chunk`` grids (bounded memory)."""
     g = np.asarray(grid, bool).reshape(-1)
     flat = np.asarray(voxels).reshape(len(voxels), -1)
-    iou = np.empty(len(flat))
-    for i in range(0, len(flat), chunk):
-        block = flat[i:i + chunk].astype(bool)
-        inter = np.count_nonzero(block & g, axis=1)
-        union = np.count_nonzero(block | g, axis=1)
-        iou[i:i + chunk] = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    from evaluation import metrics
+    iou = np.concatenate([metrics.voxel_iou(block, np.broadcast_to(g, block.shape))
+                          for block in (flat[i:i + chunk] for i in range(0, len(flat), chunk))])
     return float(iou.max()), 1 + int(np.sum(iou > iou[own]))
 
 
