@@ -75,7 +75,8 @@ def test_study_prints_the_issue_table_on_the_same_trials(tiny_amt, capsys, tmp_p
     for label in ("top-1 among 3 %, full-view wordmean:infonce:soft, real probe",
                   "object-side attribute accuracy", "voxel IoU real vs own proxy",
                   "voxel IoU real vs other real", "rank of own proxy by BEO distance",
-                  "VBPCA reconstruction IoU", "over 1 run(s)", "per object, run"):
+                  "VBPCA reconstruction IoU", "rms z vs training objects, components 1-",
+                  "over 1 run(s)", "per object, run"):
         assert label in out, label
     assert f"of {len(reals) + sum(OTHERS.values())}" in out   # rank among every proxy
 
@@ -104,6 +105,10 @@ def test_real_side_equals_proxy_side_when_the_real_shapes_are_the_proxies(tiny_a
     assert s["iou_own_proxy"]["real"]["value"] == 1.0 and s["own_proxy_rank"]["real"]["value"] == 1
     assert s["iou_best_proxy"]["real"]["value"] == 1.0 and s["own_proxy_iou_rank"]["real"]["value"] == 1
     assert s["shape_familiar"]["real"] == s["shape_familiar"]["proxy"]
+    for key in ("rms_z_leading", "rms_z_rest"):
+        assert s[key]["real"]["value"] == pytest.approx(s[key]["proxy"]["value"], rel=1e-3,
+                                                      nan_ok=True), key
+    assert res.summary["rms_z_leading"]["real"]["value"] > 0
     assert s["reconstruction_iou"]["real"]["value"] == pytest.approx(
         s["reconstruction_iou"]["proxy"]["value"], abs=1e-3)
     # the real shapes measured: IoU and ranks in range, the interval around the value
@@ -195,3 +200,19 @@ def test_best_and_rank_known_answer():
         assert best_and_rank(vox, g, 0, chunk) == (1.0, 2)
         assert best_and_rank(vox, g, 1, chunk) == (1.0, 1)
         assert best_and_rank(vox, g, 2, chunk) == (1.0, 3)
+
+
+def test_band_rms_z_known_answer():
+    """Two objects, three components: the training mean 0 and sd (1, 2, 0). Components 1-2 of
+    (1, 2, 5) and (-1, -6, 5) have z (1, 1) and (-1, -3): rms sqrt((1+1+1+9)/4) = sqrt(3); the
+    third has no training spread and is left out, so a band of it alone is NaN."""
+    from evaluation.studies.real_cars import band_rms_z, component_bands
+    c = np.array([[1.0, 2.0, 5.0], [-1.0, -6.0, 5.0]])
+    mu, sd = np.zeros(3), np.array([1.0, 2.0, 0.0])
+    assert band_rms_z(c, mu, sd, slice(0, 2)) == pytest.approx(np.sqrt(3))
+    assert band_rms_z(c, mu, sd, slice(0, 3)) == pytest.approx(np.sqrt(3))
+    assert np.isnan(band_rms_z(c, mu, sd, slice(2, 3)))
+    assert band_rms_z(c, mu + 1.0, np.array([2.0, 4.0, 1.0]), slice(0, 1)) == pytest.approx(
+        np.sqrt((0.0 + 1.0) / 2))                 # z 0 and -1
+    assert component_bands(300) == (slice(0, 10), slice(10, 300))
+    assert component_bands(6) == (slice(0, 6), slice(6, 6))

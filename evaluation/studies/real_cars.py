@@ -23,6 +23,10 @@ proxy store builds one for every annotated object). Per run, nothing retrained:
 * ``best proxy IoU`` and ``own proxy rank by IoU``: the best voxel IoU of the real car with any
   of the class's proxies (what the proxy generator's family can reach for this shape at all)
   and the own proxy's place by IoU among them (whether the ratings picked that shape);
+* ``rms z``: how far the BEO coefficients of the real shapes (and of their proxies) lie from the
+  run's training objects, per band of components (the leading 10, the rest): the root mean
+  square of their z-scores against the training objects' mean and spread, about 1 for a shape
+  drawn like them; where a real shape leaves the proxies' distribution;
 * ``VBPCA reconstruction IoU``: voxel IoU of the back-projected BEO vector with its grid, and
   the share of shapes the run calls familiar by it (``familiarity.shape_reference``: within the
   99th percentile of its dev objects' reconstruction error).
@@ -130,6 +134,11 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
         rank[i] = 1 + int(np.sum(d < d[r]))
     out["own_proxy_rank"] = {"real": {"value": float(np.median(rank)), "n": len(rank)}}
 
+    mu, sd = training_spread(run, cls, data if own else None)
+    for key, band in zip(BAND_KEYS, component_bands(len(mu))):
+        out[key] = {side: {"value": band_rms_z(c, mu, sd, band), "n": len(c)}
+                    for side, c in (("real", real_coeffs), ("proxy", own_coeffs))}
+
     recon = {side: metrics.voxel_iou(truth.reshape(len(truth), -1),
                                      beo.inverse_transform(c))
              for side, c, truth in (("real", real_coeffs, grids), ("proxy", own_coeffs,
@@ -164,6 +173,37 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
     return RunResult(run.run_id, out, per_object, len(trials), len(all_coeffs))
 
 
+#: The leading BEO components (the coarse shape) and the rest, as the z-score rows band them.
+LEADING = 10
+BAND_KEYS = ("rms_z_leading", "rms_z_rest")
+
+
+def component_bands(n: int, leading: int = LEADING) -> tuple[slice, slice]:
+    """The first ``leading`` of ``n`` coefficients and the rest (the rest empty when n <= it)."""
+    return slice(0, min(leading, n)), slice(min(leading, n), n)
+
+
+def training_spread(run, cls: str, data=None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of each BEO coefficient over the run's training objects
+    (their stored coefficients; ``data``: the run's class data when already loaded)."""
+    data = data if data is not None else run.class_data(cls, max_views=1)
+    train = np.asarray(run.coefficients(cls), dtype=np.float64)[data.objects_in("train")]
+    if len(train) < 2:
+        raise ValueError(f"run {run.run_id}: {len(train)} {cls} training object(s); the "
+                         f"coefficients' spread needs 2")
+    return train.mean(axis=0), train.std(axis=0)
+
+
+def band_rms_z(coeffs: np.ndarray, mu: np.ndarray, sd: np.ndarray, band: slice) -> float:
+    """Root mean square z-score of ``coeffs`` (objects x components) over a band of components,
+    against the training objects' ``mu`` and ``sd``: about 1 for objects drawn like the training
+    ones, above 1 for shapes that leave their distribution there. A component with no spread in
+    training is left out (its z-score is undefined); a band with none left is NaN."""
+    z = (np.asarray(coeffs, dtype=np.float64)[:, band] - mu[band]) / np.where(sd[band] > 0, sd[band], np.nan)
+    z = z[:, sd[band] > 0]
+    return float(np.sqrt(np.mean(z ** 2))) if z.size else float("nan")
+
+
 def best_and_rank(voxels: np.ndarray, grid: np.ndarray, own: int, chunk: int = 256
                   ) -> tuple[float, int]:
     """(the best voxel IoU of ``grid`` with any of ``voxels`` (N, R, R, R), the place of row
@@ -185,6 +225,8 @@ METRICS = (("top1", "top-1 among 3 %, full-view " + "{variant}" + ", real probe"
            ("own_proxy_rank", "rank of own proxy by BEO distance (median)"),
            ("own_proxy_iou_rank", "rank of own proxy by voxel IoU (median)"),
            ("reconstruction_iou", "VBPCA reconstruction IoU"),
+           ("rms_z_leading", f"BEO coefficients' rms z vs training objects, components 1-{LEADING}"),
+           ("rms_z_rest", f"BEO coefficients' rms z vs training objects, components {LEADING + 1} on"),
            ("shape_familiar", "familiar shape % (reconstruction within the dev threshold)"))
 
 
@@ -196,6 +238,8 @@ def _cell(entry: dict | None, key: str, pool: int | None = None) -> str:
         return f"{v:.1f} ({entry['ci'][0]:.1f}-{entry['ci'][1]:.1f})"
     if key in ("attribute_accuracy", "shape_familiar"):
         return f"{v:.1f}"
+    if key in BAND_KEYS:
+        return f"{v:.2f}"
     if key in ("own_proxy_rank", "own_proxy_iou_rank"):
         return f"{v:.0f} of {pool}"
     return f"{v:.3f}"
@@ -217,6 +261,7 @@ def summary_table(results: list[RunResult], variant: str) -> pd.DataFrame:
     """Mean over runs, with sd and min-max (one run: its value, no spread)."""
     rows = []
     fmt = {"top1": "{:.1f}", "attribute_accuracy": "{:.1f}", "shape_familiar": "{:.1f}",
+           "rms_z_leading": "{:.2f}", "rms_z_rest": "{:.2f}",
            "own_proxy_rank": "{:.0f}",
            "own_proxy_iou_rank": "{:.0f}"}
     for key, label in METRICS:
