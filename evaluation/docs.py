@@ -106,9 +106,16 @@ def load_experiments(folder: Path) -> list[Study]:
     """Every ``*.toml`` under ``folder``, resolved as ``--config`` resolves it."""
     from training import config as C
     out = []
+    from dataset.core.safefile import FileRefused, read_checked
     for path in sorted(Path(folder).glob("*.toml")):
-        about = "\n".join(line[1:].strip() for line in path.read_text().splitlines()
-                          if line.startswith("#"))
+        try:   # checked before any byte is read: a FIFO or a device named *.toml is refused
+            text = read_checked(path, folder, C.MAX_TOML_BYTES).decode("utf-8")
+        except FileRefused as exc:
+            raise ValueError(f"experiment file {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"experiment file {path}: not UTF-8 text ({exc.reason} at byte "
+                             f"{exc.start})") from None
+        about = "\n".join(line[1:].strip() for line in text.splitlines() if line.startswith("#"))
         cfg = C.to_dict(C.resolve(toml=C.load_toml(path)))
         out.append(Study(path.stem, path, about, cfg))
     return out
@@ -279,12 +286,21 @@ def index_page(studies: list[Study], root: Path | None, kept: dict[str, str] | N
     return "\n".join(lines + [""])
 
 
+#: The largest results index read back (it holds one row per study).
+MAX_INDEX_BYTES = 1 << 20
+
+
 def _index_rows(path: Path) -> dict[str, str]:
     """Study name -> its row in an index page written before (none when there is no page)."""
+    from dataset.core.safefile import FileRefused, read_checked
     if not path.is_file():
         return {}
+    try:   # the index this generator wrote: a few kilobytes (a link or device is not read)
+        text = read_checked(path, path.parent, MAX_INDEX_BYTES).decode("utf-8", errors="replace")
+    except FileRefused as exc:
+        raise ValueError(f"{exc}; remove it and generate the pages again") from None
     rows = {}
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         if line.startswith("| [") and "](" in line:
             rows[line[3:line.index("](")]] = line
     return rows

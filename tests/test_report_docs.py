@@ -245,3 +245,41 @@ def test_checked_in_results_pages_are_the_generators():
         assert name in {"index"} | {p.stem for p in EXPERIMENTS.glob("*.toml")} \
             or name.startswith("other-"), name
     assert "hand-written" in (folder / "history.md").read_text().split("\n")[0]
+
+
+def test_study_pages_index_reads_no_fifo_device_or_foreign_link(tmp_path):
+    """Regression: the study index read every *.md in the --docs folder whole, so a FIFO there
+    hung the study forever and a link to /dev/zero read until memory ran out. Now only regular
+    files inside the folder are read (4 KiB of each), the rest left out of the index."""
+    import os
+    from evaluation.studies.common import page_header, write_page
+    docs_dir = tmp_path / "studies"
+    docs_dir.mkdir()
+    os.mkfifo(docs_dir / "pipe.md")
+    (docs_dir / "zero.md").symlink_to("/dev/zero")
+    outside = tmp_path / "outside.md"
+    outside.write_text(page_header("x") + "\n\n# Outside\n")
+    (docs_dir / "link.md").symlink_to(outside)
+    (docs_dir / "old.md").write_text(page_header("old") + "\n\n# Old page\n" + "x" * 100_000)
+    page = write_page(docs_dir, "new-page", "real-cars", "New title", "body\n")
+    assert page.read_text().startswith(page_header("real-cars"))
+    index = (docs_dir / "index.md").read_text()
+    assert "[New title](new-page.md)" in index and "[Old page](old.md)" in index
+    assert "pipe.md" not in index and "zero.md" not in index and "Outside" not in index
+
+
+def test_an_experiment_file_that_is_no_regular_file_is_refused_unread(tmp_path):
+    """Regression: load_experiments read each *.toml whole before load_toml's check: a FIFO
+    among the experiments hung `report --docs`."""
+    import os
+    (tmp_path / "a.toml").write_text('# about a\nsnapshot = "demo-v1"\n')
+    os.mkfifo(tmp_path / "b.toml")
+    with pytest.raises(ValueError, match=r"experiment file .*b\.toml: is a FIFO"):
+        docs.load_experiments(tmp_path)
+    os.remove(tmp_path / "b.toml")
+    (tmp_path / "c.toml").write_bytes(b"# \xff\xfe\n")
+    with pytest.raises(ValueError, match=r"c\.toml: not UTF-8"):
+        docs.load_experiments(tmp_path)
+    os.remove(tmp_path / "c.toml")
+    [study] = docs.load_experiments(tmp_path)
+    assert study.about == "about a" and study.config["snapshot"] == "demo-v1"
