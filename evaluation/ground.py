@@ -31,6 +31,12 @@ from dataset.core.errors import GroundingError
 from evaluation.retrieval import best_question, question_wording
 
 KINECT_FX_640 = 525.0  # Kinect v1 focal length in pixels at 640 px width
+#: Plausible ranges of the query's numeric options: an object's longest side in metres (a toy
+#: to a building), a camera's focal length in pixels (a fisheye to a telephoto).
+SIZE_RANGE = (0.01, 1000.0)
+FOCAL_RANGE = (1.0, 1e6)
+#: The largest metric depth a .npy may hold, in metres (a LiDAR reaches ~120 m).
+MAX_DEPTH_M = 1000.0
 MAX_SIDE = 4096        # pixels a side of a depth image or mask (a 4096 x 4096 float64 is 128 MiB)
 MAX_IMAGES = 16        # images one query ranks
 MAX_FILE_BYTES = 8 * MAX_SIDE * MAX_SIDE + 65536   # that image as .npy, with room for its header
@@ -182,21 +188,27 @@ def check_options(size: float | None = None, fx: float | None = None, fy: float 
                   cx: float | None = None, cy: float | None = None) -> None:
     """Refuse a numeric option that is not a finite number in range, naming the option.
 
-    ``size`` (metres) and the focal lengths ``fx``/``fy`` (pixels) must be > 0; the principal
-    point ``cx``/``cy`` (pixels) may be anywhere, but finite. Pixels further from square than
-    1:2 are refused: resampling them to square (see ``square_pixels``) would invent rows."""
-    for name, value, positive, unit in (("size", size, True, "metres"), ("fx", fx, True, "pixels"),
-                                        ("fy", fy, True, "pixels"), ("cx", cx, False, "pixels"),
-                                        ("cy", cy, False, "pixels")):
+    ``size`` (metres) is within ``SIZE_RANGE`` and the focal lengths ``fx``/``fy`` (pixels)
+    within ``FOCAL_RANGE`` (outside them the scaled depth overflows or vanishes); the principal
+    point ``cx``/``cy`` (pixels) must be finite here and near the image once its size is known
+    (``estimate_size``). Pixels further from square than 1:2 are refused: resampling them to
+    square (see ``square_pixels``) would discard more than half of a side."""
+    for name, value, bounds, unit in (("size", size, SIZE_RANGE, "metres"),
+                                      ("fx", fx, FOCAL_RANGE, "pixels"),
+                                      ("fy", fy, FOCAL_RANGE, "pixels"),
+                                      ("cx", cx, None, "pixels"), ("cy", cy, None, "pixels")):
         if value is None:
             continue
         try:
             v = float(value)
         except (TypeError, ValueError):
             raise QueryError(f"--{name}: expected a number ({unit}), got {value!r}") from None
-        if not np.isfinite(v) or (positive and v <= 0):
-            need = "a finite number > 0" if positive else "a finite number"
+        if not np.isfinite(v) or (bounds is not None and v <= 0):
+            need = "a finite number > 0" if bounds is not None else "a finite number"
             raise QueryError(f"--{name}: must be {need} ({unit}), got {value!r}")
+        if bounds is not None and not bounds[0] <= v <= bounds[1]:
+            raise QueryError(f"--{name}: {value!r} {unit} is out of range; expected "
+                             f"{bounds[0]:g} to {bounds[1]:g}")
     if fy is not None and fx is None:
         raise QueryError("--fy: give --fx as well (the focal length across)")
     if fx is not None and fy is not None and not 0.5 <= fy / fx <= 2.0:
@@ -309,7 +321,7 @@ def _gaps(points: np.ndarray) -> tuple[int, int]:
 
 
 def fill_sparse(depth: np.ndarray, points: np.ndarray, mask: np.ndarray | None = None,
-                index: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                index: int | str = 0) -> tuple[np.ndarray, np.ndarray]:
     """Fill the object's unmeasured pixels with the nearest measured depth; (depth, support).
 
     ``points`` are the measured object pixels. Dense depth (measured rows and columns next to
@@ -328,12 +340,12 @@ def fill_sparse(depth: np.ndarray, points: np.ndarray, mask: np.ndarray | None =
         support = points if mask is None else mask
     else:
         if n < MIN_POINTS:
-            raise QueryError(f"image {index}: depth too sparse to fill: {n} measured pixels on the "
+            raise QueryError(f"{_label(index)}: depth too sparse to fill: {n} measured pixels on the "
                              f"object, at least {MIN_POINTS} needed (too far or too small)")
         r, c = np.nonzero(points)
         extent = min(np.ptp(r), np.ptp(c)) + 1
         if max(gv, gh) > min(MAX_GAP, extent / 4):
-            raise QueryError(f"image {index}: depth too sparse to fill: measured pixels "
+            raise QueryError(f"{_label(index)}: depth too sparse to fill: measured pixels "
                              f"{max(gv, gh)} px apart on an object {extent} px across (at most "
                              f"{MAX_GAP} px and a quarter of the object)")
         pad = max(gv, gh) + 1
@@ -348,7 +360,7 @@ def fill_sparse(depth: np.ndarray, points: np.ndarray, mask: np.ndarray | None =
             mclosed = ndimage.binary_fill_holes(ndimage.binary_closing(mbox, np.ones((gv, gh), bool)))
             support[r0:r1, c0:c1] &= mclosed[pad:-pad, pad:-pad] | mask[r0:r1, c0:c1]
     if n / support.sum() < MIN_DENSITY:
-        raise QueryError(f"image {index}: depth too sparse to fill: {n} measured of "
+        raise QueryError(f"{_label(index)}: depth too sparse to fill: {n} measured of "
                          f"{int(support.sum())} object pixels (under {MIN_DENSITY:.0%})")
     missing = support & ~points
     out = np.where(points, depth, 0.0).astype(np.float32)
@@ -361,41 +373,51 @@ def fill_sparse(depth: np.ndarray, points: np.ndarray, mask: np.ndarray | None =
     return out, support
 
 
-def segment(depth: np.ndarray, mask: np.ndarray | None, index: int = 0,
+def _label(index: int | str) -> str:
+    """How a message names an image: "image 3" (its place in a query) or its file name."""
+    return index if isinstance(index, str) else f"image {index}"
+
+
+def segment(depth: np.ndarray, mask: np.ndarray | None, index: int | str = 0,
             fill: str = "auto") -> np.ndarray:
     """The object's pixels (the mask's, or every finite depth > 0), background 0; with
-    ``fill='auto'`` unmeasured pixels inside the object are filled (``fill_sparse``)."""
+    ``fill='auto'`` unmeasured pixels inside the object are filled (``fill_sparse``).
+    ``index``: the image's place in a query, or (a string) its name, as messages name it."""
     if fill not in FILL_MODES:
         raise QueryError(f"fill must be one of {FILL_MODES}, got {fill!r}")
-    depth = check_image(depth, f"image {index}").astype(np.float32, copy=False)
+    depth = check_image(depth, _label(index)).astype(np.float32, copy=False)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(depth) & (depth > 0)
     if mask is not None:
-        mask = check_image(mask, f"image {index}: mask", MASK_KINDS)
+        mask = check_image(mask, f"{_label(index)}: mask", MASK_KINDS)
         if mask.shape != depth.shape:
-            raise QueryError(f"image {index}: mask shape {mask.shape} differs from the depth "
+            raise QueryError(f"{_label(index)}: mask shape {mask.shape} differs from the depth "
                              f"image's {depth.shape}")
         mask = mask > 0
         valid &= mask
         if not valid.any():
-            raise QueryError(f"image {index}: the mask selects no pixel with depth (empty mask, "
+            raise QueryError(f"{_label(index)}: the mask selects no pixel with depth (empty mask, "
                              f"or it misses the object)")
     elif not valid.any():
-        raise QueryError(f"image {index}: no pixel has a depth > 0")
+        raise QueryError(f"{_label(index)}: no pixel has a depth > 0")
     if fill == "none":
         return np.where(valid, depth, 0.0).astype(np.float32)
     return fill_sparse(depth, valid, mask, index)[0]
 
 
 def square_pixels(depth: np.ndarray, fx: float, fy: float) -> np.ndarray:
-    """Rows resampled (nearest) so a pixel spans the same angle both ways, as in the renders:
-    the crop to a square then keeps the object's true aspect ratio."""
+    """The image resampled (nearest) so a pixel spans the same angle both ways, as in the
+    renders: the crop to a square then keeps the object's true aspect ratio. Only the finer
+    side is resampled, down (rows when fy > fx, columns when fx > fy): the image never grows,
+    so it stays within ``MAX_SIDE`` and no pixel is invented."""
     if fx == fy:
         return depth
-    h = depth.shape[0]
-    new_h = max(1, int(round(h * fx / fy)))
-    rows = np.minimum(((np.arange(new_h) + 0.5) * h / new_h).astype(np.intp), h - 1)
-    return np.ascontiguousarray(depth[rows])
+    h, w = depth.shape
+    if fy > fx:
+        n = max(1, int(round(h * fx / fy)))
+        return np.ascontiguousarray(depth[np.minimum(((np.arange(n) + 0.5) * h / n).astype(np.intp), h - 1)])
+    n = max(1, int(round(w * fy / fx)))
+    return np.ascontiguousarray(depth[:, np.minimum(((np.arange(n) + 0.5) * w / n).astype(np.intp), w - 1)])
 
 
 def load_depth(path: str | Path, mask_path: str | Path | None = None, fx: float | None = None,
@@ -434,9 +456,15 @@ def load_depth(path: str | Path, mask_path: str | Path | None = None, fx: float 
         mask = _read_mask(Path(mask_path), depth.shape)
     if units == "scene":
         return depth, mask
-    measured = segment(depth, mask, fill="none")
-    obj = measured if fill == "none" else fill_sparse(depth, measured > 0, mask)[0]
-    scale = size if size is not None else estimate_size(measured, fx, fy, cx, cy)
+    where = f"{path}" + (f" (mask {mask_path})" if mask_path is not None else "")
+    with np.errstate(invalid="ignore"):
+        far = float(np.nanmax(np.where(np.isfinite(depth), depth, 0.0), initial=0.0))
+    if far > MAX_DEPTH_M:
+        raise QueryError(f"{path}: depth up to {far:.4g}; expected metres (at most "
+                         f"{MAX_DEPTH_M:g}) in a .npy, millimetres in a 16-bit .png")
+    measured = segment(depth, mask, where, fill="none")
+    obj = measured if fill == "none" else fill_sparse(depth, measured > 0, mask, where)[0]
+    scale = size if size is not None else estimate_size(measured, fx, fy, cx, cy, where)
     if fx is not None and fy is not None:
         obj = square_pixels(obj, fx, fy)
     return obj / scale, obj > 0
@@ -457,11 +485,17 @@ def _read_mask(path: Path, shape) -> np.ndarray:
 
 
 def estimate_size(depth_m: np.ndarray, fx: float | None = None, fy: float | None = None,
-                  cx: float | None = None, cy: float | None = None) -> float:
+                  cx: float | None = None, cy: float | None = None,
+                  where: str = "the image") -> float:
     """Longest side (metres) of the box around the object's back-projected pixels (pixel
-    centres at integer coordinates, as OpenCV and KITTI count them)."""
+    centres at integer coordinates, as OpenCV and KITTI count them). The principal point
+    must lie within one image size of the image (``where`` names it in messages)."""
     check_options(fx=fx, fy=fy, cx=cx, cy=cy)
     h, w = depth_m.shape
+    for name, value, side in (("cx", cx, w), ("cy", cy, h)):
+        if value is not None and not -side <= value <= 2 * side:
+            raise QueryError(f"--{name}: {value:g} pixels is far outside {where} ({w} x {h} "
+                             f"pixels); expected {-side} to {2 * side}")
     fx = fx or KINECT_FX_640 * w / 640.0
     fy = fy or fx
     cx = (w - 1) / 2 if cx is None else cx
@@ -473,5 +507,6 @@ def estimate_size(depth_m: np.ndarray, fx: float | None = None, fy: float | None
     lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
     size = float((hi - lo).max())
     if not size > 0:
-        raise QueryError("cannot estimate the object's size from a single pixel; pass --size")
+        raise QueryError(f"{where}: cannot estimate the object's size from a single pixel; "
+                         f"pass --size")
     return size

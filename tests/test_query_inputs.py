@@ -340,3 +340,69 @@ def test_26_10_bounds_are_documented():
     """The README's query paragraph states the bounds the code enforces."""
     text = (REPO / "README.md").read_text()
     assert f"{MAX_SIDE} × {MAX_SIDE}" in text and f"{ground.MAX_FILE_BYTES // 2**20} MiB" in text
+
+
+def test_load_depth_errors_name_the_file_and_mask(tmp_path):
+    """Regression: errors from segment/fill_sparse inside load_depth said "image 0" whatever
+    the file (the third of three, a mask of the second); they now name the file and mask."""
+    box = _small_npy(tmp_path)
+    miss = tmp_path / "miss.npy"
+    m = np.zeros((32, 32), np.uint8)
+    m[0:4, 0:4] = 1                                   # outside the object
+    np.save(miss, m)
+    with pytest.raises(QueryError) as err:
+        load_depth(box, miss)
+    assert str(err.value).startswith(f"{box} (mask {miss}): the mask selects no pixel"), err.value
+    sparse = tmp_path / "sparse.npy"
+    a = np.zeros((400, 400), np.float32)
+    a[::60, ::60] = 3.0                               # LiDAR rows 60 px apart
+    np.save(sparse, a)
+    with pytest.raises(QueryError, match=rf"^{sparse}: depth too sparse to fill"):
+        load_depth(sparse)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"size": 1e-300}, "--size: 1e-300 metres is out of range; expected 0.01 to 1000"),
+    ({"size": 1e30}, "--size: 1e+30 metres is out of range"),
+    ({"fx": 1e-300}, "--fx: 1e-300 pixels is out of range; expected 1 to 1e+06"),
+    ({"fx": 1e300, "fy": 1e300}, "--fx: 1e+300 pixels is out of range"),
+    ({"fx": 500.0, "cx": 1e308}, "--cx: 1e+308 pixels is far outside"),
+    ({"fx": 500.0, "cy": -1e5}, "--cy: -100000 pixels is far outside"),
+])
+def test_extreme_options_are_refused_by_name(tmp_path, options, message):
+    """Regression: --size 1e-300, --fx 1e-300 or 1e300 overflowed the scaled depth (numpy
+    warnings, then a false "the mask selects no pixel" with no mask given); --cx 1e308 ended in
+    "cannot estimate the object's size from a single pixel" for an object of many pixels."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                # no numpy warning reaches the console
+        with pytest.raises(QueryError) as err:
+            load_depth(_small_npy(tmp_path), **options)
+    assert message in str(err.value), err.value
+
+
+def test_metric_npy_of_huge_depth_is_refused_as_not_metres(tmp_path):
+    """Regression: a .npy of 3e38 m overflowed when scaled; it is refused as not metres."""
+    p = _small_npy(tmp_path, value=3e38)
+    with pytest.raises(QueryError, match=r"small\.npy: depth up to 3e\+38; expected metres"):
+        load_depth(p)
+    assert load_depth(_small_npy(tmp_path, value=900.0), size=2.0)[0].max() == pytest.approx(450.0)
+
+
+def test_square_pixels_never_grows_the_image(tmp_path):
+    """Regression: fx = 2 fy stretched the rows to twice the height, so a 2500 x 2500 image
+    was refused as "2500 x 5000 pixels" by the query it had passed. Now the finer side is
+    resampled down: the columns here, keeping the object's aspect ratio."""
+    d = np.zeros((100, 300), np.float32)
+    d[20:60, 50:250] = 2.0                            # 40 rows x 200 columns at fx 1000, fy 500
+    sq = square_pixels(d, 1000.0, 500.0)
+    assert sq.shape == (100, 150)
+    rows = np.flatnonzero((sq > 0).any(axis=1))
+    cols = np.flatnonzero((sq > 0).any(axis=0))
+    assert (len(rows), len(cols)) == (40, 100)
+    big = tmp_path / "big.npy"
+    a = np.zeros((MAX_SIDE, MAX_SIDE // 2), np.float32)
+    a[1000:2000, 500:1500] = 3.0
+    np.save(big, a)
+    out, mask = load_depth(big, fx=1000.0, fy=500.0, size=2.0)
+    assert out.shape == (MAX_SIDE, MAX_SIDE // 4) and mask.sum() > 0
