@@ -118,7 +118,10 @@ def test_27_1_corrupt_binvox_is_refused_by_name(store, tmp_path):
     for name, data in (("bomb", b"#binvox 1\ndim 100000 100000 100000\ntranslate 0 0 0\n"
                                 b"scale 1\ndata\n\x01\xff"),
                        ("short", binvox_bytes(toy_car())[:-10]),
-                       ("emptygrid", binvox_bytes(np.zeros((8, 8, 8), bool)))):
+                       ("emptygrid", binvox_bytes(np.zeros((8, 8, 8), bool))),
+                       # regression: scale 1e308 was ingested, its features stored as Infinity
+                       ("hugescale", binvox_bytes(toy_car(), scale=1e308)),
+                       ("nonewline", b"#binvox 1")):
         (model / name).mkdir(parents=True)
         (model / name / "model.binvox").write_bytes(data)
     report = import_meshes(store, tmp_path / "ShapeNet", "shapenet", executor=ONE)
@@ -126,6 +129,8 @@ def test_27_1_corrupt_binvox_is_refused_by_name(store, tmp_path):
     assert "dim (100000, 100000, 100000) is not three sizes" in reasons["bomb"]
     assert "runs cover" in reasons["short"]
     assert "no occupied voxel" in reasons["emptygrid"]
+    assert "scale 1e+308 out of range" in reasons["hugescale"]
+    assert "header ended before 'data'" in reasons["nonewline"]
     assert store.df("SELECT count(*) FROM objects").iloc[0, 0] == 0
 
 

@@ -58,6 +58,34 @@ def test_reader_rejects_corrupt_files(tmp_path):
         read_binvox(p)
 
 
+
+@pytest.mark.parametrize("header, message", [
+    (b"#binvox 1", "header ended before 'data' (no line after '#binvox')"),
+    (b"#binvox 1\ndim 2 2 2\ntranslate 0 0\nscale 1\ndata\n", "translate has 2 numbers, expected 3"),
+    (b"#binvox 1\ndim 2 2\ntranslate 0 0 0\nscale 1\ndata\n", "dim (2, 2) is not three sizes"),
+    (b"#binvox 1\ndim 2 2 2\nscale 1\ndata\n", "header lacks translate"),
+    (b"#binvox 1\ndim 2 2 2\ntranslate 0 0 0\nscale 1e308\ndata\n", "scale 1e+308 out of range"),
+    (b"#binvox 1\ndim 2 2 2\ntranslate 0 0 0\nscale 1e-9\ndata\n", "scale 1e-09 out of range"),
+    (b"#binvox 1\ndim 2 2 2\ntranslate 1e300 0 0\nscale 1\ndata\n", "translate (1e+300, 0.0, 0.0) out of range"),
+])
+def test_reader_names_the_bad_field(tmp_path, header, message):
+    """Regression: no newline after the magic raised Python's bare 'subsection not found'; a
+    short translate was blamed on dim; scale 1e308 was stored and overflowed the mesh's
+    features to Infinity. Each now names the file and the field."""
+    p = tmp_path / "m.binvox"
+    p.write_bytes(header + bytes([1, 8]))
+    with pytest.raises(ValueError) as err:
+        read_binvox(p)
+    assert str(err.value) == f"{p}: {message}" or str(err.value).startswith(f"{p}: {message}"), err.value
+
+
+def test_reader_refuses_a_fifo_unread(tmp_path):
+    import os
+    os.mkfifo(tmp_path / "pipe.binvox")
+    with pytest.raises(ValueError, match="is a FIFO"):
+        read_binvox(tmp_path / "pipe.binvox")
+
+
 def test_aligned_grid_resamples_to_plain_max_pool():
     rng = np.random.default_rng(0)
     g = rng.random((32, 32, 32)) < 0.05

@@ -273,6 +273,16 @@ def test_non_finite_vertices(tmp_path, bad):
     assert "1 of 3 vertices have NaN or infinite coordinates" in load_error(path, tmp_path)
 
 
+
+def test_vertices_beyond_any_unit_are_refused(tmp_path):
+    """Regression: finite but enormous coordinates (1e300) were accepted, and the shape's
+    measures (extent, area) overflowed to Infinity when stored."""
+    path = write(tmp_path / "far.obj", "v 1e300 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    assert "coordinates reach 1e+300; at most 1e+09 model units" in load_error(path, tmp_path)
+    ok = write(tmp_path / "mm.obj", "v 4500 0 0\nv 0 1800 0\nv 0 0 1400\nf 1 2 3\n")
+    from dataset.sources.mesh_io import load_mesh
+    assert load_mesh(ok, tmp_path).vertices.max() == 4500          # a model in millimetres
+
 def test_enormous_file_refused_before_loading(tmp_path, monkeypatch):
     path = write(tmp_path / "big.stl", export(trimesh.creation.icosphere(), "stl"))
 

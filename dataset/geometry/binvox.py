@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .frames import SOURCE_ROTATIONS
+from .normalize import MAX_EXTENT
 
 
 @dataclass(frozen=True)
@@ -46,12 +47,15 @@ class Binvox:
 # mesh (binvox-only ShapeNet models): the voxelize job keeps them as current.
 BINVOX_METHOD = "binvox-resampled"
 MAX_BINVOX_DIM = 1024  # ShapeNet ships 128^3, ShapeNetVox32 32^3; 1024^3 is already 1 GiB of bools
+MIN_SCALE = 1e-6       # the smallest grid edge, in model units (MAX_EXTENT: the largest)
 
 
-def read_binvox(path: str | Path) -> Binvox:
-    """Parse a binvox file (header + run-length (value, count) byte pairs)."""
-    with open(path, "rb") as fh:
-        return parse_binvox(fh.read(), path)
+def read_binvox(path: str | Path, max_bytes: int = 1 << 30) -> Binvox:
+    """Parse a binvox file (header + run-length (value, count) byte pairs), checked before it is
+    read (a regular file of at most ``max_bytes``: ``dataset.core.safefile``)."""
+    from dataset.core.safefile import read_checked
+    p = Path(path)
+    return parse_binvox(read_checked(p, p.parent, max_bytes), path)
 
 
 def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
@@ -60,7 +64,10 @@ def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
     if not data.startswith(b"#binvox"):
         raise ValueError(f"{name}: not a binvox file (missing '#binvox' header)")
     dims = translate = scale = None
-    pos = data.index(b"\n") + 1
+    first = data.find(b"\n")
+    if first < 0:
+        raise ValueError(f"{name}: header ended before 'data' (no line after '#binvox')")
+    pos = first + 1
     while True:
         end = data.find(b"\n", pos)
         if end < 0 or end - pos > 1000:
@@ -79,12 +86,18 @@ def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
         except (ValueError, IndexError):
             raise ValueError(f"{name}: malformed header line {key.decode('ascii', 'replace')!r}") \
                 from None
-    if dims is None or translate is None or scale is None:
-        raise ValueError(f"{name}: header lacks dim/translate/scale")
-    if len(dims) != 3 or not all(1 <= d <= MAX_BINVOX_DIM for d in dims) or len(translate) != 3:
+    missing = [k for k, v in (("dim", dims), ("translate", translate), ("scale", scale)) if v is None]
+    if missing:
+        raise ValueError(f"{name}: header lacks {'/'.join(missing)}")
+    if len(dims) != 3 or not all(1 <= d <= MAX_BINVOX_DIM for d in dims):
         raise ValueError(f"{name}: dim {dims} is not three sizes of 1-{MAX_BINVOX_DIM}")
-    if not (np.isfinite(translate).all() and np.isfinite(scale) and scale > 0):
-        raise ValueError(f"{name}: translate/scale must be finite with scale > 0")
+    if len(translate) != 3:
+        raise ValueError(f"{name}: translate has {len(translate)} numbers, expected 3")
+    if not (np.isfinite(translate).all() and (np.abs(translate) <= MAX_EXTENT).all()):
+        raise ValueError(f"{name}: translate {tuple(float(t) for t in translate)} out of range "
+                         f"(finite, at most {MAX_EXTENT:g} in size)")
+    if not (np.isfinite(scale) and MIN_SCALE <= scale <= MAX_EXTENT):
+        raise ValueError(f"{name}: scale {scale:g} out of range ({MIN_SCALE:g} to {MAX_EXTENT:g})")
     raw = np.frombuffer(data, dtype=np.uint8, offset=pos)
     if raw.size % 2:
         raise ValueError(f"{name}: odd number of run-length bytes")

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+#: The largest coordinate a source shape (mesh vertex, binvox corner) may have, in its own
+#: units (ShapeNet's are about 1, a model in millimetres 1e4): beyond it the measures taken
+#: from the raw shape (extents, areas, the curation checks' features) overflow.
+MAX_EXTENT = 1e9
+
 
 def normalize(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centre on the bounding-box centre and scale the longest extent to 1.

@@ -34,6 +34,7 @@ from trimesh.resolvers import FilePathResolver
 
 from dataset.core.safefile import FileRefused, check_file, read_checked
 from dataset.core.schema import class_for_synset, class_names, get_class
+from dataset.geometry.normalize import MAX_EXTENT
 from dataset.geometry.weld import weld_corners
 from dataset.core.errors import GroundingError
 
@@ -310,6 +311,10 @@ def _parse(data: bytes, file_type: str, resolved: Path, root: Path,
                    f"no vertices or faces found; not a {name} mesh or nothing in it")
     if not np.isfinite(corners).all():
         raise _Bad("scene transforms produce NaN or infinite coordinates")
+    far = float(np.abs(corners).max())
+    if far > MAX_EXTENT:
+        raise _Bad(f"coordinates reach {far:.3g}; at most {MAX_EXTENT:g} model units (beyond, "
+                   "the shape's measures overflow)")
     return weld_corners(corners)
 
 
