@@ -52,6 +52,11 @@ ARCHS = {
 
 # ----------------------------------------------------------------------- ranges, checked once
 
+#: The largest seed: scikit-learn's and numpy's generators take 0 .. 2**32 - 1, and stages
+#: derive seeds from it (the dev draw uses seed + 1), so half of that range is left as room.
+MAX_SEED = 2**31 - 1
+
+
 def setting(default: Any, lo: float | None = None, hi: float | None = None, *,
             above: bool = False, below: bool = False) -> Any:
     """A numeric field and the range it must lie in: ``lo <= value <= hi`` (``above``/``below``
@@ -68,11 +73,13 @@ def _same_as(cls, name: str) -> Any:
 
 
 def _describe(lo, hi, above, below) -> str:
+    def show(v):
+        return f"{v:,}" if isinstance(v, int) else f"{v:g}"
     parts = []
     if lo is not None:
-        parts.append(f"{'>' if above else '>='} {lo:g}")
+        parts.append(f"{'>' if above else '>='} {show(lo)}")
     if hi is not None:
-        parts.append(f"{'<' if below else '<='} {hi:g}")
+        parts.append(f"{'<' if below else '<='} {show(hi)}")
     return " and ".join(parts) if parts else "finite"
 
 
@@ -177,7 +184,7 @@ class HBEONetConfig(Checked):
     # (``training.object.sensor``); "none": the clean renders.
     sensor_noise: str = "none"
     # system
-    seed: int = setting(0, 0)
+    seed: int = setting(0, 0, MAX_SEED)
     device: str = "auto"  # "auto" -> cuda when available, else cpu
     num_threads: int = setting(0, 0)  # torch CPU threads during fit; 0 leaves torch's setting alone
     checkpoint_path: str | None = None
@@ -293,7 +300,7 @@ class EvalConfig(Checked):
     """How a run is scored. Part of the run's configuration (and so of its id) because a run's
     published results mean these trials: the evaluation reads it from the run it scores."""
     section: typing.ClassVar[str] = "eval"
-    seed: int = setting(0, 0)                # the retrieval trials (candidates, views)
+    seed: int = setting(0, 0, MAX_SEED)                # the retrieval trials (candidates, views)
     views_per_object: int = setting(10, 1)   # depth images per test object; one drawn per trial
     multiview: int = setting(5, 1)           # views averaged per candidate by the multi-view switch
     mirror: bool = True                # also score HBEONet averaged with the mirror image (+mirror)
@@ -308,7 +315,7 @@ class RunConfig(Checked):
     # cars a study then scores as unseen; objects of the test split are never trained on anyway
     holdout: tuple[str, ...] = ()
     conditions: tuple[str, ...] = CONDITIONS
-    seed: int = setting(0, 0)
+    seed: int = setting(0, 0, MAX_SEED)
     beo: BEOConfig = field(default_factory=BEOConfig)
     hbeonet: ObjectNetConfig = field(default_factory=ObjectNetConfig)
     joint: JointConfig = field(default_factory=JointConfig)
