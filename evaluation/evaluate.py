@@ -617,8 +617,8 @@ def evaluate_run(store, run, snap=None, log=print, split: str = "test") -> dict:
                                                     for n, s in st.items()}
                                                 for c, st in manifest["classes"].items()})}])
     with deferred_interrupt():  # all three tables or none: Ctrl-C waits for the last rename
-        for name, frame in (("metrics", metrics_frame), ("trials", trials_frame), ("runs", runs)):
-            results.write(store, name, run_id, frame)
+        results.write_all(store, run_id, {"metrics": metrics_frame, "trials": trials_frame,
+                                          "runs": runs})
     log(f"evaluation: {time.perf_counter() - t0:.1f}s")
     print(report.text_report(metrics_frame, runs.iloc[0]))
     print(f"\nrun {run_id}: results in SQL as results.runs / results.metrics / results.trials "

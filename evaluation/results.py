@@ -29,14 +29,33 @@ def table_dir(store, table: str) -> Path:
 
 
 def write(store, table: str, run_id: str, frame: pd.DataFrame) -> Path:
-    if table not in TABLES:
-        raise ValueError(f"unknown result table {table!r}; expected one of {TABLES}")
-    path = table_dir(store, table) / f"{run_id}.parquet"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    frame.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
-    return path
+    """One run's rows of one result table, replaced whole (``write_all`` for several)."""
+    return write_all(store, run_id, {table: frame})[table]
+
+
+def write_all(store, run_id: str, frames: dict[str, pd.DataFrame]) -> dict[str, Path]:
+    """Publish a run's result tables together: every file is written to a temporary name
+    first, and only when all are written are they renamed into place, in the order given
+    (``runs`` last, so a run listed there has its rows). A failed write (a full disk, a bad
+    frame) removes the temporary files and leaves the published tables as they were."""
+    unknown = [t for t in frames if t not in TABLES]
+    if unknown:
+        raise ValueError(f"unknown result table(s) {unknown}; expected one of {TABLES}")
+    staged: dict[str, tuple[Path, Path]] = {}
+    try:
+        for table, frame in frames.items():
+            path = table_dir(store, table) / f"{run_id}.parquet"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            staged[table] = (tmp, path)
+            frame.to_parquet(tmp, index=False)
+    except BaseException:
+        for tmp, _ in staged.values():
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, path in staged.values():
+        os.replace(tmp, path)
+    return {t: path for t, (_, path) in staged.items()}
 
 
 def published(store, table: str) -> pd.DataFrame | None:

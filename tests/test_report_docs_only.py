@@ -93,3 +93,26 @@ def test_only_on_the_command_line(tmp_path, experiments):
     proc = run_cli("evaluation", "report", "--docs", str(out), "--experiments", str(experiments),
                    "--only", "demo,nope", store=amt)
     assert proc.returncode == 1 and "error: --only: no study ['nope']" in proc.stderr
+
+
+def test_result_tables_are_published_all_or_none(tmp_path):
+    """Regression: evaluate_run wrote metrics, trials and runs one after another, so a failure
+    on the second (a full disk, a frame parquet cannot hold) left a new metrics file beside the
+    old trials and runs. Now all are staged first: a failure publishes none and cleans up."""
+    from dataset.core.store import Store
+    from evaluation import results
+    store = Store(tmp_path / "store")
+    old = pd.DataFrame({"run_id": ["r1"], "metric": ["top1"], "value": [0.5]})
+    results.write_all(store, "r1", {"metrics": old, "runs": pd.DataFrame({"run_id": ["r1"]})})
+    bad = pd.DataFrame({"run_id": ["r1"], "value": [object()]})      # parquet cannot store it
+    new = pd.DataFrame({"run_id": ["r1"], "metric": ["top1"], "value": [0.9]})
+    with pytest.raises(Exception):
+        results.write_all(store, "r1", {"metrics": new, "trials": bad,
+                                        "runs": pd.DataFrame({"run_id": ["r1"]})})
+    assert results.read(store, "metrics", "r1")["value"].tolist() == [0.5]
+    assert results.read(store, "trials", "r1").empty
+    leftovers = [p.name for t in results.TABLES for p in results.table_dir(store, t).glob(".*")
+                 if results.table_dir(store, t).is_dir()]
+    assert leftovers == []
+    with pytest.raises(ValueError, match="unknown result table"):
+        results.write_all(store, "r1", {"nope": new})
