@@ -91,3 +91,32 @@ def test_png_upload_messages_name_the_upload(images):  # noqa: F811
         with pytest.raises(ValueError) as exc:
             grounding.read_depth_upload(name, data)
         assert str(exc.value).startswith(expected) and "gbeo-upload" not in str(exc.value)
+
+
+@needs_chromium
+def test_more_uploads_than_a_query_ranks_are_refused_unread(browser, ground_server, images,  # noqa: F811
+                                                             tmp_path):
+    """Regression: the page read and converted every upload before the query's cap of 16
+    applied, so memory grew with the number of files. Now 17 are refused before any is read
+    (a bad one among them gets no message of its own: it was not read)."""
+    from evaluation.ground import MAX_IMAGES
+    files = []
+    for i in range(MAX_IMAGES + 1):
+        f = tmp_path / f"copy{i:02d}.npy"
+        f.write_bytes((images / "round.npy").read_bytes())
+        files.append(f)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not an image")
+    page = upload_on_ground(browser, ground_server, "ground-w2", "the round couch",
+                            files[:-1] + [notes, files[-1]])
+    page.get_by_text(f"{MAX_IMAGES + 2} depth images; a query ranks at most {MAX_IMAGES}").wait_for()
+    assert page.get_by_text("notes.txt: not a depth image").count() == 0
+    assert page.get_by_role("button", name="Rank").is_disabled()
+    page.context.close()
+
+
+def test_candidate_cap_message():
+    from evaluation.ground import MAX_IMAGES
+    assert grounding.too_many_candidates(MAX_IMAGES) is None
+    assert grounding.too_many_candidates(MAX_IMAGES + 3).startswith(
+        f"{MAX_IMAGES + 3} depth images; a query ranks at most {MAX_IMAGES}: remove 3")

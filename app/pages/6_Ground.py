@@ -39,7 +39,8 @@ if source.startswith("objects"):
     except Exception as exc:
         st.error(f"snapshot {version!r} of run {run_id}: {exc}")
         st.stop()
-    chosen = st.multiselect("Objects", pool, default=pool[:3])
+    chosen = st.multiselect("Objects", pool, default=pool[:3],
+                            max_selections=grounding.max_candidates())
     view = st.number_input("view index", min_value=0, value=0, step=1)
     for oid in chosen:
         names.append(oid)
@@ -50,6 +51,10 @@ else:
     files = st.file_uploader("Depth images", accept_multiple_files=True,
                              help=f"each {grounding.UPLOAD_FORMATS}")
     st.caption(f"Each file: {grounding.UPLOAD_FORMATS}.")
+    refusal = grounding.too_many_candidates(len(files or []))
+    if refusal:   # refused before any upload is read or converted
+        st.error(refusal)
+        files = []
     for f in files or []:
         try:
             d = grounding.read_depth_upload(f.name, f.getvalue())

@@ -106,6 +106,22 @@ def _png_upload(name: str, data: bytes) -> np.ndarray:
     return depth
 
 
+def max_candidates() -> int:
+    """How many candidates one query ranks (``evaluation.ground.MAX_IMAGES``)."""
+    from evaluation.ground import MAX_IMAGES
+    return MAX_IMAGES
+
+
+def too_many_candidates(n: int) -> str | None:
+    """The Ground page's refusal of more candidates than one query ranks
+    (``evaluation.ground.MAX_IMAGES``), given before any of them is read; None when within."""
+    most = max_candidates()
+    if n <= most:
+        return None
+    return (f"{n} depth images; a query ranks at most {most}: remove {n - most} and rank "
+            f"again (none was read)")
+
+
 def name_images(message: str, names: list[str]) -> str:
     """A query message with "image 3" (the query API's zero-based position) as the file's name."""
     import re
