@@ -64,13 +64,14 @@ def _report(args) -> int:
 
 
 def _query(args) -> int:
-    from evaluation.ground import MAX_IMAGES, Grounder, QueryError, check_options, load_depth
+    from evaluation.ground import Grounder, QueryError, check_options, load_depth, too_many_images
     from evaluation.familiarity import warning as familiarity_warning
     store = open_store(args)
     if args.masks and len(args.masks) != len(args.images):
         raise ValueError(f"{len(args.masks)} masks for {len(args.images)} images")
-    if len(args.images) > MAX_IMAGES:
-        raise QueryError(f"{len(args.images)} depth images; a query ranks at most {MAX_IMAGES}")
+    refusal = too_many_images(len(args.images))
+    if refusal:
+        raise QueryError(refusal)
     check_options(args.size, args.fx, args.fy, args.cx, args.cy)   # before any file is read
     images, masks = [], []
     for i, path in enumerate(args.images):

@@ -109,14 +109,13 @@ def load_experiments(folder: Path) -> list[Study]:
     from dataset.core.safefile import FileRefused, read_checked
     for path in sorted(Path(folder).glob("*.toml")):
         try:   # checked before any byte is read: a FIFO or a device named *.toml is refused
-            text = read_checked(path, folder, C.MAX_TOML_BYTES).decode("utf-8")
+            data = read_checked(path, folder, C.MAX_TOML_BYTES)
         except FileRefused as exc:
             raise ValueError(f"experiment file {exc}") from None
-        except UnicodeDecodeError as exc:
-            raise ValueError(f"experiment file {path}: not UTF-8 text ({exc.reason} at byte "
-                             f"{exc.start})") from None
+        settings = C.parse_toml(data, path)       # the same bytes give the text and settings
+        text = data.decode("utf-8")
         about = "\n".join(line[1:].strip() for line in text.splitlines() if line.startswith("#"))
-        cfg = C.to_dict(C.resolve(toml=C.load_toml(path)))
+        cfg = C.to_dict(C.resolve(toml=settings))
         out.append(Study(path.stem, path, about, cfg))
     return out
 

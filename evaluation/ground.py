@@ -35,6 +35,9 @@ KINECT_FX_640 = 525.0  # Kinect v1 focal length in pixels at 640 px width
 #: to a building), a camera's focal length in pixels (a fisheye to a telephoto).
 SIZE_RANGE = (0.01, 1000.0)
 FOCAL_RANGE = (1.0, 1e6)
+#: The principal point, in pixels: anywhere a crop of a frame of up to a million pixels a side
+#: may put it.
+CENTRE_RANGE = (-1e6, 1e6)
 #: The largest metric depth a .npy may hold, in metres (a LiDAR reaches ~120 m).
 MAX_DEPTH_M = 1000.0
 MAX_SIDE = 4096        # pixels a side of a depth image or mask (a 4096 x 4096 float64 is 128 MiB)
@@ -122,8 +125,9 @@ class Grounder:
             raise QueryError("the phrase is empty")
         if len(depth_images) == 0:
             raise QueryError("no depth images to rank")
-        if len(depth_images) > MAX_IMAGES:
-            raise QueryError(f"{len(depth_images)} depth images; a query ranks at most {MAX_IMAGES}")
+        refusal = too_many_images(len(depth_images))
+        if refusal:
+            raise QueryError(refusal)
         masks = masks if masks is not None else [None] * len(depth_images)
         if len(masks) != len(depth_images):
             raise QueryError(f"{len(masks)} masks for {len(depth_images)} images")
@@ -184,29 +188,39 @@ def _familiarity_reference(run, class_name: str, net):
         return None, "familiarity not available: " + str(exc).strip("'\"")
 
 
+def too_many_images(n: int, what: str = "depth images") -> str | None:
+    """The refusal of a query of more than ``MAX_IMAGES`` candidates (``what`` counts them), or
+    None: the one rule the query API, the CLI and the Ground page give before reading any."""
+    if n <= MAX_IMAGES:
+        return None
+    return f"{n} {what}; a query ranks at most {MAX_IMAGES}: remove {n - MAX_IMAGES}"
+
+
 def check_options(size: float | None = None, fx: float | None = None, fy: float | None = None,
                   cx: float | None = None, cy: float | None = None) -> None:
     """Refuse a numeric option that is not a finite number in range, naming the option.
 
-    ``size`` (metres) is within ``SIZE_RANGE`` and the focal lengths ``fx``/``fy`` (pixels)
-    within ``FOCAL_RANGE`` (outside them the scaled depth overflows or vanishes); the principal
-    point ``cx``/``cy`` (pixels) must be finite here and near the image once its size is known
-    (``estimate_size``). Pixels further from square than 1:2 are refused: resampling them to
+    ``size`` (metres) is within ``SIZE_RANGE``, the focal lengths ``fx``/``fy`` (pixels)
+    within ``FOCAL_RANGE`` and the principal point ``cx``/``cy`` (pixels) within
+    ``CENTRE_RANGE``: outside them the scaled depth or the back-projected points overflow or
+    vanish. The principal point may lie far outside the image (a crop of a larger frame). Pixels further from square than 1:2 are refused: resampling them to
     square (see ``square_pixels``) would discard more than half of a side."""
     for name, value, bounds, unit in (("size", size, SIZE_RANGE, "metres"),
                                       ("fx", fx, FOCAL_RANGE, "pixels"),
                                       ("fy", fy, FOCAL_RANGE, "pixels"),
-                                      ("cx", cx, None, "pixels"), ("cy", cy, None, "pixels")):
+                                      ("cx", cx, CENTRE_RANGE, "pixels"),
+                                      ("cy", cy, CENTRE_RANGE, "pixels")):
         if value is None:
             continue
         try:
             v = float(value)
         except (TypeError, ValueError):
             raise QueryError(f"--{name}: expected a number ({unit}), got {value!r}") from None
-        if not np.isfinite(v) or (bounds is not None and v <= 0):
-            need = "a finite number > 0" if bounds is not None else "a finite number"
+        positive = bounds[0] > 0
+        if not np.isfinite(v) or (positive and v <= 0):
+            need = "a finite number > 0" if positive else "a finite number"
             raise QueryError(f"--{name}: must be {need} ({unit}), got {value!r}")
-        if bounds is not None and not bounds[0] <= v <= bounds[1]:
+        if not bounds[0] <= v <= bounds[1]:
             raise QueryError(f"--{name}: {value!r} {unit} is out of range; expected "
                              f"{bounds[0]:g} to {bounds[1]:g}")
     if fy is not None and fx is None:
@@ -457,12 +471,11 @@ def load_depth(path: str | Path, mask_path: str | Path | None = None, fx: float 
     if units == "scene":
         return depth, mask
     where = f"{path}" + (f" (mask {mask_path})" if mask_path is not None else "")
-    with np.errstate(invalid="ignore"):
-        far = float(np.nanmax(np.where(np.isfinite(depth), depth, 0.0), initial=0.0))
-    if far > MAX_DEPTH_M:
-        raise QueryError(f"{path}: depth up to {far:.4g}; expected metres (at most "
-                         f"{MAX_DEPTH_M:g}) in a .npy, millimetres in a 16-bit .png")
     measured = segment(depth, mask, where, fill="none")
+    far = float(measured.max())          # the object's pixels only: a far background is fine
+    if far > MAX_DEPTH_M:
+        raise QueryError(f"{where}: the object's depth reaches {far:.4g}; expected metres (at "
+                         f"most {MAX_DEPTH_M:g}) in a .npy, millimetres in a 16-bit .png")
     obj = measured if fill == "none" else fill_sparse(depth, measured > 0, mask, where)[0]
     scale = size if size is not None else estimate_size(measured, fx, fy, cx, cy, where)
     if fx is not None and fy is not None:
@@ -488,14 +501,10 @@ def estimate_size(depth_m: np.ndarray, fx: float | None = None, fy: float | None
                   cx: float | None = None, cy: float | None = None,
                   where: str = "the image") -> float:
     """Longest side (metres) of the box around the object's back-projected pixels (pixel
-    centres at integer coordinates, as OpenCV and KITTI count them). The principal point
-    must lie within one image size of the image (``where`` names it in messages)."""
+    centres at integer coordinates, as OpenCV and KITTI count them); ``where`` names the image
+    in messages."""
     check_options(fx=fx, fy=fy, cx=cx, cy=cy)
     h, w = depth_m.shape
-    for name, value, side in (("cx", cx, w), ("cy", cy, h)):
-        if value is not None and not -side <= value <= 2 * side:
-            raise QueryError(f"--{name}: {value:g} pixels is far outside {where} ({w} x {h} "
-                             f"pixels); expected {-side} to {2 * side}")
     fx = fx or KINECT_FX_640 * w / 640.0
     fy = fy or fx
     cx = (w - 1) / 2 if cx is None else cx

@@ -35,26 +35,27 @@ def write(store, table: str, run_id: str, frame: pd.DataFrame) -> Path:
 
 def write_all(store, run_id: str, frames: dict[str, pd.DataFrame]) -> dict[str, Path]:
     """Publish a run's result tables together: every file is written to a temporary name
-    first, and only when all are written are they renamed into place, in the order given
-    (``runs`` last, so a run listed there has its rows). A failed write (a full disk, a bad
+    first, and only when all are written are they renamed into place, ``runs`` last (a run
+    listed there has its rows). A failed write (a full disk, a bad
     frame) removes the temporary files and leaves the published tables as they were."""
     unknown = [t for t in frames if t not in TABLES]
     if unknown:
         raise ValueError(f"unknown result table(s) {unknown}; expected one of {TABLES}")
+    order = sorted(frames, key=lambda t: t == "runs")      # runs last, whatever the caller's order
     staged: dict[str, tuple[Path, Path]] = {}
     try:
-        for table, frame in frames.items():
+        for table in order:
+            frame = frames[table]
             path = table_dir(store, table) / f"{run_id}.parquet"
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             staged[table] = (tmp, path)
             frame.to_parquet(tmp, index=False)
-    except BaseException:
+        for tmp, path in staged.values():
+            os.replace(tmp, path)
+    finally:   # what was not renamed (a failed write or rename) leaves no temporary file
         for tmp, _ in staged.values():
             tmp.unlink(missing_ok=True)
-        raise
-    for tmp, path in staged.values():
-        os.replace(tmp, path)
     return {t: path for t, (_, path) in staged.items()}
 
 

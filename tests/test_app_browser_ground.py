@@ -109,7 +109,8 @@ def test_more_uploads_than_a_query_ranks_are_refused_unread(browser, ground_serv
     notes.write_text("not an image")
     page = upload_on_ground(browser, ground_server, "ground-w2", "the round couch",
                             files[:-1] + [notes, files[-1]])
-    page.get_by_text(f"{MAX_IMAGES + 2} depth images; a query ranks at most {MAX_IMAGES}").wait_for()
+    page.get_by_text(f"{MAX_IMAGES + 2} files uploaded; a query ranks at most {MAX_IMAGES}: "
+                     f"remove 2 and rank again (none was read)").wait_for()
     assert page.get_by_text("notes.txt: not a depth image").count() == 0
     assert page.get_by_role("button", name="Rank").is_disabled()
     page.context.close()
@@ -117,6 +118,10 @@ def test_more_uploads_than_a_query_ranks_are_refused_unread(browser, ground_serv
 
 def test_candidate_cap_message():
     from evaluation.ground import MAX_IMAGES
-    assert grounding.too_many_candidates(MAX_IMAGES) is None
-    assert grounding.too_many_candidates(MAX_IMAGES + 3).startswith(
-        f"{MAX_IMAGES + 3} depth images; a query ranks at most {MAX_IMAGES}: remove 3")
+    from evaluation.ground import too_many_images
+    assert grounding.too_many_uploads(MAX_IMAGES) is None and too_many_images(MAX_IMAGES) is None
+    assert grounding.too_many_uploads(MAX_IMAGES + 3) == (
+        f"{MAX_IMAGES + 3} files uploaded; a query ranks at most {MAX_IMAGES}: remove 3 and "
+        f"rank again (none was read)")
+    assert too_many_images(MAX_IMAGES + 1) == (
+        f"{MAX_IMAGES + 1} depth images; a query ranks at most {MAX_IMAGES}: remove 1")

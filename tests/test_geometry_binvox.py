@@ -76,7 +76,7 @@ def test_reader_names_the_bad_field(tmp_path, header, message):
     p.write_bytes(header + bytes([1, 8]))
     with pytest.raises(ValueError) as err:
         read_binvox(p)
-    assert str(err.value) == f"{p}: {message}" or str(err.value).startswith(f"{p}: {message}"), err.value
+    assert str(err.value).startswith(f"{p}: {message}"), err.value
 
 
 def test_reader_refuses_a_fifo_unread(tmp_path):
@@ -192,3 +192,17 @@ def test_lattice_and_resampling_agree_when_the_grids_coincide():
     assert np.array_equal(grid, binvox_to_canonical(bv, np.eye(4), "shapenet", 16))
     with pytest.raises(ValueError, match="divisible"):
         binvox_in_frame(bv, np.eye(4), "shapenet", pool=3)
+
+
+def test_reader_follows_a_link_within_the_given_root(tmp_path):
+    """Review: read_binvox took the file's own folder as the root, so a link to a sibling
+    folder inside the caller's root was refused as "outside the import root"."""
+    g = np.zeros((4, 4, 4), bool)
+    g[1:3, 1:3, 1:3] = True
+    (tmp_path / "b").mkdir()
+    (tmp_path / "a").mkdir()
+    _write_binvox(tmp_path / "b" / "real.binvox", g, (0.0, 0.0, 0.0), 1.0)
+    (tmp_path / "a" / "model.binvox").symlink_to(tmp_path / "b" / "real.binvox")
+    assert np.array_equal(read_binvox(tmp_path / "a" / "model.binvox", tmp_path).grid, g)
+    with pytest.raises(ValueError, match="outside the import root"):
+        read_binvox(tmp_path / "a" / "model.binvox")

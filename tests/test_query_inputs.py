@@ -366,8 +366,8 @@ def test_load_depth_errors_name_the_file_and_mask(tmp_path):
     ({"size": 1e30}, "--size: 1e+30 metres is out of range"),
     ({"fx": 1e-300}, "--fx: 1e-300 pixels is out of range; expected 1 to 1e+06"),
     ({"fx": 1e300, "fy": 1e300}, "--fx: 1e+300 pixels is out of range"),
-    ({"fx": 500.0, "cx": 1e308}, "--cx: 1e+308 pixels is far outside"),
-    ({"fx": 500.0, "cy": -1e5}, "--cy: -100000 pixels is far outside"),
+    ({"fx": 500.0, "cx": 1e308}, "--cx: 1e+308 pixels is out of range; expected -1e+06 to 1e+06"),
+    ({"fx": 500.0, "cy": -1e7}, "--cy: -10000000.0 pixels is out of range"),
 ])
 def test_extreme_options_are_refused_by_name(tmp_path, options, message):
     """Regression: --size 1e-300, --fx 1e-300 or 1e300 overflowed the scaled depth (numpy
@@ -382,11 +382,32 @@ def test_extreme_options_are_refused_by_name(tmp_path, options, message):
 
 
 def test_metric_npy_of_huge_depth_is_refused_as_not_metres(tmp_path):
-    """Regression: a .npy of 3e38 m overflowed when scaled; it is refused as not metres."""
+    """Regression: a .npy of 3e38 m overflowed when scaled; it is refused as not metres. Only
+    the object's pixels count: a far background outside the mask (stereo's sky) is no reading."""
     p = _small_npy(tmp_path, value=3e38)
-    with pytest.raises(QueryError, match=r"small\.npy: depth up to 3e\+38; expected metres"):
+    with pytest.raises(QueryError, match=r"small\.npy: the object's depth reaches 3e\+38; expected metres"):
         load_depth(p)
     assert load_depth(_small_npy(tmp_path, value=900.0), size=2.0)[0].max() == pytest.approx(450.0)
+    a = np.zeros((32, 32), np.float32)
+    a[8:24, 8:24] = 3.0
+    a[0, 0] = 5000.0                                   # outside the mask
+    np.save(tmp_path / "sky.npy", a)
+    m = (a == 3.0).astype(np.uint8)
+    np.save(tmp_path / "m.npy", m)
+    out, mask = load_depth(tmp_path / "sky.npy", tmp_path / "m.npy", size=2.0)
+    assert out.max() == pytest.approx(1.5) and mask.sum() == 256
+
+
+def test_a_crop_with_its_principal_point_outside_is_accepted(tmp_path):
+    """A crop of a wide frame puts the principal point far outside it (KITTI's cx 609.6, a crop
+    from column 941: cx -331.4); the size estimate is the uncropped frame's."""
+    fx, z = 721.5377, 8.0
+    full = np.zeros((375, 1242), np.float32)
+    full[150:250, 1000:1200] = z
+    crop = full[100:300, 941:1242]
+    sizes = [estimate_size(full, fx, fx, 609.5593, 172.854),
+             estimate_size(crop, fx, fx, 609.5593 - 941, 172.854 - 100)]
+    assert sizes[0] == pytest.approx(sizes[1]) and sizes[0] == pytest.approx(200 * z / fx, rel=0.05)
 
 
 def test_square_pixels_never_grows_the_image(tmp_path):

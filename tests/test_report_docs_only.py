@@ -103,14 +103,18 @@ def test_result_tables_are_published_all_or_none(tmp_path):
     from evaluation import results
     store = Store(tmp_path / "store")
     old = pd.DataFrame({"run_id": ["r1"], "metric": ["top1"], "value": [0.5]})
-    results.write_all(store, "r1", {"metrics": old, "runs": pd.DataFrame({"run_id": ["r1"]})})
+    results.write_all(store, "r1", {"runs": pd.DataFrame({"run_id": ["r1"], "wall_seconds": [1.0]}),
+                                    "metrics": old})
     bad = pd.DataFrame({"run_id": ["r1"], "value": [object()]})      # parquet cannot store it
     new = pd.DataFrame({"run_id": ["r1"], "metric": ["top1"], "value": [0.9]})
-    with pytest.raises(Exception):
-        results.write_all(store, "r1", {"metrics": new, "trials": bad,
-                                        "runs": pd.DataFrame({"run_id": ["r1"]})})
-    assert results.read(store, "metrics", "r1")["value"].tolist() == [0.5]
-    assert results.read(store, "trials", "r1").empty
+    newer_run = pd.DataFrame({"run_id": ["r1"], "wall_seconds": [2.0]})
+    for frames in ({"metrics": new, "trials": bad, "runs": newer_run},
+                   {"runs": newer_run, "metrics": new, "trials": bad}):   # runs first: still last
+        with pytest.raises(Exception):
+            results.write_all(store, "r1", frames)
+        assert results.read(store, "metrics", "r1")["value"].tolist() == [0.5]
+        assert results.read(store, "runs", "r1")["wall_seconds"].tolist() == [1.0]
+        assert results.read(store, "trials", "r1").empty
     leftovers = [p.name for t in results.TABLES for p in results.table_dir(store, t).glob(".*")
                  if results.table_dir(store, t).is_dir()]
     assert leftovers == []

@@ -25,8 +25,8 @@ from training.stages import StageStore
     (["--monolithic.lr=-1e-3"], "monolithic.lr"),
     (["--seed=-1"], "seed"),
     # regression: an unbounded seed failed only after the data loaded, naming VBPCA's parameter
-    (["--seed", "99999999999999999999999"], "seed must be an integer >= 0 and <= 2,147,483,647"),
-    (["--eval.seed", str(2**31)], "eval.seed"),
+    (["--seed", "99999999999999999999999"], "seed must be an integer >= 0 and <= 4,294,967,295"),
+    (["--eval.seed", str(2**32)], "eval.seed"),
 ])
 def test_26_4_numeric_settings_out_of_range_are_refused_by_name(flags, field, capsys):
     assert run.main(["--snapshot", "v1", *flags]) == 1

@@ -52,9 +52,10 @@ ARCHS = {
 
 # ----------------------------------------------------------------------- ranges, checked once
 
-#: The largest seed: scikit-learn's and numpy's generators take 0 .. 2**32 - 1, and stages
-#: derive seeds from it (the dev draw uses seed + 1), so half of that range is left as room.
-MAX_SEED = 2**31 - 1
+#: The largest seed: ``np.random.seed`` and scikit-learn's ``random_state`` (which get the
+#: seed itself) take 0 .. 2**32 - 1; the seeds derived from it (seed + 1) go to hashed or
+#: ``default_rng`` generators, which take any integer.
+MAX_SEED = 2**32 - 1
 
 
 def setting(default: Any, lo: float | None = None, hi: float | None = None, *,
@@ -504,11 +505,23 @@ def load_toml(path: str | Path) -> dict:
                          f"{MAX_TOML_BYTES:,}")
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = f.read(MAX_TOML_BYTES + 1)
+    except OSError as exc:
+        raise ValueError(f"--config {path}: cannot be read ({exc})") from None
+    return parse_toml(data, path)
+
+
+def parse_toml(data: bytes, path: str | Path) -> dict:
+    """Settings from a TOML file's bytes (read by the caller, after its checks)."""
+    if len(data) > MAX_TOML_BYTES:
+        raise ValueError(f"--config {path}: over {MAX_TOML_BYTES:,} bytes; a settings file is "
+                         f"at most that")
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"--config {path}: cannot be read ({exc})") from None
 
 
 ALIASES = {"classes": ("--class",)}  # `--class couch` reads better than `--classes couch`

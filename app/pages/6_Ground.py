@@ -51,7 +51,7 @@ else:
     files = st.file_uploader("Depth images", accept_multiple_files=True,
                              help=f"each {grounding.UPLOAD_FORMATS}")
     st.caption(f"Each file: {grounding.UPLOAD_FORMATS}.")
-    refusal = grounding.too_many_candidates(len(files or []))
+    refusal = grounding.too_many_uploads(len(files or []))
     if refusal:   # refused before any upload is read or converted
         st.error(refusal)
         files = []

@@ -112,14 +112,12 @@ def max_candidates() -> int:
     return MAX_IMAGES
 
 
-def too_many_candidates(n: int) -> str | None:
-    """The Ground page's refusal of more candidates than one query ranks
-    (``evaluation.ground.MAX_IMAGES``), given before any of them is read; None when within."""
-    most = max_candidates()
-    if n <= most:
-        return None
-    return (f"{n} depth images; a query ranks at most {most}: remove {n - most} and rank "
-            f"again (none was read)")
+def too_many_uploads(n: int) -> str | None:
+    """The query's refusal of too many candidates (``evaluation.ground.too_many_images``) for
+    ``n`` uploaded files, given before any of them is read; None when within."""
+    from evaluation.ground import too_many_images
+    refusal = too_many_images(n, "files uploaded")
+    return None if refusal is None else f"{refusal} and rank again (none was read)"
 
 
 def name_images(message: str, names: list[str]) -> str:

@@ -50,12 +50,14 @@ MAX_BINVOX_DIM = 1024  # ShapeNet ships 128^3, ShapeNetVox32 32^3; 1024^3 is alr
 MIN_SCALE = 1e-6       # the smallest grid edge, in model units (MAX_EXTENT: the largest)
 
 
-def read_binvox(path: str | Path, max_bytes: int = 1 << 30) -> Binvox:
+def read_binvox(path: str | Path, root: str | Path | None = None,
+                max_bytes: int = 1 << 30) -> Binvox:
     """Parse a binvox file (header + run-length (value, count) byte pairs), checked before it is
-    read (a regular file of at most ``max_bytes``: ``dataset.core.safefile``)."""
+    read: a regular file of at most ``max_bytes`` inside ``root`` (default: its own folder),
+    links followed only within it (``dataset.core.safefile``)."""
     from dataset.core.safefile import read_checked
     p = Path(path)
-    return parse_binvox(read_checked(p, p.parent, max_bytes), path)
+    return parse_binvox(read_checked(p, p.parent if root is None else root, max_bytes), path)
 
 
 def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:

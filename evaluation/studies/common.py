@@ -8,6 +8,7 @@ trials are the same number.
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,7 +128,7 @@ def _index_text(folder: Path, new: dict[str, str]) -> str:
 
 
 def _replace(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")   # two studies at once do not share it
     tmp.write_text(text)
     tmp.replace(path)
 

@@ -59,13 +59,11 @@ def _voxel_mesh(path: Path, root: Path, resolution: int = RESOLUTION) -> np.ndar
 
 def _voxel_binvox(path: Path, root: Path, resolution: int = RESOLUTION) -> np.ndarray:
     """ShapeNet's solid grid on our centred lattice, normalized by its occupied voxels' box."""
-    from dataset.core.safefile import check_file
     from dataset.geometry.binvox import binvox_to_canonical, read_binvox
     from dataset.geometry.frames import SOURCE_ROTATIONS
     from dataset.geometry.normalize import normalize
-    check_file(path, root, MAX_FILE_BYTES)
     try:
-        bv = read_binvox(path, MAX_FILE_BYTES)
+        bv = read_binvox(path, root, MAX_FILE_BYTES)
     except ValueError as exc:   # parse errors name the file; a refusal (FileRefused) does too
         raise ValueError(str(exc) if str(path) in str(exc) else f"{path}: {exc}") from None
     idx = np.argwhere(bv.grid)
