@@ -203,8 +203,9 @@ def check_options(size: float | None = None, fx: float | None = None, fy: float 
     ``size`` (metres) is within ``SIZE_RANGE``, the focal lengths ``fx``/``fy`` (pixels)
     within ``FOCAL_RANGE`` and the principal point ``cx``/``cy`` (pixels) within
     ``CENTRE_RANGE``: outside them the scaled depth or the back-projected points overflow or
-    vanish. The principal point may lie far outside the image (a crop of a larger frame). Pixels further from square than 1:2 are refused: resampling them to
-    square (see ``square_pixels``) would discard more than half of a side."""
+    vanish. The principal point may lie far outside the image (a crop of a larger frame).
+    Pixels further from square than 1:2 are refused: resampling them to square (see
+    ``square_pixels``) would discard more than half of a side."""
     for name, value, bounds, unit in (("size", size, SIZE_RANGE, "metres"),
                                       ("fx", fx, FOCAL_RANGE, "pixels"),
                                       ("fy", fy, FOCAL_RANGE, "pixels"),
