@@ -216,3 +216,38 @@ def test_band_rms_z_known_answer():
         np.sqrt((0.0 + 1.0) / 2))                 # z 0 and -1
     assert component_bands(300) == (slice(0, 10), slice(10, 300))
     assert component_bands(6) == (slice(0, 6), slice(6, 6))
+
+
+def test_compare_table_is_the_paired_difference_over_objects():
+    """Known answer: 4 real objects, the 4 trials of one target each; the runs hit every real
+    trial and the baseline half of them, both hit every proxy trial: real +50 points, proxy
+    +0, gap +50, and the interval from the bootstrap over objects contains them. Other trials
+    are refused."""
+    from evaluation.studies.real_cars import RunResult, compare_table
+    cand = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 0], [3, 0, 1]])
+    target = np.zeros(4, dtype=int)
+
+    def res(run_id, real):
+        return RunResult(run_id, {}, pd.DataFrame(), 4, 10,
+                         {"real": np.array(real, bool), "proxy": np.ones(4, bool)}, cand, target)
+    table = compare_table([res("a", [1, 1, 1, 1]), res("b", [1, 1, 1, 1])],
+                          [res("c", [1, 0, 1, 0]), res("d", [1, 0, 1, 0])]).set_index("top-1 among 3 %")
+    assert table.loc["real shapes", "difference"] == "+50.0"
+    assert table.loc["real shapes", "runs (2)"] == "100.0" and table.loc["real shapes", "baseline (2)"] == "50.0"
+    assert table.loc["their proxies", "difference"] == "+0.0"
+    assert table.loc["their proxies", "95% interval (objects)"] == "[+0.0, +0.0]"
+    assert table.loc["gap (real minus proxy)", "difference"] == "+50.0"
+    lo, hi = (float(x) for x in table.loc["real shapes", "95% interval (objects)"].strip("[]").split(","))
+    assert lo <= 50.0 <= hi and lo >= 0.0
+    other = RunResult("e", {}, pd.DataFrame(), 4, 10, {"real": np.ones(4, bool), "proxy": np.ones(4, bool)},
+                      cand[::-1], target)
+    with pytest.raises(ValueError, match="scored other real-probe trials"):
+        compare_table([res("a", [1, 1, 1, 1])], [other])
+
+
+@NEEDS_SHARED
+def test_baseline_must_be_other_runs(tiny_amt, capsys):
+    from evaluation.studies.real_cars import main
+    store, run_id, _ = tiny_amt
+    with pytest.raises(ValueError, match="--baseline names a run of --run"):
+        main(["--run", run_id, "--baseline", run_id, "--shared", str(SHARED)], store=store)

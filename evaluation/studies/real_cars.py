@@ -32,6 +32,9 @@ proxy store builds one for every annotated object). Per run, nothing retrained:
   99th percentile of its dev objects' reconstruction error).
 
 Several runs (seeds): each run's row, then the mean and the spread (sd, min-max) over runs.
+``--baseline R,R``: other runs (another setting, same seeds) scored on the same trials, and
+the paired difference of top-1 (real, proxy, and the gap between them) with its interval by the
+bootstrap over objects (``compare_table``).
 The shared cars are all in AMT's train split: a run that trained on them saw their sentences and
 proxies, so its proxy column is an in-sample figure; a run that holds them out (``holdout``,
 ``experiments/amt-proxy-real-cars-holdout.toml``) scores both columns out-of-sample. The page
@@ -62,6 +65,9 @@ class RunResult:
     objects: pd.DataFrame
     trials: int
     pool: int
+    hits: dict | None = None              # side -> per-trial top-1 hits (bool)
+    candidates: np.ndarray | None = None  # (trials, 3) the trials' real objects, local indices
+    targets: np.ndarray | None = None     # (trials,) the target's place among them
 
 
 def _top1(hits: np.ndarray, clusters: np.ndarray, seed: int) -> dict:
@@ -170,7 +176,7 @@ def measure(run, data, reals, vectors, variant: str = VARIANT, own: bool = True)
                                    for i in range(len(ids))],
         "top-1 as target proxy %": [round(100 * hits["proxy"][as_target == i].mean(), 1)
                                     for i in range(len(ids))]})
-    return RunResult(run.run_id, out, per_object, len(trials), len(all_coeffs))
+    return RunResult(run.run_id, out, per_object, len(trials), len(all_coeffs), hits, cand, target)
 
 
 #: The leading BEO components (the coarse shape) and the rest, as the z-score rows band them.
@@ -282,6 +288,38 @@ def summary_table(results: list[RunResult], variant: str) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def compare_table(results: list[RunResult], baseline: list[RunResult], seed: int = 0
+                  ) -> pd.DataFrame:
+    """Top-1 of the runs against the baseline runs on the same real-probe trials, paired: per
+    trial, the mean hit over each group's runs (seeds), their difference, and the interval of
+    its mean by the bootstrap over objects (``metrics.cluster_bootstrap``: a trial depends on its
+    three real objects); for the real shapes, their proxies and the gap between them (real minus
+    proxy: a change of gap above 0 narrows it)."""
+    from evaluation import metrics
+    ref = results[0]
+    for r in results[1:] + baseline:
+        if not (np.array_equal(r.candidates, ref.candidates) and np.array_equal(r.targets, ref.targets)):
+            raise ValueError(f"run {r.run_id} scored other real-probe trials than {ref.run_id} "
+                             f"(another snapshot, holdout or eval seed): no paired comparison")
+
+    def mean_hits(group, side):
+        return np.mean([r.hits[side].astype(np.float64) for r in group], axis=0)
+
+    per = {(g, side): mean_hits(group, side) for g, group in (("runs", results), ("base", baseline))
+           for side in ("real", "proxy")}
+    rows = []
+    for label, a, b in (("real shapes", per["runs", "real"], per["base", "real"]),
+                        ("their proxies", per["runs", "proxy"], per["base", "proxy"]),
+                        ("gap (real minus proxy)", per["runs", "real"] - per["runs", "proxy"],
+                         per["base", "real"] - per["base", "proxy"])):
+        lo, hi = metrics.cluster_bootstrap(a - b, ref.candidates, seed=seed)
+        rows.append({"top-1 among 3 %": label, f"runs ({len(results)})": f"{100 * a.mean():.1f}",
+                     f"baseline ({len(baseline)})": f"{100 * b.mean():.1f}",
+                     "difference": f"{100 * (a - b).mean():+.1f}",
+                     "95% interval (objects)": f"[{100 * lo:+.1f}, {100 * hi:+.1f}]"})
+    return pd.DataFrame(rows)
+
+
 def real_objects(shared: Path, cls: str, data):
     """The shared real objects of ``cls`` that are objects of ``data`` (ids outside it are named
     and left out); at least three are needed for a trial among three."""
@@ -299,10 +337,40 @@ def real_objects(shared: Path, cls: str, data):
     return reals, missing
 
 
+def _measure_runs(store, text: str, flag: str, args, data_of: dict, notes: list) -> list[RunResult]:
+    """``measure`` for each run named in ``text`` (a ``flag``'s comma-separated ids), the class
+    data loaded once per (snapshot, holdout) into ``data_of``."""
+    from training.runs import joint_stage, open_run
+    names = [r.strip() for r in text.split(",") if r.strip()]
+    if not names:
+        raise ValueError(f"{flag} names no run")
+    runs = [open_run(store, n) for n in names]
+    if len({r.run_id for r in runs}) < len(runs):
+        raise ValueError(f"{flag} names a run twice: {[r.run_id for r in runs]}")
+    results = []
+    for run in runs:
+        if args.cls not in run.classes:
+            raise ValueError(f"run {run.run_id} has no {args.cls!r} models; it has {run.classes}")
+        if not run.has(args.cls, joint_stage(CONDITION, args.variant)):
+            raise ValueError(f"run {run.run_id} has no full-view {args.variant} model for "
+                             f"{args.cls}; it has {sorted(run.stages(args.cls))}")
+        key = (run.snapshot_version, tuple(sorted(run.config.holdout)))
+        if key not in data_of:
+            data = run.class_data(args.cls, max_views=1)
+            data_of[key] = (data, *real_objects(args.shared, args.cls, data))
+            if data_of[key][2]:
+                notes.append(f"snapshot {run.snapshot_version} lacks shared real {args.cls} ids "
+                             f"{data_of[key][2]}; left out")
+        data, reals, _ = data_of[key]
+        print(f"run {run.run_id} (seed {run.config.seed}, snapshot {run.snapshot_version}): "
+              f"scoring {len(reals)} real {args.cls}s", file=sys.stderr)
+        results.append(measure(run, data, reals, run.sentence_vectors(), args.variant))
+    return results
+
+
 def main(argv: list[str] | None = None, store=None) -> int:
     from dataset.core.cli import command_parser
     from dataset.core.store import Store
-    from training.runs import joint_stage, open_run
     p = command_parser("python -m evaluation study real-cars", __doc__.strip().split("\n")[0])
     p.add_argument("--run", default="latest", help="trained run(s), comma-separated (seeds)")
     p.add_argument("--shared", type=Path, default=Path("../shared"),
@@ -314,35 +382,19 @@ def main(argv: list[str] | None = None, store=None) -> int:
                    help="also write the generated page here (docs/studies/real-cars.md)")
     p.add_argument("--page", default="real-cars",
                    help="the page's name under --docs (e.g. real-cars-holdout)")
+    p.add_argument("--baseline", default=None,
+                   help="runs to compare --run against on the same trials, paired (comma-separated)")
     args = p.parse_args(argv)
     if not re.fullmatch(r"[a-z0-9][a-z0-9-]{0,63}", args.page):
         p.error(f"--page {args.page!r}: expected a page name of lowercase letters, digits and "
                 f"dashes (written as DOCS/NAME.md)")
     store = store if store is not None else (Store(args.store) if args.store else Store())
-    names = [r.strip() for r in args.run.split(",") if r.strip()]
-    if not names:
-        raise ValueError("--run names no run")
-    runs = [open_run(store, n) for n in names]
-    if len({r.run_id for r in runs}) < len(runs):
-        raise ValueError(f"--run names a run twice: {[r.run_id for r in runs]}")
-    data_of, results, notes = {}, [], []
-    for run in runs:
-        if args.cls not in run.classes:
-            raise ValueError(f"run {run.run_id} has no {args.cls!r} models; it has {run.classes}")
-        if not run.has(args.cls, joint_stage(CONDITION, args.variant)):
-            raise ValueError(f"run {run.run_id} has no full-view {args.variant} model for "
-                             f"{args.cls}; it has {sorted(run.stages(args.cls))}")
-        key = (run.snapshot_version, tuple(sorted(run.config.holdout)))
-        if key not in data_of:
-            data = run.class_data(args.cls, max_views=1)
-            data_of[key] = (data, *real_objects(args.shared, args.cls, data))
-        data, reals, missing = data_of[key]
-        if missing:
-            notes.append(f"snapshot {run.snapshot_version} lacks shared real {args.cls} ids "
-                         f"{missing}; left out")
-        print(f"run {run.run_id} (seed {run.config.seed}, snapshot {run.snapshot_version}): "
-              f"scoring {len(reals)} real {args.cls}s", file=sys.stderr)
-        results.append(measure(run, data, reals, run.sentence_vectors(), args.variant))
+    data_of, notes = {}, []
+    results = _measure_runs(store, args.run, "--run", args, data_of, notes)
+    baseline = (_measure_runs(store, args.baseline, "--baseline", args, data_of, notes)
+                if args.baseline else [])
+    if {r.run_id for r in results} & {r.run_id for r in baseline}:
+        raise ValueError("--baseline names a run of --run: compare different runs")
     first = results[0]
     head = (f"real {args.cls}s vs their own proxies, same {first.trials} trials "
             f"({len(first.objects)} real objects: "
@@ -354,6 +406,9 @@ def main(argv: list[str] | None = None, store=None) -> int:
     if len(held) > 1:
         raise ValueError("--run mixes runs that held the real objects out of training with runs "
                          "that did not: score them separately (--page names the second page)")
+    if baseline and {bool((r.objects["split"] == HOLDOUT).any()) for r in baseline} != held:
+        raise ValueError("--baseline runs and --run runs hold the real objects out differently: "
+                         "a paired comparison needs both out-of-sample or both in-sample")
     if HOLDOUT in splits and splits != {HOLDOUT}:
         head += ("\n\nSome real objects were held out of training and others were not (see the "
                  "split column): the proxy column mixes out-of-sample and in-sample figures.")
@@ -372,6 +427,10 @@ def main(argv: list[str] | None = None, store=None) -> int:
     parts = [(f"{head}\n\nper run", run_table(results, args.variant))]
     parts.append((f"\nover {len(results)} run(s): mean (sd, min-max)",
                   summary_table(results, args.variant)))
+    if baseline:
+        parts.append((f"\nagainst the baseline runs {', '.join(r.run_id for r in baseline)}, on "
+                      f"the same trials: per trial the mean hit over each group's runs; interval: "
+                      f"95% bootstrap over objects", compare_table(results, baseline)))
     if args.per_object:
         for r in results:
             parts.append((f"\nper object, run {r.run_id}", r.objects))
