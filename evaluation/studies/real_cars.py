@@ -440,9 +440,10 @@ def main(argv: list[str] | None = None, store=None) -> int:
         print(f"  note: {note}")
     if args.docs is not None:
         from evaluation.studies.common import study_command, write_page
+        title = f"Real {args.cls}s vs their proxies" + (f" ({args.page})" if args.page != "real-cars" else "")
         body = f"Command: `{study_command('real-cars', argv)}`.\n\n" + "\n\n".join(
             f"{t.strip()}\n\n{markdown(tb)}" for t, tb in parts)
         body += "".join(f"\n\nNote: {n}" for n in notes) + "\n"
-        print(f"wrote {write_page(args.docs, args.page, 'real-cars', f'Real {args.cls}s vs their proxies', body)}",
+        print(f"wrote {write_page(args.docs, args.page, 'real-cars', title, body)}",
               file=sys.stderr)
     return 0
