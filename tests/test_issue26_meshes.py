@@ -37,7 +37,9 @@ def test_26_5_mesh_that_normalizes_to_nan_or_zeros_is_refused(store, tmp_path):
     reasons = {os.path.basename(p): r for p, r in report.errors}
     assert set(reasons) == {"tiny.obj", "huge.obj"}, report.summary()
     assert "NaN or infinite coordinates" in reasons["tiny.obj"]
-    assert "longest side of 0, not 1" in reasons["huge.obj"]
+    # refused before normalizing now (it normalized to a longest side of 0), by the bound on
+    # coordinates that keeps every measure of a raw shape finite
+    assert "coordinates reach 1.7e+308; at most 1e+09 model units" in reasons["huge.obj"]
     assert list(store.df("SELECT object_id FROM objects").object_id) == ["good"]
     assert store.df("SELECT count(*) FROM meshes").iloc[0, 0] == 1
 
