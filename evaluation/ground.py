@@ -38,7 +38,8 @@ FOCAL_RANGE = (1.0, 1e6)
 #: The principal point, in pixels: anywhere a crop of a frame of up to a million pixels a side
 #: may put it.
 CENTRE_RANGE = (-1e6, 1e6)
-#: The largest metric depth a .npy may hold, in metres (a LiDAR reaches ~120 m).
+#: The largest metric depth of an object in a .npy, in metres (a LiDAR reaches ~120 m): more
+#: is a file in other units (millimetres), not metres.
 MAX_DEPTH_M = 1000.0
 MAX_SIDE = 4096        # pixels a side of a depth image or mask (a 4096 x 4096 float64 is 128 MiB)
 MAX_IMAGES = 16        # images one query ranks
