@@ -8,7 +8,6 @@ trials are the same number.
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,9 +87,10 @@ def write_page(folder: Path, name: str, study: str, title: str, body: str) -> Pa
     at all; the index is built first, so a folder it cannot be built from gets neither."""
     folder.mkdir(parents=True, exist_ok=True)
     page = folder / f"{name}.md"
+    from dataset.core.store import atomic_write_bytes
     index = _index_text(folder, {page.name: title})
-    _replace(page, f"{page_header(study)}\n\n# {title}\n\n{body}")
-    _replace(folder / "index.md", index)
+    atomic_write_bytes(page, f"{page_header(study)}\n\n# {title}\n\n{body}".encode())
+    atomic_write_bytes(folder / "index.md", index.encode())
     return page
 
 
@@ -125,12 +125,6 @@ def _index_text(folder: Path, new: dict[str, str]) -> str:
         titles[p.name] = next((h[2:] for h in head if h.startswith("# ")), p.stem)
     lines += [f"- [{titles[n]}]({n})" for n in sorted(titles)]
     return "\n".join(lines) + "\n"
-
-
-def _replace(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")   # two studies at once do not share it
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def study_command(study: str, argv) -> str:

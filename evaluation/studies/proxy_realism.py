@@ -62,10 +62,7 @@ def _voxel_binvox(path: Path, root: Path, resolution: int = RESOLUTION) -> np.nd
     from dataset.geometry.binvox import binvox_to_canonical, read_binvox
     from dataset.geometry.frames import SOURCE_ROTATIONS
     from dataset.geometry.normalize import normalize
-    try:
-        bv = read_binvox(path, root, MAX_FILE_BYTES)
-    except ValueError as exc:   # parse errors name the file; a refusal (FileRefused) does too
-        raise ValueError(str(exc) if str(path) in str(exc) else f"{path}: {exc}") from None
+    bv = read_binvox(path, root, MAX_FILE_BYTES)   # its errors name the file
     idx = np.argwhere(bv.grid)
     if len(idx) == 0:
         raise ValueError(f"{path}: binvox grid is empty")
