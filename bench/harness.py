@@ -15,7 +15,8 @@ What it gives each benchmark:
 * :func:`timed`: wall-clock seconds of repeated calls after a warm-up.
 
 The results file holds every comparison (value, baseline, ratio, goal, whether it was met), the
-command line and whether it was a quick run.
+command line and whether it was a quick run. A full run that misses a goal exits 1 after writing
+it (printed "NOT MET" alone went unnoticed for a whole release: issue 40); quick runs never do.
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 from dataset.core.cli import command_parser
+from dataset.core.errors import EXIT_ERROR
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # `python bench/x.py` from a checkout that is not installed
@@ -127,7 +129,8 @@ class Bench:
         self.notes.update(values)
 
     def finish(self) -> Path:
-        """Write the results file; returns its path."""
+        """Write the results file and return its path; in full mode a comparison whose goal
+        is not met then exits with ``EXIT_ERROR`` (the file is written first)."""
         if not self.comparisons:
             raise RuntimeError(f"{self.name} measured nothing against a baseline")
         path = Path(self.args.out) if self.args.out else REPO / "bench" / "out" / f"{self.name}.json"
@@ -140,4 +143,10 @@ class Bench:
         tmp.write_text(json.dumps(body, indent=2, default=str))
         tmp.replace(path)
         print(f"results: {path}")
+        missed = [c.name for c in self.comparisons if c.goal_met is False]
+        if missed and not self.quick:
+            # A full run is the benchmark's verdict: a missed goal fails the command, so a
+            # regression stops whoever runs it (quick mode only checks that it runs).
+            print(f"{self.name}: goal NOT MET: {', '.join(missed)}", file=sys.stderr)
+            raise SystemExit(EXIT_ERROR)
         return path

@@ -25,10 +25,24 @@ def test_compare_records_the_ratio_against_a_baseline_of_the_same_run(tmp_path, 
     assert "ratio ours / theirs: 0.25 (goal <= 0.5)" in out
     assert "ratio speed-up / ours: 3.00 (goal >= 20, NOT MET)" in out
     bench.note(objects=7)
-    body = json.loads(bench.finish().read_text())
+    with pytest.raises(SystemExit) as stop:   # a full run that misses a goal fails
+        bench.finish()
+    assert stop.value.code == 1 and "goal NOT MET: speed-up" in capsys.readouterr().err
+    body = json.loads((tmp_path / "x.json").read_text())
     assert body["benchmark"] == "bench_x" and body["quick"] is False
     assert [(c["ratio"], c["goal_met"]) for c in body["comparisons"]] == [(0.25, True), (3.0, False)]
     assert body["notes"] == {"objects": 7}
+
+
+def test_a_full_run_whose_goals_hold_exits_normally_and_a_quick_one_never_fails(tmp_path):
+    full = Bench("bench_x", "A test benchmark.")
+    full.parse(["--out", str(tmp_path / "full.json")])
+    full.compare("ours", 1.0, 2.0, "theirs", goal=0.6)
+    assert full.finish() == tmp_path / "full.json"
+    quick = Bench("bench_x", "A test benchmark.")
+    quick.parse(["--quick", "--out", str(tmp_path / "quick.json")])
+    quick.compare("ours", 9.0, 1.0, "theirs", goal=0.6)   # missed, but quick figures are no verdict
+    assert quick.finish() == tmp_path / "quick.json"
 
 
 def test_a_baseline_that_measured_nothing_is_an_error(tmp_path):
