@@ -145,7 +145,7 @@ def sign_in_annotator(store: Store, worker_id: str) -> Principal:
     return Principal(worker_id, "annotator")
 
 
-SESSION_KEY_BYTES = 32
+SESSION_KEY_BYTES = credentials.SECRET_KEY_BYTES
 
 
 def session_key(store: Store) -> bytes:
@@ -153,36 +153,10 @@ def session_key(store: Store) -> bytes:
 
     It lives outside store.duckdb, in a folder the SQL console cannot reach (its allowed paths
     are the database and the result tables), so reading every table gives no way to forge a
-    token. Created by a hard link of a finished temporary file, so two processes starting at
-    once agree on one key and nobody reads a half-written one; refused unless it is a plain
-    file of the right size.
+    token. `credentials.secret_key` makes and checks it (a plain 0600 file of 32 bytes with one
+    name, in a real 0700 folder); anything else is a `credentials.SecretsError`.
     """
-    import stat
-    folder = credentials.secrets_dir(store.root)  # 0700, and refused if it is not a folder
-    path = folder / "session.key"
-    if not os.path.lexists(path):
-        tmp = folder / f".session.key.{os.getpid()}.{os.urandom(4).hex()}"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.write(fd, os.urandom(SESSION_KEY_BYTES))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
-            pass  # another process made it first: use theirs
-        finally:
-            os.unlink(tmp)
-    info = os.lstat(path)
-    if not stat.S_ISREG(info.st_mode) or info.st_size != SESSION_KEY_BYTES:
-        raise PermissionError(f"{path}: expected a plain file of {SESSION_KEY_BYTES} bytes "
-                              f"(the session signing key); remove it to make a new one")
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-    try:
-        return os.read(fd, SESSION_KEY_BYTES)
-    finally:
-        os.close(fd)
+    return credentials.secret_key(store.root, "session.key", SESSION_KEY_BYTES)
 
 
 def require_curator(con, principal: Principal | None) -> None:

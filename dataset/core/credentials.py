@@ -15,11 +15,15 @@ overwrites the database's free blocks, so the old hashes are not left in the fil
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 import stat
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
+
+from dataset.core.errors import GroundingError
 
 SECRETS_DIR = "secrets"
 CREDENTIALS_FILE = "credentials.sqlite"
@@ -41,16 +45,32 @@ CREATE TABLE IF NOT EXISTS credentials (
 )"""
 
 
-def secrets_dir(root: str | Path) -> Path:
-    """STORE/secrets: what no console may read (created 0700, tightened if it is wider)."""
-    folder = Path(root) / SECRETS_DIR
-    if not _existing(folder, "a folder for the store's secrets", folder=True):
-        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    return folder
+class SecretsError(GroundingError, PermissionError):
+    """A file or folder under STORE/secrets/ that is not what it must be; nothing was changed.
+
+    ``str()`` names the full path, for the command line; ``public`` names it from the store
+    (``STORE/secrets/session.key``), for a web page, which must not show the server's paths.
+    Both say what was found and how to fix it.
+    """
+
+    def __init__(self, path: Path, root: str | Path, problem: str, fix: str):
+        self.path = Path(path)
+        self.problem = problem
+        self.fix = fix
+        try:
+            shown = "STORE/" + self.path.relative_to(Path(root)).as_posix()
+        except ValueError:
+            shown = self.path.name
+        self.public = (f"the server's secrets are not usable: {shown} {problem}. An "
+                       f"administrator must fix it: {fix}")
+        super().__init__(f"{self.path} {problem}; {fix} (nothing was read or changed)")
 
 
-def credentials_path(root: str | Path) -> Path:
-    return Path(root) / SECRETS_DIR / CREDENTIALS_FILE
+_REMOVE_KEY = ("delete it, and a new key is made on the next use (for session.key: everyone "
+               "is signed out)")
+_RESTORE = ("restore it from a backup, or move it out of the store and set each curator's "
+            "password again with `python -m dataset curator add NAME`")
+_LINK_RETRIES = 50  # 10 ms apart: a key being created has a second name for a moment
 
 
 def _kind(mode: int) -> str:
@@ -62,23 +82,170 @@ def _kind(mode: int) -> str:
     return "not a plain file"
 
 
-def _existing(path: Path, what: str, folder: bool = False) -> bool:
-    """Whether `path` exists as `what` (a folder, else a plain file), made private to its owner
-    if it was wider; PermissionError if it is anything else. Checked by lstat: nothing opened."""
-    if not os.path.lexists(path):
-        return False
-    info = os.lstat(path)
-    if not (stat.S_ISDIR if folder else stat.S_ISREG)(info.st_mode):
-        raise PermissionError(f"{path}: expected {what}, found {_kind(info.st_mode)}; nothing "
-                              f"was read")
+def secrets_dir(root: str | Path, create: bool = True) -> Path | None:
+    """STORE/secrets: what no console may read; None if it is missing and `create` is False.
+
+    It must be a real folder owned by this user: a symbolic link (even to a good folder) is
+    refused, because whoever can change the link decides where the secrets are read from and
+    written to. Created 0700; an existing one that others may enter is tightened to 0700, since
+    nothing in it was created readable by them. Checked by lstat: nothing is followed.
+    """
+    folder = Path(root) / SECRETS_DIR
+    try:
+        info = os.lstat(folder)
+    except FileNotFoundError:
+        if not create:
+            return None
+        Path(root).mkdir(parents=True, exist_ok=True)
+        try:
+            os.mkdir(folder, 0o700)
+        except FileExistsError:
+            pass  # another process made it first: it is checked below like any other
+        info = os.lstat(folder)
+    except OSError as exc:
+        raise SecretsError(folder, root, f"cannot be examined ({exc.strerror})",
+                           "check the store folder's permissions") from None
+    if stat.S_ISLNK(info.st_mode):
+        target = os.readlink(folder)
+        state = "" if os.path.exists(folder) else ", which does not exist"
+        raise SecretsError(folder, root, f"is a symbolic link (to {target}{state}), not a "
+                           f"folder", "the secrets folder must be a real folder inside the "
+                           "store: replace the link with the folder it points to (or remove a "
+                           "dangling link; curators then need their passwords set again)")
+    if not stat.S_ISDIR(info.st_mode):
+        raise SecretsError(folder, root, f"is {_kind(info.st_mode)}, not the secrets folder",
+                           "move it out of the store; the folder is made again on the next "
+                           "use (curators then need their passwords set again)")
+    _owned(folder, root, info)
     if info.st_mode & 0o077:
-        os.chmod(path, 0o700 if folder else 0o600)
-    return True
+        os.chmod(folder, 0o700)
+    return folder
 
 
-def _checked(path: Path) -> bool:
-    """Whether the credentials file exists; PermissionError if it is anything but a plain file."""
-    return _existing(path, "the curators' credentials file (a plain SQLite file)")
+def _owned(path: Path, root: str | Path, info: os.stat_result) -> None:
+    if info.st_uid != os.geteuid():
+        raise SecretsError(path, root, f"belongs to user id {info.st_uid}, not to the server's "
+                           f"user ({os.geteuid()})", "`chown` it to the user that runs the app "
+                           "and the command line")
+
+
+def _plain(path: Path, root: str | Path, what: str, fix: str) -> os.stat_result | None:
+    """lstat of `path` if it is a plain file owned by us with one name; None if it is missing;
+    SecretsError for anything else. A mode wider than 0600 is tightened (see `secrets_dir`)."""
+    for _ in range(_LINK_RETRIES):
+        try:
+            info = os.lstat(path)
+        except FileNotFoundError:
+            return None
+        if not stat.S_ISREG(info.st_mode) or info.st_nlink == 1:
+            break
+        time.sleep(0.01)
+    if not stat.S_ISREG(info.st_mode):
+        raise SecretsError(path, root, f"is {_kind(info.st_mode)}, not {what}", fix)
+    _owned(path, root, info)
+    if info.st_nlink != 1:
+        raise SecretsError(path, root, f"has {info.st_nlink} names (hard links): a name outside "
+                           f"the secrets folder would read and change it too", "find the other "
+                           "names (`find / -samefile FILE`) and remove them, or give this one its "
+                           "own copy: `cp -p FILE FILE.new && mv FILE.new FILE`")
+    if info.st_mode & 0o077:
+        os.chmod(path, 0o600)
+    return info
+
+
+SECRET_KEY_BYTES = 32
+_KEY_NAME = re.compile(r"[a-z][a-z0-9_-]{0,31}\.key")
+
+
+def secret_key(root: str | Path, name: str, size: int = SECRET_KEY_BYTES) -> bytes:
+    """The bytes of the server secret STORE/secrets/<name> (e.g. ``session.key``), made once.
+
+    For whatever must not be computable from the code and the store: the HMAC key of the app's
+    session tokens, the seed of the gold schedule. The folder and the file are checked as
+    `secrets_dir` and `_plain` say; a missing key is written to a temporary file (0600, fsync)
+    and hard-linked into place, so two processes starting at once agree on one key and nobody
+    reads a half-written one. A key of the wrong size, a link, a FIFO, a folder, a file with a
+    second name: SecretsError naming the file and the fix; nothing is replaced.
+    """
+    if not _KEY_NAME.fullmatch(name):
+        raise ValueError(f"secret key name {name!r}: expected lowercase letters, digits, '_' or "
+                         f"'-' ending in .key (e.g. session.key)")
+    folder = secrets_dir(root)
+    path = folder / name
+    what = f"a plain file of {size} bytes (a secret key)"
+    if _plain(path, root, what, _REMOVE_KEY) is None:
+        tmp = folder / f".{name}.{os.getpid()}.{os.urandom(4).hex()}"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        try:
+            os.write(fd, os.urandom(size))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            pass  # another process made it first: use theirs
+        finally:
+            os.unlink(tmp)
+    info = _plain(path, root, what, _REMOVE_KEY)
+    if info is None or info.st_size != size:
+        got = "is missing" if info is None else f"has {info.st_size} bytes"
+        raise SecretsError(path, root, f"{got}, not {what}", _REMOVE_KEY)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as exc:
+        raise SecretsError(path, root, f"cannot be opened ({exc.strerror})", _REMOVE_KEY) from None
+    try:
+        opened = os.fstat(fd)
+        if (opened.st_ino, opened.st_dev) != (info.st_ino, info.st_dev):
+            raise SecretsError(path, root, "was replaced while it was being read", "try again")
+        data = b""
+        while len(data) < size and (chunk := os.read(fd, size - len(data))):
+            data += chunk
+    finally:
+        os.close(fd)
+    if len(data) != size:
+        raise SecretsError(path, root, f"has {len(data)} bytes, not {what}", _REMOVE_KEY)
+    return data
+
+
+def credentials_path(root: str | Path) -> Path:
+    return Path(root) / SECRETS_DIR / CREDENTIALS_FILE
+
+
+_JOURNAL_MAGIC = bytes.fromhex("d9d505f920a163d7")  # the first 8 bytes of an SQLite rollback journal
+
+
+def _check_files(root: str | Path) -> os.stat_result | None:
+    """The credentials file's lstat (None if missing) after checking it and SQLite's files
+    beside it; a rollback journal that is not one is refused rather than let SQLite decide."""
+    path = credentials_path(root)
+    info = _plain(path, root, "the curators' credentials file (a plain SQLite file)", _RESTORE)
+    for suffix in ("-journal", "-wal", "-shm"):
+        side = path.with_name(path.name + suffix)
+        got = _plain(side, root, f"SQLite's {suffix[1:]} file of {path.name}",
+                     f"move it out of the store ({path.name} was not changed)")
+        if got is not None and suffix == "-journal" and got.st_size:
+            with open(side, "rb") as f:  # checked above: a plain file with one name, ours
+                head = f.read(len(_JOURNAL_MAGIC))
+            if head != _JOURNAL_MAGIC and head != bytes(len(head)):
+                raise SecretsError(side, root, "is not an SQLite rollback journal", "move it out "
+                                   f"of the store ({path.name} was not changed)")
+    return info
+
+
+def _schema_problem(con: sqlite3.Connection) -> str | None:
+    """What makes this SQLite file someone else's database, or None (this schema, or empty)."""
+    other = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE name NOT LIKE "
+                                       "'sqlite_%' AND name NOT IN ('credentials', "
+                                       "'sqlite_autoindex_credentials_1')")]
+    if other:
+        return f"holds tables this project does not make ({', '.join(sorted(other)[:5])})"
+    cols = [r[1] for r in con.execute("PRAGMA table_info(credentials)")]
+    if cols and tuple(cols) != COLUMNS:
+        return (f"has a table 'credentials' with the columns ({', '.join(cols)}), not this "
+                f"project's ({', '.join(COLUMNS)})")
+    return None
 
 
 @contextmanager
@@ -88,36 +255,68 @@ def connect(root: str | Path, write: bool = False, timeout: float = 120.0
 
     A write is one transaction (committed at the end of the block, rolled back on error), and
     creates the file with mode 0600 first, so it is never readable by others even for a moment.
+    The folder is checked on every call (a dangling link is refused, not read as "no
+    passwords"), and a file that is not an SQLite database of this schema is refused with
+    SecretsError before anything is written to it.
     """
     path = credentials_path(root)
-    exists = _checked(path)
+    folder = secrets_dir(root, create=write)
+    exists = folder is not None and _check_files(root) is not None
     if not exists and not write:
         yield None
         return
     if not exists:
-        secrets_dir(root)
         try:
             os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600))
         except FileExistsError:
-            _checked(path)  # another process made it first
-    uri = f"{path.resolve().as_uri()}?mode={'rw' if write else 'ro'}"
-    con = sqlite3.connect(uri, uri=True, timeout=timeout, isolation_level=None)
+            _check_files(root)  # another process made it first
+    # mode=rw for reads too: a hot journal left by a crash is rolled back, not an error
+    uri = f"{path.resolve().as_uri()}?mode=rw"
     try:
+        con = sqlite3.connect(uri, uri=True, timeout=timeout, isolation_level=None)
+    except sqlite3.Error as exc:
+        raise SecretsError(path, root, f"cannot be opened ({exc})", _RESTORE) from None
+    try:
+        try:
+            if write:
+                con.execute("BEGIN IMMEDIATE")
+            problem = _schema_problem(con)
+        except sqlite3.DatabaseError as exc:
+            raise _unusable(path, root, exc) from None
+        if problem:
+            if write:
+                con.execute("ROLLBACK")
+            raise SecretsError(path, root, problem, _RESTORE)
         if write:
-            con.execute("BEGIN IMMEDIATE")
             try:
                 con.execute(SCHEMA)
                 yield con
-            except BaseException:
+            except BaseException as exc:
                 con.execute("ROLLBACK")
+                if type(exc) in (sqlite3.DatabaseError, sqlite3.OperationalError):
+                    raise _unusable(path, root, exc) from None
                 raise
             con.execute("COMMIT")
         else:
             has = con.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = "
                               "'credentials'").fetchone()
-            yield con if has else None
+            try:
+                yield con if has else None
+            except (sqlite3.DatabaseError, sqlite3.OperationalError) as exc:
+                if type(exc) not in (sqlite3.DatabaseError, sqlite3.OperationalError):
+                    raise
+                raise _unusable(path, root, exc) from None
     finally:
         con.close()
+
+
+def _unusable(path: Path, root: str | Path, exc: sqlite3.Error) -> SecretsError:
+    """SQLite's own words ('file is not a database', 'database is locked', ...) with the file."""
+    text = str(exc)
+    if "locked" in text:
+        return SecretsError(path, root, f"stayed locked by another process ({text})",
+                            "try again when the other command has finished")
+    return SecretsError(path, root, f"is not a usable SQLite database ({text})", _RESTORE)
 
 
 def get(root: str | Path, annotator_id: str, timeout: float = 120.0) -> tuple | None:
