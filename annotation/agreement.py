@@ -35,8 +35,15 @@ def object_stats(ratings: pd.DataFrame) -> pd.DataFrame:
 
 # The agreement table's columns, also when there is nothing to agree on: an empty table must
 # still be a table (Parquet cannot store a frame without columns, and the SQL console reads it).
+# ``alpha_note`` says why alpha is NaN where it is (None where alpha is a number): a NaN alone
+# reads as a bug, and one rating per object is a normal early state of a store, not an error.
 AGREEMENT_COLUMNS = ("class", "attribute", "n_objects", "n_ratings", "alpha_ordinal",
-                     "alpha_interval", "mean", "std", "share_mean_3", "share_label_1")
+                     "alpha_interval", "mean", "std", "share_mean_3", "share_label_1",
+                     "alpha_note")
+NO_PAIRS = ("not computable: no object has two or more ratings, and Krippendorff's alpha "
+            "compares ratings of the same object; collect more responses per object")
+NO_VARIATION = ("not computable: the objects rated more than once all got one and the same "
+                "value, so there is no disagreement to compare against")
 
 
 def agreement_table(ratings: pd.DataFrame,
@@ -56,20 +63,40 @@ def agreement_table(ratings: pd.DataFrame,
             if vals.empty:
                 continue
             m = reliability_matrix(vals[["object_id", "value"]])
+            note = alpha_problem(m)
             means = stats[(stats["class"] == cls) & (stats["attribute"] == attr)]["mean"]
             decided = means[means != 3]
             rows.append({
                 "class": cls, "attribute": attr,
                 "n_objects": int(vals["object_id"].nunique()), "n_ratings": int(len(vals)),
-                "alpha_ordinal": _alpha(m, "ordinal"), "alpha_interval": _alpha(m, "interval"),
+                "alpha_ordinal": _alpha(m, "ordinal", note),
+                "alpha_interval": _alpha(m, "interval", note),
                 "mean": float(vals["value"].mean()), "std": float(vals["value"].std()),
                 "share_mean_3": float((means == 3).mean()),
                 "share_label_1": float((decided > 3).mean()) if len(decided) else float("nan"),
+                "alpha_note": note,
             })
     return pd.DataFrame(rows, columns=list(AGREEMENT_COLUMNS))
 
 
-def _alpha(m: np.ndarray, level: str) -> float:
-    if np.unique(m[~np.isnan(m)]).size < 2:
+def alpha_problem(m: np.ndarray) -> str | None:
+    """Why Krippendorff's alpha cannot be computed from the coders × units matrix ``m``, or None.
+
+    Alpha needs a unit (object) with at least two values: with one rating per object the
+    ``krippendorff`` package raises ("at least one unit with values assigned by at least two
+    coders"), which failed whole snapshots of an early store. Where the pairable values do not
+    vary the expected disagreement is 0 and alpha is 0/0.
+    """
+    pairable = np.sum(~np.isnan(m), axis=0) >= 2
+    if not pairable.any():
+        return NO_PAIRS
+    values = m[:, pairable]
+    if np.unique(values[~np.isnan(values)]).size < 2:
+        return NO_VARIATION
+    return None
+
+
+def _alpha(m: np.ndarray, level: str, note: str | None) -> float:
+    if note is not None:
         return float("nan")
     return float(krippendorff.alpha(reliability_data=m, level_of_measurement=level))

@@ -52,6 +52,9 @@ def _snapshot(args) -> int:
               f"{m['blobs']['count']} blobs")
         if m["excluded"]:
             print(snapshot.excluded_summary(m["excluded"]))
+        if m["agreement"]["not_computable"]:
+            from dataset.snapshot.agreement import not_computable_summary
+            print(not_computable_summary(m["agreement"]["not_computable"]))
     elif args.action == "show":
         print(json.dumps(snapshot.load(args.version, store).manifest, indent=2))
     elif args.action == "diff":

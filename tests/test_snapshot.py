@@ -209,3 +209,68 @@ def test_kill_between_publish_and_row_is_recovered_on_open(filled):
     out = run_cli("dataset", "sql", "SELECT version FROM snapshots", "--csv", store=filled,
                   check=True).stdout
     assert out.split() == ["version", "v4"]
+
+
+# ------------------------------------------- issue 37.14: one rating per object (one worker)
+
+ONE_EACH = {"car_train.csv": [f"car{i},{1 + i % 5},2,{1 + (i * 7) % 5},4,5,{1 + (i * 3) % 5},"
+                              f"a car {i}" for i in range(12)]}
+
+
+@pytest.fixture
+def one_rating_each(tmp_path):
+    """Twelve cars with one response each, all from one named worker (the app's early days)."""
+    store = Store(tmp_path / "store")
+    import_amt(_make_amt(tmp_path / "amt", ONE_EACH), store)
+    with store.write() as con:
+        con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role, note) VALUES "
+                    "('w1', 'annotator', 'the only worker')")
+        con.execute("UPDATE ratings SET annotator_id = 'w1'")
+        con.execute("UPDATE sentences SET annotator_id = 'w1'")
+    return store
+
+
+@pytest.mark.parametrize("labels", ["mean", "model"])
+def test_one_rating_per_object_snapshots_with_agreement_not_computable(one_rating_each, labels):
+    """Regression: both label modes failed with krippendorff's "at least one unit with values
+    assigned by at least two coders"; now the snapshot is made, alpha is NaN with the reason in
+    the agreement table and the manifest, and the command says so."""
+    from annotation.agreement import NO_PAIRS
+    store = one_rating_each
+    proc = run_cli("dataset", "snapshot", "create", "v1", "--labels", labels, store=store)
+    assert proc.returncode == 0, proc.stderr
+    assert "created snapshot v1" in proc.stdout and "Traceback" not in proc.stderr
+    assert "not computable: no object has two or more ratings" in proc.stdout
+    assert "agreement (Krippendorff's alpha) for car (long_short" in proc.stdout
+    snap = snapshot.load("v1", store)
+    agr = snap.table("agreement")
+    assert len(agr) == 6 and agr["alpha_ordinal"].isna().all() and agr["alpha_interval"].isna().all()
+    assert (agr["alpha_note"] == NO_PAIRS).all()
+    assert (agr["n_ratings"] == 12).all() and agr["mean"].notna().all()  # the rest still computed
+    gone = snap.manifest["agreement"]["not_computable"]
+    assert sorted(g["attribute"] for g in gone) == sorted(agr["attribute"])
+    assert {g["class"] for g in gone} == {"car"} and {g["reason"] for g in gone} == {NO_PAIRS}
+    assert len(snap.table("labels")) == 12 * 6  # labels are still made from the single ratings
+    if labels == "model":
+        assert snap.table("worker_estimates")["worker_id"].tolist() == ["w1"]
+
+
+def test_every_nan_alpha_has_its_reason_and_only_those(filled):
+    """In ``filled`` some questions got one constant answer (alpha 0/0) and the others vary."""
+    from annotation.agreement import NO_VARIATION
+    m = snapshot.create(filled, "v1")
+    agr = snapshot.load("v1", filled).table("agreement")
+    nan = agr["alpha_ordinal"].isna()
+    assert 0 < nan.sum() < len(agr)
+    assert (agr.loc[nan, "alpha_note"] == NO_VARIATION).all() and agr.loc[~nan, "alpha_note"].isna().all()
+    assert sorted((g["class"], g["attribute"]) for g in m["agreement"]["not_computable"]) == \
+        sorted(zip(agr.loc[nan, "class"], agr.loc[nan, "attribute"]))
+
+
+def test_agreement_command_with_one_rating_per_object(one_rating_each):
+    """The live store's agreement table takes the NaNs too (its schema has no note column)."""
+    proc = run_cli("annotation", "agreement", store=one_rating_each)
+    assert proc.returncode == 0, proc.stderr
+    assert "not computable" in proc.stdout
+    stored = one_rating_each.df("SELECT alpha_ordinal FROM agreement")
+    assert len(stored) == 6 and stored["alpha_ordinal"].isna().all()

@@ -169,6 +169,8 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
                 "ratings": int(len(tables["ratings"])),
             },
             "excluded": excluded,
+            # alphas that are NaN and why (e.g. one rating per object): not a failed snapshot
+            "agreement": {"not_computable": _not_computable(tables["agreement"])},
             "files": files,
             "blobs": {"count": len(blobs),
                       "sha256_of_list": sha256_bytes("\n".join(blobs).encode())},
@@ -183,6 +185,11 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def _not_computable(table: pd.DataFrame) -> list[dict]:
+    from dataset.snapshot.agreement import not_computable
+    return not_computable(table)
 
 
 def _write_failed(store: Store, version: str, exc: OSError) -> str:

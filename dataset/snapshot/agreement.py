@@ -42,7 +42,28 @@ def compute_and_store(store: Store, class_name: str | None = None) -> "pd.DataFr
             con.execute("DELETE FROM agreement WHERE class = ?", [cls])
             con.execute("DELETE FROM object_stats WHERE class = ?", [cls])
         if len(table):
-            con.execute("INSERT INTO agreement BY NAME SELECT * FROM new_agreement")
+            # the store's table keeps the numbers; why an alpha is NaN is in the returned table
+            con.execute("INSERT INTO agreement BY NAME SELECT * EXCLUDE (alpha_note) "
+                        "FROM new_agreement")
         if len(stats):
             con.execute("INSERT INTO object_stats BY NAME SELECT * FROM new_stats")
     return table
+
+
+def not_computable(table: "pd.DataFrame") -> list[dict]:
+    """The (class, attribute) pairs of an agreement table whose alpha is NaN, with the reason:
+    what a snapshot's manifest records under ``agreement.not_computable``."""
+    rows = table[table["alpha_note"].notna()] if "alpha_note" in table.columns else table.iloc[:0]
+    return [{"class": str(r["class"]), "attribute": str(r["attribute"]),
+             "reason": str(r["alpha_note"])} for _, r in rows.iterrows()]
+
+
+def not_computable_summary(items: list[dict]) -> str:
+    """The lines ``snapshot create`` prints when some alpha could not be computed: one per class
+    and reason, naming the attributes (empty when every alpha is a number)."""
+    groups: dict[tuple[str, str], list[str]] = {}
+    for item in items:
+        groups.setdefault((item["class"], item["reason"]), []).append(item["attribute"])
+    return "\n".join(f"agreement (Krippendorff's alpha) for {cls} ({', '.join(attrs)}): {reason}; "
+                     f"stored as NaN, the reason in the manifest's 'agreement'"
+                     for (cls, reason), attrs in groups.items())
