@@ -13,11 +13,13 @@ import streamlit as st
 
 from app.appstore import AppStore
 from app.services import common, media, sessions, signin
+from dataset.core.credentials import SecretsError
 from dataset.core.store import STORE_ENV, default_store_path
 
 PRINCIPAL = "principal"
 SESSION = "app_session"  # the sessions.Session behind the principal (absent in AppTest's pages)
 REFUSED = "session_refused"
+DEVICE = "curator_device_token"  # set after a curator's correct password; the sidebar stores it
 # (label, page file relative to Home.py, curators only)
 PAGES = [("Home", "Home.py", False), ("Annotate", "pages/1_Annotate.py", False),
          ("Curate", "pages/2_Curate.py", True), ("Audit", "pages/3_Audit.py", True),
@@ -54,6 +56,8 @@ def principal() -> signin.Principal | None:
         if token:
             try:
                 s = sessions.resume_session(store(), token)
+            except SecretsError as exc:
+                secrets_broken(exc)
             except sessions.SessionRefused as exc:
                 st.session_state[REFUSED] = str(exc)
                 st.query_params.pop(sessions.QUERY_PARAM, None)
@@ -67,30 +71,51 @@ def session() -> sessions.Session | None:
     return st.session_state.get(SESSION)
 
 
+def secrets_broken(exc: SecretsError) -> None:
+    """The one message a page shows when STORE/secrets/ is broken (the file from the store and
+    the fix, never the server's paths or a traceback); nothing else of the page runs."""
+    st.error(f"Refused: {exc.public}")
+    st.stop()
+
+
 def sign_in(p: signin.Principal) -> None:
-    """Start a session for someone who just signed in and put its token in the URL."""
-    s = sessions.start_session(store(), p)
+    """Start a session for someone who just signed in and put its token in the URL; a curator's
+    browser also gets a device token (the sign-in throttle then spares it, see `signin`)."""
+    try:
+        s = sessions.start_session(store(), p)
+        if p.is_curator:
+            st.session_state[DEVICE] = signin.device_token(store(), p.annotator_id)
+    except SecretsError as exc:
+        secrets_broken(exc)
     for k in (REFUSED,):
         st.session_state.pop(k, None)
     st.session_state[PRINCIPAL], st.session_state[SESSION] = p, s
     st.query_params[sessions.QUERY_PARAM] = s.token
 
 
-def client_id() -> str | None:
-    """This browser tab's Streamlit session id: the 'per session' key of the sign-in throttle."""
+def client_id() -> signin.Source:
+    """Where this sign-in comes from, for the throttle: the tab's Streamlit session id, the
+    client's address (the same in every tab) and the curator device cookie, if any."""
     from streamlit.runtime.scriptrunner import get_script_run_ctx
     ctx = get_script_run_ctx()
-    return f"session:{ctx.session_id}" if ctx is not None else None
+    try:
+        address = st.context.ip_address
+    except Exception:  # noqa: BLE001 - not served over a websocket (AppTest, bare mode)
+        address = None
+    device = st.context.cookies.get(signin.DEVICE_COOKIE)
+    return signin.Source(session=f"session:{ctx.session_id}" if ctx is not None else None,
+                         address=address if isinstance(address, str) else None,
+                         device=device if isinstance(device, str) else None)
 
 
-def _cookie_script(token: str | None) -> None:
+def _cookie_script(token: str | None, name: str = sessions.COOKIE,
+                   max_age: int = sessions.SESSION_HOURS * 3600) -> None:
     """Set (or, with None, expire) the session cookie from the page: Streamlit cannot set one
     from the server, and the cookie is what lets a page opened by its bare address resume."""
     import json
 
-    value = json.dumps(f"{sessions.COOKIE}={token}; path=/; SameSite=Strict; max-age="
-                       f"{sessions.SESSION_HOURS * 3600}" if token else
-                       f"{sessions.COOKIE}=; path=/; SameSite=Strict; max-age=0")
+    value = json.dumps(f"{name}={token}; path=/; SameSite=Strict; max-age={max_age}" if token
+                       else f"{name}=; path=/; SameSite=Strict; max-age=0")
     st.iframe(f"<script>window.parent.document.cookie = {value};</script>", height=1)
 
 
@@ -125,9 +150,15 @@ def sidebar() -> None:
             st.caption(f"Signed in as **{p.annotator_id}** ({p.role})")
             if s is not None and st.context.cookies.get(sessions.COOKIE) != s.token:
                 _cookie_script(s.token)
+            device = st.session_state.get(DEVICE)
+            if device and st.context.cookies.get(signin.DEVICE_COOKIE) != device:
+                _cookie_script(device, signin.DEVICE_COOKIE, signin.DEVICE_DAYS * 86400)
             if st.button("Sign out", key="sign_out"):
                 if s is not None:
-                    sessions.end_session(store(), s.token)
+                    try:
+                        sessions.end_session(store(), s.token)
+                    except SecretsError as exc:
+                        secrets_broken(exc)
                 for k in list(st.session_state.keys()):
                     del st.session_state[k]
                 st.session_state[REFUSED] = "signed out"

@@ -180,15 +180,21 @@ def _sql(args) -> int:
 
 
 def _curator(args) -> int:
-    """`curator add NAME`: a curator with a password (prompted, or one line of stdin)."""
+    """`curator add NAME`: a curator with a password (prompted, or one line of stdin);
+    `curator list`; `curator unlock NAME`: forget the failed sign-ins counted against NAME."""
     from dataset.core import accounts
     store = open_store(args)
     if args.action == "list":
         print_table(accounts.list_curators(store))
         return 0
     if not args.name:
-        print("error: curator add needs a NAME", file=sys.stderr)
+        print(f"error: curator {args.action} needs a NAME", file=sys.stderr)
         return 2
+    if args.action == "unlock":
+        n = accounts.unlock_curator(store, args.name)
+        print(f"curator {args.name}: {n} failed sign-in(s) forgotten; the next attempt is "
+              f"checked at once")
+        return 0
     if args.password_stdin:
         password = sys.stdin.readline().rstrip("\r\n")
     else:
@@ -297,8 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="PNG path (default STORE/gallery/CLASS.png)")
     s.set_defaults(func=_gallery)
 
-    s = sub.add_parser("curator", help="add a curator with a password (the app's curator sign-in)")
-    s.add_argument("action", choices=["add", "list"])
+    s = sub.add_parser("curator", help="add a curator with a password (the app's curator "
+                       "sign-in), list them, or unlock one the sign-in throttle slows")
+    s.add_argument("action", choices=["add", "list", "unlock"])
     s.add_argument("name", nargs="?")
     s.add_argument("--password-stdin", action="store_true",
                    help="read the password from the first line of stdin instead of prompting")

@@ -34,7 +34,7 @@ def test_a_session_token_signs_in_until_it_expires_or_ends(app_store):
             sessions.resume_session(app_store, token, now=1_000_100.0)
     with pytest.raises(sessions.SessionRefused, match="expired"):
         sessions.resume_session(app_store, s.token, now=1_000_000.0 + 3601)
-    assert sessions.end_session(app_store, s.token)
+    assert sessions.end_session(app_store, s.token, now=1_000_100.0)
     with pytest.raises(sessions.SessionRefused, match="signed out"):
         sessions.resume_session(app_store, s.token, now=1_000_100.0)
 
@@ -106,7 +106,7 @@ def test_fifteen_wrong_passwords_in_twelve_seconds_meet_a_lockout(app_store):
     # the right password is refused too while the wait runs, and the wait is stored server-side
     with pytest.raises(SignInError, match="too many failed"):
         signin.sign_in_curator(app_store, APP_CURATOR, APP_PASSWORD, now=t0 + 13)
-    wait = signin.throttle_wait(app_store, [f"name:{APP_CURATOR}"], now=t0 + 13)
+    wait = signin.throttle_wait(app_store, [accounts.throttle_key(APP_CURATOR)], now=t0 + 13)
     assert signin.THROTTLE_BASE_S - 14 < wait <= signin.THROTTLE_BASE_S
     # ... an unknown name is throttled the same way (nothing tells which names exist)
     for i in range(6):
@@ -115,7 +115,7 @@ def test_fifteen_wrong_passwords_in_twelve_seconds_meet_a_lockout(app_store):
     assert str(exc.value).startswith("too many failed sign-ins")
     # after the wait, the right password works and clears the name's failures
     assert signin.sign_in_curator(app_store, APP_CURATOR, APP_PASSWORD, now=t0 + 60) == CURATOR
-    assert signin.throttle_wait(app_store, [f"name:{APP_CURATOR}"], now=t0 + 60) == 0
+    assert signin.throttle_wait(app_store, [accounts.throttle_key(APP_CURATOR)], now=t0 + 60) == 0
 
 
 def test_each_further_failure_doubles_the_wait(app_store):
@@ -125,7 +125,7 @@ def test_each_further_failure_doubles_the_wait(app_store):
             signin.sign_in_curator(app_store, APP_CURATOR, "wrong-password", now=t)
     waits = []
     for _ in range(3):
-        w = signin.throttle_wait(app_store, [f"name:{APP_CURATOR}"], now=t)
+        w = signin.throttle_wait(app_store, [accounts.throttle_key(APP_CURATOR)], now=t)
         waits.append(round(w))
         t += w + 0.01
         with pytest.raises(SignInError, match="^" + SIGN_IN_REFUSED):

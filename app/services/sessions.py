@@ -26,7 +26,9 @@ from dataset.core.store import Store
 SESSION_HOURS = 12
 QUERY_PARAM = "session"
 COOKIE = "gbeo_session"
-TOKEN_RE = re.compile(r"^([A-Za-z0-9_-]{24})\.([0-9]{1,12})\.([0-9a-f]{64})$")
+# Only the form `start_session` writes: no leading zero, no trailing newline (`fullmatch`), so
+# one session has exactly one token.
+TOKEN_RE = re.compile(r"([A-Za-z0-9_-]{24})\.([1-9][0-9]{0,11})\.([0-9a-f]{64})")
 
 
 class SessionRefused(PermissionError):
@@ -67,24 +69,33 @@ def start_session(store: Store, principal: Principal, hours: float = SESSION_HOU
     return Session(principal, sid, token, _utc(now), _utc(expires))
 
 
-def resume_session(store: Store, token: str | None, now: float | None = None) -> Session:
-    """The session a token signs, or SessionRefused saying why not (never a traceback)."""
-    m = TOKEN_RE.match(str(token or ""))
+def _verified(store: Store, con, token: str | None, now: float) -> tuple:
+    """The `app_sessions` row (annotator_id, role, created_at, expires_at, ended_at) that
+    `token` validly signs, or SessionRefused: malformed, expired, unknown or badly signed."""
+    m = TOKEN_RE.fullmatch(token) if isinstance(token, str) else None
     if not m:
         raise SessionRefused("not a session token")
     sid, expires = m.group(1), int(m.group(2))
-    now = time.time() if now is None else now
     if expires <= now:
         raise SessionRefused("your session has expired: sign in again")
+    row = con.execute("SELECT annotator_id, role, created_at, expires_at, ended_at "
+                      "FROM app_sessions WHERE session_id = ?", [sid]).fetchone()
+    if row is None:
+        raise SessionRefused("unknown session: sign in again")
+    who, role, _, stored_expiry, _ = row
+    want = _sign(accounts.session_key(store), sid, who, role, expires)
+    if not hmac.compare_digest(want, m.group(3)) or _utc(expires) != stored_expiry:
+        raise SessionRefused("this session token is not valid: sign in again")
+    return row
+
+
+def resume_session(store: Store, token: str | None, now: float | None = None) -> Session:
+    """The session a token signs, or SessionRefused saying why not (never a traceback); a
+    broken STORE/secrets/ is `credentials.SecretsError`, which the pages show as such."""
+    now = time.time() if now is None else now
     with store.read() as con:
-        row = con.execute("SELECT annotator_id, role, created_at, expires_at, ended_at "
-                          "FROM app_sessions WHERE session_id = ?", [sid]).fetchone()
-        if row is None:
-            raise SessionRefused("unknown session: sign in again")
-        who, role, started, stored_expiry, ended = row
-        want = _sign(accounts.session_key(store), sid, who, role, expires)
-        if not hmac.compare_digest(want, m.group(3)) or _utc(expires) != stored_expiry:
-            raise SessionRefused("this session token is not valid: sign in again")
+        who, role, started, stored_expiry, ended = _verified(store, con, token, now)
+        sid = str(token).split(".", 1)[0]
         if ended is not None:
             raise SessionRefused("you signed out of this session: sign in again")
         principal = Principal(who, role)
@@ -100,12 +111,18 @@ def resume_session(store: Store, token: str | None, now: float | None = None) ->
 
 
 def end_session(store: Store, token: str | None, now: float | None = None) -> bool:
-    """Sign out: the token stops working everywhere (URL, cookie, other tabs). True if it did."""
-    m = TOKEN_RE.match(str(token or ""))
-    if not m:
-        return False
+    """Sign out: the token stops working everywhere (URL, cookie, other tabs). True if it did.
+
+    Only the whole signed token ends a session: its id alone (which `app_sessions` shows to
+    anyone with the SQL console) does not, nor a forged, expired or non-canonical token.
+    """
     now = time.time() if now is None else now
     with store.write() as con:
+        try:
+            _verified(store, con, token, now)
+        except SessionRefused:
+            return False
         n = con.execute("UPDATE app_sessions SET ended_at = ? WHERE session_id = ? AND ended_at "
-                        "IS NULL RETURNING session_id", [_utc(now), m.group(1)]).fetchall()
+                        "IS NULL RETURNING session_id",
+                        [_utc(now), str(token).split(".", 1)[0]]).fetchall()
     return bool(n)

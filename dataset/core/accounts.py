@@ -106,15 +106,20 @@ def add_curator(store: Store, name: str, password: str, replace: bool = False) -
 
 
 def sign_in_curator(store: Store, name: str, password: str) -> Principal:
-    """A curator principal, or SignInError with the same message for every failure."""
+    """A curator principal, or SignInError with the same message for every failure.
+
+    The credentials file is opened for every name, known or not, so a broken secrets folder
+    gives the same `credentials.SecretsError` whatever name is tried (it would otherwise tell
+    which names are curators).
+    """
     name = (name or "").strip()
-    row = None
-    if ID_RE.match(name) and isinstance(password, str) and len(password) <= MAX_PASSWORD:
-        with store.read() as con:
-            role = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
-                               [name]).fetchone()
-        if role is not None and role[0] == "curator":
-            row = credentials.get(store.root, name, timeout=store.lock_timeout)
+    valid = bool(ID_RE.match(name)) and isinstance(password, str) and len(password) <= MAX_PASSWORD
+    with store.read() as con:  # first: the store's first open moves an old store's hashes
+        role = con.execute("SELECT role FROM annotators WHERE annotator_id = ?",
+                           [name if valid else ""]).fetchone()
+    row = credentials.get(store.root, name if valid else "", timeout=store.lock_timeout)
+    if role is None or role[0] != "curator":
+        row = None
     if row is None:
         _hash(str(password)[:MAX_PASSWORD], _DUMMY_SALT, **SCRYPT)  # same cost as a real check
         raise SignInError(SIGN_IN_REFUSED)
@@ -123,6 +128,25 @@ def sign_in_curator(store: Store, name: str, password: str) -> Principal:
                                expected):
         raise SignInError(SIGN_IN_REFUSED)
     return Principal(name, "curator")
+
+
+def throttle_key(name: str) -> str:
+    """The sign-in throttle's key of one curator account: the exact id, as ids are
+    case-sensitive (`Alice` and `alice` are two people; failures on one never slow the other)."""
+    return f"account:{(name or '').strip()[:64]}"
+
+
+def unlock_curator(store: Store, name: str) -> int:
+    """Forget the failed sign-ins counted against curator `name` (`curator unlock NAME`), so the
+    next attempt from anywhere is checked at once; how many were forgotten. Per-browser and
+    per-address counts are left alone: they slow whoever made the failures."""
+    name = check_id(name, "curator name")
+    with store.write() as con:
+        row = con.execute("SELECT role FROM annotators WHERE annotator_id = ?", [name]).fetchone()
+        if row is None or row[0] != "curator":
+            raise KeyError(f"{name!r} is not a curator (see `python -m dataset curator list`)")
+        return len(con.execute("DELETE FROM sign_in_failures WHERE key = ? RETURNING key",
+                               [throttle_key(name)]).fetchall())
 
 
 def sign_in_annotator(store: Store, worker_id: str) -> Principal:
