@@ -46,23 +46,49 @@ class Binvox:
 # The `method` of voxel grids resampled from a model's own binvox instead of voxelized from its
 # mesh (binvox-only ShapeNet models): the voxelize job keeps them as current.
 BINVOX_METHOD = "binvox-resampled"
-MAX_BINVOX_DIM = 1024  # ShapeNet ships 128^3, ShapeNetVox32 32^3; 1024^3 is already 1 GiB of bools
+MAX_BINVOX_DIM = 1024  # a side; ShapeNet ships 128^3, ShapeNetVox32 32^3
+#: The voxel budget, checked from the header before anything is allocated: 256^3 voxels, 16 MiB
+#: as bools. ShapeNet's solid.binvox is 128^3 (1/8 of it) and ShapeNetVox32 32^3; 256^3 is the
+#: finest grid binvox users commonly write. Reading, the surface and the resampling each hold at
+#: most a few grids of this size (issue 37.6: a 1024^3 header alone asked for 6.5 GB).
+MAX_BINVOX_VOXELS = 256 ** 3
+#: A binvox file of that budget is at most two bytes a voxel plus its header.
+MAX_HEADER_BYTES = 4096
+MAX_BINVOX_BYTES = 2 * MAX_BINVOX_VOXELS + MAX_HEADER_BYTES
+#: Boundary faces ``solid_surface`` makes at most: 524,288 squares (1,048,576 triangles, twice
+#: the curation's `face_count_high` flag). ShapeNet's 128^3 solids have at most about 67,000
+#: (the real cars and planes in ../shared), a full 256^3 cube 393,216; voxels alternating along
+#: a 256^3 grid give 16.9 million (issue 37.6: 6 GB and 398 s before this bound).
+MAX_SURFACE_QUADS = 1 << 19
+#: The finest store grid a binvox is resampled onto (its (R, n, n) intermediate is bounded too).
+MAX_RESAMPLE_RESOLUTION = 256
 MIN_SCALE = 1e-6       # the smallest grid edge, in model units (MAX_EXTENT: the largest)
+_RUN_CHUNK = 1 << 16   # run pairs decoded at a time: at most 16 MiB of voxels, 512 KiB of counts
+
+
+def voxel_budget_text() -> str:
+    """The voxel budget in words, for refusals and the guide."""
+    return f"at most {MAX_BINVOX_VOXELS:,} voxels (256^3, {MAX_BINVOX_VOXELS >> 20} MiB)"
 
 
 def read_binvox(path: str | Path, root: str | Path | None = None,
                 max_bytes: int = 1 << 30) -> Binvox:
     """Parse a binvox file (header + run-length (value, count) byte pairs), checked before it is
-    read: a regular file of at most ``max_bytes`` inside ``root`` (default: its own folder),
-    links followed only within it (``dataset.core.safefile``)."""
+    read: a regular file of at most ``max_bytes`` (and ``MAX_BINVOX_BYTES``, the most a file of
+    the voxel budget can need) inside ``root`` (default: its own folder), links followed only
+    within it (``dataset.core.safefile``)."""
     from dataset.core.safefile import read_checked
     p = Path(path)
-    return parse_binvox(read_checked(p, p.parent if root is None else root, max_bytes), path)
+    data = read_checked(p, p.parent if root is None else root, min(max_bytes, MAX_BINVOX_BYTES))
+    return parse_binvox(data, path)
 
 
-def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
-    """Parse binvox bytes, refusing before allocating: dims are bounded and the runs must cover
-    exactly the declared grid (a header can claim any size, and runs can expand 127-fold)."""
+def parse_binvox(data: bytes, name: str | Path = "binvox", allow_empty: bool = True) -> Binvox:
+    """Parse binvox bytes, refusing before allocating: the header's dims must fit the voxel
+    budget (``MAX_BINVOX_VOXELS``), the runs must cover exactly the declared grid (a header can
+    claim any size, and runs can expand 255-fold), and with ``allow_empty=False`` at least one
+    voxel must be occupied. The runs are decoded a chunk at a time into the one grid, so the
+    memory is the grid plus the file, whatever the runs."""
     if not data.startswith(b"#binvox"):
         raise ValueError(f"{name}: not a binvox file (missing '#binvox' header)")
     dims = translate = scale = None
@@ -74,6 +100,9 @@ def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
         end = data.find(b"\n", pos)
         if end < 0 or end - pos > 1000:
             raise ValueError(f"{name}: header ended before 'data'")
+        if end >= MAX_HEADER_BYTES:
+            raise ValueError(f"{name}: header longer than {MAX_HEADER_BYTES} bytes without a "
+                             f"'data' line")
         key, *vals = data[pos:end].strip().split() or [b""]
         pos = end + 1
         try:
@@ -93,6 +122,11 @@ def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
         raise ValueError(f"{name}: header lacks {'/'.join(missing)}")
     if len(dims) != 3 or not all(1 <= d <= MAX_BINVOX_DIM for d in dims):
         raise ValueError(f"{name}: dim {dims} is not three sizes of 1-{MAX_BINVOX_DIM}")
+    n_voxels = dims[0] * dims[1] * dims[2]
+    if n_voxels > MAX_BINVOX_VOXELS:
+        raise ValueError(f"{name}: dim {dims} declares {n_voxels:,} voxels, over the budget of "
+                         f"{voxel_budget_text()}; resample it to 256^3 or coarser (ShapeNet's "
+                         f"own grids are 128^3)")
     if len(translate) != 3:
         raise ValueError(f"{name}: translate has {len(translate)} numbers, expected 3")
     if not (np.isfinite(translate).all() and (np.abs(translate) <= MAX_EXTENT).all()):
@@ -103,48 +137,86 @@ def parse_binvox(data: bytes, name: str | Path = "binvox") -> Binvox:
     raw = np.frombuffer(data, dtype=np.uint8, offset=pos)
     if raw.size % 2:
         raise ValueError(f"{name}: odd number of run-length bytes")
-    counts = raw[1::2].astype(np.int64)
-    if int(counts.sum()) != int(np.prod(dims)):
-        raise ValueError(f"{name}: runs cover {int(counts.sum())} voxels, header says {dims}")
-    flat = np.repeat(raw[0::2].astype(bool), counts)
+    values, counts = raw[0::2], raw[1::2]            # views: nothing copied yet
+    if counts.size > n_voxels:
+        raise ValueError(f"{name}: {counts.size:,} runs for the {n_voxels:,} voxels the header "
+                         f"declares (dim {dims}); more runs than voxels")
+    covered = int(counts.sum(dtype=np.int64))
+    if covered != n_voxels:
+        raise ValueError(f"{name}: runs cover {covered} voxels, header says {dims}")
+    if not allow_empty and not (values.astype(bool) & counts.astype(bool)).any():
+        raise ValueError(f"{name}: binvox grid has no occupied voxel")
+    flat = np.empty(n_voxels, dtype=bool)
+    at = 0
+    for start in range(0, counts.size, _RUN_CHUNK):
+        c = counts[start:start + _RUN_CHUNK]
+        k = int(c.sum(dtype=np.int64))
+        flat[at:at + k] = np.repeat(values[start:start + _RUN_CHUNK].astype(bool), c)
+        at += k
     # Stored with x slowest, then z, then y fastest.
     grid = flat.reshape(dims).transpose(0, 2, 1)
     return Binvox(grid=np.ascontiguousarray(grid), translate=translate, scale=scale)
 
 
-def solid_surface(bv: Binvox) -> tuple[np.ndarray, np.ndarray]:
+def solid_surface(bv: Binvox, max_quads: int = MAX_SURFACE_QUADS) -> tuple[np.ndarray, np.ndarray]:
     """The closed boundary of the occupied voxels as a triangle mesh in source coordinates.
 
     Every face between an occupied and an empty voxel becomes two triangles, wound so their
     normals point out of the solid. It is the exact surface of the grid (voxelizing it again on
     the same lattice gives the grid back), made with numpy alone, so binvox-only models
     (ShapeNet's `solid.binvox`, ShapeNetVox32) get a mesh for renders without a marching-cubes
-    library. Corners are shared (welded by lattice index).
+    library. Corners are shared (welded by lattice index). The faces are counted first and more
+    than ``max_quads`` refused (ValueError) before any is built: a grid of scattered voxels has
+    up to six faces a voxel, and each face costs about 200 bytes on the way.
     """
     occ = np.pad(np.asarray(bv.grid, bool), 1)
+    n_quads = sum(int(np.count_nonzero(_boundary(occ, a, s))) for a in range(3) for s in (1, -1))
+    if n_quads > max_quads:
+        raise ValueError(f"its voxels have {n_quads:,} boundary faces, over the limit of "
+                         f"{max_quads:,} (scattered voxels: noise, not a solid)")
     quads = []
     for a in range(3):
         b, c = (a + 1) % 3, (a + 2) % 3
-        inside = occ.transpose(a, b, c)
         for sign in (1, -1):
-            neighbour = np.roll(inside, -sign, axis=0)
-            cells = np.argwhere(inside & ~neighbour)  # (n, 3) in (a, b, c) order, padded coords
+            cells = np.argwhere(_boundary(occ, a, sign))  # (n, 3) in (a, b, c) order, padded coords
             plane = cells[:, 0] + (sign > 0)
             corners = []
             for db, dc in ((0, 0), (1, 0), (1, 1), (0, 1)):  # b x c = a: +a normal when sign > 0
                 p = np.empty_like(cells)
                 p[:, a], p[:, b], p[:, c] = plane, cells[:, 1] + db, cells[:, 2] + dc
                 corners.append(p)
+            del cells
             q = np.stack(corners, axis=1)
             quads.append(q if sign > 0 else q[:, ::-1])
     quads = np.concatenate(quads) - 1  # undo the padding: lattice points 0..dim
     if len(quads) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    points, index = np.unique(quads.reshape(-1, 3), axis=0, return_inverse=True)
+    # Weld by one integer key per lattice point (in lexicographic order, as a row-wise unique
+    # would sort them, at a fraction of its time and memory).
+    side = np.asarray(bv.dims, np.int64) + 1
+    corner = quads.reshape(-1, 3)
+    key = (corner[:, 0] * side[1] + corner[:, 1]) * side[2] + corner[:, 2]
+    del quads, corner
+    ukey, index = np.unique(key, return_inverse=True)
+    del key
+    points = np.stack([ukey // (side[1] * side[2]), ukey // side[2] % side[1], ukey % side[2]],
+                      axis=1)
     index = index.reshape(-1, 4)
     faces = np.concatenate([index[:, [0, 1, 2]], index[:, [0, 2, 3]]])
     step = bv.scale / np.asarray(bv.dims, dtype=np.float64)
     return bv.translate + points * step, faces.astype(np.int64)
+
+
+def _boundary(occ: np.ndarray, a: int, sign: int) -> np.ndarray:
+    """(a, b, c)-ordered mask of the padded grid's cells that are occupied with an empty
+    neighbour at ``sign`` along axis a (the padding layers never are): one grid-sized array."""
+    inside = occ.transpose(a, (a + 1) % 3, (a + 2) % 3)
+    out = np.zeros(inside.shape, bool)
+    if sign > 0:
+        np.greater(inside[:-1], inside[1:], out=out[:-1])
+    else:
+        np.greater(inside[1:], inside[:-1], out=out[1:])
+    return out
 
 
 def _axis_map(transform: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
@@ -210,9 +282,12 @@ def binvox_to_canonical(
     (128^3 → 64^3 "any sub-voxel"), as binvox_in_frame pools, and reduces to
     plain 2x2x2 max-pooling when the grids line up.
     """
+    if not (isinstance(resolution, (int, np.integer)) and
+            1 <= resolution <= MAX_RESAMPLE_RESOLUTION):
+        raise ValueError(f"resolution {resolution!r}: a binvox is resampled onto grids of 1 to "
+                         f"{MAX_RESAMPLE_RESOLUTION} a side")
     affine, offset = _axis_map(transform, source)
     nz = np.abs(affine) > 1e-12 * np.abs(affine).max()
-    occ = bv.grid.astype(np.float64)
     weights = []
     src_axes = []
     for a in range(3):
@@ -223,9 +298,22 @@ def binvox_to_canonical(
         lo, hi = np.minimum(mapped[:-1], mapped[1:]), np.maximum(mapped[:-1], mapped[1:])
         weights.append(_axis_overlap(lo, hi, resolution))
         src_axes.append(s)
-    # Put the source grid in canonical axis order, then contract axis by axis.
-    occ = occ.transpose(src_axes)
-    frac = np.einsum("ai,ijk->ajk", weights[0], occ, optimize=True)
-    frac = np.einsum("bj,ajk->abk", weights[1], frac, optimize=True)
-    frac = np.einsum("ck,abk->abc", weights[2], frac, optimize=True)
+    # Put the source grid in canonical axis order (a view), then contract axis by axis, the
+    # longest first. That first contraction goes a slab at a time, so no float copy of the
+    # whole grid is made: the largest array is its (R, n, m) result, R / (longest side) of the
+    # grid's voxel count as float64 (at most MAX_BINVOX_VOXELS, for R = 256 on a 256^3 grid).
+    occ = bv.grid.transpose(src_axes)
+    order = sorted(range(3), key=lambda ax: -occ.shape[ax])
+    moved = np.moveaxis(occ, order[0], 0)
+    slab = max(1, (8 << 20) // (8 * moved.shape[1] * moved.shape[2]))  # 8 MiB of float64
+    frac = np.zeros((resolution,) + moved.shape[1:])
+    for start in range(0, moved.shape[0], slab):
+        block = moved[start:start + slab].astype(np.float64)
+        frac += np.tensordot(weights[order[0]][:, start:start + slab], block, axes=(1, 0))
+        del block
+    axes_now = [order[0]] + [ax for ax in range(3) if ax != order[0]]
+    for ax in order[1:]:
+        frac = np.tensordot(frac, weights[ax], axes=(axes_now.index(ax), 1))
+        axes_now = [x for x in axes_now if x != ax] + [ax]
+    frac = frac.transpose([axes_now.index(ax) for ax in range(3)])
     return frac > max(min_fraction, 1e-6)

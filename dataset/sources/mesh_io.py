@@ -255,18 +255,25 @@ def load_mesh(path: Path, root: Path, max_bytes: int = DEFAULT_MAX_BYTES) -> Loa
 
 
 def load_binvox(path: Path, root: Path, max_bytes: int = DEFAULT_MAX_BYTES):
-    """A checked, parsed binvox grid (``geometry.binvox.Binvox``), or ``MeshLoadError``."""
-    from dataset.geometry.binvox import parse_binvox
+    """A checked, parsed binvox grid (``geometry.binvox.Binvox``), or ``MeshLoadError``.
+
+    Bounded before allocating: the file by ``max_bytes`` and by ``MAX_BINVOX_BYTES`` (the most a
+    file of the voxel budget needs), the grid by ``MAX_BINVOX_VOXELS`` from its header, and an
+    empty grid is refused from its runs, before it is decoded."""
+    from dataset.geometry.binvox import MAX_BINVOX_BYTES, parse_binvox, voxel_budget_text
     given = Path(path) if Path(path).is_absolute() else Path(root) / path
+    cap = min(max_bytes, MAX_BINVOX_BYTES)
     try:
-        data = read_checked(given, Path(root).resolve(), max_bytes)
-        bv = parse_binvox(data, given.name)
+        data = read_checked(given, Path(root).resolve(), cap)
+        bv = parse_binvox(data, given.name, allow_empty=False)
     except FileRefused as exc:
-        raise MeshLoadError(given, exc.reason) from None
+        reason = exc.reason
+        if cap < max_bytes and "limit" in reason:
+            reason += (f" (a binvox of the budget, {voxel_budget_text()}, needs at most "
+                       f"{MAX_BINVOX_BYTES:,} bytes: two a voxel)")
+        raise MeshLoadError(given, reason) from None
     except ValueError as exc:
         raise MeshLoadError(given, str(exc).removeprefix(f"{given.name}: ")) from None
-    if not bv.grid.any():
-        raise MeshLoadError(given, "binvox grid has no occupied voxel")
     return bv
 
 

@@ -147,16 +147,17 @@ def _ingest_binvox(task: IngestTask) -> dict:
     from dataset.core.codec import pack_voxels
     from dataset.geometry.binvox import binvox_to_canonical, solid_surface
     bv = load_binvox(Path(task.path), Path(task.root), max_bytes=task.max_bytes)
-    vertices, faces = solid_surface(bv)
-    try:
+    try:  # bounded: the surface's faces are counted, and the resolutions checked, first
+        vertices, faces = solid_surface(bv)
         prepared = prepare_mesh(vertices, faces, np.array(task.rotation), task.curation)
-    except NormalizeError as exc:
+        del vertices, faces
+        transform = np.asarray(prepared["transform"])
+        prepared["voxels"] = []
+        for resolution in task.voxel_resolutions:
+            grid = binvox_to_canonical(bv, transform, "shapenet", resolution)
+            prepared["voxels"].append((resolution, pack_voxels(grid), int(grid.sum())))
+    except ValueError as exc:   # NormalizeError too
         raise MeshLoadError(task.path, str(exc)) from None
-    transform = np.asarray(prepared["transform"])
-    prepared["voxels"] = []
-    for resolution in task.voxel_resolutions:
-        grid = binvox_to_canonical(bv, transform, "shapenet", resolution)
-        prepared["voxels"].append((resolution, pack_voxels(grid), int(grid.sum())))
     return prepared
 
 
