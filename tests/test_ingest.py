@@ -218,3 +218,59 @@ def test_mesh_of_another_class_is_not_attached(store, tmp_path):
     objs = dict(store.df("SELECT object_id, class FROM objects").values)
     assert objs == {"sedan1": "car", "sofa1": "couch"}
     assert store.df("SELECT mesh_checksum FROM objects WHERE object_id = 'sedan1'").iloc[0, 0] is None
+
+
+# -------------------------------------------- issue 37.7: one id, two synsets; linked folders
+
+CAR_SYNSET, COUCH_SYNSET = "02958343", "04256520"
+
+
+def _v1_model(root, synset: str, model: str, mesh: trimesh.Trimesh) -> None:
+    (root / synset / model).mkdir(parents=True)
+    mesh.export(root / synset / model / "model.obj")
+
+
+def test_37_7_same_id_in_two_synsets_is_refused_in_both(store, tmp_path):
+    root = tmp_path / "ShapeNet"
+    _v1_model(root, CAR_SYNSET, "m1", trimesh.creation.box((4, 1.4, 1.8)))
+    _v1_model(root, COUCH_SYNSET, "m1", trimesh.creation.box((2, 0.9, 0.9)))
+    _v1_model(root, CAR_SYNSET, "m2", trimesh.creation.box((4, 1.5, 1.8)))
+    proc = run_cli("dataset", "import-meshes", str(root), "--layout", "shapenet", "--workers", "1",
+                   store=store)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert "1 ingested" in proc.stdout and "2 files refused" in proc.stdout, proc.stdout
+    for mine, cls, other, other_cls in ((CAR_SYNSET, "car", COUCH_SYNSET, "couch"),
+                                        (COUCH_SYNSET, "couch", CAR_SYNSET, "car")):
+        assert (f"{root / mine / 'm1' / 'model.obj'}: object id 'm1' ({cls} here) is also in "
+                f"this import as {other}/m1/model.obj ({other_cls})") in proc.stdout, proc.stdout
+    assert dict(store.df("SELECT object_id, class FROM objects").values) == {"m2": "car"}
+
+
+def test_37_7_symlinked_synset_folder_is_skipped(store, tmp_path):
+    root = tmp_path / "ShapeNet"
+    _v1_model(root, CAR_SYNSET, "m1", trimesh.creation.box((4, 1.4, 1.8)))
+    (root / COUCH_SYNSET).symlink_to(root / CAR_SYNSET, target_is_directory=True)
+    report = import_meshes(store, root, "shapenet", executor=ONE)
+    assert (report.found, report.ingested, report.errors) == (1, 1, []), report.summary()
+    assert report.skipped == [(str(root / COUCH_SYNSET), "symlinked folder not followed")]
+    assert dict(store.df("SELECT object_id, class FROM objects").values) == {"m1": "car"}
+
+
+@pytest.mark.parametrize("linked", ["model", "models"])
+def test_37_7_symlinked_model_folder_is_skipped(store, tmp_path, linked):
+    root = tmp_path / "ShapeNet"
+    _v1_model(root, CAR_SYNSET, "m1", trimesh.creation.box((4, 1.4, 1.8)))
+    if linked == "model":
+        (root / CAR_SYNSET / "m1copy").symlink_to(root / CAR_SYNSET / "m1")
+        skipped = root / CAR_SYNSET / "m1copy"
+    else:  # ShapeNet v2's models/ folder linked to another model's
+        (root / CAR_SYNSET / "m1" / "models").mkdir()
+        (root / CAR_SYNSET / "m1" / "model.obj").rename(
+            root / CAR_SYNSET / "m1" / "models" / "model_normalized.obj")
+        (root / CAR_SYNSET / "m1copy").mkdir()
+        (root / CAR_SYNSET / "m1copy" / "models").symlink_to(root / CAR_SYNSET / "m1" / "models")
+        skipped = root / CAR_SYNSET / "m1copy" / "models"
+    report = import_meshes(store, root, "shapenet", executor=ONE)
+    assert (report.found, report.ingested, report.errors) == (1, 1, []), report.summary()
+    assert report.skipped == [(str(skipped), "symlinked folder not followed")]
+    assert list(store.df("SELECT object_id FROM objects").object_id) == ["m1"]

@@ -46,6 +46,7 @@ MESH_SUFFIXES = {".obj": "obj", ".off": "off", ".ply": "ply", ".stl": "stl",
 DEFAULT_MAX_BYTES = 200 * 2**20
 LAYOUTS = ("shapenet", "files")
 _SYNSET = re.compile(r"^\d{8}$")
+SYMLINKED_FOLDER = "symlinked folder not followed"  # both layouts: a link would import twice
 _TEXT_FORMATS = {"obj", "off", "gltf"}
 # Leading bytes of common non-mesh files, to say what a misnamed file really is.
 _MAGIC = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
@@ -125,6 +126,10 @@ def _discover_shapenet(root: Path, class_name: str | None,
                              f"(synset {want})")
     else:
         synset_dirs = sorted(d for d in root.iterdir() if d.is_dir() and _SYNSET.match(d.name))
+        for d in [d for d in synset_dirs if d.is_symlink()]:
+            # `04256520 -> 02958343` would import the cars again as couches (issue 37.7)
+            skip(d, SYMLINKED_FOLDER)
+        synset_dirs = [d for d in synset_dirs if not d.is_symlink()]
         if not synset_dirs:
             raise ValueError(
                 f"{root}: no ShapeNet synset folders (8-digit names such as 02691156); expected "
@@ -144,6 +149,12 @@ def _walk_synsets(synset_dirs: list[Path], want: str | None,
                              f"(classes: {class_names()})")
             continue
         for model_dir in sorted(p for p in synset_dir.iterdir() if p.is_dir()):
+            # A linked model folder (or its `models` folder) would import a model twice, under
+            # two ids: not followed, as the files layout does not follow linked folders.
+            linked = next((d for d in (model_dir, model_dir / "models") if d.is_symlink()), None)
+            if linked is not None:
+                skip(linked, SYMLINKED_FOLDER)
+                continue
             # Anything by that name counts as present (a broken link, a FIFO, a folder): the
             # loader then refuses it by name and says what it is.
             # A mesh wins over voxels; voxels alone (ShapeNet's solid.binvox, ShapeNetVox32's
@@ -175,7 +186,7 @@ def _discover_files(root: Path, class_name: str, skip: SkipHandler) -> Iterator[
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         for d in dirnames:
             if (here / d).is_symlink():
-                skip(here / d, "symlinked folder not followed")
+                skip(here / d, SYMLINKED_FOLDER)
         meshes = [f for f in sorted(filenames) if Path(f).suffix.lower() in MESH_SUFFIXES]
         for f in meshes:
             if f.startswith("."):

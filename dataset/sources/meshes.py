@@ -223,6 +223,37 @@ def store_prepared(con, object_id: str, class_name: str, source: str, source_pat
     return outcome
 
 
+def same_id_twice(sources: list, root: Path) -> dict[Path, str]:
+    """A refusal for every file whose object id another file of the same import also has.
+
+    ShapeNet ids are folder names, unique within a synset only: ``02958343/m1`` and
+    ``04256520/m1`` are one id with two classes. Importing both made the last one win (a car
+    stored as a couch, issue 37.7); which is right cannot be known, so every copy is refused,
+    each line naming the others, and nothing of that id is written.
+    """
+    by_id: dict[str, list] = {}
+    for src in sources:
+        by_id.setdefault(src.object_id, []).append(src)
+    out: dict[Path, str] = {}
+    for object_id, copies in by_id.items():
+        if len(copies) < 2:
+            continue
+        for src in copies:
+            others = ", ".join(f"{_shown(o.path, root)} ({o.class_name})"
+                               for o in copies if o is not src)
+            out[src.path] = (f"object id {object_id!r} ({src.class_name} here) is also in this "
+                             f"import as {others}; an id names one model, so no copy is imported "
+                             f"(rename or remove all but one)")
+    return out
+
+
+def _shown(path: Path, root: Path) -> str:
+    try:
+        return Path(path).relative_to(root).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def class_conflict(object_id: str, stored: str, new: str) -> str:
     return (f"object {object_id!r} is already stored as a {stored}; refusing to attach a {new} "
             f"mesh to it (check --class, or give the file another name)")
@@ -301,7 +332,11 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     voxel_resolutions = tuple(sorted({64} | {int(r) for r in store.df(
         "SELECT DISTINCT resolution FROM voxels").resolution}))
     tasks, file_sha = [], {}
+    twice = same_id_twice(sources, root)
     for s in sources:
+        if s.path in twice:
+            report.errors.append((str(s.path), twice[s.path]))
+            continue
         problem = id_problem(s.object_id, folders=s.layout == "files")  # dataset.core.text
         if problem:
             report.errors.append((str(s.path), f"{problem} (rename the file or folder)"))
