@@ -208,8 +208,8 @@ def inputs(net, images):
 def features(net, images=None, x=None) -> list[np.ndarray]:
     """HBEONet's features at each of its layers (one (N, d) array per layer: after every conv
     stage the per-channel mean and standard deviation over the image, then the penultimate
-    features its coefficient head reads, ``HBEONet.forward_standardized``), of raw depth
-    ``images`` (see ``inputs``) or of already preprocessed inputs ``x``."""
+    features its coefficient head reads; ``HBEONet.forward_features`` owns the definition), of
+    raw depth ``images`` (see ``inputs``) or of already preprocessed inputs ``x``."""
     import torch
     if x is None:
         x = inputs(net, images)
@@ -218,13 +218,7 @@ def features(net, images=None, x=None) -> list[np.ndarray]:
     batches = []
     with torch.inference_mode():
         for i in range(0, len(x), 256):
-            h, out = x[i:i + 256].to(device), []
-            for module in net.conv:
-                h = module(h)
-                if isinstance(module, torch.nn.MaxPool2d):   # the end of a conv stage
-                    out.append(torch.cat([h.mean((2, 3)), h.flatten(2).std(2)], 1).cpu().numpy())
-            out.append(net.fc(h.flatten(1)).cpu().numpy())
-            batches.append(out)
+            batches.append([f.cpu().numpy() for f in net.forward_features(x[i:i + 256].to(device))[1]])
     if not batches:
         return []
     return [np.concatenate([b[j] for b in batches]).astype(np.float32)

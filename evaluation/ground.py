@@ -140,8 +140,9 @@ class Grounder:
         c = self.hbeonet.config
         x = np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
                             for d in images])
-        with torch.inference_mode():
-            coeffs = self.hbeonet(torch.from_numpy(x)).numpy()
+        with torch.inference_mode():   # one pass: the coefficients and familiarity's features
+            coeffs, layers = self.hbeonet.forward_features(torch.from_numpy(x))
+        coeffs = coeffs.numpy()
         if self.mirror:
             coeffs = mirror_averaged(self.hbeonet, images, coeffs)
         obj_emb, obj_attr = self.model.embed_objects(coeffs)
@@ -157,16 +158,17 @@ class Grounder:
         return RankResult(scores=scores, best=order[0],
                           attributes=[dict(zip(self.attributes, map(float, p))) for p in obj_attr],
                           text_attributes=dict(zip(self.attributes, map(float, text_attr[0]))),
-                          question=question, order=order, **self._familiarity(images))
+                          question=question, order=order, **self._familiarity(layers))
 
-    def _familiarity(self, images: list[np.ndarray]) -> dict:
-        """RankResult's familiarity fields for the segmented images: each scored by HBEONet's
-        features against the run's reference and its dev threshold (``evaluation.familiarity``)."""
+    def _familiarity(self, layers: list) -> dict:
+        """RankResult's familiarity fields for the segmented images, from the features of the
+        ranking's own HBEONet pass (``HBEONet.forward_features``): each image scored against
+        the run's reference and its dev threshold (``evaluation.familiarity``)."""
         from evaluation import familiarity
         ref = self.familiarity
         if ref is None:
             return {}
-        s = familiarity.image_scores(ref, self.hbeonet, images)
+        s = familiarity.score(ref, layers[familiarity.LAYER].numpy())
         flags = [bool(f) for f in familiarity.unfamiliar(s, ref.threshold)]
         which = [i for i, f in enumerate(flags) if f]
         warn = None
@@ -298,12 +300,52 @@ def read_npy(source, what: str, kinds: str = DEPTH_KINDS) -> np.ndarray:
     return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_size_checked(path: Path) -> None:
+    """Refuse a PNG by the size its IHDR declares, from its first 24 bytes, before PIL opens it:
+    a 100000 x 100000 header over one tiny IDAT (a decompression bomb) gets the query's own
+    bound and message, not PIL's bomb check (which starts at 179 million pixels)."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if not head.startswith(_PNG_SIGNATURE):
+        return      # not PNG bytes: PIL says what it is, or that it cannot identify it
+    if len(head) < 24 or head[8:16] != b"\0\0\0\x0dIHDR":
+        raise QueryError(f"{path}: not a readable PNG (no 13-byte IHDR chunk after the "
+                         f"signature: truncated or corrupt)")
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    check_shape((height, width), f"{path}")
+
+
+def _png_problem(exc: Exception) -> str:
+    """What a PIL error while opening or decoding a PNG means, in the user's terms."""
+    import struct
+    import zlib
+    text = str(exc)
+    if "MAX_TEXT_CHUNK" in text:   # zTXt, iTXt or iCCP expanding past ImageFile.SAFEBLOCK
+        return ("a compressed text or colour-profile chunk (zTXt, iTXt or iCCP) expands past "
+                "PIL's 1 MiB limit: a decompression bomb, or metadata no depth image needs; "
+                "save the image again without metadata")
+    if "MAX_TEXT_MEMORY" in text:
+        return ("its text chunks hold more than PIL's 64 MiB limit; save the image again "
+                "without metadata")
+    return f"{type(exc).__name__}: {text}" if isinstance(exc, (struct.error, zlib.error)) else text
+
+
 def _read_png(path: Path, what: str, mode: str | None = None) -> np.ndarray:
     """A PNG's pixels, its size checked from the header before they are decoded; ``mode``
-    converts (masks: 'L'); without it the image must be 16-bit greyscale (millimetres)."""
+    converts (masks: 'L'); without it the image must be 16-bit greyscale (millimetres).
+
+    Every failure of PIL's while opening or decoding is refused naming the file: PIL raises
+    ValueError for chunk bombs (a zTXt or iCCP chunk decompressing to 50 MB, issue 37.10), and
+    struct, zlib, EOF and syntax errors for corrupt chunks."""
+    import struct
     import warnings
+    import zlib
 
     from PIL import Image, UnidentifiedImageError
+    _png_size_checked(path)
     try:
         with warnings.catch_warnings():   # PIL's bomb warning: the bound below is tighter
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
@@ -317,8 +359,11 @@ def _read_png(path: Path, what: str, mode: str | None = None) -> np.ndarray:
                 raise QueryError(f"{path}: a depth PNG must be 16-bit greyscale in millimetres "
                                  f"(mode I;16), got mode {im.mode}")
             return np.asarray(im, dtype=np.float32) / 1000.0
-    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, SyntaxError) as exc:
-        raise QueryError(f"{path}: not a readable {what} ({exc})") from None
+    except QueryError:
+        raise
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, SyntaxError,
+            ValueError, EOFError, struct.error, zlib.error) as exc:
+        raise QueryError(f"{path}: not a readable {what} ({_png_problem(exc)})") from None
 
 
 def _gaps(points: np.ndarray) -> tuple[int, int]:

@@ -176,6 +176,55 @@ def test_warning_fires_on_a_whole_frame_not_on_a_test_render(tiny_run, couch):
     assert again.bank.shape == (len(couch.views_of("train")), 2 * g.hbeonet.config.conv_widths[-1])
 
 
+def _two_pass_features(net, images) -> np.ndarray:
+    """The familiarity features as the query computed them before issue 40: the images
+    preprocessed again and a second pass through the conv stages."""
+    import torch
+
+    from training.object.preprocess import preprocess_depth
+    c = net.config
+    h = torch.from_numpy(np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
+                                         for d in images]))
+    out = []
+    with torch.inference_mode():
+        for module in net.conv:
+            h = module(h)
+            if isinstance(module, torch.nn.MaxPool2d):
+                out.append(torch.cat([h.mean((2, 3)), h.flatten(2).std(2)], 1).numpy())
+        out.append(net.fc(h.flatten(1)).numpy())
+    return out[F.LAYER]
+
+
+def test_one_pass_query_scores_as_the_two_pass_one(tiny_run, couch, monkeypatch):
+    """Issue 40: one HBEONet pass per query serves the coefficients and the familiarity
+    features, each image is preprocessed once, and the scores are today's."""
+    import torch
+
+    from training.object import preprocess
+    store, r = tiny_run
+    g = Grounder.load(store, r.run_id, "couch")
+    test = couch.depth[couch.views_of("test")].astype(np.float32)
+    images = [test[0], on_plane(test[:1])[0], box_room(4.0, 6.0, 1.2)]
+    want = F.score(g.familiarity, _two_pass_features(g.hbeonet, images))
+    passes, prep = [], []
+    hook = g.hbeonet.conv[0].register_forward_hook(lambda *a: passes.append(1))   # first conv
+    real = preprocess.preprocess_depth
+    monkeypatch.setattr(preprocess, "preprocess_depth", lambda *a, **k: prep.append(1) or real(*a, **k))
+    try:
+        res = g.rank("a couch with arms", images)
+    finally:
+        hook.remove()
+    assert len(passes) == 1 and len(prep) == len(images)
+    np.testing.assert_allclose(res.familiarity, want, rtol=1e-5, atol=1e-6)
+    # and the coefficients of that pass are the network's own forward
+    c = g.hbeonet.config
+    x = torch.from_numpy(np.concatenate([real(d, c.image_size, c.margin, c.depth_scale) for d in images]))
+    with torch.inference_mode():
+        coeffs, layers = g.hbeonet.forward_features(x)
+        np.testing.assert_array_equal(coeffs.numpy(), g.hbeonet(x).numpy())
+    assert len(layers) == len(c.conv_widths) + 1
+
+
 def test_a_damaged_cache_is_rebuilt(tiny_run):
     store, r = tiny_run
     Grounder.load(store, r.run_id, "couch")

@@ -90,8 +90,27 @@ class HBEONet(nn.Module):
         return self.coef_head(h), (self.view_head(h) if self.view_head is not None else None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        u = self.forward_standardized(x)[0] * self.target_std + self.target_mean
-        return u @ self.output_basis
+        return self._coefficients(self.forward_standardized(x)[0])
+
+    def _coefficients(self, standardized: torch.Tensor) -> torch.Tensor:
+        return (standardized * self.target_std + self.target_mean) @ self.output_basis
+
+    def forward_features(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """BEO coefficients (as ``forward``) and, from the same pass, the features at each
+        layer: after every conv stage the per-channel mean and standard deviation over the
+        image, then the penultimate features ``h`` the coefficient head reads.
+
+        Why one pass: the query's familiarity score (``evaluation.familiarity``) reads a conv
+        stage's features, and running the network a second time for them made a query cost
+        five times its forward passes (issue 40)."""
+        layers, h = [], x
+        for module in self.conv:
+            h = module(h)
+            if isinstance(module, nn.MaxPool2d):   # the end of a conv stage
+                layers.append(torch.cat([h.mean((2, 3)), h.flatten(2).std(2)], 1))
+        h = self.fc(h.flatten(1))
+        layers.append(h)
+        return self._coefficients(self.coef_head(h)), layers
 
 
 def _as_input(images: np.ndarray, config: HBEONetConfig) -> torch.Tensor:
