@@ -427,3 +427,89 @@ def test_square_pixels_never_grows_the_image(tmp_path):
     np.save(big, a)
     out, mask = load_depth(big, fx=1000.0, fy=500.0, size=2.0)
     assert out.shape == (MAX_SIDE, MAX_SIDE // 4) and mask.sum() > 0
+
+
+# --------------------------------------------------------------------- issue 37 point 10
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def _depth_png(before: bytes = b"", after: bytes = b"", size: int = 32) -> bytes:
+    """A valid 16-bit grey depth PNG (1.5 m everywhere) with extra chunks around its IDAT."""
+    ihdr = struct.pack(">IIBBBBB", size, size, 16, 0, 0, 0, 0)
+    rows = b"".join(b"\0" + np.full(size, 1500, ">u2").tobytes() for _ in range(size))
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + before
+            + _chunk(b"IDAT", zlib.compress(rows)) + after + _chunk(b"IEND", b""))
+
+
+_BOMB = zlib.compress(b"\0" * (50 << 20), 9)   # 50 MB of metadata in 51 kB
+CHUNK_BOMBS = {
+    "ztxt.png": dict(before=_chunk(b"zTXt", b"Comment\0\0" + _BOMB)),
+    "ztxt-after-idat.png": dict(after=_chunk(b"zTXt", b"Comment\0\0" + _BOMB)),  # read at decode
+    "itxt.png": dict(before=_chunk(b"iTXt", b"Comment\0\1\0\0\0" + _BOMB)),
+    "iccp.png": dict(before=_chunk(b"iCCP", b"icc\0\0" + _BOMB)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CHUNK_BOMBS))
+def test_37_10_png_chunk_bombs_are_refused_naming_the_file(tmp_path, name):
+    path = tmp_path / name
+    path.write_bytes(_depth_png(**CHUNK_BOMBS[name]))
+    expected = r"not a readable {}.*\(zTXt, iTXt or iCCP\) expands past PIL's 1 MiB limit"
+    with pytest.raises(QueryError, match=rf"{name}: " + expected.format("PNG")):
+        load_depth(path)
+    with pytest.raises(QueryError, match=rf"{name}: " + expected.format("mask")):
+        load_depth(_small_npy(tmp_path), path)          # the same file as a mask
+    from app.services.grounding import read_depth_upload
+    with pytest.raises(ValueError, match=rf"^upload-{name}: " + expected.format("PNG")):
+        read_depth_upload(f"upload-{name}", path.read_bytes())
+
+
+def test_37_10_the_clean_png_of_those_bombs_is_read():
+    from app.services.grounding import read_depth_upload
+    depth = read_depth_upload("clean.png", _depth_png(before=_chunk(b"zTXt", b"Comment\0\0" +
+                                                                    zlib.compress(b"fine"))))
+    assert depth.shape == (32, 32) and depth.max() > 0
+
+
+def test_37_10_too_much_text_and_corrupt_headers_are_named(tmp_path):
+    many = tmp_path / "many-text.png"
+    many.write_bytes(_depth_png(before=b"".join(_chunk(b"tEXt", b"k%d\0" % i + b"x" * 900_000)
+                                                for i in range(80))))
+    with pytest.raises(QueryError, match="many-text.png: not a readable PNG .*more than PIL's "
+                                         "64 MiB limit"):
+        load_depth(many)
+    short = tmp_path / "short-ihdr.png"   # PIL: a bare "ValueError: Truncated IHDR chunk"
+    short.write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", b"\0" * 5) + _chunk(b"IEND", b""))
+    with pytest.raises(QueryError, match="short-ihdr.png: not a readable PNG .*no 13-byte IHDR"):
+        load_depth(short)
+
+
+def test_37_10_pixel_bombs_are_refused_from_the_header_before_pil_opens_them(tmp_path,
+                                                                             monkeypatch):
+    # 100000 x 100000: past PIL's own bomb check too, whose message was shown instead of ours
+    _png_header(tmp_path / "bomb.png", 100000, 100000)
+    _png_header(tmp_path / "zero.png", 0, 7)
+    opened = []
+    monkeypatch.setattr(Image, "open", lambda *a, **k: opened.append(a))
+    t = time.perf_counter()
+    with pytest.raises(QueryError, match="bomb.png: image of 100000 x 100000 pixels; the query "
+                                         f"takes 1 to {MAX_SIDE} pixels a side"):
+        load_depth(tmp_path / "bomb.png")
+    with pytest.raises(QueryError, match="zero.png: image of 0 x 7 pixels"):
+        load_depth(_small_npy(tmp_path), tmp_path / "zero.png")
+    from app.services.grounding import read_depth_upload
+    with pytest.raises(ValueError, match="^up.png: image of 100000 x 100000 pixels"):
+        read_depth_upload("up.png", (tmp_path / "bomb.png").read_bytes())
+    assert opened == [] and time.perf_counter() - t < 1.0
+
+
+def test_37_10_cli_query_names_the_bomb_and_exits_refused(store, tmp_path):
+    bomb = tmp_path / "kinect.png"
+    bomb.write_bytes(_depth_png(**CHUNK_BOMBS["iccp.png"]))
+    proc = run_cli("evaluation", "query", "--class", "couch", "--text", "x", str(bomb),
+                   store=store)
+    assert proc.returncode == 2, proc.stderr
+    assert f"{bomb}: not a readable PNG (a compressed text or colour-profile chunk" in proc.stderr
+    assert "Traceback" not in proc.stderr

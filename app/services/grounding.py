@@ -92,17 +92,22 @@ def read_depth_upload(name: str, data: bytes) -> np.ndarray:
 
 def _png_upload(name: str, data: bytes) -> np.ndarray:
     """`evaluation.ground.load_depth` on the upload written to a private temporary file (the
-    query's own checks and conversion, not a copy of them); its messages name the upload."""
+    query's own checks and conversion, not a copy of them); its messages name the upload.
+
+    Any ValueError is named, not only the query's own: PIL raises bare ValueErrors for chunk
+    bombs ("Decompressed data too large", issue 37.10), which the page showed with no name."""
     import tempfile
 
-    from evaluation.ground import QueryError, load_depth
+    from evaluation.ground import load_depth
     with tempfile.TemporaryDirectory(prefix="gbeo-upload-") as tmp:
         path = Path(tmp) / "upload.png"
         path.write_bytes(data)
         try:
             depth, _ = load_depth(path)
-        except QueryError as exc:
-            raise ValueError(str(exc).replace(str(path), name)) from None
+        except ValueError as exc:   # QueryError too
+            message = str(exc).replace(str(path), name)
+            raise ValueError(message if message.startswith(f"{name}:")
+                             else f"{name}: not a readable PNG ({message})") from None
     return depth
 
 
