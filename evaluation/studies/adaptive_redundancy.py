@@ -30,7 +30,7 @@ import pandas as pd
 from annotation.binarize import binarize
 from annotation.redundancy import StoppingRule, ratings_cube, stop_points
 from dataset.core.cli import command_parser
-from evaluation.studies.common import parse_seeds
+from evaluation.studies.common import docs_folder, parse_seeds
 
 GRID = {"z": (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0), "min_ratings": (2, 3, 4, 5),
         "sd_floor": (0.5, 1.0)}
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--agreement", type=float, default=0.98, help="label agreement to keep, 0.5..1")
     p.add_argument("--one-rule", action="store_true", help="one rule for every class")
     p.add_argument("--out", type=Path, default=Path("runs/studies/adaptive-redundancy"))
-    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
+    p.add_argument("--docs", type=docs_folder, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
     seeds = parse_seeds(p, args.seeds, 2, 50)
     if not 0.5 <= args.agreement <= 1.0:

@@ -40,7 +40,8 @@ import numpy as np
 import pandas as pd
 
 from annotation.queue import POLICIES, attribute_entropy, choose
-from evaluation.studies.common import fit_full_view, open_context, parser, study_command, write_page, parse_seeds
+from evaluation.studies.common import (check_docs_folder, docs_folder, fit_full_view, open_context,
+                                       parse_seeds, parser, study_command, write_page)
 
 UNANNOTATED = "unannotated"   # the split of training objects nobody has annotated yet
 
@@ -286,7 +287,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
                    help="annotated shares of the training objects, the first is the start")
     p.add_argument("--diversity", type=float, default=0.5, help="active's diversity weight, 0..1")
     p.add_argument("--out", type=Path, default=Path("runs/studies/annotation-queue"))
-    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
+    p.add_argument("--docs", type=docs_folder, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
     policies = [x for x in args.policies.split(",") if x]
     bad = [x for x in policies if x not in POLICIES]
@@ -314,10 +315,12 @@ def main(argv: list[str] | None = None, store=None) -> int:
     table = markdown(summary, needed, gap, meta)
     (out / "table.md").write_text(table)
     if args.docs is not None:
+        check_docs_folder(args.docs, [f"annotation-queue-{args.cls}.md"])   # before the figure
         args.docs.mkdir(parents=True, exist_ok=True)
         fig = f"figures/annotation-queue-{args.cls}.png"
         plot(summary, args.docs / fig)
         write_page(args.docs, f"annotation-queue-{args.cls}", "annotation-queue",
-                   f"Annotation queue: {args.cls}", markdown(summary, needed, gap, meta, figure=fig))
+                   f"Annotation queue: {args.cls}", markdown(summary, needed, gap, meta, figure=fig),
+                   checked=True)
     print(table, end="")
     return 0

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import markdown, open_context, parser, print_table, top1
+from evaluation.studies.common import docs_folder, markdown, open_context, parser, print_table, top1
 
 MAX_SET = 256                # images per built set (bounds the time)
 KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/real/README.md
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p = parser("familiarity", __doc__)
     p.add_argument("--real", default=None, metavar="DIR",
                    help="the shared real data (../shared/real): adds the Kinect and KITTI frames")
-    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
+    p.add_argument("--docs", type=docs_folder, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
     run_ids = [r.strip() for r in args.run.split(",") if r.strip()]
     if not run_ids:

@@ -24,13 +24,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import (fit_full_view, markdown, open_context, parse_seeds, parser,
-                                       print_table)
+from evaluation.studies.common import (docs_folder, fit_full_view, markdown, open_context,
+                                       parse_seeds, parser, print_table)
 
 SOURCES = ("mean", "model", "truth")
 
@@ -122,7 +121,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--share", type=float, default=0.3, help="share of bad workers, 0..1")
     p.add_argument("--kind", default="spammer", choices=KINDS)
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (2 to 20)")
-    p.add_argument("--docs", type=Path, default=None, help="also write the generated page here")
+    p.add_argument("--docs", type=docs_folder, default=None, help="also write the generated page here")
     args = p.parse_args(argv)
     if not 0.0 <= args.share <= 1.0:
         p.error(f"--share must be within 0..1, got {args.share}")

@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import markdown, print_table
+from evaluation.studies.common import docs_folder, markdown, print_table
 from training.data import HOLDOUT
 
 VARIANT = "wordmean:infonce:soft"
@@ -378,7 +378,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--class", dest="cls", default="car")
     p.add_argument("--variant", default=VARIANT, help="the full-view grounding variant")
     p.add_argument("--per-object", action="store_true", help="also print each object's figures")
-    p.add_argument("--docs", type=Path, default=None,
+    p.add_argument("--docs", type=docs_folder, default=None,
                    help="also write the generated page here (docs/studies/real-cars.md)")
     p.add_argument("--page", default="real-cars",
                    help="the page's name under --docs (e.g. real-cars-holdout)")
