@@ -3,9 +3,11 @@
 Each command imports what it uses when it runs, so `sql` or `snapshot list` never load the mesh
 and rendering libraries (Open3D, trimesh), and `import-amt` works on a machine without them.
 
-Exit codes: 0 done; 1 error (nothing done, or a job's items failed); 2 refused (`--strict`, or
-SQL that would write); 3 imported, but some rows or files were refused (listed in the report);
-130 interrupted (Ctrl-C): what was committed is kept and rerunning the command resumes.
+Exit codes (`dataset.core.errors`): 0 done; 1 an error after the work started (bad data found,
+a job's items failed); 2 refused before any work, nothing written (a usage error, a bad name or
+argument, a version that exists, `--strict`, SQL that would write); 3 imported, but some rows or
+files were refused (listed in the report); 130 interrupted (Ctrl-C): what was committed is kept
+and rerunning the command resumes.
 """
 from __future__ import annotations
 
@@ -43,6 +45,7 @@ def _snapshot(args) -> int:
             print(f"warning: {b}", file=sys.stderr)
         return 0
     from dataset import snapshot
+    _check_snapshot_names(store, args)
     if args.action == "create":
         m = snapshot.create(store, args.version, note=args.note, tie_rule=args.tie_rule,
                             seed=args.seed, parent=args.parent, class_name=args.class_name,
@@ -60,6 +63,32 @@ def _snapshot(args) -> int:
     elif args.action == "diff":
         print(json.dumps(snapshot.diff(store, args.version, args.other), indent=2))
     return 0
+
+
+def _check_snapshot_names(store, args) -> None:
+    """The versions a snapshot command names, checked before any work: a name that is not one,
+    a new version that is taken (or differs from one only in case), a parent or a version to
+    show or diff that is not there. Each is refused (exit 2); nothing has been written."""
+    from dataset.core.catalog import (check_new_version_name, check_version_name, list_versions,
+                                      version_folders)
+    from dataset.core.cli import refusing
+    from dataset.core.errors import Refused
+    with refusing():
+        names = [args.version] + ([args.other] if args.action == "diff" else [])
+        if args.action == "create":
+            check_new_version_name(args.version, version_folders(store))
+            names = [args.parent] if args.parent is not None else []
+        for name in names:
+            check_version_name(name)
+        have = [m["version"] for m in list_versions(store)]
+        if args.action == "create" and (args.version in have
+                                        or (store.snapshots_dir / args.version).exists()):
+            raise Refused(f"snapshot {args.version!r} already exists in {store.snapshots_dir}; "
+                          f"versions are immutable — choose a new name")
+        for name in names:
+            if not (store.snapshots_dir / name).is_dir():
+                raise Refused(f"snapshot {name!r} not found in {store.snapshots_dir}; "
+                              f"available: {have or 'none'}")
 
 
 def _import_meshes(args) -> int:

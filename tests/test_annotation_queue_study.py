@@ -91,7 +91,7 @@ def test_active_picks_differ_from_random(full_view_run):
 def test_bad_options_are_refused(full_view_run, args, msg):
     proc = run_cli("evaluation", "study", "annotation-queue", "--class", "couch", *args,
                    store=full_view_run)
-    assert proc.returncode == 1 and msg in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and msg in proc.stderr, proc.stderr
 
 
 def test_label_source_study_trains_on_each_source(full_view_run):

@@ -1,7 +1,9 @@
-"""One command-line convention for every entry point (issue 28 point 6; issue 26 point 9).
+"""One command-line convention for every entry point (issue 28 point 6; issue 26 point 9;
+issue 37 point 16).
 
-Exit 2 means "refused, nothing written" in this project, so a usage error must not exit 2 as
-argparse does by default; every command prints `error: …` for the errors a user causes.
+One rule for exit codes (``dataset.core.errors``): a request refused before any work, so with
+nothing written, exits 2 (a usage error included); an error met after the work started exits 1.
+Every command prints `error: …` for the errors a user causes, never a traceback.
 """
 from __future__ import annotations
 
@@ -19,13 +21,65 @@ from dataset.core.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REFUSED, Grou
     ("annotation", ["agreement", "--bogus"]),
     ("evaluation", ["query"]),
     ("evaluation", ["study"]),
+    ("evaluation", ["study", "ceiling", "--bogus"]),          # a study's own usage error
     ("training.run", ["--joint.max-epochs", "many"]),
     ("training.run", []),                      # --snapshot is required
 ])
-def test_26_9_argparse_errors_exit_1_not_the_refused_code(module, args, store):
+def test_37_16_usage_errors_are_refusals_exit_2(module, args, store):
+    """Regression: a usage error exited 1 although nothing had been done (issue 37.16)."""
     proc = run_cli(module, *args, store=store)
-    assert proc.returncode == EXIT_ERROR, (proc.returncode, proc.stderr)
+    assert proc.returncode == EXIT_REFUSED, (proc.returncode, proc.stderr)
     assert "error:" in proc.stderr and "Traceback" not in proc.stderr
+    assert not store.root.exists()                                # nothing written
+
+
+@pytest.mark.parametrize("module,args,message", [
+    # dataset: snapshot names
+    ("dataset", ["snapshot", "create", "../x"], "invalid snapshot version '../x'"),
+    ("dataset", ["snapshot", "create", "store"], "reserved"),
+    ("dataset", ["snapshot", "show", "nope"], "snapshot 'nope' not found"),
+    ("dataset", ["snapshot", "diff", "a", "b"], "snapshot 'a' not found"),
+    ("dataset", ["snapshot", "create", "v9", "--parent", "v0"], "snapshot 'v0' not found"),
+    # training.run: settings and the snapshot named
+    ("training.run", ["--snapshot", "demo-v1", "--joint.variants", "bert:cosine"],
+     "joint variant 'bert:cosine'"),
+    ("training.run", ["--snapshot", "demo-v1", "--joint.hidden", "10000000000"],
+     "joint.hidden must be an integer >= 1 and <= 16,384"),
+    ("training.run", ["--config", "/no/such.toml"], "--config: no such file"),
+    ("training.run", ["--snapshot", "v404"], "snapshot 'v404' not found"),
+    # evaluation: arguments, runs, studies
+    ("evaluation", ["run", "--run", ""], "--run (a run id"),
+    ("evaluation", ["run", "--run", "nope"], "no trained runs"),
+    ("evaluation", ["report", "--run", "nope"], "no evaluated runs"),
+    ("evaluation", ["human-baseline", "--split", "nope"], "invalid choice: 'nope'"),
+    ("evaluation", ["study", "worker-model", "--seeds", "0"], "at least 2 different seeds"),
+    ("evaluation", ["study", "dev-sweep", "--class", "car", "--field", "dropout", "--values",
+                    ","], "--values"),
+])
+def test_37_16_refusals_before_any_work_exit_2_and_write_nothing(module, args, message, store):
+    """Regression (issue 37.16): snapshot names, settings and study usage errors exited 1."""
+    proc = run_cli(module, *args, store=store)
+    assert proc.returncode == EXIT_REFUSED, (proc.returncode, proc.stderr)
+    assert message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert not store.root.exists() or not any(store.root.rglob("*.parquet"))
+
+
+def test_37_16_an_error_after_the_work_started_still_exits_1(store):
+    """The other half of the rule: a failure met while working is an error, not a refusal."""
+    def failing(argv):
+        raise GroundingError("the third blob is corrupt")
+    assert run_command(failing, [], "dataset") == EXIT_ERROR
+
+
+def test_37_16_readme_and_errors_state_the_same_rule():
+    from conftest import REPO
+    from dataset.core import errors
+    readme = (REPO / "README.md").read_text()
+    sentence = readme[readme.index("Exit codes are"):].split("\n\n")[0]
+    assert "2 refused before any work, with nothing written" in " ".join(sentence.split())
+    assert "1 an error after the work\nstarted" in sentence or "1 an error after the work started" \
+        in " ".join(sentence.split())
+    assert "refused before any work" in errors.__doc__ and errors.EXIT_REFUSED == 2
 
 
 def test_run_command_maps_user_errors_to_their_exit_codes(capsys):

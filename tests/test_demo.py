@@ -117,4 +117,4 @@ def test_amt_proxy_on_a_slice_of_the_real_data(tmp_path):
 def test_cli_build_demo_refuses_unknown_preset(tmp_path):
     proc = run_cli("dataset", "build-demo", "--preset", "huge", store=Store(tmp_path / "s"))
     # a usage error is exit 1: exit 2 means "refused, nothing written" (issue 26 point 9)
-    assert proc.returncode == 1 and "invalid choice" in proc.stderr
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr

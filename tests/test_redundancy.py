@@ -64,7 +64,7 @@ def test_study_refuses_one_seed_and_a_bad_agreement(tiny_demo, tmp_path):
     for args, msg in ((["--seeds", "0"], "2 to 50 seeds"), (["--agreement", "1.5"], "within 0.5..1")):
         proc = run_cli("evaluation", "study", "adaptive-redundancy", "--snapshot", "demo-v1",
                        *args, "--out", str(tmp_path), store=store)
-        assert proc.returncode == 1 and msg in proc.stderr, proc.stderr
+        assert proc.returncode == 2 and msg in proc.stderr, proc.stderr
 
 
 def test_study_pages_are_written_whole_and_indexed(tmp_path):

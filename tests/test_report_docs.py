@@ -158,7 +158,7 @@ def test_pages_are_regenerated_from_a_real_tiny_run(ci_run, tmp_path):
 
 def test_docs_of_an_empty_store_is_a_clear_error(store):
     proc = run_cli("evaluation", "report", "--docs", str(store.root / "docs"), store=store)
-    assert proc.returncode == 1 and "no evaluated runs" in proc.stderr
+    assert proc.returncode == 2 and "no evaluated runs" in proc.stderr
     assert not (store.root / "docs").exists()
 
 

@@ -92,7 +92,7 @@ def test_only_on_the_command_line(tmp_path, experiments):
     assert sorted(p.name for p in out.glob("*.md")) == ["amt-proxy-real-cars.md", "index.md"]
     proc = run_cli("evaluation", "report", "--docs", str(out), "--experiments", str(experiments),
                    "--only", "demo,nope", store=amt)
-    assert proc.returncode == 1 and "error: --only: no study ['nope']" in proc.stderr
+    assert proc.returncode == 2 and "error: --only: no study ['nope']" in proc.stderr
 
 
 def test_result_tables_are_published_all_or_none(tmp_path):

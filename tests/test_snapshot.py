@@ -57,7 +57,7 @@ def test_existing_version_cannot_be_overwritten(filled):
     with pytest.raises(snapshot.SnapshotError, match="already exists"):
         snapshot.create(filled, "v1")
     proc = run_cli("dataset", "snapshot", "create", "v1", store=filled)
-    assert proc.returncode == 1 and "already exists" in proc.stderr
+    assert proc.returncode == 2 and "already exists" in proc.stderr
 
 
 def test_invalid_version_name(filled):
@@ -138,7 +138,7 @@ def test_name_differing_only_in_case_is_refused(filled):
     with pytest.raises(snapshot.SnapshotError, match="only in case"):
         snapshot.create(filled, "V1")
     proc = run_cli("dataset", "snapshot", "create", "V1", store=filled)
-    assert proc.returncode == 1 and "'v1'" in proc.stderr and "case" in proc.stderr
+    assert proc.returncode == 2 and "'v1'" in proc.stderr and "case" in proc.stderr
     assert [m["version"] for m in snapshot.list_versions(filled)] == ["v1"]
 
 

@@ -244,12 +244,12 @@ def test_cli_flags_toml_and_errors(tiny_demo, tmp_path):
     assert m["config"]["beo"]["n_components"] == 3 and m["config"]["hbeonet"]["max_epochs"] == 1
     assert set(m["classes"]["couch"]) == {"beo", "joint-full-wordmean-cosine"}
     bad = run_cli("training.run", "--snapshot", "v404", store=store)
-    assert bad.returncode == 1 and "not found" in bad.stderr
+    assert bad.returncode == 2 and "not found" in bad.stderr
     bad = run_cli("training.run", "--snapshot", "demo-v1", "--joint.variants", "bert:cosine",
                   store=store)
-    assert bad.returncode == 1 and "joint variant 'bert:cosine'" in bad.stderr
+    assert bad.returncode == 2 and "joint variant 'bert:cosine'" in bad.stderr
     bad = run_cli("training.run", "--snapshot", "demo-v1", "--class", "boat", store=store)
-    assert bad.returncode == 1 and "no class ['boat']" in bad.stderr
+    assert bad.returncode == 2 and "no class ['boat']" in bad.stderr
 
 
 def test_snapshot_without_voxels_is_refused_clearly(tmp_path):

@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import math
 import os
+import re
 import stat
 import tomllib
 import types
@@ -59,12 +60,27 @@ MAX_SEED = 2**32 - 1
 
 
 def setting(default: Any, lo: float | None = None, hi: float | None = None, *,
-            above: bool = False, below: bool = False) -> Any:
+            above: bool = False, below: bool = False, why: str = "") -> Any:
     """A numeric field and the range it must lie in: ``lo <= value <= hi`` (``above``/``below``
-    make the bound strict); ``None`` leaves a side open. Every value must also be finite.
-    Checked by :func:`check_settings` whenever a configuration is built, so a flag, a TOML key
-    and a direct ``HBEONetConfig(lr=...)`` meet the same rule with the field's name."""
-    return field(default=default, metadata={"range": (lo, hi, above, below)})
+    make the bound strict). Every value must also be finite, and every size, count and rate
+    has an upper bound (issue 37.9: ``--joint.hidden 10000000000`` asked torch for 280 GB,
+    ``--joint.lr 1e300`` overflowed mid-training); ``why`` says what the bound protects and is
+    shown in the flag's help. Checked by :func:`check_settings` whenever a configuration is
+    built, so a flag, a TOML key and a direct ``HBEONetConfig(lr=...)`` meet the same rule with
+    the field's name, before any data is loaded."""
+    return field(default=default, metadata={"range": (lo, hi, above, below), "why": why})
+
+
+# Bounds shared by several sections, each far above any setting a run has used, and low enough
+# that the largest model or batch they allow still fits a workstation's memory.
+MAX_EPOCHS = 100_000      # a run of more epochs takes weeks even on the demo's data
+MAX_LR = 1.0              # Adam moves a weight by about lr per step: above 1 a fit diverges
+LR_WHY = "Adam moves each weight by about lr per step; above 1 a fit diverges (1e300 overflows)"
+MAX_LOSS_WEIGHT = 1_000.0  # past this, the other loss terms are lost in float32 rounding
+LOSS_WEIGHT_WHY = "a loss term's weight; past 1,000 the other terms vanish in float32 rounding"
+MAX_VIEWS = 10_000        # views per object: the renderer makes tens
+MAX_CNN_BATCH = 4_096     # depth images per step: 4,096 x 64 x 64 x 32 channels = 2 GiB
+SLOPE_WHY = "a LeakyReLU's negative slope; above 1 it amplifies what it should damp"
 
 
 def _same_as(cls, name: str) -> Any:
@@ -152,8 +168,11 @@ class Checked:
 @dataclass
 class BEOConfig(Checked):
     section: typing.ClassVar[str] = "beo"
-    n_components: int = setting(300, 1)   # capped by the number of training objects - 1
-    max_iter: int = setting(300, 1)       # VBPCA coordinate-ascent sweeps
+    n_components: int = setting(
+        300, 1, 2_000, why="capped by the training objects - 1 anyway; the loadings are 64^3 x "
+                           "this many float64, 4.2 GB at 2,000 (the paper uses 300)")
+    max_iter: int = setting(300, 1, MAX_EPOCHS, why="VBPCA coordinate-ascent sweeps, each a pass "
+                                                    "over the training voxels")
 
 
 @dataclass
@@ -163,31 +182,40 @@ class HBEONetConfig(Checked):
     settings a run varies and resolves to one of these (``ObjectNetConfig.hbeonet``)."""
     section: typing.ClassVar[str] = "hbeonet"
     # input (also the preprocessing, so query time matches training time)
-    image_size: int = setting(64, 8)
+    image_size: int = setting(64, 8, 512, why="pixels a side; the first conv stage holds batch x "
+                                              "width x size^2 floats, 2 GiB at 512, 64, 32")
     margin: float = setting(0.05, 0.0, 0.5, below=True)
-    depth_scale: float = setting(0.5, 0.0, above=True)
+    depth_scale: float = setting(0.5, 0.0, 1_000.0, above=True,
+                                 why="metres per input unit; past 1,000 m every object is flat")
     # architecture: one conv-BN-ReLU-maxpool stage per width, then the fully connected layers
-    conv_widths: tuple[int, ...] = setting(ARCHS["paper"]["conv_widths"], 1)
-    fc_sizes: tuple[int, ...] = setting(ARCHS["paper"]["fc_sizes"], 1)
+    conv_widths: tuple[int, ...] = setting(ARCHS["paper"]["conv_widths"], 1, 1_024,
+                                           why="channels per conv stage; the paper's widest is 256")
+    fc_sizes: tuple[int, ...] = setting(ARCHS["paper"]["fc_sizes"], 1, 8_192,
+                                        why="units per fully connected layer (the paper's widest "
+                                            "is 512); 8,192^2 weights are 256 MiB")
     dropout: float = setting(0.2, 0.0, 1.0, below=True)
     # Slope of the fully connected layers' LeakyReLU; 0 is a plain ReLU. With a plain ReLU one
     # demo airplane net lost its whole 256-unit layer for two thirds of the views, which then all
     # got the same prediction (the head's bias); a small slope cannot die that way.
-    fc_slope: float = setting(0.01, 0.0)
+    fc_slope: float = setting(0.01, 0.0, 1.0, why=SLOPE_WHY)
     # optimisation
-    lr: float = setting(1e-3, 0.0, above=True)
-    weight_decay: float = setting(1e-5, 0.0)
-    batch_size: int = setting(64, 1)
-    max_epochs: int = setting(25, 1)
-    patience: int = setting(5, 1)          # epochs without a dev improvement before stopping
-    view_loss_weight: float = setting(0.0, 0.0)  # > 0 adds the viewpoint head and its loss
+    lr: float = setting(1e-3, 0.0, MAX_LR, above=True, why=LR_WHY)
+    weight_decay: float = setting(1e-5, 0.0, 1.0, why="shrinks each weight by lr x this per step")
+    batch_size: int = setting(64, 1, MAX_CNN_BATCH, why="depth images per step; 4,096 x 64^2 x 32 "
+                                                        "channels are 2 GiB")
+    max_epochs: int = setting(25, 1, MAX_EPOCHS, why="a run of more takes weeks")
+    patience: int = setting(5, 1, MAX_EPOCHS, why="epochs without a dev improvement before "
+                                                  "stopping")
+    view_loss_weight: float = setting(0.0, 0.0, MAX_LOSS_WEIGHT,  # > 0 adds the viewpoint head
+                                      why=LOSS_WEIGHT_WHY)
     # Train on depth corrupted like this sensor's (SENSOR_NOISE), fresh noise per epoch and batch
     # (``training.object.sensor``); "none": the clean renders.
     sensor_noise: str = "none"
     # system
     seed: int = setting(0, 0, MAX_SEED)
     device: str = "auto"  # "auto" -> cuda when available, else cpu
-    num_threads: int = setting(0, 0)  # torch CPU threads during fit; 0 leaves torch's setting alone
+    num_threads: int = setting(0, 0, 1_024, why="torch CPU threads during fit (0: torch's own); "
+                                               "more than cores only adds contention")
     checkpoint_path: str | None = None
     progress: bool = True  # progress of the fit: a bar on a terminal, plain lines otherwise
 
@@ -202,7 +230,8 @@ class ObjectNetConfig(Checked):
     training settings a run varies (their defaults are ``HBEONetConfig``'s)."""
     section: typing.ClassVar[str] = "hbeonet"
     arch: str = "small"               # small | paper (see ARCHS)
-    max_views: int = setting(0, 0)    # views per object to train on, drawn per object; 0: all
+    max_views: int = setting(0, 0, MAX_VIEWS,   # views per object to train on, drawn; 0: all
+                             why="views per object; the renderer makes tens")
     max_epochs: int = _same_as(HBEONetConfig, "max_epochs")
     patience: int = _same_as(HBEONetConfig, "patience")
     batch_size: int = _same_as(HBEONetConfig, "batch_size")
@@ -212,7 +241,7 @@ class ObjectNetConfig(Checked):
     # variance (``training.object.hbeonet.attribute_metric``); 0 is the paper's plain MSE. 1 by
     # default: the best measured (AMT-proxy, seeds 0-2: view transfer +3.1 couch, +2.6 car, +0.7
     # airplane over the plain loss; docs/results/); `--preset paper` sets 0.
-    attribute_weight: float = setting(1.0, 0.0)
+    attribute_weight: float = setting(1.0, 0.0, MAX_LOSS_WEIGHT, why=LOSS_WEIGHT_WHY)
     sensor_noise: str = _same_as(HBEONetConfig, "sensor_noise")
 
     def __post_init__(self) -> None:
@@ -238,19 +267,25 @@ class GroundingConfig(Checked):
     """The grounding model (paper section IV-C, ``training.language.joint.GroundingModel``):
     its size and training; the one place these defaults live."""
     section: typing.ClassVar[str] = "joint"
-    hidden: int = setting(256, 1)
-    embed: int = setting(64, 1)
-    leaky_slope: float = setting(0.2, 0.0)
+    hidden: int = setting(256, 1, 16_384, why="units of each branch's hidden layer (the paper "
+                                              "uses 256); at 16,384 a layer's weights stay under "
+                                              "300 MB")
+    embed: int = setting(64, 1, 4_096, why="dimensions of the joint space (the paper uses 64)")
+    leaky_slope: float = setting(0.2, 0.0, 1.0, why=SLOPE_WHY)
     dropout: float = setting(0.1, 0.0, 1.0, below=True)
-    lr: float = setting(1e-4, 0.0, above=True)  # the paper's Adam learning rate
-    weight_decay: float = setting(0.0, 0.0)
-    batch_size: int = setting(32, 2)  # a batch pairs each sentence with another item's input
-    max_epochs: int = setting(300, 1)
-    patience: int = setting(30, 1)    # epochs without a better dev loss before stopping
-    attr_weight: float = setting(1.0, 0.0)  # BCE weight, per modality, next to the embedding loss
+    lr: float = setting(1e-4, 0.0, MAX_LR, above=True, why=LR_WHY)  # the paper's: 1e-4
+    weight_decay: float = setting(0.0, 0.0, 1.0, why="shrinks each weight by lr x this per step")
+    # a batch pairs each sentence with another item's input; InfoNCE scores every pair in it
+    batch_size: int = setting(32, 2, 8_192, why="InfoNCE scores batch^2 pairs: 256 MiB at 8,192")
+    max_epochs: int = setting(300, 1, MAX_EPOCHS, why="a run of more takes weeks")
+    patience: int = setting(30, 1, MAX_EPOCHS,   # epochs without a better dev loss
+                            why="epochs without a better dev loss before stopping")
+    # BCE weight, per modality, next to the embedding loss
+    attr_weight: float = setting(1.0, 0.0, MAX_LOSS_WEIGHT, why=LOSS_WEIGHT_WHY)
     # InfoNCE. 0.2, chosen on amt-proxy-v1's dev trials (full-view top-1, wordmean): couch
     # 52.4 / 62.1 / 61.0 / 60.2 at 0.1 / 0.2 / 0.3 / 0.5, airplane 70.8 / 71.1 at 0.2 / 0.3.
-    temperature: float = setting(0.2, 0.0, above=True)
+    temperature: float = setting(0.2, 0.0, 100.0, above=True,
+                                 why="divides cosines in [-1, 1]; past 100 every pair scores alike")
     hard_negatives: bool = True       # InfoNCE batches pair each object with its nearest neighbour
     word_vectors: str = ""            # GloVe-format text file; empty: MiniLM's token embeddings
 
@@ -258,7 +293,8 @@ class GroundingConfig(Checked):
 @dataclass
 class JointConfig(GroundingConfig):
     """The run's grounding section: the model's settings and the switches compared in one run."""
-    views_per_object: int = setting(5, 1)  # partial-view / transfer: HBEONet vectors per object
+    views_per_object: int = setting(5, 1, MAX_VIEWS,  # partial-view / transfer: HBEONet vectors
+                                    why="HBEONet vectors per object; the renderer makes tens")
     # Each variant is "<encoder>:<loss>[:noise][:soft]". The first is the run's own model (the
     # one `evaluation query`, the Ground page and the report's figures use unless told); by
     # default the best measured, with the paper's recipe ('wordmean:cosine') beside it as the
@@ -283,11 +319,13 @@ class MonolithicConfig(Checked):
     Its size, dropout and attribute weight are the grounding model's (``[joint]``)."""
     section: typing.ClassVar[str] = "monolithic"
     enabled: bool = True
-    max_views: int = setting(0, 0)    # views per object to train on, drawn per object; 0: all
-    max_epochs: int = setting(30, 1)
-    patience: int = setting(6, 1)
-    batch_size: int = setting(64, 2)
-    lr: float = setting(1e-3, 0.0, above=True)
+    max_views: int = setting(0, 0, MAX_VIEWS,   # views per object to train on, drawn; 0: all
+                             why="views per object; the renderer makes tens")
+    max_epochs: int = setting(30, 1, MAX_EPOCHS, why="a run of more takes weeks")
+    patience: int = setting(6, 1, MAX_EPOCHS, why="epochs without a better dev loss before stopping")
+    batch_size: int = setting(64, 2, MAX_CNN_BATCH, why="depth images per step; 4,096 x 64^2 x 32 "
+                                                        "channels are 2 GiB")
+    lr: float = setting(1e-3, 0.0, MAX_LR, above=True, why=LR_WHY)
     encoder: str = "wordmean"         # which sentence encoder its language branch uses
 
     def __post_init__(self) -> None:
@@ -302,8 +340,10 @@ class EvalConfig(Checked):
     published results mean these trials: the evaluation reads it from the run it scores."""
     section: typing.ClassVar[str] = "eval"
     seed: int = setting(0, 0, MAX_SEED)                # the retrieval trials (candidates, views)
-    views_per_object: int = setting(10, 1)   # depth images per test object; one drawn per trial
-    multiview: int = setting(5, 1)           # views averaged per candidate by the multi-view switch
+    views_per_object: int = setting(10, 1, MAX_VIEWS,  # depth images per test object
+                                    why="depth images per test object; the renderer makes tens")
+    multiview: int = setting(5, 1, MAX_VIEWS,   # views averaged per candidate (multi-view switch)
+                             why="views averaged per candidate; the renderer makes tens")
     mirror: bool = True                # also score HBEONet averaged with the mirror image (+mirror)
     question_margin: float = setting(0.05, 0.0, 2.0)  # ask when top-2 cosines are this close
 
@@ -511,17 +551,88 @@ def load_toml(path: str | Path) -> dict:
     return parse_toml(data, path)
 
 
+#: How deep a settings file may nest: a section and a list in it are two levels (``[joint]``,
+#: ``variants = [...]``). tomllib parses nesting by recursion, so a file nested 100,000 deep
+#: raised RecursionError (issue 37.9); it is measured on the bytes first.
+MAX_TOML_DEPTH = 16
+
+# What the depth scan looks at: strings and comments (skipped whole, brackets in them are
+# text), brackets, key/value separators, dots (a dotted key nests too) and line ends.
+_TOML_TOKENS = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"?'
+                          r"|'[^'\n]*'?|#[^\n]*|[\[\]{}=.,\n]", re.S)
+
+
+def toml_depth(text: str) -> tuple[int, int]:
+    """(deepest nesting, its line) of TOML text: the open ``[``/``{`` plus the dots of the keys
+    they belong to (``a.b.c = 1`` and ``[a.b.c]`` nest three deep, ``a.b = [[1]]`` four).
+    Linear in the text, no recursion; strings and comments are skipped, so ``"[[["`` is text."""
+    kinds: list[str] = []          # the open brackets, innermost last
+    carried: list[int] = []        # per open bracket: the dots of the key it is the value of
+    in_key, dots, pending, deepest, where, line, total = True, 0, 0, 0, 1, 1, 0
+    for m in _TOML_TOKENS.finditer(text):
+        tok = m.group()
+        if tok == "\n":
+            line += 1
+            if not kinds:
+                in_key, dots, pending = True, 0, 0
+            continue
+        if tok[0] in "\"'":
+            line += tok.count("\n")
+            continue
+        if tok[0] == "#":
+            continue
+        if tok in "[{":
+            header = tok == "[" and in_key and not kinds     # [table] or [[array of tables]]
+            kinds.append(tok)
+            carried.append(pending + dots)
+            total += pending + dots
+            pending, dots = 0, 0
+            in_key = tok == "{" or header or (len(kinds) == 2 and kinds[0] == "[" and in_key)
+        elif tok in "]}":
+            if kinds:
+                kinds.pop()
+                total -= carried.pop()
+            dots, in_key = 0, False
+        elif tok == "=":
+            pending, dots, in_key = dots, 0, False
+        elif tok == ",":
+            pending, dots, in_key = 0, 0, bool(kinds) and kinds[-1] == "{"
+        elif tok == "." and in_key:
+            dots += 1
+        depth = len(kinds) + total + dots + pending   # total: sum(carried), kept linear
+        if depth > deepest:
+            deepest, where = depth, line
+    return deepest, where
+
+
 def parse_toml(data: bytes, path: str | Path) -> dict:
-    """Settings from a TOML file's bytes (read by the caller, after its checks)."""
+    """Settings from a TOML file's bytes (read by the caller, after its checks). A leading
+    UTF-8 byte-order mark (Windows editors write one) is accepted; nesting deeper than
+    ``MAX_TOML_DEPTH`` is refused before the parser sees it."""
     if len(data) > MAX_TOML_BYTES:
         raise ValueError(f"--config {path}: over {MAX_TOML_BYTES:,} bytes; a settings file is "
                          f"at most that")
     try:
-        return tomllib.loads(data.decode("utf-8"))
+        text = data.decode("utf-8-sig")          # -sig: without the BOM, if there is one
     except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    depth, line = toml_depth(text)
+    if depth > MAX_TOML_DEPTH:
+        raise ValueError(f"{path}: line {line}: nests {depth:,} deep; settings nest at "
+                         f"most {MAX_TOML_DEPTH} deep (a section and a list are two)")
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
+
+
+def _limits_help(f: dataclasses.Field) -> str:
+    """'; 1 .. 16,384: why' for a ranged field's help (empty for the others)."""
+    bounds = f.metadata.get("range")
+    if bounds is None:
+        return ""
+    why = f.metadata.get("why")
+    return f"; {_describe(*bounds)}" + (f": {why}" if why else "")
 
 
 ALIASES = {"classes": ("--class",)}  # `--class couch` reads better than `--classes couch`
@@ -542,7 +653,8 @@ def add_flags(parser: argparse.ArgumentParser, cfg=None, prefix: str = "") -> No
         flags = ("--" + name.replace("_", "-"), *ALIASES.get(name, ()))
         flag = flags[0]
         hint = hints[f.name]
-        shown = ",".join(value) if isinstance(value, tuple) else value
+        shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
+        limits = _limits_help(f)
         if hint is bool:
             parser.add_argument(*flags, dest=name, default=None,
                                 type=lambda s, w=flag: _coerce(s, bool, w),
@@ -550,7 +662,7 @@ def add_flags(parser: argparse.ArgumentParser, cfg=None, prefix: str = "") -> No
                                 help=f"(default {shown}, before the preset)")
         else:
             parser.add_argument(*flags, dest=name, default=None, metavar=f.name.upper(),
-                                help=f"(default {shown!r}, before the preset)")
+                                help=f"(default {shown!r}, before the preset{limits})")
 
 
 def flag_values(args: argparse.Namespace) -> dict:

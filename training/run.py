@@ -37,8 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from dataset import snapshot as snapshots
-from dataset.core.cli import add_store_argument, command_parser, run_command
-from dataset.core.errors import EXIT_INTERRUPTED
+from dataset.core.catalog import check_version_name
+from dataset.core.cli import add_store_argument, command_parser, refusing, run_command
+from dataset.core.errors import EXIT_INTERRUPTED, Refused
 from dataset.core.fingerprint import code_fingerprint, fingerprint, snapshot_identity, source_digest
 from dataset.core.store import Store
 from training import config as C
@@ -148,6 +149,11 @@ class ClassTraining:
                                                                  self.vectors, d))
 
 
+class RunRefused(Refused, ValueError):
+    """A run refused before anything is written (exit 2); still a ValueError for callers of
+    ``train`` that catch the settings' errors."""
+
+
 def run_id_for(cfg: C.RunConfig, snap) -> str:
     return fingerprint(snapshot_identity(snap.manifest), C.to_dict(cfg), source_digest("training"))
 
@@ -160,8 +166,14 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
     classes = cfg.classes or tuple(sorted(have))
     unknown = set(classes) - set(have)
     if unknown:
-        raise ValueError(f"snapshot {snap.version} has no class {sorted(unknown)}; it has "
+        raise RunRefused(f"snapshot {snap.version} has no class {sorted(unknown)}; it has "
                          f"{sorted(have)}")
+    if cfg.holdout:   # before anything is written (the stage and vector folders below)
+        unknown = unknown_holdout(cfg.holdout, (o for c in classes
+                                                for o in class_object_ids(snap, c)))
+        if unknown:
+            raise RunRefused(f"holdout: {len(unknown)} id(s) are no object of the classes "
+                             f"{list(classes)} in snapshot {snap.version}: {unknown[:5]}")
     run_id = run_id_for(cfg, snap)
     t0 = time.perf_counter()
     stages = StageStore(runs.models_dir(store, snap.version), log)
@@ -172,12 +184,6 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
                 "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "classes": {}}
     code = stage_code()
-    if cfg.holdout:
-        unknown = unknown_holdout(cfg.holdout, (o for c in classes
-                                                for o in class_object_ids(snap, c)))
-        if unknown:
-            raise ValueError(f"holdout: {len(unknown)} id(s) are no object of the classes "
-                             f"{list(classes)} in snapshot {snap.version}: {unknown[:5]}")
     for cls in classes:
         data = _load(snap, cls, log, cfg.holdout)
         done = ClassTraining(cfg, snap, data, stages, vectors, code).run()
@@ -252,11 +258,18 @@ def _main(argv: list[str]) -> int:
                    help="train only; evaluate later with `python -m evaluation run`")
     C.add_flags(p)
     args = p.parse_args(argv)
-    cfg = C.resolve(args._preset, C.load_toml(args._config) if args._config else None,
-                    C.flag_values(args))
+    # The request is checked whole before any data loads: the settings (types, ranges, the TOML
+    # file), then the snapshot's name and presence. What fails here is refused (exit 2).
+    with refusing():
+        cfg = C.resolve(args._preset, C.load_toml(args._config) if args._config else None,
+                        C.flag_values(args))
     if not cfg.snapshot:
         p.error("--snapshot is required")
     store = Store(args._store) if args._store else Store()
+    with refusing():
+        check_version_name(cfg.snapshot)
+        if not (store.snapshots_dir / cfg.snapshot).is_dir():
+            snapshots.load(cfg.snapshot, store)   # refused by name, listing the versions there
     manifest = train(cfg, snapshots.load(cfg.snapshot, store))
     return 0 if args._no_eval else evaluate(store, manifest["run_id"])
 

@@ -12,6 +12,7 @@ import decimal
 import json
 import math
 import os
+import re
 import shlex
 import signal
 import socket
@@ -21,7 +22,8 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from dataset.core import progress
-from dataset.core.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, GroundingError
+from dataset.core.errors import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED,
+                                  GroundingError, Refused)
 from dataset.core.text import spreadsheet_safe, terminal_safe
 from dataset.core.store import STORE_ENV, Store, default_store_path
 
@@ -203,12 +205,115 @@ def ctrl_c() -> Iterator[CtrlC | None]:
 USER_ERRORS = (GroundingError, FileNotFoundError, KeyError, ValueError, PermissionError)
 
 
+@contextmanager
+def refusing(kinds: tuple[type[BaseException], ...] = (GroundingError, ValueError,
+                                                      FileNotFoundError)) -> Iterator[None]:
+    """Around the checks a command makes on its request before any work: what they raise is a
+    refusal (``Refused``, exit 2), with the same message (``dataset.core.errors``' one rule)."""
+    try:
+        yield
+    except Refused:
+        raise
+    except kinds as exc:
+        raise Refused(str(exc)) from None
+
+
 class CommandParser(argparse.ArgumentParser):
-    """argparse with the project's exit codes: a usage error exits 1 (argparse's 2 means "refused")."""
+    """argparse with the project's exit codes: a usage error is a refusal before any work, so it
+    exits 2 (``EXIT_REFUSED``, ``dataset.core.errors``), as every other such refusal does."""
 
     def error(self, message: str):  # noqa: D401 - argparse's hook
         self.print_usage(sys.stderr)
-        self.exit(EXIT_ERROR, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_REFUSED, f"{self.prog}: error: {terminal_safe(message)}\n")
+
+
+# ----------------------------------------------------------------------------- argument types
+# Each is an argparse ``type=``: a bad value is a usage error at parse time (exit 2, the option
+# named by argparse), before any store is opened or any work done.
+
+#: A number as a value, not an option: argparse's own test takes ``-5`` and ``-.5`` but not
+#: ``-1e3``, ``-inf`` or ``-nan``, so ``--cx -inf`` failed with "expected one argument" while
+#: ``--cx=-inf`` parsed. Non-finite values then meet the command's own finite check.
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$",
+                             re.IGNORECASE)
+
+
+def allow_negative_numbers(parser: argparse.ArgumentParser) -> None:
+    """Read every negative number (``-1e3``, ``-inf``) after an option as its value.
+
+    Safe while the parser has no option that looks like a number (``-1``), which argparse
+    checks itself: it then goes back to reading such words as options."""
+    parser._negative_number_matcher = NEGATIVE_NUMBER   # argparse's hook for this test
+
+
+def nonempty_text(what: str) -> Callable[[str], str]:
+    """A ``type=`` for a name that must not be empty or blank (``--run ''`` is no run)."""
+    def parse(text: str) -> str:
+        if not text.strip():
+            raise argparse.ArgumentTypeError(f"{what} must not be empty")
+        return text
+    return parse
+
+
+def int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """A ``type=`` for an integer ``lo..hi``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer {lo:,}..{hi:,}, got "
+                                             f"{text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value:,} is out of range: an integer "
+                                             f"{lo:,}..{hi:,}")
+        return value
+    return parse
+
+
+def int_list(lo: int, hi: int, least: int = 1, most: int = 100,
+             why_least: str = "") -> Callable[[str], list[int]]:
+    """A ``type=`` for comma-separated integers, each ``lo..hi``, ``least..most`` of them
+    (``why_least`` says why fewer will not do, e.g. "a spread needs two")."""
+    one = int_in(lo, hi)
+
+    def parse(text: str) -> list[int]:
+        values = [one(v) for v in text.split(",") if v.strip()]
+        if not least <= len(values) <= most:
+            raise argparse.ArgumentTypeError(
+                f"give {least} to {most} comma-separated integers, got {len(values)}"
+                + (f" ({why_least})" if why_least and len(values) < least else ""))
+        return values
+    return parse
+
+
+def text_list(what: str, most: int = 100) -> Callable[[str], list[str]]:
+    """A ``type=`` for comma-separated values, 1..``most`` non-empty ones."""
+    def parse(text: str) -> list[str]:
+        values = [v.strip() for v in text.split(",") if v.strip()]
+        if not values:
+            raise argparse.ArgumentTypeError(f"{what}: give at least one comma-separated value, "
+                                             f"got {text!r}")
+        if len(values) > most:
+            raise argparse.ArgumentTypeError(f"{what}: at most {most} values, got {len(values)}")
+        return values
+    return parse
+
+
+def existing_folder(text: str) -> str:
+    """A ``type=`` for a folder that is read: it must exist and be a folder (not a file, a
+    device such as /dev/zero, or a FIFO)."""
+    import stat
+    try:
+        st = os.stat(text)
+    except FileNotFoundError:
+        raise argparse.ArgumentTypeError(f"no such folder {text!r}") from None
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be examined ({exc.strerror})") from None
+    if not stat.S_ISDIR(st.st_mode):
+        from dataset.core.safefile import kind_of
+        kind = "a regular file" if stat.S_ISREG(st.st_mode) else kind_of(st.st_mode)
+        raise argparse.ArgumentTypeError(f"{text!r} is {kind}, not a folder")
+    return text
 
 
 def command_parser(prog: str, description: str | None = None, store: bool = True) -> CommandParser:

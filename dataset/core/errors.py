@@ -2,12 +2,19 @@
 
 One table for `python -m dataset`, `python -m annotation`, `python -m training.run` and
 `python -m evaluation`: scripts and CI branch on these numbers, so they mean the same everywhere.
+
+One rule decides between 1 and 2. A request that is refused before any work starts, so nothing
+was written, exits 2: a usage error, an argument or setting out of its range, a name or a file
+named on the command line that fails its checks, something it names that does not exist, a
+write the SQL console refuses, `--strict`. An error met after the work started (bad data found
+while reading it, a job item that failed, a store that cannot be written) exits 1, and says
+what was kept. A script can so retry on 1 and must fix its command line on 2.
 """
 from __future__ import annotations
 
 EXIT_OK = 0
-EXIT_ERROR = 1        # an error: bad arguments, missing or bad input, a job item failed
-EXIT_REFUSED = 2      # refused and nothing written: --strict, SQL that would write
+EXIT_ERROR = 1        # an error after the work started: bad input found, a job item failed
+EXIT_REFUSED = 2      # refused before any work, nothing written: arguments, settings, names
 EXIT_PARTIAL = 3      # imported, but some rows or files were refused (the report lists them)
 EXIT_INTERRUPTED = 130  # Ctrl-C: finished work is kept, rerunning the command resumes
 
@@ -26,6 +33,6 @@ class GroundingError(Exception):
 
 
 class Refused(GroundingError):
-    """The request was refused before anything was written."""
+    """The request was refused before any work started, so nothing was written (exit 2)."""
 
     exit_code = EXIT_REFUSED
