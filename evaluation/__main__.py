@@ -13,20 +13,40 @@ import argparse
 import json
 import sys
 
-from dataset.core.cli import command_parser, open_store, print_rows, run_command
+from dataset.core.cli import (allow_negative_numbers, command_parser, existing_folder,
+                              nonempty_text, open_store, print_rows, refusing, run_command)
+from dataset.core.errors import GroundingError, Refused
+
+#: ``--run``: a run id, a unique prefix of one, or ``latest``; an empty prefix would match
+#: every run and silently pick one (``run --run ''`` re-scored the latest run).
+RUN_ID = nonempty_text("--run (a run id, a unique prefix of one, or latest)")
+
+
+def snapshot_name(text: str) -> str:
+    """``--snapshot`` as an argparse ``type=``: a valid version name (``../x`` is none)."""
+    from dataset.core.catalog import SnapshotError, check_version_name
+    try:
+        check_version_name(text)
+    except SnapshotError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def _run(args) -> int:
     from evaluation.evaluate import evaluate_run
     from training.runs import open_run
     store = open_store(args)
-    run = open_run(store, args.run)
+    with refusing():                 # a run or snapshot that is not there: nothing was done
+        run = open_run(store, args.run)
     snap = None
     if args.snapshot:
         from dataset import snapshot as snapshots
+        if not (store.snapshots_dir / args.snapshot).is_dir():
+            with refusing():
+                snapshots.load(args.snapshot, store)   # its message lists the versions there
         try:
             snap = snapshots.load(args.snapshot, store)
-        except snapshots.SnapshotError as exc:   # a user's error: the message, no traceback
+        except snapshots.SnapshotError as exc:   # broken: an error, its message, no traceback
             raise ValueError(str(exc)) from None
     try:
         evaluate_run(store, run, snap, split=args.split)
@@ -45,16 +65,21 @@ def _report(args) -> int:
 
         from evaluation.docs import write_docs
         only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
-        for page in write_docs(store, Path(args.docs), Path(args.experiments).resolve(),
-                               figures=args.figures, root=Path.cwd().resolve(), only=only):
+        # write_docs checks everything (runs, experiments, --only, the folder) before it writes,
+        # and what it raises once writing is an OSError, which stays an error (exit 1)
+        with refusing((GroundingError, ValueError)):
+            pages = write_docs(store, Path(args.docs), Path(args.experiments).resolve(),
+                               figures=args.figures, root=Path.cwd().resolve(), only=only)
+        for page in pages:
             print(f"wrote {page}")
         return 0
-    run_id = results.resolve_run(store, args.run)
+    with refusing():                 # no such run (or none evaluated yet): nothing was done
+        run_id = results.resolve_run(store, args.run)
+        other = results.resolve_run(store, args.compare) if args.compare else None
     metrics = results.read(store, "metrics", run_id)
     run = results.read(store, "runs", run_id).iloc[0]
     print(report.text_report(metrics, run))
     if args.compare:
-        other = results.resolve_run(store, args.compare)
         print(f"\nTop-1 %: run {other} vs run {run_id}")
         print(report.compare_table(results.read(store, "metrics", other), metrics, other, run_id)
               .to_string(index=False))
@@ -64,22 +89,24 @@ def _report(args) -> int:
 
 
 def _query(args) -> int:
-    from evaluation.ground import Grounder, QueryError, check_options, load_depth, too_many_images
+    from evaluation.ground import Grounder, check_options, load_depth, too_many_images
     from evaluation.familiarity import warning as familiarity_warning
     store = open_store(args)
+    # The request's own checks, before any file is read: a refusal (exit 2), not an error.
     if args.masks and len(args.masks) != len(args.images):
-        raise ValueError(f"{len(args.masks)} masks for {len(args.images)} images")
+        raise Refused(f"{len(args.masks)} masks for {len(args.images)} images")
     refusal = too_many_images(len(args.images))
     if refusal:
-        raise QueryError(refusal)
-    check_options(args.size, args.fx, args.fy, args.cx, args.cy)   # before any file is read
+        raise Refused(refusal)
     images, masks = [], []
-    for i, path in enumerate(args.images):
-        depth, mask = load_depth(path, args.masks[i] if args.masks else None, fx=args.fx,
-                                 size=args.size, units=args.units, fy=args.fy, cx=args.cx,
-                                 cy=args.cy, fill=args.fill)
-        images.append(depth)
-        masks.append(mask)
+    with refusing():   # the options, then each image and mask named (missing, unreadable, ...)
+        check_options(args.size, args.fx, args.fy, args.cx, args.cy)
+        for i, path in enumerate(args.images):
+            depth, mask = load_depth(path, args.masks[i] if args.masks else None, fx=args.fx,
+                                     size=args.size, units=args.units, fy=args.fy, cx=args.cx,
+                                     cy=args.cy, fill=args.fill)
+            images.append(depth)
+            masks.append(mask)
     g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
     r = g.rank(args.text, images, masks, fill=args.fill)
     # One frame with several masks (the cars of a street scene) is several candidates: each is
@@ -143,8 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = command_parser("python -m evaluation", __doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("run", help="evaluate a trained run and publish its result tables")
-    s.add_argument("--run", required=True, help="run id (from training.run)")
-    s.add_argument("--snapshot", default=None,
+    s.add_argument("--run", required=True, type=RUN_ID, help="run id (from training.run)")
+    s.add_argument("--snapshot", default=None, type=snapshot_name,
                    help="score on this snapshot instead of the run's own (nothing retrained; "
                         "published as SNAPSHOT@RUN)")
     s.add_argument("--split", default="test", choices=["test", "dev", "train", "holdout"],
@@ -153,13 +180,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "holdout: the run's held-out objects)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
-    s.add_argument("--run", default="latest")
-    s.add_argument("--compare", default=None, help="a second run to put side by side")
+    s.add_argument("--run", default="latest", type=RUN_ID)
+    s.add_argument("--compare", default=None, type=RUN_ID, help="a second run to put side by side")
     s.add_argument("--no-examples", action="store_true", help="skip the example figures")
     s.add_argument("--docs", default=None, metavar="DIR",
                    help="instead: write the results pages (index.md, one per study) from every "
-                        "run's results.* rows, e.g. docs/results")
-    s.add_argument("--experiments", default="experiments", metavar="DIR",
+                        "run's results.* rows, e.g. docs/results: a new or empty folder, or one "
+                        "they were generated into (only generated pages are replaced)")
+    s.add_argument("--experiments", default="experiments", metavar="DIR", type=existing_folder,
                    help="with --docs: the experiment TOML files runs are matched to")
     s.add_argument("--figures", action="store_true", help="with --docs: a top-1 figure per run")
     s.add_argument("--only", default=None, metavar="STUDY,...",
@@ -167,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "other pages, from other stores, are left as they are)")
     s.set_defaults(func=_report)
     s = sub.add_parser("query", help="rank depth images by how well they fit a phrase")
-    s.add_argument("--run", default="latest")
+    allow_negative_numbers(s)   # `--cx -1e3` and `--cx -inf` are values (then checked)
+    s.add_argument("--run", default="latest", type=RUN_ID)
     s.add_argument("--class", dest="class_name", required=True)
     s.add_argument("--text", required=True)
     s.add_argument("images", nargs="+", help="16-bit PNG (mm) or .npy (m) depth images")
@@ -192,9 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_query)
     s = sub.add_parser("human-baseline", help="human retrieval accuracy per class (Table II)")
     s.add_argument("--store", default=argparse.SUPPRESS, help="store folder (as before the command)")
-    s.add_argument("--snapshot", default=None, help="only trials on this snapshot")
-    s.add_argument("--split", default="test", help="only trials drawn from this split "
-                                                   "(default test, the paper's; 'any' for all)")
+    s.add_argument("--snapshot", default=None, type=snapshot_name,
+                   help="only trials on this snapshot")
+    s.add_argument("--split", default="test", choices=["test", "dev", "train", "all", "any"],
+                   help="only trials drawn from this split (default test, the paper's; 'all': "
+                        "the trials drawn from every split; 'any': every trial)")
     s.add_argument("--csv", action="store_true")
     s.set_defaults(func=human_baseline)
     from evaluation.studies import names

@@ -132,7 +132,7 @@ def test_27_2_real_probe_intervals_are_the_object_bootstrap(full_only):
 def test_27_2_unknown_snapshot_is_named(full_only):
     store, run_id, _ = full_only
     proc = run_cli("evaluation", "run", "--run", run_id, "--snapshot", "nope-v9", store=store)
-    assert proc.returncode == 1 and "nope-v9" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "nope-v9" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_27_2_a_partial_view_run_predicts_the_new_snapshots_views(full_only):

@@ -182,7 +182,7 @@ def test_cli_reports_bad_input_without_a_traceback(crafted_store, bad_files):
     proc = run_cli("evaluation", "query", "--class", "couch", "--text", "x",
                    str(bad_files / "round.npy"), "--mask", str(bad_files / "empty.png"),
                    store=crafted_store)
-    assert proc.returncode == 1 and "the mask is empty" in proc.stderr
+    assert proc.returncode == 2 and "the mask is empty" in proc.stderr
     assert "Traceback" not in proc.stderr
     proc = run_cli("evaluation", "query", "--class", "car", "--text", "x",
                    str(bad_files / "round.npy"), store=crafted_store)
@@ -227,7 +227,7 @@ def test_27_4_cli_ranks_a_sparse_lidar_frame_with_intrinsics(crafted_store, imag
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["best"] == 1
     proc = run_cli(*args, "--size", "1.5", "--cy", "nan", store=crafted_store)
-    assert proc.returncode == 1 and "--cy: must be a finite number" in proc.stderr
+    assert proc.returncode == 2 and "--cy: must be a finite number" in proc.stderr
 
 
 def test_27_4_shared_frames_go_through_the_cli(crafted_store):
@@ -256,7 +256,7 @@ def test_27_4_shared_frames_go_through_the_cli(crafted_store):
     assert all(f"{depth} [mask " in line for line in ranked)
     proc = run_cli(*base, depth, "--mask", str(kitti / "mask_car4_z33.2m.png"), *intrinsics,
                    store=crafted_store)
-    assert proc.returncode == 1 and "depth too sparse to fill: 41 measured pixels" in proc.stderr
+    assert proc.returncode == 2 and "depth too sparse to fill: 41 measured pixels" in proc.stderr
     proc = run_cli(*base, str(sofa / "depth.png"), "--mask", str(sofa / "mask.png"),
                    store=crafted_store)
     assert proc.returncode == 0, proc.stderr

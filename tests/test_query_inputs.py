@@ -146,7 +146,7 @@ def test_26_10_cli_names_the_option_before_reading_any_file(store, tmp_path):
                           (["--size", "-1"], "--size: must be a finite number > 0")):
         proc = run_cli("evaluation", "query", "--class", "couch", "--text", "x",
                        str(tmp_path / "absent.npy"), *args, store=store)
-        assert proc.returncode == 1 and message in proc.stderr, proc.stderr
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr
 
 

@@ -219,9 +219,9 @@ def test_flags_find_the_injected_workers_and_spare_the_rest():
 
 def test_study_runs_through_the_evaluation_study_command(tmp_path):
     out = tmp_path / "wm"
-    p = run_cli("evaluation", "study", "worker-model", "--seeds", "0", "--shares", "0.1",
+    p = run_cli("evaluation", "study", "worker-model", "--seeds", "0", "1", "--shares", "0.1",
                 "--kinds", "spammer", "--objects", "10", "--out", str(out))
     assert p.returncode == 0, p.stderr
-    assert "| spammer | 10% | 1 |" in p.stdout and (out / "runs.csv").is_file()
+    assert "| spammer | 10% | 2 |" in p.stdout and (out / "runs.csv").is_file()
     bad = run_cli("evaluation", "study", "worker-model", "--objects", "0")
     assert bad.returncode != 0 and "--objects" in bad.stderr

@@ -25,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from evaluation.studies.common import fit_full_view, open_context, parser, print_table, top1
+from evaluation.studies.common import (fit_full_view, open_context, parse_seeds, parser,
+                                       print_table, top1)
 
 YARDSTICKS = {"minilm": "MiniLM-LR", "tfidf": "TF-IDF-LR"}
 
@@ -80,10 +81,11 @@ def ceiling(ctx, variant: str, seeds: list[int], log=print) -> pd.DataFrame:
 
 def main(argv: list[str] | None = None, store=None) -> int:
     p = parser("ceiling", __doc__, variant="wordmean:infonce:soft")
-    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (1 to 20)")
     args = p.parse_args(argv)
+    seeds = parse_seeds(p, args.seeds, 1, 20)     # before the run is loaded
     ctx = open_context(args, store, max_views=1)
-    table = ceiling(ctx, args.variant, [int(s) for s in args.seeds.split(",") if s])
+    table = ceiling(ctx, args.variant, seeds)
     print_table(f"{args.cls}: full-view test trials, run {ctx.run.run_id} (snapshot "
                 f"{ctx.run.snapshot_version}); top-1 %", table)
     return 0

@@ -41,6 +41,31 @@ def dev_sweep(ctx, variant: str, field: str, values: list[str], ratings_oracle: 
     return pd.DataFrame(rows)
 
 
+#: A sweep trains one model per value: more than this is a batch job, not a study command.
+MAX_VALUES = 50
+
+
+def _check_values(p, field: str, text: str) -> list[str]:
+    """The ``--values`` of ``joint.<field>``, each checked as the configuration checks it (the
+    field exists, its type and range), or a usage error before anything is loaded."""
+    from dataclasses import fields
+
+    from training import config as C
+    names = sorted(f.name for f in fields(C.JointConfig))
+    if field not in names:
+        p.error(f"--field: the joint section has no field {field!r}; it has {names}")
+    values = [v.strip() for v in text.split(",") if v.strip()]
+    if not 1 <= len(values) <= MAX_VALUES:
+        p.error(f"--values: give 1 to {MAX_VALUES} comma-separated values of joint.{field}, "
+                f"got {text!r}")
+    for raw in values:
+        try:
+            C.update(C.RunConfig(), {"joint": {field: raw}}, "--values")
+        except ValueError as exc:
+            p.error(str(exc))
+    return values
+
+
 def main(argv: list[str] | None = None, store=None) -> int:
     p = parser("dev-sweep", __doc__)
     p.add_argument("--field", required=True, help="a joint section field, e.g. temperature")
@@ -48,9 +73,9 @@ def main(argv: list[str] | None = None, store=None) -> int:
     p.add_argument("--ratings-oracle", action="store_true",
                    help="object input: the six true mean ratings instead of the BEO vector")
     args = p.parse_args(argv)
+    values = _check_values(p, args.field, args.values)   # before the run is loaded
     ctx = open_context(args, store, max_views=1)
-    table = dev_sweep(ctx, args.variant, args.field, [v for v in args.values.split(",") if v],
-                      args.ratings_oracle)
+    table = dev_sweep(ctx, args.variant, args.field, values, args.ratings_oracle)
     print_table(f"{args.cls} {args.variant}: dev trials, run {ctx.run.run_id}"
                 f"{', ratings oracle' if args.ratings_oracle else ''}; top-1 %", table)
     return 0

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dataset.core.cli import command_parser
+from dataset.core.cli import command_parser, int_in
+from training.config import MAX_SEED
 
 KINDS = ("spammer", "biased", "mixed", "biased-up")
 SHARES = (0.0, 0.1, 0.2, 0.3)
@@ -171,7 +172,8 @@ def run_study(seeds: Sequence[int], shares: Sequence[float] = SHARES, kinds: Seq
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = command_parser("python -m evaluation study worker-model", __doc__.split("\n")[0], store=False)
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--seeds", type=int_in(0, MAX_SEED), nargs="+", default=[0, 1, 2, 3, 4],
+                   help="2 to 50 seeds, each 0..2**32-1 (the ± spread is their sample sd)")
     p.add_argument("--shares", type=float, nargs="+", default=list(SHARES))
     p.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
     p.add_argument("--objects", type=int, default=200, help="objects per class (1..2000)")
@@ -180,6 +182,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not 1 <= args.objects <= 2000 or len(args.seeds) > 50 or any(not 0 <= s <= 1 for s in args.shares):
         p.error("--objects must be 1..2000, at most 50 seeds, shares within 0..1")
+    if len(set(args.seeds)) < 2:
+        p.error("--seeds: give at least 2 different seeds; the table's ± is the sample standard "
+                "deviation over seeds, which one seed cannot give")
     runs, summary = run_study(args.seeds, args.shares, args.kinds, args.objects)
     args.out.mkdir(parents=True, exist_ok=True)
     runs.to_csv(args.out / "runs.csv", index=False)
