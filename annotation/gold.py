@@ -38,12 +38,27 @@ def check_gold(gold: pd.DataFrame) -> pd.DataFrame:
         if bad.any():
             raise ValueError(f"gold row {int(np.flatnonzero(bad)[0])}: {c} is empty")
     for c, lo, hi in (("value", *SCALE), ("tolerance", 0.0, MAX_TOLERANCE)):
+        # True is an int to Python and 1.0 to pandas: a checkbox's value passed by mistake
+        flag = out[c].map(lambda x: isinstance(x, (bool, np.bool_))).to_numpy(dtype=bool)
+        if flag.any():
+            row = int(np.flatnonzero(flag)[0])
+            raise ValueError(f"gold row {row}: {c} {bool(gold[c].iloc[row])} is a yes/no, not a "
+                             f"number; expected a number within {lo:g}..{hi:g}")
         v = pd.to_numeric(out[c], errors="coerce").to_numpy(dtype=float)
         bad = ~np.isfinite(v) | (v < lo) | (v > hi)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
             raise ValueError(f"gold row {row}: {c} {str(gold[c].iloc[row])} is not within {lo:g}..{hi:g}")
         out[c] = v
+    # ratings are whole points: the answer ± tolerance must reach one, or no rating is correct
+    value, tol = out["value"].to_numpy(), out["tolerance"].to_numpy()
+    unreachable = np.ceil(value - tol - 1e-9) > np.floor(value + tol + 1e-9)
+    if unreachable.any():
+        row = int(np.flatnonzero(unreachable)[0])
+        gap = abs(value[row] - np.rint(value[row]))
+        raise ValueError(f"gold row {row}: value {value[row]:g} with tolerance {tol[row]:g} "
+                         f"matches no rating (ratings are whole points {SCALE[0]}..{SCALE[1]}); "
+                         f"give a whole-point answer or a tolerance of at least {gap:g}")
     dup = out.duplicated(["object_id", "attribute"], keep="first").to_numpy()
     if dup.any():
         row = int(np.flatnonzero(dup)[0])
@@ -80,19 +95,30 @@ def gold_accuracy(ratings: pd.DataFrame, gold: pd.DataFrame, *, worker: str = "a
     return out[cols].sort_values("worker_id", ignore_index=True)
 
 
-def gold_due(worker_id: str, served: int, gold_served: int, rate: float, seed: int = 0) -> bool:
+MIN_KEY_BYTES = 16  # the schedule's secret: what no worker may be able to guess or search
+
+
+def gold_due(worker_id: str, served: int, gold_served: int, rate: float, *, key: bytes) -> bool:
     """Whether the next object served to ``worker_id`` should be a gold one, for a gold ``rate``.
 
-    Keeps every worker's gold share at ``rate`` (after n objects, floor(rate · n + u) of them are
-    gold, so the share is off by less than one item at any point) with a per-worker phase u in
-    [0, 1) from a hash of (seed, worker), so gold does not sit at the same positions for everyone
-    (the 10th, 20th, … object would be easy to learn). ``served`` counts every object already
-    served to the worker, ``gold_served`` the gold ones among them.
+    Keeps every worker's gold share at ``rate``: the j-th gold item (0-based) falls at position
+    floor((j + u_j) / rate), one in each stretch of 1/rate objects, so after n objects the gold
+    count is off rate · n by less than one item at any point. Each offset u_j in [0, 1) is drawn
+    from HMAC-SHA256(``key``, worker, j), so the positions cannot be computed without the
+    server's secret (a public seed let anyone predict a new worker's gold from the code alone),
+    and one gold item recognised tells nothing about where the next one falls within its
+    stretch. ``served`` counts every object already served to the worker, ``gold_served`` the
+    gold ones among them (a worker behind the rate, e.g. after gold ran out, catches up).
     """
-    import hashlib
+    import hmac
+    if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
+        raise ValueError(f"the gold schedule needs a secret key of at least {MIN_KEY_BYTES} bytes")
     if not 0.0 <= rate <= 1.0 or not np.isfinite(rate):
         raise ValueError(f"gold rate must be within 0..1, got {rate}")
     if served < 0 or not 0 <= gold_served <= served:
         raise ValueError(f"need 0 <= gold_served <= served, got {gold_served} of {served}")
-    u = int.from_bytes(hashlib.sha256(f"{seed}\x1f{worker_id}".encode()).digest()[:8], "big") / 2.0**64
-    return int(np.floor(rate * (served + 1) + u)) > gold_served
+    if rate == 0.0:
+        return False
+    msg = f"gold-schedule\x1f{worker_id}\x1f{gold_served}".encode()
+    u = int.from_bytes(hmac.new(bytes(key), msg, "sha256").digest()[:8], "big") / 2.0**64
+    return int(np.floor((gold_served + u) / rate)) <= served

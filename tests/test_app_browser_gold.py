@@ -75,6 +75,10 @@ def test_gold_marked_on_curate_rated_on_annotate_scored_on_audit(browser, gold_s
     ann.get_by_role("textbox", name="Describe the object").fill(DESCRIPTION.format(cls.name))
     ann.get_by_role("button", name="Submit", exact=True).click()
     ann.get_by_text("Stored — thank you.").wait_for()
+    # issue 37.2: the "change your last answer" expander named the object; no id is shown now
+    ann.get_by_text("Change your last answer").wait_for()
+    body = ann.inner_text("body")
+    assert oid not in body and "gold" not in body.lower()
     stored = _store_df(srv, "SELECT attribute, value FROM ratings WHERE annotator_id = 'crowd-w1' "
                             "AND object_id = ?", [oid]).set_index("attribute")["value"]
     assert len(stored) == 6 and stored[two[0].name] == 5 and stored[two[1].name] == wrong

@@ -93,6 +93,11 @@ def test_mark_gold_stores_and_replaces_and_removes(app_store):
     (None, {"ATTR": (float("nan"), 1)}, "ATTR", r"^ATTR: value nan"),
     (None, {"ATTR": (3, 3)}, "ATTR", r"^ATTR: tolerance 3 is not within 0\.\.2$"),
     (None, {"ATTR": (3, -0.5)}, "ATTR", r"^ATTR: tolerance -0\.5"),
+    # issue 37.13: a checkbox's True was stored as 1.0; 2.5 ± 0 can match no whole-point rating
+    (None, {"ATTR": (True, 1)}, "ATTR", r"^ATTR: value True is a yes/no, not a number"),
+    (None, {"ATTR": (3, False)}, "ATTR", r"^ATTR: tolerance False is a yes/no"),
+    (None, {"ATTR": (2.5, 0)}, "ATTR", r"^ATTR: value 2\.5 with tolerance 0 matches no rating "
+                                       r"\(ratings are whole points 1\.\.5\)"),
     (None, {"ATTR": (3,)}, "ATTR", r"^ATTR: expected \(known answer, tolerance\)"),
     (None, {"wings": (3, 1)}, "wings", r"^wings: not a question about a couch"),
     (None, {" ": (3, 1)}, "attribute", r"^attribute: attribute is empty"),
@@ -267,9 +272,13 @@ def test_queue_settings_defaults_and_refusals():
         with pytest.raises(QueueConfigError, match=r"GBEO_QUEUE_POLICY=.*must be one of random, "
                                                    r"least-annotated, active"):
             queue_settings({"GBEO_QUEUE_POLICY": bad})
-    for bad in ("abc", "1.5", "-0.1", "nan", "inf", "10%"):
-        with pytest.raises(QueueConfigError, match=r"GBEO_GOLD_RATE=.*within 0\.\.1"):
+    for bad in ("abc", "1.5", "-0.1", "nan", "inf", "10%",
+                # issue 37.13: float() reads these as 0.1 (or 1): only ASCII decimals are taken
+                "\uff10.\uff11", "\u0660.\u0661", "\u0966.\u0967", "0_1", "0.1\u3000", "1e-1"):
+        with pytest.raises(QueueConfigError, match=r"GBEO_GOLD_RATE=.*within 0\.\.1 in ASCII"):
             queue_settings({"GBEO_GOLD_RATE": bad})
+    for good, rate in (("0.1", 0.1), (" .5 ", 0.5), ("1", 1.0), ("0", 0.0), ("1.", 1.0)):
+        assert queue_settings({"GBEO_GOLD_RATE": good}).gold_rate == rate
 
 
 def test_next_object_reads_the_policy_from_the_environment(app_store, monkeypatch):

@@ -72,6 +72,9 @@ def test_gold_flags_injected_spammers_in_the_simulated_crowd():
     assert out.loc[~is_spam, "flagged"].mean() < 0.1
 
 
+KEY = bytes(range(32))
+
+
 @pytest.mark.parametrize("rate", [0.0, 0.05, 0.1, 1 / 3, 1.0])
 def test_gold_due_keeps_each_workers_share_at_the_rate(rate):
     from annotation.gold import gold_due
@@ -79,7 +82,7 @@ def test_gold_due_keeps_each_workers_share_at_the_rate(rate):
     for w in ("ann-1", "ann-2", "ann-3", "ann-4"):
         gold, first = 0, None
         for n in range(200):
-            if gold_due(w, n, gold, rate):
+            if gold_due(w, n, gold, rate, key=KEY):
                 gold += 1
                 first = n if first is None else first
             assert abs(gold - rate * (n + 1)) < 1.0     # never a whole item off the rate
@@ -92,4 +95,100 @@ def test_gold_due_refuses_impossible_counts():
     from annotation.gold import gold_due
     for args in [("w", 3, 4, 0.1), ("w", -1, 0, 0.1), ("w", 3, 0, 1.5), ("w", 3, 0, float("nan"))]:
         with pytest.raises(ValueError):
-            gold_due(*args)
+            gold_due(*args, key=KEY)
+    for key in (b"", b"short", "a string key of enough length", None):
+        with pytest.raises(ValueError, match="secret key"):
+            gold_due("w", 3, 0, 0.1, key=key)
+
+
+# ------------------------------------------------ issue 37.2: a schedule nobody can compute
+
+def _positions(worker: str, rate: float, key: bytes, n: int = 400) -> list[int]:
+    from annotation.gold import gold_due
+    out, gold = [], 0
+    for i in range(n):
+        if gold_due(worker, i, gold, rate, key=key):
+            out.append(i)
+            gold += 1
+    return out
+
+
+def _old_formula_positions(worker: str, rate: float, n: int = 400) -> list[int]:
+    """What the code before issue 37 served: a phase from sha256 of the public seed "gold" and
+    the worker id, the same for every store; anyone could run this for a new worker id."""
+    import hashlib
+    u = int.from_bytes(hashlib.sha256(f"gold\x1f{worker}".encode()).digest()[:8], "big") / 2.0**64
+    out, gold = [], 0
+    for i in range(n):
+        if int(np.floor(rate * (i + 1) + u)) > gold:
+            out.append(i)
+            gold += 1
+    return out
+
+
+def test_gold_positions_are_not_the_public_formulas():
+    """40 new worker ids at the documented rate 0.1: the old formula predicted every one of
+    them; with the schedule keyed by a secret it predicts almost none."""
+    import os
+    key = os.urandom(32)
+    workers = [f"new-worker-{i}" for i in range(40)]
+    exact = sum(_positions(w, 0.1, key) == _old_formula_positions(w, 0.1) for w in workers)
+    assert exact <= 1
+    # position by position, a guess from the old formula is right about as often as chance
+    # (one position in each stretch of ten: 1 in 10)
+    hits = total = 0
+    for w in workers:
+        mine, guess = _positions(w, 0.1, key), _old_formula_positions(w, 0.1)
+        hits += len(set(mine) & set(guess))
+        total += len(mine)
+    assert hits / total < 0.2, hits / total
+
+
+def test_different_secrets_give_different_schedules_and_one_secret_the_same():
+    import os
+    k1, k2 = os.urandom(32), os.urandom(32)
+    workers = [f"w{i}" for i in range(20)]
+    assert all(_positions(w, 0.1, k1) == _positions(w, 0.1, bytes(k1)) for w in workers)
+    differ = sum(_positions(w, 0.1, k1) != _positions(w, 0.1, k2) for w in workers)
+    assert differ == len(workers)
+
+
+def test_one_gold_position_says_nothing_about_the_next():
+    """Knowing where a worker's first gold item fell does not fix the later ones (a fixed
+    phase made them every 1/rate objects after it): the gaps vary."""
+    import os
+    gaps = set()
+    for w in ("a", "b", "c"):
+        p = _positions(w, 0.1, os.urandom(32))
+        gaps |= set(np.diff(p).tolist())
+    assert len(gaps) >= 5 and min(gaps) >= 1 and max(gaps) <= 19
+
+
+# --------------------------------------------------- issue 37.13: answers no rating can match
+
+@pytest.mark.parametrize("column, bad, match", [
+    ("value", True, r"gold row 0: value True is a yes/no, not a number"),
+    ("value", np.bool_(True), r"gold row 0: value True is a yes/no"),
+    ("tolerance", False, r"gold row 0: tolerance False is a yes/no"),
+])
+def test_yes_no_values_are_refused_not_read_as_one(column, bad, match):
+    frame = GOLD.iloc[:1].astype(object)
+    frame.loc[0, column] = bad
+    with pytest.raises(ValueError, match=match):
+        check_gold(frame)
+
+
+@pytest.mark.parametrize("value, tolerance, least", [(2.5, 0, 0.5), (2.5, 0.4, 0.5), (4.3, 0.2, 0.3)])
+def test_an_answer_no_whole_point_rating_can_match_is_refused(value, tolerance, least):
+    frame = GOLD.iloc[:1].assign(value=[value], tolerance=[tolerance])
+    with pytest.raises(ValueError, match=rf"gold row 0: value {value:g} with tolerance "
+                                         rf"{tolerance:g} matches no rating .*at least {least:g}"):
+        check_gold(frame)
+
+
+@pytest.mark.parametrize("value, tolerance", [(2.5, 0.5), (4.3, 0.3), (3, 0), (1.5, 2)])
+def test_answers_some_rating_can_match_are_kept(value, tolerance):
+    out = check_gold(GOLD.iloc[:1].assign(value=[value], tolerance=[tolerance]))
+    assert out[["value", "tolerance"]].values.tolist() == [[value, tolerance]]
+    r = _ratings([("o1", "a", "x", max(1, int(np.ceil(value - tolerance - 1e-9))))])
+    assert gold_accuracy(r, out)["gold_correct"].iloc[0] == 1  # and one does

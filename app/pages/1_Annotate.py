@@ -14,6 +14,7 @@ import streamlit as st  # noqa: E402
 
 from app import ui  # noqa: E402
 from app.services import annotation, media  # noqa: E402
+from dataset.core.credentials import SecretsError  # noqa: E402
 from dataset.core.schema import get_class  # noqa: E402
 
 p, store = ui.page("Annotate")
@@ -43,6 +44,9 @@ if a is None:
             a = annotation.new_assignment(store, p)
         except annotation.QueueConfigError as exc:  # $GBEO_QUEUE_POLICY or $GBEO_GOLD_RATE
             st.error(f"The annotation queue cannot serve objects: {exc}. Ask the app's operator.")
+            st.stop()
+        except SecretsError as exc:  # STORE/secrets/gold.key broken: named from the store only
+            st.error(f"The annotation queue cannot serve objects: {exc.public}")
             st.stop()
     st.session_state["assignment"] = a
 if a is None:
@@ -146,7 +150,9 @@ def _edit_last() -> None:
     last = annotation.last_response(store, p.annotator_id)
     if last is None:
         return
-    with st.expander(f"Change your last answer (object {last['object_id']})"):
+    # no object id here (nor anywhere on this page): ids let workers collect and share which
+    # objects they were served, the first step to telling gold ones apart
+    with st.expander(f"Change your last answer (the {last['class_name']} you rated last)"):
         lcls = get_class(last["class_name"])
         with st.form(f"edit-{last['response_id']}"):
             answers = {x.name: st.radio(x.question, x.labels, horizontal=True,

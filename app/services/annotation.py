@@ -88,7 +88,8 @@ def next_object(store: Store, annotator_id: str, class_name: str | None = None,
     objects), and gold objects come in at the gold rate (`$GBEO_GOLD_RATE`). With
     `$GBEO_QUEUE_REDUNDANCY=on`, an object whose labels are settled (`annotation.redundancy`)
     counts as having `target` responses, so people are asked about unsettled ones first. Nothing in the
-    assignment says whether the object is gold. `settings`: a `queueing.QueueSettings`
+    assignment says whether the object is gold, and which objects are gold is drawn from a server
+    secret (`queueing.gold_key`). `settings`: a `queueing.QueueSettings`
     (default: from the environment; a bad value raises `queueing.QueueConfigError`).
     """
     settings = queueing.queue_settings() if settings is None else settings
@@ -183,13 +184,14 @@ def submit_annotation(store: Store, principal: Principal | None, assignment: Ass
             return SubmitResult(False, errors={"form": f"worker {who} can no longer submit work"})
         row = con.execute("SELECT class, status FROM objects WHERE object_id = ?", [oid]).fetchall()
         if not row or row[0][1] != "accepted" or row[0][0] != assignment.class_name:
-            return SubmitResult(False, errors={"form": f"object {oid} is no longer being "
-                                                       f"annotated; take the next one"})
+            return SubmitResult(False, errors={"form": "this object is no longer being "
+                                                       "annotated; take the next one"})
         again = con.execute("SELECT 1 FROM sentences WHERE annotator_id = ? AND object_id = ? "
                             "UNION ALL SELECT 1 FROM ratings WHERE annotator_id = ? AND "
                             "object_id = ? LIMIT 1", [who, oid, who, oid]).fetchall()
         if again:
-            return SubmitResult(False, errors={"form": f"you have already rated object {oid}"})
+            return SubmitResult(False, errors={"form": "you have already rated this object; "
+                                                       "take the next one"})
         con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role, note) VALUES "
                     "(?, 'annotator', 'signed in with a worker id')", [who])
         con.execute("INSERT INTO sentences VALUES (?, ?, ?, ?, ?, 'app')",

@@ -3,8 +3,14 @@ a set rate, and the model scores the ``active`` policy reads.
 
 The one owner of the queue's configuration (``queue_settings``): ``$GBEO_QUEUE_POLICY`` (one of
 ``annotation.queue.POLICIES``; default ``least-annotated``, the app's order before policies
-existed) and ``$GBEO_GOLD_RATE`` (the share of a worker's objects that are gold, 0..1, default
-0.1). A bad value is refused with an error naming the variable, never silently replaced.
+existed) and ``$GBEO_GOLD_RATE`` (the share of a worker's objects that are gold, 0..1 in ASCII
+decimals, default 0.1). A bad value is refused with an error naming the variable, never
+silently replaced.
+
+Which of a worker's objects are gold, and which gold object comes, is drawn from the server
+secret STORE/secrets/gold.key (``gold_key``; made on first use, outside every console's reach):
+the rate is documented, so a schedule computed from public constants let anyone predict a
+worker's gold positions from the code alone.
 
 The choosing itself is ``annotation.queue.choose`` and ``annotation.gold.gold_due`` (pure);
 this module only gathers their inputs: the candidates (``annotation.NEXT_OBJECT_SQL``'s rules),
@@ -17,9 +23,12 @@ Objects the run has not seen have no score (NaN: after the scored ones). Without
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import math
 import os
+import re
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -37,7 +46,8 @@ GOLD_RATE_ENV = "GBEO_GOLD_RATE"
 REDUNDANCY_ENV = "GBEO_QUEUE_REDUNDANCY"
 DEFAULT_POLICY = "least-annotated"
 DEFAULT_GOLD_RATE = 0.1
-GOLD_SEED = "gold"          # the per-worker phase of gold_due, and the order among gold objects
+GOLD_KEY_FILE = "gold.key"  # STORE/secrets/: the gold schedule and the order among gold objects
+_RATE = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+", re.ASCII)  # 0.1, 1, .25: ASCII digits only
 FULL_VIEW = "full"          # the grounding model whose object side scores an object's voxels
 
 log = logging.getLogger("app.queue")
@@ -65,14 +75,12 @@ def queue_settings(environ: Mapping[str, str] | None = None) -> QueueSettings:
     raw_rate = env.get(GOLD_RATE_ENV)
     if raw_rate is None or not raw_rate.strip():
         rate = DEFAULT_GOLD_RATE
-    else:
-        try:
-            rate = float(raw_rate.strip())
-        except ValueError:
-            rate = math.nan
+    else:  # float() would take '０.１', '٠.١', '1_0' and ' 0.1\u3000': only ASCII decimals here
+        text = raw_rate.strip(" \t")
+        rate = float(text) if _RATE.fullmatch(text) else math.nan
         if not math.isfinite(rate) or not 0.0 <= rate <= 1.0:
             raise QueueConfigError(f"{GOLD_RATE_ENV}={raw_rate!r}: the share of gold objects must "
-                                   f"be a number within 0..1, e.g. 0.1 (unset: "
+                                   f"be a number within 0..1 in ASCII digits, e.g. 0.1 (unset: "
                                    f"{DEFAULT_GOLD_RATE})")
     raw_red = (env.get(REDUNDANCY_ENV) or "").strip().lower()
     if raw_red not in ("", "on", "off"):
@@ -216,14 +224,31 @@ def _active_pick(c: pd.DataFrame, allowed: np.ndarray, scores: ModelScores, targ
     return picks[int(order[0])]
 
 
+def gold_key(store) -> bytes:
+    """The gold schedule's secret: STORE/secrets/gold.key (32 random bytes, made once).
+
+    Kept apart from session.key, so signing everyone out (deleting that key) does not reshuffle
+    the gold schedule. A broken file raises ``credentials.SecretsError`` naming it and the fix.
+    """
+    from dataset.core.credentials import secret_key
+    return secret_key(store.root, GOLD_KEY_FILE)
+
+
+def _gold_order_seed(key: bytes) -> str:
+    """The seed of the order among gold objects: secret too, or the next gold object would be
+    computable (``choose('random')`` hashes seed, worker and object id)."""
+    return hmac.new(key, b"gold-order", hashlib.sha256).hexdigest()
+
+
 def pick(store, candidates: pd.DataFrame, who: str, target: int, served: int, gold_served: int,
          settings: QueueSettings) -> int | None:
     """The row of ``candidates`` (object_id, class, n responses, mine, gold) to serve ``who``
     next, or None when every candidate is theirs already.
 
-    A gold object comes when ``gold_due`` says the worker's share of gold is behind the rate
-    (``served`` objects so far, ``gold_served`` of them gold), else the policy chooses among
-    the other objects; when one kind runs out the other is served. Never one of ``mine``."""
+    A gold object comes when ``gold_due`` (keyed by ``gold_key``) says the worker's share of
+    gold is behind the rate (``served`` objects so far, ``gold_served`` of them gold), else the
+    policy chooses among the other objects; when one kind runs out the other is served. Never
+    one of ``mine``. The key is read whenever a gold object is open, whatever comes next."""
     if candidates.empty:
         return None
     ids = candidates["object_id"].tolist()
@@ -233,10 +258,11 @@ def pick(store, candidates: pd.DataFrame, who: str, target: int, served: int, go
     gold_open, plain_open = ~mine & gold, ~mine & ~gold
     if not (gold_open.any() or plain_open.any()):
         return None
-    if gold_open.any() and (not plain_open.any() or (
-            settings.gold_rate > 0 and gold_due(who, served, gold_served, settings.gold_rate,
-                                                seed=GOLD_SEED))):
-        return int(choose("random", ids, 1, exclude=~gold_open, seed=GOLD_SEED, worker=who)[0])
+    if gold_open.any():
+        key = gold_key(store)
+        if not plain_open.any() or gold_due(who, served, gold_served, settings.gold_rate, key=key):
+            return int(choose("random", ids, 1, exclude=~gold_open, seed=_gold_order_seed(key),
+                              worker=who)[0])
     policy = settings.policy
     if policy == "active":
         scores = model_scores(store)
