@@ -254,7 +254,7 @@ def test_study_pages_index_reads_no_fifo_device_or_foreign_link(tmp_path):
     import os
     from evaluation.studies.common import page_header, write_page
     docs_dir = tmp_path / "studies"
-    docs_dir.mkdir()
+    write_page(docs_dir, "first", "x", "First", "body\n")   # a study folder (issue 37.8)
     os.mkfifo(docs_dir / "pipe.md")
     (docs_dir / "zero.md").symlink_to("/dev/zero")
     outside = tmp_path / "outside.md"

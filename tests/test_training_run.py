@@ -366,7 +366,7 @@ def test_help_shows_each_default_once(capsys):
     assert exit_.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "default: None" not in text and "default: False" not in text
-    assert "--joint.lr LR (default 0.0001, before the preset)" in text
+    assert "--joint.lr LR (default 0.0001, before the preset; > 0 and <= 1: Adam moves" in text
     assert "--store DIR" in text and "--config FILE" in text
 
 
