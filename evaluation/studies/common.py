@@ -41,10 +41,12 @@ class Context:
 def open_context(args: argparse.Namespace, store=None, max_views: int | None = None) -> Context:
     from dataset.core.store import Store
     from training.runs import open_run
+    from dataset.core.cli import refusing
     store = store if store is not None else (Store(args.store) if args.store else Store())
-    run = open_run(store, args.run)
-    if args.cls not in run.classes:
-        raise ValueError(f"run {run.run_id} has no {args.cls!r} models; it has {run.classes}")
+    with refusing():   # a run or class that is not there: refused (exit 2), nothing was done
+        run = open_run(store, args.run)
+        if args.cls not in run.classes:
+            raise ValueError(f"run {run.run_id} has no {args.cls!r} models; it has {run.classes}")
     data = run.class_data(args.cls, max_views=max_views)
     return Context(store, run, run.config, data, run.sentence_vectors())
 
