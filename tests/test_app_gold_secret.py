@@ -195,3 +195,17 @@ def test_form_errors_name_no_object(app_store, message_of):
         a = annotation.Assignment(a.object_id, a.class_name, "app-" + "0" * 24, a.shown_at)
     r = services.submit_annotation(store, w, a, answers_for(a.class_name), TEXT)
     assert not r.stored and "form" in r.errors and a.object_id not in r.errors["form"]
+
+
+def test_no_gold_object_is_shown_as_an_example_of_a_scales_end(app_store):
+    """The examples show the crowd's answer: a gold object there would give its answer away."""
+    store = app_store
+    before = annotation.pole_examples(store, "couch")
+    shown = {o for pair in before.values() for o in pair if o is not None}
+    assert shown
+    cur = services.sign_in_curator(store, APP_CURATOR, APP_PASSWORD)
+    for oid in shown:
+        curation.mark_gold(store, cur, oid, {first_attribute(store, oid): (3, 1)})
+    after = annotation.pole_examples(store, "couch")
+    again = {o for pair in after.values() for o in pair if o is not None}
+    assert again and not again & shown

@@ -378,13 +378,17 @@ def class_guide(class_name: str) -> tuple[str, str]:
 
 def pole_examples(store: Store, class_name: str) -> dict[str, tuple[str | None, str | None]]:
     """Per attribute, the accepted object rated lowest and the one rated highest on average
-    (at least 3 ratings, banned workers left out): real examples of each scale's two ends."""
+    (at least 3 ratings, banned workers left out): real examples of each scale's two ends.
+
+    Never a gold object: an example shows the crowd's answer, so a gold object among them would
+    hand every worker its known answer and mark it as one they will meet."""
     get_class(class_name)
     rows = store.df(
         "WITH m AS (SELECT r.attribute, r.object_id, avg(r.value) AS v FROM ratings r JOIN objects "
         "o USING (object_id) JOIN renders x ON x.object_id = o.object_id AND x.kind = 'shaded' "
         "AND x.mesh_checksum = o.mesh_checksum WHERE o.class = ? AND o.status = 'accepted' AND "
-        "r.annotator_id NOT IN (SELECT annotator_id FROM bans) GROUP BY ALL HAVING count(*) >= 3) "
+        "r.annotator_id NOT IN (SELECT annotator_id FROM bans) AND o.object_id NOT IN (SELECT "
+        "object_id FROM gold_items) GROUP BY ALL HAVING count(*) >= 3) "
         "SELECT attribute, arg_min(object_id, v) AS low, arg_max(object_id, v) AS high FROM m "
         "GROUP BY attribute", [class_name])
     got = {r.attribute: (r.low, r.high) for r in rows.itertuples()}
