@@ -53,6 +53,8 @@ def test_37_16_usage_errors_are_refusals_exit_2(module, args, store):
     ("evaluation", ["report", "--run", "nope"], "no evaluated runs"),
     ("evaluation", ["human-baseline", "--split", "nope"], "invalid choice: 'nope'"),
     ("evaluation", ["study", "worker-model", "--seeds", "0"], "at least 2 different seeds"),
+    ("evaluation", ["study", "transfer-inputs", "--run", "nope", "--class", "car"],
+     "no trained runs"),
     ("evaluation", ["study", "dev-sweep", "--class", "car", "--field", "dropout", "--values",
                     ","], "--values"),
 ])
