@@ -177,7 +177,8 @@ def test_26_1_the_console_refuses_a_store_whose_credentials_cannot_be_moved(tmp_
         raise OSError("read-only file system")
     monkeypatch.setattr(credentials, "migrate", cannot)
     with pytest.raises(WriteRefused, match="still holds curator credentials"):
-        console.query(store, "SELECT * FROM annotators")
+        # forked, so that the query's process has this process's patched `migrate`
+        console.query(store, "SELECT * FROM annotators", start="fork")
 
 
 # --------------------------------------------------------------------------- point 2: limits

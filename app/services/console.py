@@ -5,6 +5,10 @@ statements, an allow-list of table functions, no file but the store's Parquet, n
 (they are not in the store's database at all), and a time and memory limit, here the app's
 tighter ones (`dataset.snapshot.sql.limits("app")`: 10 s and 1GB unless $GBEO_APP_SQL_TIMEOUT /
 $GBEO_APP_SQL_MEMORY say otherwise). Only the rows shown are kept in memory; the rest is counted.
+
+Each query runs in its own child process (`dataset.snapshot.sandbox`), started as a fresh
+interpreter, never forked from this server's many threads: it has an OS cap on its memory and
+is killed at its deadline, so one curator's query can neither stall nor kill the server.
 """
 from __future__ import annotations
 
@@ -25,7 +29,7 @@ def run_query(store: Store, sql: str, max_rows: int = 1000) -> tuple[pd.DataFram
     from dataset.snapshot.sql import WriteRefused, limits, preview
     with released(store):
         try:
-            return preview(store, sql, max_rows, limits("app"))
+            return preview(store, sql, max_rows, limits("app"), start="spawn")
         except duckdb.PermissionException as exc:  # DuckDB's sandbox: files outside the store
             raise WriteRefused(f"refused: this console reads only the store's tables ({exc})") \
                 from None

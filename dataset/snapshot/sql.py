@@ -22,9 +22,13 @@ all hold the same fences:
 * **Secrets.** Curator credentials are not in the store's database at all (they live in
   STORE/secrets/, see `dataset.core.credentials`, never attached nor allowed); a store that
   still holds the old table is migrated before it is attached, or the query is refused.
-* **Time and memory.** Every query runs under `Limits`: a timer interrupts it after so many
-  seconds and DuckDB's `memory_limit` (no spilling) stops it when it needs more; the command
-  line's defaults are looser than the app's (`limits("cli")`, `limits("app")`).
+* **Time and memory.** `query` (the command line) and `preview` (the app's SQL box) run each
+  query in a child process under `Limits` (`dataset.snapshot.sandbox`): an OS cap on its
+  address space (RLIMIT_AS) and DuckDB's `memory_limit` (no spilling) stop it when it needs
+  more memory, and it is killed at its deadline, because DuckDB's interrupt and memory limit do
+  not reach inside one expression (`list_sum(range(150000000))`). The command line's defaults
+  are looser than the app's (`limits("cli")`, `limits("app")`). `run_sql` is for the
+  project's own queries and runs in this process, under DuckDB's interrupt and memory limit.
 
 The write fence matters even with the file fence: DuckDB lets an allowed path be written as well
 as read, so the statement check is what keeps a snapshot's Parquet files immutable.
@@ -32,13 +36,10 @@ as read, so the statement check is what keeps a snapshot's Parquet files immutab
 from __future__ import annotations
 
 import json
-import math
-import os
 import re
 import sys
 import threading
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator
 
@@ -49,6 +50,9 @@ from dataset.core.catalog import RESERVED_NAMES, scan_versions
 from dataset.core.store import Store
 from dataset.core.credentials import LEGACY_TABLE
 from dataset.core.errors import GroundingError, Refused
+from dataset.snapshot import sandbox
+from dataset.snapshot.sqllimits import (LIMIT_PRESETS, MEMORY_RE, Limits,  # noqa: F401 - API
+                                        QueryLimitError, limits)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -86,67 +90,6 @@ class WriteRefused(Refused, ValueError):
     pass
 
 
-class QueryLimitError(GroundingError):
-    """A console query ran past its time or memory limit and was stopped (nothing changed)."""
-
-
-@dataclass(frozen=True)
-class Limits:
-    """How long and how much memory one console query may use, and how the user changes them.
-
-    The timer interrupts the query (DuckDB's `interrupt`) when `seconds` have passed, whatever
-    it is doing: an endless recursive CTE, a cross join, or fetching a huge result. `memory` is
-    DuckDB's `memory_limit` with spilling to disk switched off, so a query that needs more stops
-    with an out-of-memory error instead of filling the machine.
-    """
-    seconds: float = 300.0
-    memory: str = "4GB"
-    seconds_hint: str = "--timeout SECONDS or $GBEO_SQL_TIMEOUT"
-    memory_hint: str = "--memory-limit SIZE or $GBEO_SQL_MEMORY"
-
-    @property
-    def memory_bytes(self) -> int:
-        """`memory` in bytes, as DuckDB reads it (KB = 1000, KiB = 1024)."""
-        m = MEMORY_RE.match(self.memory)
-        unit = m.group(2).upper()
-        base = 1024 if "I" in unit else 1000
-        return int(float(m.group(1)) * base ** ("KMGT".index(unit[0]) + 1))
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.seconds, (int, float)) or isinstance(self.seconds, bool) \
-                or not math.isfinite(self.seconds) or self.seconds <= 0:
-            raise ValueError(f"SQL time limit ({self.seconds_hint}) must be a positive number of "
-                             f"seconds, got {self.seconds!r}")
-        if not isinstance(self.memory, str) or not MEMORY_RE.match(self.memory):
-            raise ValueError(f"SQL memory limit ({self.memory_hint}) must be a size such as 512MB "
-                             f"or 4GB, got {self.memory!r}")
-
-
-MEMORY_RE = re.compile(r"^\s*([0-9]+(?:\.[0-9]+)?)\s*(KB|MB|GB|TB|KiB|MiB|GiB|TiB)\s*$", re.I)
-# name: (time env var, default seconds, memory env var, default memory, how to change them)
-LIMIT_PRESETS = {
-    "cli": ("GBEO_SQL_TIMEOUT", 300.0, "GBEO_SQL_MEMORY", "4GB",
-            "--timeout SECONDS or $GBEO_SQL_TIMEOUT", "--memory-limit SIZE or $GBEO_SQL_MEMORY"),
-    "app": ("GBEO_APP_SQL_TIMEOUT", 10.0, "GBEO_APP_SQL_MEMORY", "1GB",
-            "$GBEO_APP_SQL_TIMEOUT where the app runs", "$GBEO_APP_SQL_MEMORY where the app runs"),
-}
-
-
-def limits(preset: str = "cli", seconds: float | None = None, memory: str | None = None) -> Limits:
-    """The console limits of `preset` (cli: 300 s, 4GB; app: 10 s, 1GB), overridden by its
-    environment variables and then by the explicit arguments (the CLI's flags)."""
-    t_env, t_default, m_env, m_default, t_hint, m_hint = LIMIT_PRESETS[preset]
-    if seconds is None:
-        raw = os.environ.get(t_env, "").strip()
-        try:
-            seconds = float(raw) if raw else t_default
-        except ValueError:
-            raise ValueError(f"${t_env} must be a positive number of seconds, got {raw!r}") from None
-    if memory is None:
-        memory = os.environ.get(m_env, "").strip() or m_default
-    return Limits(float(seconds), memory, t_hint, m_hint)
-
-
 def check_read_only(sql: str, con: duckdb.DuckDBPyConnection | None = None) -> None:
     """Raise WriteRefused unless every statement in `sql` only reads (ValueError: no SQL)."""
     own = con is None
@@ -166,7 +109,24 @@ def _parse(con: duckdb.DuckDBPyConnection, sql: str) -> list:
     try:
         return con.extract_statements(sql)
     except duckdb.Error as exc:
-        raise ValueError(f"SQL does not parse: {exc}") from exc
+        raise ValueError(f"SQL does not parse: {_console_message(str(exc))}") from exc
+
+
+_DEPTH_RE = re.compile(r'Max expression depth limit of (\d+) exceeded\. Use "SET '
+                       r'max_expression_depth TO x" to increase the maximum expression depth\.')
+
+
+def _console_message(message: str) -> str:
+    """DuckDB's message with its advice fitted to this console (issue 37.18).
+
+    DuckDB tells a too-deep expression to `SET max_expression_depth`, a statement this console
+    refuses (settings are locked); the message says what works here instead.
+    """
+    return _DEPTH_RE.sub(lambda m: (
+        f"an expression is nested more than {m.group(1)} levels deep, DuckDB's limit, which "
+        f"this console does not let you raise (SET is refused); nest less: compute parts in a "
+        f"WITH clause or subquery, or use a list function (list_sum, list_reduce, IN (...)) "
+        f"instead of one long chain of operators"), message)
 
 
 def _check_statement(con: duckdb.DuckDBPyConnection, kind: str, text: str) -> None:
@@ -374,9 +334,12 @@ def _quote_str(text: str) -> str:
 
 
 @contextmanager
-def _session(store: Store, sql: str, notes: list[str] | None,
-             limit: Limits | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
+def _session(store: Store, sql: str, notes: list[str] | None, limit: Limits | None = None,
+             on_connect: Any = None) -> Iterator[duckdb.DuckDBPyConnection]:
     """An in-memory session that has checked `sql`, attached everything and been locked down.
+
+    `on_connect(con)` runs once the connection is open, before `sql` is even parsed (the
+    sandbox's child caps its memory there).
 
     A store that exists is attached as it is: a read-only console does not migrate tables, and
     skipping the write connection that would take halves the start-up of a query. The one
@@ -387,6 +350,8 @@ def _session(store: Store, sql: str, notes: list[str] | None,
     limit = limit or limits()
     con = duckdb.connect(":memory:")
     try:
+        if on_connect is not None:
+            on_connect(con)
         check_read_only(sql, con)
         if not store.db_path.exists():
             store.ensure_schema()
@@ -535,40 +500,120 @@ def _bounded(con: duckdb.DuckDBPyConnection, limit: Limits) -> Iterator[None]:
             yield
     except Exception as exc:  # DuckDB's own errors, or the same wrapped by Arrow (OSError)
         if fired.is_set() and not progress.stop_requested():
-            raise QueryLimitError(f"query stopped after {limit.seconds:g} s (limit "
-                                  f"{limit.seconds_hint}); nothing was changed") from None
-        if isinstance(exc, duckdb.OutOfMemoryException) or "Out of Memory Error" in str(exc):
-            raise QueryLimitError(f"query stopped: it needs more than {limit.memory.strip()} of "
-                                  f"memory (limit {limit.memory_hint}); nothing was changed") \
-                from None
+            raise limit.time_exceeded() from None
+        if _out_of_memory(exc):
+            raise limit.memory_exceeded() from None
         raise
     finally:
         timer.cancel()
 
 
-def query(store: Store, sql: str, notes: list[str] | None = None, limit: Limits | None = None
-          ) -> tuple[list[str], list[tuple[Any, ...]]]:
+def _out_of_memory(exc: BaseException) -> bool:
+    """DuckDB's out-of-memory error, or an allocation refused by the OS cap (bad_alloc)."""
+    text = str(exc)
+    return isinstance(exc, (duckdb.OutOfMemoryException, MemoryError)) or any(
+        s in text for s in ("Out of Memory Error", "bad_alloc", "bad allocation"))
+
+
+def query(store: Store, sql: str, notes: list[str] | None = None, limit: Limits | None = None,
+          start: str = "auto") -> tuple[list[str], list[tuple[Any, ...]]]:
     """Column names and rows of a read-only query (no pandas: the CLI path stays light).
 
-    Snapshots or result schemas that cannot be shown (broken manifest, colliding name) are
-    skipped and described in `notes`, when a list is given. `limit` bounds time and memory
-    (default: `limits("cli")`); QueryLimitError when either is hit.
+    The query runs in a child process (`dataset.snapshot.sandbox`; `start`: how it starts),
+    whose time and memory `limit` bounds (default: `limits("cli")`): QueryLimitError when
+    either is hit, however the query spends them. Snapshots or result schemas that cannot be
+    shown (broken manifest, colliding name) are skipped and described in `notes`, when a list
+    is given.
     """
     limit = limit or limits()
-    with _session(store, sql, notes, limit) as con, _bounded(con, limit):
-        cur = con.execute(sql)
-        columns = [d[0] for d in cur.description or []]
-        rows: list[tuple[Any, ...]] = []
-        held, budget = 0, limit.memory_bytes
-        while batch := cur.fetchmany(FETCH_BATCH):
-            rows += batch
-            # DuckDB's memory_limit does not see the Python objects the rows become: count them
-            held += len(batch) * _row_bytes(batch)
+    columns: list[str] = []
+    rows: list[tuple[Any, ...]] = []
+    held, budget = 0, limit.memory_bytes
+    for frame in sandbox.run(f"{__name__}:_query_job", _job_args(store, sql), limit, start):
+        if frame[0] == "columns":
+            columns = frame[1]
+        elif frame[0] == "rows":
+            rows += frame[1]
+            # the rows as Python objects here, not only their bytes in the pipe, stay in budget
+            held += len(frame[1]) * _row_bytes(frame[1])
             if held > budget:
-                raise QueryLimitError(
-                    f"query stopped: its result needs more than {limit.memory.strip()} of memory "
-                    f"(limit {limit.memory_hint}); add a LIMIT or an aggregate") from None
-        return columns, rows
+                raise limit.result_exceeded()
+        else:
+            _other_frame(frame, notes)
+    return columns, rows
+
+
+def _job_args(store: Store, sql: str, **more: Any) -> dict:
+    return {"root": str(store.root), "lock_timeout": store.lock_timeout, "sql": sql, **more}
+
+
+def _other_frame(frame: tuple, notes: list[str] | None) -> None:
+    """A frame every job sends: its notes, or its error (raised here as what it was)."""
+    if frame[0] == "notes":
+        if notes is not None:
+            notes += frame[1]
+    elif frame[0] == "error":
+        raise _rebuilt(frame[1], frame[2])
+    else:
+        raise sandbox.ChildFailed(f"unexpected frame {frame[0]!r} from the query's process")
+
+
+CHILD_ERRORS: dict[str, type[BaseException]] = {
+    "WriteRefused": WriteRefused, "QueryLimitError": QueryLimitError, "Refused": Refused,
+    "GroundingError": GroundingError, "ValueError": ValueError, "PermissionError": PermissionError,
+    "FileNotFoundError": FileNotFoundError, "KeyError": KeyError}
+
+
+def _rebuilt(kind: str, message: str) -> BaseException:
+    """The child's error as the same class here (DuckDB's by name), or ChildFailed for a bug."""
+    if kind.startswith("duckdb."):
+        cls = getattr(duckdb, kind.removeprefix("duckdb."), None)
+        if not (isinstance(cls, type) and issubclass(cls, duckdb.Error)):
+            cls = duckdb.Error
+        return cls(message)
+    if kind in CHILD_ERRORS:
+        return CHILD_ERRORS[kind](message)
+    return sandbox.ChildFailed(f"the query's process failed:\n{message}")
+
+
+def _capped(limit: Limits) -> Any:
+    """`on_connect` for the child's session: the OS memory cap, sized for DuckDB's threads."""
+    def cap(con: duckdb.DuckDBPyConnection) -> None:
+        threads = int(con.execute("SELECT current_setting('threads')").fetchone()[0])
+        sandbox.cap_memory(limit, threads)
+    return cap
+
+
+@contextmanager
+def _child_session(emit: Any, limit: Limits, root: str, lock_timeout: float,
+                   sql: str) -> Iterator[duckdb.DuckDBPyConnection]:
+    """The job's session in the child; its notes are sent whatever happens, and running out of
+    memory, however it shows, becomes the limit's message."""
+    notes: list[str] = []
+    try:
+        with _session(Store(root, lock_timeout=lock_timeout), sql, notes, limit,
+                      on_connect=_capped(limit)) as con:
+            yield con
+    except duckdb.Error as exc:
+        if _out_of_memory(exc):
+            raise limit.memory_exceeded() from None
+        message = _console_message(str(exc))
+        if message != str(exc):
+            raise type(exc)(message) from None
+        raise
+    except MemoryError:
+        raise limit.memory_exceeded() from None
+    finally:
+        emit(("notes", notes))
+
+
+def _query_job(emit: Any, limit: Limits, root: str, lock_timeout: float, sql: str) -> None:
+    """In the child: the query's columns, then its rows in batches."""
+    with _child_session(emit, limit, root, lock_timeout, sql) as con:
+        cur = con.execute(sql)
+        emit(("columns", [d[0] for d in cur.description or []]))
+        while batch := cur.fetchmany(FETCH_BATCH):
+            emit(("rows", batch))
 
 
 FETCH_BATCH = 1 << 14
@@ -592,15 +637,35 @@ PREVIEW_BATCH = 1 << 16  # rows per Arrow batch while counting a preview's rows
 
 
 def preview(store: Store, sql: str, max_rows: int, limit: Limits | None = None,
-            notes: list[str] | None = None) -> tuple["pd.DataFrame", int]:
+            notes: list[str] | None = None, start: str = "auto") -> tuple["pd.DataFrame", int]:
     """The first `max_rows` rows as a DataFrame and the total row count, keeping no more than
-    that in memory: the rest is counted batch by batch (the app's SQL box)."""
+    that in memory: the rest is counted batch by batch (the app's SQL box). Like `query`, it
+    runs in a child process bounded by `limit`; the app's server starts it afresh (`spawn`),
+    never by forking its many threads."""
     import pyarrow as pa
     limit = limit or limits()
-    with _session(store, sql, notes, limit) as con, _bounded(con, limit):
+    answer: tuple[bytes | None, int] = (None, 0)
+    for frame in sandbox.run(f"{__name__}:_preview_job", _job_args(store, sql, max_rows=max_rows),
+                             limit, start):
+        if frame[0] == "arrow":
+            answer = frame[1], frame[2]
+        else:
+            _other_frame(frame, notes)
+    data, total = answer
+    if data is None:  # a statement without a result
+        return _empty_frame(), 0
+    return pa.ipc.open_stream(data).read_all().to_pandas(), total
+
+
+def _preview_job(emit: Any, limit: Limits, root: str, lock_timeout: float, sql: str,
+                 max_rows: int) -> None:
+    """In the child: the first `max_rows` rows as an Arrow IPC stream, and the row count."""
+    import pyarrow as pa
+    with _child_session(emit, limit, root, lock_timeout, sql) as con:
         rel = con.sql(sql)
-        if rel is None:  # a statement without a result
-            return _empty_frame(), 0
+        if rel is None:
+            emit(("arrow", None, 0))
+            return
         reader = rel.to_arrow_reader(PREVIEW_BATCH)
         kept, total = [], 0
         for batch in reader:
@@ -608,7 +673,10 @@ def preview(store: Store, sql: str, max_rows: int, limit: Limits | None = None,
                 kept.append(batch.slice(0, max_rows - total))
             total += batch.num_rows
         table = pa.Table.from_batches(kept, schema=reader.schema)
-        return table.to_pandas(), total
+        sink = pa.BufferOutputStream()
+        with pa.ipc.new_stream(sink, table.schema) as writer:
+            writer.write_table(table)
+        emit(("arrow", sink.getvalue().to_pybytes(), total))
 
 
 def _empty_frame() -> "pd.DataFrame":
