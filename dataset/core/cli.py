@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 from dataset.core import progress
 from dataset.core.errors import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED,
                                   GroundingError, Refused)
-from dataset.core.text import spreadsheet_safe, terminal_safe
+from dataset.core.text import one_line_safe, spreadsheet_safe, terminal_safe
 from dataset.core.store import STORE_ENV, Store, default_store_path
 
 if TYPE_CHECKING:
@@ -71,7 +71,7 @@ def _cell(value: Any, floatfmt: str) -> str:
         return "NULL"
     if isinstance(value, float):
         return "NaN" if math.isnan(value) else floatfmt.format(value)
-    text = terminal_safe(str(value))
+    text = one_line_safe(str(value))
     return text if len(text) <= 80 else text[:77] + "..."
 
 
@@ -85,8 +85,9 @@ def print_rows(columns: Sequence[str], rows: Sequence[Sequence[Any]], fmt: str =
                floatfmt: str = "{:.4f}", out=None) -> None:
     """Print query results as an aligned table, CSV or a JSON list of records.
 
-    Stored text is someone's input: control characters are shown as escapes, never sent to the
-    terminal (JSON escapes them itself), and a CSV cell that a spreadsheet would run as a
+    Stored text is someone's input: control and bidirectional characters are shown as escapes,
+    never sent to the terminal (JSON escapes them itself), a table cell shows its tabs and
+    newlines as `\\t` and `\\n` (so no value can draw rows of its own), and a CSV cell that a spreadsheet would run as a
     formula (`=`, `+`, `-`, `@`, tab, CR first) gets a leading `'`, headers included.
     """
     out = out or sys.stdout
@@ -103,12 +104,12 @@ def print_rows(columns: Sequence[str], rows: Sequence[Sequence[Any]], fmt: str =
         cells = [[_cell(_plain(v), floatfmt) for v in r] for r in rows]
         numeric = [all(isinstance(_plain(r[i]), (int, float)) or r[i] is None for r in rows)
                    for i in range(len(columns))]
-        widths = [max(len(terminal_safe(str(c))), *(len(r[i]) for r in cells))
+        widths = [max(len(one_line_safe(str(c))), *(len(r[i]) for r in cells))
                   for i, c in enumerate(columns)]
         def line(values):
             return "  ".join(v.rjust(w) if num else v.ljust(w)
                              for v, w, num in zip(values, widths, numeric)).rstrip()
-        print(line([terminal_safe(str(c)) for c in columns]), file=out)
+        print(line([one_line_safe(str(c)) for c in columns]), file=out)
         for r in cells:
             print(line(r), file=out)
 

@@ -27,15 +27,33 @@ from __future__ import annotations
 import re
 import unicodedata
 
-# C0 controls but tab and newline, DEL, and the C1 controls (U+0080-U+009F, where CSI and OSC live)
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+# C0 controls but tab and newline, DEL, the C1 controls (U+0080-U+009F, where CSI and OSC live),
+# and the bidirectional controls (U+061C, U+200E/F, U+202A-U+202E, U+2066-U+2069): a right-to-left
+# override (U+202E) makes a terminal or a spreadsheet show the text after it reversed, so a
+# value could pass for another ("Trojan Source", CVE-2021-42574).
+_CONTROL = re.compile("[\x00-\x08\x0b-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+# What also breaks one value out of its line: tab, newline, CR (already above), the Unicode line
+# and paragraph separators.
+_LINE_BREAKING = re.compile("[\t\n\u2028\u2029]")
 # Leading characters that spreadsheet programs read as the start of a formula (OWASP's list).
 FORMULA_LEADS = ("=", "+", "-", "@", "\t", "\r")
 
 
+def _escaped(m: re.Match) -> str:
+    return m.group().encode("unicode_escape").decode("ascii")
+
+
 def terminal_safe(text: str) -> str:
-    """`text` with every control character shown as a visible escape (ESC -> `\\x1b`)."""
-    return _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
+    """`text` with every control character shown as a visible escape (ESC -> `\\x1b`, U+202E
+    -> `\\u202e`); tab and newline are kept (multi-line messages)."""
+    return _CONTROL.sub(_escaped, text)
+
+
+def one_line_safe(text: str) -> str:
+    """`terminal_safe`, and tab, newline and the Unicode line separators shown as escapes too
+    (`\\t`, `\\n`): one value of a printed table stays on its line and in its column, so a
+    stored value cannot draw rows of its own (issue 37.17)."""
+    return _LINE_BREAKING.sub(_escaped, terminal_safe(text))
 
 
 def spreadsheet_safe(cell: object) -> object:
