@@ -42,7 +42,7 @@ __all__ = ["Principal", "SignInError", "Source", "sign_in_annotator", "sign_in_c
            "check_curator", "throttle_wait", "device_token"]
 
 THROTTLE_FREE = 5
-THROTTLE_WINDOW_S = 15 * 60
+THROTTLE_WINDOW_S = 24 * 3600  # an attempt counts for a day: steady guessing stays at the cap
 THROTTLE_BASE_S = 30.0
 THROTTLE_MAX_S = 15 * 60.0
 DEVICE_COOKIE = "gbeo_curator_device"
@@ -112,7 +112,7 @@ def _wait(con, keys: Sequence[str], now: float) -> float:
         n, last = con.execute("SELECT count(*), max(failed_at) FROM sign_in_failures "
                               "WHERE key = ? AND failed_at > ?", [key, since]).fetchone()
         if n >= THROTTLE_FREE:
-            pause = min(THROTTLE_BASE_S * 2 ** (n - THROTTLE_FREE), THROTTLE_MAX_S)
+            pause = min(THROTTLE_BASE_S * 2 ** min(n - THROTTLE_FREE, 30), THROTTLE_MAX_S)
             wait = max(wait, pause - (_utc(now) - last).total_seconds())
     return max(0.0, wait)
 

@@ -8,6 +8,14 @@ among its allowed paths: the folder is 0700, the file 0600, every change is one 
 transaction (all or nothing), and the file is checked to be a plain file (not a link, FIFO or
 device) before it is opened.
 
+The same folder holds the server's secret keys (`secret_key`: ``session.key`` and any other
+``*.key``). Every path in it is checked the same way before use: the folder a real folder (not a
+symbolic link), every file a plain file with one name (no hard link that a name outside the
+store could read or write through), both owned by this user, modes tightened to 0700/0600, and a
+file that is not this project's SQLite database (random bytes, truncated, another schema, a
+stray journal) refused; each refusal is a `SecretsError` naming the file and the fix, and
+nothing is replaced or repaired behind the user's back.
+
 Stores made before this file existed kept a ``curator_credentials`` table in store.duckdb;
 `migrate` moves its rows here on the store's first read-write open, drops the table and
 overwrites the database's free blocks, so the old hashes are not left in the file's bytes either.
@@ -53,7 +61,8 @@ class SecretsError(GroundingError, PermissionError):
     Both say what was found and how to fix it.
     """
 
-    def __init__(self, path: Path, root: str | Path, problem: str, fix: str):
+    def __init__(self, path: Path, root: str | Path, problem: str, fix: str,
+                 shown_problem: str | None = None):
         self.path = Path(path)
         self.problem = problem
         self.fix = fix
@@ -61,7 +70,7 @@ class SecretsError(GroundingError, PermissionError):
             shown = "STORE/" + self.path.relative_to(Path(root)).as_posix()
         except ValueError:
             shown = self.path.name
-        self.public = (f"the server's secrets are not usable: {shown} {problem}. An "
+        self.public = (f"the server's secrets are not usable: {shown} {shown_problem or problem}. An "
                        f"administrator must fix it: {fix}")
         super().__init__(f"{self.path} {problem}; {fix} (nothing was read or changed)")
 
@@ -74,7 +83,7 @@ _LINK_RETRIES = 50  # 10 ms apart: a key being created has a second name for a m
 
 
 def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISFIFO, "a FIFO"),
+    for test, name in ((stat.S_ISREG, "a plain file"), (stat.S_ISLNK, "a symbolic link"), (stat.S_ISFIFO, "a FIFO"),
                        (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
                        (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a folder")):
         if test(mode):
@@ -111,7 +120,8 @@ def secrets_dir(root: str | Path, create: bool = True) -> Path | None:
         raise SecretsError(folder, root, f"is a symbolic link (to {target}{state}), not a "
                            f"folder", "the secrets folder must be a real folder inside the "
                            "store: replace the link with the folder it points to (or remove a "
-                           "dangling link; curators then need their passwords set again)")
+                           "dangling link; curators then need their passwords set again)",
+                           shown_problem=f"is a symbolic link{state}, not a folder")
     if not stat.S_ISDIR(info.st_mode):
         raise SecretsError(folder, root, f"is {_kind(info.st_mode)}, not the secrets folder",
                            "move it out of the store; the folder is made again on the next "

@@ -234,8 +234,8 @@ CREATE TABLE IF NOT EXISTS gold_items (
     PRIMARY KEY (object_id, attribute)
 );
 CREATE TABLE IF NOT EXISTS sign_in_failures (
-    key       VARCHAR NOT NULL,              -- 'name:<curator name>' or 'client:<address>'
-    failed_at TIMESTAMP NOT NULL
+    key       VARCHAR NOT NULL,              -- a curator sign-in attempt, one row per key:
+    failed_at TIMESTAMP NOT NULL             -- 'account:<id>', 'ip:<addr>', 'session:<tab>', 'device:<id>'
 );
 """
 
