@@ -75,7 +75,7 @@ def queue_settings(environ: Mapping[str, str] | None = None) -> QueueSettings:
     raw_rate = env.get(GOLD_RATE_ENV)
     if raw_rate is None or not raw_rate.strip():
         rate = DEFAULT_GOLD_RATE
-    else:  # float() would take '０.１', '٠.١', '1_0' and ' 0.1\u3000': only ASCII decimals here
+    else:  # float() would take '０.１', '٠.١', '0_1' and ' 0.1\u3000': only ASCII decimals here
         text = raw_rate.strip(" \t")
         rate = float(text) if _RATE.fullmatch(text) else math.nan
         if not math.isfinite(rate) or not 0.0 <= rate <= 1.0:
