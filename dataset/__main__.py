@@ -208,6 +208,24 @@ def _sql(args) -> int:
     return 0
 
 
+def _gc(args) -> int:
+    """`gc`: list the blobs no live table or snapshot references; `--delete` removes them."""
+    from dataset.snapshot import gc
+    min_age = gc.MIN_AGE_S if args.min_age is None else args.min_age
+    if not (0 <= min_age < float("inf")):
+        print(f"error: --min-age must be a number of seconds >= 0, got {args.min_age}", file=sys.stderr)
+        return EXIT_REFUSED
+    found = gc.collect(open_store(args), delete=args.delete, min_age=min_age,
+                       log=lambda m: print(m, file=sys.stderr))
+    for digest, size in found.orphans:
+        print(f"{digest} {size}")
+    verb = "deleted" if args.delete else "unreferenced (run with --delete to remove them)"
+    print(f"{len(found.orphans)} blobs, {found.orphan_bytes} bytes {verb}; {found.referenced} "
+          f"referenced blobs kept; {found.young} unreferenced blobs younger than {min_age:g} s "
+          f"kept (a job may still be writing their rows)")
+    return 0
+
+
 def _curator(args) -> int:
     """`curator add NAME`: a curator with a password (prompted, or one line of stdin);
     `curator list`; `curator unlock NAME`: forget the failed sign-ins counted against NAME."""
@@ -340,6 +358,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="read the password from the first line of stdin instead of prompting")
     s.add_argument("--replace", action="store_true", help="set a new password for an existing one")
     s.set_defaults(func=_curator)
+
+    s = sub.add_parser("gc", help="list blobs that no live table or snapshot references "
+                                  "(--delete removes them)")
+    s.add_argument("--delete", action="store_true", help="remove the unreferenced blobs listed")
+    s.add_argument("--min-age", type=float, default=None, metavar="SECONDS",
+                   help="keep unreferenced blobs younger than this (default 3600: a running "
+                        "job writes its blobs before the rows that point at them)")
+    s.set_defaults(func=_gc)
 
     s = sub.add_parser("sql", help="read-only SQL over the store and snapshots (v3.ratings)")
     s.add_argument("query")
