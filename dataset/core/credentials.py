@@ -236,8 +236,12 @@ def _check_files(root: str | Path) -> os.stat_result | None:
         got = _plain(side, root, f"SQLite's {suffix[1:]} file of {path.name}",
                      f"move it out of the store ({path.name} was not changed)")
         if got is not None and suffix == "-journal" and got.st_size:
-            with open(side, "rb") as f:  # checked above: a plain file with one name, ours
-                head = f.read(len(_JOURNAL_MAGIC))
+            # checked above: a plain file with one name, ours (no link followed, no FIFO waited on)
+            fd = os.open(side, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+            try:
+                head = os.read(fd, len(_JOURNAL_MAGIC))
+            finally:
+                os.close(fd)
             if head != _JOURNAL_MAGIC and head != bytes(len(head)):
                 raise SecretsError(side, root, "is not an SQLite rollback journal", "move it out "
                                    f"of the store ({path.name} was not changed)")
