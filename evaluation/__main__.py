@@ -68,7 +68,8 @@ def _report(args) -> int:
         # write_docs checks everything (runs, experiments, --only, the folder) before it writes,
         # and what it raises once writing is an OSError, which stays an error (exit 1)
         with refusing((GroundingError, ValueError)):
-            pages = write_docs(store, Path(args.docs), Path(args.experiments).resolve(),
+            pages = write_docs(store, Path(args.docs), Path(args.experiments or "experiments")
+                               .resolve(),
                                figures=args.figures, root=Path.cwd().resolve(), only=only)
         for page in pages:
             print(f"wrote {page}")
@@ -187,8 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: write the results pages (index.md, one per study) from every "
                         "run's results.* rows, e.g. docs/results: a new or empty folder, or one "
                         "they were generated into (only generated pages are replaced)")
-    s.add_argument("--experiments", default="experiments", metavar="DIR", type=existing_folder,
-                   help="with --docs: the experiment TOML files runs are matched to")
+    # default None, not "experiments": argparse runs a string default through type=, and a
+    # report outside the checkout (no experiments/ there) must not be refused for it
+    s.add_argument("--experiments", default=None, metavar="DIR", type=existing_folder,
+                   help="with --docs: the folder of experiment TOML files runs are matched to "
+                        "(default experiments)")
     s.add_argument("--figures", action="store_true", help="with --docs: a top-1 figure per run")
     s.add_argument("--only", default=None, metavar="STUDY,...",
                    help="with --docs: write only these studies' pages and index rows (the "

@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from conftest import run_cli
+from conftest import REPO, run_cli
 from dataset.core.errors import EXIT_REFUSED
 
 
@@ -73,3 +73,15 @@ def test_37_18_negative_numbers_with_an_exponent_parse_as_values(store, tmp_path
                    str(tmp_path / "a.npy"), "--cx", "-1e3", store=store)
     assert "expected one argument" not in proc.stderr, proc.stderr   # on to the file: missing
     assert "a.npy" in proc.stderr
+
+
+def test_37_15_the_experiments_default_is_not_checked_outside_the_checkout(store, tmp_path):
+    """argparse runs a string default through ``type=``: with the folder check on the default
+    'experiments', every `report` run outside the checkout would have been refused."""
+    import os
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-m", "evaluation", "--store", str(store.root),
+                           "report"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert "--experiments" not in proc.stderr and "no evaluated runs" in proc.stderr, proc.stderr
