@@ -2,11 +2,15 @@
 
     python bench/bench_startup.py [--repeats 15] [--store PATH] [--quick]
 
-The goal (issue 13): `python -m dataset sql "SELECT count(*) FROM objects"` within 2x of a bare
-`python -c "import duckdb; ..."` doing the same query on the same file. Both are whole
-processes, timed wall-clock from spawn to exit, interleaved so that a busy machine slows both
-alike; the ratio is of medians. Peak RSS comes from each child's rusage. Other light commands
-(`snapshot list`, `curate --list status`, `import-amt --help`) are printed for reference.
+The goal (issue 40): `python -m dataset sql "SELECT count(*) FROM objects"` within 1.5x of a
+bare `python -c "import duckdb; ..."` doing the same query on the same file (issue 13 asked for
+2x). Both are whole processes, timed wall-clock from spawn to exit, interleaved so that a busy
+machine slows both alike; the ratio is of medians. Peak RSS comes from each child's rusage (for
+`dataset sql`: the command or its query's process, whichever is larger). The console runs each
+query in a child process (issue 37.1): the command line forks it, which is what this goal
+measures; the app's server starts it afresh (`spawn`), whose cost is printed beside, measured in
+this process (`query start=fork|spawn`). Other light commands (`snapshot list`, `curate --list
+status`, `import-amt --help`) are printed for reference.
 By default the store is a temporary one with a small imported annotation set and one snapshot,
 so the SQL console attaches a snapshot's views as it would in real use.
 """
@@ -38,6 +42,21 @@ def timed(cmd: list[str], env: dict) -> tuple[float, float]:
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {err}")
     return wall, usage.ru_maxrss / 1024
+
+
+def start_costs(store: Path, repeats: int) -> dict[str, float]:
+    """Median seconds of one console query from this process, by how its child starts."""
+    from dataset.core.store import Store
+    from dataset.snapshot.sql import query
+    out = {}
+    for start in ("fork", "spawn"):
+        walls = []
+        for _ in range(max(1, repeats)):
+            t = time.perf_counter()
+            query(Store(store), QUERY, start=start)
+            walls.append(time.perf_counter() - t)
+        out[start] = statistics.median(walls)
+    return out
 
 
 def make_store(root: Path) -> None:
@@ -86,15 +105,18 @@ def main(argv: list[str] | None = None) -> None:
                 w, m = timed(cmd, env)
                 walls[name].append(w)
                 rss[name] = max(rss[name], m)
+        starts = start_costs(store, args.repeats)
     base = statistics.median(walls["bare duckdb"])
     print(f"{'command':32s} {'median s':>9s} {'min s':>7s} {'peak MB':>8s} {'vs bare':>8s}")
     for name in commands:
         med = statistics.median(walls[name])
         print(f"{name:32s} {med:9.3f} {min(walls[name]):7.3f} {rss[name]:8.0f} {med / base:7.2f}x")
+    for start, secs in starts.items():
+        print(f"{'  query start=' + start + ' (in process)':32s} {secs:9.3f}")
     print(f"\n{args.repeats} interleaved repeats")
     bench.compare("`python -m dataset sql`", statistics.median(walls["dataset sql"]), base,
-                  "bare DuckDB process", goal=2)
-    bench.note(repeats=args.repeats, peak_mb=rss)
+                  "bare DuckDB process", goal=1.5)
+    bench.note(repeats=args.repeats, peak_mb=rss, query_start_s=starts)
     bench.finish()
 
 

@@ -66,3 +66,36 @@ def test_training_reads_voxels_and_depth_without_open3d(tiny_demo):
     assert proc.returncode == 0, proc.stderr
     n_objects, n_views = map(int, proc.stdout.split())
     assert n_objects > 0 and n_views >= n_objects
+
+
+# Issue 40.2: the light commands load no heavy module at all (not only without the mesh
+# libraries): the child runs the command in-process and reports `sys.modules` as it exits.
+HEAVY_FOR_LIGHT = ("pandas", "scipy", "torch", "open3d", "trimesh", "manifold3d", "sklearn",
+                   "annotation", "numpy", "pyarrow")  # numpy, pyarrow: 0.1-0.3 s of start-up
+LOADED = ("import atexit, json, runpy, sys\n"
+          "atexit.register(lambda: print('LOADED=' + json.dumps(sorted({m.split('.')[0] for m in "
+          "sys.modules})), file=sys.stderr))\n"
+          "sys.argv = sys.argv[1:]\n"
+          "runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)\n")
+
+
+def _loaded(module: str, *args: str, store) -> set[str]:
+    proc = subprocess.run([sys.executable, "-c", LOADED, module, "--store", str(store.root), *args],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"{module} {args}: {proc.stderr}"
+    line = [ln for ln in proc.stderr.splitlines() if ln.startswith("LOADED=")][-1]
+    import json
+    return set(json.loads(line.removeprefix("LOADED=")))
+
+
+def test_40_2_light_commands_import_no_heavy_module(store, amt_dir):
+    heavy = set(HEAVY_FOR_LIGHT)
+    steps = [("import-amt", str(amt_dir)), ("curate", "--accept", "obj0", "obj1", "obj2"),
+             ("curate", "--reject", "obj2", "--reason", "broken"),
+             ("curate", "--list", "status"), ("curate", "--list", "flagged")]
+    for args in steps:
+        assert _loaded("dataset", *args, store=store) & heavy == set(), args
+    assert "pandas" in _loaded("dataset", "snapshot", "create", "v1", store=store)  # it needs it
+    for args in [("snapshot", "list"), ("sql", "SELECT count(*) FROM v1.ratings"),
+                 ("sql", "SELECT * FROM objects", "--csv"), ("sql", "SELECT 1", "--json")]:
+        assert _loaded("dataset", *args, store=store) & heavy == set(), args

@@ -47,9 +47,10 @@ def decide_in(con, object_ids: list[str], status: str, curator: str, reason: str
     role = rows[0][0] if rows else None  # fetchall: DuckDB refuses register() mid-result
     if role != "curator":
         raise PermissionError(f"{curator!r} is registered as {role}, not a curator")
-    import pandas as pd  # a decision is rare; listing (the common command) stays light
-    ids = pd.DataFrame({"object_id": pd.unique(pd.Series(object_ids, dtype=object))})
-    con.register("decided_ids", ids)
+    # The ids as a temporary table from one list parameter: no pandas (40.2: `curate` is light)
+    ids = list(dict.fromkeys(str(o) for o in object_ids))
+    con.execute("CREATE OR REPLACE TEMP TABLE decided_ids AS "
+                "SELECT unnest(?::VARCHAR[]) AS object_id", [ids])
     missing = con.execute("SELECT object_id FROM decided_ids WHERE object_id NOT IN "
                           "(SELECT object_id FROM objects) ORDER BY 1 LIMIT 5").fetchall()
     if missing:
@@ -60,5 +61,5 @@ def decide_in(con, object_ids: list[str], status: str, curator: str, reason: str
     con.execute("UPDATE objects SET status = ?, status_reason = ?, status_by = ?, status_at = ? "
                 "WHERE object_id IN (SELECT object_id FROM decided_ids)",
                 [status, text, curator, now])
-    con.unregister("decided_ids")
+    con.execute("DROP TABLE decided_ids")
     return len(ids)

@@ -23,19 +23,19 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import pandas as pd
-
-from annotation.agreement import agreement_table, object_stats
-from annotation.binarize import TIE_RULES, binarize
-from annotation.workers import LABEL_SOURCES, MODEL_RULE, fit_worker_model
 from dataset.core.catalog import (MANIFEST, SnapshotError, check_new_version_name, check_version_name,
                              list_versions, read_manifest, version_folders)
 from dataset.core.schema import attribute_order
 from dataset.core.text import terminal_safe
-from dataset.curation.splits import assign_missing
 from dataset.core.store import ChecksumError, Store, pid_alive, sha256_bytes, sha256_file
+
+if TYPE_CHECKING:
+    # Imported where used: `python -m dataset sql` and `snapshot list` import this package
+    # (its `sql` module) and must not pay for pandas, numpy and scipy (issue 40.2).
+    import numpy as np
+    import pandas as pd
 
 FAULT_SLEEP_ENV = "GBEO_FAULT_SLEEP_PER_FILE"  # fault injection for the crash-safety tests
 FAULT_SLEEP_PUBLISHED_ENV = "GBEO_FAULT_SLEEP_AFTER_RENAME"  # between folder rename and table row
@@ -101,6 +101,10 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
     ``labels``: binarize the plain mean (`mean`) or the worker model's estimated true rating
     (`model`, annotation.workers; its per-object and per-worker estimates are frozen beside).
     """
+    from annotation.agreement import agreement_table, object_stats
+    from annotation.binarize import TIE_RULES, binarize
+    from annotation.workers import LABEL_SOURCES, MODEL_RULE, fit_worker_model
+    from dataset.curation.splits import assign_missing
     check_new_version_name(version, version_folders(store))
     if tie_rule not in TIE_RULES:
         raise SnapshotError(f"--tie-rule must be one of {TIE_RULES}, got {tie_rule!r}")
@@ -326,6 +330,7 @@ class Snapshot:
             if file not in self.manifest["files"]:
                 raise KeyError(f"snapshot {self.version} has no table {name!r}; it has "
                                f"{sorted(f.removesuffix('.parquet') for f in self.manifest['files'])}")
+            import pandas as pd
             self._cache[name] = pd.read_parquet(self.path / file)
         return self._cache[name].copy()
 
@@ -350,6 +355,8 @@ class Snapshot:
     def voxels(self, object_ids: list[str] | None = None,
                resolution: int | None = None) -> tuple[list[str], np.ndarray]:
         """(ids, bool (N, R, R, R)) occupancy grids, each blob verified against its digest."""
+        import numpy as np
+
         from dataset.core.codec import unpack_voxels
         t = self.table("voxels")
         if resolution is None:
@@ -368,7 +375,8 @@ class Snapshot:
             if ids else np.zeros((0,) + (resolution,) * 3, bool)
         return ids, grids
 
-    def depth_views(self, object_id: str, dtype=np.float32) -> dict[str, np.ndarray]:
+    def depth_views(self, object_id: str, dtype: "np.typing.DTypeLike" = "float32"
+                    ) -> dict[str, np.ndarray]:
         """All depth views of one object (background 0) with their camera arrays.
 
         Depth is stored as float16; ``dtype=np.float16`` keeps it so (half the memory)."""

@@ -28,8 +28,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterator
 
-import pandas as pd
-
 from dataset.core.safefile import FileRefused, check_file, kind_of, read_checked
 from dataset.core.schema import class_for_prefix, load_schema
 from dataset.core.store import Store, atomic_write_bytes
@@ -311,6 +309,16 @@ def _response_ids(rows: list[_Row]) -> list[str]:
     return ids
 
 
+def _temp_table(con, name: str, columns: dict[str, list], types: dict[str, str] | None = None
+                ) -> None:
+    """`columns` (equal-length lists) as the temporary table `name`: one list parameter per
+    column, zipped by DuckDB's unnest (VARCHAR unless `types` says otherwise)."""
+    types = types or {}
+    select = ", ".join(f'unnest(${i + 1}::{types.get(c, "VARCHAR")}[]) AS "{c}"'
+                       for i, c in enumerate(columns))
+    con.execute(f"CREATE OR REPLACE TEMP TABLE {name} AS SELECT {select}", list(columns.values()))
+
+
 def import_amt(directory: str | Path, store: Store, strict: bool = False) -> ImportReport:
     """Import every `<prefix>_<split>.csv` in `directory`; raise ImportRefused under `strict`."""
     import time
@@ -319,9 +327,9 @@ def import_amt(directory: str | Path, store: Store, strict: bool = False) -> Imp
     report = ImportReport()
     rows = _collect(directory, report)
     store.ensure_schema()
-    existing = {oid: (c, s, o) for oid, c, s, o in store.df(
+    existing = {oid: (c, s, o) for oid, c, s, o in store.rows(
         "SELECT o.object_id, o.class, s.split, s.origin FROM objects o "
-        "LEFT JOIN splits s USING (object_id)").itertuples(index=False)}
+        "LEFT JOIN splits s USING (object_id)")[1]}
     rows = _reject_conflicts(rows, existing, report)
     _count_duplicates(rows, report)
     report.bad_rows.sort(key=lambda b: (b.file, b.line))
@@ -343,32 +351,31 @@ def import_amt(directory: str | Path, store: Store, strict: bool = False) -> Imp
 
     now = datetime.now(timezone.utc).replace(tzinfo=None)
     rids = _response_ids(rows)
-    responses = pd.DataFrame({
-        "response_id": rids,
-        "object_id": [r.object_id for r in rows],
-        "text": [r.text for r in rows],
-        "batch": [f"amt:{r.file}" for r in rows],
-    })
-    attr_cols = [f"attr_{i}" for i in range(1, 7)]
-    ratings_wide = pd.DataFrame([r.ratings for r in rows], columns=attr_cols)
-    ratings_wide["response_id"] = rids
-    ratings_wide["object_id"] = responses["object_id"]
-    ratings_wide["class"] = [r.cls for r in rows]
-    ratings_wide["batch"] = responses["batch"]
-    schema = load_schema()
-    long = ratings_wide.melt(id_vars=["response_id", "object_id", "class", "batch"],
-                             value_vars=attr_cols, var_name="column", value_name="value")
-    names = {(c, a.column): a.name for c, oc in schema.items() for a in oc.attributes}
-    long["attribute"] = [names[(c, col)] for c, col in zip(long["class"], long["column"])]
-    objects = pd.DataFrame(
-        [(o, c, s, str(directory / f)) for o, c, s, f in
-         {(r.object_id, r.cls, r.split, r.file) for r in rows}],
-        columns=["object_id", "class", "split", "source_path"]).drop_duplicates("object_id")
+    # Plain lists, one per column, become temporary tables (`_temp_table`): no pandas, so that
+    # `import-amt` starts as light as the store (issue 40.2).
+    batches = [f"amt:{r.file}" for r in rows]
+    responses = {"response_id": rids, "object_id": [r.object_id for r in rows],
+                 "text": [r.text for r in rows], "batch": batches}
+    names = {(c, a.column): a.name for c, oc in load_schema().items() for a in oc.attributes}
+    ratings: dict[str, list] = {"response_id": [], "object_id": [], "batch": [], "attribute": [],
+                                "value": []}
+    for i in range(6):  # attribute by attribute, the order pandas' melt gave them
+        ratings["response_id"] += rids
+        ratings["object_id"] += responses["object_id"]
+        ratings["batch"] += batches
+        ratings["attribute"] += [names[(r.cls, f"attr_{i + 1}")] for r in rows]
+        ratings["value"] += [r.ratings[i] for r in rows]
+    first: dict[str, tuple[str, str, str]] = {}
+    for r in rows:
+        first.setdefault(r.object_id, (r.cls, r.split, str(directory / r.file)))
+    objects = {"object_id": list(first), "class": [v[0] for v in first.values()],
+               "split": [v[1] for v in first.values()],
+               "source_path": [v[2] for v in first.values()]}
 
     with store.write() as con:
-        con.register("new_objects", objects)
-        con.register("new_responses", responses)
-        con.register("new_ratings", long)
+        _temp_table(con, "new_objects", objects)
+        _temp_table(con, "new_responses", responses)
+        _temp_table(con, "new_ratings", ratings, {"value": "BIGINT"})
         before_obj = con.execute("SELECT count(*) FROM objects").fetchone()[0]
         before_resp = con.execute("SELECT count(*) FROM sentences").fetchone()[0]
         con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role, note) VALUES "
