@@ -28,12 +28,12 @@ threads and holds DuckDB connections, where a fork could deadlock.
 
 A job is a function `module:name` called in the child as `job(emit, limit, **kwargs)`. It calls
 `emit(frame)` for each piece of its result and `cap_memory(limit)` once its session is ready;
-an exception it raises reaches the parent as an ("error", kind, message) frame.
+an exception it raises reaches the parent as an ("error", kind, message) frame. A job may end
+with a ("done",) frame once its answer is complete: the parent then kills the child at once
+instead of waiting for it to close its session (15-20 ms of every command's start-up).
 """
 from __future__ import annotations
 
-import ctypes
-import importlib
 import io
 import json
 import os
@@ -41,15 +41,16 @@ import pickle
 import select
 import signal
 import struct
-import subprocess
 import sys
 import threading
 import time
-import traceback
 from pathlib import Path
-from typing import Any, Callable, Generator, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Generator, Iterator
 
 from dataset.snapshot.sqllimits import Limits
+
+if TYPE_CHECKING:
+    import subprocess
 
 START_METHODS = ("auto", "fork", "spawn")
 HEADER = struct.Struct(">Q")
@@ -108,6 +109,8 @@ def run(job: str, kwargs: dict, limit: Limits, start: str = "auto") -> Iterator[
         os.close(write_fd)
         write_fd = -1
         complete = yield from _read_frames(read_fd, started + limit.seconds, limit)
+        if complete == "done":
+            return  # the answer is whole; `finally` kills the child still closing its session
         status = _reap(pid, started + limit.seconds)
         if status is not None:
             pid = 0
@@ -150,6 +153,7 @@ def _fork(request: dict, read_fd: int, write_fd: int) -> int:
 
 
 def _spawn(request: dict, write_fd: int) -> subprocess.Popen:
+    import subprocess
     # The child imports this package from where this process found it, installed or not.
     here = str(Path(__file__).resolve().parents[2])
     path = os.pathsep.join([here, *filter(None, [os.environ.get("PYTHONPATH")])])
@@ -165,9 +169,9 @@ def _spawn(request: dict, write_fd: int) -> subprocess.Popen:
     return proc
 
 
-def _read_frames(fd: int, deadline: float, limit: Limits) -> Generator[tuple, None, bool]:
-    """Yield each frame the child sends until it closes the pipe; return False when it
-    closed it in the middle of a frame."""
+def _read_frames(fd: int, deadline: float, limit: Limits) -> Generator[tuple, None, bool | str]:
+    """Yield each frame the child sends until it closes the pipe (return True, or False when it
+    closed it in the middle of a frame) or sends ("done",) (return "done")."""
     buf = bytearray()
     total = 0
     budget = limit.memory_bytes + HEADER.size
@@ -191,6 +195,8 @@ def _read_frames(fd: int, deadline: float, limit: Limits) -> Generator[tuple, No
                 break
             frame = _loads(bytes(buf[HEADER.size:HEADER.size + size]))
             del buf[:HEADER.size + size]
+            if frame == ("done",):
+                return "done"
             yield frame
 
 
@@ -291,6 +297,7 @@ def _die_with_parent(parent: int) -> None:
     except ValueError:  # not the main thread (cannot happen in a fresh or forked child)
         pass
     if sys.platform.startswith("linux"):
+        import ctypes
         try:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
         except (OSError, AttributeError):
@@ -317,6 +324,8 @@ def _error_kind(exc: BaseException) -> str | None:
 
 def _child(request: dict, fd: int, parent: int) -> int:
     """Run the request's job, sending its frames and then its error, if any, on `fd`."""
+    import importlib
+    import traceback
     _die_with_parent(parent)
     emit = _emitter(fd)
     try:

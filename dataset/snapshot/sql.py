@@ -590,10 +590,14 @@ def _child_session(emit: Any, limit: Limits, root: str, lock_timeout: float,
     """The job's session in the child; its notes are sent whatever happens, and running out of
     memory, however it shows, becomes the limit's message."""
     notes: list[str] = []
+    sent = False
     try:
         with _session(Store(root, lock_timeout=lock_timeout), sql, notes, limit,
                       on_connect=_capped(limit)) as con:
             yield con
+            sent = True
+            emit(("notes", notes))
+            emit(("done",))  # the parent takes the answer and kills us, session still open
     except duckdb.Error as exc:
         if _out_of_memory(exc):
             raise limit.memory_exceeded() from None
@@ -604,7 +608,8 @@ def _child_session(emit: Any, limit: Limits, root: str, lock_timeout: float,
     except MemoryError:
         raise limit.memory_exceeded() from None
     finally:
-        emit(("notes", notes))
+        if not sent:
+            emit(("notes", notes))
 
 
 def _query_job(emit: Any, limit: Limits, root: str, lock_timeout: float, sql: str) -> None:
