@@ -114,6 +114,10 @@ def main(argv: list[str] | None = None) -> None:
     for start, secs in starts.items():
         print(f"{'  query start=' + start + ' (in process)':32s} {secs:9.3f}")
     print(f"\n{args.repeats} interleaved repeats")
+    if os.environ.get("PYTHONDONTWRITEBYTECODE"):
+        print("note: PYTHONDONTWRITEBYTECODE is set, so every command compiles the project's "
+              "modules from source each time (DuckDB's are compiled already): the ratio is "
+              "higher than an installed checkout's")
     bench.compare("`python -m dataset sql`", statistics.median(walls["dataset sql"]), base,
                   "bare DuckDB process", goal=1.5)
     bench.note(repeats=args.repeats, peak_mb=rss, query_start_s=starts)
