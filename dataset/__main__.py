@@ -126,14 +126,18 @@ def _curate(args) -> int:
 def _process(args) -> int:
     """voxelize / render: resumable jobs over every stored mesh lacking that output."""
     from dataset.curation import jobs
+    from dataset.core import plan
     from dataset.core.executor import make_executor
     store = open_store(args)
+    cfg = jobs.RenderConfig(n_views=args.views, width=args.size, height=args.size,
+                            roll_jitter_deg=args.roll, seed=args.seed) \
+        if args.command == "render" else None
+    if plan.announce(_job_plan(store, args, cfg), args.dry_run):
+        return 0
     ex = make_executor(args.executor, args.workers, args.ray_address)
     if args.command == "voxelize":
         stats = jobs.voxelize_all(store, args.resolution, ex, args.class_name)
     else:
-        cfg = jobs.RenderConfig(n_views=args.views, width=args.size, height=args.size,
-                                roll_jitter_deg=args.roll, seed=args.seed)
         stats = jobs.render_all(store, cfg, ex, args.class_name)
         if args.turntable:
             shaded = jobs.render_shaded_all(store, jobs.ShadedConfig(k=args.turntable), ex,
@@ -144,6 +148,28 @@ def _process(args) -> int:
     return _report_errors(stats["errors"])
 
 
+def _job_plan(store, args, cfg):
+    """The plan `voxelize` or `render` prints before it starts (``dataset.core.plan``)."""
+    from dataset.curation import jobs
+    from dataset.core import plan
+    with plan.peek(store) as con:
+        n = plan.query(con, "SELECT count(*) FROM objects WHERE mesh_checksum IS NOT NULL AND "
+                            "status <> 'rejected'" + (" AND class = ?" if args.class_name else ""),
+                       [args.class_name] if args.class_name else [])
+        if args.command == "voxelize":
+            steps = [jobs.plan_voxelize(store, con, args.resolution, args.class_name,
+                                        args.workers)]
+        else:
+            steps = [jobs.plan_render(store, con, cfg, args.class_name, args.workers)]
+            if args.turntable:
+                steps.append(jobs.plan_shaded(store, con, jobs.ShadedConfig(k=args.turntable),
+                                              args.class_name, args.workers))
+    return plan.Plan(args.command + (f" --class {args.class_name}" if args.class_name else ""),
+                     store.root, n[0][0] if n else 0, tuple(steps),
+                     "wall times measured with 2 workers on this 2-core machine, scaled by "
+                     "workers/2 up to the cores; dataset/curation/jobs.py")
+
+
 def _report_errors(errors: list[tuple[str, str]], limit: int | None = None) -> int:
     """Print per-item failures of a job; the exit code says whether there were any."""
     for key, err in errors[:limit]:
@@ -152,9 +178,13 @@ def _report_errors(errors: list[tuple[str, str]], limit: int | None = None) -> i
 
 
 def _build_demo(args) -> int:
-    from dataset.demo import build_demo
+    from dataset.demo import build_demo, plan_demo
+    from dataset.core import plan
     from dataset.core.executor import make_executor
-    result = build_demo(open_store(args), args.preset,
+    store = open_store(args)
+    if plan.announce(plan_demo(store, args.preset, args.workers), args.dry_run):
+        return 0
+    result = build_demo(store, args.preset,
                         make_executor(args.executor, args.workers, args.ray_address))
     print(f"build-demo ({args.preset}): {result['total_seconds']}s "
           f"({', '.join(f'{k} {v}s' for k, v in result['seconds'].items())}); "
@@ -319,6 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("voxelize", help="solid occupancy grids for stored meshes (resumable)")
     s.add_argument("--resolution", type=int, default=64)
     s.add_argument("--class", dest="class_name", default=None)
+    s.add_argument("--dry-run", action="store_true",
+                   help="print the plan (objects, images, disk, estimated time) and stop; "
+                        "writes nothing")
     add_executor_arguments(s)
     s.set_defaults(func=_process)
 
@@ -329,12 +362,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--turntable", type=int, default=12, help="shaded views (0: none)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--class", dest="class_name", default=None)
+    s.add_argument("--dry-run", action="store_true",
+                   help="print the plan (objects, images, disk, estimated time) and stop; "
+                        "writes nothing")
     add_executor_arguments(s)
     s.set_defaults(func=_process)
 
     s = sub.add_parser("build-demo", help="the embedded default: procedural objects → demo-v1")
     s.add_argument("--preset", default="default",
                    help="tiny (seconds, for tests), default (the README's main job) or paper")
+    s.add_argument("--dry-run", action="store_true",
+                   help="print the plan (objects, images, disk, estimated time) and stop; "
+                        "writes nothing")
     add_executor_arguments(s)
     s.set_defaults(func=_build_demo)
 

@@ -135,17 +135,42 @@ def generate_objects(store: Store, preset: DemoPreset, executor=None) -> list:
     return _write_meshes(store, outs, classes, "procedural")
 
 
-def simulate_crowd(store: Store, preset: DemoPreset) -> int:
-    """Ten simulated workers per generated object that has no responses yet."""
+#: Simulated responses per transaction: the paper preset's 87k responses in one transaction were
+#: all lost to an interrupt (issue 35); per 2,000 an interrupt loses at most one chunk's worth
+#: (about 2.5 s of work) and the commits cost little next to the simulation.
+CROWD_CHUNK = 2_000
+
+
+def simulate_crowd(store: Store, preset: DemoPreset, chunk: int = CROWD_CHUNK) -> int:
+    """Ten simulated workers per generated object that has no responses yet.
+
+    Written in transactions of about `chunk` responses over whole objects, so an interrupt
+    keeps every committed chunk and a rerun simulates only the objects still without
+    responses. An object's responses come from its own random stream and ids, so they are the
+    same whichever run writes them, and a chunk written twice inserts nothing new (INSERT OR
+    IGNORE on the response ids).
+    """
     rows = store.df("SELECT object_id, class, CAST(true_scores AS VARCHAR) AS s FROM objects "
                     "WHERE source = 'procedural' AND true_scores IS NOT NULL AND object_id NOT IN "
                     "(SELECT DISTINCT object_id FROM sentences) ORDER BY object_id")
     if rows.empty:
         return 0
     pool = WorkerPool(seed=preset.seed)
+    per_chunk = max(1, chunk // max(1, preset.annotators_per_object))
+    total, written = len(rows) * preset.annotators_per_object, 0
+    objects = list(rows.itertuples(index=False))
+    for start in range(0, len(objects), per_chunk):
+        written += _simulate_chunk(store, preset, pool, objects[start:start + per_chunk])
+        progress.record("simulated annotations",
+                        f"{written:,} of {total:,} new responses stored (whole objects)")
+    return written
+
+
+def _simulate_chunk(store: Store, preset: DemoPreset, pool: WorkerPool, objects: list) -> int:
+    """Simulate and store the responses of `objects` in one transaction; returns how many."""
     now = datetime.now(timezone.utc).replace(tzinfo=None)
     ratings, sentences, workers = [], [], set()
-    for oid, cls, s in rows.itertuples(index=False):
+    for oid, cls, s in objects:
         anns = simulate_annotations(cls, json.loads(s), pool, n=preset.annotators_per_object,
                                     rng=object_rng(preset.seed, oid))
         for k, a in enumerate(anns):
@@ -164,7 +189,6 @@ def simulate_crowd(store: Store, preset: DemoPreset) -> int:
             "batch"]))
         con.execute("INSERT OR IGNORE INTO sentences BY NAME SELECT * FROM new_sent")
         con.execute("INSERT OR IGNORE INTO ratings BY NAME SELECT * FROM new_rat")
-    progress.record("simulated annotations", f"{len(sentences)} responses stored")
     return len(sentences)
 
 
@@ -254,3 +278,60 @@ def build_amt_proxy(store: Store, directory: str | Path, executor=None, strict: 
                                    t, log)
     return {"import": report, "proxies": len(targets) - len(errors), "errors": errors,
             "seconds": _step_seconds(t), "total_seconds": round(t["snapshot"] - t["start"], 1)}
+
+
+# ----------------------------------------------------------------------------- the plan
+# What `build-demo` will do, printed before it starts (``dataset.core.plan``). Wall seconds with
+# 2 workers on this 2-core machine (shared, load about 4), measured 2026-12-25 on 120 objects at
+# the default preset; the depth, voxel and turntable rates are the jobs' own
+# (``dataset.curation.jobs``). Estimates, as the plan says.
+MESH_SECONDS = 0.075          # generate, prepare, check and store one mesh (issue 35 saw the
+                              # same at the paper preset: 7,968 meshes in 10 minutes)
+MESH_BYTES = 17_300           # its packed blob (16,976-17,225 B measured)
+RESPONSE_SECONDS = 0.0012     # one simulated response (a sentence, six ratings), stored
+RESPONSE_BYTES = 450          # its rows in store.duckdb
+SNAPSHOT_SECONDS = 0.007      # per object: splits, agreement, the Parquet snapshot
+SNAPSHOT_BYTES = (1_000, 150, 30)   # per object, response and depth view (Parquet files)
+NEW_STORE_BYTES = 8_000_000   # store.duckdb with the schema and its first rows (7.4 MB tiny)
+RATES = ("wall times measured with 2 workers on this 2-core machine, scaled by workers/2 up "
+         "to the cores; dataset/demo.py, dataset/curation/jobs.py")
+
+
+def plan_demo(store: Store, preset: str | DemoPreset = "default", workers: int | None = None,
+              version: str = DEMO_VERSION, name: str | None = None):
+    """What `build_demo` has left to do in `store`: meshes, responses, grids, views, the
+    snapshot; with bytes and seconds. Reads the store without writing it (``plan.peek``)."""
+    from dataset.core import plan as planning
+    p = PRESETS[preset] if isinstance(preset, str) else preset
+    ids = [demo_object_id(c, i) for c, n in p.objects_per_class.items() for i in range(n)]
+    speed = planning.speedup(workers)
+    with planning.peek(store) as con:
+        have = {oid for (oid,) in planning.query(
+            con, "SELECT object_id FROM objects WHERE mesh_checksum IS NOT NULL")}
+        new = sum(oid not in have for oid in ids)
+        unrated = planning.query(con, "SELECT count(*) FROM objects WHERE source = 'procedural' "
+                                 "AND true_scores IS NOT NULL AND object_id NOT IN "
+                                 "(SELECT DISTINCT object_id FROM sentences)")
+        responses = (new + (unrated[0][0] if unrated else 0)) * p.annotators_per_object
+        steps = [planning.Step("meshes", new, bytes=new * MESH_BYTES,
+                               seconds=new * MESH_SECONDS / speed,
+                               basis=f"{MESH_BYTES:,} B per mesh"),
+                 planning.Step("crowd", responses, "responses", bytes=responses * RESPONSE_BYTES,
+                               seconds=responses * RESPONSE_SECONDS,
+                               basis=f"in chunks of {CROWD_CHUNK:,}"),
+                 jobs.plan_voxelize(store, con, p.resolution, workers=workers, new_objects=new),
+                 jobs.plan_render(store, con, p.render, workers=workers, new_objects=new),
+                 jobs.plan_shaded(store, con, jobs.ShadedConfig(k=p.turntable), workers=workers,
+                                  new_objects=new)]
+    if not (store.snapshots_dir / version).is_dir():
+        per_object, per_response, per_view = SNAPSHOT_BYTES
+        steps.append(planning.Step(
+            f"snapshot {version}", len(ids),
+            bytes=len(ids) * (per_object + per_response * p.annotators_per_object
+                              + per_view * p.render.n_views),
+            seconds=len(ids) * SNAPSHOT_SECONDS))
+    if not store.db_path.exists():
+        steps.append(planning.Step("store database", 1, "file", bytes=NEW_STORE_BYTES,
+                                   basis=f"new {store.db_path.name}"))
+    return planning.Plan(f"build-demo --preset {name or preset}", store.root, len(ids),
+                         tuple(steps), RATES)

@@ -39,7 +39,8 @@ import numpy as np
 from dataset import snapshot as snapshots
 from dataset.core.catalog import check_version_name
 from dataset.core.cli import add_store_argument, command_parser, refusing, run_command
-from dataset.core.errors import EXIT_INTERRUPTED, Refused
+from dataset.core import progress
+from dataset.core.errors import Refused
 from dataset.core.fingerprint import code_fingerprint, fingerprint, snapshot_identity, source_digest
 from dataset.core.store import Store
 from training import config as C
@@ -232,6 +233,9 @@ def evaluate(store: Store, run_id: str) -> int:
         return child.wait()
     except KeyboardInterrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # one Ctrl-C is enough: let the child finish
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if progress.stop_signal() == signal.SIGTERM and child.poll() is None:
+            child.send_signal(signal.SIGTERM)  # `kill PID` reached this process alone
         try:
             child.wait(timeout=60)
         except subprocess.TimeoutExpired:
@@ -240,7 +244,7 @@ def evaluate(store: Store, run_id: str) -> int:
         print(f"\ninterrupted during the evaluation: the trained run {run_id} is kept; evaluate "
               f"it with `python -m evaluation --store {store.root} run --run {run_id}`",
               file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return progress.interrupted_exit_code()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -256,6 +260,9 @@ def _main(argv: list[str]) -> int:
                    help="TOML file of settings")
     p.add_argument("--no-eval", dest="_no_eval", action="store_true",
                    help="train only; evaluate later with `python -m evaluation run`")
+    p.add_argument("--dry-run", dest="_dry_run", action="store_true",
+                   help="print the plan (objects, views, disk, estimated time) and stop; "
+                        "writes nothing")
     C.add_flags(p)
     args = p.parse_args(argv)
     # The request is checked whole before any data loads: the settings (types, ranges, the TOML
@@ -270,7 +277,12 @@ def _main(argv: list[str]) -> int:
         check_version_name(cfg.snapshot)
         if not (store.snapshots_dir / cfg.snapshot).is_dir():
             snapshots.load(cfg.snapshot, store)   # refused by name, listing the versions there
-    manifest = train(cfg, snapshots.load(cfg.snapshot, store))
+    snap = snapshots.load(cfg.snapshot, store)
+    from dataset.core.plan import announce
+    from training.plan import plan_run
+    if announce(plan_run(cfg, snap, runs.models_dir(store, snap.version)), args._dry_run):
+        return 0
+    manifest = train(cfg, snap)
     return 0 if args._no_eval else evaluate(store, manifest["run_id"])
 
 

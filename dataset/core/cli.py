@@ -22,7 +22,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from dataset.core import progress
-from dataset.core.errors import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED,
+from dataset.core.errors import (EXIT_ERROR, EXIT_OK, EXIT_REFUSED,
                                   GroundingError, Refused)
 from dataset.core.text import one_line_safe, spreadsheet_safe, terminal_safe
 from dataset.core.store import STORE_ENV, Store, default_store_path
@@ -130,6 +130,10 @@ class CtrlC:
     to stop (`dataset.core.progress.request_stop`), and repeats the signal every second until the
     command says it has `handled()` it; dropped KeyboardInterrupts are not printed. Only the
     process that installed it raises: forked workers leave Ctrl-C to their parent.
+
+    SIGTERM (`kill`, `timeout`, a batch scheduler) is handled the same way, so a job stopped
+    by one also says what it kept and exits 143 instead of dying mid-report; a forked worker
+    that inherited the handler dies of it as before (its parent reports).
     """
 
     def __init__(self, repeat_every: float = 1.0):
@@ -141,6 +145,7 @@ class CtrlC:
     def install(self) -> None:
         self._pid = os.getpid()
         self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        self._previous_term = signal.signal(signal.SIGTERM, self._on_sigterm)
         self._previous_fd = signal.set_wakeup_fd(self._write.fileno(), warn_on_full_buffer=False)
         self._previous_hook = sys.unraisablehook
         sys.unraisablehook = self._unraisable
@@ -149,6 +154,7 @@ class CtrlC:
     def uninstall(self) -> None:
         self._handled.set()
         signal.signal(signal.SIGINT, self._previous)
+        signal.signal(signal.SIGTERM, self._previous_term)
         signal.set_wakeup_fd(self._previous_fd)
         sys.unraisablehook = self._previous_hook
         self._write.close()  # ends the watcher
@@ -157,7 +163,16 @@ class CtrlC:
         # A forked pool worker inherits this handler until its initializer ignores SIGINT; a
         # Ctrl-C landing in between must not make it unwind the parent's stack it was forked on.
         if os.getpid() == self._pid and not self._handled.is_set():
-            progress.request_stop(cut_short=False)  # before anything else can see an error
+            progress.request_stop(cut_short=False, signum=signal.SIGINT)  # before any error
+            raise KeyboardInterrupt
+
+    def _on_sigterm(self, signum, frame) -> None:
+        if os.getpid() != self._pid:  # a forked worker: die of it, as without this handler
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        if not self._handled.is_set():
+            progress.request_stop(cut_short=False, signum=signal.SIGTERM)
             raise KeyboardInterrupt
 
     def _unraisable(self, unraisable) -> None:
@@ -170,7 +185,7 @@ class CtrlC:
                 data = self._read.recv(64)
                 if not data:
                     return  # uninstalled
-                if signal.SIGINT in data:
+                if signal.SIGINT in data or signal.SIGTERM in data:
                     break
         except OSError:
             return
@@ -184,6 +199,7 @@ class CtrlC:
         """The command caught it: no more repeats, and a second Ctrl-C cannot cut the report."""
         self._handled.set()
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 @contextmanager
@@ -326,9 +342,11 @@ def command_parser(prog: str, description: str | None = None, store: bool = True
 
 
 def _report_interrupt(command: Sequence[str]) -> int:
-    """One message for Ctrl-C wherever it lands: what is kept, and how to go on."""
+    """One message for Ctrl-C or SIGTERM wherever it lands: what is kept, and how to go on.
+    The exit code is 128 + the signal's number (130, 143: ``dataset.core.errors``)."""
     done = progress.finished()
-    print("\ninterrupted (Ctrl-C).", file=sys.stderr)
+    how = "SIGTERM" if progress.stop_signal() == signal.SIGTERM else "Ctrl-C"
+    print(f"\ninterrupted ({how}).", file=sys.stderr)
     if done:
         print("Finished and kept:", file=sys.stderr)
         for line in done:
@@ -338,13 +356,13 @@ def _report_interrupt(command: Sequence[str]) -> int:
     print("Work in progress was rolled back; nothing is half-written. To resume, run the same "
           "command again (finished work is skipped):", file=sys.stderr)
     print("  " + shlex.join(["python", "-m", *command]), file=sys.stderr)
-    return EXIT_INTERRUPTED
+    return progress.interrupted_exit_code()
 
 
 def run_command(main: Callable[[list[str]], int], argv: Sequence[str] | None, module: str) -> int:
     """Run one command the way every entry point does.
 
-    Ctrl-C becomes exit 130 with what was kept and the line to resume with; a `USER_ERRORS`
+    Ctrl-C becomes exit 130 (SIGTERM 143) with what was kept and the line to resume with; a `USER_ERRORS`
     exception becomes `error: <message>` (control characters shown, not run) and its exit code;
     a closed pipe (`… | head`) ends quietly. Anything else is a bug and keeps its traceback.
     """

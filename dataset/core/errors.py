@@ -17,9 +17,14 @@ EXIT_ERROR = 1        # an error after the work started: bad input found, a job 
 EXIT_REFUSED = 2      # refused before any work, nothing written: arguments, settings, names
 EXIT_PARTIAL = 3      # imported, but some rows or files were refused (the report lists them)
 EXIT_INTERRUPTED = 130  # Ctrl-C: finished work is kept, rerunning the command resumes
+EXIT_TERMINATED = 143   # SIGTERM (kill, timeout, a scheduler), handled as Ctrl-C is
+# An interrupted command exits 128 + the signal's number, as a shell reports a process the
+# signal ended: 130 (SIGINT) or 143 (SIGTERM). Either way what was finished is kept and
+# rerunning the same command resumes; a script tells "stopped" from "failed" by it.
 
 EXIT_CODES = {EXIT_OK: "done", EXIT_ERROR: "error", EXIT_REFUSED: "refused, nothing written",
-              EXIT_PARTIAL: "done, but some inputs were refused", EXIT_INTERRUPTED: "interrupted"}
+              EXIT_PARTIAL: "done, but some inputs were refused", EXIT_INTERRUPTED: "interrupted",
+              EXIT_TERMINATED: "terminated (SIGTERM), handled as an interruption"}
 
 
 class GroundingError(Exception):

@@ -17,6 +17,7 @@ from typing import Any, Callable, Iterator
 
 _finished: dict[str, str] = {}
 _stop = threading.Event()
+_signal: list[int] = []       # the signal that asked to stop (SIGINT or SIGTERM), first one only
 _stoppers: list[Callable[[], None]] = []
 _lock = threading.Lock()
 
@@ -43,8 +44,11 @@ def stoppable(stop: Callable[[], None]) -> Iterator[None]:
             _stoppers.remove(stop)
 
 
-def request_stop(cut_short: bool = True) -> None:
-    """Ask the command to stop (Ctrl-C); `cut_short` every registered long call. Any thread."""
+def request_stop(cut_short: bool = True, signum: int | None = None) -> None:
+    """Ask the command to stop (Ctrl-C, SIGTERM: `signum`); `cut_short` every registered long
+    call. Any thread."""
+    if signum is not None and not _signal:
+        _signal.append(signum)
     _stop.set()
     if not cut_short:
         return
@@ -61,34 +65,55 @@ def stop_requested() -> bool:
     return _stop.is_set()
 
 
+def stop_signal() -> int:
+    """The signal that stopped the command: SIGTERM if that came first, else SIGINT (Ctrl-C,
+    or a KeyboardInterrupt raised some other way)."""
+    import signal
+    return _signal[0] if _signal else int(signal.SIGINT)
+
+
+def interrupted_exit_code() -> int:
+    """The exit code of an interrupted command: 128 + the signal's number, the shells' rule
+    (130 for Ctrl-C, 143 for SIGTERM; ``dataset.core.errors``)."""
+    from dataset.core.errors import EXIT_INTERRUPTED, EXIT_TERMINATED
+    import signal
+    return EXIT_TERMINATED if stop_signal() == signal.SIGTERM else EXIT_INTERRUPTED
+
+
 def reset() -> None:
     """Forget everything (for a new command in the same process)."""
     _finished.clear()
     _stop.clear()
+    _signal.clear()
 
 
 @contextmanager
 def deferred_interrupt() -> Iterator[None]:
-    """Ctrl-C waits until the block is done (then raises KeyboardInterrupt as usual): for a few
-    renames that publish together, so an interrupt leaves all of them or none. Main thread
-    only; elsewhere the block runs unchanged."""
+    """Ctrl-C and SIGTERM wait until the block is done (then raise KeyboardInterrupt as usual):
+    for a few renames that publish together, so an interrupt leaves all of them or none. Main
+    thread only; elsewhere the block runs unchanged."""
     import signal
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: list = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in held}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     if caught:
+        if signal.SIGTERM in caught:
+            request_stop(cut_short=False, signum=signal.SIGTERM)
         raise KeyboardInterrupt
 
 
 # ----------------------------------------------------------------------------- long stages
 
-def _duration(seconds: float) -> str:
+def duration_text(seconds: float) -> str:
+    """Seconds for people: 45s, 3m12s, 2h05m00s."""
     s = int(round(max(seconds, 0.0)))
     h, rest = divmod(s, 3600)
     m, s = divmod(rest, 60)
@@ -157,9 +182,9 @@ class Progress:
         count = f"{self.unit} {self.done}" + (f"/{self.total}" if self.total else "")
         parts = [count + (f" ({100 * self.done / self.total:.0f}%)" if self.total else "")]
         parts += [f"{k} {_shown(v)}" for k, v in self.values.items()]
-        parts.append(f"elapsed {_duration(elapsed)}")
+        parts.append(f"elapsed {duration_text(elapsed)}")
         if self.total and 0 < self.done < self.total:
-            parts.append(f"ETA {_duration(elapsed / self.done * (self.total - self.done))}")
+            parts.append(f"ETA {duration_text(elapsed / self.done * (self.total - self.done))}")
         if note:
             parts.append(note)
         print(f"{self.desc}: " + ", ".join(parts), file=self.stream, flush=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -84,13 +85,9 @@ def _shaded_work(arg: tuple[bytes, ShadedConfig]) -> bytes:
                                               elevation_deg=cfg.elevation_deg, nthreads=worker_threads())})
 
 
-def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,
-          object_ids: list[str] | None) -> list[tuple[str, str, str]]:
-    """(object, mesh checksum, mesh blob) of objects lacking a current output.
-
-    An output whose blob file is gone counts as lacking: reading a corrupt blob moves it aside
-    (`Store.get_blob`), so rerunning the job is how a corrupt grid or render is repaired.
-    """
+def _todo_sql(kind: str, config_hash: str | int,
+              class_name: str | None) -> tuple[str, list]:
+    """The query `_todo` and the plans read: every object with a mesh, and its current output."""
     if kind == "voxels":
         from dataset.geometry.binvox import BINVOX_METHOD  # a model's own grid counts as current
         from dataset.geometry.voxelize import VOXEL_METHOD
@@ -105,9 +102,19 @@ def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | Non
     if class_name:
         where.append("o.class = ?")
         params.append(class_name)
-    rows = store.df(f"SELECT o.object_id, o.mesh_checksum, m.blob, x.blob AS out_blob "
-                    f"FROM objects o JOIN meshes m ON m.checksum = o.mesh_checksum {out} "
-                    f"WHERE {' AND '.join(where)} ORDER BY o.object_id", params)
+    return (f"SELECT o.object_id, o.mesh_checksum, m.blob, x.blob AS out_blob "
+            f"FROM objects o JOIN meshes m ON m.checksum = o.mesh_checksum {out} "
+            f"WHERE {' AND '.join(where)} ORDER BY o.object_id", params)
+
+
+def _todo(store: Store, kind: str, config_hash: str | int, class_name: str | None,
+          object_ids: list[str] | None) -> list[tuple[str, str, str]]:
+    """(object, mesh checksum, mesh blob) of objects lacking a current output.
+
+    An output whose blob file is gone counts as lacking: reading a corrupt blob moves it aside
+    (`Store.get_blob`), so rerunning the job is how a corrupt grid or render is repaired.
+    """
+    rows = store.df(*_todo_sql(kind, config_hash, class_name))
     if object_ids is not None:
         rows = rows[rows["object_id"].isin(set(object_ids))]
     return [(oid, checksum, blob) for oid, checksum, blob, done in rows.itertuples(index=False)
@@ -218,3 +225,78 @@ def render_shaded_all(store: Store, config: ShadedConfig = ShadedConfig(), execu
 
     return _run(store, todo, lambda oid, m: (m, config), _shaded_work, rows_for, executor,
                 "shaded turntables")
+
+
+# ----------------------------------------------------------------------------- plans
+# What each job will store and how long it takes, for the plan printed before it starts
+# (``dataset.core.plan``). Seconds: wall time with 2 workers on this 2-core machine (shared, load
+# about 4), measured 2026-12-25 on the procedural demo: 120 objects at the default preset
+# (64³ grids, 16 views of 128², 12 turntable views of 192²), then 40 couches at 600 views of
+# 128² (24,000 images in 26.5 s). Bytes: from the store's own blobs of the same kind and size
+# when it has some, else these constants (measured in the same runs). All are estimates.
+VOXEL_SECONDS = (0.012, 0.025)        # per object: fixed + this x (resolution / 64)³
+DEPTH_SECONDS_PER_OBJECT = 0.014      # unpacking the mesh, building the ray-casting scene
+DEPTH_SECONDS_PER_IMAGE = 0.001       # per 128² depth image, scaled by the pixels
+SHADED_SECONDS_PER_IMAGE = 0.0064     # per 192² shaded image, scaled by the pixels
+DEPTH_BYTES_PER_PIXEL = 0.175         # 2,080 (car) to 2,853 (couch) B per 128² view, poses included
+SHADED_BYTES_PER_PIXEL = 0.045        # 1,634 B per 192² shaded view
+VIEW_ROW_BYTES = 150                  # the `views` table's row per depth view, in store.duckdb
+
+
+def _plan_todo(store: Store, con, kind: str, config_hash: str | int,
+               class_name: str | None) -> int:
+    from dataset.core.plan import query
+    sql, params = _todo_sql(kind, config_hash, class_name)
+    return sum(1 for *_, done in query(con, sql, params)
+               if not isinstance(done, str) or not store.blob_path(done).exists())
+
+
+def _measured(store: Store, con, sql: str, params: list) -> float | None:
+    """Mean bytes per unit of up to 256 of the store's blobs that `sql` selects (blob, units)."""
+    from dataset.core.plan import blob_bytes, query
+    return blob_bytes(store, query(con, sql + " LIMIT 256", params))
+
+
+def plan_voxelize(store: Store, con, resolution: int, class_name: str | None = None,
+                  workers: int | None = None, new_objects: int = 0):
+    """The voxel step of a plan: objects lacking a current grid (+ `new_objects` not yet stored)."""
+    from dataset.core.plan import Step, speedup
+    n = _plan_todo(store, con, "voxels", resolution, class_name) + new_objects
+    per = VOXEL_SECONDS[0] + VOXEL_SECONDS[1] * (resolution / 64) ** 3
+    grid = math.ceil(resolution ** 3 / 8)   # packed bits, one per cell (exact)
+    return Step(f"voxels {resolution}³", n, bytes=n * grid, seconds=n * per / speedup(workers),
+                basis=f"{grid:,} B per grid (packed bits)")
+
+
+def plan_render(store: Store, con, config: RenderConfig, class_name: str | None = None,
+                workers: int | None = None, new_objects: int = 0):
+    """The depth-view step of a plan: objects lacking these views, their images and bytes."""
+    from dataset.core.plan import Step, speedup
+    n = _plan_todo(store, con, "depth", config.config_hash(), class_name) + new_objects
+    pixels = config.width * config.height
+    measured = _measured(store, con, "SELECT blob, n_views FROM renders WHERE kind = 'depth' "
+                         "AND width = ? AND height = ?", [config.width, config.height])
+    per_image = measured or DEPTH_BYTES_PER_PIXEL * pixels
+    basis = (f"{per_image:,.0f} B per {config.width}x{config.height} image, "
+             + ("measured from this store's renders" if measured else "measured on the demo"))
+    images = n * config.n_views
+    seconds = n * DEPTH_SECONDS_PER_OBJECT + images * DEPTH_SECONDS_PER_IMAGE * pixels / 128**2
+    return Step("depth views", n, images=images,
+                bytes=math.ceil(images * (per_image + VIEW_ROW_BYTES)),
+                seconds=seconds / speedup(workers), basis=basis)
+
+
+def plan_shaded(store: Store, con, config: ShadedConfig, class_name: str | None = None,
+                workers: int | None = None, new_objects: int = 0):
+    """The turntable step of a plan."""
+    from dataset.core.plan import Step, speedup
+    n = _plan_todo(store, con, "shaded", config.config_hash(), class_name) + new_objects
+    pixels = config.size ** 2
+    measured = _measured(store, con, "SELECT blob, n_views FROM renders WHERE kind = 'shaded' "
+                         "AND width = ?", [config.size])
+    per_image = measured or SHADED_BYTES_PER_PIXEL * pixels
+    images = n * config.k
+    return Step("turntables", n, images=images, bytes=math.ceil(images * per_image),
+                seconds=images * SHADED_SECONDS_PER_IMAGE * pixels / 192**2 / speedup(workers),
+                basis=f"{per_image:,.0f} B per {config.size}² image"
+                      + (", measured from this store" if measured else ""))
