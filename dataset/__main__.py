@@ -6,8 +6,8 @@ and rendering libraries (Open3D, trimesh), and `import-amt` works on a machine w
 Exit codes (`dataset.core.errors`): 0 done; 1 an error after the work started (bad data found,
 a job's items failed); 2 refused before any work, nothing written (a usage error, a bad name or
 argument, a version that exists, `--strict`, SQL that would write); 3 imported, but some rows or
-files were refused (listed in the report); 130 interrupted (Ctrl-C): what was committed is kept
-and rerunning the command resumes.
+files were refused (listed in the report); 130 interrupted (Ctrl-C), 143 by SIGTERM: what was
+committed is kept and rerunning the command resumes.
 """
 from __future__ import annotations
 
