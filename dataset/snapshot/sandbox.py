@@ -138,8 +138,9 @@ def _fork(request: dict, read_fd: int, write_fd: int) -> int:
         try:
             os.setpgid(0, 0)
             os.close(read_fd)
-            try:
+            try:  # the parent's Ctrl-C and SIGTERM handling is not ours: default, no wakeup fd
                 signal.set_wakeup_fd(-1)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
             except ValueError:  # not the main thread
                 pass
             code = _child(request, write_fd, parent)
