@@ -314,7 +314,8 @@ def plan_demo(store: Store, preset: str | DemoPreset = "default", workers: int |
                                  "(SELECT DISTINCT object_id FROM sentences)")
         responses = (new + (unrated[0][0] if unrated else 0)) * p.annotators_per_object
         steps = [planning.Step("meshes", new, bytes=new * MESH_BYTES,
-                               seconds=new * MESH_SECONDS / speed,
+                               seconds=new * MESH_SECONDS / speed
+                               + jobs.POOL_START_SECONDS * bool(new),
                                basis=f"{MESH_BYTES:,} B per mesh"),
                  planning.Step("crowd", responses, "responses", bytes=responses * RESPONSE_BYTES,
                                seconds=responses * RESPONSE_SECONDS,

@@ -227,3 +227,29 @@ def test_chunked_crowd_writes_survive_an_interrupt(demo_copy, tiny_demo, monkeyp
     ratings = "SELECT response_id, attribute, value FROM ratings ORDER BY 1, 2"
     assert demo_copy.rows(ratings) == tiny_demo[0].rows(ratings)
     progress.reset()
+
+
+def test_sigterm_stops_training_run_and_keeps_its_finished_stages(demo_copy, tmp_path):
+    out, err = tmp_path / "out.txt", tmp_path / "err.txt"
+    with open(out, "w") as o, open(err, "w") as e:
+        proc = subprocess.Popen([sys.executable, "-m", "training.run", "--store",
+                                 str(demo_copy.root), "--snapshot", "demo-v1", "--no-eval"],
+                                cwd=REPO, stdout=o, stderr=e, start_new_session=True)
+    stages = demo_copy.root / "models" / "demo-v1" / "airplane"
+    deadline = time.monotonic() + 120
+    while not list(stages.glob("beo-*/stage.json")) and time.monotonic() < deadline \
+            and proc.poll() is None:
+        time.sleep(0.1)
+    assert proc.poll() is None, err.read_text()
+    os.kill(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("SIGTERM did not stop training.run")
+    text = err.read_text()
+    assert proc.returncode == EXIT_TERMINATED, text
+    assert "interrupted (SIGTERM)" in text and "airplane beo: trained in" in text, text
+    assert "python -m training.run --store" in text and "Traceback" not in text, text
+    assert "plan: training.run --snapshot demo-v1" in out.read_text()
+    assert list(stages.glob("beo-*/stage.json"))             # the finished stage is kept

@@ -241,6 +241,7 @@ SHADED_SECONDS_PER_IMAGE = 0.0064     # per 192² shaded image, scaled by the pi
 DEPTH_BYTES_PER_PIXEL = 0.175         # 2,080 (car) to 2,853 (couch) B per 128² view, poses included
 SHADED_BYTES_PER_PIXEL = 0.045        # 1,634 B per 192² shaded view
 VIEW_ROW_BYTES = 150                  # the `views` table's row per depth view, in store.duckdb
+POOL_START_SECONDS = 1.5              # starting the worker pool, once per job with work to do
 
 
 def _plan_todo(store: Store, con, kind: str, config_hash: str | int,
@@ -264,7 +265,8 @@ def plan_voxelize(store: Store, con, resolution: int, class_name: str | None = N
     n = _plan_todo(store, con, "voxels", resolution, class_name) + new_objects
     per = VOXEL_SECONDS[0] + VOXEL_SECONDS[1] * (resolution / 64) ** 3
     grid = math.ceil(resolution ** 3 / 8)   # packed bits, one per cell (exact)
-    return Step(f"voxels {resolution}³", n, bytes=n * grid, seconds=n * per / speedup(workers),
+    return Step(f"voxels {resolution}³", n, bytes=n * grid,
+                seconds=n * per / speedup(workers) + POOL_START_SECONDS * bool(n),
                 basis=f"{grid:,} B per grid (packed bits)")
 
 
@@ -274,8 +276,12 @@ def plan_render(store: Store, con, config: RenderConfig, class_name: str | None 
     from dataset.core.plan import Step, speedup
     n = _plan_todo(store, con, "depth", config.config_hash(), class_name) + new_objects
     pixels = config.width * config.height
-    measured = _measured(store, con, "SELECT blob, n_views FROM renders WHERE kind = 'depth' "
-                         "AND width = ? AND height = ?", [config.width, config.height])
+    sql = ("SELECT r.blob, r.n_views FROM renders r JOIN objects o USING (object_id) WHERE "
+           "r.kind = 'depth' AND r.width = ? AND r.height = ?")
+    size = [config.width, config.height]
+    # a class's own views first: shapes compress differently (car 2,080 B, couch 2,853 B)
+    measured = (class_name and _measured(store, con, sql + " AND o.class = ?",
+                                         [*size, class_name])) or _measured(store, con, sql, size)
     per_image = measured or DEPTH_BYTES_PER_PIXEL * pixels
     basis = (f"{per_image:,.0f} B per {config.width}x{config.height} image, "
              + ("measured from this store's renders" if measured else "measured on the demo"))
@@ -283,7 +289,7 @@ def plan_render(store: Store, con, config: RenderConfig, class_name: str | None 
     seconds = n * DEPTH_SECONDS_PER_OBJECT + images * DEPTH_SECONDS_PER_IMAGE * pixels / 128**2
     return Step("depth views", n, images=images,
                 bytes=math.ceil(images * (per_image + VIEW_ROW_BYTES)),
-                seconds=seconds / speedup(workers), basis=basis)
+                seconds=seconds / speedup(workers) + POOL_START_SECONDS * bool(n), basis=basis)
 
 
 def plan_shaded(store: Store, con, config: ShadedConfig, class_name: str | None = None,
@@ -297,6 +303,7 @@ def plan_shaded(store: Store, con, config: ShadedConfig, class_name: str | None 
     per_image = measured or SHADED_BYTES_PER_PIXEL * pixels
     images = n * config.k
     return Step("turntables", n, images=images, bytes=math.ceil(images * per_image),
-                seconds=images * SHADED_SECONDS_PER_IMAGE * pixels / 192**2 / speedup(workers),
+                seconds=images * SHADED_SECONDS_PER_IMAGE * pixels / 192**2 / speedup(workers)
+                + POOL_START_SECONDS * bool(n),
                 basis=f"{per_image:,.0f} B per {config.size}² image"
                       + (", measured from this store" if measured else ""))
