@@ -166,8 +166,9 @@ def _job_plan(store, args, cfg):
                                               args.class_name, args.workers))
     return plan.Plan(args.command + (f" --class {args.class_name}" if args.class_name else ""),
                      store.root, n[0][0] if n else 0, tuple(steps),
-                     "wall times measured with 2 workers on this 2-core machine, scaled by "
-                     "workers/2 up to the cores; dataset/curation/jobs.py")
+                     "wall times measured with 2 workers on this 2-core machine at load 4-6, "
+                     "scaled by workers/2 up to the cores; a busier machine takes up to twice "
+                     "as long; dataset/curation/jobs.py")
 
 
 def _report_errors(errors: list[tuple[str, str]], limit: int | None = None) -> int:

@@ -282,19 +282,32 @@ def build_amt_proxy(store: Store, directory: str | Path, executor=None, strict: 
 
 # ----------------------------------------------------------------------------- the plan
 # What `build-demo` will do, printed before it starts (``dataset.core.plan``). Wall seconds with
-# 2 workers on this 2-core machine (shared, load about 4), measured 2026-12-25 on 120 objects at
-# the default preset; the depth, voxel and turntable rates are the jobs' own
-# (``dataset.curation.jobs``). Estimates, as the plan says.
-MESH_SECONDS = 0.075          # generate, prepare, check and store one mesh (issue 35 saw the
-                              # same at the paper preset: 7,968 meshes in 10 minutes)
+# 2 workers on this 2-core machine (shared, load 4 to 6), measured 2026-12-25: the default
+# preset from nothing (480 objects, 65 s) and 120 of its objects; the depth, voxel and turntable
+# rates are the jobs' own (``dataset.curation.jobs``). Estimates, as the plan says.
+MESH_SECONDS = 0.05           # generate, prepare, check and store one mesh (0.040-0.062 s
+                              # measured; issue 35 saw 0.075 s on a busier machine)
 MESH_BYTES = 17_300           # its packed blob (16,976-17,225 B measured)
-RESPONSE_SECONDS = 0.0012     # one simulated response (a sentence, six ratings), stored
+#: Bytes per depth pixel of each class's renders, beside a view's fixed bytes
+#: (``jobs.DEPTH_VIEW_BYTES``), from 128² views (16-600 per object): cars 2,039-2,153 B per
+#: view, couches 2,792-2,860, airplanes 1,004-1,090; the plan weighs them by the preset's objects
+#: (the paper's mix: about 1,700 B per view).
+DEPTH_BYTES_PER_PIXEL = {"couch": 0.148, "car": 0.109, "airplane": 0.045}
+RESPONSE_SECONDS = 0.0008     # one simulated response (a sentence, six ratings), stored (0.5-1.2 ms)
 RESPONSE_BYTES = 450          # its rows in store.duckdb
-SNAPSHOT_SECONDS = 0.007      # per object: splits, agreement, the Parquet snapshot
+SNAPSHOT_SECONDS = 0.004      # per object: splits, agreement, the Parquet snapshot (1.4-6.7 ms)
 SNAPSHOT_BYTES = (1_000, 150, 30)   # per object, response and depth view (Parquet files)
 NEW_STORE_BYTES = 8_000_000   # store.duckdb with the schema and its first rows (7.4 MB tiny)
-RATES = ("wall times measured with 2 workers on this 2-core machine, scaled by workers/2 up "
-         "to the cores; dataset/demo.py, dataset/curation/jobs.py")
+RATES = ("wall times measured with 2 workers on this 2-core machine at load 4-6, scaled by "
+         "workers/2 up to the cores; a busier machine takes up to twice as long; "
+         "dataset/demo.py, dataset/curation/jobs.py")
+
+
+def _depth_bytes_per_pixel(p: DemoPreset) -> float | None:
+    n = sum(p.objects_per_class.values())
+    if not n or set(p.objects_per_class) - set(DEPTH_BYTES_PER_PIXEL):
+        return None
+    return sum(DEPTH_BYTES_PER_PIXEL[c] * k for c, k in p.objects_per_class.items()) / n
 
 
 def plan_demo(store: Store, preset: str | DemoPreset = "default", workers: int | None = None,
@@ -321,7 +334,8 @@ def plan_demo(store: Store, preset: str | DemoPreset = "default", workers: int |
                                seconds=responses * RESPONSE_SECONDS,
                                basis=f"in chunks of {CROWD_CHUNK:,}"),
                  jobs.plan_voxelize(store, con, p.resolution, workers=workers, new_objects=new),
-                 jobs.plan_render(store, con, p.render, workers=workers, new_objects=new),
+                 jobs.plan_render(store, con, p.render, workers=workers, new_objects=new,
+                                  bytes_per_pixel=_depth_bytes_per_pixel(p)),
                  jobs.plan_shaded(store, con, jobs.ShadedConfig(k=p.turntable), workers=workers,
                                   new_objects=new)]
     if not (store.snapshots_dir / version).is_dir():

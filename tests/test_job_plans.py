@@ -72,13 +72,14 @@ def test_dry_run_of_build_demo_writes_nothing_and_states_the_cost(tmp_path, caps
 
 
 def test_the_plans_bytes_match_what_the_build_stores(tiny_demo, tmp_path):
-    """The tiny build's plan (made for an empty store) is within a factor of 2 of the bytes the
-    build then stored (the tiny_demo fixture, built from nothing)."""
+    """The tiny build's plan (made for an empty store) is within a third of the bytes the build
+    then stored (the tiny_demo fixture, built from nothing; measured: 11.1 MB planned, 10.6
+    stored)."""
     src, _ = tiny_demo
     planned = demo.plan_demo(Store(tmp_path / "empty"), "tiny").bytes
     stored = sum(p.stat().st_size for p in src.root.rglob("*") if p.is_file()
                  and "models" not in p.relative_to(src.root).parts)
-    assert 0.5 < planned / stored < 2, (planned, stored)
+    assert 0.75 < planned / stored < 1.33, (planned, stored)
 
 
 def test_dry_runs_leave_an_existing_store_unchanged(demo_copy, capsys):

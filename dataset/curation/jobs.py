@@ -230,15 +230,20 @@ def render_shaded_all(store: Store, config: ShadedConfig = ShadedConfig(), execu
 # ----------------------------------------------------------------------------- plans
 # What each job will store and how long it takes, for the plan printed before it starts
 # (``dataset.core.plan``). Seconds: wall time with 2 workers on this 2-core machine (shared, load
-# about 4), measured 2026-12-25 on the procedural demo: 120 objects at the default preset
-# (64³ grids, 16 views of 128², 12 turntable views of 192²), then 40 couches at 600 views of
-# 128² (24,000 images in 26.5 s). Bytes: from the store's own blobs of the same kind and size
-# when it has some, else these constants (measured in the same runs). All are estimates.
-VOXEL_SECONDS = (0.012, 0.025)        # per object: fixed + this x (resolution / 64)³
-DEPTH_SECONDS_PER_OBJECT = 0.014      # unpacking the mesh, building the ray-casting scene
-DEPTH_SECONDS_PER_IMAGE = 0.001       # per 128² depth image, scaled by the pixels
-SHADED_SECONDS_PER_IMAGE = 0.0064     # per 192² shaded image, scaled by the pixels
-DEPTH_BYTES_PER_PIXEL = 0.175         # 2,080 (car) to 2,853 (couch) B per 128² view, poses included
+# 4 to 6), measured 2026-12-25 on the procedural demo: the default preset from nothing (480
+# objects: 64³ grids, 16 views of 128², 12 turntable views of 192²; 65 s in all) and 120 of its
+# objects, then 40 objects per class at 500-600 views of 128² (0.27 ms per car view, 0.4 per
+# airplane, 1.0 per couch). Bytes: from the store's own blobs of the same kind and size when it
+# has some (the class's own first), else these constants, measured in the same runs. Estimates.
+VOXEL_SECONDS = (0.010, 0.006)        # per object: fixed + this x (resolution / 64)³ (64³: 0.014
+                                      # to 0.025 s measured; the cubic part is assumed above 64)
+DEPTH_SECONDS_PER_OBJECT = 0.010      # unpacking the mesh, building the ray-casting scene
+DEPTH_SECONDS_PER_IMAGE = 0.0006      # per 128² depth image, scaled by the pixels
+SHADED_SECONDS_PER_IMAGE = 0.005      # per 192² shaded image, scaled by the pixels (4.2-6.4 ms)
+DEPTH_BYTES_PER_PIXEL = 0.150         # couches, the largest (2,792-2,860 B per 128² view; cars
+                                      # 2,040-2,150, airplanes 1,000-1,090)
+DEPTH_VIEW_BYTES = 360                # per view whatever its size: its pose and camera arrays
+                                      # (the tiny demo's 64² views: 775 B, the default's 128²: 2,012)
 SHADED_BYTES_PER_PIXEL = 0.045        # 1,634 B per 192² shaded view
 VIEW_ROW_BYTES = 150                  # the `views` table's row per depth view, in store.duckdb
 POOL_START_SECONDS = 1.5              # starting the worker pool, once per job with work to do
@@ -271,8 +276,10 @@ def plan_voxelize(store: Store, con, resolution: int, class_name: str | None = N
 
 
 def plan_render(store: Store, con, config: RenderConfig, class_name: str | None = None,
-                workers: int | None = None, new_objects: int = 0):
-    """The depth-view step of a plan: objects lacking these views, their images and bytes."""
+                workers: int | None = None, new_objects: int = 0,
+                bytes_per_pixel: float | None = None):
+    """The depth-view step of a plan: objects lacking these views, their images and bytes
+    (`bytes_per_pixel`: the caller's figure for its shapes, where the store has no views yet)."""
     from dataset.core.plan import Step, speedup
     n = _plan_todo(store, con, "depth", config.config_hash(), class_name) + new_objects
     pixels = config.width * config.height
@@ -282,9 +289,11 @@ def plan_render(store: Store, con, config: RenderConfig, class_name: str | None 
     # a class's own views first: shapes compress differently (car 2,080 B, couch 2,853 B)
     measured = (class_name and _measured(store, con, sql + " AND o.class = ?",
                                          [*size, class_name])) or _measured(store, con, sql, size)
-    per_image = measured or DEPTH_BYTES_PER_PIXEL * pixels
+    per_image = measured or (bytes_per_pixel or DEPTH_BYTES_PER_PIXEL) * pixels + DEPTH_VIEW_BYTES
     basis = (f"{per_image:,.0f} B per {config.width}x{config.height} image, "
-             + ("measured from this store's renders" if measured else "measured on the demo"))
+             + ("measured from this store's renders" if measured else
+                "measured on the demo" if bytes_per_pixel else
+                "measured on the demo's couches, the largest"))
     images = n * config.n_views
     seconds = n * DEPTH_SECONDS_PER_OBJECT + images * DEPTH_SECONDS_PER_IMAGE * pixels / 128**2
     return Step("depth views", n, images=images,
