@@ -129,7 +129,12 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
 
 def knn_distance(bank: np.ndarray, feats: np.ndarray, k: int = K) -> np.ndarray:
     """Cosine distance of each row of ``feats`` to its ``k``-th nearest row of ``bank`` (unit
-    rows), computed in blocks of ``BATCH`` rows; ``k`` is capped at the bank's size."""
+    rows), computed in blocks of ``BATCH`` rows; ``k`` is capped at the bank's size.
+
+    In torch, on the network's own thread pool, not numpy's BLAS: the query calls this right
+    after HBEONet's pass, and handing three rows to OpenBLAS's separate threads while torch's
+    were still spinning cost 5 ms a query on 2 cores (20x the product itself; issue 40)."""
+    import torch
     bank = np.asarray(bank, np.float32)
     if bank.ndim != 2 or not len(bank):
         raise FamiliarityError(f"an empty familiarity bank (shape {bank.shape})")
@@ -138,10 +143,12 @@ def knn_distance(bank: np.ndarray, feats: np.ndarray, k: int = K) -> np.ndarray:
         raise FamiliarityError(f"features of shape {q.shape} against a bank of {bank.shape[1]} "
                                f"features")
     k = int(min(max(k, 1), len(bank)))
+    b, qt = torch.from_numpy(np.ascontiguousarray(bank)), torch.from_numpy(q)
     out = np.empty(len(q), np.float64)
-    for i in range(0, len(q), BATCH):
-        d = 1.0 - q[i:i + BATCH] @ bank.T
-        out[i:i + BATCH] = np.partition(d, k - 1, axis=1)[:, k - 1]
+    with torch.inference_mode():
+        for i in range(0, len(q), BATCH):
+            d = 1.0 - qt[i:i + BATCH] @ b.T
+            out[i:i + BATCH] = torch.topk(d, k, dim=1, largest=False).values[:, -1].numpy()
     return np.maximum(out, 0.0)
 
 
@@ -196,12 +203,10 @@ def inputs(net, images):
     import torch
 
     from training.object.hbeonet import _as_input
-    from training.object.preprocess import preprocess_depth
+    from training.object.preprocess import preprocess_many
     cfg = net.config
     if isinstance(images, (list, tuple)):
-        return torch.from_numpy(np.concatenate([
-            preprocess_depth(np.asarray(d, np.float32), cfg.image_size, cfg.margin, cfg.depth_scale)
-            for d in images]))
+        return torch.from_numpy(preprocess_many(images, cfg.image_size, cfg.margin, cfg.depth_scale))
     return _as_input(np.asarray(images, np.float32), cfg)
 
 

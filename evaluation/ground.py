@@ -22,6 +22,7 @@ since HBEONet was trained on dense renders; depth too sparse to fill is refused,
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -121,7 +122,7 @@ class Grounder:
         import torch
 
         from training.object.hbeonet import mirror_averaged
-        from training.object.preprocess import preprocess_depth
+        from training.object.preprocess import preprocess_many
         if not isinstance(text, str) or not text.strip():
             raise QueryError("the phrase is empty")
         if len(depth_images) == 0:
@@ -138,10 +139,10 @@ class Grounder:
                              f"has no HBEONet to read depth images (train it with "
                              f"--conditions full,partial)")
         c = self.hbeonet.config
-        x = np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
-                            for d in images])
+        x = preprocess_many(images, c.image_size, c.margin, c.depth_scale)
+        from evaluation.familiarity import LAYER
         with torch.inference_mode():   # one pass: the coefficients and familiarity's features
-            coeffs, layers = self.hbeonet.forward_features(torch.from_numpy(x))
+            coeffs, (features,) = self.hbeonet.forward_features(torch.from_numpy(x), [LAYER])
         coeffs = coeffs.numpy()
         if self.mirror:
             coeffs = mirror_averaged(self.hbeonet, images, coeffs)
@@ -158,17 +159,17 @@ class Grounder:
         return RankResult(scores=scores, best=order[0],
                           attributes=[dict(zip(self.attributes, map(float, p))) for p in obj_attr],
                           text_attributes=dict(zip(self.attributes, map(float, text_attr[0]))),
-                          question=question, order=order, **self._familiarity(layers))
+                          question=question, order=order, **self._familiarity(features))
 
-    def _familiarity(self, layers: list) -> dict:
-        """RankResult's familiarity fields for the segmented images, from the features of the
-        ranking's own HBEONet pass (``HBEONet.forward_features``): each image scored against
-        the run's reference and its dev threshold (``evaluation.familiarity``)."""
+    def _familiarity(self, features) -> dict:
+        """RankResult's familiarity fields for the segmented images, from the ``LAYER``
+        features of the ranking's own HBEONet pass (``HBEONet.forward_features``): each image
+        scored against the run's reference and its dev threshold (``evaluation.familiarity``)."""
         from evaluation import familiarity
         ref = self.familiarity
         if ref is None:
             return {}
-        s = familiarity.score(ref, layers[familiarity.LAYER].numpy())
+        s = familiarity.score(ref, features.numpy())
         flags = [bool(f) for f in familiarity.unfamiliar(s, ref.threshold)]
         which = [i for i, f in enumerate(flags) if f]
         warn = None
@@ -373,6 +374,14 @@ def _gaps(points: np.ndarray) -> tuple[int, int]:
     out = []
     for axis in (0, 1):
         p = points if axis == 0 else points.T
+        # Dense depth first, without listing the gaps: there are (measured pixels - columns
+        # with any) gaps, all >= 1, and the upper quartile is 1 exactly when the ones (pixels
+        # measured right below a measured one) reach past its interpolation point (issue 40:
+        # listing them was most of a query's segmentation time).
+        n = int(p.sum()) - int(p.any(axis=0).sum())
+        if n <= 0 or np.count_nonzero(p[1:] & p[:-1]) >= math.ceil(0.75 * (n - 1)) + 1:
+            out.append(1)
+            continue
         cols, rows = np.nonzero(p.T)          # sorted by column, then row
         step = np.diff(rows)
         same = np.diff(cols) == 0

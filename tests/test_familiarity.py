@@ -209,12 +209,13 @@ def test_one_pass_query_scores_as_the_two_pass_one(tiny_run, couch, monkeypatch)
     passes, prep = [], []
     hook = g.hbeonet.conv[0].register_forward_hook(lambda *a: passes.append(1))   # first conv
     real = preprocess.preprocess_depth
-    monkeypatch.setattr(preprocess, "preprocess_depth", lambda *a, **k: prep.append(1) or real(*a, **k))
+    monkeypatch.setattr(preprocess, "preprocess_depth",   # count the images, not the calls
+                        lambda d, *a, **k: prep.append(len(d) if np.ndim(d) == 3 else 1) or real(d, *a, **k))
     try:
         res = g.rank("a couch with arms", images)
     finally:
         hook.remove()
-    assert len(passes) == 1 and len(prep) == len(images)
+    assert len(passes) == 1 and sum(prep) == len(images)
     np.testing.assert_allclose(res.familiarity, want, rtol=1e-5, atol=1e-6)
     # and the coefficients of that pass are the network's own forward
     c = g.hbeonet.config

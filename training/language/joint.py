@@ -324,11 +324,17 @@ class GroundingModel:
         return float(np.mean(losses)) if losses else math.nan
 
     # ------------------------------------------------------------------ use
+    def _eval(self) -> None:
+        """Evaluation mode, switched only when needed: ``eval()`` walks every submodule, a
+        third of a millisecond that a query paid twice (issue 40)."""
+        if self.module_.training:
+            self.module_.eval()
+
     @torch.no_grad()
     def embed_texts(self, texts: list[str] | torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """(unit-norm embeddings (n, 64), attribute probabilities (n, 6)) of sentences."""
         x = texts if isinstance(texts, torch.Tensor) else self.text_inputs(texts)
-        self.module_.eval()
+        self._eval()
         emb, attr = self.module_["text"](x)
         return F.normalize(emb, dim=1).numpy(), torch.sigmoid(attr).numpy()
 
@@ -336,7 +342,7 @@ class GroundingModel:
     def embed_objects(self, inputs: np.ndarray, batch_size: int = 512
                       ) -> tuple[np.ndarray, np.ndarray]:
         """(unit-norm embeddings, attribute probabilities) of BEO vectors or depth inputs."""
-        self.module_.eval()
+        self._eval()
         embs, attrs = [], []
         x = np.asarray(inputs, dtype=np.float32)
         for i in range(0, len(x), batch_size):

@@ -19,7 +19,7 @@ import os
 import time
 from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -28,7 +28,7 @@ from torch import nn
 
 from dataset.core.progress import Progress
 from training.config import HBEONetConfig
-from training.object.preprocess import N_CHANNELS, preprocess_depth
+from training.object.preprocess import N_CHANNELS, preprocess_depth, preprocess_many
 
 __all__ = ["HBEONet", "HBEONetConfig", "fit_hbeonet", "predict", "mirror_averaged", "save_model",
            "load_model", "attribute_metric", "metric_basis", "encode_views"]
@@ -95,22 +95,29 @@ class HBEONet(nn.Module):
     def _coefficients(self, standardized: torch.Tensor) -> torch.Tensor:
         return (standardized * self.target_std + self.target_mean) @ self.output_basis
 
-    def forward_features(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """BEO coefficients (as ``forward``) and, from the same pass, the features at each
-        layer: after every conv stage the per-channel mean and standard deviation over the
-        image, then the penultimate features ``h`` the coefficient head reads.
+    def forward_features(self, x: torch.Tensor, layers: Sequence[int] | None = None
+                         ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """BEO coefficients (as ``forward``) and, from the same pass, the features of each of
+        ``layers`` (indices into the full list, negative ones from its end; default all of
+        it, in order): after every conv stage the per-channel mean and standard deviation over
+        the image, then the penultimate features ``h`` the coefficient head reads.
 
         Why one pass: the query's familiarity score (``evaluation.familiarity``) reads a conv
         stage's features, and running the network a second time for them made a query cost
-        five times its forward passes (issue 40)."""
-        layers, h = [], x
+        five times its forward passes (issue 40); why ``layers``: the query needs one stage,
+        and the spread of the first, largest stages costs as much as the convolutions."""
+        n = len(self.config.conv_widths) + 1
+        order = list(range(n)) if layers is None else [int(i) % n for i in layers]
+        wanted, found, stage, h = set(order), {}, 0, x
         for module in self.conv:
             h = module(h)
             if isinstance(module, nn.MaxPool2d):   # the end of a conv stage
-                layers.append(torch.cat([h.mean((2, 3)), h.flatten(2).std(2)], 1))
+                if stage in wanted:
+                    found[stage] = torch.cat([h.mean((2, 3)), h.flatten(2).std(2)], 1)
+                stage += 1
         h = self.fc(h.flatten(1))
-        layers.append(h)
-        return self._coefficients(self.coef_head(h)), layers
+        found[n - 1] = h
+        return self._coefficients(self.coef_head(h)), [found[i] for i in order]
 
 
 def _as_input(images: np.ndarray, config: HBEONetConfig) -> torch.Tensor:
@@ -426,9 +433,7 @@ def mirror_averaged(model: HBEONet, images, predictions: np.ndarray | None = Non
         if not isinstance(arrays, list):
             return arrays
         c = model.config
-        return np.concatenate([preprocess_depth(d, c.image_size, c.margin, c.depth_scale)
-                               for d in arrays]) if arrays else \
-            np.zeros((0, N_CHANNELS, c.image_size, c.image_size), np.float32)
+        return preprocess_many(arrays, c.image_size, c.margin, c.depth_scale)
 
     many = isinstance(images, (list, tuple))
     images = [np.asarray(d) for d in images] if many else np.asarray(images)

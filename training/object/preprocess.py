@@ -84,3 +84,24 @@ def preprocess_depth(depth: np.ndarray, size: int = 64, margin: float = 0.05,
     out[:, 0] = np.where(mask, norm, 0.0)
     out[:, 1] = mask
     return out
+
+
+def preprocess_many(images, size: int = 64, margin: float = 0.05,
+                    depth_scale: float = 0.5) -> np.ndarray:
+    """``preprocess_depth`` of a list of 2-D depth images of any sizes (a query's), in order.
+
+    Each image is preprocessed once, and those of one shape together in one vectorised call:
+    a query's three same-size images cost half of three calls (issue 40). A failing group is
+    redone image by image, so the error is the one a single image gives."""
+    out = np.empty((len(images), N_CHANNELS, size, size), dtype=np.float32)
+    groups: dict[tuple, list[int]] = {}
+    for i, d in enumerate(images):
+        groups.setdefault(np.shape(d), []).append(i)
+    for idx in groups.values():
+        try:
+            out[idx] = preprocess_depth(np.stack([images[i] for i in idx]), size, margin,
+                                        depth_scale)
+        except ValueError:
+            for i in idx:
+                out[i] = preprocess_depth(images[i], size, margin, depth_scale)[0]
+    return out
