@@ -14,14 +14,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from dataset.core.cli import (add_executor_arguments, command_parser, open_store, print_rows,
-                              print_table, run_command)
-from dataset.core.errors import EXIT_PARTIAL, EXIT_REFUSED
+                              print_table, refusing, run_command)
+from dataset.core.errors import EXIT_PARTIAL, EXIT_REFUSED, Refused
 
 
 def _import_amt(args) -> int:
     from dataset.sources import amt as amt_import
+    with refusing((FileNotFoundError,)):   # not a folder (missing, a FIFO, a file): nothing read
+        amt_import.check_folder(Path(args.dir))
     store = open_store(args)
     try:
         report = amt_import.import_amt(args.dir, store, strict=args.strict)
@@ -280,19 +283,22 @@ def _curator(args) -> int:
         password = getpass.getpass(f"password for curator {args.name}: ")
         if getpass.getpass("repeat it: ") != password:
             print("error: the two passwords differ; nothing stored", file=sys.stderr)
-            return 1
-    accounts.add_curator(store, args.name, password, replace=args.replace)
+            return EXIT_REFUSED
+    with refusing((ValueError,)):   # a bad name or password, a name taken: nothing stored
+        accounts.add_curator(store, args.name, password, replace=args.replace)
     print(f"curator {args.name} {'has a new password' if args.replace else 'added'}")
     return 0
 
 
 def _agreement(args) -> int:
+    from dataset.core.schema import get_class
     from dataset.snapshot.agreement import compute_and_store  # reads the store, computes with annotation
-    try:
-        table = compute_and_store(open_store(args), args.class_name)
-    except KeyError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    if args.class_name:
+        try:
+            get_class(args.class_name)
+        except KeyError as exc:   # a class that does not exist: refused before any work
+            raise Refused(str(exc).strip("'\"")) from None
+    table = compute_and_store(open_store(args), args.class_name)
     if table.empty:
         print("no ratings in the store yet (import some with `python -m dataset import-amt DIR`)")
         return 0

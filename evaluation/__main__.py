@@ -90,7 +90,7 @@ def _report(args) -> int:
 
 
 def _query(args) -> int:
-    from evaluation.ground import Grounder, check_options, load_depth, too_many_images
+    from evaluation.ground import Grounder, QueryError, check_options, load_depth, too_many_images
     from evaluation.familiarity import warning as familiarity_warning
     store = open_store(args)
     # The request's own checks, before any file is read: a refusal (exit 2), not an error.
@@ -108,7 +108,8 @@ def _query(args) -> int:
                                      cy=args.cy, fill=args.fill)
             images.append(depth)
             masks.append(mask)
-    g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
+    with refusing((QueryError,)):   # no such run, class or variant in it: nothing was done
+        g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
     r = g.rank(args.text, images, masks, fill=args.fill)
     # One frame with several masks (the cars of a street scene) is several candidates: each is
     # named by its image and its mask, or the lines would not say which object is which.

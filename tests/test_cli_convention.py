@@ -7,9 +7,12 @@ Every command prints `error: …` for the errors a user causes, never a tracebac
 """
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 
-from conftest import run_cli
+from conftest import REPO, run_cli
 from dataset.core.cli import run_command
 from dataset.core.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REFUSED, GroundingError, Refused
 
@@ -64,6 +67,41 @@ def test_37_16_refusals_before_any_work_exit_2_and_write_nothing(module, args, m
     assert proc.returncode == EXIT_REFUSED, (proc.returncode, proc.stderr)
     assert message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not store.root.exists() or not any(store.root.rglob("*.parquet"))
+
+
+def test_37_16_the_refusals_left_at_1_now_exit_2(tiny_demo, tmp_path):
+    """Regression: an unknown class for `agreement`, a FIFO for `import-amt`, a short or taken
+    curator password and a run without the class for `query` exited 1 (refused before work)."""
+    import os
+    import shutil
+
+    import numpy as np
+
+    from dataset.core.store import Store
+    store = Store(tmp_path / "store")
+    shutil.copytree(tiny_demo[0].root, store.root)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    npy = tmp_path / "d.npy"
+    depth = np.zeros((32, 32), np.float32)
+    depth[8:24, 8:24] = 1.0
+    np.save(npy, depth)
+    cases = [(("annotation", "agreement", "--class", "boat"), None, "unknown class 'boat'"),
+             (("dataset", "import-amt", str(fifo)), None, "is a FIFO (named pipe), not a folder"),
+             (("dataset", "curator", "add", "bob", "--password-stdin"), "short\n",
+              "at least 8 characters"),
+             (("evaluation", "query", "--run", "latest", "--class", "car", "--text", "a car",
+               str(npy)), None, "no trained runs")]
+    for (module, *args), stdin, message in cases:
+        env = {**os.environ, "GBEO_STORE": str(store.root)}
+        proc = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env,
+                              input=stdin or "", capture_output=True, text=True, timeout=120)
+        assert proc.returncode == EXIT_REFUSED, (args, proc.returncode, proc.stderr)
+        assert message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    listed = subprocess.run([sys.executable, "-m", "dataset", "curator", "list"], cwd=REPO,
+                            env={**os.environ, "GBEO_STORE": str(store.root)},
+                            capture_output=True, text=True, timeout=120)
+    assert "bob" not in listed.stdout                              # nothing stored
 
 
 def test_37_16_an_error_after_the_work_started_still_exits_1(store):

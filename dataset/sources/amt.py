@@ -209,7 +209,9 @@ def _parse_file(path: Path, root: Path, cls: str, split: str, report: ImportRepo
     return rows
 
 
-def _collect(directory: Path, report: ImportReport) -> list[_Row]:
+def check_folder(directory: Path) -> None:
+    """FileNotFoundError naming ``directory`` and what it is, unless it is a folder (checked
+    before anything is read: a FIFO or a file named here is refused, not opened)."""
     if not directory.is_dir():
         if not os.path.lexists(directory):
             what = "does not exist"
@@ -219,6 +221,10 @@ def _collect(directory: Path, report: ImportReport) -> list[_Row]:
             what = f"is {kind_of(os.stat(directory).st_mode)}, not a folder"
         raise FileNotFoundError(f"{directory}: {what}; import-amt takes the folder that holds "
                                 f"the <prefix>_<split>.csv files")
+
+
+def _collect(directory: Path, report: ImportReport) -> list[_Row]:
+    check_folder(directory)
     files = []
     for p in sorted(directory.iterdir()):
         if stat.S_ISDIR(p.lstat().st_mode):  # lstat: a link is checked where it is read
