@@ -32,7 +32,7 @@ def _credentials(store, sql="SELECT * FROM credentials"):
 
 def test_cli_adds_a_curator_with_a_salted_scrypt_hash_only(store):
     proc = _add(store, "alice", "")
-    assert proc.returncode == 1 and "at least 8 characters" in proc.stderr
+    assert proc.returncode == 2 and "at least 8 characters" in proc.stderr
     assert _credentials(store) == []
     proc = _add(store, "alice", PASSWORD)
     assert proc.returncode == 0, proc.stderr
@@ -62,7 +62,7 @@ def _add(store, name, password, *extra):
 def test_cli_refuses_short_passwords_duplicates_and_annotator_ids(store):
     accounts.add_curator(store, "alice", PASSWORD)
     proc = _add(store, "alice", "another-password")
-    assert proc.returncode == 1 and "already has a password" in proc.stderr
+    assert proc.returncode == 2 and "already has a password" in proc.stderr
     assert _add(store, "alice", "another-password", "--replace").returncode == 0
     accounts.sign_in_curator(store, "alice", "another-password")
     with pytest.raises(ValueError, match="at least 8"):
