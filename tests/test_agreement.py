@@ -71,7 +71,7 @@ def test_cli_prints_table_for_one_class(agreement):
     assert "straight_bent" in proc.stdout and "alpha_ordinal" in proc.stdout
     assert "airplane" not in proc.stdout
     bad = run_cli("annotation", "agreement", "--class", "boat", store=store)
-    assert bad.returncode == 1 and "unknown class 'boat'" in bad.stderr
+    assert bad.returncode == 2 and "unknown class 'boat'" in bad.stderr
 
 
 def test_binarize_rules():
