@@ -186,7 +186,7 @@ def test_cli_reports_bad_input_without_a_traceback(crafted_store, bad_files):
     assert "Traceback" not in proc.stderr
     proc = run_cli("evaluation", "query", "--class", "car", "--text", "x",
                    str(bad_files / "round.npy"), store=crafted_store)
-    assert proc.returncode == 1 and "has no 'car' models" in proc.stderr
+    assert proc.returncode == 2 and "has no 'car' models" in proc.stderr
 
 
 def test_api_refuses_bad_arrays(crafted_store):

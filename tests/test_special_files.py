@@ -177,7 +177,7 @@ def test_26_3_import_amt_follows_a_link_inside_the_folder(store, tmp_path):
 def test_26_3_import_amt_on_a_fifo_instead_of_a_folder_is_one_line(store, tmp_path):
     os.mkfifo(tmp_path / "amt")
     proc = _amt(store, tmp_path / "amt")
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert "amt: is a FIFO (named pipe), not a folder" in proc.stderr
 
 
