@@ -246,9 +246,6 @@ def _gc(args) -> int:
     """`gc`: list the blobs no live table or snapshot references; `--delete` removes them."""
     from dataset.snapshot import gc
     min_age = gc.MIN_AGE_S if args.min_age is None else args.min_age
-    if not (0 <= min_age < float("inf")):
-        print(f"error: --min-age must be a number of seconds >= 0, got {args.min_age}", file=sys.stderr)
-        return EXIT_REFUSED
     found = gc.collect(open_store(args), delete=args.delete, min_age=min_age,
                        log=lambda m: print(m, file=sys.stderr))
     for digest, size in found.orphans:

@@ -114,5 +114,61 @@ def test_a_bad_min_age_is_refused_before_anything_runs(rerendered):
     store = rerendered[0]
     proc = run_cli("dataset", "gc", "--min-age", "nan", store=store)
     assert proc.returncode == 2 and "--min-age" in proc.stderr
-    with pytest.raises(ValueError, match="min_age"):
+    with pytest.raises(gc.GcRefused, match="min-age"):
         gc.collect(store, min_age=float("inf"))
+
+
+def test_a_version_folder_that_is_a_link_keeps_its_blobs(rerendered, tmp_path):
+    """Regression (review): gc skipped a symlinked version folder that the catalog and
+    snapshot.load accept, and deleted the blobs that snapshot reads."""
+    store, first, second, _, _ = rerendered
+    moved = tmp_path / "elsewhere" / "demo-v1"
+    moved.parent.mkdir()
+    shutil.move(store.snapshots_dir / "demo-v1", moved)
+    (store.snapshots_dir / "demo-v1").symlink_to(moved, target_is_directory=True)
+    found = gc.collect(store, delete=True)
+    assert not ({d for d, _ in found.orphans} & first) and second <= {d for d, _ in found.orphans}
+    snap = snapshot.load("demo-v1", store)
+    for oid in snap.table("objects")["object_id"]:
+        assert snap.depth_views(oid)["depth"].shape[0] > 0
+
+
+def test_a_table_that_cannot_be_read_stops_gc_before_it_deletes(rerendered):
+    store, _, second, _, _ = rerendered
+    os.mkfifo(store.snapshots_dir / "demo-v1" / "extra.parquet")
+    with pytest.raises(gc.GcRefused, match="a FIFO"):
+        gc.collect(store, delete=True)
+    assert all(store.blob_path(d).exists() for d in second)
+
+
+def test_delete_waits_for_a_snapshot_being_written(rerendered):
+    """A snapshot whose writer still runs has read the live tables but may not have written
+    its own: --delete is refused (listing goes on), and goes ahead once the writer is gone."""
+    store, _, second, _, _ = rerendered
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (store.snapshots_dir / f".tmp-v9-{child.pid}").mkdir()
+        with pytest.raises(gc.GcRefused, match="being created"):
+            gc.collect(store, delete=True)
+        assert second <= {d for d, _ in gc.collect(store).orphans}
+        assert all(store.blob_path(d).exists() for d in second)
+    finally:
+        child.kill()
+        child.wait()
+    assert second <= {d for d, _ in gc.collect(store, delete=True).orphans}
+
+
+def test_a_blob_written_again_is_young_again(rerendered):
+    """Regression (review): put_blob left an existing file's time alone, so a job producing
+    the bytes of an old orphan had its blob collected before its rows committed."""
+    store, _, second, _, _ = rerendered
+    again = next(iter(second))
+    store.put_blob(store.get_blob(again))
+    found = gc.collect(store, delete=True)
+    assert again not in {d for d, _ in found.orphans} and store.blob_path(again).exists()
+
+
+def test_gc_of_a_folder_that_is_no_store_is_refused(tmp_path):
+    proc = run_cli("dataset", "--store", str(tmp_path / "typo"), "gc")
+    assert proc.returncode == 2 and "is not a store" in proc.stderr
+    assert not (tmp_path / "typo").exists()

@@ -438,6 +438,13 @@ class Store:
         path = self.blob_path(digest)
         if not path.exists():
             atomic_write_bytes(path, data, sync=sync)
+        else:
+            try:   # in use again: young, so `gc` spares it until the rows pointing at it commit
+                os.utime(path)
+            except FileNotFoundError:   # collected in between: write it anew
+                atomic_write_bytes(path, data, sync=sync)
+            except OSError:
+                pass   # a blob we may not touch (another owner, read-only): it is there
         return digest
 
     def get_blob(self, digest: str, verify: bool = False) -> bytes:
