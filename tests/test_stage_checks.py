@@ -29,7 +29,7 @@ from training.stages import StageStore
     (["--eval.seed", str(2**32)], "eval.seed"),
 ])
 def test_26_4_numeric_settings_out_of_range_are_refused_by_name(flags, field, capsys):
-    assert run.main(["--snapshot", "v1", *flags]) == 1
+    assert run.main(["--snapshot", "v1", *flags]) == 2   # refused before any data loads (issue 37.16)
     err = capsys.readouterr().err
     assert err.startswith("error: ") and field in err and "Traceback" not in err, err
 
@@ -37,12 +37,12 @@ def test_26_4_numeric_settings_out_of_range_are_refused_by_name(flags, field, ca
 def test_26_4_bool_is_not_a_number_and_a_folder_is_not_a_config(tmp_path, capsys):
     toml = tmp_path / "run.toml"
     toml.write_text("[joint]\nmax_epochs = true\n")
-    assert run.main(["--snapshot", "v1", "--config", str(toml)]) == 1
+    assert run.main(["--snapshot", "v1", "--config", str(toml)]) == 2   # refused before any data loads (issue 37.16)
     err = capsys.readouterr().err
     assert "joint.max_epochs" in err and "True" in err
     with pytest.raises(ValueError, match="hbeonet.lr must be a finite number"):
         C.HBEONetConfig(lr=True)                      # the model's own config checks too
-    assert run.main(["--snapshot", "v1", "--config", str(tmp_path)]) == 1
+    assert run.main(["--snapshot", "v1", "--config", str(tmp_path)]) == 2   # refused (37.16)
     err = capsys.readouterr().err
     assert "a folder" in err and str(tmp_path) in err and "Traceback" not in err
     # In range still resolves, and the defaults themselves are valid.
@@ -55,8 +55,9 @@ def _diverged_hbeonet():
     """A real fit that diverges: a finite but absurd learning rate turns the weights to NaN."""
     from training.object.hbeonet import fit_hbeonet
     rng = np.random.default_rng(0)
-    cfg = C.HBEONetConfig(image_size=32, conv_widths=(4, 8), fc_sizes=(8,), lr=1e12,
+    cfg = C.HBEONetConfig(image_size=32, conv_widths=(4, 8), fc_sizes=(8,), lr=1.0,
                           max_epochs=3, batch_size=8, progress=False)
+    cfg.lr = 1e12   # past the setting's bound (lr <= 1, refused from the command line) on purpose
     net, _ = fit_hbeonet(cfg, rng.random((16, 32, 32)).astype(np.float32),
                          rng.normal(size=(16, 3)).astype(np.float32), log=None)
     return net
