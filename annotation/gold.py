@@ -102,13 +102,20 @@ def gold_due(worker_id: str, served: int, gold_served: int, rate: float, *, key:
     """Whether the next object served to ``worker_id`` should be a gold one, for a gold ``rate``.
 
     Keeps every worker's gold share at ``rate``: the j-th gold item (0-based) falls at position
-    floor((j + u_j) / rate), one in each stretch of 1/rate objects, so after n objects the gold
-    count is off rate · n by less than one item at any point. Each offset u_j in [0, 1) is drawn
-    from HMAC-SHA256(``key``, worker, j), so the positions cannot be computed without the
+    p_j = floor((j + u_j) / rate), one in each stretch of 1/rate objects, so after n objects the
+    gold count is off rate · n by less than one item at any point. Each offset u_j in [0, 1) is
+    drawn from HMAC-SHA256(``key``, worker, j), so the positions cannot be computed without the
     server's secret (a public seed let anyone predict a new worker's gold from the code alone),
     and one gold item recognised tells nothing about where the next one falls within its
     stretch. ``served`` counts every object already served to the worker, ``gold_served`` the
-    gold ones among them (a worker behind the rate, e.g. after gold ran out, catches up).
+    gold ones among them.
+
+    A worker behind the schedule (fewer gold items than stretches begun: gold was marked only
+    after they started, or ran out and was refilled) is not caught up: catching up served 22
+    gold objects in a row to a worker with 200 served, the same run for everyone, which stands
+    out as gold. Such a worker gets gold exactly where the schedule puts stretch k's item (p_k,
+    k the stretch ``served`` is in or, where two stretches meet on one position, the next), so
+    gold never comes more often than ``rate`` and the missed items are forgiven.
     """
     import hmac
     if not isinstance(key, (bytes, bytearray)) or len(key) < MIN_KEY_BYTES:
@@ -119,6 +126,25 @@ def gold_due(worker_id: str, served: int, gold_served: int, rate: float, *, key:
         raise ValueError(f"need 0 <= gold_served <= served, got {gold_served} of {served}")
     if rate == 0.0:
         return False
-    msg = f"gold-schedule\x1f{worker_id}\x1f{gold_served}".encode()
-    u = int.from_bytes(hmac.new(bytes(key), msg, "sha256").digest()[:8], "big") / 2.0**64
-    return int(np.floor((gold_served + u) / rate)) <= served
+
+    def offset(j: int) -> float:
+        msg = f"gold-schedule\x1f{worker_id}\x1f{j}".encode()
+        return int.from_bytes(hmac.new(bytes(key), msg, "sha256").digest()[:8], "big") / 2.0**64
+
+    def stretch_of(n: int) -> int:
+        return int(np.floor(rate * n))
+
+    def first(k: int) -> int:        # the first object of stretch k (the same floor as stretch_of)
+        n = int(np.ceil(k / rate))
+        while n > 0 and stretch_of(n - 1) >= k:
+            n -= 1
+        while stretch_of(n) < k:
+            n += 1
+        return n
+
+    stretch = stretch_of(served)
+    if gold_served >= stretch:           # on schedule (the only case while gold never lacked)
+        return int(np.floor((gold_served + offset(gold_served)) / rate)) <= served
+    # behind: one gold item at a secret place among the objects of the stretch ``served`` is in
+    lo, hi = first(stretch), first(stretch + 1)
+    return served == lo + int(offset(stretch) * (hi - lo))

@@ -192,3 +192,41 @@ def test_answers_some_rating_can_match_are_kept(value, tolerance):
     assert out[["value", "tolerance"]].values.tolist() == [[value, tolerance]]
     r = _ratings([("o1", "a", "x", max(1, int(np.ceil(value - tolerance - 1e-9))))])
     assert gold_accuracy(r, out)["gold_correct"].iloc[0] == 1  # and one does
+
+
+# ------------------------------------- gold marked (or refilled) late: no burst of gold items
+
+@pytest.mark.parametrize("rate", [0.05, 0.1, 0.3, 1 / 3, 0.5])
+def test_gold_appearing_late_is_served_at_the_rate_not_in_a_burst(rate):
+    """Gold marked only after a worker has 200 objects: the old code served them gold until
+    caught up (22 gold objects in a row at 0.1, the same run for everyone). Now, from the
+    first object after gold appears, at most one gold item falls in each stretch of 1/rate
+    objects (two in a row only where one stretch's item is its last object and the next one's
+    its first, as on the schedule itself), the share stays at the rate, and workers still meet
+    gold at different places."""
+    from annotation.gold import gold_due
+    window = int(np.ceil(1 / rate))
+    firsts = set()
+    for w in [f"late-{i}" for i in range(40)]:
+        gold, got = 0, []
+        for n in range(200, 500):
+            due = gold_due(w, n, gold, rate, key=KEY)
+            gold += due
+            got.append(due)
+        firsts.add(got.index(True))
+        if float(200 * rate).is_integer():       # 200 begins a stretch: one item in it
+            assert sum(got[:window]) <= 1, (w, got[:window])
+        for i in range(len(got) - window + 1):   # never more than the schedule's own two
+            assert sum(got[i:i + window]) <= 2, (w, i)
+        assert abs(sum(got) - rate * 300) < 2, (w, sum(got))
+    assert len(firsts) > 1
+
+
+def test_the_reviewers_case_has_no_run_of_gold():
+    from annotation.gold import gold_due
+    gold, got = 0, ""
+    for n in range(200, 230):
+        due = gold_due("w1", n, gold, 0.1, key=KEY)
+        gold += due
+        got += "G" if due else "."
+    assert got.count("G") == 3 and "GG" not in got, got
