@@ -95,7 +95,8 @@ def sign_in(p: signin.Principal) -> None:
 
 def client_id() -> signin.Source:
     """Where this sign-in comes from, for the throttle: the tab's Streamlit session id, the
-    client's address (the same in every tab) and the curator device cookie, if any."""
+    client's address (the same in every tab; Streamlit gives None for 127.0.0.1 and ::1, which
+    the throttle counts as one shared source) and the curator device cookie, if any."""
     from streamlit.runtime.scriptrunner import get_script_run_ctx
     ctx = get_script_run_ctx()
     try:

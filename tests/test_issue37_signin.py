@@ -15,6 +15,7 @@ from dataset.core.accounts import SIGN_IN_REFUSED, Principal, SignInError
 
 CURATOR = Principal(APP_CURATOR, "curator")
 TOO_MANY = "too many failed sign-ins"
+EVIL, HOME = "203.0.113.66", "198.51.100.1"   # the guesser's address and the curator's
 
 
 def _try(store, name, password, client, now):
@@ -59,17 +60,36 @@ def test_37_3_one_address_in_many_tabs_is_throttled_across_tabs(app_store):
     assert got == ["checked"] * signin.THROTTLE_FREE + ["throttled"]
 
 
+def test_37_3_no_address_is_one_source_not_none(app_store):
+    """Streamlit gives no address for 127.0.0.1 and ::1 (a reverse proxy on the same host):
+    before, 20 new names from 20 new tabs without an address had all 20 passwords checked.
+    They now share one source key, so its bound of THROTTLE_FREE checked attempts holds."""
+    t = 5_200_000.0
+    got = [_try(app_store, f"nobody{i}", "wrong-password",
+                Source(session=f"session:tab-{i}", address=None), t + i) for i in range(20)]
+    assert got == ["checked"] * signin.THROTTLE_FREE + ["throttled"] * (20 - signin.THROTTLE_FREE)
+    assert signin.throttle_wait(app_store, [signin.UNKNOWN_SOURCE], now=t + 20) > 0
+    # a client with an address is a source of its own; the curator's device cookie still gets in
+    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="s", address="198.51.100.2"),
+                t + 21) == "ok"
+    device = signin.device_token(app_store, APP_CURATOR, now=t)
+    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="s2", device=device),
+                t + 22) == "ok"
+
+
 # ------------------------------------------------------------------------------- point 4
 
 def test_37_4_failures_on_ALICE_do_not_slow_alice_or_Alice(app_store):
     accounts.add_curator(app_store, "Alice", "another-good-password")
     t = 6_000_000.0
     for i in range(10):  # the non-existent upper-case name, from fresh tabs
-        _try(app_store, APP_CURATOR.upper(), "wrong-password", Source(session=f"x{i}"), t + i)
+        _try(app_store, APP_CURATOR.upper(), "wrong-password",
+             Source(session=f"x{i}", address=EVIL), t + i)
     assert signin.throttle_wait(app_store, [accounts.throttle_key(APP_CURATOR.upper())],
                                 now=t + 10) > 0
-    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="real"), t + 11) == "ok"
-    assert _try(app_store, "Alice", "another-good-password", Source(session="real2"),
+    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="real", address=HOME),
+                t + 11) == "ok"
+    assert _try(app_store, "Alice", "another-good-password", Source(session="real2", address=HOME),
                 t + 12) == "ok"
 
 
@@ -116,14 +136,16 @@ def test_37_4_no_wait_grows_past_the_cap_and_the_right_password_then_works(app_s
 def test_37_4_curator_unlock_clears_the_accounts_count(app_store):
     t = 9_000_000.0
     for i in range(signin.THROTTLE_FREE + 2):
-        _try(app_store, APP_CURATOR, "wrong-password", Source(session=f"e{i}"), t)
-    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="real"), t + 1) == "throttled"
+        _try(app_store, APP_CURATOR, "wrong-password", Source(session=f"e{i}", address=EVIL), t)
+    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="real", address=HOME),
+                t + 1) == "throttled"
     proc = run_cli("dataset", "curator", "unlock", APP_CURATOR, store=app_store)
     assert proc.returncode == 0, proc.stderr
     assert "forgotten" in proc.stdout
-    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="real"), t + 2) == "ok"
+    assert _try(app_store, APP_CURATOR, APP_PASSWORD, Source(session="real", address=HOME),
+                t + 2) == "ok"
     proc = run_cli("dataset", "curator", "unlock", "nobody", store=app_store)
-    assert proc.returncode == 1 and "not a curator" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "not a curator" in proc.stderr and "Traceback" not in proc.stderr
 
 
 # ------------------------------------------------------------------------------ point 11

@@ -8,7 +8,10 @@ each of its keys:
 
 * ``account:<exact id>`` -- the curator tried (ids are case-sensitive, so is the key);
 * ``ip:<address>`` and ``session:<Streamlit session id>`` -- where it came from (a new tab
-  gets a new session id, so the address is what holds across tabs);
+  gets a new session id, so the address is what holds across tabs); an attempt without an
+  address (Streamlit reports none for 127.0.0.1 and ::1, which is what a reverse proxy on the
+  same host looks like) counts under the one key ``ip:unknown``, so such clients share one
+  bound instead of having none;
 * or, from a browser that showed a valid *device token* for that curator (a signed cookie the
   app sets after a correct password), ``device:<token id>`` instead of the account and the
   address: failures made by others slow others, never the curator's own browser.
@@ -46,6 +49,7 @@ THROTTLE_WINDOW_S = 24 * 3600  # an attempt counts for a day: steady guessing st
 THROTTLE_BASE_S = 30.0
 THROTTLE_MAX_S = 15 * 60.0
 DEVICE_COOKIE = "gbeo_curator_device"
+UNKNOWN_SOURCE = "ip:unknown"  # the one source key of every attempt whose address is not known
 DEVICE_DAYS = 90
 _DEVICE_RE = re.compile(r"([A-Za-z0-9][A-Za-z0-9_.-]{1,63}):([A-Za-z0-9_-]{16}):"
                         r"([1-9][0-9]{0,11}):([0-9a-f]{64})")
@@ -96,8 +100,9 @@ def _keys(store: Store, name: str, source: Source, now: float) -> list[str]:
     name = (name or "").strip()
     device = _device_id(store, source.device, name, now) if source.device else None
     keys = [f"device:{device}"] if device else [accounts.throttle_key(name)]
-    if source.address and not device:
-        keys.append(f"ip:{str(source.address)[:64]}")
+    if not device:   # no address (Streamlit gives none for 127.0.0.1 and ::1, i.e. a reverse
+        # proxy on this host): one shared source, or each new tab would bring fresh attempts
+        keys.append(f"ip:{str(source.address)[:64]}" if source.address else UNKNOWN_SOURCE)
     if source.session:
         session = str(source.session)
         keys.append(session[:128] if session.startswith("session:") else
