@@ -269,7 +269,11 @@ def _curator(args) -> int:
         print(f"error: curator {args.action} needs a NAME", file=sys.stderr)
         return 2
     if args.action == "unlock":
-        n = accounts.unlock_curator(store, args.name)
+        try:   # a bad name, or no such curator: refused before anything changes
+            with refusing((ValueError,)):
+                n = accounts.unlock_curator(store, args.name)
+        except KeyError as exc:   # its message, not its repr
+            raise Refused(str(exc.args[0]) if exc.args else str(exc)) from None
         print(f"curator {args.name}: {n} failed sign-in(s) forgotten; the next attempt is "
               f"checked at once")
         return 0

@@ -154,3 +154,17 @@ def test_a_bug_keeps_its_traceback():
 
     with pytest.raises(ZeroDivisionError):
         run_command(bug, [], "dataset")
+
+
+@pytest.mark.parametrize("name,message", [
+    ("nobody", "error: 'nobody' is not a curator (see `python -m dataset curator list`)"),
+    ("bad name!", "error: curator name"),
+])
+def test_curator_unlock_of_no_curator_or_a_bad_name_is_a_refusal_exit_2(name, message, app_store):
+    """Regression: `curator unlock nobody` and `curator unlock 'bad name!'` exited 1 (and the
+    first printed its message as a KeyError's repr, in double quotes), although nothing had
+    been done; `curator add` refused its bad names with 2 already."""
+    proc = run_cli("dataset", "curator", "unlock", name, store=app_store)
+    assert proc.returncode == EXIT_REFUSED, (proc.returncode, proc.stderr)
+    assert message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert '"' not in proc.stderr, proc.stderr
