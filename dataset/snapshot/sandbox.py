@@ -60,6 +60,11 @@ PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 # an allocator arena whether or not the query needs the memory (measured: about 36 MiB each).
 MARGIN_BYTES = 64 << 20
 PER_THREAD_BYTES = 48 << 20
+# DuckDB's worker threads in a query's process. DuckDB's default is one per core, so the margin
+# above (and the arenas its threads leave mapped) grew with the host: 64 cores let a 1GB limit
+# map about 4.1 GB. A console query runs on at most this many, whatever the machine.
+MAX_THREADS = 4
+CHILD_THREADS = max(1, min(os.cpu_count() or 1, MAX_THREADS))
 # Errors a job may raise that reach the caller as themselves (by class name); anything else is
 # a bug in the child and comes back with its traceback.
 KNOWN_ERRORS = ("WriteRefused", "QueryLimitError", "Refused", "GroundingError", "ValueError",
@@ -269,11 +274,14 @@ def _loads(data: bytes) -> tuple:
 
 def cap_memory(limit: Limits, threads: int = 1) -> None:
     """Cap this process's address space at what it maps now plus `limit`'s memory and a margin
-    for `threads` allocator arenas. Called by a job once its connection is open."""
+    for `threads` allocator arenas (at most `MAX_THREADS`: the margin never grows with the
+    host's cores; a job first sets its session to `CHILD_THREADS`). Called by a job once its
+    connection is open."""
     import resource
     with open("/proc/self/statm") as f:
         mapped = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
-    cap = mapped + limit.memory_bytes + MARGIN_BYTES + PER_THREAD_BYTES * max(1, threads)
+    arenas = min(max(1, threads), MAX_THREADS)
+    cap = mapped + limit.memory_bytes + MARGIN_BYTES + PER_THREAD_BYTES * arenas
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
     if hard != resource.RLIM_INFINITY:
         cap = min(cap, hard)

@@ -335,11 +335,14 @@ def _quote_str(text: str) -> str:
 
 @contextmanager
 def _session(store: Store, sql: str, notes: list[str] | None, limit: Limits | None = None,
-             on_connect: Any = None) -> Iterator[duckdb.DuckDBPyConnection]:
+             on_connect: Any = None, threads: int | None = None
+             ) -> Iterator[duckdb.DuckDBPyConnection]:
     """An in-memory session that has checked `sql`, attached everything and been locked down.
 
     `on_connect(con)` runs once the connection is open, before `sql` is even parsed (the
-    sandbox's child caps its memory there).
+    sandbox's child caps its memory there). `threads`: DuckDB's worker threads from the start
+    (the child's few: the arenas of a thread per core, started and then stopped, would stay
+    mapped under its memory cap); None is DuckDB's default, one per core.
 
     A store that exists is attached as it is: a read-only console does not migrate tables, and
     skipping the write connection that would take halves the start-up of a query. The one
@@ -348,7 +351,7 @@ def _session(store: Store, sql: str, notes: list[str] | None, limit: Limits | No
     """
     notes = notes if notes is not None else []
     limit = limit or limits()
-    con = duckdb.connect(":memory:")
+    con = duckdb.connect(":memory:", config={} if threads is None else {"threads": threads})
     try:
         if on_connect is not None:
             on_connect(con)
@@ -577,8 +580,11 @@ def _rebuilt(kind: str, message: str) -> BaseException:
 
 
 def _capped(limit: Limits) -> Any:
-    """`on_connect` for the child's session: the OS memory cap, sized for DuckDB's threads."""
+    """`on_connect` for the child's session: DuckDB's threads set to `sandbox.CHILD_THREADS`
+    (its default, one per core, made the cap's margin grow with the host), then the OS memory
+    cap, sized for them."""
     def cap(con: duckdb.DuckDBPyConnection) -> None:
+        con.execute(f"SET threads = {sandbox.CHILD_THREADS}")
         threads = int(con.execute("SELECT current_setting('threads')").fetchone()[0])
         sandbox.cap_memory(limit, threads)
     return cap
@@ -593,7 +599,7 @@ def _child_session(emit: Any, limit: Limits, root: str, lock_timeout: float,
     sent = False
     try:
         with _session(Store(root, lock_timeout=lock_timeout), sql, notes, limit,
-                      on_connect=_capped(limit)) as con:
+                      on_connect=_capped(limit), threads=sandbox.CHILD_THREADS) as con:
             yield con
             sent = True
             emit(("notes", notes))
