@@ -226,7 +226,7 @@ def test_26_2_limit_defaults_the_app_tighter_and_bad_values_named(monkeypatch, c
         console.Limits(5, "1GB; SET lock_configuration = false")
     store, _, _ = secret_store
     code, out = _cli(store, "SELECT 1", capsys, "--memory-limit", "lots")
-    assert code == 1 and "must be a size" in out
+    assert code == 2 and "must be a size" in out  # refused before anything runs (exit 2)
     monkeypatch.setenv("GBEO_APP_SQL_TIMEOUT", "soon")
     with pytest.raises(ValueError, match="GBEO_APP_SQL_TIMEOUT"):
         _app(store, "SELECT 1")

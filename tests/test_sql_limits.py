@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import pytest
 
 from conftest import REPO
-from dataset.snapshot import sandbox
+from dataset.snapshot import sandbox, sqllimits
 from dataset.snapshot import sql as console
 from test_sql import _filled
 
@@ -240,3 +240,115 @@ def test_37_1_a_fork_is_chosen_only_without_foreign_threads():
             assert sandbox.start_method("auto") == "spawn"
     finally:
         con.close()
+
+
+# ------------------------------------------------------- the cap does not grow with the host
+
+THREADS_SCRIPT = """
+import json, resource, sys
+import duckdb
+from dataset.snapshot import sql as console
+con = duckdb.connect(":memory:", config={"threads": int(sys.argv[1])})  # a host with N cores
+console._capped(console.Limits(60, "100MB"))(con)                      # the child's on_connect
+with open("/proc/self/statm") as f:
+    mapped = int(f.read().split()[0]) * resource.getpagesize()
+soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+try:
+    con.execute("SELECT list_sum(range(40000000))").fetchall()
+    outcome = "answered"
+except (duckdb.Error, MemoryError) as exc:
+    outcome = type(exc).__name__
+threads = int(con.execute("SELECT current_setting('threads')").fetchone()[0])
+print(json.dumps([threads, (soft - mapped) / 2**20, outcome]))
+"""
+
+
+@pytest.mark.parametrize("cores", [16, 64])
+def test_the_memory_cap_does_not_grow_with_the_hosts_cores(cores):
+    """Regression: the cap's margin was 48 MiB per DuckDB thread, one per core by default, so
+    on 64 cores a 100MB limit let `list_sum(range(40000000))` (about 640 MB) be answered; the
+    child's session now runs on at most `sandbox.MAX_THREADS`, and the margin is bounded."""
+    ran = _run_capped([sys.executable, "-c", THREADS_SCRIPT, str(cores)], timeout=120)
+    assert ran.code == 0, ran
+    threads, margin_mb, outcome = json.loads(ran.out)
+    assert threads == sandbox.CHILD_THREADS <= sandbox.MAX_THREADS
+    most = 100e6 + sandbox.MARGIN_BYTES + sandbox.PER_THREAD_BYTES * sandbox.MAX_THREADS
+    assert margin_mb < most / 2**20 + 16, ran   # + what the session mapped after its cap
+    assert outcome in ("OutOfMemoryException", "MemoryError"), ran
+
+
+def test_cap_memory_bounds_the_margin_whatever_thread_count_it_is_told():
+    code = ("import resource; from dataset.snapshot import sandbox, sqllimits\n"
+            "sandbox.cap_memory(sqllimits.Limits(60, '100MB'), threads=64)\n"
+            "with open('/proc/self/statm') as f:\n"
+            "    mapped = int(f.read().split()[0]) * resource.getpagesize()\n"
+            "print((resource.getrlimit(resource.RLIMIT_AS)[0] - mapped) / 2**20)")
+    ran = _run_capped([sys.executable, "-c", code], timeout=60)
+    assert ran.code == 0, ran
+    most = 100e6 + sandbox.MARGIN_BYTES + sandbox.PER_THREAD_BYTES * sandbox.MAX_THREADS
+    assert float(ran.out) <= most / 2**20 + 1, ran
+
+
+# ------------------------------------------------------------------- the limits' own bounds
+
+@pytest.mark.parametrize("flag,value,message", [
+    ("--timeout", "1e10", "SQL time limit (--timeout SECONDS or $GBEO_SQL_TIMEOUT) must be a "
+                          "number of seconds > 0 and <= 86,400, got 10000000000.0"),
+    ("--timeout", "86401", "<= 86,400, got 86401.0"),
+    ("--memory-limit", "99999999999999TB", "SQL memory limit (--memory-limit SIZE or "
+                                           "$GBEO_SQL_MEMORY) must be a size such as 512MB or "
+                                           "4GB, >= 1MB and <= this machine's memory"),
+    ("--memory-limit", "0KB", ">= 1MB and <= this machine's memory"),
+    ("--memory-limit", "9" * 400 + "TB", ">= 1MB and <= this machine's memory"),
+])
+def test_limits_out_of_range_are_refused_before_anything_runs(store, flag, value, message):
+    """Regression: 1e10 s overflowed select's timeout, 99999999999999TB setrlimit (tracebacks);
+    0KB was accepted. Now each is refused by name and range, exit 2."""
+    ran = _run_capped(_cli(store, flag, value, "SELECT 1"), timeout=60)
+    assert ran.code == 2 and message in ran.err and "Traceback" not in ran.err, ran
+
+
+def test_limits_from_the_environment_are_bounded_too(store):
+    ran = _run_capped(_cli(store, "SELECT 1"), timeout=60, env={"GBEO_SQL_TIMEOUT": "1e10"})
+    assert ran.code == 2 and "<= 86,400, got 10000000000.0" in ran.err, ran
+    assert "Traceback" not in ran.err
+    ran = _run_capped(_cli(store, "SELECT 1"), timeout=60, env={"GBEO_SQL_TIMEOUT": "soon"})
+    assert ran.code == 2 and "$GBEO_SQL_TIMEOUT) must be a number of seconds" in ran.err, ran
+
+
+def test_the_limits_bounds_have_one_owner():
+    from dataset.core.errors import Refused
+    for bad in ({"seconds": 0}, {"seconds": 86400.5}, {"seconds": float("inf")},
+                {"memory": "0KB"}, {"memory": "999KB"},
+                {"memory": f"{sqllimits.physical_memory() // 2**20 + 1}MiB"}):
+        with pytest.raises(Refused) as err:
+            console.Limits(**bad)
+        assert isinstance(err.value, ValueError)
+    assert console.Limits(86400, "1MB").memory_bytes == 1_000_000
+    assert console.limits("cli").memory_bytes <= sqllimits.physical_memory()
+
+
+APP_LIMITS_SCRIPT = """
+import sys
+from app import services
+store = services.open_store(sys.argv[1])
+try:
+    services.run_query(store, "SELECT 1")
+    print("answered")
+except ValueError as exc:
+    print(type(exc).__name__, exc)
+"""
+
+
+@pytest.mark.parametrize("env,message", [
+    ({"GBEO_APP_SQL_TIMEOUT": "1e10"}, "SQL time limit ($GBEO_APP_SQL_TIMEOUT where the app "
+                                       "runs) must be a number of seconds > 0 and <= 86,400"),
+    ({"GBEO_APP_SQL_MEMORY": "99999999999999TB"}, "SQL memory limit ($GBEO_APP_SQL_MEMORY where "
+                                                  "the app runs) must be a size"),
+])
+def test_the_app_box_refuses_limits_out_of_range_with_a_message(store, env, message):
+    """Regression: GBEO_APP_SQL_TIMEOUT=1e10 made run_query raise OverflowError (a traceback on
+    the page); now it is the console's refusal, which the page shows as its error."""
+    ran = _run_capped([sys.executable, "-c", APP_LIMITS_SCRIPT, str(store.root)], timeout=60,
+                      env=env)
+    assert ran.code == 0 and ran.out.startswith("LimitRefused ") and message in ran.out, ran

@@ -22,7 +22,9 @@ def run_query(store: Store, sql: str, max_rows: int = 1000) -> tuple[pd.DataFram
     """The first `max_rows` rows of a console query and its total row count.
 
     WriteRefused for what the console refuses (DuckDB's file sandbox included), QueryLimitError
-    when the query runs past the app's time or memory limit.
+    when the query runs past the app's time or memory limit, LimitRefused (a ValueError: the
+    page shows its message) when $GBEO_APP_SQL_TIMEOUT / $GBEO_APP_SQL_MEMORY are out of their
+    range, before anything runs.
     """
     import duckdb
 

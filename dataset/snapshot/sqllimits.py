@@ -13,14 +13,42 @@ import os
 import re
 from dataclasses import dataclass
 
-from dataset.core.errors import GroundingError
+from dataset.core.errors import GroundingError, Refused
 
 
 class QueryLimitError(GroundingError):
     """A console query ran past its time or memory limit and was stopped (nothing changed)."""
 
 
+class LimitRefused(Refused, ValueError):
+    """A time or memory limit out of its range: refused before any query runs (exit 2).
+
+    A ValueError too, so that callers that catch bad settings as such keep doing so."""
+
+
+#: The longest a query may be given: a day. Past it the deadline overflowed `select`'s timeout
+#: (1e10 s: an OverflowError traceback, in the app a traceback on the page).
+MAX_SECONDS = 86400.0
+#: The least memory a query may be given (`0KB` was accepted).
+MIN_MEMORY_BYTES = 1_000_000
+
+
+def physical_memory() -> int:
+    """This machine's physical memory in bytes: the most a query's limit may be (past it the
+    OS cap overflowed setrlimit, and no query could use it anyway)."""
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
 MEMORY_RE = re.compile(r"^\s*([0-9]+(?:\.[0-9]+)?)\s*(KB|MB|GB|TB|KiB|MiB|GiB|TiB)\s*$", re.I)
+
+
+def size_bytes(text: str) -> int:
+    """A size that `MEMORY_RE` matches, in bytes, as DuckDB reads it (KB = 1000, KiB = 1024)."""
+    m = MEMORY_RE.match(text)
+    unit = m.group(2).upper()
+    base = 1024 if "I" in unit else 1000
+    size = float(m.group(1)) * base ** ("KMGT".index(unit[0]) + 1)
+    return int(min(size, 2.0 ** 63))  # 400 nines are inf as a float, and past every bound
 
 
 @dataclass(frozen=True)
@@ -41,20 +69,20 @@ class Limits:
 
     def __post_init__(self) -> None:
         if not isinstance(self.seconds, (int, float)) or isinstance(self.seconds, bool) \
-                or not math.isfinite(self.seconds) or self.seconds <= 0:
-            raise ValueError(f"SQL time limit ({self.seconds_hint}) must be a positive number of "
-                             f"seconds, got {self.seconds!r}")
-        if not isinstance(self.memory, str) or not MEMORY_RE.match(self.memory):
-            raise ValueError(f"SQL memory limit ({self.memory_hint}) must be a size such as 512MB "
-                             f"or 4GB, got {self.memory!r}")
+                or not math.isfinite(self.seconds) or not 0 < self.seconds <= MAX_SECONDS:
+            raise LimitRefused(f"SQL time limit ({self.seconds_hint}) must be a number of "
+                               f"seconds > 0 and <= {MAX_SECONDS:,.0f}, got {self.seconds!r}")
+        most = physical_memory()
+        if not isinstance(self.memory, str) or not MEMORY_RE.match(self.memory) \
+                or not MIN_MEMORY_BYTES <= self.memory_bytes <= most:
+            raise LimitRefused(f"SQL memory limit ({self.memory_hint}) must be a size such as "
+                               f"512MB or 4GB, >= 1MB and <= this machine's memory "
+                               f"({most // 2**20:,}MiB), got {self.memory!r}")
 
     @property
     def memory_bytes(self) -> int:
         """`memory` in bytes, as DuckDB reads it (KB = 1000, KiB = 1024)."""
-        m = MEMORY_RE.match(self.memory)
-        unit = m.group(2).upper()
-        base = 1024 if "I" in unit else 1000
-        return int(float(m.group(1)) * base ** ("KMGT".index(unit[0]) + 1))
+        return size_bytes(self.memory)
 
     def as_dict(self) -> dict:
         """The fields, for a child process started afresh (JSON)."""
@@ -94,7 +122,11 @@ def limits(preset: str = "cli", seconds: float | None = None, memory: str | None
         try:
             seconds = float(raw) if raw else t_default
         except ValueError:
-            raise ValueError(f"${t_env} must be a positive number of seconds, got {raw!r}") from None
+            raise LimitRefused(f"SQL time limit ({t_hint}) must be a number of seconds > 0 and "
+                               f"<= {MAX_SECONDS:,.0f}, got {raw!r}") from None
     if memory is None:
-        memory = os.environ.get(m_env, "").strip() or m_default
+        memory = os.environ.get(m_env, "").strip()
+        if not memory:  # the default, or all of a smaller machine's memory
+            memory = m_default if size_bytes(m_default) <= physical_memory() \
+                else f"{physical_memory() // 2**20}MiB"
     return Limits(float(seconds), memory, t_hint, m_hint)
