@@ -126,3 +126,56 @@ def test_37_18_a_toml_file_with_a_utf8_bom_is_read(tmp_path):
     from evaluation.docs import load_experiments
     [study] = load_experiments(tmp_path)           # the page's text too: no BOM in its comment
     assert study.about == "about"
+
+
+def _load_in_child(path, *extra: str) -> subprocess.CompletedProcess:
+    """`C.load_toml(path)` in a child process under a 2 GB address-space cap, a CPU limit and a
+    timeout; it prints the refusal's message, or "parsed"."""
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30));"
+            "from training import config as C\n" + "\n".join(extra) + "\n"
+            "try:\n    C.load_toml(sys.argv[1])\n    print('parsed')\n"
+            "except ValueError as e:\n    print(e)")
+    return subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True,
+                          text=True, timeout=60, cwd=REPO,
+                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_CPU, (60, 60)))
+
+
+QUOTE_BYPASS = {"basic-4": '"""a""""', "basic-5": '"""a"""""', "literal-4": "'''a''''",
+                "literal-5": "'''a'''''"}
+
+
+@pytest.mark.parametrize("kind", sorted(QUOTE_BYPASS))
+def test_a_multiline_string_ending_in_extra_quotes_hides_no_brackets(tmp_path, kind):
+    """Regression: the scan ended `\"\"\"a\"\"\"\"` at the first three quotes, so the fourth opened a
+    fake string that hid what followed; 3,000 levels behind it gave RecursionError."""
+    head = f"x = [{QUOTE_BYPASS[kind]}, "
+    assert C.toml_depth(head + "[[[1]]]]")[0] == 4
+    path = tmp_path / "deep.toml"
+    path.write_text(head + "[" * 3000 + "]" * 3000 + "]")
+    proc = _load_in_child(path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "nests 3,001 deep; settings nest at most 16 deep" in proc.stdout, proc.stdout
+    ok = tmp_path / "ok.toml"                    # and such a string still reads as TOML does
+    ok.write_text(head + "[1]]")
+    assert C.load_toml(ok)["x"][0] == QUOTE_BYPASS[kind][3:-3]
+
+
+def test_nesting_the_scan_misses_is_still_a_refusal(tmp_path):
+    """Whatever nesting gets past the scan, tomllib's RecursionError is the same refusal (here
+    the scan is made to see nothing: the parser's recursion is what is tested)."""
+    path = tmp_path / "deep.toml"
+    path.write_text("a = " + "[" * 3000 + "]" * 3000)
+    proc = _load_in_child(path, "C.toml_depth = lambda text: (0, 1)")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "nests too deep to read; settings nest at most 16 deep" in proc.stdout, proc.stdout
+    assert "Traceback" not in proc.stderr
+
+
+def test_the_bypass_is_refused_by_training_run_with_exit_2(tmp_path):
+    path = tmp_path / "deep.toml"
+    path.write_text('x = ["""a"""", ' + "[" * 3000 + "]" * 3000 + "]")
+    proc = subprocess.run(["prlimit", f"--as={3 << 30}", "--", sys.executable, "-m",
+                           "training.run", "--config", str(path)], capture_output=True,
+                          text=True, timeout=120, cwd=REPO)
+    assert proc.returncode == EXIT_REFUSED, proc.stderr[-2000:]
+    assert "nests 3,001 deep" in proc.stderr and "Traceback" not in proc.stderr

@@ -557,8 +557,11 @@ def load_toml(path: str | Path) -> dict:
 MAX_TOML_DEPTH = 16
 
 # What the depth scan looks at: strings and comments (skipped whole, brackets in them are
-# text), brackets, key/value separators, dots (a dotted key nests too) and line ends.
-_TOML_TOKENS = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"?'
+# text), brackets, key/value separators, dots (a dotted key nests too) and line ends. A
+# multi-line string may end in up to two quotes of its own before its closing three
+# (`"""a""""` is `a"`): ending it at the first three left the fourth to open a fake string
+# that hid the brackets after it from the scan.
+_TOML_TOKENS = re.compile(r'"""(?:[^\\]|\\.)*?"{3,5}|\'\'\'.*?\'{3,5}|"(?:[^"\\\n]|\\.)*"?'
                           r"|'[^'\n]*'?|#[^\n]*|[\[\]{}=.,\n]", re.S)
 
 
@@ -624,6 +627,9 @@ def parse_toml(data: bytes, path: str | Path) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    except (RecursionError, MemoryError):  # nesting the scan missed: the same refusal
+        raise ValueError(f"{path}: nests too deep to read; settings nest at most "
+                         f"{MAX_TOML_DEPTH} deep (a section and a list are two)") from None
 
 
 def _limits_help(f: dataclasses.Field) -> str:
