@@ -96,6 +96,30 @@ def test_the_gold_key_is_out_of_the_sql_consoles_reach(app_store):
         assert secret.lower() not in (proc.stdout + proc.stderr).lower()
 
 
+def test_the_secrets_are_out_of_reach_of_the_allowed_file_functions(app_store):
+    """read_blob and read_text are refused by name, so probing with them alone would pass even
+    if STORE/secrets/ were in DuckDB's allowed paths: read_parquet and parquet_metadata are on
+    the allow-list, and the secrets' paths must still be refused (DuckDB's file sandbox)."""
+    from dataset.core import accounts
+    _mark(app_store, 12)
+    services.next_object(app_store, "w-key", settings=QueueSettings("least-annotated", 0.5))
+    accounts.session_key(app_store)
+    for name in (queueing.GOLD_KEY_FILE, "session.key"):
+        path = app_store.root / "secrets" / name
+        secret = path.read_bytes()
+        assert len(secret) == 32, name
+        for sql in (f"SELECT * FROM read_parquet('{path}')",
+                    f"SELECT * FROM parquet_metadata('{path}')",
+                    f"SELECT * FROM read_parquet('secrets/{name}')",
+                    f"SELECT * FROM parquet_metadata('secrets/{name}')"):
+            proc = run_cli("dataset", "sql", sql, store=app_store)
+            said = proc.stdout + proc.stderr
+            assert proc.returncode != 0, (sql, proc.stdout)
+            assert "Permission Error" in said or "refused" in said, (sql, said)
+            assert "magic bytes" not in said, (sql, said)  # what a file it could open gives
+            assert secret.hex() not in said.lower() and "Traceback" not in said, (sql, said)
+
+
 def test_a_broken_gold_key_is_one_message_on_the_page(app_store, monkeypatch):
     """A gold.key that is a link is refused by name from the store (no server path, no
     traceback), and nothing is served until an administrator fixes it."""
