@@ -119,3 +119,78 @@ def test_37_8_a_study_refuses_its_docs_folder_before_any_work(tmp_path, store):
     assert proc.returncode == EXIT_REFUSED, proc.stderr
     assert "argument --docs" in proc.stderr and "holds no generated index.md" in proc.stderr
     assert time.perf_counter() - t < 60 and (own / "index.md").read_text() == "# my index\n"
+
+
+# ------------------------------------------------- --figures: no link followed, no PNG replaced
+
+FIG = "demo0000aaaaaaaa.png"
+
+
+def _hand_made_png() -> bytes:
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = plt.figure(figsize=(1, 1))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def test_figures_are_marked_and_replaced_only_when_the_generator_wrote_them(
+        tmp_path, demo_store, experiments):  # noqa: F811
+    """Before, ``--figures`` wrote into figures/ with savefig, replacing any PNG of a run's
+    name; now only a PNG carrying the generator's own ``generated-by`` chunk is replaced."""
+    from evaluation.pages import figure_marker
+    out = tmp_path / "results"
+    docs.write_docs(demo_store, out, experiments, figures=True, root=tmp_path)
+    assert figure_marker(out / "figures" / FIG, out / "figures") == docs.FIGURE_MARKER
+    assert f"](figures/{FIG})" in (out / "demo.md").read_text()
+    docs.write_docs(demo_store, out, experiments, figures=True, root=tmp_path)   # its own: again
+
+    # a hand-made PNG under a run's name, beside a page that does not show it: left alone
+    (out / "demo.md").write_text((out / "demo.md").read_text().replace(f"figures/{FIG}", "x"))
+    (out / "figures" / FIG).write_bytes(_hand_made_png())
+    before = _snapshot(out)
+    with pytest.raises(Refused, match=rf"{FIG} in .* is not a figure this generator wrote"):
+        docs.write_docs(demo_store, out, experiments, figures=True, root=tmp_path)
+    assert _snapshot(out) == before                                  # no page, no figure written
+
+
+def test_a_figure_the_generated_page_shows_is_replaced_though_unmarked(
+        tmp_path, demo_store, experiments):  # noqa: F811
+    """Figures written before the mark existed (docs/results/figures/*.png): the generated
+    page being replaced shows them, so they are this generator's and are replaced, marked."""
+    from evaluation.pages import figure_marker
+    out = tmp_path / "results"
+    docs.write_docs(demo_store, out, experiments, figures=True, root=tmp_path)
+    (out / "figures" / FIG).write_bytes(_hand_made_png())
+    docs.write_docs(demo_store, out, experiments, figures=True, root=tmp_path)
+    assert figure_marker(out / "figures" / FIG, out / "figures") == docs.FIGURE_MARKER
+
+
+@pytest.mark.parametrize("where", ["folder", "figure"])
+def test_figures_are_not_written_through_a_link(tmp_path, demo_store, experiments, where):  # noqa: F811
+    """A symlinked figures/ or <run>.png: before, savefig wrote through it (outside the docs
+    folder) and the pages after; now it is refused and nothing is written anywhere."""
+    out = tmp_path / "results"
+    docs.write_docs(demo_store, out, experiments, root=tmp_path)     # pages, no figures yet
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / FIG).write_bytes(b"precious")
+    if where == "folder":
+        (out / "figures").symlink_to(elsewhere, target_is_directory=True)
+    else:
+        (out / "figures").mkdir()
+        (out / "figures" / FIG).symlink_to(elsewhere / FIG)
+    before, outside = _snapshot(out), _snapshot(elsewhere)
+    with pytest.raises(Refused, match="link"):
+        docs.write_docs(demo_store, out, experiments, figures=True, root=tmp_path)
+    assert _snapshot(out) == before and _snapshot(elsewhere) == outside
+    assert (elsewhere / FIG).read_bytes() == b"precious"
+    proc = run_cli("evaluation", "report", "--docs", str(out), "--figures",
+                   "--experiments", str(experiments), store=demo_store)
+    assert proc.returncode == EXIT_REFUSED and "Traceback" not in proc.stderr, proc.stderr
+    assert (elsewhere / FIG).read_bytes() == b"precious"
