@@ -141,7 +141,9 @@ def test_one_browser_session_trying_many_names_is_throttled(app_store):
                                    now=t + i)
     with pytest.raises(SignInError, match="too many failed"):
         signin.sign_in_curator(app_store, APP_CURATOR, APP_PASSWORD, client="session:x", now=t + 6)
-    assert signin.sign_in_curator(app_store, APP_CURATOR, APP_PASSWORD, client="session:y",
+    # another browser (its own address: without one, all share the source key ip:unknown)
+    assert signin.sign_in_curator(app_store, APP_CURATOR, APP_PASSWORD,
+                                  client=signin.Source(session="session:y", address="192.0.2.9"),
                                   now=t + 6) == CURATOR
 
 
