@@ -245,8 +245,9 @@ def pick(store, candidates: pd.DataFrame, who: str, target: int, served: int, go
     """The row of ``candidates`` (object_id, class, n responses, mine, gold) to serve ``who``
     next, or None when every candidate is theirs already.
 
-    A gold object comes when ``gold_due`` (keyed by ``gold_key``) says the worker's share of
-    gold is behind the rate (``served`` objects so far, ``gold_served`` of them gold), else the
+    A gold object comes when ``gold_due`` (keyed by ``gold_key``) says the schedule has one
+    due (``served`` objects so far, ``gold_served`` of them gold; a worker behind it, as when
+    gold is first marked or refilled, gets one per stretch of 1/rate, never a run), else the
     policy chooses among the other objects; when one kind runs out the other is served. Never
     one of ``mine``. The key is read whenever a gold object is open, whatever comes next."""
     if candidates.empty:
