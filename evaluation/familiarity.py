@@ -89,6 +89,13 @@ class Reference:
     n_train: int = 0            # train views in the bank
     n_dev: int = 0              # dev renders the threshold was chosen on
     quantile: float = QUANTILE
+    _index: object = field(default=None, repr=False, compare=False)   # prepare_index(bank)
+
+    def index(self):
+        """The bank prepared for the kNN (``prepare_index``), made on first use."""
+        if self._index is None:
+            self._index = prepare_index(self.bank)
+        return self._index
 
     def to_bytes(self) -> bytes:
         import io
@@ -127,9 +134,10 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
-def knn_distance(bank: np.ndarray, feats: np.ndarray, k: int = K) -> np.ndarray:
+def knn_distance(bank: np.ndarray, feats: np.ndarray, k: int = K, index=None) -> np.ndarray:
     """Cosine distance of each row of ``feats`` to its ``k``-th nearest row of ``bank`` (unit
-    rows), computed in blocks of ``BATCH`` rows; ``k`` is capped at the bank's size.
+    rows), computed in blocks of ``BATCH`` rows; ``k`` is capped at the bank's size. ``index``:
+    the bank prepared by ``prepare_index`` (a query passes its reference's, made once).
 
     In torch, on the network's own thread pool, not numpy's BLAS: the query calls this right
     after HBEONet's pass, and handing three rows to OpenBLAS's separate threads while torch's
@@ -143,19 +151,27 @@ def knn_distance(bank: np.ndarray, feats: np.ndarray, k: int = K) -> np.ndarray:
         raise FamiliarityError(f"features of shape {q.shape} against a bank of {bank.shape[1]} "
                                f"features")
     k = int(min(max(k, 1), len(bank)))
-    b, qt = torch.from_numpy(np.ascontiguousarray(bank)), torch.from_numpy(q)
+    index = prepare_index(bank) if index is None else index
+    qt = torch.from_numpy(q)
     out = np.empty(len(q), np.float64)
     with torch.inference_mode():
         for i in range(0, len(q), BATCH):
-            d = 1.0 - qt[i:i + BATCH] @ b.T
+            d = 1.0 - qt[i:i + BATCH] @ index
             out[i:i + BATCH] = torch.topk(d, k, dim=1, largest=False).values[:, -1].numpy()
     return np.maximum(out, 0.0)
+
+
+def prepare_index(bank: np.ndarray):
+    """The bank as the kNN multiplies it: a (d, N) contiguous torch tensor. Made once per
+    reference, it halves a query's kNN (a transposed view is copied on every product)."""
+    import torch
+    return torch.from_numpy(np.ascontiguousarray(np.asarray(bank, np.float32).T))
 
 
 def score(ref: Reference, feats: np.ndarray) -> np.ndarray:
     """Familiarity score per image from its ``LAYER`` features (higher = less familiar; 1 = a
     typical dev render's); above ``ref.threshold``: unfamiliar."""
-    return knn_distance(ref.bank, feats, ref.k) / max(ref.dev_median, 1e-12)
+    return knn_distance(ref.bank, feats, ref.k, ref.index()) / max(ref.dev_median, 1e-12)
 
 
 def fit_reference(bank_feats: np.ndarray, dev_feats: np.ndarray, k: int = K,
