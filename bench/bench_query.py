@@ -7,8 +7,9 @@ End to end is ``Grounder.rank`` (segmentation, crop and resample, HBEONet, both 
 grounding model, cosine, the optional question); the baseline in the same run is the bare
 network forward passes on already preprocessed inputs (HBEONet on three images, the object
 branch, the text branch on pre-tokenised input). The paper reports under 100 ms per query; the
-goal here is a median at or under 5 ms on 2 cores. Each grounding variant of the run is timed
-(MiniLM variants include the transformer's forward pass for the phrase). ``--mirror`` also
+goals here are a median at or under 5 ms on 2 cores and at most 1.3x the bare passes (issue
+40). Each grounding variant of the run is timed (MiniLM variants include the transformer's
+forward pass for the phrase). ``--mirror`` also
 times each variant with HBEONet averaged over every image and its mirror image (``+mirror``),
 against the same baseline. ``--quick`` without ``--store`` times models of the same
 architecture built in-process, so CI can run it without a trained run.
@@ -20,6 +21,8 @@ import statistics
 import numpy as np
 from harness import Bench, timed
 
+RATIO_GOAL = 1.3   # issue 40: the familiarity warning on, at most 1.3x the networks' own passes
+BUDGET_S = 0.005   # median per query of three 128^2 images on 2 threads
 PHRASES = {"couch": "the couch with no arms", "car": "a long sleek car",
            "airplane": "a jet airliner with two engines"}
 
@@ -106,9 +109,11 @@ def main(argv: list[str] | None = None) -> None:
             e2e = timed(lambda gr=gr: gr.rank(next(phrases), images), args.repeats, warmup=warm)
             med, p90 = statistics.median(e2e), sorted(e2e)[int(0.9 * len(e2e))]
             print(f"{name:36s} {med * 1e3:14.2f} {p90 * 1e3:8.2f} {b * 1e3:16.2f} {med / b:6.2f}x")
-            bench.compare(f"query {name}", med, b, "bare forward passes")
-            bench.note(**{f"{name} median ms": med * 1e3})
-    print("\ngoal: median <= 5 ms per query (the paper: < 100 ms)")
+            bench.compare(f"query {name}", med, b, "bare forward passes", goal=RATIO_GOAL)
+            bench.compare(f"query {name} median", med, BUDGET_S, "the 5 ms budget", goal=1.0)
+            bench.note(**{f"{name} median ms": med * 1e3, f"{name} p90 ms": p90 * 1e3})
+    print(f"\ngoals: at most {RATIO_GOAL:g}x the bare forward passes, median <= "
+          f"{BUDGET_S * 1e3:g} ms per query (the paper: < 100 ms)")
     bench.finish()
 
 
