@@ -259,7 +259,8 @@ def test_human_baseline_trial_is_stored_and_counted(app_store):
     assert "Answer recorded — here is the next one." in [s.value for s in at.success]
     row = app_store.df("SELECT * FROM human_trials").iloc[0]
     assert row["trial_id"] == trial.token and bool(row["correct"])
-    table = at.dataframe[0].value
+    assert not at.dataframe  # no accuracy while the participant has trials left (issue 38)
+    table = services.baseline_table(app_store, APP_VERSION, "test")
     assert table[["class", "n", "accuracy"]].values.tolist() == [[trial.class_name, 1, 1.0]]
     at.selectbox[2].set_value("train")
     at.run()

@@ -40,6 +40,8 @@ if trial is None or (trial.snapshot, trial.class_name, trial.split) != key:
 if trial is None:
     st.info(f"You have answered every {cls} description of this snapshot and split. Thank you!")
 else:
+    st.caption(f"Trial {trial.number} of {trial.total}")
+    st.progress((trial.number - 1) / max(trial.total, 1))
     st.write("Which of these three objects does this description describe?")
     st.markdown(f"#### “{ui.plain(trial.text)}”")
     cols = st.columns(3)
@@ -61,10 +63,24 @@ else:
         st.error(result.error)
 
 st.subheader("Accuracy per class")
+if trial is not None:
+    # shown only once this participant is done: a live table would tell them, answer by
+    # answer, whether they were right (n goes up by one, accuracy moves or not)
+    st.caption("The accuracy table is shown once you have answered every trial of this class.")
+    st.stop()
 table = baseline.baseline_table(store, version, split)
 if table.empty:
     st.caption("no answers yet")
 else:
-    st.caption("human accuracy with its standard error (chance is 1/3), beside the best model's "
-               "top-1 accuracy on the same class where a run has published it")
+    st.caption("human accuracy with its standard error (chance is 1/3), beside the best real "
+               "model's top-1 accuracy on the same class where a run has published it "
+               "(yardsticks and chance are not models and are left out)")
     st.dataframe(table, hide_index=True)
+    yard = baseline.yardstick_table(store)
+    yard = yard[yard["class"].isin(table["class"])]
+    if not yard.empty:
+        st.markdown("**Yardstick (not a model)**")
+        st.caption("An oracle on the language side: it ranks the candidates by their *true* "
+                   "human ratings (`:ties-win` counts ties as wins), so it is a ceiling for "
+                   "reference, not a competitor people are compared with.")
+        st.dataframe(yard, hide_index=True)

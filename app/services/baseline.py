@@ -30,6 +30,8 @@ class Trial:
     candidates: list[str]
     target_index: int
     shown_at: float
+    number: int = 1  # this trial's place among the participant's trials ("trial 3 of 20")
+    total: int = 1   # the participant's trials in this snapshot, class and split
 
 
 @dataclass
@@ -75,14 +77,16 @@ def next_trial(store: Store, principal: Principal | None, version: str, class_na
     who = principal.annotator_id
     answered = set(store.df("SELECT response_id FROM human_trials WHERE participant_id = ? AND "
                             "snapshot = ?", [who, version])["response_id"])
-    todo = trials[(trials["annotator_id"] != who) & ~trials["response_id"].isin(answered)]
+    theirs = trials[trials["annotator_id"] != who]
+    todo = theirs[~theirs["response_id"].isin(answered)]
     if todo.empty:
         return None
     import hashlib
     order = todo["response_id"].map(lambda r: hashlib.sha256(f"{who}\x1f{r}".encode()).hexdigest())
     t = todo.loc[order.sort_values().index[0]]
     return Trial(new_token("trial"), version, split, seed, class_name, t["response_id"],
-                 t["text"], list(t["candidates"]), int(t["target_index"]), time.time())
+                 t["text"], list(t["candidates"]), int(t["target_index"]), time.time(),
+                 number=len(theirs) - len(todo) + 1, total=len(theirs))
 
 
 def candidate_turntables(store: Store, trial: Trial) -> list[np.ndarray | None]:
@@ -125,9 +129,21 @@ def submit_trial(store: Store, principal: Principal | None, trial: Trial | None,
     return TrialResult(True, correct=correct)
 
 
-def baseline_table(store: Store, version: str | None = None, split: str | None = None) -> pd.DataFrame:
-    """Human accuracy ± s.e. per class beside the best model's top-1 (Table II's layout)."""
-    from evaluation.human import accuracy_by_class, side_by_side
+def is_model(name: str) -> bool:
+    """A real model: not `chance` (a reference) nor a `yardstick:*` row, which reads the
+    candidates' true ratings (an oracle on the language side, not a competitor)."""
+    return name != "chance" and not str(name).startswith("yardstick:")
+
+
+def _metrics(store: Store, keep) -> pd.DataFrame | None:
+    metrics = results_table(store, "metrics")
+    if metrics is None or metrics.empty:
+        return metrics
+    return metrics[metrics["model"].map(keep)]
+
+
+def _human(store: Store, version: str | None, split: str | None) -> pd.DataFrame:
+    from evaluation.human import accuracy_by_class
     where, params = [], []
     if version:
         where.append("snapshot = ?")
@@ -135,7 +151,26 @@ def baseline_table(store: Store, version: str | None = None, split: str | None =
     if split:
         where.append("split = ?")
         params.append(split)
-    trials = store.df("SELECT class, correct FROM human_trials "
-                      + ("WHERE " + " AND ".join(where) if where else ""), params)
-    return side_by_side(accuracy_by_class(trials), results_table(store, "metrics"),
+    return accuracy_by_class(store.df("SELECT class, correct FROM human_trials "
+                                      + ("WHERE " + " AND ".join(where) if where else ""), params))
+
+
+def baseline_table(store: Store, version: str | None = None, split: str | None = None) -> pd.DataFrame:
+    """Human accuracy ± s.e. per class beside the best *real* model's top-1 (Table II's layout).
+
+    Yardsticks are left out: comparing people with a ranking that reads the true ratings (and
+    counts ties as wins) would make every person look worse than "the model".
+    """
+    from evaluation.human import side_by_side
+    return side_by_side(_human(store, version, split), _metrics(store, is_model),
                         results_table(store, "runs"))
+
+
+def yardstick_table(store: Store) -> pd.DataFrame:
+    """The best label-fit yardstick's top-1 per class and condition (latest run), shown apart
+    from the models: it ranks candidates by their true human ratings, so it is a ceiling for
+    the language side, not a model people are compared with."""
+    from evaluation.human import model_top1
+    yard = _metrics(store, lambda m: str(m).startswith("yardstick:"))
+    best = model_top1(yard, results_table(store, "runs"))
+    return best.rename(columns={"model": "yardstick"})
