@@ -218,19 +218,27 @@ def _utc(ts: float) -> datetime:
 
 
 def save_draft(store: Store, principal: Principal, assignment: Assignment,
-               answers: Mapping[str, str | None], text: str | None) -> None:
+               answers: Mapping[str, str | None], text: str | None) -> bool:
     """Keep the form as filled so far (one open form per worker): a reload shows it again.
 
     Only the schema's labels are kept, and the text is cut to the form's limit, so a draft
-    never holds what the form itself could not have held.
+    never holds what the form itself could not have held. A form already submitted (or an
+    object this worker already rated) is not saved, and False is returned: a stale second tab
+    still showing it would otherwise replace the worker's one draft row, the form another tab
+    moved on to, and that tab would reload empty.
     """
     cls = get_class(assignment.class_name)
     kept = {a.name: answers[a.name] for a in cls.attributes if answers.get(a.name) in a.labels}
     with store.write() as con:
+        if con.execute("SELECT 1 FROM sentences WHERE response_id = ? OR (annotator_id = ? AND "
+                       "object_id = ?) LIMIT 1", [assignment.token, principal.annotator_id,
+                                                  assignment.object_id]).fetchall():
+            return False
         con.execute("INSERT OR REPLACE INTO annotation_drafts VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                     [principal.annotator_id, assignment.object_id, assignment.token,
                      assignment.class_name, _utc(assignment.shown_at), json.dumps(kept),
                      str(text or "")[:MAX_CHARS], _utc(time.time())])
+    return True
 
 
 def open_draft(store: Store, annotator_id: str) -> tuple[Assignment, dict[str, str], str] | None:
