@@ -55,7 +55,12 @@ else:
     if refusal:   # refused before any upload is read or converted
         st.error(refusal)
         files = []
-    for f in files or []:
+    repeats = grounding.duplicate_uploads([(f.name, f.getvalue()) for f in files or []])
+    for note in repeats.values():
+        st.info(note)
+    for i, f in enumerate(files or []):
+        if i in repeats:
+            continue
         try:
             d = grounding.read_depth_upload(f.name, f.getvalue())
         except ValueError as exc:

@@ -125,6 +125,24 @@ def too_many_uploads(n: int) -> str | None:
     return None if refusal is None else f"{refusal} and rank again (none was read)"
 
 
+def duplicate_uploads(uploads: list[tuple[str, bytes]]) -> dict[int, str]:
+    """Uploads whose bytes repeat an earlier one's (by SHA-256): position → a note naming both.
+
+    Ranking the same image twice gives two equal scores, and the model then asks a clarifying
+    question between two identical candidates; the page leaves the repeats out and says so."""
+    import hashlib
+    first: dict[str, str] = {}
+    repeats: dict[int, str] = {}
+    for i, (name, data) in enumerate(uploads):
+        digest = hashlib.sha256(data).hexdigest()
+        if digest in first:
+            same = "uploaded twice" if first[digest] == name else f"the same file as {first[digest]}"
+            repeats[i] = f"{str(name)[:120]}: {same}; left out (its content is already a candidate)"
+        else:
+            first[digest] = str(name)[:120]
+    return repeats
+
+
 def name_images(message: str, names: list[str]) -> str:
     """A query message with "image 3" (the query API's zero-based position) as the file's name."""
     import re
