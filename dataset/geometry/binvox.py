@@ -8,10 +8,15 @@ a voxel (on the fixture 0.27 of a 64^3 voxel in two axes). Two ways to compare:
 * ``binvox_in_frame``: the reference pooled to 64^3 and turned into the
   canonical axes, together with its lattice, so ``voxelize(..., lower, size)``
   can fill exactly the same cells: no resampling, a measure of the voxelizer;
-* ``binvox_to_canonical``: the reference resampled onto our centred grid, the
-  grid the store holds. Resampling thin parts by a sub-voxel offset costs more
-  than the voxelizer's own error: our voxelizer run on both lattices and
-  compared this way agrees with itself only to IoU 0.84 on the fixture.
+* ``binvox_to_canonical``: the reference resampled onto our centred grid by exact
+  overlap (any covered fraction: max-pooling). Resampling thin parts by a sub-voxel
+  offset costs more than the voxelizer's own error: our voxelizer run on both
+  lattices and compared this way agrees with itself only to IoU 0.84 on the fixture.
+
+The grid the store holds for a binvox-only model is ``binvox_to_grid`` (the
+voxelizer's occupancy: its 2x lattice sampled) on the placement ``binvox_bounds``
+gives (the model's bounding box, as the mesh path centres on), issue 39; see
+docs/guide/data.md and ``python -m evaluation study binvox-grids``.
 """
 
 from __future__ import annotations
@@ -44,8 +49,12 @@ class Binvox:
 
 
 # The `method` of voxel grids resampled from a model's own binvox instead of voxelized from its
-# mesh (binvox-only ShapeNet models): the voxelize job keeps them as current.
-BINVOX_METHOD = "binvox-resampled"
+# mesh (binvox-only ShapeNet models): the voxelize job keeps them as current, and an import
+# redoes a binvox whose stored grid has another method. "binvox-resampled" (before issue 39)
+# max-pooled every overlapping sub-voxel (a one-voxel shell fatter) and centred the model on its
+# occupied voxels; "binvox-sampled2-placed" samples the voxelizer's 2x lattice and centres on the
+# model's own bounds (``binvox_to_grid``, ``binvox_bounds``; docs/guide/data.md).
+BINVOX_METHOD = "binvox-sampled2-placed"
 MAX_BINVOX_DIM = 1024  # a side; ShapeNet ships 128^3, ShapeNetVox32 32^3
 #: The voxel budget, checked from the header before anything is allocated: 256^3 voxels, 16 MiB
 #: as bools. ShapeNet's solid.binvox is 128^3 (1/8 of it) and ShapeNetVox32 32^3; 256^3 is the
@@ -317,3 +326,158 @@ def binvox_to_canonical(
         axes_now = [x for x in axes_now if x != ax] + [ax]
     frac = frac.transpose([axes_now.index(ax) for ax in range(3)])
     return frac > max(min_fraction, 1e-6)
+
+
+def model_extents(data: bytes, name: str | Path = "model_normalized.json") -> np.ndarray:
+    """The bounding-box extents (x, y, z, source axes) that ShapeNet's ``model_normalized.json``
+    states, checked: ``min`` and ``max`` lists of three finite numbers with max >= min and a
+    positive longest side. They are the model's bounds before ShapeNet normalized it (another
+    scale and origin), so only their proportions carry over to ``model_normalized.*``: with the
+    binvox header (``translate`` = the normalized mesh's minimum, ``scale`` = its longest side)
+    they give the mesh's whole bounding box, which the occupied voxels do not when binvox
+    dropped a thin part (24d7494c's top: 3 voxels of 64)."""
+    import json
+    try:
+        meta = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{name}: not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{name}: expected an object with 'min' and 'max', got "
+                         f"{type(meta).__name__}")
+    ends = []
+    for key in ("min", "max"):
+        v = meta.get(key)
+        if not (isinstance(v, list) and len(v) == 3 and
+                all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+            raise ValueError(f"{name}: field {key!r} must be a list of three numbers, got {v!r:.80}")
+        ends.append(np.asarray(v, dtype=np.float64))
+    extents = ends[1] - ends[0]
+    if not (np.isfinite(extents).all() and (extents >= 0).all() and extents.max() > 0):
+        raise ValueError(f"{name}: 'max' {ends[1].tolist()} minus 'min' {ends[0].tolist()} is not "
+                         f"a box with a positive longest side")
+    return extents
+
+
+def binvox_bounds(bv: Binvox, extents: np.ndarray | None = None) -> np.ndarray:
+    """The model's (2, 3) bounding box [lo, hi] in source coordinates, as the mesh path would
+    centre it (``normalize``: the bounding box of the mesh, not of its voxels).
+
+    binvox's header puts the cube's corner at the mesh's minimum and its side at the mesh's
+    longest extent, so ``lo = translate`` and the longest axis's ``hi`` are exact. The other
+    two ``hi`` come from ``extents`` (``model_extents``: ShapeNet's json) when given, else from
+    the occupied voxels (exact to one binvox voxel unless a thin part was dropped). Extents whose
+    box does not hold the occupied voxels (to a voxel) belong to another model: refused."""
+    occ = np.asarray(bv.grid, bool)
+    step = bv.scale / np.asarray(bv.dims, dtype=np.float64)
+    per_axis = [np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+    if any(len(i) == 0 for i in per_axis):
+        raise ValueError("binvox grid has no occupied voxel: it has no bounds")
+    cell_lo = bv.translate + np.array([i[0] for i in per_axis]) * step
+    cell_hi = bv.translate + (np.array([i[-1] for i in per_axis]) + 1) * step
+    if extents is None:
+        return np.stack([cell_lo, cell_hi])
+    ext = np.asarray(extents, dtype=np.float64)
+    hi = bv.translate + bv.scale * ext / ext.max()
+    if ((cell_hi > hi + step * 1.001) | (cell_lo < bv.translate - 1e-9)).any():
+        raise ValueError(f"the extents {ext.tolist()} give a box {bv.translate.tolist()} to "
+                         f"{hi.tolist()} that does not hold the occupied voxels (up to "
+                         f"{cell_hi.tolist()}): not this binvox's model")
+    return np.stack([bv.translate.astype(np.float64), hi])
+
+
+def _sample_axis(arr: np.ndarray, axis: int, index: np.ndarray, resolution: int,
+                 supersample: int) -> np.ndarray:
+    """``arr`` with ``axis`` replaced by ``resolution`` cells, each set when any of its
+    ``supersample`` samples (source indices, -1 outside the source) hits a set source cell."""
+    moved = np.moveaxis(arr, axis, 0)
+    out = np.zeros((resolution,) + moved.shape[1:], dtype=bool)
+    for t in range(resolution):
+        picks = np.unique(index[t * supersample:(t + 1) * supersample])
+        picks = picks[picks >= 0]
+        if len(picks):
+            np.any(moved[picks], axis=0, out=out[t])
+    return np.moveaxis(out, 0, axis)
+
+
+def binvox_to_grid(
+    bv: Binvox,
+    transform: np.ndarray,
+    source: str = "shapenet",
+    resolution: int = 64,
+    supersample: int = 2,
+) -> np.ndarray:
+    """The (R, R, R) canonical grid the voxelizer would make, from a binvox (the store's grid
+    for binvox-only models; method ``BINVOX_METHOD``).
+
+    The voxelizer marks a voxel when the surface meets one of its ``supersample``^3 columns'
+    lattice cells and fills what the outside cannot reach, i.e. it is a 128^3 solid on *our*
+    lattice pooled 2x2x2. So this samples the binvox at the centres of that 2x lattice (the
+    binvox voxel holding each centre) and sets a voxel when any of its 8 samples is solid. When
+    the lattices line up this is plain 2x2x2 max-pooling; when they are offset by a fraction
+    of a voxel (every axis but the longest: binvox's cube starts at the model's minimum, ours
+    is centred) it keeps one 128^3 layer per side where overlap-pooling (``binvox_to_canonical``)
+    keeps every partly covered one: on the shared mesh+binvox models IoU with the voxelizer
+    0.92-0.94 and volume within 5 %, against 0.81-0.91 and +9 to +23 % (centre sampling at 64^3
+    and a sub-voxel majority: 0.69-0.87, -9 to -31 %). Memory: one (R, n, n) bool at a time.
+    """
+    if not (isinstance(resolution, (int, np.integer)) and
+            1 <= resolution <= MAX_RESAMPLE_RESOLUTION):
+        raise ValueError(f"resolution {resolution!r}: a binvox is resampled onto grids of 1 to "
+                         f"{MAX_RESAMPLE_RESOLUTION} a side")
+    if not (isinstance(supersample, (int, np.integer)) and 1 <= supersample <= 4):
+        raise ValueError(f"supersample {supersample!r}: expected 1 to 4")
+    affine, offset = _axis_map(transform, source)
+    nz = np.abs(affine) > 1e-12 * np.abs(affine).max()
+    m = resolution * supersample
+    centres = -0.5 + (np.arange(m) + 0.5) / m          # canonical normalized coordinates
+    src_axes, indices = [], []
+    for a in range(3):
+        s = int(np.flatnonzero(nz[a])[0])
+        n = bv.grid.shape[s]
+        at = (centres - offset[a]) / affine[a, s]       # back into source coordinates
+        i = np.floor((at - bv.translate[s]) * (n / bv.scale)).astype(np.int64)
+        # binvox's cube starts at the model's minimum (and ends at its maximum along the
+        # longest side): a surface on the cube's face lies in a voxel of ours that meets the
+        # cube, whose samples may fall just outside it; they read the face's binvox voxel.
+        ends = (np.array([0.0, bv.scale]) + bv.translate[s]) * affine[a, s] + offset[a]
+        voxel = np.arange(m) // supersample
+        meets = ((-0.5 + (voxel + 1) / resolution > ends.min()) &
+                 (-0.5 + voxel / resolution < ends.max()))
+        indices.append(np.where(meets, np.clip(i, 0, n - 1), -1))
+        src_axes.append(s)
+    occ = bv.grid.transpose(src_axes)                   # canonical axis order (a view)
+    # Longest source side first, so the first (largest) intermediate is (R, n, n).
+    for ax in sorted(range(3), key=lambda ax: -occ.shape[ax]):
+        occ = _sample_axis(occ, ax, indices[ax], resolution, supersample)
+    return np.ascontiguousarray(occ)
+
+
+def grid_agreement(reference: np.ndarray, other: np.ndarray) -> dict:
+    """How ``other`` differs from ``reference`` (two same-shape bool grids, [x, y, z]): IoU,
+    occupied volume ratio, per-axis extents (first, last occupied index), centroid offset (in
+    voxels) and shell thickness, the net extra volume over the reference's surface area (in
+    voxels: +1 is one whole extra layer all round, 0 no net shell)."""
+    a, b = np.asarray(reference, bool), np.asarray(other, bool)
+    if a.shape != b.shape or a.ndim != 3:
+        raise ValueError(f"grids of shapes {a.shape} and {b.shape}: expected two equal 3D grids")
+    if not a.any() or not b.any():
+        raise ValueError("an empty grid has no extents or centroid to compare")
+
+    def extents(g: np.ndarray) -> list[tuple[int, int]]:
+        out = []
+        for ax in range(3):
+            i = np.flatnonzero(g.any(axis=tuple(x for x in range(3) if x != ax)))
+            out.append((int(i[0]), int(i[-1])))
+        return out
+
+    padded = np.pad(a, 1)
+    inner = padded.copy()
+    for ax in range(3):
+        for d in (1, -1):
+            inner &= np.roll(padded, d, axis=ax)
+    surface = int(a.sum() - inner[1:-1, 1:-1, 1:-1].sum())
+    return {"iou": float((a & b).sum() / (a | b).sum()),
+            "volume_ratio": float(b.sum() / a.sum()),
+            "extents_reference": extents(a), "extents_other": extents(b),
+            "centroid_offset": [float(x) for x in np.argwhere(b).mean(0) - np.argwhere(a).mean(0)],
+            "shell_voxels": float((int(b.sum()) - int(a.sum())) / max(surface, 1))}

@@ -26,7 +26,7 @@ from dataset.curation.checks import CurationConfig, class_outliers, run_checks, 
 from dataset.core.executor import LocalExecutor
 from dataset.geometry.binvox import BINVOX_METHOD
 from dataset.geometry.frames import SOURCE_ROTATIONS, axes_matrix
-from dataset.geometry.normalize import normalize
+from dataset.geometry.normalize import apply_transform, normalize
 from dataset.core.codec import mesh_checksum, pack_mesh
 from dataset.sources.mesh_io import (DEFAULT_MAX_BYTES, MeshLoadError, discover, load_binvox,
                                      load_mesh)
@@ -86,17 +86,36 @@ class IngestTask:
 
 
 def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray,
-                 curation: CurationConfig = CurationConfig()) -> dict:
-    """Check the source geometry, then rotate into the canonical frame and normalize."""
+                 curation: CurationConfig = CurationConfig(),
+                 bounds: np.ndarray | None = None) -> dict:
+    """Check the source geometry, then rotate into the canonical frame and normalize.
+
+    ``bounds`` (a (2, 3) source-frame box) centres and scales on that box instead of the
+    vertices' own: a binvox-only model's surface is its voxels, whose box is not the model's
+    (``binvox.binvox_bounds``), and both import paths must place one object the same way."""
     checks = run_checks(vertices, faces, curation)
     features = shape_features(vertices)
-    canonical = np.asarray(vertices, dtype=np.float64) @ np.asarray(rotation).T
+    rotation = np.asarray(rotation)
+    canonical = np.asarray(vertices, dtype=np.float64) @ rotation.T
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            normalized, transform = normalize(canonical)
+            if bounds is None:
+                normalized, transform = normalize(canonical)
+                check_normalized(canonical, normalized)
+            else:  # the box's 8 corners, rotated, give the transform
+                b = np.asarray(bounds, dtype=np.float64)
+                corners = np.array([[b[i, 0], b[j, 1], b[k, 2]] for i in (0, 1)
+                                    for j in (0, 1) for k in (0, 1)]) @ rotation.T
+                placed, transform = normalize(corners)
+                check_normalized(corners, placed)
+                normalized = apply_transform(canonical, transform)
+                if not np.isfinite(normalized).all():
+                    raise NormalizeError("placing on the model's bounds gives NaN or infinite "
+                                         "coordinates")
+    except NormalizeError:
+        raise
     except ValueError as exc:  # coincident points, e.g. a cube shrunk below float64's range
         raise NormalizeError(f"cannot be normalized into the unit cube: {exc}") from None
-    check_normalized(canonical, normalized)
     faces = np.asarray(faces, dtype=np.int64)
     return {
         "checksum": mesh_checksum(normalized, faces),
@@ -145,20 +164,41 @@ def _ingest_binvox(task: IngestTask) -> dict:
     """A voxels-only model: its surface becomes the mesh (for renders and checks), and its
     grid, resampled onto the store's lattice, becomes the voxels (not re-voxelized)."""
     from dataset.core.codec import pack_voxels
-    from dataset.geometry.binvox import binvox_to_canonical, solid_surface
+    from dataset.geometry.binvox import binvox_bounds, binvox_to_grid, solid_surface
     bv = load_binvox(Path(task.path), Path(task.root), max_bytes=task.max_bytes)
+    extents = _shapenet_extents(Path(task.path), Path(task.root))
     try:  # bounded: the surface's faces are counted, and the resolutions checked, first
+        bounds = binvox_bounds(bv, extents)
         vertices, faces = solid_surface(bv)
-        prepared = prepare_mesh(vertices, faces, np.array(task.rotation), task.curation)
+        prepared = prepare_mesh(vertices, faces, np.array(task.rotation), task.curation, bounds)
         del vertices, faces
         transform = np.asarray(prepared["transform"])
         prepared["voxels"] = []
         for resolution in task.voxel_resolutions:
-            grid = binvox_to_canonical(bv, transform, "shapenet", resolution)
+            grid = binvox_to_grid(bv, transform, "shapenet", resolution)
             prepared["voxels"].append((resolution, pack_voxels(grid), int(grid.sum())))
     except ValueError as exc:   # NormalizeError too
         raise MeshLoadError(task.path, str(exc)) from None
     return prepared
+
+
+def _shapenet_extents(binvox: Path, root: Path) -> np.ndarray | None:
+    """The model's extents from ShapeNet's ``model_normalized.json`` beside a binvox (its
+    bounds, whose proportions place the model as its mesh would be placed), or None where
+    there is none (a bare binvox: placed on its occupied voxels). A json that is there but not
+    readable or not a box is refused, naming the file and the field."""
+    from dataset.core.safefile import read_checked
+    from dataset.geometry.binvox import model_extents
+    given = binvox if binvox.is_absolute() else root / binvox
+    meta = given.with_name("model_normalized.json")
+    if not os.path.lexists(meta):
+        return None
+    try:
+        return model_extents(read_checked(meta, root.resolve(), 1 << 20), meta)
+    except FileRefused as exc:
+        raise MeshLoadError(str(meta), exc.reason) from None
+    except ValueError as exc:
+        raise MeshLoadError(str(meta), str(exc)) from None
 
 
 def _status_for(checks: list[dict]) -> tuple[str, str]:
@@ -328,6 +368,8 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
     known = dict(store.df("SELECT source_path, source_file_sha256 FROM objects "
                           "WHERE source_file_sha256 IS NOT NULL").values)
     stored_class = dict(store.df("SELECT object_id, class FROM objects").values)
+    binvox_current = set(store.df("SELECT DISTINCT object_id FROM voxels WHERE method = ?",
+                                  [BINVOX_METHOD]).object_id)
     # Binvox-only models get their grids at import, at every resolution the store holds.
     voxel_resolutions = tuple(sorted({64} | {int(r) for r in store.df(
         "SELECT DISTINCT resolution FROM voxels").resolution}))
@@ -354,7 +396,9 @@ def import_meshes(store: Store, root: str | Path, layout: str, class_name: str |
         except OSError as exc:
             report.errors.append((str(s.path), f"cannot read: {exc.strerror or exc}"))
             continue
-        if known.get(str(s.path)) == digest:
+        # A binvox stored with an older BINVOX_METHOD is imported again (placement and grid).
+        if known.get(str(s.path)) == digest and (s.path.suffix != ".binvox" or
+                                                 s.object_id in binvox_current):
             report.unchanged += 1
             continue
         file_sha[s.object_id] = digest
