@@ -27,9 +27,7 @@ st.progress(min(done / target, 1.0),
             text=f"{done} of {target} this session" +
                  (" — target reached, thank you! You may go on or stop." if done >= target else ""))
 
-flash = st.session_state.pop("annotate_flash", None)
-if flash:
-    st.success(flash)
+flash = st.session_state.pop("annotate_flash", None)  # shown below, once a next object is known
 
 a = st.session_state.get("assignment")
 if a is None:
@@ -49,10 +47,14 @@ if a is None:
             st.error(f"The annotation queue cannot serve objects: {exc.public}")
             st.stop()
     st.session_state["assignment"] = a
-if a is None:
+if a is None:  # the end of the queue: no "here is the next object" flash above it
     st.info("Nothing left for you to rate: you have rated every object that is open for "
-            "annotation. Thank you!")
+            "annotation. " + (f"You have rated {done} of {target}: thank you, the target is "
+                              f"reached and you may stop here." if done >= target
+                              else "Thank you!"))
     st.stop()
+if flash:
+    st.success(flash)
 
 cls = get_class(a.class_name)
 guide, placeholder = annotation.class_guide(a.class_name)

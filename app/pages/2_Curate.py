@@ -85,6 +85,11 @@ def _gold_list() -> None:
                 st.error(str(exc))
 
 
+def _objects(n: int) -> str:
+    """"1 object", "3 objects": the counts this page prints."""
+    return f"{n} object{'s' * (n != 1)}"
+
+
 flash = st.session_state.pop("curate_flash", None)
 if flash:
     st.success(flash)
@@ -104,7 +109,7 @@ if check:
         max_score = s2.number_input("score ≤", value=1.0, format="%.4f")
 
 queue = curation.curation_queue(store, classes, statuses, check, flag, min_score, max_score)
-st.caption(f"{len(queue)} objects match the filter")
+st.caption(f"{_objects(len(queue))} match{'es' * (len(queue) == 1)} the filter")
 st.dataframe(queue, hide_index=True, height=240)
 
 ids = queue["object_id"].tolist()
@@ -135,11 +140,12 @@ if not queue.empty:
         reason = st.text_input("Reason (required to reject)", key="one_reason")
         go_one = st.form_submit_button("Record decision")
     with bulk, st.form("decide_bulk"):
-        st.markdown(f"**Decide all {len(queue)} objects in the filter**")
+        st.markdown(f"**Decide {'the' if len(queue) == 1 else 'all'} {_objects(len(queue))} in the filter**")
         b_status = st.radio("Decision", ["accepted", "rejected", "pending"], horizontal=True,
                             index=None, key="bulk_status")
         b_reason = st.text_input("Reason (required to reject)", key="bulk_reason")
-        sure = st.checkbox(f"yes, apply to all {len(queue)} objects", key="bulk_sure")
+        sure = st.checkbox(f"yes, apply to {'the' if len(queue) == 1 else 'all'} "
+                           f"{_objects(len(queue))}", key="bulk_sure")
         go_bulk = st.form_submit_button("Record for all")
     try:
         if go_one:
@@ -157,7 +163,7 @@ if not queue.empty:
                 st.error("tick the confirmation to apply the decision to every object in the filter")
             else:
                 n = curation.decide(store, p, queue["object_id"].tolist(), b_status, b_reason)
-                st.session_state["curate_flash"] = f"{n} objects: {b_status}"
+                st.session_state["curate_flash"] = f"{_objects(n)}: {b_status}"
                 st.rerun()
     except (ValueError, KeyError, PermissionError) as exc:
         st.error(str(exc))

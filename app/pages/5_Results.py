@@ -26,7 +26,8 @@ if metrics is None or metrics.empty:
 else:
     c1, c2, c3 = st.columns(3)
     cls = c1.selectbox("Class", sorted(metrics["class"].dropna().unique()))
-    name = c2.selectbox("Metric", sorted(metrics["metric"].dropna().unique()))
+    names = sorted(metrics["metric"].dropna().unique())
+    name = c2.selectbox("Metric", names, index=results.default_metric(names))
     run_ids = sorted(metrics["run_id"].dropna().unique())
     run = c3.selectbox("Run", run_ids, index=len(run_ids) - 1)
     m = metrics[(metrics["class"] == cls) & (metrics["metric"] == name) & (metrics["run_id"] == run)]

@@ -17,6 +17,16 @@ def results_table(store: Store, name: str) -> pd.DataFrame | None:
         return published(store, name)
 
 
+def default_metric(names: list[str]) -> int:
+    """Index of the metric a chart opens on: the retrieval top-1 (under whichever name
+    ``evaluation.human.TOP1_METRICS`` lists first), not the alphabetically first name (which
+    was "accuracy:depth, ci_low"); 0 when no top-1 was published."""
+    from evaluation.human import TOP1_METRICS
+    for want in TOP1_METRICS:
+        if want in names:
+            return names.index(want)
+    return 0
+
 
 def run_reports(store: Store) -> dict[str, Path]:
     """run_id → report.md for every run that published a report."""
