@@ -385,6 +385,17 @@ def binvox_bounds(bv: Binvox, extents: np.ndarray | None = None) -> np.ndarray:
     return np.stack([bv.translate.astype(np.float64), hi])
 
 
+def box_transform(bounds: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The 4x4 ``normalize`` gives a model whose source-frame bounding box is ``bounds``
+    (2, 3), rotated by ``rotation`` into the canonical frame: what places a binvox-only model
+    as its mesh would be placed (``binvox_bounds``)."""
+    from .normalize import normalize
+    b = np.asarray(bounds, dtype=np.float64)
+    corners = np.array([[b[i, 0], b[j, 1], b[k, 2]] for i in (0, 1) for j in (0, 1)
+                        for k in (0, 1)])
+    return normalize(corners @ np.asarray(rotation, dtype=np.float64).T)[1]
+
+
 def _sample_axis(arr: np.ndarray, axis: int, index: np.ndarray, resolution: int,
                  supersample: int) -> np.ndarray:
     """``arr`` with ``axis`` replaced by ``resolution`` cells, each set when any of its

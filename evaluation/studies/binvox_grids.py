@@ -47,7 +47,8 @@ def compare_model(folder: Path, root: Path, resolution: int = RESOLUTION) -> lis
     """The four grids of one mesh+binvox model, compared with the mesh path's."""
     from dataset.core.safefile import read_checked
     from dataset.geometry.binvox import (binvox_bounds, binvox_in_frame, binvox_to_canonical,
-                                         binvox_to_grid, grid_agreement, model_extents,
+                                         binvox_to_grid, box_transform, grid_agreement,
+                                         model_extents,
                                          read_binvox)
     from dataset.geometry.frames import SOURCE_ROTATIONS
     from dataset.geometry.normalize import normalize
@@ -60,9 +61,7 @@ def compare_model(folder: Path, root: Path, resolution: int = RESOLUTION) -> lis
     bv = read_binvox(folder / "model_normalized.solid.binvox", root, MAX_FILE_BYTES)
 
     def placed(bounds: np.ndarray) -> np.ndarray:
-        corners = np.array([[bounds[i, 0], bounds[j, 1], bounds[k, 2]]
-                            for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-        return normalize(corners @ rot.T)[1]
+        return box_transform(bounds, rot)
 
     extents = model_extents(read_checked(folder / "model_normalized.json", root, 1 << 20),
                             folder / "model_normalized.json")
