@@ -38,7 +38,10 @@ bootstrap over objects (``compare_table``).
 The shared cars are all in AMT's train split: a run that trained on them saw their sentences and
 proxies, so its proxy column is an in-sample figure; a run that holds them out (``holdout``,
 ``experiments/amt-proxy-real-cars-holdout.toml``) scores both columns out-of-sample. The page
-says which.
+says which, and states the sample status of every split it scores (train, dev, test, held out:
+``SPLIT_STATUS``). Runs that cannot be paired (some holding the real objects out and some not,
+within ``--run`` or between ``--run`` and ``--baseline``) are refused from the snapshots' split
+tables and the runs' ``holdout`` before anything is scored (``check_pairing``, exit 2).
 """
 from __future__ import annotations
 
@@ -51,6 +54,7 @@ import numpy as np
 import pandas as pd
 
 from evaluation.studies.common import docs_folder, markdown, print_table
+from dataset.core.errors import Refused
 from training.data import HOLDOUT
 
 VARIANT = "wordmean:infonce:soft"
@@ -337,9 +341,85 @@ def real_objects(shared: Path, cls: str, data):
     return reals, missing
 
 
-def _measure_runs(store, text: str, flag: str, args, data_of: dict, notes: list) -> list[RunResult]:
-    """``measure`` for each run named in ``text`` (a ``flag``'s comma-separated ids), the class
-    data loaded once per (snapshot, holdout) into ``data_of``."""
+class PairingRefused(Refused, ValueError):
+    """Runs that cannot be scored together, refused before any is scored (exit 2)."""
+
+
+#: What each split a real object can be in means for its figures (the page says it per split).
+SPLIT_STATUS = {
+    "train": "trained on: the run saw these sentences with these proxies, so their proxy "
+             "figures are in-sample",
+    "dev": "not trained on, but read for early stopping and the familiarity reference: "
+           "out-of-sample for the weights, not for the run's choices",
+    "test": "never read by any stage: out-of-sample",
+    HOLDOUT: "held out of training (the run's `holdout`): no stage read their sentences or "
+             "proxies: out-of-sample",
+}
+
+
+def split_status(splits: pd.Series) -> str:
+    """One line per split among the scored real objects: its count and its sample status."""
+    counts = splits.value_counts()
+    order = [s for s in SPLIT_STATUS if s in counts] + sorted(set(counts.index) - set(SPLIT_STATUS))
+    return "Sample status of each split scored:\n\n" + "\n".join(
+        f"- {s} ({int(counts[s])} real object(s)): {SPLIT_STATUS.get(s, 'unknown split')}"
+        for s in order)
+
+
+def shared_real_ids(shared: Path, cls: str) -> list[str]:
+    """The ids ``proxy_realism.load_real`` gives for ``cls``, from the folder names alone (no
+    shape is read): what the pairing check needs before anything is scored."""
+    from dataset.core.schema import load_schema
+    real = shared / "real"
+    if not real.is_dir():
+        raise FileNotFoundError(f"{shared} has no real/ folder (the shared data: ../shared)")
+    synsets = [c.shapenet_synset for c in load_schema().values() if c.name == cls]
+    ids = []
+    for syn in synsets:
+        for model in sorted((real / "shapenet" / syn).glob("*")):
+            if ((model / "models" / "model_normalized.obj").is_file() or
+                    (model / "models" / "model_normalized.solid.binvox").is_file()):
+                ids.append(model.name)
+        ids += [o.stem for o in sorted((real / "remeshed" / syn).glob("*.obj"))]
+    return ids
+
+
+def holds_out(run, cls: str, ids: list[str]) -> bool:
+    """Whether ``run`` held any of ``ids`` out of training, as ``training.data.hold_out`` would
+    (a train or dev object of its snapshot's ``cls`` named in its ``holdout``), read from the
+    snapshot's split table only."""
+    held = set(ids) & set(run.config.holdout)
+    if not held:
+        return False
+    snap = run.snapshot()
+    objects = snap.table("objects")
+    in_class = set(objects.object_id[objects["class"] == cls])
+    splits = snap.table("splits")
+    return bool(((splits.object_id.isin(held & in_class)) & (splits.split != "test")).any())
+
+
+def check_pairing(runs: list, baseline: list, cls: str, ids: list[str]) -> None:
+    """Refuse (``PairingRefused``, exit 2) runs that cannot share a page or a paired
+    comparison, before any is scored: a baseline run among the runs, runs of which some held the
+    real objects out and some did not, or a baseline that holds them out differently (one
+    side's figures in-sample, the other's out-of-sample)."""
+    if {r.run_id for r in runs} & {r.run_id for r in baseline}:
+        raise PairingRefused("--baseline names a run of --run: compare different runs")
+    held = {holds_out(r, cls, ids) for r in runs}
+    if len(held) > 1:
+        raise PairingRefused("--run mixes runs that held the real objects out of training with "
+                             "runs that did not: score them separately (--page names the second "
+                             "page)")
+    base_held = {holds_out(r, cls, ids) for r in baseline}
+    if baseline and base_held != held:
+        raise PairingRefused("--baseline runs and --run runs hold the real objects out "
+                             "differently: a paired comparison needs both out-of-sample or both "
+                             "in-sample")
+
+
+def _open_runs(store, text: str, flag: str, args) -> list:
+    """The runs named in ``text`` (a ``flag``'s comma-separated ids), each checked to have the
+    class and the full-view model the study scores: refused before anything is scored."""
     from training.runs import joint_stage, open_run
     names = [r.strip() for r in text.split(",") if r.strip()]
     if not names:
@@ -347,13 +427,20 @@ def _measure_runs(store, text: str, flag: str, args, data_of: dict, notes: list)
     runs = [open_run(store, n) for n in names]
     if len({r.run_id for r in runs}) < len(runs):
         raise ValueError(f"{flag} names a run twice: {[r.run_id for r in runs]}")
-    results = []
     for run in runs:
         if args.cls not in run.classes:
             raise ValueError(f"run {run.run_id} has no {args.cls!r} models; it has {run.classes}")
         if not run.has(args.cls, joint_stage(CONDITION, args.variant)):
             raise ValueError(f"run {run.run_id} has no full-view {args.variant} model for "
                              f"{args.cls}; it has {sorted(run.stages(args.cls))}")
+    return runs
+
+
+def _measure_runs(runs: list, args, data_of: dict, notes: list) -> list[RunResult]:
+    """``measure`` for each of ``runs`` (``_open_runs``), the class data loaded once per
+    (snapshot, holdout) into ``data_of``."""
+    results = []
+    for run in runs:
         key = (run.snapshot_version, tuple(sorted(run.config.holdout)))
         if key not in data_of:
             data = run.class_data(args.cls, max_views=1)
@@ -390,11 +477,12 @@ def main(argv: list[str] | None = None, store=None) -> int:
                 f"dashes (written as DOCS/NAME.md)")
     store = store if store is not None else (Store(args.store) if args.store else Store())
     data_of, notes = {}, []
-    results = _measure_runs(store, args.run, "--run", args, data_of, notes)
-    baseline = (_measure_runs(store, args.baseline, "--baseline", args, data_of, notes)
-                if args.baseline else [])
-    if {r.run_id for r in results} & {r.run_id for r in baseline}:
-        raise ValueError("--baseline names a run of --run: compare different runs")
+    # Every check on the request first (issue 39.4: a pairing refused after minutes of scoring).
+    runs = _open_runs(store, args.run, "--run", args)
+    base_runs = _open_runs(store, args.baseline, "--baseline", args) if args.baseline else []
+    check_pairing(runs, base_runs, args.cls, shared_real_ids(args.shared, args.cls))
+    results = _measure_runs(runs, args, data_of, notes)
+    baseline = _measure_runs(base_runs, args, data_of, notes)
     first = results[0]
     head = (f"real {args.cls}s vs their own proxies, same {first.trials} trials "
             f"({len(first.objects)} real objects: "
@@ -419,6 +507,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
         head += ("\n\nEvery real object is in the train split: the model was trained on these "
                  "sentences with these proxies, so the proxy column is an in-sample figure and the "
                  "gap to the real column is what the shapes alone cost.")
+    head += "\n\n" + split_status(pd.concat([r.objects["split"] for r in results[:1]]))
     beo_side = ("iou_own_proxy", "own_proxy_rank", "reconstruction_iou")
     if len(results) > 1 and all(len({str(r.summary[k]) for r in results}) == 1 for k in beo_side):
         head += ("\n\nThe BEO-side figures (IoU, rank, reconstruction) are the same in every run: "
