@@ -19,6 +19,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -49,25 +50,42 @@ class Ran:
     peak_mb: float  # largest resident set of the process and the children it waited for
 
 
+# Peak RSS is read by a small launcher, not by the test process: Linux carries the resident
+# high-water mark of a process that forks into its child (and keeps it across exec), so a
+# command started straight from a pytest process that has grown to 1.7 GB reported 1.7 GB
+# whatever it used. The launcher is a fresh interpreter; the command it forks starts small.
+LAUNCHER = ("import os, sys\n"
+            "pid = os.fork()\n"
+            "if pid == 0:\n"
+            "    os.execvp(sys.argv[2], sys.argv[2:])\n"
+            "_, status, usage = os.wait4(pid, 0)\n"
+            "open(sys.argv[1], 'w').write(str(usage.ru_maxrss))\n"
+            "code = os.waitstatus_to_exitcode(status)\n"
+            "sys.exit(code if code >= 0 else 128 - code)\n")
+
+
 def _run_capped(args: list[str], timeout: float = 120, env: dict | None = None) -> Ran:
-    """`args` under `prlimit --as=EXTERNAL_CAP` with a kill at `timeout`; peak RSS by wait4."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+    """`args` under `prlimit --as=EXTERNAL_CAP` with a kill at `timeout`; the peak RSS of
+    the command and the children it waited for, by wait4 in ``LAUNCHER``."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err, \
+            tempfile.TemporaryDirectory() as tmp:
+        peak = Path(tmp) / "maxrss"
         t = time.monotonic()
-        proc = subprocess.Popen(["prlimit", f"--as={EXTERNAL_CAP}", "--", *args], cwd=REPO,
+        proc = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(peak), "prlimit",
+                                 f"--as={EXTERNAL_CAP}", "--", *args], cwd=REPO,
                                 stdout=out, stderr=err, start_new_session=True,
                                 env={**os.environ, **(env or {})})
         timer = threading.Timer(timeout, lambda: os.killpg(proc.pid, signal.SIGKILL))
         timer.start()
         try:
-            _, status, usage = os.wait4(proc.pid, 0)
+            proc.wait()
         finally:
             timer.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
         wall = time.monotonic() - t
         out.seek(0)
         err.seek(0)
-        ran = Ran(proc.returncode, out.read().decode(), err.read().decode(), wall,
-                  usage.ru_maxrss / 1024)
+        kb = float(peak.read_text()) if peak.exists() else float("nan")
+        ran = Ran(proc.returncode, out.read().decode(), err.read().decode(), wall, kb / 1024)
     assert ran.wall < timeout, f"{args} still ran after {timeout} s: {ran}"
     return ran
 
