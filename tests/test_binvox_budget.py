@@ -56,9 +56,13 @@ _CHILD = textwrap.dedent("""
     from dataset.sources.meshes import import_meshes
     t = time.perf_counter()
     report = import_meshes(Store(sys.argv[2]), sys.argv[1], "shapenet", executor=LocalExecutor(1))
+    # VmHWM, not ru_maxrss: Linux carries the forking process's high-water mark into
+    # ru_maxrss across exec, so a child of a grown pytest would read pytest's size
+    hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM:")]
     print(json.dumps({"errors": report.errors, "ingested": report.ingested,
                       "seconds": time.perf_counter() - t,
-                      "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+                      "peak_kib": int(hwm[0].split()[1]) if hwm else
+                      resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
 """)
 
 
