@@ -58,11 +58,20 @@ def model_top1(metrics: pd.DataFrame | None, runs: pd.DataFrame | None = None) -
     return best[cols].sort_values(["class", "condition"], ignore_index=True)
 
 
+def is_model(name: str) -> bool:
+    """A real model: not `chance` (a reference) nor a `yardstick:*` row, which reads the
+    candidates' true ratings (an oracle on the language side, not a competitor)."""
+    return name != "chance" and not str(name).startswith("yardstick:")
+
+
 def side_by_side(human: pd.DataFrame, metrics: pd.DataFrame | None = None,
                  runs: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Human accuracy ± s.e. per class, then one column per condition with the model's top-1
-    and one naming the model (empty where results.metrics has no such row)."""
+    """Human accuracy ± s.e. per class, then one column per condition with the best real
+    model's top-1 (``is_model``: people are never compared with a yardstick) and one naming
+    the model (empty where results.metrics has no such row)."""
     out = human.copy()
+    if metrics is not None and not metrics.empty:
+        metrics = metrics[metrics["model"].map(is_model)]
     best = model_top1(metrics, runs)
     for cond in CONDITIONS:
         b = best[best["condition"] == cond].set_index("class")

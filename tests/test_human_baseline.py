@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from conftest import run_cli
-from evaluation.human import accuracy_by_class, model_top1, side_by_side
+from evaluation.human import accuracy_by_class, is_model, model_top1, side_by_side
 
 METRICS = pd.DataFrame(
     [("r1", "couch", "full-view", "joint", "top1", 0.60, 0.5, 0.7, 30),
@@ -60,6 +60,19 @@ def test_side_by_side_puts_model_columns_next_to_humans():
     t = side_by_side(human, METRICS, RUNS).set_index("class")
     assert t.loc["couch", "full-view"] == 0.55 and t.loc["couch", "full-view model"] == "joint"
     assert pd.isna(t.loc["couch", "partial-view"]) and pd.isna(t.loc["airplane", "full-view"])
+
+
+def test_people_are_compared_with_real_models_only():
+    """Regression (issue 38): the CLI's table named the yardstick, which reads the candidates'
+    true ratings and counts ties as wins, as the best model."""
+    yard = pd.DataFrame([{"run_id": "r2", "class": "couch", "condition": "full-view",
+                          "model": "yardstick:tfidf-lr+true-labels:ties-win", "metric": "top1",
+                          "value": 0.9}])
+    human = accuracy_by_class(pd.DataFrame({"class": ["couch"], "correct": [True]}))
+    t = side_by_side(human, pd.concat([METRICS, yard], ignore_index=True), RUNS).set_index("class")
+    assert t.loc["couch", "full-view"] == 0.55 and t.loc["couch", "full-view model"] == "joint"
+    assert not is_model("yardstick:tfidf-lr+true-labels") and not is_model("chance")
+    assert is_model("joint:wordmean:cosine")
 
 
 def _trial(con, i, cls, correct):

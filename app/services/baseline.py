@@ -129,15 +129,9 @@ def submit_trial(store: Store, principal: Principal | None, trial: Trial | None,
     return TrialResult(True, correct=correct)
 
 
-def is_model(name: str) -> bool:
-    """A real model: not `chance` (a reference) nor a `yardstick:*` row, which reads the
-    candidates' true ratings (an oracle on the language side, not a competitor)."""
-    return name != "chance" and not str(name).startswith("yardstick:")
-
-
-def _metrics(store: Store, keep) -> pd.DataFrame | None:
+def _metrics(store: Store, keep=None) -> pd.DataFrame | None:
     metrics = results_table(store, "metrics")
-    if metrics is None or metrics.empty:
+    if metrics is None or metrics.empty or keep is None:
         return metrics
     return metrics[metrics["model"].map(keep)]
 
@@ -161,8 +155,8 @@ def baseline_table(store: Store, version: str | None = None, split: str | None =
     Yardsticks are left out: comparing people with a ranking that reads the true ratings (and
     counts ties as wins) would make every person look worse than "the model".
     """
-    from evaluation.human import side_by_side
-    return side_by_side(_human(store, version, split), _metrics(store, is_model),
+    from evaluation.human import side_by_side   # keeps real models only (is_model)
+    return side_by_side(_human(store, version, split), _metrics(store),
                         results_table(store, "runs"))
 
 
