@@ -87,3 +87,20 @@ def app_store(app_template, tmp_path, monkeypatch):
     shutil.copytree(app_template, root)
     monkeypatch.setenv("GBEO_STORE", str(root))
     return services.open_store(root)
+
+
+METRIC_COLUMNS = ["run_id", "class", "condition", "model", "metric", "value", "ci_low", "ci_high",
+                  "n"]
+
+
+def publish_results(store, rows: list[tuple], snapshot: str = APP_VERSION) -> None:
+    """Result tables of one run `r1` of `snapshot` in the store, as an evaluation publishes
+    them: `rows` are results.metrics rows in ``METRIC_COLUMNS`` order."""
+    import pandas as pd
+    root = store.root / "tables" / "results"
+    (root / "runs").mkdir(parents=True)
+    (root / "metrics").mkdir()
+    pd.DataFrame({"run_id": ["r1"], "snapshot": [snapshot], "config": ["{}"],
+                  "code_version": ["t"], "started": [pd.Timestamp("2026-01-01")],
+                  "wall_seconds": [1.0]}).to_parquet(root / "runs" / "r1.parquet")
+    pd.DataFrame(rows, columns=METRIC_COLUMNS).to_parquet(root / "metrics" / "r1.parquet")

@@ -1,11 +1,10 @@
 """Every page's logic through Streamlit's AppTest (the real scripts, no browser)."""
 from __future__ import annotations
 
-import pandas as pd
 from streamlit.testing.v1 import AppTest
 
 from app import services, ui
-from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, REPO
+from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, REPO, publish_results
 from dataset import snapshot
 from dataset.core.accounts import SIGN_IN_REFUSED
 from dataset.core.schema import get_class
@@ -270,17 +269,9 @@ def test_human_baseline_trial_is_stored_and_counted(app_store):
 # ------------------------------------------------------------------------------- results
 
 def _publish(store):
-    root = store.root / "tables" / "results"
-    (root / "runs").mkdir(parents=True)
-    (root / "metrics").mkdir()
-    pd.DataFrame({"run_id": ["r1"], "snapshot": [APP_VERSION], "config": ["{}"],
-                  "code_version": ["t"], "started": [pd.Timestamp("2026-01-01")],
-                  "wall_seconds": [1.0]}).to_parquet(root / "runs" / "r1.parquet")
-    rows = [("r1", c, cond, m, "top1", v, v - 0.1, v + 0.1, 30)
-            for c in ("car", "couch") for cond in ("full-view", "view-transfer")
-            for m, v in (("joint", 0.6), ("chance", 1 / 3))]
-    pd.DataFrame(rows, columns=["run_id", "class", "condition", "model", "metric", "value",
-                                "ci_low", "ci_high", "n"]).to_parquet(root / "metrics" / "r1.parquet")
+    publish_results(store, [("r1", c, cond, m, "top1", v, v - 0.1, v + 0.1, 30)
+                            for c in ("car", "couch") for cond in ("full-view", "view-transfer")
+                            for m, v in (("joint", 0.6), ("chance", 1 / 3))])
     report = store.root / "reports" / "runs" / "r1"
     report.mkdir(parents=True)
     from PIL import Image

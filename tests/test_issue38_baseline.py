@@ -2,12 +2,11 @@
 and shows no accuracy to a participant before they have finished their trials."""
 from __future__ import annotations
 
-import pandas as pd
 from streamlit.testing.v1 import AppTest
 
 from app import services
 from app.services import baseline
-from conftest import APP_VERSION, REPO
+from conftest import APP_VERSION, REPO, publish_results
 
 YARD = "yardstick:tfidf-lr+true-labels:ties-win"
 
@@ -22,17 +21,9 @@ def _page(principal) -> AppTest:
 
 def _publish(store, classes) -> None:
     """A run whose best row is a yardstick (0.575) above the best real model (0.4375)."""
-    root = store.root / "tables" / "results"
-    (root / "runs").mkdir(parents=True)
-    (root / "metrics").mkdir()
-    pd.DataFrame({"run_id": ["r1"], "snapshot": [APP_VERSION], "config": ["{}"],
-                  "code_version": ["t"], "started": [pd.Timestamp("2026-01-01")],
-                  "wall_seconds": [1.0]}).to_parquet(root / "runs" / "r1.parquet")
-    rows = [("r1", c, cond, m, "top1", v, v - 0.1, v + 0.1, 30)
-            for c in classes for cond in ("full-view", "view-transfer")
-            for m, v in (("joint", 0.4375), (YARD, 0.575), ("chance", 1 / 3))]
-    pd.DataFrame(rows, columns=["run_id", "class", "condition", "model", "metric", "value",
-                                "ci_low", "ci_high", "n"]).to_parquet(root / "metrics" / "r1.parquet")
+    publish_results(store, [("r1", c, cond, m, "top1", v, v - 0.1, v + 0.1, 30)
+                            for c in classes for cond in ("full-view", "view-transfer")
+                            for m, v in (("joint", 0.4375), (YARD, 0.575), ("chance", 1 / 3))])
 
 
 def _texts(at: AppTest) -> str:

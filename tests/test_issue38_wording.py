@@ -2,12 +2,11 @@
 Annotate queue says only that nothing is left (and that the target is reached)."""
 from __future__ import annotations
 
-import pandas as pd
 from streamlit.testing.v1 import AppTest
 
 from app import services
 from app.services import results
-from conftest import APP_CURATOR, APP_VERSION, REPO
+from conftest import APP_CURATOR, REPO, publish_results
 from dataset.core.schema import get_class
 
 TEXT = "a wide couch with thick rolled arms and a low straight back"
@@ -54,16 +53,8 @@ def test_curate_says_1_object(app_store):
 
 
 def test_results_open_on_top1(app_store):
-    root = app_store.root / "tables" / "results"
-    (root / "runs").mkdir(parents=True)
-    (root / "metrics").mkdir()
-    pd.DataFrame({"run_id": ["r1"], "snapshot": [APP_VERSION], "config": ["{}"],
-                  "code_version": ["t"], "started": [pd.Timestamp("2026-01-01")],
-                  "wall_seconds": [1.0]}).to_parquet(root / "runs" / "r1.parquet")
-    rows = [("r1", "couch", "full-view", "joint", metric, 0.5, 0.4, 0.6, 30)
-            for metric in ("accuracy:depth, ci_low", "question_rate", "top1")]
-    pd.DataFrame(rows, columns=["run_id", "class", "condition", "model", "metric", "value",
-                                "ci_low", "ci_high", "n"]).to_parquet(root / "metrics" / "r1.parquet")
+    publish_results(app_store, [("r1", "couch", "full-view", "joint", metric, 0.5, 0.4, 0.6, 30)
+                                for metric in ("accuracy:depth, ci_low", "question_rate", "top1")])
     at = _page("5_Results", services.sign_in_annotator(app_store, "W1"))
     metric = [s for s in at.selectbox if s.label == "Metric"][0]
     assert metric.value == "top1"
