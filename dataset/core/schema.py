@@ -29,6 +29,9 @@ class ObjectClass:
     shapenet_name: str
     amt_file_prefix: str
     attributes: tuple[Attribute, ...]
+    #: (min, max) metres of the longest side a view of one object of the class can show
+    #: (attributes.json ``size_m``; its ``_about_size_m`` says why); None where not stated
+    size_m: tuple[float, float] | None = None
 
     @property
     def attribute_names(self) -> list[str]:
@@ -53,8 +56,13 @@ def load_schema() -> dict[str, ObjectClass]:
         )
         if len(attrs) != 6 or any(len(a.labels) != 5 for a in attrs):
             raise ValueError(f"{SCHEMA_FILE}: class {name!r} must have 6 attributes of 5 labels each")
+        size = c.get("size_m")
+        if size is not None and not (len(size) == 2 and 0 < size[0] < size[1]):
+            raise ValueError(f"{SCHEMA_FILE}: class {name!r}: size_m must be [min, max] metres "
+                             f"with 0 < min < max, got {size!r}")
         classes[name] = ObjectClass(name, c["shapenet_synset"], c["shapenet_name"],
-                                    c["amt_file_prefix"], attrs)
+                                    c["amt_file_prefix"], attrs,
+                                    None if size is None else (float(size[0]), float(size[1])))
     return classes
 
 

@@ -1,0 +1,399 @@
+"""Candidate objects from one metric depth frame: support planes out, the rest clustered.
+
+    cands = find_candidates(depth_m, Intrinsics(fx, fy, cx, cy), "couch")
+    [c.mask for c in cands if c.reason is None]      # one mask per candidate object
+
+The steps, and why each is what it is:
+
+1. **Back-projection** with the camera's intrinsics (pixels; pixel centres at integer
+   coordinates, as ``evaluation.ground.estimate_size`` counts them). A frame without intrinsics
+   gets ``default_intrinsics``: a Kinect v1's focal length (525 px at 640 px across, a 62.7°
+   horizontal field of view) scaled to the frame's width, square pixels, the principal point at
+   the centre, with a ``UserWarning`` (sizes in metres are then off by the ratio of the true
+   focal length to that one).
+2. **Support planes** (floor, table, wall): Open3D's RANSAC ``segment_plane``, seeded, on at
+   most ``MAX_PLANE_POINTS`` points sampled from the frame. A plane is removed only when its
+   inliers span more than the class's largest size (``size_m`` in the schema): nothing that
+   large can be one object of the class, so it is what the objects stand on or in front of.
+   A plane no larger is an object's face and ends the search. Inliers lie within
+   ``plane_tolerance`` of the plane: the sensor's noise grows with depth.
+3. **Clusters** of what remains: connected components on the depth image (``method=
+   "components"``, the default), neighbouring pixels joined unless the depth jumps between them
+   by more than a surface seen at up to ``MAX_INCIDENCE_TAN`` (76°) would; or Open3D's
+   ``cluster_dbscan`` on the 3-D points (``method="dbscan"``). The image's own neighbourhoods
+   are exact and cost one pass; DBSCAN's single radius in metres cannot be right for both a
+   Kinect pixel (1 cm apart) and a far LiDAR row (20 cm apart). ``docs/studies/real-frames.md``
+   measures both. Sparse depth (LiDAR) is clustered on blocks as large as its row and column
+   spacing (``evaluation.ground._gaps``), so a LiDAR row's neighbours are the next row's.
+4. **Size**: each cluster's extents (metres, along its principal axes, 2nd to 98th
+   percentile, largest first) are a partial view's, so the class's range (the schema's
+   ``size_m``, or ``size_range``) is compared with the longest one; outside it the candidate is
+   set aside with the reason.
+
+Every frame is bounded: at most ``MAX_FRAME_PIXELS`` pixels are clustered (a larger frame is
+strided, and its masks scaled back up to the frame's size), RANSAC sees a sample, clusters under
+``MIN_POINTS`` pixels are noise, and at most ``max_candidates`` kept and ``max_candidates`` set
+aside are returned, so a frame of 10,000 clusters costs what one of ten does.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from evaluation.ground import (KINECT_FX_640, MAX_DEPTH_M, MAX_IMAGES, MIN_POINTS, QueryError,
+                               _gaps, check_image, check_options)
+
+MAX_FRAME_PIXELS = 1 << 21     # 2.1 M pixels (1920 x 1080): larger frames are strided first
+MAX_BLOCKS = 160_000           # nodes of the component graph (640 x 480 dense: 2 x 2 blocks)
+MAX_PLANE_POINTS = 8_000       # points RANSAC fits planes to
+MAX_SIZE_POINTS = 5_000        # points a cluster's extents are measured on
+MAX_DBSCAN_POINTS = 30_000     # points DBSCAN clusters (it is O(n * neighbours))
+MAX_PLANES = 4                 # floor, a wall or two, a table top
+PLANE_ITERATIONS = 300         # RANSAC draws per plane (a plane of 20 % of the points: 1 - 0.992^300)
+PLANE_MIN_SHARE = 0.05         # a plane holding less of the remaining points is no support
+MAX_INCIDENCE_TAN = 4.0        # tan 76°: steeper surfaces than this look like depth jumps
+MIN_JUMP_M = 0.05              # depth steps under 5 cm never separate two objects
+METHODS = ("components", "dbscan")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """A pinhole camera, in pixels: focal lengths across and down, principal point."""
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@dataclass
+class Candidate:
+    """One cluster of a frame: a candidate object, or one set aside and why."""
+    mask: np.ndarray                     # bool (H, W), the frame's size
+    box: tuple[int, int, int, int]       # row0, col0, row1, col1 (exclusive ends)
+    size_m: tuple[float, float, float]   # extents in metres along its principal axes, largest first
+    n_points: int                        # measured pixels in the mask
+    reason: str | None = None            # why it was set aside (None = kept)
+
+
+def default_intrinsics(shape: tuple[int, int]) -> Intrinsics:
+    """A Kinect v1's camera scaled to a frame of ``shape`` (H, W): fx = fy = 525 px x W / 640,
+    the principal point at the centre, as ``evaluation.ground.estimate_size`` assumes too."""
+    h, w = shape
+    f = KINECT_FX_640 * w / 640.0
+    return Intrinsics(f, f, (w - 1) / 2, (h - 1) / 2)
+
+
+def plane_tolerance(z_m):
+    """Distance (metres) within which a point at depth ``z_m`` (a number or an array) lies on a
+    plane: 2 cm, or 1 % of the depth beyond 2 m (a Kinect's noise is ~1.5 cm at 3 m and grows
+    with depth; a LiDAR's is 2 cm, but a road is not flat to 2 cm over 30 m)."""
+    return np.maximum(0.02, 0.01 * np.asarray(z_m))
+
+
+def _refit(inliers: np.ndarray, model) -> tuple[np.ndarray, float]:
+    """The plane through RANSAC's inliers by least squares (unit normal, offset): RANSAC's
+    three-point plane tilts enough to miss the far floor by more than the tolerance."""
+    centre = inliers.mean(axis=0)
+    c = inliers - centre
+    _, vecs = np.linalg.eigh(c.T @ c)
+    normal = vecs[:, 0]
+    if not np.all(np.isfinite(normal)):
+        a, b, cc, d = model
+        n = np.array([a, b, cc])
+        return n / np.linalg.norm(n), float(d) / float(np.linalg.norm(n))
+    return normal, -float(normal @ centre)
+
+
+def class_size_range(class_name: str, size_range: tuple[float, float] | None = None
+                     ) -> tuple[float, float]:
+    """The longest visible side's range in metres: ``size_range`` checked, or the schema's."""
+    from dataset.core.schema import get_class
+    if size_range is not None:
+        try:
+            lo, hi = (float(v) for v in size_range)
+        except (TypeError, ValueError):
+            raise QueryError(f"--size-range: expected two numbers MIN MAX (metres), got "
+                             f"{size_range!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise QueryError(f"--size-range: expected 0 < MIN < MAX metres, finite, got "
+                             f"{lo:g} {hi:g}")
+        return lo, hi
+    try:
+        spec = get_class(class_name)
+    except KeyError as exc:
+        raise QueryError(str(exc).strip("'\"")) from None
+    if spec.size_m is None:
+        raise QueryError(f"class {class_name!r} states no size_m in dataset/core/attributes.json;"
+                         f" pass --size-range MIN MAX (metres)")
+    return spec.size_m
+
+
+def find_candidates(depth_m: np.ndarray, intrinsics: Intrinsics | None, class_name: str, *,
+                    size_range: tuple[float, float] | None = None,
+                    max_candidates: int = MAX_IMAGES, seed: int = 0,
+                    method: str = "components") -> list[Candidate]:
+    """The candidate objects of class ``class_name`` in a metric depth frame (metres, 0, NaN
+    or inf = no reading): the kept ones first (largest first), then those set aside, each
+    with its reason; at most ``max_candidates`` of each.
+
+    ``intrinsics`` None: ``default_intrinsics`` with a warning. ``size_range`` (metres,
+    longest visible side) overrides the schema's ``size_m``. ``seed`` seeds RANSAC and any
+    sampling, so a frame always gives the same candidates. QueryError, saying why, for a frame
+    that is not a 2-D array of real numbers up to ``MAX_SIDE`` a side, has no reading, is in
+    other units than metres, or has nothing off its support planes.
+    """
+    depth = check_image(depth_m, "scene frame")
+    if method not in METHODS:
+        raise QueryError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(max_candidates, int) or not 1 <= max_candidates <= 4 * MAX_IMAGES:
+        raise QueryError(f"max_candidates must be an integer from 1 to {4 * MAX_IMAGES}, got "
+                         f"{max_candidates!r}")
+    lo, hi = class_size_range(class_name, size_range)
+    full_shape = depth.shape
+    if intrinsics is None:
+        intrinsics = default_intrinsics(full_shape)
+        warnings.warn(f"scene frame: no intrinsics given; assuming a Kinect's field of view "
+                      f"(fx = fy = {intrinsics.fx:.0f} px, principal point at the centre): "
+                      f"sizes in metres scale with the true focal length", stacklevel=2)
+    check_options(fx=intrinsics.fx, fy=intrinsics.fy, cx=intrinsics.cx, cy=intrinsics.cy)
+    # Stride a frame larger than MAX_FRAME_PIXELS (nearest pixel; the intrinsics scale alike).
+    s0 = max(1, math.ceil(math.sqrt(depth.size / MAX_FRAME_PIXELS)))
+    z = np.asarray(depth[::s0, ::s0], dtype=np.float32)
+    cam = Intrinsics(intrinsics.fx / s0, intrinsics.fy / s0, intrinsics.cx / s0, intrinsics.cy / s0)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(z) & (z > 0)
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise QueryError("scene frame: no pixel has a depth > 0 (an empty, all-zero or all-NaN "
+                         "frame)")
+    far = float(z[valid].max())
+    if far > MAX_DEPTH_M:
+        raise QueryError(f"scene frame: depth reaches {far:.4g}; expected metres (at most "
+                         f"{MAX_DEPTH_M:g}): a frame in millimetres is a 16-bit PNG")
+    rng = np.random.default_rng(seed)
+    off = valid & ~_support_planes(z, valid, cam, hi, seed, rng)
+    if int(off.sum()) < MIN_POINTS:
+        raise QueryError(f"scene frame: nothing stands off its support planes (floor, table, "
+                         f"wall): {int(off.sum())} of {n_valid} measured pixels remain, at least "
+                         f"{MIN_POINTS} needed for an object")
+    if method == "components":
+        labels = _components(z, off, cam)
+    else:
+        labels = _dbscan(z, off, cam, rng)
+    return _candidates(z, labels, cam, s0, depth, (lo, hi), class_name, max_candidates, rng)
+
+
+def _points(z: np.ndarray, rows: np.ndarray, cols: np.ndarray, cam: Intrinsics) -> np.ndarray:
+    """(n, 3) camera-frame points (x right, y down, z forward, metres) of the given pixels."""
+    d = z[rows, cols].astype(np.float64)
+    return np.stack([(cols - cam.cx) * d / cam.fx, (rows - cam.cy) * d / cam.fy, d], axis=1)
+
+
+def _extents(pts: np.ndarray) -> tuple[float, float, float]:
+    """Extents along the points' principal axes (2nd to 98th percentile), largest first: a
+    yawed couch measures its length, not the box around it in camera axes."""
+    if len(pts) < 3:
+        return (0.0, 0.0, 0.0)
+    c = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(c.T @ c)
+    proj = c @ vecs
+    lo, hi = np.percentile(proj, 2, axis=0), np.percentile(proj, 98, axis=0)
+    return tuple(sorted((float(v) for v in hi - lo), reverse=True))
+
+
+def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, largest: float,
+                    seed: int, rng: np.random.Generator) -> np.ndarray:
+    """Mask of the pixels on support planes: RANSAC planes wider than ``largest`` metres."""
+    import open3d as o3d
+    rows, cols = np.nonzero(valid)
+    pts = _points(z, rows, cols, cam)
+    tol = float(plane_tolerance(float(np.median(pts[:, 2]))))   # RANSAC's, at the median depth
+    on = np.zeros(len(pts), bool)
+    o3d.utility.random.seed(seed)
+    for _ in range(MAX_PLANES):
+        left = np.flatnonzero(~on)
+        if len(left) < 3 * MIN_POINTS:
+            break
+        pick = left if len(left) <= MAX_PLANE_POINTS else rng.choice(left, MAX_PLANE_POINTS,
+                                                                    replace=False)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[pick]))
+        model, inliers = cloud.segment_plane(tol, 3, PLANE_ITERATIONS)
+        if len(inliers) < PLANE_MIN_SHARE * len(pick):
+            break
+        normal, offset = _refit(pts[pick][np.asarray(inliers)], model)
+        dist = np.abs(pts[left] @ normal + offset)
+        members = left[dist <= plane_tolerance(pts[left, 2])]
+        if _extents(pts[members[rng.permutation(len(members))[:MAX_SIZE_POINTS]]])[1] <= largest:
+            break    # no wider than an object of the class both ways: an object's face
+        on[members] = True
+    out = np.zeros_like(valid)
+    out[rows[on], cols[on]] = True
+    return out
+
+
+def _components(z: np.ndarray, off: np.ndarray, cam: Intrinsics) -> np.ndarray:
+    """Labels (0 = none) of connected components on the depth image, on blocks as large as
+    the depth's row and column spacing (1 for dense depth) and within ``MAX_BLOCKS``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    h, w = z.shape
+    gv, gh = _gaps(off)
+    cap = max(1, math.ceil(math.sqrt(int(off.sum()) / MAX_BLOCKS)))
+    bv, bh = max(cap, min(gv, 48)), max(cap, min(gh, 48))
+    H, W = -(-h // bv), -(-w // bh)
+    zz = np.full((H * bv, W * bh), np.inf, np.float32)
+    zz[:h, :w] = np.where(off, z, np.inf)
+    zb = zz.reshape(H, bv, W, bh).min(axis=(1, 3))        # the nearest reading of each block
+    ok = np.isfinite(zb)
+    idx = np.arange(H * W).reshape(H, W)
+    src, dst = [], []
+    for (dr, dc), step_px, f in (((0, 1), bh, cam.fx), ((1, 0), bv, cam.fy),
+                                 ((1, 1), max(bv, bh), min(cam.fx, cam.fy)),
+                                 ((1, -1), max(bv, bh), min(cam.fx, cam.fy))):
+        a = (slice(0, H - dr), slice(max(0, -dc), W - max(0, dc)))
+        b = (slice(dr, H), slice(max(0, dc), W + min(0, dc)))
+        za, zb2 = zb[a], zb[b]
+        near = np.minimum(za, zb2)
+        with np.errstate(invalid="ignore"):
+            join = ok[a] & ok[b] & (np.abs(za - zb2) <= np.maximum(
+                MIN_JUMP_M, MAX_INCIDENCE_TAN * near * step_px / f))
+        src.append(idx[a][join])
+        dst.append(idx[b][join])
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    graph = coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(H * W, H * W))
+    _, lab = connected_components(graph, directed=False)
+    lab = np.where(ok.ravel(), lab + 1, 0).reshape(H, W)
+    # Back to pixels: each measured pixel takes its block's label when it is near the block's
+    # depth (a block straddling an occlusion edge belongs to the nearer object).
+    r, c = np.nonzero(off)
+    zr = zb[r // bv, c // bh]
+    keep = np.abs(z[r, c] - zr) <= np.maximum(MIN_JUMP_M, MAX_INCIDENCE_TAN * zr * max(bv, bh)
+                                              / min(cam.fx, cam.fy))
+    out = np.zeros((h, w), np.int64)
+    out[r[keep], c[keep]] = lab[r[keep] // bv, c[keep] // bh]
+    return out
+
+
+def _dbscan(z: np.ndarray, off: np.ndarray, cam: Intrinsics, rng: np.random.Generator
+            ) -> np.ndarray:
+    """Labels (0 = none) from Open3D's DBSCAN on a sample of the 3-D points, its radius three
+    sample spacings at the median depth (at least ``MIN_JUMP_M``); every other point takes its
+    nearest sampled point's label within that radius."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+    r, c = np.nonzero(off)
+    pts = _points(z, r, c, cam)
+    n = len(pts)
+    pick = np.arange(n) if n <= MAX_DBSCAN_POINTS else np.sort(rng.choice(n, MAX_DBSCAN_POINTS,
+                                                                          replace=False))
+    gv, gh = _gaps(off)
+    spacing_px = max(gv, gh, math.sqrt(n / len(pick)))
+    eps = max(MIN_JUMP_M, 3 * float(np.median(pts[:, 2])) * spacing_px / min(cam.fx, cam.fy))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[pick]))
+    lab = np.asarray(cloud.cluster_dbscan(eps, 4), dtype=np.int64) + 1   # 0 = noise
+    full = np.zeros(n, np.int64)
+    full[pick] = lab
+    if len(pick) < n:
+        rest = np.setdiff1d(np.arange(n), pick, assume_unique=True)
+        dist, near = cKDTree(pts[pick]).query(pts[rest], distance_upper_bound=eps)
+        hit = np.isfinite(dist)
+        full[rest[hit]] = lab[near[hit]]
+    out = np.zeros(z.shape, np.int64)
+    out[r, c] = full
+    return out
+
+
+def _thick(labels: np.ndarray, ks: np.ndarray, min_px: int) -> np.ndarray:
+    """Which labels ``ks`` span at least ``min_px`` rows and columns: a thinner cluster is a
+    surface seen edge-on (a box's top from just above it breaks into one-row strips, each
+    farther than the last by more than a surface can step), not an object."""
+    if len(ks) == 0:
+        return np.zeros(0, bool)
+    rows, cols = np.nonzero(labels)
+    lab = labels[rows, cols]
+    n = int(labels.max()) + 1
+    out = []
+    for coord in (rows, cols):
+        lo = np.full(n, np.iinfo(np.int64).max)
+        hi = np.full(n, -1)
+        np.minimum.at(lo, lab, coord)
+        np.maximum.at(hi, lab, coord)
+        out.append(hi[ks] - lo[ks] + 1 >= min_px)
+    return out[0] & out[1]
+
+
+def _candidates(z: np.ndarray, labels: np.ndarray, cam: Intrinsics, s0: int,
+                depth: np.ndarray, size: tuple[float, float], class_name: str,
+                max_candidates: int, rng: np.random.Generator, min_px: int = 3
+                ) -> list[Candidate]:
+    """Candidates of the labelled clusters of at least ``MIN_POINTS`` pixels and ``min_px``
+    rows and columns, largest first, sized and checked against ``size``; their masks at the
+    frame's full size."""
+    counts = np.bincount(labels.ravel())
+    counts[0] = 0
+    big = np.flatnonzero(counts >= MIN_POINTS)
+    big = big[_thick(labels, big, min_px)]
+    order = [int(k) for k in big[np.argsort(-counts[big], kind="stable")]]
+    if not order:
+        raise QueryError(f"scene frame: no cluster of at least {MIN_POINTS} pixels and "
+                         f"{min_px} rows and columns off the support planes (the rest is "
+                         f"scattered readings or surfaces seen edge-on)")
+    lo, hi = size
+    kept, aside = [], []
+    full_shape = depth.shape
+    cache: list[np.ndarray] = []
+
+    def measured() -> np.ndarray:
+        if not cache:
+            with np.errstate(invalid="ignore"):
+                cache.append(np.isfinite(depth) & (depth > 0))
+        return cache[0]
+
+    # The pixels of every cluster considered, found in one sort (not one scan per label).
+    considered = order[:4 * max_candidates]
+    flat = labels.ravel()
+    where = np.flatnonzero(np.isin(flat, considered))
+    where = where[np.argsort(flat[where], kind="stable")]
+    srt = flat[where]
+    by_label = {k: where[np.searchsorted(srt, k):np.searchsorted(srt, k, side="right")]
+                for k in considered}
+    h, w = z.shape
+    for k in considered:
+        if len(kept) >= max_candidates and len(aside) >= max_candidates:
+            break
+        pix = by_label[k]
+        r, c = pix // w, pix % w
+        sample = pix if len(pix) <= MAX_SIZE_POINTS else rng.choice(pix, MAX_SIZE_POINTS,
+                                                                    replace=False)
+        ext = _extents(_points(z, sample // w, sample % w, cam))
+        reason = None
+        if not lo <= ext[0] <= hi:
+            reason = (f"longest side {ext[0]:.2f} m, outside a {class_name}'s {lo:g}-{hi:g} m "
+                      f"(size_m; --size-range overrides)")
+        elif len(kept) >= max_candidates:
+            reason = f"beyond the {max_candidates} largest candidates"
+        if reason is not None and len(aside) >= max_candidates:
+            continue
+        mask = _full_mask(r, c, s0, full_shape, measured)
+        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+        box = (int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1)
+        cand = Candidate(mask, box, ext, int(len(pix)) * s0 * s0, reason)
+        (kept if reason is None else aside).append(cand)
+    return kept + aside
+
+
+def _full_mask(r: np.ndarray, c: np.ndarray, s0: int, full_shape: tuple[int, int],
+               measured) -> np.ndarray:
+    """The cluster's pixels at the frame's size: each strided pixel covers s0 x s0, those of
+    them with a reading (``measured``, a callable giving the frame's valid mask, once)."""
+    mask = np.zeros(full_shape, bool)
+    if s0 == 1:
+        mask[r, c] = True
+        return mask
+    small = np.zeros((-(-full_shape[0] // s0), -(-full_shape[1] // s0)), bool)
+    small[r, c] = True
+    big = np.repeat(np.repeat(small, s0, axis=0), s0, axis=1)
+    return big[:full_shape[0], :full_shape[1]] & measured()
