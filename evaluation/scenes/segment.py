@@ -12,11 +12,13 @@ The steps, and why each is what it is:
    the centre, with a ``UserWarning`` (sizes in metres are then off by the ratio of the true
    focal length to that one).
 2. **Support planes** (floor, table, wall): Open3D's RANSAC ``segment_plane``, seeded, on at
-   most ``MAX_PLANE_POINTS`` points sampled from the frame. A plane is removed only when its
-   inliers span more than the class's largest size (``size_m`` in the schema): nothing that
-   large can be one object of the class, so it is what the objects stand on or in front of.
-   A plane no larger is an object's face and ends the search. Inliers lie within
-   ``plane_tolerance`` of the plane: the sensor's noise grows with depth.
+   most ``MAX_PLANE_POINTS`` points sampled from the frame, refitted by least squares. A plane
+   is a support when it runs out of the frame and (nearly) every other point lies on the
+   camera's side of it: a floor, a wall behind or a table top bounds the scene, while an
+   object's face lies inside the frame or has the rest of the object beyond it
+   (``_support_planes``). This needs no class: a table under cups and a floor under couches
+   are found alike. Inliers lie within ``plane_tolerance`` of the plane (the sensor's noise
+   grows with depth); what lies beyond a support goes with it.
 3. **Clusters** of what remains: connected components on the depth image (``method=
    "components"``, the default), neighbouring pixels joined unless the depth jumps between them
    by more than a surface seen at up to ``MAX_INCIDENCE_TAN`` (76°) would; or Open3D's
@@ -51,11 +53,15 @@ MAX_BLOCKS = 160_000           # nodes of the component graph (640 x 480 dense: 
 MAX_PLANE_POINTS = 8_000       # points RANSAC fits planes to
 MAX_SIZE_POINTS = 5_000        # points a cluster's extents are measured on
 MAX_DBSCAN_POINTS = 30_000     # points DBSCAN clusters (it is O(n * neighbours))
-MAX_PLANES = 4                 # floor, a wall or two, a table top
+MAX_PLANES = 6                 # fits: floor, walls, a table top, and objects' faces tried
 PLANE_ITERATIONS = 300         # RANSAC draws per plane (a plane of 20 % of the points: 1 - 0.992^300)
 PLANE_MIN_SHARE = 0.05         # a plane holding less of the remaining points is no support
+FAR_SHARE = 0.10               # share of the other points a support plane may have beyond it
+BORDER_SHARE = 0.05            # share of the frame's edge pixels a support plane holds at least
+NEAR_TOL = 4.0                 # a support's noise: up to this many tolerances on the camera's side
 MAX_INCIDENCE_TAN = 4.0        # tan 76°: steeper surfaces than this look like depth jumps
 MIN_JUMP_M = 0.05              # depth steps under 5 cm never separate two objects
+LINK_M = 0.05                  # a link thinner than this joins no two objects (a cable, a pipe)
 METHODS = ("components", "dbscan")
 
 
@@ -174,7 +180,7 @@ def find_candidates(depth_m: np.ndarray, intrinsics: Intrinsics | None, class_na
         raise QueryError(f"scene frame: depth reaches {far:.4g}; expected metres (at most "
                          f"{MAX_DEPTH_M:g}): a frame in millimetres is a 16-bit PNG")
     rng = np.random.default_rng(seed)
-    off = valid & ~_support_planes(z, valid, cam, hi, seed, rng)
+    off = valid & ~_support_planes(z, valid, cam, seed, rng)
     if int(off.sum()) < MIN_POINTS:
         raise QueryError(f"scene frame: nothing stands off its support planes (floor, table, "
                          f"wall): {int(off.sum())} of {n_valid} measured pixels remain, at least "
@@ -204,17 +210,39 @@ def _extents(pts: np.ndarray) -> tuple[float, float, float]:
     return tuple(sorted((float(v) for v in hi - lo), reverse=True))
 
 
-def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, largest: float,
-                    seed: int, rng: np.random.Generator) -> np.ndarray:
-    """Mask of the pixels on support planes: RANSAC planes wider than ``largest`` metres."""
+def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int,
+                    rng: np.random.Generator) -> np.ndarray:
+    """Mask of the pixels on or beyond support planes: RANSAC planes that run out of the
+    frame with (nearly) everything measured on the camera's side of them.
+
+    A floor, a wall behind the objects or a table top under them bounds the scene: the camera
+    and every object lie on one side, and it continues past the frame's edge (it is larger
+    than the view). An object's face fails one test or the other: the rest of the object (a
+    couch's front below its seat, the floor below that) lies beyond it, or it lies inside the
+    frame. So a plane is a support when at most ``FAR_SHARE`` of the points off it lie beyond
+    it (by more than three tolerances: the sensor's noise tail) and it holds at least
+    ``BORDER_SHARE`` of the measured pixels along the frame's edge. Its noise goes with it:
+    points off it (beyond, or up to ``NEAR_TOL`` tolerances on the camera's side) whose
+    neighbourhood in the image is mostly the plane's own pixels (a Kinect's speckled floor).
+    Not every point beyond it: a road is not one plane, and the far street lies below the near
+    road's. A plane that is no support is left in, and out of the next fits; at most
+    ``MAX_PLANES`` fits."""
     import open3d as o3d
     rows, cols = np.nonzero(valid)
     pts = _points(z, rows, cols, cam)
     tol = float(plane_tolerance(float(np.median(pts[:, 2]))))   # RANSAC's, at the median depth
-    on = np.zeros(len(pts), bool)
+    tol_each = plane_tolerance(pts[:, 2])
+    h, w = z.shape
+    band = max(2, int(0.03 * min(h, w)))
+    edge = (rows < band) | (rows >= h - band) | (cols < band) | (cols >= w - band)
+    n_edge = max(int(edge.sum()), 1)
+    gv, gh = _gaps(valid)
+    window = max(3 * max(gv, gh), int(0.02 * min(h, w))) | 1
+    on = np.zeros(len(pts), bool)        # on or beyond a support plane
+    tried = np.zeros(len(pts), bool)     # on a plane found to be an object's face
     o3d.utility.random.seed(seed)
     for _ in range(MAX_PLANES):
-        left = np.flatnonzero(~on)
+        left = np.flatnonzero(~on & ~tried)
         if len(left) < 3 * MIN_POINTS:
             break
         pick = left if len(left) <= MAX_PLANE_POINTS else rng.choice(left, MAX_PLANE_POINTS,
@@ -224,19 +252,43 @@ def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, largest: 
         if len(inliers) < PLANE_MIN_SHARE * len(pick):
             break
         normal, offset = _refit(pts[pick][np.asarray(inliers)], model)
-        dist = np.abs(pts[left] @ normal + offset)
-        members = left[dist <= plane_tolerance(pts[left, 2])]
-        if _extents(pts[members[rng.permutation(len(members))[:MAX_SIZE_POINTS]]])[1] <= largest:
-            break    # no wider than an object of the class both ways: an object's face
-        on[members] = True
+        rest = np.flatnonzero(~on)
+        height = (pts[rest] @ normal + offset) * (1.0 if offset >= 0 else -1.0)  # > 0: camera's side
+        member = np.abs(height) <= tol_each[rest]
+        if edge[rest[member]].sum() < BORDER_SHARE * n_edge:
+            tried[rest[member]] = True     # inside the frame: an object's face
+            continue
+        # Its noise: points off it (beyond, or up to NEAR_TOL tolerances on the camera's
+        # side) amid its own pixels in the image; the rest beyond it counts against it.
+        amid = _share_around(valid.shape, rows, cols, rest[member], valid, window)
+        noise = ~member & (height <= NEAR_TOL * tol_each[rest]) & (amid[rows[rest], cols[rest]] > 0.5)
+        beyond = (height < -3 * tol_each[rest]) & ~noise
+        if beyond.sum() <= FAR_SHARE * max(int((~member & ~noise).sum()), 1):
+            on[rest[member | noise]] = True
+        else:
+            tried[rest[member]] = True     # the rest of an object lies beyond: its face
     out = np.zeros_like(valid)
     out[rows[on], cols[on]] = True
     return out
 
 
+def _share_around(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray, which: np.ndarray,
+                  valid: np.ndarray, window: int) -> np.ndarray:
+    """Per pixel, the share of the measured pixels in the ``window`` x ``window`` square
+    around it that are among ``which`` (indices into ``rows``/``cols``)."""
+    from scipy import ndimage
+    sel = np.zeros(shape, np.float32)
+    sel[rows[which], cols[which]] = 1.0
+    near = ndimage.uniform_filter(sel, window, mode="constant")
+    meas = ndimage.uniform_filter(valid.astype(np.float32), window, mode="constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(meas > 0, near / meas, 0.0)
+
+
 def _components(z: np.ndarray, off: np.ndarray, cam: Intrinsics) -> np.ndarray:
     """Labels (0 = none) of connected components on the depth image, on blocks as large as
     the depth's row and column spacing (1 for dense depth) and within ``MAX_BLOCKS``."""
+    from scipy import ndimage
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     h, w = z.shape
@@ -247,7 +299,14 @@ def _components(z: np.ndarray, off: np.ndarray, cam: Intrinsics) -> np.ndarray:
     zz = np.full((H * bv, W * bh), np.inf, np.float32)
     zz[:h, :w] = np.where(off, z, np.inf)
     zb = zz.reshape(H, bv, W, bh).min(axis=(1, 3))        # the nearest reading of each block
-    ok = np.isfinite(zb)
+    measured = np.isfinite(zb)
+    f_min = min(cam.fx, cam.fy)
+    # Links thinner than LINK_M (a cable or pipe down a wall, a strip of noise) join no two
+    # objects: the blocks are eroded by half that before they are joined, then grown back.
+    r_cut = int(LINK_M * f_min / (float(np.median(zb[measured])) * max(bv, bh)) / 2) \
+        if measured.any() else 0
+    ok = measured if r_cut < 1 else ndimage.binary_erosion(
+        measured, np.ones((2 * r_cut + 1,) * 2, bool), border_value=1)
     idx = np.arange(H * W).reshape(H, W)
     src, dst = [], []
     for (dr, dc), step_px, f in (((0, 1), bh, cam.fx), ((1, 0), bv, cam.fy),
@@ -266,6 +325,13 @@ def _components(z: np.ndarray, off: np.ndarray, cam: Intrinsics) -> np.ndarray:
     graph = coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(H * W, H * W))
     _, lab = connected_components(graph, directed=False)
     lab = np.where(ok.ravel(), lab + 1, 0).reshape(H, W)
+    if r_cut >= 1 and ok.any():   # grow back: each eroded block takes its nearest core's label
+        dist, (ri, ci) = ndimage.distance_transform_edt(~ok, return_indices=True)
+        zc = zb[ri, ci]
+        with np.errstate(invalid="ignore"):
+            near = measured & ~ok & (dist <= r_cut + 1) & (np.abs(zb - zc) <= np.maximum(
+                MIN_JUMP_M, MAX_INCIDENCE_TAN * zc * (r_cut + 1) * max(bv, bh) / f_min))
+        lab = np.where(near, lab[ri, ci], lab)
     # Back to pixels: each measured pixel takes its block's label when it is near the block's
     # depth (a block straddling an occlusion edge belongs to the nearer object).
     r, c = np.nonzero(off)
