@@ -259,15 +259,23 @@ def _gc(args) -> int:
 
 def _curator(args) -> int:
     """`curator add NAME`: a curator with a password (prompted, or one line of stdin);
-    `curator list`; `curator unlock NAME`: forget the failed sign-ins counted against NAME."""
+    `curator list`; `curator unlock NAME`: forget the failed sign-ins counted against NAME;
+    `curator verify-code CODE`: whether a worker's completion code is one the app issued."""
     from dataset.core import accounts
     store = open_store(args)
     if args.action == "list":
         print_table(accounts.list_curators(store))
         return 0
     if not args.name:
-        print(f"error: curator {args.action} needs a NAME", file=sys.stderr)
+        print(f"error: curator {args.action} needs a "
+              f"{'CODE' if args.action == 'verify-code' else 'NAME'}", file=sys.stderr)
         return 2
+    if args.action == "verify-code":   # a worker's completion code (the Annotate page's)
+        from dataset.core.completion import verify_code
+        got = verify_code(store.root, args.name)   # CodeRefused (exit 2) when it does not verify
+        print(f"verified: worker {got.worker} reached the target of {got.target} responses in "
+              f"session {got.session_id}")
+        return 0
     if args.action == "unlock":
         try:   # a bad name, or no such curator: refused before anything changes
             with refusing((ValueError,)):
@@ -307,6 +315,15 @@ def _agreement(args) -> int:
     return 0
 
 
+def _move_live(args) -> int:
+    """`move-live`: the app's answers from STORE/live.sqlite into store.duckdb (issue 38)."""
+    from dataset.core.mover import move
+    if args.batch < 1:
+        raise Refused(f"--batch must be at least 1, got {args.batch}")
+    print(move(open_store(args), batch=args.batch))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = command_parser("python -m dataset", __doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -315,6 +332,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("dir")
     s.add_argument("--strict", action="store_true", help="refuse the whole import on any bad row")
     s.set_defaults(func=_import_amt)
+
+    s = sub.add_parser("move-live", help="move the app's answers from STORE/live.sqlite into "
+                       "store.duckdb (the app and `snapshot create` also do it themselves)")
+    s.add_argument("--batch", type=int, default=500, help="responses per transaction")
+    s.set_defaults(func=_move_live)
 
     s = sub.add_parser("agreement", help="Krippendorff's alpha and rating statistics per attribute")
     s.add_argument("--class", dest="class_name", default=None)
@@ -398,9 +420,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_gallery)
 
     s = sub.add_parser("curator", help="add a curator with a password (the app's curator "
-                       "sign-in), list them, or unlock one the sign-in throttle slows")
-    s.add_argument("action", choices=["add", "list", "unlock"])
-    s.add_argument("name", nargs="?")
+                       "sign-in), list them, unlock one the sign-in throttle slows, "
+                       "or verify a worker's completion code")
+    s.add_argument("action", choices=["add", "list", "unlock", "verify-code"])
+    s.add_argument("name", nargs="?", help="the curator's name (verify-code: the worker's "
+                   "completion code)")
     s.add_argument("--password-stdin", action="store_true",
                    help="read the password from the first line of stdin instead of prompting")
     s.add_argument("--replace", action="store_true", help="set a new password for an existing one")

@@ -89,5 +89,6 @@ def test_the_end_of_the_queue_says_the_target_is_reached(app_store):
     at = _click(at, "Submit")
     assert at.session_state["assignment"] is None
     info = at.info[0].value
-    assert "Nothing left for you to rate" in info and "You have rated 1 of 1: thank you" in info
+    assert "Nothing left for you to rate" in info and "queue ran out" not in info
+    assert at.success[0].value.startswith("You have rated 1 of 1 — the target is reached")
     assert "next object" not in _texts(at)

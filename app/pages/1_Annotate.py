@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import streamlit as st  # noqa: E402
 
 from app import ui  # noqa: E402
-from app.services import annotation, media  # noqa: E402
+from app.services import annotation, completion, media  # noqa: E402
 from dataset.core.credentials import SecretsError  # noqa: E402
 from dataset.core.schema import get_class  # noqa: E402
 
@@ -23,9 +23,21 @@ target = ui.session_target()
 s = ui.session()
 done = (annotation.session_progress(store, p.annotator_id, s.started) if s is not None
         else annotation.annotation_progress(store, p.annotator_id)["submitted"])
-st.progress(min(done / target, 1.0),
-            text=f"{done} of {target} this session" +
-                 (" — target reached, thank you! You may go on or stop." if done >= target else ""))
+st.progress(min(done / target, 1.0), text=completion.progress_text(done, target))
+try:
+    code = completion.code_for_session(store, p.annotator_id, s.session_id if s else None, done,
+                                       target)
+except SecretsError as exc:  # STORE/secrets/completion.key broken: named from the store only
+    ui.secrets_broken(exc)
+if done >= target:  # said plainly, with what to do next; never "21 of 20" without a word
+    st.success(completion.target_reached_text(done, target, code))
+    if code is not None:
+        st.code(code, language=None)
+else:
+    left = completion.session_estimate(store, p.annotator_id, s.started if s else None,
+                                       target - done)
+    if left is not None:
+        st.caption(left.text())
 
 flash = st.session_state.pop("annotate_flash", None)  # shown below, once a next object is known
 
@@ -49,9 +61,10 @@ if a is None:
     st.session_state["assignment"] = a
 if a is None:  # the end of the queue: no "here is the next object" flash above it
     st.info("Nothing left for you to rate: you have rated every object that is open for "
-            "annotation. " + (f"You have rated {done} of {target}: thank you, the target is "
-                              f"reached and you may stop here." if done >= target
-                              else "Thank you!"))
+            "annotation. Thank you!" + ("" if done >= target else
+                                        f" You have rated {done} of {target}: the queue ran "
+                                        f"out before your target, so tell the task's "
+                                        f"requester (no completion code is due yet)."))
     st.stop()
 if flash:
     st.success(flash)
