@@ -144,3 +144,21 @@ def test_the_page_shows_the_time_left_before_the_target(app_store):
     at = _annotate(app_store, sessions.start_session(app_store, w), 4)
     assert any(c.value.startswith("About 6 min for the remaining 4 objects (a median of 90 s per "
                                   "object, from other annotators)") for c in at.caption)
+
+
+def test_the_curate_page_verifies_a_code(app_store):
+    from conftest import APP_CURATOR
+    code = codes.completion_code(app_store.root, "W7", SID, 5)
+    at = AppTest.from_file(str(REPO / "app" / "pages" / "2_Curate.py"), default_timeout=60)
+    at.session_state[ui.PRINCIPAL] = services.Principal(APP_CURATOR, "curator")
+    at = at.run()
+    for pasted, expected in ((code, "Verified: worker W7 reached the target of 5"),
+                             (code.replace("W7:", "W8:"), "Not verified: the code for worker W8")):
+        box = [t for t in at.text_input if t.label == "Completion code"][0]
+        box.input(pasted)
+        at = [b for b in at.button if b.label == "Verify"][0].click().run()
+        assert not at.exception, [e.value for e in at.exception]
+        shown = [m.value for m in (*at.success, *at.error)]
+        assert any(m.startswith(expected) for m in shown), shown
+    with pytest.raises(PermissionError):
+        completion.verify_for_curator(app_store, services.sign_in_annotator(app_store, "W7"), code)

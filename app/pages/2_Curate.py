@@ -7,7 +7,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import streamlit as st  # noqa: E402
 
 from app import ui  # noqa: E402
-from app.services import curation, media  # noqa: E402
+from app.services import completion, curation, media  # noqa: E402
+from dataset.core.completion import CodeRefused  # noqa: E402
+from dataset.core.credentials import SecretsError  # noqa: E402
 from dataset.core.schema import class_names, get_class  # noqa: E402
 
 p, store = ui.page("Curate", curator=True)
@@ -189,3 +191,20 @@ with st.form("snapshot"):
                        f"{m['counts']['responses']} responses")
         except Exception as exc:  # SnapshotError, ChecksumError, lock timeouts: all shown
             st.error(f"{type(exc).__name__}: {exc}")
+
+st.subheader("Verify a completion code")
+with st.form("verify_code"):
+    st.caption("The code a crowd worker pasted into MTurk or Prolific: it verifies only if this "
+               "app issued it when that worker reached that session's target "
+               "(`python -m dataset curator verify-code CODE` does the same).")
+    pasted = st.text_input("Completion code", placeholder="WORKER:SESSION:TARGET:MAC")
+    if st.form_submit_button("Verify"):
+        try:
+            got = completion.verify_for_curator(store, p, pasted)
+        except CodeRefused as exc:
+            st.error(f"Not verified: {ui.plain(str(exc))}")  # the pasted text, escaped
+        except SecretsError as exc:
+            st.error(f"Refused: {exc.public}")
+        else:
+            st.success(f"Verified: worker {got.worker} reached the target of {got.target} "
+                       f"responses in session {got.session_id}.")

@@ -90,3 +90,11 @@ def code_for_session(store: Store, annotator_id: str, session_id: str | None, do
     if session_id is None or done < target:
         return None
     return completion.completion_code(store.root, annotator_id, session_id, target)
+
+
+def verify_for_curator(store: Store, principal, code: str) -> completion.Completion:
+    """`dataset.core.completion.verify_code` for the Curate page: curators only (a worker who
+    could try codes here could search for one), CodeRefused when the code does not verify."""
+    from app.services.signin import check_curator
+    check_curator(store, principal)
+    return completion.verify_code(store.root, code)
