@@ -4,6 +4,7 @@
     python -m evaluation report --run latest [--compare RUN]
     python -m evaluation report --docs docs/results [--figures]   # the generated results pages
     python -m evaluation query --run latest --class couch --text "the couch with no arms" a.png b.png c.png
+    python -m evaluation query --run latest --class couch --text "…" --scene FRAME.png [--fx …] [--out p.png]
     python -m evaluation human-baseline [--snapshot V] [--split test|any]
     python -m evaluation study ceiling|transfer-inputs|dev-sweep|hbeonet-attributes|... [OPTIONS]
 """
@@ -93,6 +94,10 @@ def _query(args) -> int:
     from evaluation.ground import Grounder, QueryError, check_options, load_depth, too_many_images
     from evaluation.familiarity import warning as familiarity_warning
     store = open_store(args)
+    if args.scene is not None:
+        return _query_scene(args, store)
+    if not args.images:
+        raise Refused("give the depth images to rank, or one frame of several objects with --scene")
     # The request's own checks, before any file is read: a refusal (exit 2), not an error.
     if args.masks and len(args.masks) != len(args.images):
         raise Refused(f"{len(args.masks)} masks for {len(args.images)} images")
@@ -137,6 +142,82 @@ def _query(args) -> int:
     for i in (i for i in r.order if r.unfamiliar and r.unfamiliar[i]):
         print(f"warning: {names[i]}: "
               f"{familiarity_warning(args.class_name, r.familiarity[i], r.familiarity_threshold)}")
+    return 0
+
+
+def _query_scene(args, store) -> int:
+    """``query --scene FRAME``: the frame's candidate objects found and ranked
+    (``evaluation.scenes``); each printed with its box, size, score, attribute probabilities and
+    familiarity, unfamiliar ones set aside with the warning; ``--out`` draws them."""
+    import warnings
+    from pathlib import Path
+
+    from evaluation.ground import Grounder, QueryError, check_options, load_depth
+    from evaluation.scenes.query import draw
+    from evaluation.scenes.segment import Intrinsics, default_intrinsics
+    if args.images or args.masks:
+        raise Refused("--scene takes one frame: give no other depth images or --mask (its "
+                      "candidates' masks are found)")
+    if args.units == "scene" or args.size is not None:
+        raise Refused("--scene: the frame must be metric (a 16-bit PNG in millimetres or a .npy "
+                      "in metres); each candidate's size is estimated (--size-range bounds it)")
+    if args.out is not None and not Path(args.out).parent.is_dir():
+        raise Refused(f"--out {args.out}: no such folder {Path(args.out).parent}")
+    with refusing():
+        check_options(fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy)
+        depth, _ = load_depth(args.scene, units="scene")   # metres as read (PNG: mm / 1000)
+    h, w = depth.shape
+    given = args.fx is not None
+    d = default_intrinsics((h, w))
+    fx = args.fx if given else d.fx
+    intr = Intrinsics(fx, args.fy or fx, d.cx if args.cx is None else args.cx,
+                      d.cy if args.cy is None else args.cy)
+    if not given:
+        print(f"note: no --fx given; assuming a Kinect's field of view (fx = fy = {fx:.0f} px "
+              f"for {w} px across, principal point at the centre): sizes in metres scale with "
+              f"the true focal length", file=sys.stderr)
+    with refusing((QueryError,)):   # no such run, class or variant in it: nothing was done
+        g = Grounder.load(store, args.run, args.class_name, args.variant, mirror=args.mirror)
+    with refusing((QueryError,)), warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # the intrinsics note is printed above
+        r = g.rank_scene(args.text, depth, intr, size_range=args.size_range, fill=args.fill)
+    if args.out is not None:
+        draw(depth, r, args.out)
+    if args.json:
+        print(json.dumps({
+            "best": r.best, "question": r.question, "warning": r.warning,
+            "familiarity_threshold": r.familiarity_threshold, "text_attributes": r.text_attributes,
+            "candidates": [{"box": list(c.box), "size_m": list(c.size_m), "n_points": c.n_points,
+                            "set_aside": c.reason, "score": r.scores[i],
+                            "attributes": r.attributes[i], "familiarity": r.familiarity[i],
+                            "unfamiliar": r.unfamiliar[i]}
+                           for i, c in enumerate(r.candidates)],
+            "out": args.out}, indent=2))
+        return 0
+    print(f"{args.scene}: {len(r.ranked)} candidate{'s' if len(r.ranked) != 1 else ''} of a "
+          f"{args.class_name}'s size, {len(r.candidates) - len(r.ranked)} set aside")
+    for rank, i in enumerate(r.order, 1):
+        c = r.candidates[i]
+        attrs = ", ".join(f"{k} {v:.2f}" for k, v in r.attributes[i].items())
+        fam = "" if r.familiarity[i] is None else \
+            f"  familiarity {r.familiarity[i]:.2f}{' UNFAMILIAR (set aside)' if r.unfamiliar[i] else ''}"
+        print(f"{rank}. candidate {i} box {c.box} size {' x '.join(f'{v:.2f}' for v in c.size_m)}"
+              f" m  score {r.scores[i]:+.3f}{fam}  ({attrs})")
+    aside = [i for i in range(len(r.candidates)) if i not in r.ranked]
+    for i in aside[:5]:
+        print(f"   set aside: candidate {i} box {r.candidates[i].box}: {r.candidates[i].reason}")
+    if len(aside) > 5:
+        print(f"   set aside: {len(aside) - 5} more, smaller (--json lists them all)")
+    print(f"best: candidate {r.best} box {r.candidates[r.best].box}" if r.best is not None else
+          f"best: none (every candidate looks unlike a {args.class_name} the run knows)")
+    if r.question:
+        print(f"not sure — ask: {r.question}")
+    if r.familiarity_threshold is None:
+        print(g.familiarity_note)
+    if r.warning:
+        print(f"warning: {r.warning}")
+    if args.out is not None:
+        print(f"picture: {args.out}")
     return 0
 
 
@@ -204,7 +285,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run", default="latest", type=RUN_ID)
     s.add_argument("--class", dest="class_name", required=True)
     s.add_argument("--text", required=True)
-    s.add_argument("images", nargs="+", help="16-bit PNG (mm) or .npy (m) depth images")
+    s.add_argument("images", nargs="*", help="16-bit PNG (mm) or .npy (m) depth images")
+    s.add_argument("--scene", default=None, metavar="FRAME",
+                   help="instead: one metric depth frame (16-bit PNG in mm, .npy in m) holding "
+                        "several objects; its candidates are found (support planes removed, the "
+                        "rest clustered, sized against the class's size_m) and ranked. Without "
+                        "--fx: a Kinect's field of view (fx = 525 px x width / 640), with a note")
+    s.add_argument("--size-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="with --scene: the longest visible side of an object of the class, metres "
+                        "(default the class's size_m in dataset/core/attributes.json)")
+    s.add_argument("--out", default=None, metavar="PICTURE.png",
+                   help="with --scene: draw the frame with every candidate outlined and the chosen "
+                        "one marked (a PNG of the frame's size)")
     s.add_argument("--mask", dest="masks", action="append", default=[],
                    help="a mask per image, in order (PNG or .npy, nonzero = object)")
     s.add_argument("--units", choices=["metres", "scene"], default=None,

@@ -161,6 +161,15 @@ class Grounder:
                           text_attributes=dict(zip(self.attributes, map(float, text_attr[0]))),
                           question=question, order=order, **self._familiarity(features))
 
+    def rank_scene(self, text, depth_m: np.ndarray, intrinsics=None, **options):
+        """The candidates of one metric depth frame (several objects) ranked against a phrase,
+        or a list of phrases (one segmentation): ``evaluation.scenes.query.rank_scene``, whose
+        SceneResult holds the candidates, their masks, scores, attribute probabilities,
+        familiarity and the best one; ``intrinsics`` an ``evaluation.scenes.segment.Intrinsics``
+        (None: a Kinect's field of view, with a warning)."""
+        from evaluation.scenes.query import rank_scene
+        return rank_scene(self, text, depth_m, intrinsics, **options)
+
     def _familiarity(self, features) -> dict:
         """RankResult's familiarity fields for the segmented images, from the ``LAYER``
         features of the ranking's own HBEONet pass (``HBEONet.forward_features``): each image
