@@ -32,9 +32,10 @@ def camera(shape: tuple[int, int] = (480, 640), fov_deg: float = 62.7) -> Intrin
 
 
 def frame(boxes: list[Box], shape: tuple[int, int] = (480, 640), intr: Intrinsics | None = None,
-          height: float = 1.0, pitch_deg: float = 20.0, floor: bool = True
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """(depth in metres float32 with 0 = no hit, labels int: k+1 where box k is nearest)."""
+          height: float = 1.0, pitch_deg: float = 20.0, floor: bool = True,
+          max_range: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+    """(depth in metres float32 with 0 = no hit, labels int: k+1 where box k is nearest);
+    nothing is read beyond ``max_range`` metres (a Kinect's reach)."""
     intr = intr or camera(shape)
     h, w = shape
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -64,7 +65,9 @@ def frame(boxes: list[Box], shape: tuple[int, int] = (480, 640), intr: Intrinsic
         hit = (tmax >= tmin) & (tmin > 0) & (tmin < t_best)
         t_best = np.where(hit, tmin, t_best)
         labels = np.where(hit, k + 1, labels)
-    depth = np.where(np.isfinite(t_best), t_best, 0.0).astype(np.float32)   # z_cam = t
+    seen = np.isfinite(t_best) & (t_best <= max_range)
+    depth = np.where(seen, t_best, 0.0).astype(np.float32)   # z_cam = t
+    labels = np.where(seen, labels, 0)
     return depth, labels
 
 

@@ -1,0 +1,166 @@
+"""Candidates from one depth frame (issue 36.1): support planes out, clusters sized against the
+class, hostile frames refused in bounded time, and the two shared real frames measured."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from conftest import SHARED, require_shared
+from dataset.core.schema import get_class
+from evaluation.ground import QueryError
+from evaluation.scenes import synthetic
+from evaluation.scenes.segment import Intrinsics, find_candidates
+
+CAM = synthetic.camera((240, 320))
+COUCH = synthetic.Box(-0.7, 3.0, (1.9, 0.85, 0.9), 0.3)
+ARMCHAIR = synthetic.Box(0.9, 3.6, (0.9, 0.8, 0.85), -0.5)
+CUP = synthetic.Box(0.5, 2.2, (0.09, 0.1, 0.09))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def _frame(boxes, **kw):
+    return synthetic.frame(boxes, (240, 320), CAM, **kw)
+
+
+def test_the_floor_is_removed_and_each_object_is_one_candidate():
+    depth, labels = _frame([COUCH, ARMCHAIR])
+    cands = find_candidates(depth, CAM, "couch")
+    kept = [c for c in cands if c.reason is None]
+    assert len(kept) == 2
+    for k in (1, 2):
+        best = max(_iou(c.mask, labels == k) for c in kept)
+        assert best >= 0.85, (k, best)
+    floor = (labels == 0) & (depth > 0)
+    for c in kept:   # no kept mask holds more than a sliver of the floor
+        assert (c.mask & floor).sum() < 0.05 * c.mask.sum()
+        assert c.mask.shape == depth.shape and c.mask.dtype == bool
+        r0, c0, r1, c1 = c.box
+        assert c.mask[r0:r1, c0:c1].sum() == c.mask.sum() == c.n_points
+        assert c.size_m == tuple(sorted(c.size_m, reverse=True))
+
+
+def test_size_filter_keeps_a_couch_and_sets_a_cup_aside():
+    depth, labels = _frame([COUCH, CUP])
+    cands = find_candidates(depth, CAM, "couch")
+    couch = max(cands, key=lambda c: _iou(c.mask, labels == 1))
+    cup = max(cands, key=lambda c: _iou(c.mask, labels == 2))
+    assert couch.reason is None and 1.4 < couch.size_m[0] < 2.2
+    assert cup.reason is not None and "outside a couch's 0.6-4.5 m" in cup.reason
+    assert cup.size_m[0] < 0.2
+    # --size-range: a cup's range keeps the cup and sets the couch aside
+    cands = find_candidates(depth, CAM, "couch", size_range=(0.05, 0.3))
+    kept = [c for c in cands if c.reason is None]
+    assert len(kept) == 1 and _iou(kept[0].mask, labels == 2) > 0.6
+
+
+def test_the_schema_states_each_class_size_range():
+    for name in ("couch", "car", "airplane"):
+        lo, hi = get_class(name).size_m
+        assert 0 < lo < hi
+    depth, _ = _frame([COUCH])
+    with pytest.raises(QueryError, match="--size-range"):
+        find_candidates(depth, CAM, "couch", size_range=(2.0, 1.0))
+
+
+def test_a_frame_without_intrinsics_warns_and_uses_a_kinect_field_of_view():
+    depth, labels = _frame([COUCH])
+    with pytest.warns(UserWarning, match="no intrinsics"):
+        cands = find_candidates(depth, None, "couch")
+    assert any(c.reason is None and _iou(c.mask, labels == 1) > 0.85 for c in cands)
+
+
+def _many_clusters() -> np.ndarray:
+    """10,000 separate 8 x 8 patches at random depths (1,000 x 1,000 pixels)."""
+    rng = np.random.default_rng(0)
+    z = np.zeros((1000, 1000), np.float32)
+    depths = rng.uniform(1.0, 5.0, (100, 100)).astype(np.float32)
+    for dr in range(8):
+        for dc in range(8):
+            z[dr::10, dc::10] = depths
+    return z
+
+
+HOSTILE = {
+    "empty": (np.zeros((0, 5), np.float32), "1 to 4096 pixels a side"),
+    "all zero": (np.zeros((240, 320), np.float32), "no pixel has a depth"),
+    "all NaN": (np.full((240, 320), np.nan, np.float32), "no pixel has a depth"),
+    "all inf": (np.full((240, 320), np.inf, np.float32), "no pixel has a depth"),
+    "millimetres": (_frame([COUCH])[0] * 1000, "expected metres"),
+    "complex": (np.ones((20, 20), np.complex64), "expected real numbers"),
+    "3-D": (np.ones((4, 20, 20), np.float32), "2-D array"),
+    "all one plane": (_frame([])[0], "nothing stands off its support planes"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
+def test_a_hostile_frame_gets_a_clear_refusal(name):
+    frame, message = HOSTILE[name]
+    t = time.perf_counter()
+    with pytest.raises(QueryError, match=message):
+        find_candidates(frame, CAM, "couch")
+    assert time.perf_counter() - t < 10
+
+
+def test_ten_thousand_clusters_cost_a_bounded_answer():
+    t = time.perf_counter()
+    try:
+        cands = find_candidates(_many_clusters(), Intrinsics(800, 800, 500, 500),
+                                "couch", max_candidates=4)
+    except QueryError as exc:
+        assert "no cluster" in str(exc) or "support planes" in str(exc)
+    else:
+        assert len(cands) <= 8
+    assert time.perf_counter() - t < 20
+
+
+def test_a_huge_frame_is_strided_and_its_masks_keep_its_size():
+    small, labels = synthetic.frame([COUCH, ARMCHAIR], (512, 512), synthetic.camera((512, 512)))
+    big = np.kron(small, np.ones((8, 8), np.float32))        # 4096 x 4096
+    cam = synthetic.camera((512, 512))
+    intr = Intrinsics(cam.fx * 8, cam.fy * 8, cam.cx * 8 + 3.5, cam.cy * 8 + 3.5)
+    t = time.perf_counter()
+    cands = find_candidates(big, intr, "couch")
+    assert time.perf_counter() - t < 30
+    kept = [c for c in cands if c.reason is None]
+    assert all(c.mask.shape == (4096, 4096) for c in cands)
+    for k in (1, 2):   # (the blocky far floor of an 8x upsampled frame may add a strip)
+        truth = np.kron(labels == k, np.ones((8, 8), bool))
+        assert max(_iou(c.mask, truth) for c in kept) > 0.85
+
+
+# The shared real frames (../shared/real/depth): measured, with the published intrinsics where
+# known, and parameters chosen on the synthetic frames above (not on these).
+REAL = SHARED / "real" / "depth"
+KITTI = Intrinsics(721.5377, 721.5377, 609.5593, 172.854)
+
+
+def _png(path) -> np.ndarray:
+    from PIL import Image
+    return np.asarray(Image.open(path))
+
+
+def test_real_kinect_sofa_is_a_candidate():
+    require_shared(REAL / "kinect2_sofa")
+    depth = _png(REAL / "kinect2_sofa" / "depth.png").astype(np.float32) / 1000
+    mask = _png(REAL / "kinect2_sofa" / "mask.png") > 0
+    with pytest.warns(UserWarning, match="no intrinsics"):      # they are unknown
+        cands = find_candidates(depth, None, "couch")
+    kept = [c for c in cands if c.reason is None]
+    sofa = max(kept, key=lambda c: _iou(c.mask, mask))
+    assert _iou(sofa.mask, mask) >= 0.7
+    # the coffee table in front is not part of the sofa's candidate
+    assert sofa.box[3] - sofa.box[1] < depth.shape[1]
+
+
+def test_real_kitti_near_cars_are_candidates():
+    require_shared(REAL / "kitti_000008")
+    depth = _png(REAL / "kitti_000008" / "depth_lidar_mm.png").astype(np.float32) / 1000
+    cands = [c for c in find_candidates(depth, KITTI, "car") if c.reason is None]
+    for name in ("car1_z7.9m", "car3_z14.4m"):
+        truth = _png(REAL / "kitti_000008" / f"mask_{name}.png") > 0
+        assert max(_iou(c.mask, truth) for c in cands) >= 0.5, name
