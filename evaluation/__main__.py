@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 
-from dataset.core.cli import (allow_negative_numbers, command_parser, existing_folder,
+from dataset.core.cli import (allow_negative_numbers, command_parser, existing_folder, int_in,
                               nonempty_text, open_store, print_rows, refusing, run_command)
 from dataset.core.errors import GroundingError, Refused
 
@@ -50,12 +50,20 @@ def _run(args) -> int:
         except snapshots.SnapshotError as exc:   # broken: an error, its message, no traceback
             raise ValueError(str(exc)) from None
     try:
-        evaluate_run(store, run, snap, split=args.split)
+        evaluate_run(store, run, snap, split=args.split, scenes=_scene_plan(args))
     except KeyboardInterrupt:
         print(f"\ninterrupted: no results were published for run {run.run_id}; rerun "
               f"`python -m evaluation run --run {run.run_id}`", file=sys.stderr)
         return 130
     return 0
+
+
+def _scene_plan(args):
+    """``--scenes``: the scene condition's plan (``evaluation.scenes.protocol``), or None."""
+    if not args.scenes:
+        return None
+    from evaluation.scenes.protocol import ScenePlan
+    return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed)
 
 
 def _report(args) -> int:
@@ -261,6 +269,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score this split's objects as the test split's (default test; published "
                         "as SNAPSHOT:SPLIT@RUN; the shared real cars are in AMT's train split; "
                         "holdout: the run's held-out objects)")
+    s.add_argument("--scenes", action="store_true",
+                   help="also score the scene condition: each partial-view trial's three "
+                        "candidates rendered in one depth frame on a floor, segmented and ranked "
+                        "(about 1 s a trial, so off unless asked)")
+    s.add_argument("--scene-trials", type=int_in(0, 100_000), default=300, metavar="N",
+                   help="with --scenes: at most N trials per class, a seeded subset of the "
+                        "partial-view ones (default 300; 0 = all)")
+    s.add_argument("--scene-seed", type=int_in(0, 2**31 - 1), default=0, metavar="S",
+                   help="with --scenes: the seed of the scene layouts (default 0)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest", type=RUN_ID)

@@ -452,13 +452,15 @@ def human_baseline(out: Rows, trials: pd.DataFrame, cls: str) -> None:
 
 
 def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = None,
-                   split: str = "test") -> tuple[list, list]:
+                   split: str = "test", scenes=None) -> tuple[list, list]:
     """Every row of one class of ``run`` (a ``training.runs.Run``) scored on ``snap``'s test
     split (any snapshot: see ``snapshot_inputs``); models are read through the run API only.
     Rows are split by the target's source where the split has several (real / proxy /
     procedural), and a snapshot with three or more real test objects of the class adds the
     real probe of each condition ('<condition>:real-probe'). ``split`` scores another split's
-    objects as the test split's (the shared real cars are all in AMT's train split)."""
+    objects as the test split's (the shared real cars are all in AMT's train split).
+    ``scenes`` (an ``evaluation.scenes.protocol.ScenePlan``) adds the scene condition: the
+    partial-view trials rendered as one frame each, segmented and ranked."""
     from training.object.hbeonet import mirror_averaged
     from training.object.preprocess import preprocess_depth
     from training.runs import mono_stage
@@ -541,6 +543,14 @@ def evaluate_class(run, snap, data, vectors, log=print, result_id: str | None = 
             yardsticks(out, trial_rows, data, cond, vectors if uses_minilm else None,
                        cfg.eval.seed)
         log(f"[{cls}] {cond.name}: {n} trials scored")
+    if scenes is not None:
+        from evaluation.scenes.protocol import score_scenes
+        partial = next((cond for c, cond in conditions if c == "partial" and cond is not None
+                        and not cond.probe), None)
+        if partial is None:
+            log(f"[{cls}] scene: needs the partial-view condition's trials; not scored")
+        else:
+            score_scenes(out, trial_rows, run, snap, data, partial, scenes, log)
     return out.rows, trial_rows
 
 
@@ -585,10 +595,11 @@ def evaluation_id(run, snap, split: str = "test") -> str:
     return run.run_id if where == run.snapshot_version else f"{where}@{run.run_id}"
 
 
-def evaluate_run(store, run, snap=None, log=print, split: str = "test") -> dict:
+def evaluate_run(store, run, snap=None, log=print, split: str = "test", scenes=None) -> dict:
     """Evaluate every class of a training run (a ``training.runs.Run``) on its snapshot (or
     ``snap``: any snapshot, nothing retrained, published as ``evaluation_id``), publish the
-    result tables all together and print them."""
+    result tables all together and print them; ``scenes`` (a ``ScenePlan``) adds the scene
+    condition (``evaluation.scenes.protocol``; off by default: ~0.7 s a trial)."""
     from dataset.core.progress import deferred_interrupt
     from evaluation import report
     from training.data import hold_out, load_class
@@ -601,7 +612,7 @@ def evaluate_run(store, run, snap=None, log=print, split: str = "test") -> dict:
         # the run's held-out objects are in HOLDOUT on any snapshot (same ids, same objects):
         # never scored as train or dev, and scored as the test split's with split=HOLDOUT
         data = hold_out(load_class(snap, cls), run.config.holdout)
-        r, tr = evaluate_class(run, snap, data, vectors, log, run_id, split)
+        r, tr = evaluate_class(run, snap, data, vectors, log, run_id, split, scenes)
         rows += r
         trials += tr
     metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)

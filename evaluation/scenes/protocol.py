@@ -1,0 +1,295 @@
+"""The scene protocol: each partial-view trial's three candidates in ONE depth frame (issue 36.3).
+
+The per-image partial-view protocol (``evaluation.evaluate.build_condition``) shows each
+candidate alone, as one of its test renders. Here the same trials (same descriptions, same
+candidate triples, same order: ``scene_trials``) are rendered as a robot sees them: the three
+test meshes standing on a floor in one 640 x 480 Kinect-like frame, seeded per description, with
+the occlusion between them bounded and measured (``dataset.geometry.scene``). The frame goes
+through the scene query's own path: ``evaluation.scenes.segment.find_candidates`` (floor removed,
+clusters, class size range), each kept cluster cut, filled and scaled to scene units as
+``evaluation.ground.load_depth`` does for a masked file, then the run's HBEONet and grounding
+model rank the clusters (``Grounder.rank``).
+
+A rendered object is *found* when a kept cluster covers it with mask IoU >= ``MATCH_IOU`` (its
+best such cluster is its match). A trial is a hit when the top-ranked cluster is the target's
+match; a trial whose target is not found is *lost to segmentation* (a miss whatever the ranking).
+Rows, all under condition ``SCENE`` of ``results.metrics``:
+
+* per grounding model (the partial-view names, with ``+mirror``): ``top1``, ``top2`` and
+  ``top1_per_image``, the same model's single-image partial-view top-1 on the same trials (the
+  paired figure the scene one is compared with);
+* model ``segmentation``: ``recall`` (rendered objects found, over every candidate of every
+  trial), ``target_recall``, ``lost_to_segmentation``, ``mask_iou`` (mean best IoU), ``occlusion``
+  and ``occlusion_max`` (measured), ``clusters`` (kept clusters per frame), ``seconds`` per trial.
+
+``results.trials`` gets one row per trial and model with the trial's candidate ids: ``scores`` are
+each candidate's matched cluster's score (NaN when not found) and ``chosen`` the candidate whose
+cluster ranked first (-1 when that cluster matches no candidate: a fragment or the floor).
+
+Scale: the meshes are unit-cube normalized (longest side 1); a scene stands them at the class's
+nominal size, the geometric mean of the schema's ``size_m`` range (couch 1.64 m, car 2.91 m),
+each jittered by +-10 % (``SceneConfig.size_jitter``).
+
+Cost: about 0.7 s per trial on one core (render 0.25 s, segmentation 0.3-0.4 s, ranking per model
+~20 ms), so the scene condition runs only when asked (``python -m evaluation run --scenes``),
+on at most ``ScenePlan.max_trials`` trials per class (a seeded subset of the partial-view trials).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from dataset.core.fingerprint import keyed_rng
+from dataset.geometry.scene import Scene, SceneConfig, render_scene
+
+SCENE = "scene"          # the condition name in results.*
+MATCH_IOU = 0.5          # a cluster finds a rendered object at this mask IoU
+MAX_SCENE_TRIALS = 100_000
+TRIAL_COLUMNS = ["response_id", "object_id", "class", "text", "candidates", "target_index"]
+
+
+@dataclass(frozen=True)
+class ScenePlan:
+    """What the scene condition scores: how many trials per class at most (a seeded subset of
+    the partial-view trials; 0 = all), the layout's settings, and the seed of the layouts."""
+    max_trials: int = 300
+    config: SceneConfig = field(default_factory=SceneConfig)
+    seed: int = 0
+
+    def __post_init__(self):
+        if isinstance(self.max_trials, bool) or not isinstance(self.max_trials, int) \
+                or not 0 <= self.max_trials <= MAX_SCENE_TRIALS:
+            raise ValueError(f"scene trials: expected a whole number from 0 (all) to "
+                             f"{MAX_SCENE_TRIALS}, got {self.max_trials!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"scene seed: expected a whole number >= 0, got {self.seed!r}")
+
+
+def nominal_size_m(class_name: str) -> float:
+    """The longest side (metres) a scene gives the class's unit-cube meshes: the geometric mean
+    of the schema's ``size_m`` range, the middle of it on the scale sizes vary on."""
+    from dataset.core.schema import get_class
+    spec = get_class(class_name)
+    if spec.size_m is None:
+        raise ValueError(f"class {class_name!r} states no size_m in dataset/core/attributes.json: "
+                         f"a scene cannot size its meshes in metres")
+    lo, hi = spec.size_m
+    return float(math.sqrt(lo * hi))
+
+
+def scene_trials(partial_trials: pd.DataFrame, max_trials: int = 0, seed: int = 0
+                 ) -> pd.DataFrame:
+    """The partial-view trials a scene condition scores: the same rows (response id,
+    description, candidate triple, target index), in the same order; all of them, or a
+    subset of ``max_trials`` drawn by ``seed`` (the run's trial seed, so every layout seed
+    scores the same subset), still in the partial-view order."""
+    missing = [c for c in TRIAL_COLUMNS if c not in partial_trials.columns]
+    if missing:
+        raise ValueError(f"partial-view trials lack columns {missing}")
+    t = partial_trials[TRIAL_COLUMNS].reset_index(drop=True)
+    if max_trials and len(t) > max_trials:
+        keep = keyed_rng(seed, "scene-trials").choice(len(t), max_trials, replace=False)
+        t = t.iloc[np.sort(keep)].reset_index(drop=True)
+    return t.copy()
+
+
+def load_meshes(snap, object_ids) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The normalized canonical-frame meshes of ``object_ids``, by the snapshot's mesh
+    checksums, each blob verified; an object without one is named in the error."""
+    from dataset.core.codec import unpack_mesh
+    want = sorted(set(object_ids))
+    objs = snap.table("objects").set_index("object_id")
+    missing = [o for o in want if o not in objs.index or not isinstance(objs.at[o, "mesh_checksum"], str)]
+    if missing:
+        raise ValueError(f"snapshot {snap.version}: no mesh for {len(missing)} scene object(s), "
+                         f"e.g. {missing[0]}")
+    checksums = sorted({objs.at[o, "mesh_checksum"] for o in want})
+    marks = ", ".join("?" * len(checksums))
+    blobs = dict(snap.store.rows(f"SELECT checksum, blob FROM meshes WHERE checksum IN ({marks})",
+                                 checksums)[1])
+    out = {}
+    for o in want:
+        c = objs.at[o, "mesh_checksum"]
+        if c not in blobs:
+            raise ValueError(f"store {snap.store.root}: mesh {c} of object {o} is gone (the "
+                             f"snapshot references it; re-import the mesh)")
+        out[o] = unpack_mesh(snap.blob(blobs[c], o, "mesh"))
+    return out
+
+
+def render_trial(response_id: str, candidates: list[str], meshes: dict, size_m: float,
+                 plan: ScenePlan) -> Scene:
+    """One trial's frame, its layout drawn from (plan seed, response id) only: the same
+    description always gets the same scene, whatever else is scored."""
+    rng = keyed_rng(plan.seed, f"scene\x1f{response_id}")
+    return render_scene([meshes[c] for c in candidates], size_m, rng, plan.config)
+
+
+def match_clusters(cluster_masks: list[np.ndarray], object_masks: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(match, iou): per rendered object, the cluster covering it best with IoU >=
+    ``MATCH_IOU`` (-1: not found) and that best IoU (0 without clusters)."""
+    n = len(object_masks)
+    if not cluster_masks:
+        return np.full(n, -1), np.zeros(n)
+    c = np.stack(cluster_masks).reshape(len(cluster_masks), -1).astype(np.float32)
+    o = object_masks.reshape(n, -1).astype(np.float32)
+    inter = o @ c.T
+    union = o.sum(1)[:, None] + c.sum(1)[None] - inter
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    best = iou.argmax(axis=1)
+    top = iou[np.arange(n), best]
+    return np.where(top >= MATCH_IOU, best, -1), top
+
+
+def cluster_images(depth_m: np.ndarray, masks: list[np.ndarray], intrinsics) -> list[np.ndarray]:
+    """Each cluster as the query sees a masked metric file (``ground.load_depth``): its pixels
+    cut and filled, divided by its estimated longest side, in scene units; then cropped to its
+    box, which leaves HBEONet's input as it was (``preprocess_depth`` crops to the object and
+    reads everything around it as background) and makes ranking 6x cheaper."""
+    from evaluation.ground import estimate_size, fill_sparse, segment
+    fx, fy, cx, cy = intrinsics
+    out = []
+    for i, m in enumerate(masks):
+        measured = segment(depth_m, m, i, fill="none")
+        obj = fill_sparse(depth_m, measured > 0, m, i)[0]
+        obj = obj / estimate_size(measured, fx, fy, cx, cy, f"cluster {i}")
+        rows, cols = np.flatnonzero(obj.any(axis=1)), np.flatnonzero(obj.any(axis=0))
+        out.append(np.ascontiguousarray(obj[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]))
+    return out
+
+
+@dataclass
+class Frame:
+    """One scored trial's segmentation: which cluster found each candidate, and the clusters."""
+    match: np.ndarray        # (3,) cluster index per candidate, -1 = not found
+    iou: np.ndarray          # (3,) best IoU per candidate
+    occlusion: np.ndarray    # (3,) measured
+    images: list             # the kept clusters in scene units
+    seconds: float
+
+
+def segment_trial(response_id: str, candidates: list[str], class_name: str, meshes: dict,
+                  size_m: float, plan: ScenePlan) -> Frame:
+    """Render one trial's frame and cut it into candidates as the scene query does."""
+    from evaluation.ground import QueryError
+    from evaluation.scenes.segment import Intrinsics, find_candidates
+    t0 = time.perf_counter()
+    scene = render_trial(response_id, candidates, meshes, size_m, plan)
+    try:
+        found = find_candidates(scene.depth, Intrinsics(*scene.intrinsics), class_name,
+                                seed=plan.seed)
+    except QueryError:   # nothing off the floor: every candidate is lost
+        found = []
+    kept = [c.mask for c in found if c.reason is None]
+    match, iou = match_clusters(kept, scene.masks)
+    images = cluster_images(scene.depth, kept, scene.intrinsics) if kept else []
+    return Frame(match, iou, scene.occlusion, images, time.perf_counter() - t0)
+
+
+def grounders(run, class_name: str, vectors, mirror: bool) -> dict[str, object]:
+    """The run's partial-view grounders by the evaluation's model names (each variant, and
+    ``+mirror`` when the run scores it), built from the run's own models."""
+    from dataset.core.schema import get_class
+    from evaluation.evaluate import model_name
+    from evaluation.ground import Grounder
+    spec = get_class(class_name)
+    net = run.hbeonet(class_name)
+    out = {}
+    for variant in run.config.joint.variants:
+        model = run.grounding(class_name, "partial", variant, "all", vectors)
+        for m in ((False, True) if mirror else (False,)):
+            g = Grounder(class_name, net, model, spec.attribute_names, spec.attributes,
+                         run.config.eval.question_margin, m)
+            out[model_name(variant) + ("+mirror" if m else "")] = g
+    return out
+
+
+def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePlan, log=print
+                 ) -> None:
+    """Score the scene condition of one class on the partial-view condition ``partial`` (an
+    ``evaluate.Condition``) and add its rows to ``out`` (``evaluate.Rows``) and ``trial_rows``
+    (the module's docstring lists them)."""
+    from evaluation import metrics
+    cls = data.class_name
+    trials = scene_trials(partial.trials, plan.max_trials, run.config.eval.seed)
+    if trials.empty:
+        log(f"[{cls}] scene: no partial-view trials; not scored")
+        return
+    size_m = nominal_size_m(cls)
+    meshes = load_meshes(snap, [c for cands in trials["candidates"] for c in cands])
+    models = grounders(run, cls, run.sentence_vectors(progress=False), run.config.eval.mirror)
+    frames = []
+    for k, (rid, cands) in enumerate(trials[["response_id", "candidates"]].itertuples(
+            index=False, name=None)):
+        frames.append(segment_trial(rid, cands, cls, meshes, size_m, plan))
+        if (k + 1) % 50 == 0:
+            log(f"[{cls}] scene: {k + 1}/{len(trials)} frames segmented")
+    target = trials["target_index"].to_numpy()
+    n = len(trials)
+    match = np.stack([f.match for f in frames])                  # (T, 3)
+    found = match >= 0
+    target_found = found[np.arange(n), target]
+    seg = "segmentation"
+    for metric, hits in (("recall", found.ravel()), ("target_recall", target_found),
+                         ("lost_to_segmentation", ~target_found)):
+        a = metrics.accuracy_with_ci(hits)
+        out.add(cls, SCENE, seg, metric, a["value"], a["n"], (a["ci_low"], a["ci_high"]))
+    occ = np.stack([f.occlusion for f in frames])
+    for metric, v in (("mask_iou", np.stack([f.iou for f in frames]).ravel()),
+                      ("occlusion", occ.ravel()), ("occlusion_max", occ.max(axis=1)),
+                      ("clusters", np.array([len(f.images) for f in frames], float)),
+                      ("seconds", np.array([f.seconds for f in frames]))):
+        out.add(cls, SCENE, seg, metric, float(v.mean()), len(v))
+    per_image = _per_image_hits(trial_rows, partial.name, trials)
+    for name, g in models.items():
+        t0 = time.perf_counter()
+        scores = np.full((n, 3), np.nan)
+        chosen = np.full(n, -1)
+        hit1, hit2 = np.zeros(n, bool), np.zeros(n, bool)
+        for t, (text, f) in enumerate(zip(trials["text"], frames)):
+            if not f.images:
+                continue
+            s = np.asarray(g.rank(text, f.images).scores, dtype=np.float64)
+            order = np.argsort(-s, kind="stable")
+            for c in np.flatnonzero(f.match >= 0):
+                scores[t, c] = s[f.match[c]]
+            first = np.flatnonzero(f.match == order[0])
+            chosen[t] = int(first[0]) if len(first) else -1
+            tm = f.match[target[t]]
+            hit1[t] = tm >= 0 and order[0] == tm
+            hit2[t] = tm >= 0 and tm in order[:2]
+        out.accuracy(cls, SCENE, name, {1: hit1, 2: hit2})
+        if name in per_image:
+            a = metrics.accuracy_with_ci(per_image[name])
+            out.add(cls, SCENE, name, "top1_per_image", a["value"], a["n"],
+                    (a["ci_low"], a["ci_high"]))
+        trial_rows.append(pd.DataFrame({
+            "class": cls, "condition": SCENE, "model": name,
+            "response_id": trials["response_id"].to_numpy(), "text": trials["text"].to_numpy(),
+            "candidates": list(trials["candidates"]), "target_index": target,
+            "scores": [list(map(float, s)) for s in scores], "chosen": chosen,
+            "correct": chosen == target}))
+        log(f"[{cls}] scene {name}: top-1 {hit1.mean():.3f} (per image {per_image[name].mean():.3f})"
+            if name in per_image else f"[{cls}] scene {name}: top-1 {hit1.mean():.3f}")
+        log(f"[{cls}] scene {name}: ranked in {time.perf_counter() - t0:.1f}s")
+    log(f"[{cls}] scene: {n} trials, recall {found.mean():.3f}, target lost "
+        f"{(~target_found).mean():.3f}, {np.mean([f.seconds for f in frames]):.2f}s per frame")
+
+
+def _per_image_hits(trial_rows: list, condition: str, trials: pd.DataFrame) -> dict[str, np.ndarray]:
+    """Per model, the single-image partial-view hits of ``trials`` (by response id, in their
+    order), from the evaluation's own trial rows of ``condition``."""
+    out = {}
+    for frame in trial_rows:
+        if frame.empty or frame["condition"].iloc[0] != condition:
+            continue
+        by_id = dict(zip(frame["response_id"], frame["correct"]))
+        if all(r in by_id for r in trials["response_id"]):
+            out[str(frame["model"].iloc[0])] = np.array([bool(by_id[r]) for r in
+                                                         trials["response_id"]])
+    return out
