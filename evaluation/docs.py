@@ -253,6 +253,10 @@ def study_page(study: Study, metrics: pd.DataFrame, root: Path | None,
         obj = report.object_table(m)
         if not obj.empty:
             lines += ["Object side (explained variance, voxel IoU):", "", _md(obj), ""]
+        scene = report.scene_table(m)
+        if not scene.empty:
+            lines += ["Scenes (the three candidates in one segmented depth frame, `python -m "
+                      "evaluation run --scenes`), % [95% CI]:", "", _md(scene), ""]
         if figures is not None and not m[m["metric"] == "top1"].empty:
             import io
             buf = io.BytesIO()

@@ -120,6 +120,35 @@ def question_table(metrics: pd.DataFrame) -> pd.DataFrame:
                                            "question_rate": "asked (%)"}).round(1)
 
 
+def scene_table(metrics: pd.DataFrame) -> pd.DataFrame:
+    """The scene condition (``evaluation.scenes.protocol``): per class and grounding model,
+    top-1 with the three candidates in one segmented frame beside the same model's per-image
+    top-1 on the same trials, and the segmentation's recall and share of trials lost."""
+    from evaluation.scenes.protocol import SCENE
+    m = metrics[metrics["condition"] == SCENE]
+    if m.empty or "top1" not in set(m["metric"]):
+        return pd.DataFrame()
+    rows = []
+    for cls in sorted(m["class"].unique()):
+        mc = m[m["class"] == cls]
+        seg = mc[mc["model"] == "segmentation"].set_index("metric")
+        got = lambda k: 100 * float(seg.loc[k, "value"]) if k in seg.index else np.nan  # noqa: E731
+        for model in model_order([x for x in dict.fromkeys(mc["model"]) if x != "segmentation"]):
+            mm = mc[mc["model"] == model].set_index("metric")
+            if "top1" not in mm.index:
+                continue
+            image = mm.loc["top1_per_image"] if "top1_per_image" in mm.index else None
+            diff = "" if image is None else \
+                f"{100 * (mm.loc['top1', 'value'] - image['value']):+.1f}"
+            rows.append({"class": cls, "model": model, "scene top-1": _pct(mm.loc["top1"]),
+                         "per-image top-1, same trials": _pct(image), "scene - image": diff,
+                         "segmentation recall": f"{got('recall'):.1f}",
+                         "trials lost to segmentation": f"{got('lost_to_segmentation'):.1f}",
+                         "mean occlusion": f"{got('occlusion'):.1f}",
+                         "n (trials)": int(mm.loc["top1", "n"])})
+    return pd.DataFrame(rows)
+
+
 def stage_table(run: pd.Series) -> pd.DataFrame:
     stages = json.loads(run["stages"]) if isinstance(run.get("stages"), str) else {}
     rows = [{"class": c, "stage": n, "seconds": s["seconds"],
@@ -142,6 +171,8 @@ def text_report(metrics: pd.DataFrame, run: pd.Series) -> str:
     parts.append(_block("Retrieval among 3, top-1 % [95% CI] (paper's Table II)",
                         retrieval_table(metrics, 1)))
     parts.append(_block("Retrieval among 3, top-2 % [95% CI]", retrieval_table(metrics, 2)))
+    parts.append(_block("Scenes: the three candidates in one depth frame, segmented (%)",
+                        scene_table(metrics)))
     t = attribute_table(metrics)
     parts.append(_block(f"Attribute F1 (paper's Table I): {t.attrs.get('title', '')}", t))
     parts.append(_block("One clarifying question when the top two are close",

@@ -187,3 +187,7 @@ def test_scene_condition_is_scored_beside_the_per_image_one(tiny_scene_run):
     per_image = image.set_index("response_id").loc[scene["response_id"], "correct"].mean()
     assert s.loc[("joint:wordmean:cosine", "top1_per_image"), "value"] == pytest.approx(per_image)
     assert (scene["correct"] == (scene["chosen"] == scene["target_index"])).all()
+    from evaluation import report          # the printed report and the study pages show it
+    table = report.scene_table(m)
+    assert set(table["model"]) == {"joint:wordmean:cosine", "joint:wordmean:cosine+mirror"}
+    assert (table["n (trials)"] == 2).all() and table["scene - image"].str.match(r"[+-]").all()

@@ -29,11 +29,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 
-from dataset.geometry.render import Camera, camera_rays, depth_from_hits
+if TYPE_CHECKING:   # render (and Open3D) load when a scene is rendered, not when configured
+    from dataset.geometry.render import Camera
 
 _RANGES = {   # (low, high) inclusive bounds of the numeric fields of SceneConfig
     "width": (16, 4096), "height": (16, 4096), "focal_px": (1.0, 1e5),
@@ -100,7 +101,7 @@ class Scene:
     depth: np.ndarray          # (H, W) float32 z-depth in metres, 0 = no reading
     labels: np.ndarray         # (H, W) int16: object index, FLOOR, or BACKGROUND
     alone: np.ndarray          # (N, H, W) bool: each object's silhouette rendered alone
-    camera: Camera
+    camera: "Camera"
     placements: list[Placement]
     attempts: int              # layouts drawn until this one passed
 
@@ -202,6 +203,9 @@ def _draw(n: int, size_m: float, cfg: SceneConfig, rng: np.random.Generator
 def _cast(meshes: list[tuple[np.ndarray, np.ndarray]], rays: np.ndarray
           ) -> tuple[np.ndarray, np.ndarray]:
     """z-depth (0 = miss) and the index of the mesh each ray hits first (-1 = none)."""
+    import open3d as o3d
+
+    from dataset.geometry.render import depth_from_hits
     scene = o3d.t.geometry.RaycastingScene()
     ids = [scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)),
                                o3d.core.Tensor(np.ascontiguousarray(f, dtype=np.uint32)))
@@ -220,6 +224,7 @@ def render_scene(meshes: list[tuple[np.ndarray, np.ndarray]], size_m: float,
     floor and render one depth frame (see the module's conventions); ValueError when no layout
     passes the config's occlusion, overlap and in-frame checks within ``max_attempts`` draws
     (the message gives the closest one's occlusion)."""
+    from dataset.geometry.render import Camera, camera_rays
     cfg = config or SceneConfig()
     if not isinstance(rng, np.random.Generator):
         raise TypeError("rng must be a numpy Generator (np.random.default_rng(seed))")
