@@ -63,7 +63,7 @@ def _scene_plan(args):
     if not args.scenes:
         return None
     from evaluation.scenes.protocol import ScenePlan
-    return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed)
+    return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed, noise=args.scene_noise)
 
 
 def _report(args) -> int:
@@ -278,6 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "partial-view ones (default 300; 0 = all)")
     s.add_argument("--scene-seed", type=int_in(0, 2**31 - 1), default=0, metavar="S",
                    help="with --scenes: the seed of the scene layouts (default 0)")
+    s.add_argument("--scene-noise", default="none",
+                   choices=["none", "kinect_v1", "kinect_v2", "realsense_d435"],
+                   help="with --scenes: sensor noise over each frame (dataset.geometry.sensor; "
+                        "default none)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest", type=RUN_ID)

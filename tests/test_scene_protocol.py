@@ -191,3 +191,24 @@ def test_scene_condition_is_scored_beside_the_per_image_one(tiny_scene_run):
     table = report.scene_table(m)
     assert set(table["model"]) == {"joint:wordmean:cosine", "joint:wordmean:cosine+mirror"}
     assert (table["n (trials)"] == 2).all() and table["scene - image"].str.match(r"[+-]").all()
+
+
+def test_sensor_noise_keeps_the_ground_truth_and_its_seed():
+    """``ScenePlan(noise=...)``: the frame is a sensor's (noisy, holes), the masks are the
+    rendered ones, the same description gets the same noise; the CLI offers the same presets."""
+    from evaluation.__main__ import build_parser
+    from evaluation.scenes.protocol import NOISE, render_trial
+    meshes = {"a": _box(), "b": _box((1.0, 0.5, 0.5)), "c": _box((0.8, 1.0, 0.3))}
+    clean = render_trial("r1", ["a", "b", "c"], meshes, 1.5, ScenePlan())
+    noisy = render_trial("r1", ["a", "b", "c"], meshes, 1.5, ScenePlan(noise="kinect_v2"))
+    again = render_trial("r1", ["a", "b", "c"], meshes, 1.5, ScenePlan(noise="kinect_v2"))
+    assert np.array_equal(noisy.labels, clean.labels) and np.array_equal(noisy.depth, again.depth)
+    on = clean.labels >= 0
+    err = np.abs(noisy.depth - clean.depth)[on & (noisy.depth > 0)]
+    assert 0 < np.median(err) < 0.02                    # millimetres to centimetres at ~5 m
+    assert ((noisy.depth == 0) & on).any()               # holes inside the objects
+    with pytest.raises(ValueError, match="scene noise"):
+        ScenePlan(noise="lidar")
+    run = next(a for a in build_parser()._subparsers._group_actions[0].choices["run"]._actions
+               if a.dest == "scene_noise")
+    assert tuple(run.choices) == NOISE

@@ -49,16 +49,25 @@ from dataset.geometry.scene import Scene, SceneConfig, render_scene
 SCENE = "scene"          # the condition name in results.*
 MATCH_IOU = 0.5          # a cluster finds a rendered object at this mask IoU
 MAX_SCENE_TRIALS = 100_000
+#: ``ScenePlan.noise``: no noise, or a ``dataset.geometry.sensor.SensorNoise`` preset
+NOISE = ("none", "kinect_v1", "kinect_v2", "realsense_d435")
+#: a noisy scene's sensor reads this far at least: three couches side by side fill a Kinect's
+#: 62.7° view from about 5 m, past the Kinect's own 4.5 m
+NOISE_MIN_RANGE_M = 12.0
 TRIAL_COLUMNS = ["response_id", "object_id", "class", "text", "candidates", "target_index"]
 
 
 @dataclass(frozen=True)
 class ScenePlan:
     """What the scene condition scores: how many trials per class at most (a seeded subset of
-    the partial-view trials; 0 = all), the layout's settings, and the seed of the layouts."""
+    the partial-view trials; 0 = all), the layout's settings, the seed of the layouts, and
+    the sensor noise laid over each frame (``NOISE``: a ``SensorNoise`` preset with its clutter
+    and occluder blobs off, since the scene brings its own floor and occluders, and its range
+    reaching ``NOISE_MIN_RANGE_M`` at least)."""
     max_trials: int = 300
     config: SceneConfig = field(default_factory=SceneConfig)
     seed: int = 0
+    noise: str = "none"
 
     def __post_init__(self):
         if isinstance(self.max_trials, bool) or not isinstance(self.max_trials, int) \
@@ -67,6 +76,8 @@ class ScenePlan:
                              f"{MAX_SCENE_TRIALS}, got {self.max_trials!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"scene seed: expected a whole number >= 0, got {self.seed!r}")
+        if self.noise not in NOISE:
+            raise ValueError(f"scene noise: expected one of {NOISE}, got {self.noise!r}")
 
 
 def nominal_size_m(class_name: str) -> float:
@@ -126,7 +137,17 @@ def render_trial(response_id: str, candidates: list[str], meshes: dict, size_m: 
     """One trial's frame, its layout drawn from (plan seed, response id) only: the same
     description always gets the same scene, whatever else is scored."""
     rng = keyed_rng(plan.seed, f"scene\x1f{response_id}")
-    return render_scene([meshes[c] for c in candidates], size_m, rng, plan.config)
+    scene = render_scene([meshes[c] for c in candidates], size_m, rng, plan.config)
+    if plan.noise != "none":
+        from dataclasses import replace
+
+        from dataset.geometry.sensor import SensorNoise, corrupt_depth
+        preset = getattr(SensorNoise, plan.noise)()
+        params = replace(preset, scene_scale_m=1.0, clutter_prob=0.0, occluders=0.0,
+                         max_range_m=max(preset.max_range_m, NOISE_MIN_RANGE_M))
+        scene.depth = corrupt_depth(scene.depth, scene.camera.intrinsics(), params,
+                                    keyed_rng(plan.seed, f"noise\x1f{response_id}"))
+    return scene
 
 
 def match_clusters(cluster_masks: list[np.ndarray], object_masks: np.ndarray
