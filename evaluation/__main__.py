@@ -148,8 +148,9 @@ def _query(args) -> int:
     if r.familiarity is None:
         print(g.familiarity_note)
     for i in (i for i in r.order if r.unfamiliar and r.unfamiliar[i]):
-        print(f"warning: {names[i]}: "
-              f"{familiarity_warning(args.class_name, r.familiarity[i], r.familiarity_threshold)}")
+        text = familiarity_warning(args.class_name, r.familiarity[i], r.familiarity_threshold,
+                                   r.familiarity_reference)
+        print(f"warning: {names[i]}: {text}")
     return 0
 
 

@@ -357,10 +357,10 @@ def shape_reference(run, class_name: str, reconstruction_iou, data=None) -> Shap
                                                   data.voxels[dev]))
 
 
-def warning(class_name: str, score: float | None = None, threshold: float | None = None) -> str:
+def warning(class_name: str, score: float | None = None, threshold: float | None = None,
+            reference=None) -> str:
     """The plain warning every surface (CLI, API, Ground page) shows for an unfamiliar image,
-    with its score and the threshold when given."""
-    text = f"this does not look like a {class_name} I know"
-    if score is None or threshold is None:
-        return text
-    return f"{text} (familiarity {score:.2f} > {threshold:.2f}, the threshold chosen on the run's dev renders)"
+    with its score and the threshold when given and what the run was fitted on (``reference``:
+    an ``evaluation.reference_set.ReferenceSet``, which owns the wording)."""
+    from evaluation.reference_set import image_warning
+    return image_warning(class_name, score, threshold, reference)

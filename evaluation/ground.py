@@ -71,6 +71,8 @@ class RankResult:
     unfamiliar: list[bool] | None = None
     familiarity_threshold: float | None = None
     warning: str | None = None            # "this does not look like a couch I know" (image i: ...)
+    # what the flags were measured against (``evaluation.reference_set``), for the warning
+    familiarity_reference: object | None = None
 
 
 class Grounder:
@@ -87,6 +89,7 @@ class Grounder:
         self.mirror = mirror   # average HBEONet over each image and its mirror image (+mirror)
         self.familiarity = None        # evaluation.familiarity.Reference, set by load
         self.familiarity_note = "no familiarity reference"
+        self.reference_set = None      # evaluation.reference_set.ReferenceSet, set by load
 
     @classmethod
     def load(cls, store, run: str = "latest", class_name: str = "couch",
@@ -112,6 +115,8 @@ class Grounder:
         grounder.run_id = r.run_id
         if net is not None:
             grounder.familiarity, grounder.familiarity_note = _familiarity_reference(r, class_name, net)
+            from evaluation.reference_set import of_run_or_none
+            grounder.reference_set = of_run_or_none(r, class_name)
         return grounder
 
     def rank(self, text: str, depth_images: list[np.ndarray],
@@ -183,11 +188,13 @@ class Grounder:
         which = [i for i, f in enumerate(flags) if f]
         warn = None
         if which:
-            warn = (f"{familiarity.warning(self.class_name)} (image{'s' if len(which) > 1 else ''} "
+            warn = (f"{familiarity.warning(self.class_name, reference=self.reference_set)} "
+                    f"(image{'s' if len(which) > 1 else ''} "
                     f"{', '.join(map(str, which))}: familiarity {', '.join(f'{s[i]:.2f}' for i in which)}"
                     f" > threshold {ref.threshold:.2f})")
         return {"familiarity": [float(v) for v in s], "unfamiliar": flags,
-                "familiarity_threshold": float(ref.threshold), "warning": warn}
+                "familiarity_threshold": float(ref.threshold), "warning": warn,
+                "familiarity_reference": self.reference_set}
 
 
 def _familiarity_reference(run, class_name: str, net):

@@ -159,7 +159,8 @@ def familiarity_warnings(result, names: list[str], class_name: str) -> list[str]
     from evaluation.familiarity import warning
     if not result.unfamiliar:
         return []
-    return [f"{names[i]}: {warning(class_name, result.familiarity[i], result.familiarity_threshold)}"
+    return [names[i] + ": " + warning(class_name, result.familiarity[i], result.familiarity_threshold,
+                                      result.familiarity_reference)
             for i in result.order if result.unfamiliar[i]]
 
 

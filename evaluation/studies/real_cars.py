@@ -417,6 +417,18 @@ def check_pairing(runs: list, baseline: list, cls: str, ids: list[str]) -> None:
                              "in-sample")
 
 
+def familiarity_note(runs: list, cls: str) -> str:
+    """What the familiar-shape row is measured against (``reference_set.shape_note``: the
+    runs' dev objects, generated or real), from the first run's metadata; runs whose reference
+    sets differ are each named (issue 39.3: a run fitted on generated shapes alone calls every
+    real shape unfamiliar, and the page has to say so)."""
+    from evaluation.reference_set import of_run_or_none, shape_note
+    refs = [(r.run_id, of_run_or_none(r, cls)) for r in runs]
+    if len({str(ref) for _, ref in refs}) == 1:
+        return shape_note(refs[0][1])
+    return "\n\n".join(f"Run {rid}: {shape_note(ref)}" for rid, ref in refs)
+
+
 def _open_runs(store, text: str, flag: str, args) -> list:
     """The runs named in ``text`` (a ``flag``'s comma-separated ids), each checked to have the
     class and the full-view model the study scores: refused before anything is scored."""
@@ -508,6 +520,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
                  "sentences with these proxies, so the proxy column is an in-sample figure and the "
                  "gap to the real column is what the shapes alone cost.")
     head += "\n\n" + split_status(pd.concat([r.objects["split"] for r in results[:1]]))
+    head += "\n\n" + familiarity_note(runs, args.cls)
     beo_side = ("iou_own_proxy", "own_proxy_rank", "reconstruction_iou")
     if len(results) > 1 and all(len({str(r.summary[k]) for r in results}) == 1 for k in beo_side):
         head += ("\n\nThe BEO-side figures (IoU, rank, reconstruction) are the same in every run: "
