@@ -77,3 +77,27 @@ def test_page_states_the_sample_status_of_each_split(tiny_amt, tmp_path):  # noq
     page = (tmp_path / "real-cars.md").read_text()
     assert "Sample status of each split scored" in page
     assert "- train (" in page and SPLIT_STATUS["train"] in page
+
+
+@pytest.mark.skipif(not (SHARED / "real").is_dir(), reason=f"shared real data not found at {SHARED}")
+def test_studies_read_a_binvox_only_car_as_the_import_does():
+    """The real-cars and proxy-realism studies load a binvox-only car as ``import-meshes``
+    stores it (placed on the model's own box, sampled on the voxelizer's lattice; issue 39.1),
+    not by the old max-pooled, box-of-voxels path: the same grid, voxel for voxel."""
+    import numpy as np
+
+    from dataset.core.codec import unpack_voxels
+    from dataset.curation.checks import CurationConfig
+    from dataset.geometry.frames import SOURCE_ROTATIONS
+    from dataset.sources.meshes import IngestTask, _ingest_binvox
+    from evaluation.studies.proxy_realism import MAX_FILE_BYTES, load_real
+    real = (SHARED / "real").resolve()
+    loaded = {r.object_id: r for r in load_real(SHARED) if r.source == "binvox"}
+    assert len(loaded) >= 2
+    rotation = tuple(map(tuple, SOURCE_ROTATIONS["shapenet"].tolist()))
+    for oid, r in loaded.items():
+        path = next(real.glob(f"shapenet/*/{oid}/models/model_normalized.solid.binvox"))
+        task = IngestTask(oid, r.class_name, str(path), str(real), rotation, MAX_FILE_BYTES,
+                          CurationConfig(), (64,))
+        stored = unpack_voxels(_ingest_binvox(task)["voxels"][0][1], 64).astype(bool)
+        assert np.array_equal(stored, r.grid.astype(bool)), oid

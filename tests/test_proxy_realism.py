@@ -137,7 +137,9 @@ def test_frozen_tables_are_the_fits_on_the_shared_cars():
     assert len(cars) >= 6
     profiles = [proportions.car_profile(r.grid) for r in cars]
     leans = [proportions.lean_inputs(ratings[r.object_id]) for r in cars]
-    for name, recipe in proportions.RECIPES.items():
+    current = {n: r for n, r in proportions.RECIPES.items() if n not in proportions.SUPERSEDED}
+    assert set(current) >= set(proportions.SUPERSEDED.values())
+    for name, recipe in current.items():
         refit = proportions.fit(profiles, leans if recipe == "fitted slopes" else None)
         for part in ("stats", "slopes"):
             for k, v in refit[part].items():

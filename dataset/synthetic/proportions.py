@@ -80,15 +80,47 @@ TABLES: dict[str, dict[str, dict[str, tuple[float, ...]]]] = {
     },
 }
 
+# The same recipes refitted on the six cars' grids as the store makes them since issue 39.1
+# (a binvox-only car placed on its own box and sampled on the voxelizer's lattice, not
+# max-pooled: its shell made it wider). Only w and tumble move (w 0.4323 -> 0.4271,
+# tumble 0.6982 -> 0.7046; the fitted w and tumble slopes by up to 0.144).
+_STATS_V3 = {
+    "w": (0.4271, 0.0274), "h": (0.3385, 0.0491), "belt": (0.2135, 0.0352),
+    "deck": (0.3021, 0.071), "g": (0.0286, 0.0183), "roof_f": (0.4167, 0.0554),
+    "roof_r": (0.8333, 0.0781), "tumble": (0.7046, 0.0587),
+}
+TABLES["real-cars-v3"] = {"stats": _STATS_V3, "slopes": PRIOR_SLOPES}
+TABLES["real-cars-v4"] = {
+    "stats": _STATS_V3,
+    "slopes": {
+        "w": (0.9433, 0.1984, -0.0047, -0.5348, -0.2668),
+        "h": (0.7868, 0.5697, 0.9001, 0.1534, -0.1258),
+        "belt": (0.6062, 0.5842, 0.7449, 0.1694, -0.1279),
+        "deck": (0.1161, 1.0682, -0.0123, 0.1061, 0.3823),
+        "g": (0.5303, 0.3222, 0.7252, 0.1321, -0.4149),
+        "roof_f": (-0.0528, -0.4071, -0.1211, -0.7143, -0.2832),
+        "roof_r": (-0.1011, 0.7677, 0.2619, 0.2024, 0.6172),
+        "tumble": (-0.1553, 1.1763, 0.2404, 0.0711, 0.2643),
+    },
+}
+
 #: How each frozen table was fitted: ``fit(profiles)`` ("prior slopes") or
 #: ``fit(profiles, leans)`` ("fitted slopes"); the study refits both ways, leaving one out.
-RECIPES = {"real-cars-v1": "prior slopes", "real-cars-v2": "fitted slopes"}
+RECIPES = {"real-cars-v1": "prior slopes", "real-cars-v2": "fitted slopes",
+           "real-cars-v3": "prior slopes", "real-cars-v4": "fitted slopes"}
+
+#: Tables fitted on grids the store no longer makes (the binvox path before issue 39.1), and
+#: the refit that replaces each: kept, never edited, because proxies built with them name them
+#: (every ``amt-proxy-v1`` built so far used real-cars-v2); a refit of them cannot match.
+SUPERSEDED = {"real-cars-v1": "real-cars-v3", "real-cars-v2": "real-cars-v4"}
 
 #: The table ``realism="real"`` means, per class (``build-amt-proxy`` asks for it): for cars
 #: the fitted slopes, which did better than the prior ones left out one car at a time (own IoU
 #: 0.738 vs 0.732, median own rank 28 vs 42 of 101, 5 vs 4 of 6 above real-real). Classes
 #: without one (no real couch is at hand; one real airplane gives no spread and no holdout)
-#: keep their procedural proportions.
+#: keep their procedural proportions. Still real-cars-v2, though SUPERSEDED by real-cars-v4:
+#: switching changes every proxy car ``build-amt-proxy`` makes (a store resumed across the
+#: switch would mix both), so it waits for a new AMT-proxy snapshot version (issue 39).
 DEFAULT_TABLES = {"car": "real-cars-v2"}
 
 

@@ -58,18 +58,23 @@ def _voxel_mesh(path: Path, root: Path, resolution: int = RESOLUTION) -> np.ndar
 
 
 def _voxel_binvox(path: Path, root: Path, resolution: int = RESOLUTION) -> np.ndarray:
-    """ShapeNet's solid grid on our centred lattice, normalized by its occupied voxels' box."""
-    from dataset.geometry.binvox import binvox_to_canonical, read_binvox
+    """ShapeNet's solid grid as the store's import makes it (``meshes._ingest_binvox``): placed
+    on the model's own bounding box (the binvox header and, when beside it,
+    ``model_normalized.json``'s proportions: where the mesh path would centre it) and sampled on
+    the voxelizer's lattice (``binvox_to_grid``), so a binvox-only car reaches the BEO with the
+    mesh path's placement and occupancy (issue 39.1), not max-pooled and box-of-voxels placed."""
+    from dataset.core.safefile import read_checked
+    from dataset.geometry.binvox import (binvox_bounds, binvox_to_grid, box_transform,
+                                         model_extents, read_binvox)
     from dataset.geometry.frames import SOURCE_ROTATIONS
-    from dataset.geometry.normalize import normalize
     bv = read_binvox(path, root, MAX_FILE_BYTES)   # its errors name the file
-    idx = np.argwhere(bv.grid)
-    if len(idx) == 0:
+    if not np.asarray(bv.grid).any():
         raise ValueError(f"{path}: binvox grid is empty")
-    step = bv.scale / bv.dims[0]
-    corners = np.stack([bv.translate + idx.min(0) * step, bv.translate + (idx.max(0) + 1) * step])
-    _, transform = normalize(corners @ SOURCE_ROTATIONS["shapenet"].T)
-    return binvox_to_canonical(bv, transform, "shapenet", resolution)
+    meta = path.with_name("model_normalized.json")
+    extents = (model_extents(read_checked(meta, root, 1 << 20), meta) if meta.is_file()
+               else None)
+    transform = box_transform(binvox_bounds(bv, extents), SOURCE_ROTATIONS["shapenet"])
+    return binvox_to_grid(bv, transform, "shapenet", resolution)
 
 
 def load_real(shared: Path, resolution: int = RESOLUTION) -> list[RealObject]:
@@ -176,7 +181,8 @@ def _tables_of(class_name: str) -> list[str]:
     if default is None:
         return []
     prefix = default.rsplit("-", 1)[0]
-    return sorted(n for n in proportions.RECIPES if n.startswith(prefix + "-"))
+    return sorted(n for n in proportions.RECIPES if n.startswith(prefix + "-")
+                  and (n == default or n not in proportions.SUPERSEDED))
 
 
 def run(shared: Path, n_pool: int = 100, log=print) -> dict:
@@ -218,9 +224,12 @@ def run(shared: Path, n_pool: int = 100, log=print) -> dict:
                 recipe = proportions.RECIPES[name]
                 again = refit([r.object_id for r in objs], recipe)
                 frozen = proportions.table(name)
-                entry["refits"][name] = all(
-                    np.allclose(again[part][k], frozen[part][k], atol=1e-4)
-                    for part in ("stats", "slopes") for k in proportions.CAR_FEATURES)
+                if name in proportions.SUPERSEDED:   # fitted on grids no longer made
+                    entry.setdefault("superseded", {})[name] = proportions.SUPERSEDED[name]
+                else:
+                    entry["refits"][name] = all(
+                        np.allclose(again[part][k], frozen[part][k], atol=1e-4)
+                        for part in ("stats", "slopes") for k in proportions.CAR_FEATURES)
                 label = f"{name} ({recipe}{', default' if name == default else ''})"
                 rows[f"{label}, in-sample"] = evaluate(objs, ratings, pool,
                                                        {r.object_id: name for r in objs}, ids)
@@ -276,6 +285,9 @@ def format_report(result: dict) -> str:
         for name, same in e["refits"].items():
             lines.append(f"| {cls} | table `{name}` | | refit on these objects "
                          f"{'matches' if same else 'DIFFERS FROM'} the frozen table | | | | |")
+        for name, newer in e.get("superseded", {}).items():
+            lines.append(f"| {cls} | table `{name}` | | fitted on the binvox grids before issue "
+                         f"39.1 (no refit can match); superseded by `{newer}` | | | | |")
     return "\n".join(lines + per_obj) + "\n"
 
 
