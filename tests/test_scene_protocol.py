@@ -212,3 +212,28 @@ def test_sensor_noise_keeps_the_ground_truth_and_its_seed():
     run = next(a for a in build_parser()._subparsers._group_actions[0].choices["run"]._actions
                if a.dest == "scene_noise")
     assert tuple(run.choices) == NOISE
+
+
+def test_a_scene_trial_is_answered_as_the_scene_query_answers(tiny_scene_run):
+    """The protocol's shortcut (one segmentation per frame, clusters cropped before ranking)
+    gives the scores and the answer ``Grounder.rank_scene`` gives on the same frame."""
+    from evaluation.scenes.protocol import (answer, grounders, load_meshes, render_trial,
+                                            segment_trial)
+    from evaluation.scenes.segment import Intrinsics
+    store, r = tiny_scene_run
+    snap = r.snapshot()
+    objs = snap.table("objects")
+    split = snap.table("splits").merge(objs, on="object_id")
+    ids = sorted(split[(split["class"] == "couch") & (split["split"] == "test")]["object_id"])[:3]
+    meshes = load_meshes(snap, ids)
+    plan = ScenePlan()
+    frame = segment_trial("t1", ids, "couch", meshes, nominal_size_m("couch"), plan)
+    scene = render_trial("t1", ids, meshes, nominal_size_m("couch"), plan)
+    text = "a couch with arms"
+    for name, g in grounders(r, "couch", r.sentence_vectors(progress=False), True).items():
+        best, order, scores, unfamiliar = answer(g, text, frame.images)
+        q = g.rank_scene(text, scene.depth, Intrinsics(*scene.intrinsics))
+        assert q.ranked == list(range(len(frame.images))), name
+        np.testing.assert_allclose([q.scores[i] for i in q.ranked], scores, atol=1e-5)
+        assert q.best == best and q.order == order
+        assert [q.unfamiliar[i] for i in q.ranked] == list(unfamiliar)

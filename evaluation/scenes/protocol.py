@@ -15,16 +15,20 @@ best such cluster is its match). A trial is a hit when the top-ranked cluster is
 match; a trial whose target is not found is *lost to segmentation* (a miss whatever the ranking).
 Rows, all under condition ``SCENE`` of ``results.metrics``:
 
-* per grounding model (the partial-view names, with ``+mirror``): ``top1``, ``top2`` and
-  ``top1_per_image``, the same model's single-image partial-view top-1 on the same trials (the
-  paired figure the scene one is compared with);
+* per grounding model (the partial-view names, with ``+mirror``): ``top1``, ``top2`` (the
+  scene query's answer: clusters that do not look like the class are set aside first, as
+  ``rank_scene`` does), ``top1_ranking_all`` (the best cluster, none set aside),
+  ``set_aside`` (share of kept clusters set aside), ``target_set_aside`` (share of found
+  targets set aside) and ``top1_per_image``, the same model's single-image partial-view top-1
+  on the same trials (the paired figure the scene one is compared with);
 * model ``segmentation``: ``recall`` (rendered objects found, over every candidate of every
   trial), ``target_recall``, ``lost_to_segmentation``, ``mask_iou`` (mean best IoU), ``occlusion``
   and ``occlusion_max`` (measured), ``clusters`` (kept clusters per frame), ``seconds`` per trial.
 
 ``results.trials`` gets one row per trial and model with the trial's candidate ids: ``scores`` are
 each candidate's matched cluster's score (NaN when not found) and ``chosen`` the candidate whose
-cluster ranked first (-1 when that cluster matches no candidate: a fragment or the floor).
+cluster the query answers (-1 when that cluster matches no candidate, a fragment, or when every
+cluster was set aside).
 
 Scale: the meshes are unit-cube normalized (longest side 1); a scene stands them at the class's
 nominal size, the geometric mean of the schema's ``size_m`` range (couch 1.64 m, car 2.91 m),
@@ -214,20 +218,41 @@ def segment_trial(response_id: str, candidates: list[str], class_name: str, mesh
 
 def grounders(run, class_name: str, vectors, mirror: bool) -> dict[str, object]:
     """The run's partial-view grounders by the evaluation's model names (each variant, and
-    ``+mirror`` when the run scores it), built from the run's own models."""
+    ``+mirror`` when the run scores it), built from the run's own models, each with the run's
+    familiarity reference as ``Grounder.load`` gives it (none when the run cannot build one:
+    then no cluster is set aside)."""
+    from dataset.core.errors import GroundingError
     from dataset.core.schema import get_class
+    from evaluation import familiarity
     from evaluation.evaluate import model_name
     from evaluation.ground import Grounder
     spec = get_class(class_name)
     net = run.hbeonet(class_name)
+    try:
+        ref = familiarity.reference(run, class_name, net)
+    except (GroundingError, KeyError, FileNotFoundError, ValueError):
+        ref = None
     out = {}
     for variant in run.config.joint.variants:
         model = run.grounding(class_name, "partial", variant, "all", vectors)
         for m in ((False, True) if mirror else (False,)):
             g = Grounder(class_name, net, model, spec.attribute_names, spec.attributes,
                          run.config.eval.question_margin, m)
+            g.familiarity = ref
             out[model_name(variant) + ("+mirror" if m else "")] = g
     return out
+
+
+def answer(grounder, text: str, images: list) -> tuple[int | None, list[int], np.ndarray,
+                                                       np.ndarray]:
+    """(best, order, scores, unfamiliar) of one phrase over a frame's kept clusters, by the
+    scene query's rule (``evaluation.scenes.query.rank_scene``): clusters ranked by the
+    grounder, those that do not look like the class set aside, ``best`` the top familiar one
+    (None when every one is unfamiliar)."""
+    r = grounder.rank(text, images)
+    unfamiliar = np.array(r.unfamiliar if r.unfamiliar is not None else [False] * len(images))
+    best = next((i for i in r.order if not unfamiliar[i]), None)
+    return best, list(r.order), np.asarray(r.scores, dtype=np.float64), unfamiliar
 
 
 def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePlan, log=print
@@ -271,20 +296,31 @@ def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePla
         t0 = time.perf_counter()
         scores = np.full((n, 3), np.nan)
         chosen = np.full(n, -1)
-        hit1, hit2 = np.zeros(n, bool), np.zeros(n, bool)
+        hit1, hit2, hit_any = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+        aside, target_aside = [], []
         for t, (text, f) in enumerate(zip(trials["text"], frames)):
             if not f.images:
                 continue
-            s = np.asarray(g.rank(text, f.images).scores, dtype=np.float64)
-            order = np.argsort(-s, kind="stable")
+            best, order, s, unfamiliar = answer(g, text, f.images)
+            familiar = [i for i in order if not unfamiliar[i]]
+            aside.extend(unfamiliar)
             for c in np.flatnonzero(f.match >= 0):
                 scores[t, c] = s[f.match[c]]
-            first = np.flatnonzero(f.match == order[0])
+            first = np.flatnonzero(f.match == best) if best is not None else []
             chosen[t] = int(first[0]) if len(first) else -1
             tm = f.match[target[t]]
-            hit1[t] = tm >= 0 and order[0] == tm
-            hit2[t] = tm >= 0 and tm in order[:2]
+            if tm >= 0:
+                target_aside.append(bool(unfamiliar[tm]))
+            hit1[t] = tm >= 0 and best == tm
+            hit2[t] = tm >= 0 and tm in familiar[:2]
+            hit_any[t] = tm >= 0 and order[0] == tm
         out.accuracy(cls, SCENE, name, {1: hit1, 2: hit2})
+        a = metrics.accuracy_with_ci(hit_any)
+        out.add(cls, SCENE, name, "top1_ranking_all", a["value"], a["n"],
+                (a["ci_low"], a["ci_high"]))
+        for metric, v in (("set_aside", aside), ("target_set_aside", target_aside)):
+            if v:
+                out.add(cls, SCENE, name, metric, float(np.mean(v)), len(v))
         if name in per_image:
             a = metrics.accuracy_with_ci(per_image[name])
             out.add(cls, SCENE, name, "top1_per_image", a["value"], a["n"],
