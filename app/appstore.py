@@ -28,7 +28,7 @@ from typing import Iterator
 
 import duckdb
 
-from dataset.core.store import Store
+from dataset.core.store import Store, StoreLockedError
 
 
 class _Lease:
@@ -141,6 +141,42 @@ class AppStore(Store):
                 con.execute("ROLLBACK")
                 raise
             con.execute("COMMIT")
+
+    @contextmanager
+    def without_waiting(self, write: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
+        """The shared connection now, or `dataset.core.live.StoreBusy` at once (issue 38).
+
+        For work the app may leave for later (moving answers from the live store, refreshing
+        its view of the tables): another thread holding the lock, the file held by another
+        process, or the app's yield to other processes all give up instead of waiting.
+        """
+        from dataset.core.live import StoreBusy
+        from dataset.core.store import _is_lock_error
+        lease = self._lease
+        if not lease.lock.acquire(blocking=False):
+            raise StoreBusy(f"store {self.db_path} is in use by another request")
+        try:
+            now = time.monotonic()
+            if lease.con is not None and now - lease.opened_at > self.max_hold:
+                lease.close()
+                lease.quiet_until = now + self.yield_for
+            if lease.con is None and time.monotonic() < lease.quiet_until:
+                raise StoreBusy(f"store {self.db_path} is left to other processes for a moment")
+            if lease.con is None:
+                quick = AppStore(self.root, lock_timeout=0.0)
+                quick._initialized = self._initialized
+                try:
+                    quick._cursor().close()
+                except duckdb.IOException as exc:
+                    if not _is_lock_error(exc):
+                        raise
+                    raise StoreBusy(str(exc)) from None
+                except StoreLockedError as exc:
+                    raise StoreBusy(str(exc)) from None
+            with (self.write() if write else self.read()) as con:
+                yield con
+        finally:
+            lease.lock.release()
 
     @contextmanager
     def released(self) -> Iterator[None]:

@@ -19,6 +19,7 @@ from dataset.core.schema import class_names, get_class
 from test_app_browser import (CHROMIUM, DESCRIPTION, _go, _page, _sign_in_curator, _sign_in_worker,
                               _store_df)
 from test_app_browser import browser, server  # noqa: F401  (fixtures)
+from dataset.core.live import live_store
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
                                 reason="Debian chromium is not installed at /usr/bin/chromium")
@@ -56,8 +57,8 @@ def _shown_class(page) -> str:
 
 
 def _draft(srv, worker: str) -> dict | None:
-    rows = _store_df(srv, "SELECT object_id, token, answers, text FROM annotation_drafts "
-                          "WHERE annotator_id = ?", [worker])
+    rows = live_store(srv["store"].root).df("SELECT object_id, token, answers, text FROM "
+                                            "drafts WHERE annotator_id = ?", [worker])
     return rows.iloc[0].to_dict() if len(rows) else None
 
 

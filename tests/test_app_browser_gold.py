@@ -19,6 +19,7 @@ from test_app_browser import (CHROMIUM, DESCRIPTION, _go, _page, _sign_in_curato
                               _store_df, serve)
 from test_app_browser import browser  # noqa: F401  (fixture)
 from test_app_browser_annotate import _shown_class, _wait_for
+from dataset.core.live import live_store
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
                                 reason="Debian chromium is not installed at /usr/bin/chromium")
@@ -63,8 +64,8 @@ def test_gold_marked_on_curate_rated_on_annotate_scored_on_audit(browser, gold_s
     _sign_in_worker(ann, "crowd-w1")
     _go(ann, "Annotate", "Describe the object")
     assert _shown_class(ann) == cls.name
-    drafts = lambda: _store_df(srv, "SELECT object_id FROM annotation_drafts WHERE "  # noqa: E731
-                                    "annotator_id = 'crowd-w1'")["object_id"].tolist()
+    drafts = lambda: live_store(srv["store"].root).df(  # noqa: E731
+        "SELECT object_id FROM drafts WHERE annotator_id = 'crowd-w1'")["object_id"].tolist()
     assert _wait_for(drafts, "the worker's open form") == [oid]  # the gold object first (rate 1)
     assert "gold" not in ann.inner_text("body").lower()  # nothing tells the worker
     wrong = known + 2 if known <= 3 else known - 2  # two points off: outside a tolerance of 1

@@ -23,6 +23,7 @@ from conftest import APP_CURATOR, APP_PASSWORD, run_cli
 from dataset.core.accounts import Principal
 from test_app_gold_queue import answers_for, first_attribute, objects
 from test_app_pages import page
+from dataset.core.live import live_store
 
 TEXT = "a long couch with two thin square arms and three seat cushions"
 
@@ -132,8 +133,8 @@ def test_a_broken_gold_key_is_one_message_on_the_page(app_store, monkeypatch):
     at = page("1_Annotate", Principal("broken-key-w", "annotator"))
     shown = " ".join(e.value for e in at.error)
     assert "STORE/secrets/gold.key" in shown and str(app_store.root) not in shown
-    assert app_store.df("SELECT count(*) AS n FROM annotation_drafts WHERE annotator_id = "
-                        "'broken-key-w'")["n"][0] == 0
+    assert live_store(app_store.root).df("SELECT count(*) AS n FROM drafts WHERE annotator_id "
+                                         "= 'broken-key-w'")["n"][0] == 0
 
 
 # ------------------------------------------------------------------ what the page shows
@@ -169,8 +170,8 @@ def _shown(store, who: str, rate: float, monkeypatch) -> tuple[str, str]:
     r = services.submit_annotation(store, w, first, answers_for(first.class_name), TEXT)
     assert r.stored, r.errors
     at = page("1_Annotate", w)
-    served = store.df("SELECT object_id, class FROM annotation_drafts WHERE annotator_id = ?",
-                      [who]).iloc[0]
+    served = live_store(store.root).df("SELECT object_id, class FROM drafts WHERE annotator_id "
+                                       "= ?", [who]).iloc[0]
     assert served["class"] == "couch"
     labels = [e.label for e in at.expander]
     assert any(x.startswith("Change your last answer") for x in labels), labels

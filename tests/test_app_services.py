@@ -5,13 +5,12 @@ from __future__ import annotations
 import io
 import threading
 
-import duckdb
 import numpy as np
 import pandas as pd
 import pytest
 
 from app import services
-from app.services import Principal
+from app.services import Principal, annotation
 from conftest import APP_CURATOR, APP_PASSWORD, APP_VERSION, run_cli
 from dataset import snapshot
 from dataset.core.schema import get_class
@@ -169,16 +168,12 @@ def test_submit_stores_ratings_sentence_and_time_in_one_transaction(app_store):
     assert set(rat["batch"]) == {"app"}
     t = store.df("SELECT * FROM response_times WHERE response_id = ?", [a.token]).iloc[0]
     assert t["seconds"] == pytest.approx(42.5) and t["object_id"] == a.object_id
-    # a failure inside the transaction (here the time row's key is taken) leaves nothing
-    b = services.next_object(store, "W1")
-    with store.write() as con:
-        con.execute("INSERT INTO response_times VALUES (?, 'someone', 'x', now(), now(), 1)",
-                    [b.token])
-    with pytest.raises(duckdb.ConstraintException):
-        services.submit_annotation(store, w, b, answers_for(b.class_name), TEXT)
-    for table in ("sentences", "ratings"):
-        n = store.df(f"SELECT count(*) AS n FROM {table} WHERE response_id = ?", [b.token])["n"][0]
-        assert n == 0, table
+    # the submission is one live-store transaction, moved into store.duckdb by one batch
+    # transaction of the mover; a mover killed inside it leaves nothing (tests/test_live_store.py)
+    from dataset.core.live import live_store
+    with live_store(store.root).read() as con:
+        assert con.execute("SELECT count(*) FROM responses WHERE response_id = ? AND moved_rev "
+                           "= rev", [a.token]).fetchone()[0] == 1
 
 
 def test_double_submit_stores_one_response(app_store):
@@ -203,6 +198,7 @@ def test_double_submit_stores_one_response(app_store):
     [t.start() for t in threads]
     [t.join() for t in threads]
     assert sorted((r.stored, r.duplicate) for r in results) == [(False, True), (True, False)]
+    annotation.flush(store)   # a busy moment's answers reach store.duckdb from the mover
     n = store.df("SELECT count(*) AS s, count(DISTINCT object_id) AS o FROM sentences "
                  "WHERE annotator_id = 'W1'").iloc[0]
     assert (n["s"], n["o"]) == (2, 2)

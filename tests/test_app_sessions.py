@@ -54,9 +54,13 @@ def test_the_signing_key_is_out_of_the_sql_consoles_reach(app_store):
     info = os.lstat(key)
     assert stat.S_ISREG(info.st_mode) and info.st_size == 32 and stat.S_IMODE(info.st_mode) == 0o600
     assert accounts.session_key(app_store) == key.read_bytes()  # one key, made once
-    # the sessions table is readable from the console, but without the key no token can be made
-    rows, _ = run_query(app_store, "SELECT * FROM app_sessions")
-    assert s.session_id in set(rows["session_id"]) and s.token not in rows.to_string()
+    # the sessions table (the live store's, issue 38) holds no token: without the key none
+    # can be made from it
+    import sqlite3
+    con = sqlite3.connect(app_store.root / "live.sqlite")
+    rows = con.execute("SELECT * FROM sessions").fetchall()
+    con.close()
+    assert s.session_id in {r[0] for r in rows} and s.token not in repr(rows)
     for sql in (f"SELECT * FROM read_blob('{key}')", f"SELECT * FROM read_text('{key}')",
                 "SELECT * FROM read_blob('secrets/session.key')"):
         with pytest.raises(Exception):

@@ -4,6 +4,7 @@ from __future__ import annotations
 from app import services
 from app.services import annotation, sessions
 from dataset.core.schema import get_class
+from dataset.core.live import live_store
 
 TEXT = "a wide couch with thick rolled arms and a low straight back"
 
@@ -33,6 +34,6 @@ def test_a_stale_tab_cannot_replace_the_draft_of_the_object_the_other_tab_moved_
     form, saved, text = got
     assert (form.token, form.object_id) == (nxt.token, nxt.object_id)
     assert saved == b_answers and text == "half written"
-    rows = app_store.df("SELECT token FROM annotation_drafts WHERE annotator_id = 'W1'")
+    rows = live_store(app_store.root).df("SELECT token FROM drafts WHERE annotator_id = 'W1'")
     assert rows["token"].tolist() == [nxt.token]
     assert late is False  # the caller is told the click was dropped

@@ -1,21 +1,32 @@
-"""Annotate: which object comes next, what a valid response is, and storing it once."""
+"""Annotate: which object comes next, what a valid response is, and storing it once.
+
+Every write here goes to the live store (`dataset.core.live`, SQLite in WAL mode beside
+store.duckdb) and never waits for store.duckdb's writer: drafts, submissions, skips. The
+mover (`dataset.core.mover`) takes answers on into store.duckdb, right away when the file is
+free, else from a background thread as soon as it is; `snapshot create` runs it first. What
+the queue and the checks need of store.duckdb comes from `liveview` (issue 38).
+"""
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
-from app.services import queueing
+from app.services import liveview, queueing
 from app.services.common import TOKEN_RE, new_token
 from app.services.queueing import QueueConfigError  # noqa: F401  (the pages catch it from here)
 from dataset.core import accounts
+from dataset.core import mover
 from dataset.core.accounts import Principal
+from dataset.core.live import LiveStoreError, StoreBusy, live_store, without_waiting
 from dataset.core.schema import get_class
 from dataset.core.store import Store
 
+log = logging.getLogger("app.annotation")
 TARGET_RATINGS = 10      # responses per object before others go first (the AMT data has ~10)
 MIN_CHARS = 20
 MIN_WORDS = 4
@@ -91,22 +102,32 @@ def next_object(store: Store, annotator_id: str, class_name: str | None = None,
     assignment says whether the object is gold, and which objects are gold is drawn from a server
     secret (`queueing.gold_key`). `settings`: a `queueing.QueueSettings`
     (default: from the environment; a bad value raises `queueing.QueueConfigError`).
+
+    Never waits for store.duckdb (issue 38): its tables come from `liveview.current` (read
+    again when they changed and the file is free), the answers not yet moved into it from the
+    live store, so a snapshot or an import in progress does not hold the next object up.
     """
     settings = queueing.queue_settings() if settings is None else settings
-    params = {"who": annotator_id}
-    cls = ""
     if class_name:
         get_class(class_name)
-        cls, params["cls"] = "AND o.class = $cls", class_name
-    with store.read() as con:
-        candidates = con.execute(NEXT_OBJECT_SQL.format(cls=cls), params).df()
-        served, gold_served = con.execute(SERVED_SQL, {"who": annotator_id}).fetchone()
-        if settings.redundancy:   # settled objects go behind the others, as full ones do
-            open_ = candidates[(candidates["n"] > 0) & (candidates["n"] < target)]
-            settled = queueing.settled_objects(con, open_["object_id"].tolist())
-            candidates.loc[candidates["object_id"].isin(settled), "n"] = target
-    row = queueing.pick(store, candidates, annotator_id, target, int(served), int(gold_served),
-                        settings)
+    view = liveview.current(store, redundancy=settings.redundancy, target=target)
+    rated, skipped = liveview.live_done(store, annotator_id)
+    mine_all = view.done.get(annotator_id, set()) | rated | skipped
+    counts = dict(view.counts)
+    for _, who, oid in liveview.arrivals(store, view):
+        if who not in view.bans:
+            counts[oid] = counts.get(oid, 0) + 1
+    c = view.candidates
+    if class_name:
+        c = c[c["class"] == class_name]
+    candidates = c.reset_index(drop=True).assign(
+        n=[counts.get(o, 0) for o in c["object_id"]],
+        mine=[o in mine_all for o in c["object_id"]])
+    if settings.redundancy and view.settled:  # settled objects go behind the others, as full ones do
+        open_ = (candidates["n"] > 0) & (candidates["n"] < target)
+        candidates.loc[open_ & candidates["object_id"].isin(view.settled), "n"] = target
+    served, gold_served = len(mine_all), len(mine_all & view.gold)
+    row = queueing.pick(store, candidates, annotator_id, target, served, gold_served, settings)
     if row is None:
         return None
     return Assignment(str(candidates["object_id"].iloc[row]), str(candidates["class"].iloc[row]),
@@ -170,45 +191,58 @@ def submit_annotation(store: Store, principal: Principal | None, assignment: Ass
         return SubmitResult(False, errors=errors)
     now = time.time() if now is None else now
     seconds = max(0.0, now - assignment.shown_at)
-    submitted = datetime.fromtimestamp(now, timezone.utc).replace(tzinfo=None)
-    shown = datetime.fromtimestamp(assignment.shown_at, timezone.utc).replace(tzinfo=None)
     who, oid, rid = principal.annotator_id, assignment.object_id, assignment.token
-    with store.write() as con:
-        done = con.execute("SELECT annotator_id FROM sentences WHERE response_id = ?",
+    view = liveview.current(store)
+    with live_store(store.root).write() as con:
+        done = con.execute("SELECT annotator_id FROM responses WHERE response_id = ?",
                            [rid]).fetchall()
         if done:
             if done[0][0] != who:
                 return SubmitResult(False, errors={"form": "this form belongs to someone else"})
             return SubmitResult(False, duplicate=True, response_id=rid)
-        if accounts.is_banned(con, who):
+        if who in view.bans:
             return SubmitResult(False, errors={"form": f"worker {who} can no longer submit work"})
-        row = con.execute("SELECT class, status FROM objects WHERE object_id = ?", [oid]).fetchall()
-        if not row or row[0][1] != "accepted" or row[0][0] != assignment.class_name:
+        row = view.objects.get(oid)
+        if row is None or row[1] != "accepted" or row[0] != assignment.class_name:
             return SubmitResult(False, errors={"form": "this object is no longer being "
                                                        "annotated; take the next one"})
-        again = con.execute("SELECT 1 FROM sentences WHERE annotator_id = ? AND object_id = ? "
-                            "UNION ALL SELECT 1 FROM ratings WHERE annotator_id = ? AND "
-                            "object_id = ? LIMIT 1", [who, oid, who, oid]).fetchall()
-        if again:
+        if oid in view.done.get(who, ()) or con.execute(
+                "SELECT 1 FROM responses WHERE annotator_id = ? AND object_id = ?",
+                [who, oid]).fetchone():
             return SubmitResult(False, errors={"form": "you have already rated this object; "
                                                        "take the next one"})
-        con.execute("INSERT OR IGNORE INTO annotators (annotator_id, role, note) VALUES "
-                    "(?, 'annotator', 'signed in with a worker id')", [who])
-        con.execute("INSERT INTO sentences VALUES (?, ?, ?, ?, ?, 'app')",
-                    [rid, oid, who, desc, submitted])
-        con.executemany("INSERT INTO ratings VALUES (?, ?, ?, ?, ?, ?, 'app')",
-                        [[rid, oid, who, attr, v, submitted] for attr, v in values.items()])
-        con.execute("INSERT INTO response_times VALUES (?, ?, ?, ?, ?, ?)",
-                    [rid, who, oid, shown, submitted, seconds])
-        con.execute("DELETE FROM annotation_drafts WHERE annotator_id = ? AND token = ?", [who, rid])
+        con.execute("INSERT INTO responses (response_id, annotator_id, object_id, class, text, "
+                    "ratings, shown_at, submitted_at, seconds) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    [rid, who, oid, assignment.class_name, desc, json.dumps(values),
+                     float(assignment.shown_at), float(now), seconds])
+        con.execute("DELETE FROM drafts WHERE annotator_id = ? AND token = ?", [who, rid])
+    _move_soon(store)
     return SubmitResult(True, response_id=rid, seconds=seconds)
 
 
+def flush(store: Store) -> int:
+    """Move every answer submitted so far into store.duckdb, waiting for the file if it must;
+    the number of responses moved. For whoever reads store.duckdb's tables and needs the
+    latest answers there (`snapshot create` does the same itself)."""
+    return mover.move(store).responses
+
+
+def _move_soon(store: Store) -> None:
+    """Answers into store.duckdb now if nothing has to wait for it, else in the background."""
+    try:
+        mover.try_now(store)
+    except LiveStoreError:
+        raise
+    except Exception:  # noqa: BLE001  (store.duckdb unhappy: the answer is safe in the live store)
+        log.exception("moving answers into store.duckdb failed; retried in the background")
+        mover.kick(store)
+
+
 def annotation_progress(store: Store, annotator_id: str) -> dict:
-    with store.read() as con:
-        mine = con.execute("SELECT count(*) FROM sentences WHERE annotator_id = ?",
-                           [annotator_id]).fetchone()[0]
-    return {"submitted": int(mine)}
+    """Responses this worker ever submitted (store.duckdb's and those not yet moved into it)."""
+    view = liveview.current(store)
+    extra = sum(1 for _, who, _ in liveview.arrivals(store, view) if who == annotator_id)
+    return {"submitted": int(view.by_annotator.get(annotator_id, 0)) + extra}
 
 
 # ------------------------------------------------------------ the form across reloads, skips
@@ -229,31 +263,37 @@ def save_draft(store: Store, principal: Principal, assignment: Assignment,
     """
     cls = get_class(assignment.class_name)
     kept = {a.name: answers[a.name] for a in cls.attributes if answers.get(a.name) in a.labels}
-    with store.write() as con:
-        if con.execute("SELECT 1 FROM sentences WHERE response_id = ? OR (annotator_id = ? AND "
-                       "object_id = ?) LIMIT 1", [assignment.token, principal.annotator_id,
-                                                  assignment.object_id]).fetchall():
+    who, oid = principal.annotator_id, assignment.object_id
+    if oid in liveview.current(store, refresh=False).done.get(who, ()):
+        return False   # rated before the live store (an import, an older app): store.duckdb's
+    with live_store(store.root).write() as con:   # SQLite only: no store-wide lock (issue 38)
+        if con.execute("SELECT 1 FROM responses WHERE response_id = ? OR (annotator_id = ? AND "
+                       "object_id = ?) LIMIT 1", [assignment.token, who, oid]).fetchall():
             return False
-        con.execute("INSERT OR REPLACE INTO annotation_drafts VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    [principal.annotator_id, assignment.object_id, assignment.token,
-                     assignment.class_name, _utc(assignment.shown_at), json.dumps(kept),
-                     str(text or "")[:MAX_CHARS], _utc(time.time())])
+        con.execute("INSERT OR REPLACE INTO drafts VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    [who, oid, assignment.token, assignment.class_name,
+                     float(assignment.shown_at), json.dumps(kept), str(text or "")[:MAX_CHARS],
+                     time.time()])
     return True
 
 
 def open_draft(store: Store, annotator_id: str) -> tuple[Assignment, dict[str, str], str] | None:
-    """The worker's open form (assignment, answers, text) if it can still be submitted."""
-    with store.read() as con:
+    """The worker's open form (assignment, answers, text) if it can still be submitted: its
+    object still accepted and of its class, neither submitted nor skipped meanwhile."""
+    with live_store(store.root).read() as con:
         row = con.execute(
-            "SELECT d.object_id, d.class, d.token, d.shown_at, d.answers, d.text FROM "
-            "annotation_drafts d JOIN objects o ON o.object_id = d.object_id AND o.status = "
-            "'accepted' AND o.class = d.class WHERE d.annotator_id = ? AND d.token NOT IN "
-            "(SELECT response_id FROM sentences) AND d.object_id NOT IN (SELECT object_id FROM "
-            "annotation_skips WHERE annotator_id = ?)", [annotator_id, annotator_id]).fetchone()
+            "SELECT d.object_id, d.class, d.token, d.shown_at, d.answers, d.text FROM drafts d "
+            "WHERE d.annotator_id = ? AND d.token NOT IN (SELECT response_id FROM responses) "
+            "AND d.object_id NOT IN (SELECT object_id FROM skips WHERE annotator_id = ?)",
+            [annotator_id, annotator_id]).fetchone()
     if row is None or not TOKEN_RE.match(row[2]):
         return None
-    shown = row[3].replace(tzinfo=timezone.utc).timestamp()
-    return Assignment(row[0], row[1], row[2], shown), json.loads(row[4]), row[5]
+    view = liveview.current(store)
+    obj = view.objects.get(row[0])
+    if obj is None or obj[1] != "accepted" or obj[0] != row[1] \
+            or row[0] in view.skipped.get(annotator_id, ()):
+        return None
+    return Assignment(row[0], row[1], row[2], float(row[3])), json.loads(row[4]), row[5]
 
 
 def new_assignment(store: Store, principal: Principal) -> Assignment | None:
@@ -283,53 +323,62 @@ def skip_object(store: Store, principal: Principal | None, assignment: Assignmen
     if assignment is None or not TOKEN_RE.match(str(assignment.token)):
         raise ValueError("this form is no longer valid; reload the page")
     note = clean_description(note)[:200]
-    who, oid, now = principal.annotator_id, assignment.object_id, _utc(time.time())
-    with store.write() as con:
-        if accounts.is_banned(con, who):
-            raise PermissionError(f"worker {who} can no longer submit work")
-        checksum = con.execute("SELECT mesh_checksum FROM objects WHERE object_id = ?",
-                               [oid]).fetchone()
-        if checksum is None:
-            raise KeyError(f"unknown object {oid!r}")
-        con.execute("INSERT OR REPLACE INTO annotation_skips VALUES (?, ?, ?, ?, ?)",
-                    [who, oid, kind, note, now])
-        con.execute("DELETE FROM annotation_drafts WHERE annotator_id = ?", [who])
-        if kind == "broken":
-            n, notes = con.execute(
-                "SELECT count(*), string_agg(DISTINCT note, '; ') FILTER (WHERE note <> '') FROM "
-                "annotation_skips WHERE object_id = ? AND kind = 'broken' AND annotator_id NOT IN "
-                "(SELECT annotator_id FROM bans)", [oid]).fetchone()
-            reason = f"reported broken by {n} annotator{'s' if n != 1 else ''}" + \
-                (f": {notes}" if notes else "")
-            con.execute("INSERT OR REPLACE INTO curation_checks (object_id, mesh_checksum, "
-                        "check_name, score, threshold, flagged, reason, computed_at) VALUES "
-                        "(?, ?, ?, ?, 1, true, ?, ?)",
-                        [oid, checksum[0] or "", BROKEN_CHECK, float(n), reason[:500], now])
+    who, oid = principal.annotator_id, assignment.object_id
+    view = liveview.current(store)
+    if who in view.bans:
+        raise PermissionError(f"worker {who} can no longer submit work")
+    if oid not in view.objects:
+        raise KeyError(f"unknown object {oid!r}")
+    with live_store(store.root).write() as con:   # moved into annotation_skips (and, for a
+        con.execute(                               # broken report, curation_checks) by the mover
+            "INSERT INTO skips (annotator_id, object_id, kind, note, skipped_at) VALUES "
+            "(?, ?, ?, ?, ?) ON CONFLICT (annotator_id, object_id) DO UPDATE SET kind = "
+            "excluded.kind, note = excluded.note, skipped_at = excluded.skipped_at, rev = rev + 1",
+            [who, oid, kind, note, time.time()])
+        con.execute("DELETE FROM drafts WHERE annotator_id = ?", [who])
+    _move_soon(store)
 
 
 def session_progress(store: Store, annotator_id: str, since) -> int:
-    """Responses this worker submitted since `since` (their session's start)."""
-    with store.read() as con:
-        return int(con.execute("SELECT count(*) FROM sentences WHERE annotator_id = ? AND "
-                               "batch = 'app' AND submitted_at >= ?",
-                               [annotator_id, since]).fetchone()[0])
+    """Responses this worker submitted since `since` (their session's start, UTC)."""
+    ts = since.replace(tzinfo=timezone.utc).timestamp() if isinstance(since, datetime) \
+        else float(since)
+    with live_store(store.root).read() as con:
+        return int(con.execute("SELECT count(*) FROM responses WHERE annotator_id = ? AND "
+                               "submitted_at >= ?", [annotator_id, ts]).fetchone()[0])
+
+
+def _labels(class_name: str, values: Mapping[str, int]) -> dict[str, str]:
+    cls = get_class(class_name)
+    return {a.name: a.labels[values[a.name] - 1] for a in cls.attributes if a.name in values}
 
 
 def last_response(store: Store, annotator_id: str) -> dict | None:
-    """The worker's latest app response (object, class, answers as labels, text), or None."""
-    with store.read() as con:
-        row = con.execute("SELECT s.response_id, s.object_id, o.class, s.text FROM sentences s "
-                          "JOIN objects o USING (object_id) WHERE s.annotator_id = ? AND "
-                          "s.batch = 'app' ORDER BY s.submitted_at DESC, s.response_id LIMIT 1",
-                          [annotator_id]).fetchone()
-        if row is None:
-            return None
-        values = dict(con.execute("SELECT attribute, value FROM ratings WHERE response_id = ?",
-                                  [row[0]]).fetchall())
-    cls = get_class(row[2])
-    answers = {a.name: a.labels[values[a.name] - 1] for a in cls.attributes if a.name in values}
-    return {"response_id": row[0], "object_id": row[1], "class_name": row[2], "answers": answers,
-            "text": row[3]}
+    """The worker's latest app response (object, class, answers as labels, text), or None.
+
+    From the live store; a worker with none there (their answers predate it) is looked up in
+    store.duckdb if that needs no wait (else None: no "change your last answer" for now)."""
+    with live_store(store.root).read() as con:
+        row = con.execute("SELECT response_id, object_id, class, text, ratings FROM responses "
+                          "WHERE annotator_id = ? ORDER BY submitted_at DESC, response_id DESC "
+                          "LIMIT 1", [annotator_id]).fetchone()
+    if row is not None:
+        return {"response_id": row[0], "object_id": row[1], "class_name": row[2],
+                "answers": _labels(row[2], json.loads(row[4])), "text": row[3], "live": True}
+    try:
+        with without_waiting(store) as con:
+            row = con.execute("SELECT s.response_id, s.object_id, o.class, s.text FROM sentences "
+                              "s JOIN objects o USING (object_id) WHERE s.annotator_id = ? AND "
+                              "s.batch = 'app' ORDER BY s.submitted_at DESC, s.response_id LIMIT "
+                              "1", [annotator_id]).fetchone()
+            if row is None:
+                return None
+            values = dict(con.execute("SELECT attribute, value FROM ratings WHERE response_id = "
+                                      "?", [row[0]]).fetchall())
+    except StoreBusy:
+        return None
+    return {"response_id": row[0], "object_id": row[1], "class_name": row[2],
+            "answers": _labels(row[2], values), "text": row[3], "live": False}
 
 
 def edit_last_response(store: Store, principal: Principal | None, response_id: str,
@@ -337,22 +386,32 @@ def edit_last_response(store: Store, principal: Principal | None, response_id: s
     """Change the worker's latest response (ratings and sentence) in one transaction.
 
     Only the latest, only one's own, only while not banned; the same validation as a new
-    response. Snapshots already made keep the old answer (they are frozen copies).
+    response. Snapshots already made keep the old answer (they are frozen copies). A live
+    response's edit raises its ``rev``, so the mover replaces what store.duckdb holds of it.
     """
     if principal is None:
         return SubmitResult(False, errors={"form": "sign in with your worker id first"})
-    last = last_response(store, principal.annotator_id)
+    who = principal.annotator_id
+    last = last_response(store, who)
     if last is None or last["response_id"] != response_id:
         return SubmitResult(False, errors={"form": "only your latest answer can be changed"})
     values, desc, errors = validate_annotation(last["class_name"], answers, text)
     if errors:
         return SubmitResult(False, errors=errors)
-    with store.write() as con:
-        if accounts.is_banned(con, principal.annotator_id):
-            return SubmitResult(False, errors={"form": f"worker {principal.annotator_id} can no "
-                                                       f"longer submit work"})
+    if who in liveview.current(store).bans:
+        return SubmitResult(False, errors={"form": f"worker {who} can no longer submit work"})
+    if last["live"]:
+        with live_store(store.root).write() as con:
+            con.execute("UPDATE responses SET text = ?, ratings = ?, rev = rev + 1 WHERE "
+                        "response_id = ? AND annotator_id = ?",
+                        [desc, json.dumps(values), response_id, who])
+        _move_soon(store)
+        return SubmitResult(True, response_id=response_id)
+    with store.write() as con:   # an answer from before the live store: store.duckdb's own
+        if accounts.is_banned(con, who):
+            return SubmitResult(False, errors={"form": f"worker {who} can no longer submit work"})
         con.execute("UPDATE sentences SET text = ? WHERE response_id = ? AND annotator_id = ?",
-                    [desc, response_id, principal.annotator_id])
+                    [desc, response_id, who])
         con.executemany("UPDATE ratings SET value = ? WHERE response_id = ? AND attribute = ?",
                         [[v, response_id, attr] for attr, v in values.items()])
     return SubmitResult(True, response_id=response_id)

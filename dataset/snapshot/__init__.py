@@ -119,6 +119,8 @@ def create(store: Store, version: str, note: str = "", tie_rule: str = "random",
     elif parent is not None and parent not in existing:
         raise SnapshotError(f"parent snapshot {parent!r} does not exist")
 
+    from dataset.core.mover import move
+    move(store)  # issue 38: every answer the app took before this point is in the snapshot
     assign_missing(store, seed=seed)  # every frozen object needs a split
     tables = _read_tables(store, class_name)
     excluded = exclude_without_derived(tables)
