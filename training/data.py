@@ -1,11 +1,16 @@
-"""Arrays for one class of a snapshot: voxel vectors, depth views, view labels, splits.
+"""Arrays for one class of a snapshot: voxel vectors, view index, labels, splits; depth views
+read on demand.
 
 Training reads snapshots only (never the live store), so a model is always traceable to the
-exact, hash-verified data it saw.
+exact, hash-verified data it saw. What is resident is per object (voxels, labels, ratings)
+plus the view index (object row, label, angles: ~50 B a view); the depth views stay in the
+store's blobs and are read through ``training.loader`` (``ClassData.depth`` is a
+``DepthViews``), so a class of 600 views per object costs what one of 20 does.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -14,6 +19,9 @@ from dataset.core.fingerprint import keyed_rng
 from dataset.core.schema import get_class
 from dataset.snapshot import Snapshot, SnapshotError
 from dataset.core.store import ChecksumError
+
+if TYPE_CHECKING:
+    from training.loader import DepthViews
 
 
 @dataclass
@@ -25,14 +33,21 @@ class ClassData:
     view_object: np.ndarray    # (M,) index into object_ids
     view_label: np.ndarray     # (M,) front / front-side / side / side-rear / rear
     view_angles: np.ndarray    # (M, 2) azimuth, elevation in degrees
-    depth: np.ndarray          # (M, H, W) float16 as stored (z-depth, unit-cube units), background 0
+    # (M, H, W) float16 as stored (z-depth, unit-cube units), background 0: a
+    # ``training.loader.DepthViews`` read from the blobs by rows (or, in tests, an array)
+    depth: "DepthViews | np.ndarray"
     attributes: list[str]      # the class's attributes in the schema's order
     labels: np.ndarray         # (N, 6) float32 binarized labels, NaN where a tie was dropped
     sentences: pd.DataFrame    # response_id, object (row in object_ids), text
     ratings: np.ndarray        # (N, 6) float32 mean human rating, 1..5, NaN where none
     # (M, 3, 3) float32 camera intrinsics of each view, as rendered (what ``hbeonet.sensor_noise``
-    # corrupts the depth with); None where a blob holds none
-    intrinsics: np.ndarray | None = None
+    # corrupts the depth with), read like ``depth``; None where the blobs hold none
+    intrinsics: "DepthViews | np.ndarray | None" = None
+
+    def views(self) -> "DepthViews":
+        """The depth views as a ``training.loader.DepthViews`` (arrays wrapped)."""
+        from training.loader import as_views
+        return as_views(self.depth, self.view_object, self.intrinsics)
 
     def soft_labels(self) -> np.ndarray:
         """Mean ratings rescaled to [0, 1] (1 -> 0, 3 -> 0.5, 5 -> 1): the targets of a
@@ -109,9 +124,10 @@ def load_class(snap: Snapshot, class_name: str, max_views: int | None = None) ->
     """Every array of one class. Bad data (a corrupt or missing blob, a missing table) raises
     ValueError with the snapshot's own message, which names the blob, object and fix.
 
-    ``max_views`` keeps only each object's first stored views, to save memory where views are
-    not used (they are the lowest ones, see ``ClassData.views_of``); to train on a subset of
-    views, load them all and draw with ``views_of``."""
+    ``max_views`` keeps only each object's first stored views in the index, where views are
+    barely used (they are the lowest ones, see ``ClassData.views_of``); to train on a subset
+    of views, index them all and draw with ``views_of``: only the views drawn are read. No
+    depth is read here (``ClassData.depth`` reads blobs on demand)."""
     try:
         return _load_class(snap, class_name, max_views)
     except (ChecksumError, SnapshotError) as exc:
@@ -131,26 +147,31 @@ def class_object_ids(snap: Snapshot, class_name: str) -> list[str]:
 
 
 def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> ClassData:
+    from training.loader import DepthViews
     ids = class_object_ids(snap, class_name)
     if not ids:
         raise ValueError(f"snapshot {snap.version} has no {class_name} objects with both voxels "
                          f"and depth views; run the voxelize/render jobs before snapshotting")
     splits = snap.table("splits").set_index("object_id")["split"]
     _, voxels = snap.voxels(ids)
-    views = snap.table("views").set_index(["object_id", "view_index"]).sort_index()
-    depth, vobj, vlab, vang, intr = [], [], [], [], []
-    for i, oid in enumerate(ids):
-        blob = snap.depth_views(oid, dtype=np.float16)
-        d = blob["depth"]
-        v = views.loc[oid]
-        n = len(d) if max_views is None else min(max_views, len(d))
-        depth.append(d[:n])
-        k = blob.get("intrinsics")
-        intr.append(np.asarray(k, dtype=np.float32)[:n] if k is not None and np.shape(k) == (len(d), 3, 3)
-                    else None)
-        vobj += [i] * n
-        vlab += list(v["view_label"].to_numpy()[:n])
-        vang.append(v[["azimuth", "elevation"]].to_numpy()[:n])
+    views = snap.table("views")
+    views = views[views["object_id"].isin(ids)].sort_values(["object_id", "view_index"])
+    if max_views is not None:
+        views = views[views.groupby("object_id").cumcount() < max_views]
+    row = {o: i for i, o in enumerate(ids)}
+    vobj = views["object_id"].map(row).to_numpy(dtype=np.int64)
+    counts = np.bincount(vobj, minlength=len(ids))
+    if (counts == 0).any():
+        raise ValueError(f"snapshot {snap.version}: object {ids[int(np.argmin(counts))]} has a "
+                         f"depth-view blob but no rows in the views table; snapshot again")
+    renders = snap.table("renders")
+    renders = renders[(renders["kind"] == "depth") & renders["object_id"].isin(ids)]
+    sizes = set(zip(renders["height"].astype(int), renders["width"].astype(int)))
+    if len(sizes) != 1:
+        raise ValueError(f"snapshot {snap.version}: {class_name} depth views come in sizes "
+                         f"{sorted(sizes)}; render them at one size (`python -m dataset render`)")
+    depth = DepthViews(snap, ids, counts, sizes.pop())
+    intrinsics = depth.with_field("intrinsics") if depth.has_intrinsics() else None
     attributes = get_class(class_name).attribute_names
     labels = (snap.labels_wide.reindex(index=ids, columns=attributes)
               .to_numpy(dtype=np.float32))
@@ -158,16 +179,16 @@ def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> Class
     ratings = (stats[stats["class"] == class_name]
                .pivot(index="object_id", columns="attribute", values="mean")
                .reindex(index=ids, columns=attributes).to_numpy(dtype=np.float32))
-    row = {o: i for i, o in enumerate(ids)}
     sent = snap.table("sentences")
     sent = sent[sent["object_id"].isin(row)].sort_values("response_id")
     sentences = pd.DataFrame({"response_id": sent["response_id"].to_numpy(),
                               "object": sent["object_id"].map(row).to_numpy(dtype=np.int64),
                               "text": sent["text"].to_numpy()})
-    return ClassData(class_name, ids, splits.loc[ids].to_numpy(), voxels, np.array(vobj),
-                     np.array(vlab), np.concatenate(vang).astype(np.float32),
-                     np.concatenate(depth), attributes, labels, sentences.reset_index(drop=True),
-                     ratings, None if any(k is None for k in intr) else np.concatenate(intr))
+    return ClassData(class_name, ids, splits.loc[ids].to_numpy(), voxels, vobj,
+                     views["view_label"].to_numpy().astype(str),
+                     views[["azimuth", "elevation"]].to_numpy().astype(np.float32),
+                     depth, attributes, labels, sentences.reset_index(drop=True), ratings,
+                     intrinsics)
 
 
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:

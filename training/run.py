@@ -45,6 +45,7 @@ from dataset.core.fingerprint import code_fingerprint, fingerprint, snapshot_ide
 from dataset.core.store import Store
 from training import config as C
 from training import runs
+from training.distributed import init_from_env, is_writer
 from training.data import HOLDOUT, ClassData, class_object_ids, hold_out, load_class, unknown_holdout
 from training.language.fit import fit_joint_stage, fit_monolithic_stage, monolithic_model_config
 from training.object.fit import fit_beo, fit_hbeonet_stage
@@ -87,7 +88,9 @@ class ClassTraining:
         self.out: dict[str, Stage] = {}
 
     def stage(self, name: str, inputs: dict, build) -> Stage:
-        self.out[name] = self.stages.run(self.cls, name, inputs, build)
+        # HBEONet fits are data-parallel under torchrun: every rank takes part (training.distributed)
+        self.out[name] = self.stages.run(self.cls, name, inputs, build,
+                                         collective=name.startswith(runs.HBEONET))
         return self.out[name]
 
     def run(self) -> dict[str, Stage]:
@@ -192,12 +195,14 @@ def train(cfg: C.RunConfig, snap, log=print) -> dict:
                                         "path": str(Path(s.path).resolve()),
                                         "reused": s.reused, "seconds": round(s.seconds, 2),
                                         "info": s.info} for n, s in done.items()}
+        data = None   # one class resident: dropped before the next one loads
     manifest["train_wall_seconds"] = round(time.perf_counter() - t0, 1)
     trained = sum(not s["reused"] for c in manifest["classes"].values() for s in c.values())
     total = sum(len(c) for c in manifest["classes"].values())
     log(f"run {run_id}: {total - trained} of {total} stages reused, {trained} trained "
         f"({manifest['train_wall_seconds']}s)" + ("; nothing to train" if trained == 0 else ""))
-    runs.write_manifest(store, manifest)
+    if is_writer():   # under torchrun, rank 0 alone
+        runs.write_manifest(store, manifest)
     return manifest
 
 
@@ -281,6 +286,9 @@ def _main(argv: list[str]) -> int:
     from dataset.core.plan import announce
     from training.plan import plan_run
     if announce(plan_run(cfg, snap, runs.models_dir(store, snap.version)), args._dry_run):
+        return 0
+    if init_from_env() and not is_writer():   # torchrun: rank 0 logs, writes, evaluates
+        train(cfg, snap, log=lambda _: None)
         return 0
     manifest = train(cfg, snap)
     return 0 if args._no_eval else evaluate(store, manifest["run_id"])

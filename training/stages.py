@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any, Callable
 from dataset.core import progress
 from dataset.core.fingerprint import fingerprint
 from dataset.core.store import pid_alive
+from training.distributed import barrier, is_writer, world
 from training.runs import STAGE_META, stage_dir
 
 
@@ -43,20 +45,47 @@ class StageStore:
         self.log = log
 
     def run(self, class_name: str, name: str, inputs: dict[str, Any],
-            build: Callable[[Path], dict | None]) -> Stage:
+            build: Callable[[Path], dict | None], collective: bool = False) -> Stage:
         """The stage for ``inputs`` (its fingerprint), built by ``build(folder)`` if missing.
 
         ``build`` writes its files into the folder it is given and may return a JSON-able
         summary (epochs, losses) that is stored in the stage's metadata.
+
+        Under ``torchrun`` (``training.distributed``) rank 0 alone builds and writes the
+        stage; a ``collective`` build (a data-parallel fit) runs on every rank, the others into
+        a scratch folder they delete; every rank then waits for the stage to be stored and
+        returns it as rank 0 stored it.
         """
         fp = fingerprint(inputs)
         final = stage_dir(self.root, class_name, name, fp)
-        parent = final.parent
         done = final / STAGE_META
         if done.exists():
             meta = json.loads(done.read_text())
             self.log(f"[{class_name}] {name}: reused {final.name} (built in {meta['seconds']:.1f}s)")
             return Stage(class_name, name, fp, final, True, meta["seconds"], meta.get("info") or {})
+        if world()[1] > 1:
+            return self._run_ranked(class_name, name, fp, final, inputs, build, collective)
+        return self._build(class_name, name, fp, final, inputs, build)
+
+    def _run_ranked(self, class_name: str, name: str, fp: str, final: Path, inputs: dict,
+                    build: Callable[[Path], dict | None], collective: bool) -> Stage:
+        if is_writer():
+            stage = self._build(class_name, name, fp, final, inputs, build)
+            barrier()
+            return stage
+        if collective:
+            scratch = Path(tempfile.mkdtemp(prefix=f".rank-{name}-"))
+            try:
+                build(scratch)
+            finally:
+                shutil.rmtree(scratch, ignore_errors=True)
+        barrier()
+        meta = json.loads((final / STAGE_META).read_text())
+        return Stage(class_name, name, fp, final, False, meta["seconds"], meta.get("info") or {})
+
+    def _build(self, class_name: str, name: str, fp: str, final: Path, inputs: dict,
+               build: Callable[[Path], dict | None]) -> Stage:
+        parent = final.parent
         parent.mkdir(parents=True, exist_ok=True)
         for stale in parent.glob(f".tmp-{name}-*"):
             pid = stale.name.rsplit("-", 1)[-1]

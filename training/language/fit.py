@@ -84,21 +84,31 @@ def monolithic_model_config(cfg: C.RunConfig) -> C.GroundingConfig:
 
 def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, ...] | None,
                          sentence_vectors, out: Path) -> dict:
+    import shutil
+
     from training.language.joint import GroundingModel
-    from training.object.preprocess import preprocess_depth
+    from training.loader import CachedInputs, Preprocessing, ViewCache
     m, hb = cfg.monolithic, cfg.hbeonet.hbeonet(cfg.seed)
+    views, scratch, caches = data.views(), out / ".views", []
+    prep = Preprocessing(hb.image_size, hb.margin, hb.depth_scale)
 
-    def split_data(split):
-        views = data.views_of(split, labels, m.max_views, cfg.seed)
-        images = preprocess_depth(data.depth[views], hb.image_size, hb.margin, hb.depth_scale)
-        return grounding_data(data, split, images, data.view_object[views])
+    def split_data(split):   # the split's views, cropped once, normalised per batch
+        rows = data.views_of(split, labels, m.max_views, cfg.seed)
+        caches.append(ViewCache(views, rows, prep, scratch))
+        return grounding_data(data, split, CachedInputs(caches[-1]), data.view_object[rows])
 
-    train, dev = split_data("train"), split_data("dev")
-    model = GroundingModel(monolithic_model_config(cfg), encoder=m.encoder, loss="cosine",
-                           object_input="image", cnn=hb, random_state=cfg.seed,
-                           desc=f"[{data.class_name}] monolithic {'frontal' if labels else 'all'}")
-    model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
-              sentence_vectors=sentence_vectors)
+    try:
+        train, dev = split_data("train"), split_data("dev")
+        model = GroundingModel(monolithic_model_config(cfg), encoder=m.encoder, loss="cosine",
+                               object_input="image", cnn=hb, random_state=cfg.seed,
+                               desc=f"[{data.class_name}] monolithic "
+                                    f"{'frontal' if labels else 'all'}")
+        model.fit(train, dev, vocabulary_texts=list(data.sentences["text"]),
+                  sentence_vectors=sentence_vectors)
+    finally:
+        for cache in caches:
+            cache.close()
+        shutil.rmtree(scratch, ignore_errors=True)
     runs.save_grounding(out, model, {"class": data.class_name, "views": list(labels or [])})
     h = model.history_
     return {"train_images": int(len(train.inputs)), "epochs": len(h["train_loss"]),

@@ -209,7 +209,8 @@ class GroundingModel:
         else:
             self.sentence_vectors_ = sentence_vectors or SentenceVectors(None)
             table = None
-        inputs = np.asarray(train.inputs, dtype=np.float32)
+        inputs = train.inputs if _streamed(train.inputs) else \
+            np.asarray(train.inputs, dtype=np.float32)   # images read per batch (issue 35)
         mean = inputs.mean(axis=0) if self.object_input == "vector" else None
         std = inputs.std(axis=0) + 1e-6 if self.object_input == "vector" else None
         self.n_attributes_ = train.labels.shape[1]
@@ -422,13 +423,19 @@ def _masked_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return F.binary_cross_entropy_with_logits(logits[known], labels[known])
 
 
+def _streamed(inputs) -> bool:
+    """Whether object inputs are read per batch (``training.loader.CachedInputs``)."""
+    return hasattr(inputs, "cache")
+
+
 class _Prepared:
     """One split as tensors, with the lookups the batch sampler needs."""
 
     def __init__(self, model: GroundingModel, data: GroundingData):
         self.text_in = model.text_inputs(data.texts)
         self.text_object = data.text_object
-        self.inputs = torch.from_numpy(np.ascontiguousarray(data.inputs, dtype=np.float32))
+        self.inputs = data.inputs if _streamed(data.inputs) else \
+            torch.from_numpy(np.ascontiguousarray(data.inputs, dtype=np.float32))
         self.input_object = data.input_object
         self.labels = torch.tensor(np.asarray(data.labels, dtype=np.float32))
         self.rows_of, self._rows = _grouped(self.input_object, len(data.labels))

@@ -8,6 +8,7 @@ retrains the stages built from them.
 """
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ import numpy as np
 from training import config as C
 from training import runs
 from training.data import ClassData
+from training.distributed import is_writer
 
 
 def fit_beo(cfg: C.RunConfig, data: ClassData, out: Path) -> dict:
@@ -61,13 +63,19 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
                          f"needs each depth view's intrinsics, and this snapshot's depth-view "
                          f"blobs lack them; re-render (`python -m dataset render`) and snapshot "
                          f"again, or train with `--hbeonet.sensor-noise none`")
-    k = {"train_intrinsics": data.intrinsics[tr], "dev_intrinsics": data.intrinsics[dv]} if noisy else {}
-    net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), data.depth[tr],
-                               coeffs[data.view_object[tr]], data.depth[dv],
-                               coeffs[data.view_object[dv]], log=None, desc=desc,
-                               target_metric=metric, **k)
-    runs.save_hbeonet(out, net, {"class": data.class_name, "views": list(labels or [])},
-                      predict(net, data.depth).astype(np.float32))
+    from training.loader import Selection
+    views = data.views()
+    scratch = out / ".views"   # the view caches; inside the stage's temporary folder, so a
+    try:                       # killed run's are removed with it (``training.stages``)
+        net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), Selection(views, tr),
+                                   coeffs[data.view_object[tr]], Selection(views, dv),
+                                   coeffs[data.view_object[dv]], log=None, desc=desc,
+                                   target_metric=metric, cache_dir=scratch)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    if is_writer():
+        runs.save_hbeonet(out, net, {"class": data.class_name, "views": list(labels or [])},
+                          predict(net, views).astype(np.float32))
     return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
             "best_epoch": int(history["best_epoch"]),
             "best_dev_loss": float(history["best_dev_loss"]),

@@ -164,17 +164,21 @@ def _dev_loss(model: HBEONet, x: torch.Tensor, z: torch.Tensor, batch_size: int)
     return total / z.numel()
 
 
-def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: np.ndarray,
-                dev_images: np.ndarray | None = None, dev_targets: np.ndarray | None = None,
+def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
+                dev_images=None, dev_targets: np.ndarray | None = None,
                 train_views: np.ndarray | None = None, dev_views: np.ndarray | None = None,
                 log: Callable[[str], None] | None = print, meta: dict | None = None,
                 desc: str = "HBEONet", target_metric: np.ndarray | None = None,
                 train_intrinsics: np.ndarray | None = None, dev_intrinsics: np.ndarray | None = None,
+                cache_dir: str | os.PathLike | None = None,
                 ) -> tuple[HBEONet, dict]:
     """Train HBEONet; returns the model with the best dev weights restored, and the history.
 
-    Images are raw depth (preprocessed here) or already preprocessed (N, 2, S, S); targets are
-    (N, k) BEO coefficients; views are (N, 2) azimuth/elevation in degrees, needed iff
+    Images are raw depth (preprocessed here) or already preprocessed (N, 2, S, S), or a
+    ``training.loader.Selection`` (views of a snapshot, streamed: decoded and cropped once into
+    a view cache in ``cache_dir``, each batch read and normalised, or corrupted, in
+    ``DataLoader`` workers; the batches are those the arrays would give). Targets are (N, k)
+    BEO coefficients; views are (N, 2) azimuth/elevation in degrees, needed iff
     ``config.view_loss_weight > 0`` (``dev_views`` is accepted for symmetry; early stopping
     watches the coefficient MSE only, the quantity the embedding is for). Without a dev set
     training runs ``max_epochs`` and keeps the last weights. ``meta`` goes into checkpoints.
@@ -186,7 +190,13 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
 
     ``config.sensor_noise`` other than "none" trains on raw depth corrupted per batch like that
     sensor's (``training.object.sensor``: fresh noise per epoch and batch, seeded; dev views
-    corrupted once); it needs raw (N, H, W) images and their (N, 3, 3) ``*_intrinsics``.
+    corrupted once); it needs raw (N, H, W) images and their (N, 3, 3) ``*_intrinsics`` (a
+    ``Selection`` reads them from its blobs).
+
+    Under ``torchrun`` (``torch.distributed`` initialised with more than one process) the
+    model is wrapped in ``DistributedDataParallel`` and each rank trains on its share of every
+    global batch (``training.loader.rank_share``); losses are summed over the ranks, so the
+    history is the global one, and every rank ends with the same weights.
     """
     c, log = config, (log or (lambda _: None))
     device = resolve_device(c.device)
@@ -201,17 +211,20 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
     if use_views and train_views is None:
         raise ValueError("view_loss_weight > 0 needs train_views (N, 2)")
     has_dev = dev_images is not None and dev_targets is not None
+    rank, world = _world()
 
-    sensor = _sensor_inputs(c, device, train_images, train_intrinsics)
-    with _reproducible(c):
-        x_tr, z_tr, mean, std = _training_set(c, device, train_images, y_tr)
+    with _reproducible(c), contextlib.ExitStack() as stack:
+        train = stack.enter_context(_source(c, device, train_images, train_intrinsics,
+                                            cache_dir, "training"))
+        z_tr, mean, std = _standardised(y_tr, len(train))
+        z_tr = z_tr.to(device)
         v_tr = torch.from_numpy(encode_views(train_views)).to(device) if use_views else None
         if has_dev:
-            x_dev = _as_input(dev_images, c).to(device) if sensor is None else \
-                sensor.dev(dev_images, dev_intrinsics)
+            dev_src = stack.enter_context(_source(c, device, dev_images, dev_intrinsics,
+                                                  cache_dir, "dev"))
             y_dev = np.asarray(dev_targets, dtype=np.float32)
-            if y_dev.shape != (len(x_dev), y_tr.shape[1]):
-                raise ValueError(f"dev_targets must be ({len(x_dev)}, {y_tr.shape[1]}), "
+            if y_dev.shape != (len(dev_src), y_tr.shape[1]):
+                raise ValueError(f"dev_targets must be ({len(dev_src)}, {y_tr.shape[1]}), "
                                  f"got {y_dev.shape}")
             if basis is not None:
                 y_dev = (y_dev @ basis).astype(np.float32)
@@ -222,22 +235,33 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
         model.target_std.copy_(torch.from_numpy(std))
         if inverse is not None:
             model.output_basis.copy_(torch.from_numpy(inverse))
+        step = _Standardized(model)
+        if world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+            if device.type == "cuda":  # SyncBatchNorm is GPU-only: on CPUs BN sees rank batches
+                step = nn.SyncBatchNorm.convert_sync_batchnorm(step)
+            step = DistributedDataParallel(step, device_ids=[device.index or 0]
+                                           if device.type == "cuda" else None)
         opt = torch.optim.Adam(model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
         gen = torch.Generator().manual_seed(c.seed)  # shuffling independent of other RNG use
-        n = len(x_tr)
+        n = len(train)
         history = {"train_loss": [], "dev_loss": [], "seconds": [], "best_epoch": -1,
                    "best_dev_loss": math.inf, "stopped_early": False}
         best_state, bad_epochs = None, 0
 
         # One bar per fit on a terminal; plain lines at a bounded rate in a log file.
-        bar = Progress(c.max_epochs, desc, "epoch", enabled=c.progress)
+        bar = Progress(c.max_epochs, desc, "epoch", enabled=c.progress and rank == 0)
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
-            total = _train_epoch(model, opt, x_tr, z_tr, v_tr,
-                                 torch.randperm(n, generator=gen).to(device), c,
-                                 None if sensor is None else sensor.epoch(epoch))
+            perm = torch.randperm(n, generator=gen)
+            batches = [perm[i:i + c.batch_size].numpy() for i in range(0, n, c.batch_size)]
+            if world > 1:
+                from training.loader import rank_share
+                batches = [rank_share(b, rank, world) for b in batches]
+            total = _train_epoch(step, opt, train, z_tr, v_tr, batches, c, epoch, device)
             history["train_loss"].append(total / n)
-            dev = _dev_loss(model, x_dev, z_dev, 4 * c.batch_size) if has_dev else math.nan
+            dev = _dev_loss(model, dev_src, z_dev, 4 * c.batch_size, device) if has_dev \
+                else math.nan
             history["dev_loss"].append(dev)
             history["seconds"].append(time.perf_counter() - t0)
             log(f"epoch {epoch}: train {total / n:.4f}  dev {dev:.4f}  "
@@ -249,7 +273,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
             if dev < history["best_dev_loss"]:
                 history["best_epoch"], history["best_dev_loss"], bad_epochs = epoch, dev, 0
                 best_state = copy.deepcopy(model.state_dict())
-                if c.checkpoint_path:
+                if c.checkpoint_path and rank == 0:
                     save_model(c.checkpoint_path, model, {**(meta or {}), "epoch": epoch,
                                                           "dev_loss": dev})
             else:
@@ -263,44 +287,162 @@ def fit_hbeonet(config: HBEONetConfig, train_images: np.ndarray, train_targets: 
 
         bar.close(f"early stop, best epoch {history['best_epoch']}" if history["stopped_early"]
                   else "")
-        if sensor is not None:
-            history["sensor_fallbacks"] = sensor.fallbacks
+        if c.sensor_noise != "none":
+            history["sensor_fallbacks"] = _all_sum(train.fallbacks + (
+                dev_src.fallbacks if has_dev else 0))
         if best_state is not None:
             model.load_state_dict(best_state)
-        elif c.checkpoint_path:
+        elif c.checkpoint_path and rank == 0:
             save_model(c.checkpoint_path, model, {**(meta or {}), "epoch": epoch})
     model.eval()
     return model, history
 
 
-def _training_set(c: HBEONetConfig, device, images: np.ndarray, y: np.ndarray):
-    """(inputs, standardised targets, mean, std) of the training set, on the device.
+class _Standardized(nn.Module):
+    """``model.forward_standardized`` as a module's ``forward``: what DistributedDataParallel
+    wraps, since it synchronises gradients only of calls that go through ``forward``."""
 
-    The preprocessed set is 32 KiB per 64x64 image, so it lives on the device whole. One scale
-    for every coefficient, not one each: W' is orthonormal, so the squared error in coefficient
-    units *is* the squared voxel reconstruction error, and per-coefficient scaling would make
-    the network spend itself on the near-noise trailing components."""
-    x = _as_input(images, c).to(device)
-    if len(x) != len(y):
-        raise ValueError(f"{len(x)} train images but {len(y)} targets")
+    def __init__(self, model: HBEONet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor):
+        return self.model.forward_standardized(x)
+
+
+def _world() -> tuple[int, int]:
+    """(rank, world size) of an initialised ``torch.distributed`` group; (0, 1) without."""
+    import torch.distributed as dist
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _all_sum(value: float) -> float:
+    """``value`` summed over the ranks (itself in one process)."""
+    if _world()[1] == 1:
+        return value
+    import torch.distributed as dist
+    t = torch.tensor([float(value)], dtype=torch.float64)
+    dist.all_reduce(t)
+    return t.item()
+
+
+def _standardised(y: np.ndarray, n: int):
+    """(standardised targets, mean, std) of the training set.
+
+    One scale for every coefficient, not one each: W' is orthonormal, so the squared error in
+    coefficient units *is* the squared voxel reconstruction error, and per-coefficient scaling
+    would make the network spend itself on the near-noise trailing components."""
+    if n != len(y):
+        raise ValueError(f"{n} train images but {len(y)} targets")
     mean = y.mean(axis=0)
     scale = float(np.sqrt(y.var(axis=0).mean()))
     std = np.full(y.shape[1], scale if scale > 1e-8 else 1.0, dtype=np.float32)
-    return x, torch.from_numpy((y - mean) / std).to(device), mean, std
+    return torch.from_numpy((y - mean) / std), mean, std
+
+
+class _MemorySource:
+    """Inputs already in memory: preprocessed once, whole, on the device (or raw views that a
+    sensor corrupts per batch)."""
+
+    def __init__(self, c: HBEONetConfig, device, images, intrinsics, what: str):
+        self.c, self.device, self.what = c, device, what
+        self.sensor = _sensor_inputs(c, device, images, intrinsics, what)
+        if self.sensor is None:
+            self.x = _as_input(images, c).to(device)
+        else:   # dev views corrupted once; training views per batch
+            self.x = self.sensor.dev() if what == "dev" else None
+        self.n = len(self.x) if self.x is not None else len(self.sensor.images)
+
+    @property
+    def fallbacks(self) -> int:
+        return self.sensor.fallbacks if self.sensor is not None else 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def batches(self, epoch: int, batches: list[np.ndarray]):
+        make = self.sensor.epoch(epoch) if self.sensor is not None and self.x is None else None
+        for b, rows in enumerate(batches):
+            idx = torch.from_numpy(np.asarray(rows, dtype=np.int64)).to(self.device)
+            yield (self.x[idx] if make is None else make(b, idx)), idx
+
+
+class _StreamSource:
+    """Inputs streamed from a snapshot's views (``training.loader``): a view cache built once,
+    batches made in ``DataLoader`` workers, pinned and copied asynchronously to a GPU."""
+
+    def __init__(self, c: HBEONetConfig, device, selection, cache_dir, what: str):
+        from training.loader import BatchLoader, Preprocessing, ViewCache, loader_workers
+        workers = loader_workers(device)
+        self.device = device
+        self.cache = ViewCache(selection.views, selection.rows, Preprocessing.of(c), cache_dir,
+                               workers, missing_intrinsics=f"hbeonet.sensor_noise "
+                               f"{c.sensor_noise!r}: the {what} views' blobs lack camera "
+                               f"intrinsics; re-render and snapshot again")
+        self.loader = BatchLoader(self.cache, workers, pin=device.type == "cuda")
+        self.fallbacks = 0
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.cache.close()
+
+    def batches(self, epoch: int, batches: list[np.ndarray]):
+        for x, fell, pos in self.loader.epoch(epoch, batches):
+            self.fallbacks += int(fell)
+            yield (x.to(self.device, non_blocking=True),
+                   pos.to(self.device, non_blocking=True))
+
+
+def _source(c: HBEONetConfig, device, images, intrinsics, cache_dir, what: str):
+    from training.loader import Selection
+    if isinstance(images, Selection):
+        return _StreamSource(c, device, images, cache_dir, what)
+    return _MemorySource(c, device, images, intrinsics, what)
+
+
+@torch.no_grad()
+def _dev_loss(model: HBEONet, source, z: torch.Tensor, batch_size: int, device) -> float:
+    """Mean squared standardised error over the dev views, read ``batch_size`` at a time in
+    order; under torchrun each rank scores its share and the sums are added."""
+    model.eval()
+    rank, world = _world()
+    n = len(source)
+    chunks = [np.arange(i, min(n, i + batch_size))[rank::world] for i in range(0, n, batch_size)]
+    from training.object.sensor import DEV_EPOCH
+    total = 0.0
+    for x, idx in source.batches(DEV_EPOCH, chunks):
+        if len(idx):
+            pred, _ = model.forward_standardized(x)
+            total += F.mse_loss(pred, z[idx], reduction="sum").item()
+    return _all_sum(total) / z.numel()
 
 
 class _SensorInputs:
     """Sensor-like inputs of one fit (``config.sensor_noise``): per batch for training, once for
     dev; counts the images that fell back to their clean view."""
 
-    def __init__(self, c: HBEONetConfig, device, images: np.ndarray, intrinsics):
+    def __init__(self, c: HBEONetConfig, device, images: np.ndarray, intrinsics, what="training"):
         from training.object.sensor import check_intrinsics, sensor_params
         self.c, self.device, self.params, self.fallbacks = c, device, sensor_params(c.sensor_noise), 0
         self.images = np.asarray(images)
         if self.images.ndim != 3:
-            raise ValueError(f"hbeonet.sensor_noise {c.sensor_noise!r} corrupts raw depth: train "
-                             f"images must be (N, H, W), got {self.images.shape}")
-        self.intrinsics = check_intrinsics(intrinsics, len(self.images), "training")
+            raise ValueError(f"hbeonet.sensor_noise {c.sensor_noise!r} corrupts raw depth: "
+                             f"{'train' if what == 'training' else what} images must be "
+                             f"(N, H, W), got {self.images.shape}")
+        self.intrinsics = check_intrinsics(intrinsics, len(self.images), what)
 
     def _make(self, images, intrinsics, rng) -> torch.Tensor:
         from training.object.sensor import noisy_inputs
@@ -319,34 +461,29 @@ class _SensorInputs:
                               batch_rng(self.c.seed, epoch, batch))
         return inputs
 
-    def dev(self, images: np.ndarray, intrinsics) -> torch.Tensor:
+    def dev(self) -> torch.Tensor:
         """The dev views corrupted once (the same every epoch, so dev losses compare)."""
-        from training.object.sensor import DEV_EPOCH, batch_rng, check_intrinsics
-        d = np.asarray(images)
-        if d.ndim != 3:
-            raise ValueError(f"hbeonet.sensor_noise: dev images must be raw (N, H, W) depth, "
-                             f"got {d.shape}")
-        k = check_intrinsics(intrinsics, len(d), "dev")
+        from training.object.sensor import DEV_EPOCH, batch_rng
+        d, k = self.images, self.intrinsics
         step = 4 * self.c.batch_size
         return torch.cat([self._make(d[i:i + step], k[i:i + step],
                                      batch_rng(self.c.seed, DEV_EPOCH, i // step))
                           for i in range(0, len(d), step)])
 
 
-def _sensor_inputs(c: HBEONetConfig, device, images, intrinsics) -> _SensorInputs | None:
-    return None if c.sensor_noise == "none" else _SensorInputs(c, device, images, intrinsics)
+def _sensor_inputs(c: HBEONetConfig, device, images, intrinsics, what="training"
+                   ) -> _SensorInputs | None:
+    return None if c.sensor_noise == "none" else _SensorInputs(c, device, images, intrinsics, what)
 
 
-def _train_epoch(model: HBEONet, opt, x: torch.Tensor, z: torch.Tensor, views, perm: torch.Tensor,
-                 c: HBEONetConfig, inputs: Callable[[int, torch.Tensor], torch.Tensor] | None = None
-                 ) -> float:
-    """One pass over the training set in ``perm``'s order; the summed loss. ``inputs(batch,
-    idx)``, when given, makes each batch's inputs (sensor noise) instead of ``x[idx]``."""
-    model.train()
+def _train_epoch(step: nn.Module, opt, source, z: torch.Tensor, views, batches: list[np.ndarray],
+                 c: HBEONetConfig, epoch: int, device) -> float:
+    """One pass over the training set in ``batches`` (lists of rows); the summed loss (over
+    every rank under torchrun). ``step`` is the model's ``_Standardized`` (maybe wrapped)."""
+    step.train()
     total = 0.0
-    for b, i in enumerate(range(0, len(x), c.batch_size)):
-        idx = perm[i:i + c.batch_size]
-        pred, view = model.forward_standardized(x[idx] if inputs is None else inputs(b, idx))
+    for x, idx in source.batches(epoch, batches):
+        pred, view = step(x)
         loss = F.mse_loss(pred, z[idx])
         if views is not None:
             loss = loss + c.view_loss_weight * F.mse_loss(view, views[idx])
@@ -354,7 +491,7 @@ def _train_epoch(model: HBEONet, opt, x: torch.Tensor, z: torch.Tensor, views, p
         loss.backward()
         opt.step()
         total += loss.item() * len(idx)
-    return total
+    return _all_sum(total)
 
 
 def metric_basis(metric: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -402,13 +539,27 @@ def attribute_metric(coefficients: np.ndarray, ratings: np.ndarray, weight: floa
 
 
 @torch.no_grad()
-def predict(model: HBEONet, images: np.ndarray, batch_size: int = 256) -> np.ndarray:
-    """(N, k) BEO coefficients for raw depth images or preprocessed (N, 2, S, S) inputs."""
-    x = _as_input(images, model.config)
+def predict(model: HBEONet, images, batch_size: int = 256, rows: np.ndarray | None = None
+            ) -> np.ndarray:
+    """(N, k) BEO coefficients for raw depth images or preprocessed (N, 2, S, S) inputs, or for
+    the views ``rows`` (default all) of a ``training.loader.DepthViews``, streamed: objects are
+    read and preprocessed in ``DataLoader`` workers ``batch_size`` views at a time, the same
+    batches as for the arrays, so the same numbers."""
+    from training.loader import DepthViews, Preprocess, loader_workers, stream_inputs
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
-    out = [model(x[i:i + batch_size].to(device)).cpu() for i in range(0, len(x), batch_size)]
+    if isinstance(images, DepthViews):
+        c = model.config
+        pin = device.type == "cuda"
+        chunks = (torch.from_numpy(x) for x in stream_inputs(
+            images, Preprocess(c.image_size, c.margin, c.depth_scale), rows, batch_size,
+            loader_workers(device)))
+        out = [model((x.pin_memory() if pin else x).to(device, non_blocking=True)).cpu()
+               for x in chunks]
+    else:
+        x = _as_input(images if rows is None else np.asarray(images)[rows], model.config)
+        out = [model(x[i:i + batch_size].to(device)).cpu() for i in range(0, len(x), batch_size)]
     model.train(was_training)
     return torch.cat(out).numpy() if out else np.zeros((0, model.n_outputs), np.float32)
 
@@ -435,8 +586,10 @@ def mirror_averaged(model: HBEONet, images, predictions: np.ndarray | None = Non
         c = model.config
         return preprocess_many(arrays, c.image_size, c.margin, c.depth_scale)
 
+    from training.loader import DepthViews
     many = isinstance(images, (list, tuple))
-    images = [np.asarray(d) for d in images] if many else np.asarray(images)
+    images = [np.asarray(d) for d in images] if many else \
+        images if isinstance(images, DepthViews) else np.asarray(images)
     out = predict(model, inputs(images)) if predictions is None else \
         np.array(predictions, dtype=np.float32, copy=True)
     rows = np.arange(len(out)) if rows is None else np.unique(rows)

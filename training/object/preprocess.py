@@ -35,13 +35,25 @@ def preprocess_depth(depth: np.ndarray, size: int = 64, margin: float = 0.05,
     ``depth`` is (H, W) or (N, H, W) z-depth in scene units with background <= 0 or non-finite.
     Raises ValueError naming the image index if an image has no object pixels.
     """
+    return normalise_crops(*crop_depth(depth, size, margin), depth_scale, clip)
+
+
+def crop_depth(depth: np.ndarray, size: int = 64, margin: float = 0.05
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The first half of ``preprocess_depth``: (crops, medians). ``crops`` (N, size, size)
+    float32 holds each image's resampled object depth with NaN as background; ``medians`` (N,)
+    float32 the median object depth of each crop.
+
+    Why split: the crops are real depth samples (nearest neighbour), so from float16 renders
+    they are exact in float16, a quarter of the network input; the view cache stores them and
+    the loader normalises a batch (``normalise_crops``) for the bit-identical input."""
     d = np.asarray(depth, dtype=np.float32)
     if d.ndim == 2:
         d = d[None]
     if d.ndim != 3:
         raise ValueError(f"depth must have shape (H, W) or (N, H, W), got {d.shape}")
-    if size < 1 or margin < 0 or depth_scale <= 0:
-        raise ValueError("need size >= 1, margin >= 0 and depth_scale > 0")
+    if size < 1 or margin < 0:
+        raise ValueError("need size >= 1 and margin >= 0")
     n, h, w = d.shape
     with np.errstate(invalid="ignore"):
         obj = (d > 0) & (d < np.inf)  # NaN compares False
@@ -74,13 +86,27 @@ def preprocess_depth(depth: np.ndarray, size: int = 64, margin: float = 0.05,
     if sparse.any():  # only for objects made of isolated pixels spread over a large box
         raise ValueError(f"depth image {int(np.flatnonzero(sparse)[0])}: no object pixel "
                          f"survived resampling to {size}x{size} (object too sparse)")
-    srt = np.sort(np.where(mask, vals, np.inf).reshape(n, -1), axis=1)
+    crops = np.where(mask, vals, np.float32(np.inf))
+    srt = np.sort(crops.reshape(n, -1), axis=1)
     lo = np.take_along_axis(srt, ((count - 1) // 2)[:, None], axis=1)[:, 0]
     hi = np.take_along_axis(srt, (count // 2)[:, None], axis=1)[:, 0]
-    median = 0.5 * (lo + hi)
+    crops[~mask] = np.nan
+    return crops, (0.5 * (lo + hi)).astype(np.float32)
 
+
+def normalise_crops(crops: np.ndarray, medians: np.ndarray, depth_scale: float = 0.5,
+                    clip: float = 4.0) -> np.ndarray:
+    """The second half of ``preprocess_depth``: crops (N, S, S) with NaN background (float16 or
+    float32) and their medians -> the (N, 2, S, S) float32 network input."""
+    if depth_scale <= 0:
+        raise ValueError("need depth_scale > 0")
+    vals = np.asarray(crops, dtype=np.float32)
+    n, size = len(vals), vals.shape[-1]
+    mask = ~np.isnan(vals)
+    median = np.asarray(medians, dtype=np.float32)
     out = np.empty((n, N_CHANNELS, size, size), dtype=np.float32)
-    norm = np.clip((vals - median[:, None, None]) / np.float32(depth_scale), -clip, clip)
+    with np.errstate(invalid="ignore"):
+        norm = np.clip((vals - median[:, None, None]) / np.float32(depth_scale), -clip, clip)
     out[:, 0] = np.where(mask, norm, 0.0)
     out[:, 1] = mask
     return out
