@@ -1,7 +1,7 @@
 """Latency of one grounding query: one phrase, three depth images, models loaded, on CPU.
 
     python bench/bench_query.py [--store STORE] [--run latest] [--class couch] [--repeats 300]
-                                [--mirror] [--quick]
+                                [--mirror] [--quick] [--scene]
 
 End to end is ``Grounder.rank`` (segmentation, crop and resample, HBEONet, both branches of the
 grounding model, cosine, the optional question); the baseline in the same run is the bare
@@ -52,6 +52,45 @@ def quick_grounder(class_name: str, mirror: bool):
                     mirror=mirror)
 
 
+SCENE_BUDGET_S = 0.300   # issue 36: a 640 x 480 frame's candidates and ranking, one core
+
+
+def scene_case(bench, g, text: str, repeats: int) -> None:
+    """``Grounder.rank_scene`` on a 640 x 480 frame (``evaluation.scenes.synthetic``: a floor,
+    two couch-sized boxes, an armchair-sized one and a cup) with torch on one thread, against
+    ``Grounder.rank`` on the same candidates' images already cut (the per-image query a user
+    with hand-made masks runs): what finding the candidates adds, and the absolute budget."""
+    import torch
+
+    from evaluation.scenes import synthetic
+    from evaluation.scenes.query import candidate_image
+    from evaluation.scenes.segment import find_candidates
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    cam = synthetic.camera((480, 640))
+    depth, _ = synthetic.frame([synthetic.Box(-1.0, 3.2, (1.9, 0.85, 0.9), 0.3),
+                                synthetic.Box(1.1, 3.8, (2.1, 0.8, 0.95), -0.4),
+                                synthetic.Box(0.1, 2.4, (0.9, 0.8, 0.85), 0.8),
+                                synthetic.Box(0.8, 2.2, (0.09, 0.1, 0.09))], (480, 640), cam)
+    cands = [c for c in find_candidates(depth, cam, g.class_name) if c.reason is None]
+    cut = [candidate_image(depth, c.mask, cam) for c in cands]
+    images, masks = [i for i, _ in cut], [m for _, m in cut]
+    phrases = iter(f"{text} {i}" for i in range(10 ** 6))
+    warm = 1 if bench.quick else 3
+    base = statistics.median(timed(lambda: g.rank(next(phrases), images, masks), repeats,
+                                   warmup=warm))
+    scene = timed(lambda: g.rank_scene(next(phrases), depth, cam), max(3, repeats // 10),
+                  warmup=warm)
+    med = statistics.median(scene)
+    torch.set_num_threads(threads)
+    print(f"scene 640x480, {len(cands)} candidates, 1 thread: rank_scene median {med * 1e3:.1f} "
+          f"ms, per-image query of the same candidates {base * 1e3:.1f} ms")
+    bench.compare("scene query", med, base, "per-image query of the same candidates")
+    bench.compare("scene query median", med, SCENE_BUDGET_S, "the 300 ms budget", goal=1.0)
+    bench.note(**{"scene candidates": len(cands), "scene median ms": med * 1e3,
+                  "scene per-image median ms": base * 1e3})
+
+
 def main(argv: list[str] | None = None) -> None:
     import torch
 
@@ -63,6 +102,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=300)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--mirror", action="store_true", help="also time the +mirror switch")
+    p.add_argument("--scene", action="store_true",
+                   help="also time the scene query (issue 36): a 640 x 480 frame of several "
+                        "objects, candidates and ranking on one thread, against the per-image "
+                        "query of the same candidates; goal <= 300 ms")
     args = bench.parse(argv)
     torch.set_num_threads(args.threads)
     text = PHRASES[args.class_name]
@@ -112,6 +155,8 @@ def main(argv: list[str] | None = None) -> None:
             bench.compare(f"query {name}", med, b, "bare forward passes", goal=RATIO_GOAL)
             bench.compare(f"query {name} median", med, BUDGET_S, "the 5 ms budget", goal=1.0)
             bench.note(**{f"{name} median ms": med * 1e3, f"{name} p90 ms": p90 * 1e3})
+    if args.scene:
+        scene_case(bench, g, text, args.repeats if not args.quick else 3)
     print(f"\ngoals: at most {RATIO_GOAL:g}x the bare forward passes, median <= "
           f"{BUDGET_S * 1e3:g} ms per query (the paper: < 100 ms)")
     bench.finish()

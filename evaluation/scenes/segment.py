@@ -50,10 +50,12 @@ from evaluation.ground import (KINECT_FX_640, MAX_DEPTH_M, MAX_IMAGES, MIN_POINT
 
 MAX_FRAME_PIXELS = 1 << 21     # 2.1 M pixels (1920 x 1080): larger frames are strided first
 MAX_BLOCKS = 160_000           # nodes of the component graph (640 x 480 dense: 2 x 2 blocks)
-MAX_PLANE_POINTS = 8_000       # points RANSAC fits planes to
+MAX_SUPPORT_POINTS = 40_000    # points the support planes are judged on (a strided grid)
+MAX_PLANE_POINTS = 3_000       # points RANSAC fits planes to
 MAX_SIZE_POINTS = 5_000        # points a cluster's extents are measured on
 MAX_DBSCAN_POINTS = 30_000     # points DBSCAN clusters (it is O(n * neighbours))
 MAX_PLANES = 6                 # fits: floor, walls, a table top, and objects' faces tried
+MAX_FACES = 2                  # object faces in a row end the search (the supports are larger)
 PLANE_ITERATIONS = 300         # RANSAC draws per plane (a plane of 20 % of the points: 1 - 0.992^300)
 PLANE_MIN_SHARE = 0.05         # a plane holding less of the remaining points is no support
 FAR_SHARE = 0.10               # share of the other points a support plane may have beyond it
@@ -180,7 +182,7 @@ def find_candidates(depth_m: np.ndarray, intrinsics: Intrinsics | None, class_na
         raise QueryError(f"scene frame: depth reaches {far:.4g}; expected metres (at most "
                          f"{MAX_DEPTH_M:g}): a frame in millimetres is a 16-bit PNG")
     rng = np.random.default_rng(seed)
-    off = valid & ~_support_planes(z, valid, cam, seed, rng)
+    off = valid & ~_supports(z, valid, cam, seed, rng)
     if int(off.sum()) < MIN_POINTS:
         raise QueryError(f"scene frame: nothing stands off its support planes (floor, table, "
                          f"wall): {int(off.sum())} of {n_valid} measured pixels remain, at least "
@@ -190,6 +192,17 @@ def find_candidates(depth_m: np.ndarray, intrinsics: Intrinsics | None, class_na
     else:
         labels = _dbscan(z, off, cam, rng)
     return _candidates(z, labels, cam, s0, depth, (lo, hi), class_name, max_candidates, rng)
+
+
+def support_planes(depth_m: np.ndarray, intrinsics: Intrinsics | None = None, seed: int = 0
+                   ) -> np.ndarray:
+    """The frame's pixels (bool, its size) that ``find_candidates`` puts on support planes and
+    their noise; for frames within ``MAX_FRAME_PIXELS`` (a study's measure, not a query's)."""
+    depth = np.asarray(check_image(depth_m, "scene frame"), dtype=np.float32)
+    intr = intrinsics or default_intrinsics(depth.shape)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(depth) & (depth > 0)
+    return _supports(depth, valid, intr, seed, np.random.default_rng(seed))
 
 
 def _points(z: np.ndarray, rows: np.ndarray, cols: np.ndarray, cam: Intrinsics) -> np.ndarray:
@@ -241,7 +254,11 @@ def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int
     on = np.zeros(len(pts), bool)        # on or beyond a support plane
     tried = np.zeros(len(pts), bool)     # on a plane found to be an object's face
     o3d.utility.random.seed(seed)
+    faces = 0                            # object faces found in a row
+    supports: list[tuple[np.ndarray, float]] = []
     for _ in range(MAX_PLANES):
+        if faces >= MAX_FACES:
+            break
         left = np.flatnonzero(~on & ~tried)
         if len(left) < 3 * MIN_POINTS:
             break
@@ -257,6 +274,7 @@ def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int
         member = np.abs(height) <= tol_each[rest]
         if edge[rest[member]].sum() < BORDER_SHARE * n_edge:
             tried[rest[member]] = True     # inside the frame: an object's face
+            faces += 1
             continue
         # Its noise: points off it (beyond, or up to NEAR_TOL tolerances on the camera's
         # side) amid its own pixels in the image; the rest beyond it counts against it.
@@ -265,8 +283,36 @@ def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int
         beyond = (height < -3 * tol_each[rest]) & ~noise
         if beyond.sum() <= FAR_SHARE * max(int((~member & ~noise).sum()), 1):
             on[rest[member | noise]] = True
+            supports.append((normal, offset))
+            faces = 0
         else:
             tried[rest[member]] = True     # the rest of an object lies beyond: its face
+            faces += 1
+    out = np.zeros_like(valid)
+    out[rows[on], cols[on]] = True
+    return out, supports
+
+
+def _supports(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int,
+              rng: np.random.Generator) -> np.ndarray:
+    """``_support_planes`` found on a grid strided to ``MAX_SUPPORT_POINTS`` (the planes are
+    the same planes in metres), then applied to every pixel: on a support plane (within its
+    tolerance), or near one (up to ``NEAR_TOL`` tolerances on the camera's side, or beyond it)
+    where the strided pixel standing for it was found to be the plane's."""
+    sp = max(1, math.ceil(math.sqrt(int(valid.sum()) / MAX_SUPPORT_POINTS)))
+    if sp == 1:
+        return _support_planes(z, valid, cam, seed, rng)[0]
+    small_cam = Intrinsics(cam.fx / sp, cam.fy / sp, cam.cx / sp, cam.cy / sp)
+    small, planes = _support_planes(np.ascontiguousarray(z[::sp, ::sp]),
+                                    np.ascontiguousarray(valid[::sp, ::sp]), small_cam, seed, rng)
+    rows, cols = np.nonzero(valid)
+    pts = _points(z, rows, cols, cam)
+    tol = plane_tolerance(pts[:, 2])
+    stand_in = small[rows // sp, cols // sp]
+    on = np.zeros(len(pts), bool)
+    for normal, offset in planes:
+        height = (pts @ normal + offset) * (1.0 if offset >= 0 else -1.0)
+        on |= (np.abs(height) <= tol) | (stand_in & (height <= NEAR_TOL * tol))
     out = np.zeros_like(valid)
     out[rows[on], cols[on]] = True
     return out
@@ -305,8 +351,8 @@ def _components(z: np.ndarray, off: np.ndarray, cam: Intrinsics) -> np.ndarray:
     # objects: the blocks are eroded by half that before they are joined, then grown back.
     r_cut = int(LINK_M * f_min / (float(np.median(zb[measured])) * max(bv, bh)) / 2) \
         if measured.any() else 0
-    ok = measured if r_cut < 1 else ndimage.binary_erosion(
-        measured, np.ones((2 * r_cut + 1,) * 2, bool), border_value=1)
+    ok = measured if r_cut < 1 else ndimage.minimum_filter(   # a square erosion, separable
+        measured.view(np.uint8), 2 * r_cut + 1, mode="constant", cval=1).astype(bool)
     idx = np.arange(H * W).reshape(H, W)
     src, dst = [], []
     for (dr, dc), step_px, f in (((0, 1), bh, cam.fx), ((1, 0), bv, cam.fy),
