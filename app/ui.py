@@ -251,6 +251,23 @@ def mesh(store_, object_id: str, key: str, height: int = 360) -> None:
     st.caption(f"interactive: drag to turn, scroll to zoom ({len(f)} triangles shown)")
 
 
+# The Annotate page at 1280 px (a laptop, the sidebar open): the widest scale, a car's
+# "Emergency ... Maybe Non-emergency ... Non-emergency", wrapped onto two lines in Streamlit's
+# defaults (14 px labels 16 px apart in a 415 px column), so the scale no longer read as one
+# row of five. Narrower page margins, a wider questions column (the page's [1, 2]), 13 px
+# labels 8 px apart: the widest takes about 575 px of the column's 595.
+_ANNOTATE_CSS = """<style>
+[data-testid="stMainBlockContainer"] { padding-left: 2rem; padding-right: 2rem; }
+[class*="st-key-annotate-form-"] [role="radiogroup"] { gap: 0.25rem 0.5rem; }
+[class*="st-key-annotate-form-"] [role="radiogroup"] label p { font-size: 0.8125rem !important; }
+</style>"""
+
+
+def annotate_layout() -> None:
+    """The Annotate page's spacing (see `_ANNOTATE_CSS`): a scale's five answers on one line."""
+    st.html(_ANNOTATE_CSS)
+
+
 DEFAULT_TARGET = 20
 
 

@@ -71,7 +71,8 @@ if flash:
 
 cls = get_class(a.class_name)
 guide, placeholder = annotation.class_guide(a.class_name)
-views, questions = st.columns([5, 6], gap="large")
+ui.annotate_layout()  # a scale's five answers on one line at 1280 px
+views, questions = st.columns([1, 2], gap="medium")
 with views:
     st.write(f"This object is a **{a.class_name}**. Look at it from all sides, then answer the "
              f"questions about it.")
@@ -93,8 +94,15 @@ def _text() -> str:
     return st.session_state.get(f"{a.token}-description") or ""
 
 
+STALE = ("This form was already submitted (in another tab or window), so this answer was not "
+         "kept; take the next object.")
+
+
 def _save_draft() -> None:
-    annotation.save_draft(store, p, a, _answers(), _text())
+    if not annotation.save_draft(store, p, a, _answers(), _text()):
+        # a stale tab: the draft row is the other tab's next object, left as it is
+        st.session_state[f"{a.token}-errors"] = {"form": STALE}
+        st.session_state["assignment"] = None
 
 
 def _submit() -> None:
@@ -123,6 +131,14 @@ def _skip(kind: str) -> None:
     st.session_state["annotate_next"] = True
 
 
+def _without_guide(message: str) -> str:
+    """A description error without the guide the caption under the box already shows."""
+    for joint in (" — ", "; "):
+        if message.endswith(joint + annotation.DESCRIPTION_GUIDE):
+            return message[:-len(annotation.DESCRIPTION_GUIDE)] + "see the guide below"
+    return message
+
+
 @st.fragment
 def _questions() -> None:
     if st.session_state.pop("annotate_next", False):
@@ -137,8 +153,8 @@ def _questions() -> None:
         st.text_area("Describe the object", key=f"{a.token}-description",
                      max_chars=annotation.MAX_CHARS, help=annotation.DESCRIPTION_GUIDE,
                      placeholder=placeholder, on_change=_save_draft)
-        if "description" in errors:
-            st.error(errors["description"])
+        if "description" in errors:  # the guide is printed just below: not a second time
+            st.error(_without_guide(errors["description"]))
         st.caption(annotation.DESCRIPTION_GUIDE)
         if "form" in errors:
             st.error(errors["form"])
