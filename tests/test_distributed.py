@@ -1,0 +1,96 @@
+"""Data-parallel HBEONet with torch.distributed (issue 35.3): two CPU processes (gloo) against
+one process on the same global batches, and a real ``torchrun`` of ``training.run``."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SMALL = dict(image_size=16, conv_widths=(4, 8), fc_sizes=(16,), num_threads=1, progress=False,
+             device="cpu", max_epochs=3, batch_size=16, patience=5)
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _data(n: int = 64):
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:32, :32]
+    depth = np.zeros((n, 32, 32), np.float32)
+    targets = rng.normal(size=(n, 3)).astype(np.float32)
+    for i in range(n):   # discs of varying size and depth: something to learn
+        r = 5 + 4 * (targets[i, 0] > 0) + rng.integers(0, 3)
+        depth[i][(yy - 16) ** 2 + (xx - 16) ** 2 < r * r] = 2.5 + 0.2 * targets[i, 1]
+    return depth, targets
+
+
+def _rank(rank: int, world: int, port: int, out: str) -> None:
+    import torch.distributed as dist
+
+    from training.config import HBEONetConfig
+    from training.object.hbeonet import fit_hbeonet
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        depth, y = _data()
+        model, hist = fit_hbeonet(HBEONetConfig(**SMALL), depth[:48], y[:48], depth[48:], y[48:],
+                                  log=None)
+        flat = torch.cat([p.detach().flatten() for p in model.parameters()])
+        Path(out, f"rank{rank}.json").write_text(json.dumps(
+            {"train": hist["train_loss"], "dev": hist["dev_loss"],
+             "weights": flat.double().sum().item(), "first": flat[:5].tolist()}))
+    finally:
+        dist.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_gloo_processes_train_like_one_on_the_same_global_batches(tmp_path):
+    """Each rank takes every 2nd view of each global batch of 16 (DistributedSampler's
+    striding), DDP averages the gradients: the global batches and the optimiser steps are the
+    single process's. What differs: BatchNorm normalises each rank's 8 images by their own
+    statistics (SyncBatchNorm is GPU-only), so losses agree within 2% (measured: 0.43% at most)
+    rather than bit for bit. Every rank ends with the same weights (gradients synchronised)."""
+    from training.config import HBEONetConfig
+    from training.object.hbeonet import fit_hbeonet
+    torch.multiprocessing.spawn(_rank, args=(2, _free_port(), str(tmp_path)), nprocs=2,
+                                join=True)
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0 == r1   # same losses (summed over ranks) and the same weights on both ranks
+    depth, y = _data()
+    _, one = fit_hbeonet(HBEONetConfig(**SMALL), depth[:48], y[:48], depth[48:], y[48:], log=None)
+    assert np.allclose(r0["train"], one["train_loss"], rtol=0.02)
+    assert np.allclose(r0["dev"], one["dev_loss"], rtol=0.02)
+    assert r0["train"][-1] < r0["train"][0]   # it learns
+
+
+def test_torchrun_trains_a_run_and_rank_zero_writes_it(tiny_demo, tmp_path):
+    """``torchrun --nproc-per-node 2 -m training.run``: one manifest and HBEONet stage, the
+    same kind of artefact a single process stores (weights, predictions for every view)."""
+    from dataset.core.store import Store
+    from training import runs
+    store = Store(shutil.copytree(tiny_demo[0].root, tmp_path / "store"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+         "-m", "training.run", "--store", str(store.root), "--snapshot", "demo-v1",
+         "--class", "couch", "--conditions", "partial", "--hbeonet.max-epochs", "2",
+         "--joint.max-epochs", "1", "--monolithic.enabled", "false", "--no-eval"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    run = runs.open_run(store)
+    stage = run.path("couch", runs.HBEONET)
+    assert (stage / "stage.json").is_file() and run.hbeonet("couch") is not None
+    data = run.class_data("couch")
+    assert run.predictions("couch").shape[0] == len(data.depth)
+    assert not list(stage.parent.glob(".tmp-*")) and not list(stage.rglob(".views*"))
+    assert proc.stdout.count("stages reused") == 1   # rank 0 alone reports the run
