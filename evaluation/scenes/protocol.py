@@ -255,11 +255,44 @@ def answer(grounder, text: str, images: list) -> tuple[int | None, list[int], np
     return best, list(r.order), np.asarray(r.scores, dtype=np.float64), unfamiliar
 
 
+@dataclass
+class _Tally:
+    """One model's answers over the scene trials, filled a frame at a time."""
+    n: int
+    scores: np.ndarray = None
+    chosen: np.ndarray = None
+    hits: dict = None
+    aside: list = field(default_factory=list)
+    target_aside: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def __post_init__(self):
+        self.scores = np.full((self.n, 3), np.nan)
+        self.chosen = np.full(self.n, -1)
+        self.hits = {k: np.zeros(self.n, bool) for k in ("top1", "top2", "top1_ranking_all")}
+
+    def add(self, t: int, frame: Frame, target: int, answered) -> None:
+        best, order, s, unfamiliar = answered
+        familiar = [i for i in order if not unfamiliar[i]]
+        self.aside.extend(bool(u) for u in unfamiliar)
+        for c in np.flatnonzero(frame.match >= 0):
+            self.scores[t, c] = s[frame.match[c]]
+        first = np.flatnonzero(frame.match == best) if best is not None else []
+        self.chosen[t] = int(first[0]) if len(first) else -1
+        tm = frame.match[target]
+        if tm >= 0:
+            self.target_aside.append(bool(unfamiliar[tm]))
+            self.hits["top1"][t] = best == tm
+            self.hits["top2"][t] = tm in familiar[:2]
+            self.hits["top1_ranking_all"][t] = order[0] == tm
+
+
 def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePlan, log=print
                  ) -> None:
     """Score the scene condition of one class on the partial-view condition ``partial`` (an
     ``evaluate.Condition``) and add its rows to ``out`` (``evaluate.Rows``) and ``trial_rows``
-    (the module's docstring lists them)."""
+    (the module's docstring lists them). Each frame is ranked by every model as soon as it is
+    segmented, so memory does not grow with the trials."""
     from evaluation import metrics
     cls = data.class_name
     trials = scene_trials(partial.trials, plan.max_trials, run.config.eval.seed)
@@ -269,15 +302,23 @@ def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePla
     size_m = nominal_size_m(cls)
     meshes = load_meshes(snap, [c for cands in trials["candidates"] for c in cands])
     models = grounders(run, cls, run.sentence_vectors(progress=False), run.config.eval.mirror)
-    frames = []
-    for k, (rid, cands) in enumerate(trials[["response_id", "candidates"]].itertuples(
-            index=False, name=None)):
-        frames.append(segment_trial(rid, cands, cls, meshes, size_m, plan))
-        if (k + 1) % 50 == 0:
-            log(f"[{cls}] scene: {k + 1}/{len(trials)} frames segmented")
     target = trials["target_index"].to_numpy()
     n = len(trials)
-    match = np.stack([f.match for f in frames])                  # (T, 3)
+    tallies = {name: _Tally(n) for name in models}
+    match, iou, occ = np.full((n, 3), -1), np.zeros((n, 3)), np.zeros((n, 3))
+    clusters, seconds = np.zeros(n), np.zeros(n)
+    for t, (rid, cands, text) in enumerate(trials[["response_id", "candidates", "text"]]
+                                           .itertuples(index=False, name=None)):
+        f = segment_trial(rid, cands, cls, meshes, size_m, plan)
+        match[t], iou[t], occ[t], clusters[t], seconds[t] = (f.match, f.iou, f.occlusion,
+                                                             len(f.images), f.seconds)
+        if f.images:
+            for name, g in models.items():
+                t0 = time.perf_counter()
+                tallies[name].add(t, f, int(target[t]), answer(g, text, f.images))
+                tallies[name].seconds += time.perf_counter() - t0
+        if (t + 1) % 50 == 0:
+            log(f"[{cls}] scene: {t + 1}/{n} frames segmented and ranked")
     found = match >= 0
     target_found = found[np.arange(n), target]
     seg = "segmentation"
@@ -285,42 +326,20 @@ def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePla
                          ("lost_to_segmentation", ~target_found)):
         a = metrics.accuracy_with_ci(hits)
         out.add(cls, SCENE, seg, metric, a["value"], a["n"], (a["ci_low"], a["ci_high"]))
-    occ = np.stack([f.occlusion for f in frames])
-    for metric, v in (("mask_iou", np.stack([f.iou for f in frames]).ravel()),
-                      ("occlusion", occ.ravel()), ("occlusion_max", occ.max(axis=1)),
-                      ("clusters", np.array([len(f.images) for f in frames], float)),
-                      ("seconds", np.array([f.seconds for f in frames]))):
+    for metric, v in (("mask_iou", iou.ravel()), ("occlusion", occ.ravel()),
+                      ("occlusion_max", occ.max(axis=1)), ("clusters", clusters),
+                      ("seconds", seconds)):
         out.add(cls, SCENE, seg, metric, float(v.mean()), len(v))
     per_image = _per_image_hits(trial_rows, partial.name, trials)
-    for name, g in models.items():
-        t0 = time.perf_counter()
-        scores = np.full((n, 3), np.nan)
-        chosen = np.full(n, -1)
-        hit1, hit2, hit_any = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
-        aside, target_aside = [], []
-        for t, (text, f) in enumerate(zip(trials["text"], frames)):
-            if not f.images:
-                continue
-            best, order, s, unfamiliar = answer(g, text, f.images)
-            familiar = [i for i in order if not unfamiliar[i]]
-            aside.extend(unfamiliar)
-            for c in np.flatnonzero(f.match >= 0):
-                scores[t, c] = s[f.match[c]]
-            first = np.flatnonzero(f.match == best) if best is not None else []
-            chosen[t] = int(first[0]) if len(first) else -1
-            tm = f.match[target[t]]
-            if tm >= 0:
-                target_aside.append(bool(unfamiliar[tm]))
-            hit1[t] = tm >= 0 and best == tm
-            hit2[t] = tm >= 0 and tm in familiar[:2]
-            hit_any[t] = tm >= 0 and order[0] == tm
-        out.accuracy(cls, SCENE, name, {1: hit1, 2: hit2})
-        a = metrics.accuracy_with_ci(hit_any)
+    for name, tally in tallies.items():
+        out.accuracy(cls, SCENE, name, {1: tally.hits["top1"], 2: tally.hits["top2"]})
+        a = metrics.accuracy_with_ci(tally.hits["top1_ranking_all"])
         out.add(cls, SCENE, name, "top1_ranking_all", a["value"], a["n"],
                 (a["ci_low"], a["ci_high"]))
-        for metric, v in (("set_aside", aside), ("target_set_aside", target_aside)):
+        for metric, v in (("set_aside", tally.aside), ("target_set_aside", tally.target_aside)):
             if v:
                 out.add(cls, SCENE, name, metric, float(np.mean(v)), len(v))
+        out.add(cls, SCENE, name, "seconds", tally.seconds / n, n)
         if name in per_image:
             a = metrics.accuracy_with_ci(per_image[name])
             out.add(cls, SCENE, name, "top1_per_image", a["value"], a["n"],
@@ -329,13 +348,13 @@ def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePla
             "class": cls, "condition": SCENE, "model": name,
             "response_id": trials["response_id"].to_numpy(), "text": trials["text"].to_numpy(),
             "candidates": list(trials["candidates"]), "target_index": target,
-            "scores": [list(map(float, s)) for s in scores], "chosen": chosen,
-            "correct": chosen == target}))
-        log(f"[{cls}] scene {name}: top-1 {hit1.mean():.3f} (per image {per_image[name].mean():.3f})"
-            if name in per_image else f"[{cls}] scene {name}: top-1 {hit1.mean():.3f}")
-        log(f"[{cls}] scene {name}: ranked in {time.perf_counter() - t0:.1f}s")
+            "scores": [list(map(float, s)) for s in tally.scores], "chosen": tally.chosen,
+            "correct": tally.chosen == target}))
+        image = f" (per image {per_image[name].mean():.3f})" if name in per_image else ""
+        log(f"[{cls}] scene {name}: top-1 {tally.hits['top1'].mean():.3f}{image}, ranking "
+            f"{tally.seconds / n:.2f}s a frame")
     log(f"[{cls}] scene: {n} trials, recall {found.mean():.3f}, target lost "
-        f"{(~target_found).mean():.3f}, {np.mean([f.seconds for f in frames]):.2f}s per frame")
+        f"{(~target_found).mean():.3f}, {seconds.mean():.2f}s per frame (render + segment)")
 
 
 def _per_image_hits(trial_rows: list, condition: str, trials: pd.DataFrame) -> dict[str, np.ndarray]:
