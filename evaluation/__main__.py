@@ -62,8 +62,25 @@ def _scene_plan(args):
     """``--scenes``: the scene condition's plan (``evaluation.scenes.protocol``), or None."""
     if not args.scenes:
         return None
+    from dataset.geometry.scene import SceneConfig
     from evaluation.scenes.protocol import ScenePlan
-    return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed, noise=args.scene_noise)
+    low, high = args.scene_occlusion
+    with refusing():   # a share out of range: refused before any work, with the field named
+        config = SceneConfig(min_occlusion=low, max_occlusion=high)
+    return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed, noise=args.scene_noise,
+                     config=config)
+
+
+def occlusion_range(text: str) -> tuple[float, float]:
+    """``--scene-occlusion LOW,HIGH`` as an argparse ``type=``: two shares 0..0.95, LOW <= HIGH."""
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH (two shares, e.g. 0,0.2), got "
+                                         f"{text!r}") from None
+    if not (0.0 <= low <= high <= 0.95):
+        raise argparse.ArgumentTypeError(f"expected 0 <= LOW <= HIGH <= 0.95, got {text!r}")
+    return low, high
 
 
 def _report(args) -> int:
@@ -283,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["none", "kinect_v1", "kinect_v2", "realsense_d435"],
                    help="with --scenes: sensor noise over each frame (dataset.geometry.sensor; "
                         "default none)")
+    s.add_argument("--scene-occlusion", type=occlusion_range, default=(0.0, 0.2),
+                   metavar="LOW,HIGH",
+                   help="with --scenes: a layout is redrawn until its most occluded object has "
+                        "LOW to HIGH of its silhouette hidden and none more (default 0,0.2)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest", type=RUN_ID)

@@ -237,3 +237,20 @@ def test_a_scene_trial_is_answered_as_the_scene_query_answers(tiny_scene_run):
         np.testing.assert_allclose([q.scores[i] for i in q.ranked], scores, atol=1e-5)
         assert q.best == best and q.order == order
         assert [q.unfamiliar[i] for i in q.ranked] == list(unfamiliar)
+
+
+def test_scene_options_of_the_run_command():
+    """``run --scenes`` builds the plan from its options; without ``--scenes`` there is none,
+    and an occlusion range out of order is a usage error before any work."""
+    from evaluation.__main__ import _scene_plan, build_parser
+    p = build_parser()
+    assert _scene_plan(p.parse_args(["run", "--run", "r"])) is None
+    plan = _scene_plan(p.parse_args(["run", "--run", "r", "--scenes", "--scene-trials", "0",
+                                     "--scene-seed", "2", "--scene-occlusion", "0.1,0.2",
+                                     "--scene-noise", "kinect_v1"]))
+    assert (plan.max_trials, plan.seed, plan.noise) == (0, 2, "kinect_v1")
+    assert (plan.config.min_occlusion, plan.config.max_occlusion) == (0.1, 0.2)
+    for bad in ("0.3,0.2", "0.2", "a,b", "0,1.5"):
+        with pytest.raises(SystemExit) as exit_:
+            p.parse_args(["run", "--run", "r", "--scenes", "--scene-occlusion", bad])
+        assert exit_.value.code == 2
