@@ -36,6 +36,7 @@ from dataset.core.live import LiveStoreError, StoreBusy, live_store, without_wai
 
 LOCK_FILE = "live-mover.lock"
 BATCH = 500
+APP_MOVER_ENV = "GBEO_APP_MOVER"   # "off": the app leaves moving to `move-live` (cron, tests)
 FAULT_ENV = "GBEO_MOVER_FAULT"   # tests: "in-duckdb:SECONDS" or "between:SECONDS" sleeps there
 BROKEN_CHECK = "reported_broken"
 
@@ -79,8 +80,13 @@ def _mover_lock(root: Path, wait: bool) -> Iterator[bool]:
 
 
 def _fault(where: str) -> None:
+    """Tests: sleep at ``where`` (``$GBEO_MOVER_FAULT=where:SECONDS``), having touched the file
+    ``$GBEO_MOVER_FAULT_MARK`` names, so a test can kill the mover there."""
     spec = os.environ.get(FAULT_ENV, "")
     if spec.startswith(where + ":"):
+        mark = os.environ.get(FAULT_ENV + "_MARK")
+        if mark:
+            Path(mark).touch()
         time.sleep(float(spec.split(":", 1)[1]))
 
 
@@ -222,6 +228,8 @@ def kick(store) -> None:
     """Move pending rows soon, in a background thread of this process (one per store); returns
     at once. The thread retries every `RETRY_S` while store.duckdb is busy and ends once the
     live store is drained."""
+    if os.environ.get(APP_MOVER_ENV, "").strip().lower() == "off":
+        return
     key = str(Path(store.root).resolve())
     with _KICK_GUARD:
         t = _KICKED.get(key)
@@ -232,8 +240,22 @@ def kick(store) -> None:
         t.start()
 
 
+def settle(store, timeout: float = 30.0) -> bool:
+    """Wait for this process's background mover of ``store`` to finish (before a process
+    exits or a store folder is removed); whether it did within ``timeout`` seconds."""
+    with _KICK_GUARD:
+        t = _KICKED.get(str(Path(store.root).resolve()))
+    if t is not None:
+        t.join(timeout)
+        return not t.is_alive()
+    return True
+
+
 def try_now(store) -> MoveResult:
-    """Move what is pending now if nothing has to wait for it; else leave it to `kick`."""
+    """Move what is pending now if nothing has to wait for it; else leave it to `kick`.
+    Nothing with ``$GBEO_APP_MOVER=off`` (a deployment that runs ``move-live`` itself)."""
+    if os.environ.get(APP_MOVER_ENV, "").strip().lower() == "off":
+        return MoveResult()
     result = move(store, wait=False, max_batches=1)
     if result.busy or result.batches == 1:
         kick(store)
