@@ -256,7 +256,7 @@ def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int
     o3d.utility.random.seed(seed)
     faces = 0                            # object faces found in a row
     supports: list[tuple[np.ndarray, float]] = []
-    for _ in range(MAX_PLANES):
+    for fit in range(MAX_PLANES):
         if faces >= MAX_FACES:
             break
         left = np.flatnonzero(~on & ~tried)
@@ -265,6 +265,7 @@ def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int
         pick = left if len(left) <= MAX_PLANE_POINTS else rng.choice(left, MAX_PLANE_POINTS,
                                                                     replace=False)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[pick]))
+        o3d.utility.random.seed(seed + fit)   # before every fit: Open3D's state outlives calls
         model, inliers = cloud.segment_plane(tol, 3, PLANE_ITERATIONS)
         if len(inliers) < PLANE_MIN_SHARE * len(pick):
             break
