@@ -21,12 +21,15 @@ The steps, and why each is what it is:
    grows with depth); what lies beyond a support goes with it.
 3. **Clusters** of what remains: connected components on the depth image (``method=
    "components"``, the default), neighbouring pixels joined unless the depth jumps between them
-   by more than a surface seen at up to ``MAX_INCIDENCE_TAN`` (76°) would; or Open3D's
-   ``cluster_dbscan`` on the 3-D points (``method="dbscan"``). The image's own neighbourhoods
-   are exact and cost one pass; DBSCAN's single radius in metres cannot be right for both a
-   Kinect pixel (1 cm apart) and a far LiDAR row (20 cm apart). ``docs/studies/real-frames.md``
-   measures both. Sparse depth (LiDAR) is clustered on blocks as large as its row and column
-   spacing (``evaluation.ground._gaps``), so a LiDAR row's neighbours are the next row's.
+   by more than a surface seen at up to ``MAX_INCIDENCE_TAN`` (76°) would, after links thinner
+   than ``LINK_M`` are cut; or Open3D's ``cluster_dbscan`` on the 3-D points (``method=
+   "dbscan"``, its radius three sample spacings at the median depth). Measured
+   (``docs/studies/real-frames.md``, one thread's CPU time): the same masks on synthetic frames
+   and the Kinect sofa (IoU 0.92 both), DBSCAN a little tighter on the KITTI cars (0.95-1.00
+   against 0.90-0.95), components two to three times faster (124 against 228 ms on a 640 x 480
+   frame, 77 against 251 ms on KITTI): the default is the one that meets the query's budget.
+   Sparse depth (LiDAR) is clustered on blocks as large as its row and column spacing
+   (``evaluation.ground._gaps``), so a LiDAR row's neighbours are the next row's.
 4. **Size**: each cluster's extents (metres, along its principal axes, 2nd to 98th
    percentile, largest first) are a partial view's, so the class's range (the schema's
    ``size_m``, or ``size_range``) is compared with the longest one; outside it the candidate is
