@@ -168,3 +168,21 @@ def test_monolithic_inputs_streamed_equal_in_memory(couch, tmp_path):
                                random_state=0).fit(d, d)
             histories.append((m.history_["train_loss"], m.history_["dev_loss"]))
     assert histories[0] == histories[1]
+
+
+def test_per_object_targets_train_like_per_view_ones(couch, tmp_path, monkeypatch):
+    """Targets kept per object (what a class of millions of views needs) give the per-view fit:
+    exactly below ``RESIDENT_TARGETS``, within float rounding of the statistics above it."""
+    import training.object.hbeonet as H
+    views = couch.depth
+    tr = couch.views_of("train", per_object=4)
+    coeffs = np.random.default_rng(3).normal(size=(len(couch.object_ids), 4)).astype(np.float32)
+    cfg = HBEONetConfig(**{**SMALL, "max_epochs": 2})
+    per_view = fit_hbeonet(cfg, views[tr], coeffs[couch.view_object[tr]], log=None)[1]
+    small = fit_hbeonet(cfg, Selection(views, tr), H.ObjectTargets(coeffs, couch.view_object[tr]),
+                        log=None, cache_dir=tmp_path)[1]
+    assert small["train_loss"] == per_view["train_loss"]
+    monkeypatch.setattr(H, "RESIDENT_TARGETS", 0)
+    large = fit_hbeonet(cfg, Selection(views, tr), H.ObjectTargets(coeffs, couch.view_object[tr]),
+                        log=None, cache_dir=tmp_path)[1]
+    assert np.allclose(large["train_loss"], per_view["train_loss"], rtol=1e-4)

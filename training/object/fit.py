@@ -39,7 +39,7 @@ def transform_in_batches(beo, data: ClassData, batch: int = 256) -> np.ndarray:
 
 def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
                       labels: tuple[str, ...] | None, out: Path, desc: str) -> dict:
-    from training.object.hbeonet import attribute_metric, fit_hbeonet, predict
+    from training.object.hbeonet import ObjectTargets, attribute_metric, fit_hbeonet, predict
     tr = data.views_of("train", labels, cfg.hbeonet.max_views, cfg.seed)
     dv = data.views_of("dev", labels, cfg.hbeonet.max_views, cfg.seed)
     if len(tr) == 0:
@@ -68,9 +68,9 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
     scratch = out / ".views"   # the view caches; inside the stage's temporary folder, so a
     try:                       # killed run's are removed with it (``training.stages``)
         net, history = fit_hbeonet(cfg.hbeonet.hbeonet(cfg.seed), Selection(views, tr),
-                                   coeffs[data.view_object[tr]], Selection(views, dv),
-                                   coeffs[data.view_object[dv]], log=None, desc=desc,
-                                   target_metric=metric, cache_dir=scratch)
+                                   ObjectTargets(coeffs, data.view_object[tr]),
+                                   Selection(views, dv), ObjectTargets(coeffs, data.view_object[dv]),
+                                   log=None, desc=desc, target_metric=metric, cache_dir=scratch)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     if is_writer():

@@ -17,7 +17,7 @@ import copy
 import math
 import os
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -133,6 +133,35 @@ def _as_input(images: np.ndarray, config: HBEONetConfig) -> torch.Tensor:
                                              config.depth_scale))
 
 
+#: Per-view targets up to this many floats are expanded and standardised exactly as arrays
+#: given per view (bit-identical fits); above it they stay per object, standardised with
+#: view-weighted statistics in float64 (equal to ~1e-7), since 300 coefficients per view of
+#: the paper's 1.4M car training views would be 1.7 GB per copy.
+RESIDENT_TARGETS = 32 << 20
+
+
+@dataclass(frozen=True)
+class ObjectTargets:
+    """Targets given per object: view i's target is ``values[rows[i]]`` (``fit_hbeonet``)."""
+    values: np.ndarray   # (n_objects, k)
+    rows: np.ndarray     # (n_views,) index into values
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def _unpack_targets(targets) -> tuple[np.ndarray, np.ndarray | None]:
+    """(values, rows): rows None for per-view targets, or per-object ones small enough to
+    expand (``RESIDENT_TARGETS``)."""
+    if not isinstance(targets, ObjectTargets):
+        return np.asarray(targets, dtype=np.float32), None
+    values = np.asarray(targets.values, dtype=np.float32)
+    rows = np.asarray(targets.rows, dtype=np.int64)
+    if values.ndim == 2 and len(rows) * values.shape[1] <= RESIDENT_TARGETS:
+        return values[rows], None
+    return values, rows
+
+
 @contextlib.contextmanager
 def _reproducible(config: HBEONetConfig):
     """Seed everything and ask for deterministic kernels, restoring global torch state after."""
@@ -152,16 +181,6 @@ def _reproducible(config: HBEONetConfig):
         torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
         torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = saved[2:4]
         torch.set_num_threads(saved[4])
-
-
-@torch.no_grad()
-def _dev_loss(model: HBEONet, x: torch.Tensor, z: torch.Tensor, batch_size: int) -> float:
-    model.eval()
-    total = 0.0
-    for i in range(0, len(x), batch_size):
-        pred, _ = model.forward_standardized(x[i:i + batch_size])
-        total += F.mse_loss(pred, z[i:i + batch_size], reduction="sum").item()
-    return total / z.numel()
 
 
 def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
@@ -200,7 +219,7 @@ def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
     """
     c, log = config, (log or (lambda _: None))
     device = resolve_device(c.device)
-    y_tr = np.asarray(train_targets, dtype=np.float32)
+    y_tr, tr_rows = _unpack_targets(train_targets)
     if y_tr.ndim != 2:
         raise ValueError(f"train_targets must be (N, k), got {y_tr.shape}")
     basis = inverse = None
@@ -216,19 +235,20 @@ def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
     with _reproducible(c), contextlib.ExitStack() as stack:
         train = stack.enter_context(_source(c, device, train_images, train_intrinsics,
                                             cache_dir, "training"))
-        z_tr, mean, std = _standardised(y_tr, len(train))
-        z_tr = z_tr.to(device)
+        z_tr, mean, std = _standardised(y_tr, len(train), tr_rows)
+        z_tr = _Targets(z_tr, tr_rows, device)
         v_tr = torch.from_numpy(encode_views(train_views)).to(device) if use_views else None
         if has_dev:
             dev_src = stack.enter_context(_source(c, device, dev_images, dev_intrinsics,
                                                   cache_dir, "dev"))
-            y_dev = np.asarray(dev_targets, dtype=np.float32)
-            if y_dev.shape != (len(dev_src), y_tr.shape[1]):
+            y_dev, dv_rows = _unpack_targets(dev_targets)
+            n_dev = len(dev_src) if dv_rows is None else len(dv_rows)
+            if n_dev != len(dev_src) or y_dev.ndim != 2 or y_dev.shape[1] != y_tr.shape[1]:
                 raise ValueError(f"dev_targets must be ({len(dev_src)}, {y_tr.shape[1]}), "
                                  f"got {y_dev.shape}")
             if basis is not None:
                 y_dev = (y_dev @ basis).astype(np.float32)
-            z_dev = torch.from_numpy((y_dev - mean) / std).to(device)
+            z_dev = _Targets(torch.from_numpy((y_dev - mean) / std), dv_rows, device)
 
         model = HBEONet(c, y_tr.shape[1]).to(device)
         model.target_mean.copy_(torch.from_numpy(mean))
@@ -328,16 +348,40 @@ def _all_sum(value: float) -> float:
     return t.item()
 
 
-def _standardised(y: np.ndarray, n: int):
-    """(standardised targets, mean, std) of the training set.
+class _Targets:
+    """Standardised targets on the device, per view or per object (``rows``: view -> object);
+    ``targets[idx]`` are the views' targets."""
+
+    def __init__(self, z: torch.Tensor, rows: np.ndarray | None, device):
+        self.z = z.to(device)
+        self.rows = None if rows is None else torch.from_numpy(rows).to(device)
+        self.n = len(z) if rows is None else len(rows)
+
+    def __getitem__(self, idx: torch.Tensor) -> torch.Tensor:
+        return self.z[idx] if self.rows is None else self.z[self.rows[idx]]
+
+    def numel(self) -> int:
+        return self.n * self.z.shape[1]
+
+
+def _standardised(y: np.ndarray, n: int, rows: np.ndarray | None = None):
+    """(standardised targets, mean, std) of the training set (``y`` per view, or per object
+    with ``rows`` mapping views to objects: statistics weighted by each object's views).
 
     One scale for every coefficient, not one each: W' is orthonormal, so the squared error in
     coefficient units *is* the squared voxel reconstruction error, and per-coefficient scaling
     would make the network spend itself on the near-noise trailing components."""
-    if n != len(y):
-        raise ValueError(f"{n} train images but {len(y)} targets")
-    mean = y.mean(axis=0)
-    scale = float(np.sqrt(y.var(axis=0).mean()))
+    if n != (len(y) if rows is None else len(rows)):
+        raise ValueError(f"{n} train images but {len(y) if rows is None else len(rows)} targets")
+    if rows is None:
+        mean = y.mean(axis=0)
+        var = y.var(axis=0)
+    else:
+        w = np.bincount(rows, minlength=len(y)).astype(np.float64) / len(rows)
+        mean64 = w @ y.astype(np.float64)
+        var = w @ (y.astype(np.float64) - mean64) ** 2
+        mean = mean64.astype(np.float32)
+    scale = float(np.sqrt(var.mean()))
     std = np.full(y.shape[1], scale if scale > 1e-8 else 1.0, dtype=np.float32)
     return torch.from_numpy((y - mean) / std), mean, std
 
@@ -414,7 +458,7 @@ def _source(c: HBEONetConfig, device, images, intrinsics, cache_dir, what: str):
 
 
 @torch.no_grad()
-def _dev_loss(model: HBEONet, source, z: torch.Tensor, batch_size: int, device) -> float:
+def _dev_loss(model: HBEONet, source, z: "_Targets", batch_size: int, device) -> float:
     """Mean squared standardised error over the dev views, read ``batch_size`` at a time in
     order; under torchrun each rank scores its share and the sums are added."""
     model.eval()
