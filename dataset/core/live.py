@@ -27,6 +27,7 @@ import os
 import sqlite3
 import stat
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -96,6 +97,7 @@ CREATE TABLE IF NOT EXISTS sessions (
 );
 """
 _INDEXES = {"responses_pending"}
+_OPEN_RETRIES = 250   # 20 ms apart
 _JOURNAL_MAGIC = bytes.fromhex("d9d505f920a163d7")
 _WAL_MAGIC = (bytes.fromhex("377f0682"), bytes.fromhex("377f0683"))
 _FIX = ("move it out of the store (answers not yet in store.duckdb are in it: keep a copy); "
@@ -144,15 +146,23 @@ def _head(path: Path, n: int) -> bytes:
         os.close(fd)
 
 
-def check_files(root: str | Path) -> os.stat_result | None:
+def check_files(root: str | Path, contents: bool = True) -> os.stat_result | None:
     """The live file's lstat (None when missing) after checking it and SQLite's files beside it.
 
     Checked by lstat, nothing followed or waited on: a link, FIFO, device or folder is refused,
     as is a ``-wal`` or ``-journal`` file whose first bytes are not SQLite's (SQLite would
-    otherwise decide what to do with a stranger's bytes).
+    otherwise decide what to do with a stranger's bytes). ``contents=False`` leaves the
+    bytes unread: a process with an SQLite connection open on the file must not open and close
+    it (POSIX drops every lock a process holds on a file when any of its descriptors closes, and
+    SQLite then reads a WAL another writer is changing: SQLITE_IOERR_SHORT_READ).
     """
     path = live_path(root)
     info = _check_plain(path, "the live store (a plain SQLite file)")
+    if not contents:
+        for suffix in ("-journal", "-wal", "-shm"):
+            _check_plain(path.with_name(path.name + suffix), f"SQLite's {suffix[1:]} file of "
+                         f"{path.name}")
+        return info
     if info is not None and info.st_size:
         head = _head(path, 16)
         if head != b"SQLite format 3\x00"[:len(head)] or len(head) < 16:
@@ -196,12 +206,19 @@ class LiveStore:
         self.root = Path(root)
         self.path = live_path(self.root)
         self._local = threading.local()
+        self._open_lock = threading.Lock()
+        self._opened = 0   # connections this process opened and has not closed
 
     def __repr__(self) -> str:
         return f"LiveStore({str(self.root)!r})"
 
     def _open(self) -> sqlite3.Connection:
-        info = check_files(self.root)
+        with self._open_lock:   # this process's threads open one at a time (WAL set-up)
+            return self._open_checked()
+
+    def _open_checked(self) -> sqlite3.Connection:
+        first = self._opened == 0   # no connection of ours yet: the bytes may be read too
+        info = check_files(self.root, contents=first)
         if info is None:
             self.root.mkdir(parents=True, exist_ok=True)
             try:
@@ -209,7 +226,7 @@ class LiveStore:
                                  0o600))
             except FileExistsError:
                 pass  # another process made it first: checked below like any other
-            info = check_files(self.root)
+            info = check_files(self.root, contents=first)
         try:
             con = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=rw", uri=True,
                                   timeout=BUSY_TIMEOUT_S, isolation_level=None,
@@ -217,23 +234,40 @@ class LiveStore:
         except sqlite3.Error as exc:
             raise LiveStoreError(self.path, f"cannot be opened ({exc})") from None
         try:
-            con.execute("PRAGMA journal_mode=WAL")
+            for attempt in range(_OPEN_RETRIES):
+                try:   # a new file's first opens race to turn WAL on: they take turns
+                    mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+                    break
+                except sqlite3.OperationalError as exc:
+                    if attempt == _OPEN_RETRIES - 1 or not any(
+                            w in str(exc) for w in ("locked", "busy", "I/O")):
+                        raise
+                    time.sleep(0.02)
+            if str(mode).lower() != "wal":
+                raise LiveStoreError(self.path, f"cannot be put in WAL mode (journal mode "
+                                     f"{mode!r}: a file system without shared memory?)",
+                                     "keep the store on a local disk")
             # FULL: a committed answer survives a power cut too (measured ~0.1 ms more a commit)
             con.execute("PRAGMA synchronous=FULL")
-            con.execute("PRAGMA foreign_keys=OFF")
             problem = _schema_problem(con)
             if problem:
                 raise LiveStoreError(self.path, problem)
-            con.executescript(SCHEMA)
-            con.execute("INSERT OR IGNORE INTO live_meta VALUES ('schema_version', ?)",
-                        [str(SCHEMA_VERSION)])
+            have = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = "
+                                              "'table'")}
+            if not set(TABLES) <= have:
+                con.execute("BEGIN IMMEDIATE")
+                con.executescript(SCHEMA)   # commits the transaction
+                con.execute("INSERT OR IGNORE INTO live_meta VALUES ('schema_version', ?)",
+                            [str(SCHEMA_VERSION)])
         except sqlite3.DatabaseError as exc:
             con.close()
-            raise LiveStoreError(self.path, f"is not a usable SQLite database ({exc})") from None
+            raise LiveStoreError(self.path, f"is not a usable SQLite database ({exc}; "
+                                 f"{getattr(exc, 'sqlite_errorname', '')})") from None
         except BaseException:
             con.close()
             raise
         self._local.ident = (info.st_dev, info.st_ino)
+        self._opened += 1
         return con
 
     def _con(self) -> sqlite3.Connection:
@@ -248,6 +282,8 @@ class LiveStore:
                 return con
             con.close()   # replaced or removed under us: check the new file before any use
             self._local.con = None
+            with self._open_lock:
+                self._opened -= 1
         self._local.con = self._open()
         return self._local.con
 
@@ -263,7 +299,8 @@ class LiveStore:
         try:
             yield con
         except BaseException:
-            con.execute("ROLLBACK")
+            if con.in_transaction:   # an error SQLite rolled back itself leaves none to end
+                con.execute("ROLLBACK")
             raise
         con.execute("COMMIT")
 
@@ -290,6 +327,8 @@ class LiveStore:
         if con is not None:
             con.close()
             self._local.con = None
+            with self._open_lock:
+                self._opened -= 1
 
     def pending(self) -> tuple[int, int]:
         """(responses, skips) not yet in store.duckdb at their latest revision."""
