@@ -75,7 +75,7 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
         shutil.rmtree(scratch, ignore_errors=True)
     if is_writer():
         runs.save_hbeonet(out, net, {"class": data.class_name, "views": list(labels or [])},
-                          predict(net, views).astype(np.float32))
+                          predict(net, views))
     return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
             "best_epoch": int(history["best_epoch"]),
             "best_dev_loss": float(history["best_dev_loss"]),

@@ -596,16 +596,23 @@ def predict(model: HBEONet, images, batch_size: int = 256, rows: np.ndarray | No
     if isinstance(images, DepthViews):
         c = model.config
         pin = device.type == "cuda"
+        n = len(images) if rows is None else len(rows)
         chunks = (torch.from_numpy(x) for x in stream_inputs(
             images, Preprocess(c.image_size, c.margin, c.depth_scale), rows, batch_size,
             loader_workers(device)))
-        out = [model((x.pin_memory() if pin else x).to(device, non_blocking=True)).cpu()
-               for x in chunks]
+        chunks = ((x.pin_memory() if pin else x).to(device, non_blocking=True) for x in chunks)
     else:
         x = _as_input(images if rows is None else np.asarray(images)[rows], model.config)
-        out = [model(x[i:i + batch_size].to(device)).cpu() for i in range(0, len(x), batch_size)]
+        n = len(x)
+        chunks = (x[i:i + batch_size].to(device) for i in range(0, n, batch_size))
+    # filled in place: 2M views x 300 coefficients are 2.4 GB, once (not chunks + a copy)
+    out, at = np.empty((n, model.n_outputs), np.float32), 0
+    for x in chunks:
+        got = model(x).cpu().numpy()
+        out[at:at + len(got)] = got
+        at += len(got)
     model.train(was_training)
-    return torch.cat(out).numpy() if out else np.zeros((0, model.n_outputs), np.float32)
+    return out
 
 
 def mirror_averaged(model: HBEONet, images, predictions: np.ndarray | None = None,
