@@ -247,7 +247,10 @@ class LiveStore:
                 raise LiveStoreError(self.path, f"cannot be put in WAL mode (journal mode "
                                      f"{mode!r}: a file system without shared memory?)",
                                      "keep the store on a local disk")
-            # FULL: a committed answer survives a power cut too (measured ~0.1 ms more a commit)
+            # FULL: a committed answer survives a power cut too. Measured on the project's VM
+            # (2026-12-25): 5.6 ms median a commit (an fsync) against 0.02 ms with NORMAL;
+            # store.duckdb took 21 ms (the app's lingering connection) to 129 ms (a fresh
+            # one), and any time at all while another process held its writer lock.
             con.execute("PRAGMA synchronous=FULL")
             problem = _schema_problem(con)
             if problem:
