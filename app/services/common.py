@@ -3,8 +3,11 @@
 Concurrency: Streamlit serves every session from a thread of one process; `app.appstore.AppStore`
 serialises their store access and shares one briefly held connection (see there); across
 processes (a snapshot or an import from the command line) the store's wait-and-retry on the
-file lock applies. Each submission is one transaction keyed by a token issued when its form was
-shown, so a double submit stores one response.
+file lock applies. The Annotate page's writes (drafts, submissions, skips, sessions) never take
+that lock: they go to the live store (`dataset.core.live`, SQLite in WAL mode), and the mover
+(`dataset.core.mover`) takes answers on into store.duckdb when it is free (issue 38). Each
+submission is one transaction keyed by a token issued when its form was shown, so a double
+submit stores one response.
 """
 from __future__ import annotations
 
