@@ -146,6 +146,18 @@ def class_object_ids(snap: Snapshot, class_name: str) -> list[str]:
     return sorted(set(objects["object_id"]) & with_vox & with_depth)
 
 
+def _class_views(snap: Snapshot, ids: list[str]) -> pd.DataFrame:
+    """The views-table rows of ``ids``, sorted by object and view, read from the snapshot's
+    parquet with a filter: the whole table (every class, 5.2M rows at the paper's scale) is
+    neither cached in the ``Snapshot`` nor copied."""
+    if "views.parquet" not in snap.manifest["files"]:
+        raise ValueError(f"snapshot {snap.version} has no views table; snapshot again")
+    views = pd.read_parquet(snap.path / "views.parquet",
+                            columns=["object_id", "view_index", "azimuth", "elevation",
+                                     "view_label"], filters=[("object_id", "in", list(ids))])
+    return views.sort_values(["object_id", "view_index"], kind="stable")
+
+
 def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> ClassData:
     from training.loader import DepthViews
     ids = class_object_ids(snap, class_name)
@@ -154,8 +166,7 @@ def _load_class(snap: Snapshot, class_name: str, max_views: int | None) -> Class
                          f"and depth views; run the voxelize/render jobs before snapshotting")
     splits = snap.table("splits").set_index("object_id")["split"]
     _, voxels = snap.voxels(ids)
-    views = snap.table("views")
-    views = views[views["object_id"].isin(ids)].sort_values(["object_id", "view_index"])
+    views = _class_views(snap, ids)
     if max_views is not None:
         views = views[views.groupby("object_id").cumcount() < max_views]
     row = {o: i for i, o in enumerate(ids)}

@@ -24,7 +24,8 @@ def fit_beo(cfg: C.RunConfig, data: ClassData, out: Path) -> dict:
     train = data.objects_in("train")
     k = min(cfg.beo.n_components, len(train) - 1)
     beo = VBPCA(n_components=k, max_iter=cfg.beo.max_iter, random_state=cfg.seed, verbose=True)
-    beo.fit(data.X()[train])
+    # only the training objects as float32 (all of them, then a copy, was 2.3x the memory)
+    beo.fit(data.voxels[train].reshape(len(train), -1).astype(np.float32))
     runs.save_beo(out, beo, transform_in_batches(beo, data))
     return {"n_components": int(beo.n_components_), "n_basis": int(beo.components_.shape[0]),
             "n_iter": int(beo.n_iter_), "train_objects": int(len(train))}
