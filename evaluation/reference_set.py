@@ -79,9 +79,10 @@ def of_run(run, class_name: str) -> ReferenceSet:
 def of_run_or_none(run, class_name: str) -> ReferenceSet | None:
     """``of_run``, or None where the run's snapshot cannot be read (the wording then falls
     back to no reference; the familiarity check itself says why it is unavailable)."""
+    from dataset.core.catalog import SnapshotError
     try:
         return of_run(run, class_name)
-    except (KeyError, FileNotFoundError, ValueError, OSError):
+    except (KeyError, FileNotFoundError, ValueError, OSError, SnapshotError):  # no such snapshot
         return None
 
 

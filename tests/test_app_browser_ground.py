@@ -41,10 +41,12 @@ def upload_on_ground(browser, server, worker: str, phrase: str, files: list):  #
     _sign_in_worker(page, worker)
     page.get_by_role("link", name="Ground", exact=True).click()
     page.get_by_text("Ground a phrase").first.wait_for()
+    # the first visit loads the run's models (torch, HBEONet): over 30 s on a loaded machine
+    page.get_by_role("textbox", name="Phrase").wait_for(timeout=120_000)
     page.get_by_role("textbox", name="Phrase").fill(phrase)
     page.get_by_role("textbox", name="Phrase").press("Enter")
     page.get_by_text("uploaded depth images", exact=True).click()
-    page.locator("input[type=file]").set_input_files([str(f) for f in files])
+    page.locator("input[type=file]").first.set_input_files([str(f) for f in files])  # depth
     return page
 
 

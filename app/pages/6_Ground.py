@@ -31,7 +31,7 @@ except Exception as exc:  # a run that cannot be loaded is reported, not a trace
 phrase = st.text_input("Phrase", placeholder="a long couch with no arms")
 source = st.radio("Candidates", ["objects from the test split", "uploaded depth images"],
                   horizontal=True)
-names, depths, previews = [], [], []
+names, depths, previews, object_masks = [], [], [], []
 if source.startswith("objects"):
     version = str(run.get("snapshot", ""))
     try:
@@ -46,33 +46,49 @@ if source.startswith("objects"):
         names.append(oid)
         depths.append(grounding.object_depth(store, version, oid, int(view)))
         previews.append(media.turntable(store, oid))
+        object_masks.append(None)
 else:
     # no type filter: Streamlit's own refusal is a red chip without text; ours names the file
-    files = st.file_uploader("Depth images", accept_multiple_files=True,
-                             help=f"each {grounding.UPLOAD_FORMATS}")
-    st.caption(f"Each file: {grounding.UPLOAD_FORMATS}.")
-    refusal = grounding.too_many_uploads(len(files or []))
+    files = list(st.file_uploader("Depth images", accept_multiple_files=True,
+                                  help=f"each {grounding.UPLOAD_FORMATS}") or [])
+    mask_files = list(st.file_uploader("Masks (optional)", accept_multiple_files=True,
+                                       help=grounding.MASK_FORMATS) or [])
+    st.caption(f"Each depth image: {grounding.UPLOAD_FORMATS}. A mask, which picks the object "
+               f"out of a frame of a whole room: {grounding.MASK_FORMATS}.")
+    refusal = grounding.too_many_uploads(max(len(files), len(mask_files)))
     if refusal:   # refused before any upload is read or converted
         st.error(refusal)
-        files = []
-    repeats = grounding.duplicate_uploads([(f.name, f.getvalue()) for f in files or []])
-    for note in repeats.values():
+        files, mask_files = [], []
+    for f in [f for f in files if grounding.is_mask_png(f.getvalue())]:
+        st.info(f"{f.name[:120]}: an 8-bit or 1-bit PNG, so taken as a mask (nonzero = the "
+                f"object), not as depth")
+        files.remove(f)
+        mask_files.append(f)
+    uploads = [(f.name, f.getvalue()) for f in files]
+    masks = [(f.name, f.getvalue()) for f in mask_files]
+    repeats = grounding.duplicate_uploads(uploads)
+    mask_repeats = grounding.duplicate_uploads(masks)
+    for note in [*repeats.values(), *mask_repeats.values()]:
         st.info(note)
-    for i, f in enumerate(files or []):
-        if i in repeats:
-            continue
+    uploads = [u for i, u in enumerate(uploads) if i not in repeats]
+    masks = [m for j, m in enumerate(masks) if j not in mask_repeats]
+    pairs, unmatched = grounding.pair_masks([u[0] for u in uploads], [m[0] for m in masks])
+    for note in unmatched:
+        st.warning(note)
+    for i, j in pairs if uploads else []:
         try:
-            d = grounding.read_depth_upload(f.name, f.getvalue())
+            d, m = grounding.read_upload(*uploads[i], masks[j] if j is not None else None)
         except ValueError as exc:
             st.error(str(exc))
             continue
-        names.append(f.name)
+        names.append(uploads[i][0] if j is None else f"{uploads[i][0]} [mask {masks[j][0]}]")
         depths.append(d)
+        object_masks.append(m)
         previews.append(None)
 
 if st.button("Rank", type="primary", disabled=not (phrase.strip() and depths)):
     try:
-        result = grounder.rank(phrase.strip(), depths)
+        result = grounder.rank(phrase.strip(), depths, object_masks)
     except ValueError as exc:  # the query API's QueryError: a bad image, mask or phrase
         st.error(grounding.name_images(str(exc), names))
         st.stop()

@@ -69,46 +69,92 @@ def object_depth(store: Store, version: str, object_id: str, view: int = 0) -> n
 
 UPLOAD_FORMATS = "a 16-bit PNG in millimetres (as a Kinect writes, the query command's format) " \
                  "or a .npy (H, W) float array in scene units, background 0"
+MASK_FORMATS = ("a PNG (8-bit or 1-bit greyscale, nonzero = the object) or a .npy of the depth "
+                "image's shape; with one depth image every mask is one candidate of it, with "
+                "several a mask goes with the depth image of its name (depth.png: depth_mask.png "
+                "or depth.png again)")
+MASK_SUFFIXES = ("_mask", "-mask", ".mask", " mask")
 
 
 def read_depth_upload(name: str, data: bytes) -> np.ndarray:
     """A depth image from an upload, in scene units: a 16-bit PNG in millimetres (converted as
     `python -m evaluation query` converts it: segmented, divided by the estimated object size)
     or a .npy (H, W) float array already in scene units. Every message names the file."""
-    import io
-
-    from evaluation.ground import read_npy   # the query's own bounds: header checked first
-    shown = str(name)[:120]
-    suffix = Path(shown).suffix.lower()
-    if suffix == ".png":
-        return _png_upload(shown, data)
-    if suffix != ".npy":
-        raise ValueError(f"{shown}: not a depth image; upload {UPLOAD_FORMATS}")
-    arr = read_npy(io.BytesIO(data), shown).astype(np.float32)
-    if not np.isfinite(arr).all() or (arr < 0).any():
-        raise ValueError(f"{name}: depth must be finite and non-negative (background 0)")
-    return arr
+    return read_upload(name, data)[0]
 
 
-def _png_upload(name: str, data: bytes) -> np.ndarray:
-    """`evaluation.ground.load_depth` on the upload written to a private temporary file (the
-    query's own checks and conversion, not a copy of them); its messages name the upload.
-
-    Any ValueError is named, not only the query's own: PIL raises bare ValueErrors for chunk
-    bombs ("Decompressed data too large", issue 37.10), which the page showed with no name."""
+def read_upload(name: str, data: bytes, mask: tuple[str, bytes] | None = None
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(depth in scene units, the object's mask or None) from an upload and its mask upload,
+    read by `evaluation.ground.load_depth` itself on private temporary copies, exactly as
+    ``python -m evaluation query DEPTH --mask MASK`` reads the files: the same checks, the same
+    segmentation and size estimate, so the page scores a Kinect frame as the CLI does (without
+    the mask a frame is a whole room). Every message names the uploads, never the copies."""
     import tempfile
 
     from evaluation.ground import load_depth
+    shown = str(name)[:120]
+    suffix = Path(shown).suffix.lower()
+    if suffix not in (".png", ".npy"):
+        raise ValueError(f"{shown}: not a depth image; upload {UPLOAD_FORMATS}")
+    mask_shown = None if mask is None else str(mask[0])[:120]
+    if mask is not None and Path(mask_shown).suffix.lower() not in (".png", ".npy"):
+        raise ValueError(f"{mask_shown}: not a mask; upload {MASK_FORMATS}")
     with tempfile.TemporaryDirectory(prefix="gbeo-upload-") as tmp:
-        path = Path(tmp) / "upload.png"
+        path = Path(tmp) / f"upload{suffix}"
         path.write_bytes(data)
+        mask_path = None
+        if mask is not None:
+            mask_path = Path(tmp) / f"mask{Path(mask_shown).suffix.lower()}"
+            mask_path.write_bytes(mask[1])
         try:
-            depth, _ = load_depth(path)
-        except ValueError as exc:   # QueryError too
-            message = str(exc).replace(str(path), name)
-            raise ValueError(message if message.startswith(f"{name}:")
-                             else f"{name}: not a readable PNG ({message})") from None
-    return depth
+            depth, got = load_depth(path, mask_path, units="scene" if suffix == ".npy" else None)
+        except ValueError as exc:   # QueryError too; PIL's bare ValueErrors (chunk bombs)
+            message = str(exc).replace(str(path), shown)
+            if mask_path is not None:
+                message = message.replace(str(mask_path), mask_shown)
+            starts = (f"{shown}", f"{mask_shown}") if mask_shown else (f"{shown}",)
+            raise ValueError(message if message.startswith(starts)
+                             else f"{shown}: not a readable {suffix[1:].upper()} "
+                                  f"({message})") from None
+    if suffix == ".npy":
+        depth = depth.astype(np.float32)
+        if not np.isfinite(depth).all() or (depth < 0).any():
+            raise ValueError(f"{shown}: depth must be finite and non-negative (background 0)")
+    return depth, (got if mask is not None else None)
+
+
+def is_mask_png(data: bytes) -> bool:
+    """Whether an upload is a greyscale PNG of 1 to 8 bits (a mask), from its IHDR header only:
+    a depth PNG is 16-bit, so such a file in the depth uploader is a mask, not a refusal."""
+    head = bytes(data[:26])
+    return (head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR" and len(head) == 26
+            and head[25] == 0 and head[24] in (1, 2, 4, 8))
+
+
+def pair_masks(depth_names: list[str], mask_names: list[str]
+               ) -> tuple[list[tuple[int, int | None]], list[str]]:
+    """The candidates (depth index, mask index or None) and a message per unmatched mask.
+
+    One depth image: every mask is one candidate of it (one frame, several objects, as the
+    CLI's repeated ``--mask``); none: the image alone. Several: a mask goes with the depth
+    image whose name it extends (``sofa.png`` ← ``sofa_mask.png``, ``sofa-mask.png``, or a
+    mask named ``sofa.png`` uploaded under Masks); an image without one is ranked alone."""
+    if len(depth_names) == 1:
+        return ([(0, j) for j in range(len(mask_names))] or [(0, None)]), []
+    stems = {Path(str(n)).stem.lower(): i for i, n in enumerate(depth_names)}
+    of: dict[int, list[int]] = {}
+    unmatched = []
+    for j, m in enumerate(mask_names):
+        stem = Path(str(m)).stem.lower()
+        base = next((stem[:-len(x)] for x in MASK_SUFFIXES if stem.endswith(x)), stem)
+        if base in stems:
+            of.setdefault(stems[base], []).append(j)
+        else:
+            unmatched.append(f"{str(m)[:120]}: no depth image of that name (for sofa.png, name "
+                             f"its mask sofa_mask.png); left out")
+    pairs = [(i, j) for i in range(len(depth_names)) for j in (of.get(i) or [None])]
+    return pairs, unmatched
 
 
 def max_candidates() -> int:
