@@ -30,12 +30,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
-from dataset.core.cli import command_parser
-from dataset.core.errors import EXIT_ERROR
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # `python bench/x.py` from a checkout that is not installed
     sys.path.insert(0, str(REPO))
+
+from dataset.core.cli import command_parser  # noqa: E402  (after the checkout is on the path)
+from dataset.core.errors import EXIT_ERROR  # noqa: E402
 
 
 def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> list[float]:

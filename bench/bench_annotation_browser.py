@@ -1,0 +1,289 @@
+"""Enter -> next object ready in Chromium: N annotators at once on the app, with a snapshot loop.
+
+    python bench/bench_annotation_browser.py [--store STORE] [--annotators 8] [--objects 6]
+                                             [--no-snapshots] [--quick]
+
+The browser half of issue 38's load measurement (``bench_annotation.py`` is the service half):
+the app (``streamlit run app/Home.py``) on a *copy* of ``--store`` (the README job's store; the
+user's store is never written), headless Debian Chromium (``/usr/bin/chromium``), one browser
+context per annotator, each signing in and rating ``--objects`` objects with the keyboard only
+(six digits, the description, Enter), as the hotkey flow of the Annotate page is used. Meanwhile
+a loop runs ``python -m dataset snapshot create`` against the same store, as a curator cutting
+snapshots while a crowd works would.
+
+Per submission it times Enter -> "Stored — thank you." on the page (stored) and Enter -> the
+next object ready (the progress line counts it and question 1 has the focus again). The
+baseline in the same run is one annotator alone, without the snapshot loop: the ratio says
+what the crowd and the snapshots cost on top of the browser's own work. The goal is the
+issue's: a median Enter -> next object of at most 5 s for 8 annotators with the snapshot loop on
+these 2 cores (the browsers run on the same machine, so their cost is included).
+
+``--quick`` (what CI runs): 2 annotators x 2 objects on the tiny demo built in a temporary
+folder when no ``--store`` is given; its figures are not the benchmark's.
+"""
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from contextlib import contextmanager
+from pathlib import Path
+
+from harness import REPO, Bench
+
+BUDGET_S = 5.0        # issue 38: median Enter -> next object ready, 8 annotators + snapshots
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+KEYS = "152341"       # one answer per question, as a keyboard user types them
+DESCRIPTION = "this {} has a long narrow body, wide flat parts on both sides and a rounded front"
+TIMEOUT_MS = 180_000  # one step under load; a stalled app fails the run rather than hanging it
+RADIO_FOCUSED = "() => document.activeElement && document.activeElement.type === 'radio'"
+TEXT_FOCUSED = "() => document.activeElement && document.activeElement.tagName === 'TEXTAREA'"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def serve(root: Path, log_path: Path):
+    """The app on the store at ``root`` until the block ends; its process group is then
+    stopped (SIGTERM, SIGKILL after 15 s), so nothing is left running. Yields the base URL."""
+    port = _free_port()
+    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "app" / "Home.py"),
+           "--server.headless", "true", "--server.port", str(port),
+           "--server.address", "127.0.0.1", "--browser.gatherUsageStats", "false",
+           "--server.fileWatcherType", "none", "--", "--store", str(root)]
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                                env={**os.environ, "GBEO_STORE": str(root)},
+                                start_new_session=True)
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 90
+            while True:
+                try:
+                    if urllib.request.urlopen(f"{url}/_stcore/health", timeout=2).read() == b"ok":
+                        break
+                except OSError:
+                    pass
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"streamlit did not start; its log: {log_path}")
+                time.sleep(0.25)
+            yield url
+        finally:
+            _stop(proc)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=15)
+    except ProcessLookupError:
+        pass
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=15)
+
+
+@contextmanager
+def snapshot_loop(root: Path, enabled: bool):
+    """``snapshot create`` again and again on the store while the block runs (one process at a
+    time, each in its own process group, stopped at the end); yields a list that counts them."""
+    done: list[str] = []
+    if not enabled:
+        yield done
+        return
+    stop = False
+
+    def loop():
+        k = 0
+        while not stop:
+            k += 1
+            name = f"load-{os.getpid()}-{k}"
+            p = subprocess.Popen([sys.executable, "-m", "dataset", "--store", str(root),
+                                  "snapshot", "create", name, "--note", "browser load bench"],
+                                 cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                 start_new_session=True)
+            procs.append(p)
+            p.wait()
+            if p.returncode == 0:
+                done.append(name)
+
+    import threading
+    procs: list[subprocess.Popen] = []
+    t = threading.Thread(target=loop, daemon=True)
+    t.start()
+    try:
+        yield done
+    finally:
+        stop = True
+        for p in procs:
+            if p.poll() is None:
+                _stop(p)
+        t.join(timeout=120)
+
+
+async def _annotator(browser, url: str, worker: str, n: int, target: int,
+                     stored: list[float], ready: list[float]) -> None:
+    """One worker: sign in, open Annotate, rate ``n`` objects with the keyboard."""
+    from app.services.completion import progress_text
+    from dataset.core.schema import class_names
+    ctx = await browser.new_context(viewport={"width": 1280, "height": 900})
+    try:
+        page = await ctx.new_page()
+        page.set_default_timeout(TIMEOUT_MS)
+        await page.goto(url)
+        await page.get_by_role("textbox", name="Worker id").fill(worker)
+        await page.get_by_role("button", name="Sign in").first.click()
+        await page.get_by_text(f"Signed in as {worker} (annotator).").wait_for()
+        await page.get_by_role("link", name="Annotate", exact=True).click()
+        await page.get_by_text("Describe the object").first.wait_for()
+        for k in range(n):
+            await page.wait_for_function(RADIO_FOCUSED)
+            body = await page.inner_text("body")
+            cls = next((c for c in class_names() if f"This object is a {c}." in body), None)
+            if cls is None:   # the queue ran out for this worker: nothing more to time
+                return
+            for key in KEYS:
+                await page.keyboard.press(key)
+            await page.wait_for_function(TEXT_FOCUSED)
+            await page.keyboard.type(DESCRIPTION.format(cls))
+            t0 = time.perf_counter()
+            await page.keyboard.press("Enter")
+            await page.get_by_text("Stored — thank you.").first.wait_for()
+            stored.append(time.perf_counter() - t0)
+            await page.get_by_text(progress_text(k + 1, target)).first.wait_for()
+            if k + 1 < n:
+                await page.wait_for_function(RADIO_FOCUSED)
+            ready.append(time.perf_counter() - t0)
+    except Exception:
+        # what the page showed when a step timed out: the first thing to look at
+        out = REPO / "bench" / "out"
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            await page.screenshot(path=str(out / f"bench_annotation_browser-{worker}.png"))
+            (out / f"bench_annotation_browser-{worker}.txt").write_text(
+                await page.inner_text("body"))
+        except Exception:  # the page itself is gone: the original error says more
+            pass
+        raise
+    finally:
+        await ctx.close()
+
+
+async def _crowd(url: str, workers: list[str], n: int, target: int):
+    from playwright.async_api import async_playwright
+    stored: list[float] = []
+    ready: list[float] = []
+    async with async_playwright() as p:
+        browser = await p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS,
+                                          headless=True)
+        try:
+            await asyncio.gather(*(_annotator(browser, url, w, n, target, stored, ready)
+                                   for w in workers))
+        finally:
+            await browser.close()
+    return stored, ready
+
+
+def measure(root: Path, work: Path, annotators: int, objects: int, prefix: str,
+            snapshots: bool) -> dict:
+    """One load case on the store at ``root``: the app served, the crowd in one browser, the
+    snapshot loop beside it when ``snapshots``; the per-submission seconds and counts."""
+    from app.ui import DEFAULT_TARGET
+    target = DEFAULT_TARGET   # the Annotate page's, without ?target=
+    workers = [f"{prefix}-{i}" for i in range(annotators)]
+    with serve(root, work / f"streamlit-{prefix}.log") as url, \
+            snapshot_loop(root, snapshots) as made:
+        t0 = time.perf_counter()
+        stored, ready = asyncio.run(_crowd(url, workers, objects, target))
+        wall = time.perf_counter() - t0
+    return {"stored": stored, "ready": ready, "snapshots": len(made), "wall": wall}
+
+
+def _p90(xs: list[float]) -> float:
+    return sorted(xs)[min(len(xs) - 1, int(0.9 * len(xs)))]
+
+
+def _tiny_store(work: Path) -> Path:
+    """The tiny demo preset, built in ``work`` (quick mode without ``--store``)."""
+    root = work / "store"
+    with open(work / "build-demo.log", "w") as log:
+        subprocess.run([sys.executable, "-m", "dataset", "--store", str(root), "build-demo",
+                        "--preset", "tiny"], cwd=REPO, check=True, stdout=log, stderr=log)
+    return root
+
+
+def main(argv: list[str] | None = None) -> None:
+    bench = Bench("bench_annotation_browser", __doc__, store=True)
+    p = bench.parser
+    p.add_argument("--annotators", type=int, default=8)
+    p.add_argument("--objects", type=int, default=6, help="objects each annotator rates")
+    p.add_argument("--no-snapshots", action="store_true", help="no snapshot loop beside them")
+    args = bench.parse(argv)
+    if not CHROMIUM.exists():
+        sys.exit(f"bench_annotation_browser: needs Debian chromium at {CHROMIUM} "
+                 f"(apt-get install -y chromium)")
+    if args.quick:
+        args.annotators, args.objects = min(args.annotators, 2), min(args.objects, 2)
+    if not (1 <= args.annotators <= 64 and 1 <= args.objects <= 100):
+        sys.exit("bench_annotation_browser: --annotators must be 1..64 and --objects 1..100")
+    work = Path(tempfile.mkdtemp(prefix="bench-annotation-browser-"))
+    try:
+        if args.store:
+            root = work / "store"
+            # the user's store is never written: the crowd and the snapshots go to a copy
+            shutil.copytree(args.store, root, symlinks=True,
+                            ignore=shutil.ignore_patterns("models", "cache"))
+        else:
+            root = _tiny_store(work)
+        print(f"app on a copy of {args.store or 'the tiny demo'}; Chromium {CHROMIUM}; "
+              f"{os.cpu_count()} cores")
+        base = measure(root, work, 1, args.objects, "alone", snapshots=False)
+        load = measure(root, work, args.annotators, args.objects, "crowd",
+                       snapshots=not args.no_snapshots)
+    except BaseException:
+        print(f"bench_annotation_browser: failed; the store copy and the app's logs are kept "
+              f"in {work}", file=sys.stderr)
+        raise
+    shutil.rmtree(work, ignore_errors=True)
+    print(f"{'case':44s} {'n':>4s} {'stored med/p90 s':>17s} {'next med/p90 s':>15s} "
+          f"{'snapshots':>9s}")
+    for name, r in (("1 annotator, no snapshots", base),
+                    (f"{args.annotators} annotators"
+                     f"{'' if args.no_snapshots else ' + snapshot loop'}", load)):
+        if not r["ready"]:
+            sys.exit(f"bench_annotation_browser: {name}: no submission was timed")
+        print(f"{name:44s} {len(r['ready']):4d} {statistics.median(r['stored']):8.2f} / "
+              f"{_p90(r['stored']):5.2f} {statistics.median(r['ready']):7.2f} / "
+              f"{_p90(r['ready']):5.2f} {r['snapshots']:9d}")
+        bench.note(**{f"{name} stored median s": statistics.median(r["stored"]),
+                      f"{name} stored p90 s": _p90(r["stored"]),
+                      f"{name} next median s": statistics.median(r["ready"]),
+                      f"{name} next p90 s": _p90(r["ready"]),
+                      f"{name} submissions": len(r["ready"]),
+                      f"{name} snapshots": r["snapshots"]})
+    med = statistics.median(load["ready"])
+    bench.compare("Enter -> next object, crowd", med, statistics.median(base["ready"]),
+                  "one annotator alone")
+    bench.compare("Enter -> next object, crowd median", med, BUDGET_S, "the 5 s budget",
+                  goal=1.0)
+    print(f"\ngoal: median Enter -> next object <= {BUDGET_S:g} s with 8 annotators and the "
+          f"snapshot loop (issue 38)")
+    bench.finish()
+
+
+if __name__ == "__main__":
+    main()
