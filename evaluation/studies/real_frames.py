@@ -71,12 +71,12 @@ def load_frame(shared: Path, name: str):
 def candidate_table(depth, intr, cls: str, masks: dict, method: str):
     """(table, candidates, seconds) of one frame by one clustering method."""
     from evaluation.scenes.segment import default_intrinsics, find_candidates
-    t = time.perf_counter()
+    t = time.process_time()     # one process's CPU time: the machine may be shared
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")     # the default intrinsics are stated on the page
         cands = find_candidates(depth, intr or default_intrinsics(depth.shape), cls,
                                 method=method)
-    seconds = time.perf_counter() - t
+    seconds = time.process_time() - t
     rows = []
     for i, c in enumerate(cands):
         row = {"#": i, "box (r0, c0, r1, c1)": str(c.box),
@@ -144,7 +144,10 @@ def main(argv: list[str] | None = None, store=None) -> int:
                                                    "latest with a car model)")
     p.add_argument("--docs", type=docs_folder, default=None,
                    help="also write docs/studies/real-frames.md and its figures here")
+    p.add_argument("--note", default=None, help="a line the page states first (e.g. where its "
+                                                "runs come from)")
     args = p.parse_args(argv)
+    import open3d  # noqa: F401  (imported before anything is timed)
     if store is None and args.store:
         store = Store(args.store)
     if args.docs is not None:
@@ -153,7 +156,10 @@ def main(argv: list[str] | None = None, store=None) -> int:
         "Candidates found by `evaluation.scenes.segment.find_candidates` in the two shared real "
         "frames, and what `Grounder.rank_scene` answers (issue 36.4). Parameters are physical and "
         "were chosen on synthetic frames, not on these. Reproduce: `"
-        + study_command("real-frames", argv) + "`.", ""]
+        + study_command("real-frames", argv) + "`. CPU seconds are one process's (the "
+        "machine may be shared), with as many threads as Open3D takes.", ""]
+    if args.note:
+        sections[:0] = [args.note, ""]
     for name, spec in FRAMES.items():
         depth, intr, masks = load_frame(args.shared, name)
         h, w = depth.shape
@@ -168,7 +174,7 @@ def main(argv: list[str] | None = None, store=None) -> int:
         for method in METHODS:
             table, cands, seconds = candidate_table(depth, intr, spec["class"], masks, method)
             tables[method] = (table, cands)
-            row = {"method": method, "seconds": f"{seconds:.2f}",
+            row = {"method": method, "CPU seconds": f"{seconds:.2f}",
                    "kept": sum(c.reason is None for c in cands)}
             for k, m in masks.items():
                 i, v = _best(cands, m)
