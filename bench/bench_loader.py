@@ -86,25 +86,30 @@ def rates(args, views, rows, workers: int, tmp: Path) -> dict:
     """(a) cache build, (b) an epoch of batches, (c) streamed preprocessing: images/s."""
     from training.loader import BatchLoader, Preprocess, Preprocessing, ViewCache, stream_inputs
     size = network(args.quick).image_size
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     cache = ViewCache(views, rows, Preprocessing(size=size), tmp, workers)
     build = len(rows) / (time.perf_counter() - t)
+    build_cpu = len(rows) / (time.process_time() - cpu)
     try:
         loader = BatchLoader(cache, workers)
         perm = np.random.default_rng(0).permutation(len(rows))
         batches = [perm[i:i + 64] for i in range(0, len(perm), 64)]
         for _ in loader.epoch(0, batches[:2]):   # start the workers
             pass
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         n = sum(len(x) for x, _, _ in loader.epoch(1, batches))
         epoch = n / (time.perf_counter() - t)
+        epoch_cpu = n / (time.process_time() - cpu)
         del loader
     finally:
         cache.close()
     t = time.perf_counter()
     n = sum(len(x) for x in stream_inputs(views, Preprocess(size), rows, 256, workers))
     stream = n / (time.perf_counter() - t)
-    return {"build": build, "epoch": epoch, "stream": stream}
+    # per CPU-second of this process: the work itself when it is all here (0 workers), a
+    # figure that holds still on a shared machine where wall-clock rates do not
+    return {"build": build, "epoch": epoch, "stream": stream,
+            **({"build_per_cpu_s": build_cpu, "epoch_per_cpu_s": epoch_cpu} if not workers else {})}
 
 
 # ----------------------------------------------------------------------------- the child runs
@@ -175,7 +180,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{w} workers: cache build (decode + crop) {f['build']:,.0f} images/s, epoch "
                   f"batches (read + normalise) {f['epoch']:,.0f} images/s, decode + "
                   f"preprocess in order {f['stream']:,.0f} images/s")
-        bench.note(images=int(len(rows)), cpus=os.cpu_count(),
+        print(f"per CPU-second (0 workers): cache build {figures[0]['build_per_cpu_s']:,.0f}, "
+              f"epoch batches {figures[0]['epoch_per_cpu_s']:,.0f} images")
+        bench.note(images=int(len(rows)), cpus=os.cpu_count(), load=os.getloadavg(),
                    rates={str(w): {k: round(v) for k, v in f.items()} for w, f in figures.items()})
         bench.compare("epoch batches images/s, 2 workers", figures[2]["epoch"], GOAL_IMAGES_PER_S,
                       "the goal's 20,000 images/s", unit="images/s", goal=1.0,
