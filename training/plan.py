@@ -82,7 +82,11 @@ def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
                    * JOINT_SECONDS_PER_SENTENCE_EPOCH)
         size = (cells * (k + 1) * BEO_BYTES_PER_CELL_COMPONENT
                 + nets * (NET_BYTES[arch] + n["views"] * (k + 1) * 4)   # + every view's prediction
-                + monos * MONO_BYTES + joints * JOINT_BYTES)
+                + monos * MONO_BYTES + joints * JOINT_BYTES
+                # the fits' temporary view caches (training.loader.ViewCache: a float16 crop
+                # and its median per view), on disk while a fit runs
+                + (nets * images + monos * seen(cfg.monolithic.max_views))
+                * (2 * cfg.hbeonet.hbeonet(cfg.seed).image_size ** 2 + 4))
         reused = (stages_dir / cls).is_dir()
         steps.append(planning.Step(
             f"[{cls}]", n["objects"], images=n["views"], bytes=int(size), seconds=seconds,
