@@ -30,15 +30,18 @@ else:
     st.dataframe(t["agreement"], hide_index=True)
 
 st.subheader("Rating distributions")
-dist = t["distributions"]
-if not dist.empty:
-    chart = (alt.Chart(dist).mark_bar()
-             .encode(x=alt.X("value:O", title="rating"), y=alt.Y("count:Q", title="ratings"),
-                     tooltip=["class", "attribute", "value", "count"])
-             .properties(width=90, height=80)
-             .facet(column=alt.Column("attribute:N", title=None),
-                    row=alt.Row("class:N", title=None))
-             .resolve_scale(x="independent"))
+# per class, its six questions in rows of three, each with the five levels: fits the width
+for cls_name, panel in auditing.distribution_panels(t["distributions"]):
+    st.markdown(f"**{cls_name}**")
+    chart = (alt.Chart(panel).mark_bar()
+             .encode(x=alt.X("value:O", title="rating (1-5)", scale=alt.Scale(
+                         domain=list(auditing.LEVELS)), axis=alt.Axis(labelAngle=0)),
+                     y=alt.Y("count:Q", title="ratings"),
+                     tooltip=["question", "value", "answer", "count"])
+             .properties(width=180, height=90)
+             .facet(facet=alt.Facet("question:N", title=None, header=alt.Header(labelLimit=180),
+                                    sort=list(dict.fromkeys(panel["question"]))), columns=3)
+             .resolve_scale(y="independent"))
     st.altair_chart(chart)
 
 st.subheader("Annotators")

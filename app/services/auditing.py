@@ -43,6 +43,35 @@ def audit(store: Store, principal: Principal | None, class_name: str | None = No
     return {"agreement": agreement, "distributions": dist, "annotators": quality}
 
 
+LEVELS = (1, 2, 3, 4, 5)   # the rating scale: every question has five answers
+
+
+def distribution_panels(dist: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """Per class with ratings, its own attributes' counts at each of the five levels (0 where
+    none), in the schema's order, the question as each panel's title.
+
+    One chart faceted by every attribute of every class drew 18 columns, each class's row empty
+    in the other classes' 12, clipped at the page's right edge; per class, six panels of five
+    bars fit the width."""
+    from dataset.core.schema import class_names, get_class
+    panels = []
+    for name in class_names():
+        got = dist[dist["class"] == name]
+        if got.empty:
+            continue
+        cls = get_class(name)
+        full = pd.MultiIndex.from_product([[a.name for a in cls.attributes], LEVELS],
+                                          names=["attribute", "value"]).to_frame(index=False)
+        counts = got.groupby(["attribute", "value"])["count"].sum().reset_index()
+        full = full.merge(counts, on=["attribute", "value"], how="left").fillna({"count": 0})
+        full["count"] = full["count"].astype(int)
+        full["question"] = full["attribute"].map({a.name: a.question for a in cls.attributes})
+        labels = {a.name: a.labels for a in cls.attributes}
+        full["answer"] = [labels[a][v - 1] for a, v in zip(full["attribute"], full["value"])]
+        panels.append((name, full))
+    return panels
+
+
 GOLD_COLUMNS = ["gold_ratings", "gold_accuracy", "gold_mae", "gold_flagged"]
 GOLD_FLAG_BELOW, GOLD_MIN_RATINGS = FLAG_BELOW, MIN_GOLD_RATINGS  # annotation.gold's flag rule
 
