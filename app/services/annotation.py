@@ -180,6 +180,12 @@ def submit_annotation(store: Store, principal: Principal | None, assignment: Ass
     The assignment's token is the response id: submitting the same form twice stores it once
     and the second call reports `duplicate`. A person rates an object once, a banned worker
     cannot submit, and an object rejected meanwhile is no longer taken.
+
+    Stored means committed to the live store (one SQLite transaction, fsynced); the mover then
+    copies it into store.duckdb. The ban and the object's status are checked against the
+    latest reading of store.duckdb (`liveview`): while another process holds that file, a ban
+    or a rejection made in that spell is seen when it ends (a snapshot leaves banned workers
+    and rejected objects out whatever was stored).
     """
     if principal is None:
         return SubmitResult(False, errors={"form": "sign in with your worker id first"})
