@@ -126,3 +126,52 @@ def test_ground_ranks_a_kinect_frame_with_its_mask_upload(browser, ground_server
     assert ranked == [f"1. depth.png [mask mask.png] score {expected:.3f} — best match"], ranked
     assert "not 16-bit" not in body and "must be 16-bit" not in body
     page.context.close()
+
+
+def test_a_scene_upload_is_ranked_as_rank_scene_ranks_it(crafted_store):  # noqa: F811
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    from conftest import SHARED, require_shared
+    from evaluation.ground import Grounder
+    from evaluation.scenes.segment import default_intrinsics
+    from test_query import RUN
+    folder = require_shared(SHARED / KINECT)
+    depth = grounding.read_scene_upload("depth.png", (folder / "depth.png").read_bytes())
+    assert depth.shape == (1080, 1440) and 1 < float(np.median(depth[depth > 0])) < 10  # metres
+    g = Grounder.load(crafted_store, RUN, "couch")
+    got, picture, note = grounding.rank_scene_upload(g, PHRASE, depth)
+    # (not compared score for score with a second rank_scene: its support-plane RANSAC draws
+    # differently from call to call on this frame, so two calls differ in the third decimal)
+    assert got.intrinsics == default_intrinsics(depth.shape) and "Kinect's field of view" in note
+    assert len(got.ranked) >= 1 and sorted(got.order) == sorted(got.ranked)
+    assert got.best is None or (got.best in got.ranked and not got.unfamiliar[got.best])
+    assert all(got.scores[i] is not None for i in got.ranked)
+    assert Image.open(io.BytesIO(picture)).size == (1440, 1080)    # the frame, outlined
+    with pytest.raises(ValueError, match=r"^notes.txt: not a scene frame"):
+        grounding.read_scene_upload("notes.txt", b"hello")
+
+
+@needs_chromium
+def test_ground_ranks_the_objects_of_one_scene_frame(browser, ground_server):  # noqa: F811
+    from conftest import SHARED, require_shared
+    from test_app_browser import _page, _sign_in_worker
+    folder = require_shared(SHARED / KINECT)
+    page = _page(browser, ground_server)
+    _sign_in_worker(page, "ground-scene")
+    page.get_by_role("link", name="Ground", exact=True).click()
+    page.get_by_role("textbox", name="Phrase").wait_for(timeout=120_000)
+    page.get_by_role("textbox", name="Phrase").fill(PHRASE)
+    page.get_by_role("textbox", name="Phrase").press("Enter")
+    page.get_by_text("one scene frame", exact=True).click()
+    page.locator("input[type=file]").first.set_input_files([str(folder / "depth.png")])
+    page.get_by_role("button", name="Rank").click()
+    page.get_by_text(re.compile(r"^1\. candidate \d+")).wait_for(timeout=120_000)
+    page.get_by_text("green: the best match").wait_for()
+    body = page.inner_text("body")
+    ranked = [line for line in body.splitlines() if re.match(r"^\d+\. candidate \d+", line)]
+    assert ranked and sum("best match" in r for r in ranked) <= 1, ranked
+    assert page.locator('[data-testid="stImage"] img').count() >= 1   # the outlined frame
+    page.context.close()

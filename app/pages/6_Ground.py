@@ -29,8 +29,45 @@ except Exception as exc:  # a run that cannot be loaded is reported, not a trace
     st.stop()
 
 phrase = st.text_input("Phrase", placeholder="a long couch with no arms")
-source = st.radio("Candidates", ["objects from the test split", "uploaded depth images"],
-                  horizontal=True)
+source = st.radio("Candidates", ["objects from the test split", "uploaded depth images",
+                                "one scene frame"], horizontal=True)
+if source == "one scene frame":  # the frame's own objects are the candidates (issue 36.2)
+    frame = st.file_uploader("Scene frame", help=grounding.SCENE_FORMATS)
+    fx = st.number_input("Focal length fx in pixels (0: a Kinect's field of view)",
+                         min_value=0.0, max_value=100000.0, value=0.0)
+    st.caption(f"The frame: {grounding.SCENE_FORMATS}.")
+    if st.button("Rank", type="primary", disabled=not (phrase.strip() and frame is not None)):
+        try:
+            with st.spinner("finding the objects in the frame and ranking them…"):
+                depth_m = grounding.read_scene_upload(frame.name, frame.getvalue())
+                scene, picture, note = grounding.rank_scene_upload(grounder, phrase.strip(),
+                                                                   depth_m, fx or None)
+        except ValueError as exc:  # the query's QueryError: unreadable, no candidate, ...
+            st.error(str(exc))
+            st.stop()
+        if note:
+            st.caption(note)
+        st.image(picture, caption=grounding.SCENE_LEGEND.format(cls=cls), width=640)
+        if scene.question:
+            st.info(f"The model asks: {scene.question}")
+        if scene.warning:
+            st.warning(scene.warning)
+        if scene.best is None:
+            st.warning(f"No candidate looks like a {cls} the run knows: none is chosen.")
+        for rank, i in enumerate(scene.order, 1):
+            c = scene.candidates[i]
+            best = " — best match" if i == scene.best else ""
+            aside = " (unfamiliar, set aside)" if scene.unfamiliar[i] else ""
+            st.markdown(f"**{rank}. candidate {i}** box {c.box}, "
+                        f"{' x '.join(f'{v:.2f}' for v in c.size_m)} m, score "
+                        f"{scene.scores[i]:.3f}{aside}{best}")
+            st.caption(", ".join(f"{a} {v:.2f}" for a, v in sorted(
+                scene.attributes[i].items(), key=lambda kv: -kv[1])))
+        others = len(scene.candidates) - len(scene.ranked)
+        if others:
+            st.caption(f"{others} more cluster{'s' if others != 1 else ''} set aside by size "
+                       f"(not a {cls}'s)")
+    st.stop()
 names, depths, previews, object_masks = [], [], [], []
 if source.startswith("objects"):
     version = str(run.get("snapshot", ""))

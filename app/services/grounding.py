@@ -219,3 +219,59 @@ def depth_preview(depth: np.ndarray) -> np.ndarray:
         lo, hi = d[fg].min(), d[fg].max()
         out[fg] = np.round(255 - 200 * (d[fg] - lo) / max(hi - lo, 1e-9)).astype(np.uint8)
     return out
+
+
+SCENE_FORMATS = ("one frame of a whole scene (several objects), metric: a 16-bit PNG in "
+                 "millimetres or a .npy in metres; its candidate objects are found in it")
+SCENE_LEGEND = ("green: the best match; yellow: ranked; orange: set aside, unlike a {cls} the "
+                "run knows; grey: set aside by size")
+
+
+def read_scene_upload(name: str, data: bytes) -> np.ndarray:
+    """A scene frame in metres from an upload, read as ``query --scene FRAME`` reads it
+    (`load_depth(..., units="scene")`: a PNG's millimetres / 1000, a .npy as is); every
+    message names the upload."""
+    import tempfile
+
+    from evaluation.ground import load_depth
+    shown = str(name)[:120]
+    suffix = Path(shown).suffix.lower()
+    if suffix not in (".png", ".npy"):
+        raise ValueError(f"{shown}: not a scene frame; upload {SCENE_FORMATS}")
+    with tempfile.TemporaryDirectory(prefix="gbeo-scene-") as tmp:
+        path = Path(tmp) / f"scene{suffix}"
+        path.write_bytes(data)
+        try:
+            depth, _ = load_depth(path, units="scene")
+        except ValueError as exc:
+            message = str(exc).replace(str(path), shown)
+            raise ValueError(message if message.startswith(shown)
+                             else f"{shown}: not a readable frame ({message})") from None
+    return depth.astype(np.float32)
+
+
+def rank_scene_upload(grounder, phrase: str, depth_m: np.ndarray, fx: float | None = None):
+    """(``SceneResult``, the frame drawn with every candidate outlined as PNG bytes, a note on
+    the intrinsics) for one frame: ``Grounder.rank_scene``, as ``query --scene`` answers it.
+    ValueError (the query's QueryError) when no candidate of the class's size is found."""
+    import tempfile
+    import warnings
+
+    from evaluation.scenes.query import draw
+    from evaluation.scenes.segment import Intrinsics, default_intrinsics
+    d = default_intrinsics(depth_m.shape)
+    if fx:
+        intr, note = Intrinsics(float(fx), float(fx), d.cx, d.cy), None
+    else:
+        intr = d
+        note = (f"no focal length given: a Kinect's field of view is assumed (fx = fy = "
+                f"{d.fx:.0f} px for {depth_m.shape[1]} px across), so sizes in metres scale "
+                f"with the true focal length")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = grounder.rank_scene(phrase, depth_m, intr)
+    with tempfile.TemporaryDirectory(prefix="gbeo-scene-") as tmp:
+        out = Path(tmp) / "scene.png"
+        draw(depth_m, result, out)
+        picture = out.read_bytes()
+    return result, picture, note
