@@ -78,8 +78,9 @@ def training_rows(args, views, data) -> np.ndarray:
 def network(quick: bool):
     from training.config import ARCHS, HBEONetConfig
     arch = dict(conv_widths=(4, 8), fc_sizes=(16,), image_size=16) if quick else ARCHS["small"]
-    return HBEONetConfig(**arch, device="cpu", max_epochs=1, progress=False,
-                         num_threads=1 if quick else 0)
+    # one torch thread: the children's CPU seconds then measure the work, not spinning
+    # threads, and compare on a shared machine where wall-clock seconds swing 2x
+    return HBEONetConfig(**arch, device="cpu", max_epochs=1, progress=False, num_threads=1)
 
 
 def rates(args, views, rows, workers: int, tmp: Path) -> dict:
@@ -122,12 +123,16 @@ def child(args) -> None:
     rows = training_rows(args, views, data)
     targets = np.random.default_rng(0).normal(size=(len(rows), 8)).astype(np.float32)
     cfg = network(args.quick)
-    t = time.perf_counter()
+    import resource
+    t, cpu = time.perf_counter(), time.process_time()
     if args.child == "stream":
         fit_hbeonet(cfg, Selection(views, rows), targets, log=None, cache_dir=args.tmp)
     else:
         fit_hbeonet(cfg, views[rows], targets, log=None)
-    print(json.dumps({"seconds": time.perf_counter() - t, "images": int(len(rows))}))
+    workers = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(json.dumps({"seconds": time.perf_counter() - t, "images": int(len(rows)),
+                      "cpu_seconds": time.process_time() - cpu + workers.ru_utime
+                      + workers.ru_stime}))
 
 
 def _tree_rss(pid: int) -> int:
@@ -191,12 +196,16 @@ def main(argv: list[str] | None = None) -> None:
                       figures[0]["build"], "0 workers", unit="images/s", lower_is_better=False)
         stream = measured_child(passed, "stream", Path(tmp))
         memory = measured_child(passed, "memory", Path(tmp))
-    print(f"one HBEONet epoch on {stream['images']:,} views: streamed {stream['seconds']:.1f}s "
-          f"(peak RSS {stream['peak_rss'] / 2**20:,.0f} MiB, process tree), in memory "
-          f"{memory['seconds']:.1f}s (peak {memory['peak_rss'] / 2**20:,.0f} MiB)")
+    print(f"one HBEONet epoch on {stream['images']:,} views: streamed {stream['seconds']:.1f}s, "
+          f"{stream['cpu_seconds']:.1f} CPU-s (peak RSS {stream['peak_rss'] / 2**20:,.0f} MiB, "
+          f"process tree), in memory {memory['seconds']:.1f}s, {memory['cpu_seconds']:.1f} "
+          f"CPU-s (peak {memory['peak_rss'] / 2**20:,.0f} MiB)")
     bench.note(epoch_streamed=stream, epoch_in_memory=memory)
-    bench.compare("streamed epoch speed", memory["seconds"], stream["seconds"],
-                  "in-memory epoch speed", unit="x", goal=0.9, lower_is_better=False)
+    bench.compare("streamed epoch speed (CPU seconds)", memory["cpu_seconds"],
+                  stream["cpu_seconds"], "in-memory epoch speed", unit="x", goal=0.9,
+                  lower_is_better=False)
+    bench.compare("streamed epoch speed (wall clock)", memory["seconds"], stream["seconds"],
+                  "in-memory epoch speed", unit="x", lower_is_better=False)
     bench.compare("streamed epoch peak RSS", stream["peak_rss"], memory["peak_rss"],
                   "in-memory epoch peak RSS", unit="bytes")
     bench.finish()
