@@ -225,7 +225,7 @@ def test_audit_bans_an_annotator_and_the_next_snapshot_leaves_them_out(app_store
     assert at.dataframe[0].value.shape[0] == 18  # agreement: 3 classes x 6 attributes
     quality = at.dataframe[1].value
     assert {"loo_r", "median_seconds", "straight_lining", "too_fast"} <= set(quality.columns)
-    assert len(at.get("vega_lite_chart")) == 1  # the rating distributions
+    assert len(at.get("vega_lite_chart")) == 3  # the rating distributions, one per class
     victim = quality["annotator_id"].iloc[0]
     at = click(at, "Ban")
     assert any("choose an annotator" in e.value for e in at.error)

@@ -172,6 +172,23 @@ if not queue.empty:
 
 _gold_list()
 
+st.subheader("Verify a completion code")
+with st.form("verify_code"):
+    st.caption("The code a crowd worker pasted into MTurk or Prolific: it verifies only if this "
+               "app issued it when that worker reached that session's target "
+               "(`python -m dataset curator verify-code CODE` does the same).")
+    pasted = st.text_input("Completion code", placeholder="WORKER:SESSION:TARGET:MAC")
+    if st.form_submit_button("Verify"):
+        try:
+            got = completion.verify_for_curator(store, p, pasted)
+        except CodeRefused as exc:
+            st.error(f"Not verified: {ui.plain(str(exc))}")  # the pasted text, escaped
+        except SecretsError as exc:
+            st.error(f"Refused: {exc.public}")
+        else:
+            st.success(f"Verified: worker {got.worker} reached the target of {got.target} "
+                       f"responses in session {got.session_id}.")
+
 st.subheader("Decision log")
 st.dataframe(curation.decision_log(store), hide_index=True, height=200)
 
@@ -191,20 +208,3 @@ with st.form("snapshot"):
                        f"{m['counts']['responses']} responses")
         except Exception as exc:  # SnapshotError, ChecksumError, lock timeouts: all shown
             st.error(f"{type(exc).__name__}: {exc}")
-
-st.subheader("Verify a completion code")
-with st.form("verify_code"):
-    st.caption("The code a crowd worker pasted into MTurk or Prolific: it verifies only if this "
-               "app issued it when that worker reached that session's target "
-               "(`python -m dataset curator verify-code CODE` does the same).")
-    pasted = st.text_input("Completion code", placeholder="WORKER:SESSION:TARGET:MAC")
-    if st.form_submit_button("Verify"):
-        try:
-            got = completion.verify_for_curator(store, p, pasted)
-        except CodeRefused as exc:
-            st.error(f"Not verified: {ui.plain(str(exc))}")  # the pasted text, escaped
-        except SecretsError as exc:
-            st.error(f"Refused: {exc.public}")
-        else:
-            st.success(f"Verified: worker {got.worker} reached the target of {got.target} "
-                       f"responses in session {got.session_id}.")
