@@ -72,8 +72,8 @@ def test_the_estimate_uses_this_sessions_pace_once_it_has_three_else_the_crowds(
     e = completion.estimate([40.0, 50.0], crowd, 10)
     assert (e.source, e.per_object, e.minutes) == ("other annotators", 75.0, 13)
     e = completion.estimate([40.0, 50.0, 60.0], crowd, 10)
-    assert (e.source, e.per_object, e.minutes) == ("this session", 50.0, 9)
-    assert e.text().startswith("About 9 min for the remaining 10 objects")
+    assert (e.source, e.per_object, e.minutes) == ("this session", 50.0, 8)   # 8.3 min
+    assert e.text().startswith("About 8 min for the remaining 10 objects")
     assert completion.estimate([20.0] * 3, [], 1).text().startswith(
         "About 1 min for the remaining object")
     assert completion.estimate([], [], 5) is None                    # nothing measured yet
@@ -81,19 +81,30 @@ def test_the_estimate_uses_this_sessions_pace_once_it_has_three_else_the_crowds(
 
 
 def test_the_session_estimate_reads_the_stores_times(app_store):
-    since = datetime(2026, 1, 1, 12, 0)
-    rows = [(f"r{i}", "crowd", f"o{i}", since - timedelta(days=1), since - timedelta(days=1), 100.0)
-            for i in range(5)]
-    rows += [(f"m{i}", "W1", f"p{i}", since, since + timedelta(minutes=i), 20.0) for i in range(2)]
+    import time
+
+    from app.services import annotation
+    w = services.sign_in_annotator(app_store, "W1")
+    since = datetime.utcnow() - timedelta(minutes=1)   # the session's start, UTC as stored
+    old = datetime(2026, 1, 1, 12, 0)                    # the crowd's, from before the live store
     with app_store.write() as con:
-        con.executemany("INSERT INTO response_times VALUES (?, ?, ?, ?, ?, ?)", rows)
-    e = completion.session_estimate(app_store, "W1", since, 6)       # two of its own: the crowd's
-    assert (e.source, e.minutes) == ("other annotators", 10)
-    with app_store.write() as con:
-        con.execute("INSERT INTO response_times VALUES ('m9', 'W1', 'p9', ?, ?, 20.0)",
-                    [since, since + timedelta(minutes=9)])
-    e = completion.session_estimate(app_store, "W1", since, 6)       # three: its own pace
-    assert (e.source, e.minutes, e.per_object) == ("this session", 2, 20.0)
+        con.executemany("INSERT INTO response_times VALUES (?, ?, ?, ?, ?, ?)",
+                        [(f"r{i}", "crowd", f"o{i}", old, old, 100.0) for i in range(5)])
+
+    def submit_one() -> None:   # a real submission, 20 s after its form was shown
+        a = annotation.new_assignment(app_store, w)
+        a.shown_at = time.time() - 20
+        answers = {x.name: x.labels[2] for x in get_class(a.class_name).attributes}
+        assert annotation.submit_annotation(app_store, w, a, answers, TEXT).stored
+
+    submit_one()
+    submit_one()
+    e = completion.session_estimate(app_store, "W1", since, 6)    # two of its own: the crowd's
+    assert (e.source, e.minutes, e.per_object) == ("other annotators", 10, 100.0)
+    submit_one()
+    e = completion.session_estimate(app_store, "W1", since, 6)    # three: its own pace
+    assert e.source == "this session" and 20 <= e.per_object < 25 and e.minutes == 2
+    assert completion.session_estimate(app_store, "W1", None, 6).source == "other annotators"
 
 
 def _annotate(app_store, session, target: int) -> AppTest:

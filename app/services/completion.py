@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import statistics
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timezone
 
 from dataset.core import completion
 from dataset.core.store import Store
@@ -37,7 +37,7 @@ class Estimate:
 
 def estimate(own: list[float], crowd: list[float], remaining: int) -> Estimate | None:
     """The time left, from this session's own times once it has `MIN_OWN`, else the crowd's;
-    None when nothing is left or no time was ever measured. Minutes round up, at least 1."""
+    None when nothing is left or no time was ever measured. Whole minutes, at least 1."""
     if remaining <= 0:
         return None
     own = [s for s in own if 0 < s <= MAX_SECONDS]
@@ -46,23 +46,45 @@ def estimate(own: list[float], crowd: list[float], remaining: int) -> Estimate |
     if not times:
         return None
     per = float(statistics.median(times))
-    return Estimate(max(1, math.ceil(per * remaining / 60)), remaining, per, source)
+    return Estimate(max(1, math.floor(per * remaining / 60 + 0.5)), remaining, per, source)
 
 
 def session_estimate(store: Store, annotator_id: str, since: datetime | None,
                      remaining: int) -> Estimate | None:
-    """`estimate` from the store's response times: this worker's since `since` (their session's
-    start; None: none of theirs) and the latest of the crowd's (banned workers left out)."""
+    """`estimate` from the stored times on task: this worker's since `since` (their session's
+    start, UTC; None: none of theirs) and the crowd's latest, banned workers left out.
+
+    Read from the live store (STORE/live.sqlite, where submissions land first and stay), so
+    neither waits for store.duckdb's writer; the crowd's older times, from before the live
+    store, come from store.duckdb's `response_times` only if that file is free right now."""
+    from app.services import liveview
+    from dataset.core.live import StoreBusy, live_store, without_waiting
     if remaining <= 0:
         return None
-    with store.read() as con:
+    with live_store(store.root).read() as con:
         own = [] if since is None else [r[0] for r in con.execute(
-            "SELECT seconds FROM response_times WHERE annotator_id = ? AND submitted_at >= ?",
-            [annotator_id, since]).fetchall()]
-        crowd = [] if len(own) >= MIN_OWN else [r[0] for r in con.execute(
-            "SELECT seconds FROM response_times WHERE annotator_id NOT IN (SELECT annotator_id "
-            "FROM bans) ORDER BY submitted_at DESC LIMIT ?", [CROWD_SAMPLE]).fetchall()]
-    return estimate(own, crowd, remaining)
+            "SELECT seconds FROM responses WHERE annotator_id = ? AND submitted_at >= ?",
+            [annotator_id, since.replace(tzinfo=timezone.utc).timestamp()]).fetchall()]
+        if len(own) >= MIN_OWN:
+            return estimate(own, [], remaining)
+        crowd = con.execute("SELECT response_id, annotator_id, seconds FROM responses ORDER BY "
+                            "submitted_at DESC LIMIT ?", [CROWD_SAMPLE]).fetchall()
+    if len(crowd) < CROWD_SAMPLE:
+        try:
+            with without_waiting(store) as con:
+                crowd += con.execute("SELECT response_id, annotator_id, seconds FROM "
+                                     "response_times ORDER BY submitted_at DESC LIMIT ?",
+                                     [CROWD_SAMPLE]).fetchall()
+        except StoreBusy:
+            pass  # the live store's times suffice; the page must not wait
+    banned = liveview.current(store).bans
+    seen: set[str] = set()
+    times = []
+    for rid, who, seconds in crowd:
+        if rid not in seen and who not in banned:
+            seen.add(rid)
+            times.append(float(seconds))
+    return estimate(own, times[:CROWD_SAMPLE], remaining)
 
 
 def progress_text(done: int, target: int) -> str:
