@@ -34,8 +34,11 @@ Scale: the meshes are unit-cube normalized (longest side 1); a scene stands them
 nominal size, the geometric mean of the schema's ``size_m`` range (couch 1.64 m, car 2.91 m),
 each jittered by +-10 % (``SceneConfig.size_jitter``).
 
-Cost: about 0.7 s per trial on one core (render 0.25 s, segmentation 0.3-0.4 s, ranking per model
-~20 ms), so the scene condition runs only when asked (``python -m evaluation run --scenes``),
+Cost, measured on the demo couch run (240 trials, 4 models): render + segmentation 0.6-0.9 s a
+frame on a lightly loaded 2-core machine, 4.4-5.1 s at a load of 25-30, and one ``Grounder.rank``
+per model (0.1 s lightly loaded, 0.7-3.4 s at that load; the +mirror models run HBEONet twice):
+about 50 minutes for one seed on the loaded machine, against about a minute for the per-image
+conditions. So the scene condition runs only when asked (``python -m evaluation run --scenes``),
 on at most ``ScenePlan.max_trials`` trials per class (a seeded subset of the partial-view trials).
 """
 from __future__ import annotations
