@@ -143,8 +143,8 @@ def test_a_scene_upload_is_ranked_as_rank_scene_ranks_it(crafted_store):  # noqa
     assert depth.shape == (1080, 1440) and 1 < float(np.median(depth[depth > 0])) < 10  # metres
     g = Grounder.load(crafted_store, RUN, "couch")
     got, picture, note = grounding.rank_scene_upload(g, PHRASE, depth)
-    # (not compared score for score with a second rank_scene: its support-plane RANSAC draws
-    # differently from call to call on this frame, so two calls differ in the third decimal)
+    same = g.rank_scene(PHRASE, depth, default_intrinsics(depth.shape))   # the query's answer
+    assert (got.best, got.order, got.scores) == (same.best, same.order, same.scores)
     assert got.intrinsics == default_intrinsics(depth.shape) and "Kinect's field of view" in note
     assert len(got.ranked) >= 1 and sorted(got.order) == sorted(got.ranked)
     assert got.best is None or (got.best in got.ranked and not got.unfamiliar[got.best])
