@@ -47,7 +47,8 @@ KEYS = "152341"       # one answer per question, as a keyboard user types them
 DESCRIPTION = "this {} has a long narrow body, wide flat parts on both sides and a rounded front"
 TIMEOUT_MS = 180_000  # one step under load; a stalled app fails the run rather than hanging it
 RADIO_FOCUSED = "() => document.activeElement && document.activeElement.type === 'radio'"
-TEXT_FOCUSED = "() => document.activeElement && document.activeElement.tagName === 'TEXTAREA'"
+ANSWERED = """(i) => { const g = document.querySelectorAll('[role="radiogroup"]')[i];
+    return !!g && g.querySelector('input:checked') !== null; }"""
 
 
 def _free_port() -> int:
@@ -135,6 +136,24 @@ def snapshot_loop(root: Path, enabled: bool):
         t.join(timeout=120)
 
 
+async def _answer(page, i: int, key: str, tries: int = 3) -> None:
+    """Answer question ``i`` with ``key``, as a person does: press it, and look that it took.
+    A key pressed while the page redraws after the previous answer (each answer is a draft save
+    and a rerun) can land on the old page and be lost; a person then sees the question still
+    empty and answers it again, so the bench does the same (focusing that question first)."""
+    for attempt in range(tries):
+        if attempt:
+            group = page.get_by_role("radiogroup").nth(i)
+            await group.get_by_role("radio").nth(int(key) - 1).focus()
+        await page.keyboard.press(key)
+        try:
+            await page.wait_for_function(ANSWERED, arg=i, timeout=10_000)
+            return
+        except Exception:  # playwright's TimeoutError: not answered yet, look again
+            continue
+    raise RuntimeError(f"question {i + 1} stayed unanswered after {tries} presses of {key!r}")
+
+
 async def _annotator(browser, url: str, worker: str, n: int, target: int,
                      stored: list[float], ready: list[float]) -> None:
     """One worker: sign in, open Annotate, rate ``n`` objects with the keyboard."""
@@ -156,9 +175,11 @@ async def _annotator(browser, url: str, worker: str, n: int, target: int,
             cls = next((c for c in class_names() if f"This object is a {c}." in body), None)
             if cls is None:   # the queue ran out for this worker: nothing more to time
                 return
-            for key in KEYS:
-                await page.keyboard.press(key)
-            await page.wait_for_function(TEXT_FOCUSED)
+            for i, key in enumerate(KEYS):
+                await _answer(page, i, key)
+            box = page.get_by_role("textbox", name="Describe the object")
+            await box.click()   # focused already after the sixth key, unless one was retried
+            await box.press("End")
             await page.keyboard.type(DESCRIPTION.format(cls))
             t0 = time.perf_counter()
             await page.keyboard.press("Enter")
