@@ -94,3 +94,39 @@ def test_torchrun_trains_a_run_and_rank_zero_writes_it(tiny_demo, tmp_path):
     assert run.predictions("couch").shape[0] == len(data.depth)
     assert not list(stage.parent.glob(".tmp-*")) and not list(stage.rglob(".views*"))
     assert proc.stdout.count("stages reused") == 1   # rank 0 alone reports the run
+
+
+def _stage_rank(rank: int, world: int, port: int, root: str) -> None:
+    """Rank 1 comes late to a stage rank 0 builds alone, then both build a collective one."""
+    import time
+    from datetime import timedelta
+
+    import torch.distributed as dist
+
+    from training.stages import StageStore
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world, timeout=timedelta(seconds=30))
+    try:
+        stages = StageStore(Path(root), log=lambda _: None)
+        if rank == 1:
+            time.sleep(3)   # rank 0 has built and stored stage "a" by the time rank 1 looks
+        stages.run("couch", "a", {"k": 1}, lambda folder: {"built": True})
+
+        def collective(folder):
+            t = torch.ones(1) * (rank + 1)
+            dist.all_reduce(t)
+            return {"sum": float(t)}
+        b = stages.run("couch", "b", {"k": 2}, collective, collective=True)
+        Path(root, f"rank{rank}.json").write_text(json.dumps(b.info))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_a_late_rank_follows_rank_zero_on_whether_a_stage_is_stored(tmp_path):
+    """Regression: each rank looked at the disk for itself, so a rank that arrived after rank 0
+    had stored a stage reused it and skipped the barrier rank 0 waited at: the torchrun test
+    hung for its whole timeout in the full suite. Now rank 0's answer is every rank's."""
+    torch.multiprocessing.spawn(_stage_rank, args=(2, _free_port(), str(tmp_path)), nprocs=2,
+                                join=True)
+    assert [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)] == \
+        [{"sum": 3.0}, {"sum": 3.0}]

@@ -55,6 +55,21 @@ def barrier() -> None:
         dist.barrier()
 
 
+def rank0_value(value):
+    """Rank 0's ``value`` on every rank (``value`` itself without a process group).
+
+    What decides a collective step (is a stage already stored?) must be one answer for all
+    ranks: each looking at the disk for itself races with rank 0's writes, and a rank that
+    sees a stage rank 0 has just stored skips the barrier rank 0 waits at (a hang until
+    ``BARRIER_TIMEOUT``)."""
+    if world()[1] <= 1:
+        return value
+    import torch.distributed as dist
+    box = [value]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
 def shutdown() -> None:
     import torch.distributed as dist
     if dist.is_available() and dist.is_initialized():

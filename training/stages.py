@@ -19,7 +19,7 @@ from typing import Any, Callable
 from dataset.core import progress
 from dataset.core.fingerprint import fingerprint
 from dataset.core.store import pid_alive
-from training.distributed import barrier, is_writer, world
+from training.distributed import barrier, is_writer, rank0_value, world
 from training.runs import STAGE_META, stage_dir
 
 
@@ -59,7 +59,7 @@ class StageStore:
         fp = fingerprint(inputs)
         final = stage_dir(self.root, class_name, name, fp)
         done = final / STAGE_META
-        if done.exists():
+        if rank0_value(done.exists()):   # one answer for every rank (training.distributed)
             meta = json.loads(done.read_text())
             self.log(f"[{class_name}] {name}: reused {final.name} (built in {meta['seconds']:.1f}s)")
             return Stage(class_name, name, fp, final, True, meta["seconds"], meta.get("info") or {})
