@@ -177,6 +177,7 @@ def test_gold_rate_is_honoured_and_no_object_is_served_twice(app_store, rate):
     assert len(seen) == len(set(seen)) == len(objects(store))  # every object once, then None
     assert set(seen) >= gold  # gold ones too (the rest when the plain ones ran out)
     # gold ratings are stored like every other response: six ratings, a sentence, a time
+    annotation.flush(store)   # the answers reach store.duckdb from the live store's mover
     g = next(iter(gold))
     rows = store.df("SELECT r.attribute, s.batch, t.seconds FROM ratings r JOIN sentences s "
                     "USING (response_id) JOIN response_times t USING (response_id) WHERE "
@@ -228,6 +229,7 @@ def test_audit_shows_gold_accuracy_beside_agreement_and_flags_without_banning(ap
             vals = {attr: value if who is bad or i < 5 else 2}  # good misses the last one
             r = services.submit_annotation(store, who, a, answers_for("couch", vals, i), TEXT)
             assert r.stored
+    annotation.flush(store)   # what Audit reads is store.duckdb, once the mover has moved it
     q = auditing.audit(store, cur, "couch")["annotators"].set_index("annotator_id")
     cols = list(q.columns)
     assert cols.index("gold_ratings") == cols.index("loo_mae") + 1  # beside agreement
