@@ -48,6 +48,20 @@ def _rank(rank: int, world: int, port: int, out: str) -> None:
         dist.destroy_process_group()
 
 
+def _spawn(fn, *args) -> None:
+    """``torch.multiprocessing.spawn`` of 2 ranks from a clean ``__main__``. Spawned children
+    re-run the parent's ``__main__``, and after an AppTest in the same pytest process that is an
+    app page (Streamlit's script runner installs the page as ``__main__``): the ranks then ran
+    the Annotate page and died, in the full suite only."""
+    import types
+    main = sys.modules["__main__"]
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        torch.multiprocessing.spawn(fn, args=(2, _free_port(), *args), nprocs=2, join=True)
+    finally:
+        sys.modules["__main__"] = main
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -62,8 +76,7 @@ def test_two_gloo_processes_train_like_one_on_the_same_global_batches(tmp_path):
     rather than bit for bit. Every rank ends with the same weights (gradients synchronised)."""
     from training.config import HBEONetConfig
     from training.object.hbeonet import fit_hbeonet
-    torch.multiprocessing.spawn(_rank, args=(2, _free_port(), str(tmp_path)), nprocs=2,
-                                join=True)
+    _spawn(_rank, str(tmp_path))
     r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
     assert r0 == r1   # same losses (summed over ranks) and the same weights on both ranks
     depth, y = _data()
@@ -126,7 +139,6 @@ def test_a_late_rank_follows_rank_zero_on_whether_a_stage_is_stored(tmp_path):
     """Regression: each rank looked at the disk for itself, so a rank that arrived after rank 0
     had stored a stage reused it and skipped the barrier rank 0 waited at: the torchrun test
     hung for its whole timeout in the full suite. Now rank 0's answer is every rank's."""
-    torch.multiprocessing.spawn(_stage_rank, args=(2, _free_port(), str(tmp_path)), nprocs=2,
-                                join=True)
+    _spawn(_stage_rank, str(tmp_path))
     assert [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)] == \
         [{"sum": 3.0}, {"sum": 3.0}]
