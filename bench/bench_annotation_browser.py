@@ -26,18 +26,17 @@ from __future__ import annotations
 import asyncio
 import os
 import shutil
-import signal
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from contextlib import contextmanager
 from pathlib import Path
 
 from harness import REPO, Bench
+
+from app.launch import serve, stop as stop_process
 
 BUDGET_S = 5.0        # issue 38: median Enter -> next object ready, 8 annotators + snapshots
 CHROMIUM = Path("/usr/bin/chromium")
@@ -51,53 +50,6 @@ ANSWERED = """(i) => { const g = document.querySelectorAll('[role="radiogroup"]'
     return !!g && g.querySelector('input:checked') !== null; }"""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextmanager
-def serve(root: Path, log_path: Path):
-    """The app on the store at ``root`` until the block ends; its process group is then
-    stopped (SIGTERM, SIGKILL after 15 s), so nothing is left running. Yields the base URL."""
-    port = _free_port()
-    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "app" / "Home.py"),
-           "--server.headless", "true", "--server.port", str(port),
-           "--server.address", "127.0.0.1", "--browser.gatherUsageStats", "false",
-           "--server.fileWatcherType", "none", "--", "--store", str(root)]
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                                env={**os.environ, "GBEO_STORE": str(root)},
-                                start_new_session=True)
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 90
-            while True:
-                try:
-                    if urllib.request.urlopen(f"{url}/_stcore/health", timeout=2).read() == b"ok":
-                        break
-                except OSError:
-                    pass
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"streamlit did not start; its log: {log_path}")
-                time.sleep(0.25)
-            yield url
-        finally:
-            _stop(proc)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=15)
-    except ProcessLookupError:
-        pass
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=15)
-
-
 @contextmanager
 def snapshot_loop(root: Path, enabled: bool):
     """``snapshot create`` again and again on the store while the block runs (one process at a
@@ -106,11 +58,11 @@ def snapshot_loop(root: Path, enabled: bool):
     if not enabled:
         yield done
         return
-    stop = False
+    finished = False
 
     def loop():
         k = 0
-        while not stop:
+        while not finished:
             k += 1
             name = f"load-{os.getpid()}-{k}"
             p = subprocess.Popen([sys.executable, "-m", "dataset", "--store", str(root),
@@ -129,10 +81,10 @@ def snapshot_loop(root: Path, enabled: bool):
     try:
         yield done
     finally:
-        stop = True
+        finished = True
         for p in procs:
             if p.poll() is None:
-                _stop(p)
+                stop_process(p)
         t.join(timeout=120)
 
 

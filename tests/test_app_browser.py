@@ -9,12 +9,7 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
-import socket
-import subprocess
-import sys
 import time
-import urllib.request
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -35,48 +30,14 @@ pytestmark = pytest.mark.skipif(not CHROMIUM.exists(),
                                        "(`apt-get install -y chromium`; .ci/run installs it)")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def serve(root: Path, work: Path):
-    """`streamlit run app/Home.py` on the store at `root` until the block ends; then its process
-    group is stopped and nothing is left behind. Yields the base URL."""
-    port = _free_port()
-    log = open(work / "streamlit.log", "w")
-    cmd = [sys.executable, "-m", "streamlit", "run", str(REPO / "app" / "Home.py"),
-           "--server.headless", "true", "--server.port", str(port),
-           "--server.address", "127.0.0.1", "--browser.gatherUsageStats", "false",
-           "--server.fileWatcherType", "none", "--", "--store", str(root)]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "GBEO_STORE": str(root)}, start_new_session=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if urllib.request.urlopen(f"{url}/_stcore/health", timeout=2).read() == b"ok":
-                    break
-            except OSError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"streamlit did not start:\n{(work / 'streamlit.log').read_text()}")
-            time.sleep(0.25)
+    """`streamlit run app/Home.py` on the store at `root` until the block ends (``app.launch``,
+    which the browser benchmark uses too), its log in `work`; then its process group is stopped
+    and nothing is left behind. Yields the base URL."""
+    from app.launch import serve as serve_app
+    with serve_app(root, work / "streamlit.log", start_timeout=60) as url:
         yield url
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait(timeout=15)
-        except ProcessLookupError:
-            pass
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=15)
-        log.close()
-    assert proc.poll() is not None  # no server left behind
 
 
 @pytest.fixture(scope="module")
