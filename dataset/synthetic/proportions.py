@@ -92,16 +92,10 @@ _STATS_V3 = {
 TABLES["real-cars-v3"] = {"stats": _STATS_V3, "slopes": PRIOR_SLOPES}
 TABLES["real-cars-v4"] = {
     "stats": _STATS_V3,
-    "slopes": {
-        "w": (0.9433, 0.1984, -0.0047, -0.5348, -0.2668),
-        "h": (0.7868, 0.5697, 0.9001, 0.1534, -0.1258),
-        "belt": (0.6062, 0.5842, 0.7449, 0.1694, -0.1279),
-        "deck": (0.1161, 1.0682, -0.0123, 0.1061, 0.3823),
-        "g": (0.5303, 0.3222, 0.7252, 0.1321, -0.4149),
-        "roof_f": (-0.0528, -0.4071, -0.1211, -0.7143, -0.2832),
-        "roof_r": (-0.1011, 0.7677, 0.2619, 0.2024, 0.6172),
-        "tumble": (-0.1553, 1.1763, 0.2404, 0.0711, 0.2643),
-    },
+    # the refit moves only the w and tumble slopes; the others are real-cars-v2's
+    "slopes": {**TABLES["real-cars-v2"]["slopes"],
+               "w": (0.9433, 0.1984, -0.0047, -0.5348, -0.2668),
+               "tumble": (-0.1553, 1.1763, 0.2404, 0.0711, 0.2643)},
 }
 
 #: How each frozen table was fitted: ``fit(profiles)`` ("prior slopes") or
