@@ -28,7 +28,16 @@ TEXT = "a wide couch with thick rolled arms and a low straight back"
 
 HOLD = """
 import sys, time, duckdb
-con = duckdb.connect(sys.argv[1])
+# as a snapshot would, wait for the store: this test's own process may still be closing its
+# connection (the app's mover thread after sign-in), and DuckDB refuses a second writer
+for attempt in range(200):
+    try:
+        con = duckdb.connect(sys.argv[1])
+        break
+    except duckdb.IOException:
+        time.sleep(0.05)
+else:
+    raise SystemExit("store.duckdb stayed locked for 10 s")
 con.execute("BEGIN TRANSACTION")
 con.execute("SELECT count(*) FROM objects").fetchall()
 open(sys.argv[2], "w").close()
