@@ -186,11 +186,14 @@ def _build_demo(args) -> int:
     from dataset.core import plan
     from dataset.core.executor import make_executor
     store = open_store(args)
-    if plan.announce(plan_demo(store, args.preset, args.workers), args.dry_run):
+    classes = args.classes.split(",") if args.classes is not None else None
+    if plan.announce(plan_demo(store, args.preset, args.workers, classes=classes), args.dry_run):
         return 0
     result = build_demo(store, args.preset,
-                        make_executor(args.executor, args.workers, args.ray_address))
-    print(f"build-demo ({args.preset}): {result['total_seconds']}s "
+                        make_executor(args.executor, args.workers, args.ray_address),
+                        classes=classes)
+    which = f", {args.classes}" if classes else ""
+    print(f"build-demo ({args.preset}{which}): {result['total_seconds']}s "
           f"({', '.join(f'{k} {v}s' for k, v in result['seconds'].items())}); "
           f"{result['new_responses']} new responses; {len(result['errors'])} errors")
     return _report_errors(result["errors"])
@@ -401,6 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("build-demo", help="the embedded default: procedural objects → demo-v1")
     s.add_argument("--preset", default="default",
                    help="tiny (seconds, for tests), default (the README's main job) or paper")
+    s.add_argument("--classes", default=None, metavar="CLASS,...",
+                   help="build only these classes of the preset (couch, car, airplane), e.g. "
+                        "--preset paper --classes couch: the same objects the whole preset "
+                        "builds for them")
     s.add_argument("--dry-run", action="store_true",
                    help="print the plan (objects, images, disk, estimated time) and stop; "
                         "writes nothing")
@@ -468,6 +475,12 @@ def _main(argv: list[str]) -> int:
         if args.preset not in PRESETS:
             parser.error(f"argument --preset: invalid choice: {args.preset!r} "
                          f"(choose from {', '.join(sorted(PRESETS))})")
+        if args.classes is not None:
+            from dataset.demo import restrict_classes
+            try:
+                restrict_classes(PRESETS[args.preset], args.classes.split(","))
+            except Refused as e:
+                parser.error(f"argument --classes: {e}")
     return args.func(args)
 
 

@@ -24,7 +24,7 @@ import pandas as pd
 
 from dataset.curation import jobs
 from dataset.core import progress
-from dataset.core.errors import GroundingError
+from dataset.core.errors import GroundingError, Refused
 from dataset import snapshot
 from dataset.snapshot.agreement import compute_and_store
 from dataset.sources.amt import import_amt
@@ -66,6 +66,31 @@ PRESETS = {
 # (HBEONet sees 64x64 crops either way); 20 views leave about 5 side-rear and 7 frontal views
 # per object for view transfer.
 AMT_PROXY_PRESET = DemoPreset({}, 64, jobs.RenderConfig(n_views=20, width=96, height=96), 12)
+
+
+def restrict_classes(preset: DemoPreset, classes: list[str] | tuple[str, ...] | None
+                     ) -> DemoPreset:
+    """The preset with only `classes` (in the preset's order); the preset itself for None.
+
+    Why: the paper's scale is one class at a time on most machines (couches alone are 750k
+    views); the objects kept are the very ones the whole preset builds (same ids, same seeds),
+    so a class built alone and later joined by the others is the same data. An unknown or
+    repeated class is refused, naming the known ones.
+    """
+    if classes is None:
+        return preset
+    known = list(preset.objects_per_class)
+    names = [c.strip() for c in classes if c.strip()]
+    bad = [c for c in names if c not in known]
+    expected = f"expected a comma-separated list of {', '.join(known)}"
+    if bad or not names:
+        raise Refused(f"build-demo --classes: unknown class {', '.join(map(repr, bad))}; {expected}"
+                      if bad else f"build-demo --classes: no class given; {expected}")
+    if len(set(names)) != len(names):
+        raise Refused(f"build-demo --classes: a class is named twice in {','.join(names)!r}; "
+                      f"{expected}, each at most once")
+    return replace(preset, objects_per_class={c: n for c, n in preset.objects_per_class.items()
+                                              if c in names})
 
 
 def _generated_work(arg: tuple[str, int]) -> dict:
@@ -193,9 +218,11 @@ def _simulate_chunk(store: Store, preset: DemoPreset, pool: WorkerPool, objects:
 
 
 def build_demo(store: Store, preset: str | DemoPreset = "default", executor=None,
-               version: str = DEMO_VERSION, log=print) -> dict:
-    """From nothing to the snapshot `version`; returns timings and counts."""
-    p = PRESETS[preset] if isinstance(preset, str) else preset
+               version: str = DEMO_VERSION, log=print,
+               classes: list[str] | None = None) -> dict:
+    """From nothing to the snapshot `version`; returns timings and counts. `classes` builds
+    only those classes of the preset (`restrict_classes`)."""
+    p = restrict_classes(PRESETS[preset] if isinstance(preset, str) else preset, classes)
     executor = executor or LocalExecutor()
     t = {"start": time.perf_counter()}
     errors = generate_objects(store, p, executor)
@@ -311,11 +338,15 @@ def _depth_bytes_per_pixel(p: DemoPreset) -> float | None:
 
 
 def plan_demo(store: Store, preset: str | DemoPreset = "default", workers: int | None = None,
-              version: str = DEMO_VERSION, name: str | None = None):
+              version: str = DEMO_VERSION, name: str | None = None,
+              classes: list[str] | None = None):
     """What `build_demo` has left to do in `store`: meshes, responses, grids, views, the
-    snapshot; with bytes and seconds. Reads the store without writing it (``plan.peek``)."""
+    snapshot; with bytes and seconds. Reads the store without writing it (``plan.peek``).
+    `classes` plans only those classes, as `build_demo` builds them."""
     from dataset.core import plan as planning
-    p = PRESETS[preset] if isinstance(preset, str) else preset
+    p = restrict_classes(PRESETS[preset] if isinstance(preset, str) else preset, classes)
+    if classes is not None and name is None:
+        name = f"{preset if isinstance(preset, str) else 'custom'} --classes {','.join(p.objects_per_class)}"
     ids = [demo_object_id(c, i) for c, n in p.objects_per_class.items() for i in range(n)]
     speed = planning.speedup(workers)
     with planning.peek(store) as con:
