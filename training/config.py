@@ -79,6 +79,7 @@ LR_WHY = "Adam moves each weight by about lr per step; above 1 a fit diverges (1
 MAX_LOSS_WEIGHT = 1_000.0  # past this, the other loss terms are lost in float32 rounding
 LOSS_WEIGHT_WHY = "a loss term's weight; past 1,000 the other terms vanish in float32 rounding"
 MAX_VIEWS = 10_000        # views per object: the renderer makes tens
+MAX_STEPS = 100_000_000   # gradient steps: 10^8 steps of a 64-image batch is 1,000 paper epochs
 MAX_CNN_BATCH = 4_096     # depth images per step: 4,096 x 64 x 64 x 32 channels = 2 GiB
 SLOPE_WHY = "a LeakyReLU's negative slope; above 1 it amplifies what it should damp"
 
@@ -204,6 +205,11 @@ class HBEONetConfig(Checked):
     batch_size: int = setting(64, 1, MAX_CNN_BATCH, why="depth images per step; 4,096 x 64^2 x 32 "
                                                         "channels are 2 GiB")
     max_epochs: int = setting(25, 1, MAX_EPOCHS, why="a run of more takes weeks")
+    # A budget of gradient steps (0: none, the epochs alone bound the fit). At the paper's 600
+    # views an epoch of one class is thousands of steps; a budget makes runs that see different
+    # numbers of views per object compare at equal work (issue 35.7). The last epoch may end
+    # part-way; it is scored on dev like a whole one.
+    max_steps: int = setting(0, 0, MAX_STEPS, why="gradient steps; 0 is no budget")
     patience: int = setting(5, 1, MAX_EPOCHS, why="epochs without a dev improvement before "
                                                   "stopping")
     view_loss_weight: float = setting(0.0, 0.0, MAX_LOSS_WEIGHT,  # > 0 adds the viewpoint head
@@ -233,6 +239,7 @@ class ObjectNetConfig(Checked):
     max_views: int = setting(0, 0, MAX_VIEWS,   # views per object to train on, drawn; 0: all
                              why="views per object; the renderer makes tens")
     max_epochs: int = _same_as(HBEONetConfig, "max_epochs")
+    max_steps: int = _same_as(HBEONetConfig, "max_steps")
     patience: int = _same_as(HBEONetConfig, "patience")
     batch_size: int = _same_as(HBEONetConfig, "batch_size")
     lr: float = _same_as(HBEONetConfig, "lr")

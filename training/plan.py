@@ -74,8 +74,11 @@ def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
         monos = cfg.monolithic.enabled * (bool({"full", "partial"} & set(cfg.conditions))
                                           + ("transfer" in cfg.conditions))
         images = seen(cfg.hbeonet.max_views)
+        steps_seen = cfg.hbeonet.max_epochs * images   # a step budget caps the images trained on
+        if cfg.hbeonet.max_steps:
+            steps_seen = min(steps_seen, cfg.hbeonet.max_steps * cfg.hbeonet.batch_size)
         seconds = (train * cells * BEO_SECONDS_PER_CELL
-                   + nets * cfg.hbeonet.max_epochs * images * HBEONET_SECONDS_PER_IMAGE[arch]
+                   + nets * steps_seen * HBEONET_SECONDS_PER_IMAGE[arch]
                    + monos * cfg.monolithic.max_epochs * seen(cfg.monolithic.max_views)
                    * MONO_SECONDS_PER_IMAGE
                    + joints * cfg.joint.max_epochs * n["sentences"]
@@ -88,11 +91,12 @@ def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
                 + (nets * images + monos * seen(cfg.monolithic.max_views))
                 * (2 * cfg.hbeonet.hbeonet(cfg.seed).image_size ** 2 + 4))
         reused = (stages_dir / cls).is_dir()
+        budget = f" (at most {cfg.hbeonet.max_steps:,} steps)" if cfg.hbeonet.max_steps else ""
         steps.append(planning.Step(
             f"[{cls}]", n["objects"], images=n["views"], bytes=int(size), seconds=seconds,
             basis=f"{train} train / {dev} dev / {n['split']['test']} test objects, "
                   f"{nets} HBEONet(s) x {cfg.hbeonet.max_epochs} epochs over {images:,.0f} "
-                  f"views, {monos} monolithic, {joints} grounding models, BEO {k} components "
+                  f"views{budget}, {monos} monolithic, {joints} grounding models, BEO {k} components "
                   f"at {n['resolution']}³" + ("; stages stored by an earlier run with the same inputs "
                                                "are reused and cost less" if reused else ""),
             verb="to train on"))

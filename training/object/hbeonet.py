@@ -271,24 +271,32 @@ def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
 
         # One bar per fit on a terminal; plain lines at a bounded rate in a log file.
         bar = Progress(c.max_epochs, desc, "epoch", enabled=c.progress and rank == 0)
+        history["steps"] = 0
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
             perm = torch.randperm(n, generator=gen)
             batches = [perm[i:i + c.batch_size].numpy() for i in range(0, n, c.batch_size)]
+            if c.max_steps:   # the step budget (config.max_steps): the last epoch may end early
+                batches = batches[:c.max_steps - history["steps"]]
+            history["steps"] += len(batches)
+            seen = sum(len(b) for b in batches)
             if world > 1:
                 from training.loader import rank_share
                 batches = [rank_share(b, rank, world) for b in batches]
-            total = _train_epoch(step, opt, train, z_tr, v_tr, batches, c, epoch, device)
-            history["train_loss"].append(total / n)
+            epoch_loss = _train_epoch(step, opt, train, z_tr, v_tr, batches, c, epoch, device) / seen
+            history["train_loss"].append(epoch_loss)
             dev = _dev_loss(model, dev_src, z_dev, 4 * c.batch_size, device) if has_dev \
                 else math.nan
             history["dev_loss"].append(dev)
             history["seconds"].append(time.perf_counter() - t0)
-            log(f"epoch {epoch}: train {total / n:.4f}  dev {dev:.4f}  "
+            log(f"epoch {epoch}: train {epoch_loss:.4f}  dev {dev:.4f}  "
                 f"({history['seconds'][-1]:.1f}s)")
-            bar.update(train=total / n, dev=dev)
+            bar.update(train=epoch_loss, dev=dev)
 
+            budget_spent = bool(c.max_steps) and history["steps"] >= c.max_steps
             if not has_dev:
+                if budget_spent:
+                    break
                 continue
             if dev < history["best_dev_loss"]:
                 history["best_epoch"], history["best_dev_loss"], bad_epochs = epoch, dev, 0
@@ -304,6 +312,9 @@ def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
                         f"epochs (best {history['best_dev_loss']:.4f} at epoch "
                         f"{history['best_epoch']})")
                     break
+            if budget_spent:
+                log(f"step budget spent: {history['steps']} steps ({c.max_steps} allowed)")
+                break
 
         bar.close(f"early stop, best epoch {history['best_epoch']}" if history["stopped_early"]
                   else "")

@@ -1,0 +1,52 @@
+"""`hbeonet.max_steps`: a budget of gradient steps for HBEONet (issue 35.7), so runs that see
+different numbers of views per object compare at equal work. One source of defaults
+(``HBEONetConfig``), checked like every setting, in the stage's fingerprint."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from training import config as C
+from training.config import HBEONetConfig
+from training.object.hbeonet import fit_hbeonet
+
+SMALL = dict(image_size=16, conv_widths=(4,), fc_sizes=(8,), num_threads=1, progress=False,
+             device="cpu", batch_size=16, patience=100)
+
+
+def _data(n: int = 48):
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:32, :32]
+    depth = np.zeros((n, 32, 32), np.float32)
+    for i in range(n):
+        depth[i][(yy - 16) ** 2 + (xx - 16) ** 2 < (5 + i % 7) ** 2] = 2.5
+    return depth, rng.normal(size=(n, 3)).astype(np.float32)
+
+
+def test_the_budget_stops_the_fit_after_that_many_steps_part_way_through_an_epoch():
+    depth, y = _data()   # 48 views, batches of 16: 3 steps an epoch
+    _, hist = fit_hbeonet(HBEONetConfig(**SMALL, max_epochs=10, max_steps=5), depth[:48], y[:48],
+                          depth[:16], y[:16], log=None)
+    assert hist["steps"] == 5 and len(hist["train_loss"]) == 2   # 3 + 2 steps, then stop
+    assert len(hist["dev_loss"]) == 2 and np.isfinite(hist["dev_loss"]).all()
+    _, plain = fit_hbeonet(HBEONetConfig(**SMALL, max_epochs=4), depth, y, log=None)
+    assert plain["steps"] == 12 and len(plain["train_loss"]) == 4   # 0: the epochs alone bound it
+    # the first epoch is the same with or without a budget that reaches past it
+    assert hist["train_loss"][0] == pytest.approx(fit_hbeonet(
+        HBEONetConfig(**SMALL, max_epochs=1), depth, y, depth[:16], y[:16], log=None)[1]
+        ["train_loss"][0])
+
+
+def test_the_run_setting_has_one_default_a_range_and_enters_the_fingerprint():
+    assert C.ObjectNetConfig().max_steps == HBEONetConfig().max_steps == 0
+    cfg = C.resolve("demo", flags={"hbeonet": {"max_steps": 300}})
+    assert cfg.hbeonet.hbeonet(0).max_steps == 300          # forwarded to the network's config
+    with pytest.raises(ValueError, match=r"hbeonet.max_steps must be an integer >= 0"):
+        C.resolve("demo", flags={"hbeonet": {"max_steps": -1}})
+    from training.run import hbeonet_inputs
+    from dataclasses import asdict
+    base, code = {"snapshot": "s"}, {"hbeonet": "c"}
+    plain = hbeonet_inputs(C.resolve("demo"), base, code, "beo", None)
+    budget = hbeonet_inputs(cfg, base, code, "beo", None)
+    assert plain != budget and budget["hbeonet"]["max_steps"] == 300
+    assert asdict(C.resolve("demo").hbeonet)["max_steps"] == 0
