@@ -142,3 +142,122 @@ def test_a_late_rank_follows_rank_zero_on_whether_a_stage_is_stored(tmp_path):
     _spawn(_stage_rank, str(tmp_path))
     assert [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)] == \
         [{"sum": 3.0}, {"sum": 3.0}]
+
+
+# ----------------------------------------------------------------- the monolithic CNN (35.3)
+
+MONO_CNN = dict(image_size=16, conv_widths=(4, 8), fc_sizes=(16,), num_threads=1,
+                progress=False, device="cpu")
+
+
+def _mono_data():
+    """24 objects, 4 depth inputs (2 x 16 x 16, as preprocessed) and 2 sentences each: 16
+    training and 8 dev objects; attribute labels that the images and words both carry."""
+    from training.language.joint import GroundingData
+    rng = np.random.default_rng(1)
+    n, views = 24, 4
+    labels = (rng.random((n, 6)) > 0.5).astype(np.float32)
+    yy, xx = np.mgrid[:16, :16]
+    images = np.zeros((n * views, 2, 16, 16), np.float32)
+    for j in range(n * views):
+        o = j // views
+        r = 3 + 3 * labels[o, 0] + rng.integers(0, 2)
+        disc = (yy - 8) ** 2 + (xx - 8) ** 2 < r * r
+        images[j, 0][disc] = 1.0 + 0.5 * labels[o, 1]
+        images[j, 1][disc] = 1.0
+    words = [("long", "short"), ("tall", "low"), ("boxy", "round")]
+    texts, text_object = [], []
+    for o in range(n):
+        for k in range(2):
+            texts.append(" ".join(w[int(labels[o, i])] for i, w in enumerate(words)) +
+                         (" couch" if k else " sofa"))
+            text_object.append(o)
+    text_object = np.array(text_object)
+    input_object = np.repeat(np.arange(n), views)
+
+    def split(objs):
+        keep_t, keep_i = np.isin(text_object, objs), np.isin(input_object, objs)
+        return GroundingData([t for t, k in zip(texts, keep_t) if k], text_object[keep_t],
+                             images[keep_i], input_object[keep_i], labels)
+    return split(np.arange(16)), split(np.arange(16, 24)), texts
+
+
+class _CountedInputs:
+    """Depth inputs read per batch (as ``training.loader.CachedInputs``) that count the images
+    read: under DDP each rank must read only its share of every batch."""
+    cache = None   # what marks streamed inputs (``joint._streamed``)
+
+    def __init__(self, images: np.ndarray):
+        self.images, self.shape, self.reads = images, images.shape, 0
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, positions) -> torch.Tensor:
+        positions = np.asarray(positions).reshape(-1)
+        self.reads += len(positions)
+        return torch.from_numpy(self.images[positions])
+
+
+def _mono_fit(folder: str):
+    from training.config import HBEONetConfig
+    from training.language.joint import GroundingModel
+    train, dev, texts = _mono_data()
+    train.inputs, dev.inputs = _CountedInputs(train.inputs), _CountedInputs(dev.inputs)
+    model = GroundingModel(object_input="image", cnn=HBEONetConfig(**MONO_CNN), max_epochs=4,
+                           patience=10, batch_size=16, num_threads=1, progress=False,
+                           word_vectors=str(Path(folder, "words.txt")))
+    model.fit(train, dev, vocabulary_texts=texts)
+    return model, train.inputs.reads + dev.inputs.reads
+
+
+def _word_vectors(folder: Path) -> None:
+    """A tiny GloVe-format file, so the word table needs no MiniLM model."""
+    rows = ["long 1 0 0 0", "short -1 0 0 0", "tall 0 1 0 0", "low 0 -1 0 0", "boxy 0 0 1 0",
+            "round 0 0 -1 0", "couch 0 0 0 1", "sofa 0 0 0 -1"]
+    Path(folder, "words.txt").write_text("\n".join(rows) + "\n")
+
+
+def _mono_rank(rank: int, world: int, port: int, out: str) -> None:
+    import torch.distributed as dist
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        model, reads = _mono_fit(out)
+        state = model.module_.state_dict()
+        Path(out, f"rank{rank}.json").write_text(json.dumps(
+            {"reads": reads, "train": model.history_["train_loss"], "dev": model.history_["dev_loss"],
+             "weights": sum(v.double().sum().item() for v in state.values()),
+             "first": state["object.embed.weight"].flatten()[:5].tolist()}))
+    finally:
+        dist.destroy_process_group()
+
+
+#: How close the 2-process losses come to one process's on the same global batches: each rank
+#: scores its own half of a batch with its own BatchNorm statistics (SyncBatchNorm is GPU-only)
+#: and pairs each sentence with the next image of its half, not of the whole batch, for the
+#: unmatched pair; measured in the test's own message.
+MONO_RTOL = 0.05
+
+
+def test_two_gloo_processes_train_the_monolithic_cnn_like_one(tmp_path):
+    """Issue 35.3: the monolithic CNN is data-parallel under torchrun, like HBEONet. Each rank
+    takes every 2nd item of each global batch of 16 (rank_share), DDP averages the gradients;
+    both ranks end with the same weights and report the global losses (averaged over ranks).
+    Before, rank 0 alone trained it, on whole batches, while the other ranks waited: here each
+    rank would then read every image itself (the read count below fails)."""
+    _word_vectors(tmp_path)
+    _spawn(_mono_rank, str(tmp_path))
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    reads = r0.pop("reads"), r1.pop("reads")
+    assert r0 == r1   # same (global) losses and the same weights on both ranks
+    model, one_reads = _mono_fit(str(tmp_path))
+    one = model.history_
+    # the ranks' shares partition every batch: together they read what one process reads
+    # (a process that trained alone on every batch, as before, reads all of it itself)
+    assert sum(reads) == one_reads and max(reads) < one_reads, (reads, one_reads)
+    gap = max(max(abs(a / b - 1) for a, b in zip(r0["train"], one["train_loss"])),
+              max(abs(a / b - 1) for a, b in zip(r0["dev"], one["dev_loss"])))
+    print(f"monolithic 2-rank vs 1-process loss gap: {gap:.4%}")
+    assert gap < MONO_RTOL, (gap, r0, one)
+    assert r0["train"][-1] < r0["train"][0]   # it learns

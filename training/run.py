@@ -88,9 +88,10 @@ class ClassTraining:
         self.out: dict[str, Stage] = {}
 
     def stage(self, name: str, inputs: dict, build) -> Stage:
-        # HBEONet fits are data-parallel under torchrun: every rank takes part (training.distributed)
+        # HBEONet and monolithic CNN fits are data-parallel under torchrun: every rank takes
+        # part (training.distributed)
         self.out[name] = self.stages.run(self.cls, name, inputs, build,
-                                         collective=name.startswith(runs.HBEONET))
+                                         collective=name.startswith((runs.HBEONET, runs.mono_stage(""))))
         return self.out[name]
 
     def run(self) -> dict[str, Stage]:

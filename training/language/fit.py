@@ -13,6 +13,7 @@ import numpy as np
 from training import config as C
 from training import runs
 from training.data import ClassData
+from training.distributed import is_writer
 from training.stages import Stage
 
 
@@ -109,7 +110,8 @@ def fit_monolithic_stage(cfg: C.RunConfig, data: ClassData, labels: tuple[str, .
         for cache in caches:
             cache.close()
         shutil.rmtree(scratch, ignore_errors=True)
-    runs.save_grounding(out, model, {"class": data.class_name, "views": list(labels or [])})
+    if is_writer():   # under torchrun every rank trains it (data-parallel); rank 0 stores it
+        runs.save_grounding(out, model, {"class": data.class_name, "views": list(labels or [])})
     h = model.history_
     return {"train_images": int(len(train.inputs)), "epochs": len(h["train_loss"]),
             "best_epoch": int(h["best_epoch"]), "best_dev_loss": float(h["best_dev_loss"])}

@@ -225,18 +225,35 @@ class GroundingModel:
         self.history_ = {"train_loss": [], "dev_loss": [], "best_epoch": -1,
                          "best_dev_loss": math.inf, "stopped_early": False}
         best, bad = None, 0
-        bar = Progress(self.config.max_epochs, self.desc, "epoch", enabled=self.progress)
+        rank, world = _world()
+        # The monolithic CNN under torchrun: data-parallel like HBEONet (training.distributed).
+        # Every rank draws the same global batches (same seed), takes its share of each
+        # (rank_share), and DDP averages the gradients. The vector models stay on one process:
+        # small MLPs a second process would only slow down.
+        net = self._data_parallel() if world > 1 and self.object_input == "image" else None
+        from training.loader import rank_share
+        bar = Progress(self.config.max_epochs, self.desc, "epoch",
+                       enabled=self.progress and rank == 0)
         for epoch in range(self.config.max_epochs):
             self.module_.train()
             total, count = 0.0, 0
             for batch in self._batches(tr, rng):
-                loss = self._loss(tr, batch, noisy=True)
+                if net is not None:
+                    if len(batch[0]) < world:
+                        continue   # every rank needs a share (all ranks skip the same batch)
+                    batch = tuple(None if b is None else rank_share(b, rank, world)
+                                  for b in batch)
+                loss = self._loss(tr, batch, noisy=True, net=net)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 total, count = total + loss.item(), count + 1
+            if net is not None:
+                total = _rank_mean(total)
+                _sync_buffers(self.module_)   # BN running statistics: rank 0's on every rank
             self.history_["train_loss"].append(total / max(count, 1))
-            dev_loss = self._dev_loss(dv, dev_batches) if dv is not None else math.nan
+            dev_loss = self._dev_loss(dv, dev_batches, sharded=net is not None) \
+                if dv is not None else math.nan
             self.history_["dev_loss"].append(dev_loss)
             bar.update(train=total / max(count, 1), dev=dev_loss)
             if dv is None:
@@ -286,16 +303,26 @@ class GroundingModel:
                 continue
             yield data.sample_texts(objs, rng), data.sample_inputs(objs, rng), None
 
+    def _data_parallel(self) -> nn.Module:
+        """Both branches as one module whose ``forward`` DistributedDataParallel wraps (it
+        synchronises only the gradients of calls through ``forward``)."""
+        from torch.nn.parallel import DistributedDataParallel
+        return DistributedDataParallel(_Branches(self.module_))
+
     def _objects(self, data: "_Prepared", rows, noisy: bool):
         x = data.inputs[rows]
         if noisy and getattr(self, "input_noise_", None) is not None:
             x = x + torch.randn_like(x) * self.input_noise_
         return self.module_["object"](x)
 
-    def _loss(self, data: "_Prepared", batch, noisy: bool = False) -> torch.Tensor:
+    def _loss(self, data: "_Prepared", batch, noisy: bool = False,
+              net: nn.Module | None = None) -> torch.Tensor:
         sent, pos, neg = batch
-        text_emb, text_attr = self.module_["text"](data.text_in[sent])
-        obj_emb, obj_attr = self._objects(data, pos, noisy)
+        if net is not None:   # data-parallel: both branches through the wrapper's forward
+            text_emb, text_attr, obj_emb, obj_attr = net(data.text_in[sent], data.inputs[pos])
+        else:
+            text_emb, text_attr = self.module_["text"](data.text_in[sent])
+            obj_emb, obj_attr = self._objects(data, pos, noisy)
         labels = data.labels[data.input_object[pos]]
         attr = _masked_bce(text_attr, data.labels[data.text_object[sent]]) + \
             _masked_bce(obj_attr, labels)
@@ -319,10 +346,17 @@ class GroundingModel:
         return match + self.config.attr_weight * attr
 
     @torch.no_grad()
-    def _dev_loss(self, data: "_Prepared", batches: list) -> float:
+    def _dev_loss(self, data: "_Prepared", batches: list, sharded: bool = False) -> float:
+        """Mean loss over the dev batches; ``sharded`` (data-parallel): each rank scores every
+        ``world``-th batch with the same weights and the sums are added, so the figure is the
+        one a single process with these weights computes."""
         self.module_.eval()
-        losses = [self._loss(data, b).item() for b in batches]
-        return float(np.mean(losses)) if losses else math.nan
+        rank, world = _world() if sharded else (0, 1)
+        losses = [self._loss(data, b).item() for b in batches[rank::world]]
+        total, n = sum(losses), len(losses)
+        if sharded:
+            total, n = _rank_sum(total), round(_rank_sum(float(n)))
+        return float(total / n) if n else math.nan
 
     # ------------------------------------------------------------------ use
     def _eval(self) -> None:
@@ -409,6 +443,44 @@ class GroundingModel:
         model.module_.eval()
         model.meta_ = payload["meta"]
         return model
+
+
+class _Branches(nn.Module):
+    """(text embedding, text attributes, object embedding, object attributes) in one
+    ``forward``: what DistributedDataParallel wraps for the monolithic CNN."""
+
+    def __init__(self, module: nn.ModuleDict):
+        super().__init__()
+        self.branches = module
+
+    def forward(self, text_in: torch.Tensor, obj_in: torch.Tensor):
+        return (*self.branches["text"](text_in), *self.branches["object"](obj_in))
+
+
+def _world() -> tuple[int, int]:
+    from training.distributed import world
+    return world()
+
+
+def _rank_sum(value: float) -> float:
+    """``value`` summed over the ranks."""
+    import torch.distributed as dist
+    t = torch.tensor([float(value)], dtype=torch.float64)
+    dist.all_reduce(t)
+    return t.item()
+
+
+def _rank_mean(value: float) -> float:
+    return _rank_sum(value) / _world()[1]
+
+
+def _sync_buffers(module: nn.Module) -> None:
+    """Rank 0's buffers (BatchNorm's running statistics) on every rank. DDP broadcasts them
+    before each forward, so after the last step each rank holds its own update; the dev loss,
+    the kept weights and the stored model must be one model on every rank."""
+    import torch.distributed as dist
+    for b in module.buffers():
+        dist.broadcast(b, src=0)
 
 
 def _plain_config(cfg) -> dict:
