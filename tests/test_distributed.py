@@ -87,8 +87,9 @@ def test_two_gloo_processes_train_like_one_on_the_same_global_batches(tmp_path):
 
 
 def test_torchrun_trains_a_run_and_rank_zero_writes_it(tiny_demo, tmp_path):
-    """``torchrun --nproc-per-node 2 -m training.run``: one manifest and HBEONet stage, the
-    same kind of artefact a single process stores (weights, predictions for every view)."""
+    """``torchrun --nproc-per-node 2 -m training.run``: one manifest, HBEONet and monolithic
+    stage, the same kind of artefact a single process stores (weights, predictions for every
+    view; the monolithic model)."""
     from dataset.core.store import Store
     from training import runs
     store = Store(shutil.copytree(tiny_demo[0].root, tmp_path / "store"))
@@ -97,7 +98,7 @@ def test_torchrun_trains_a_run_and_rank_zero_writes_it(tiny_demo, tmp_path):
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
          "-m", "training.run", "--store", str(store.root), "--snapshot", "demo-v1",
          "--class", "couch", "--conditions", "partial", "--hbeonet.max-epochs", "2",
-         "--joint.max-epochs", "1", "--monolithic.enabled", "false", "--no-eval"],
+         "--joint.max-epochs", "1", "--monolithic.max-epochs", "1", "--no-eval"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     run = runs.open_run(store)
@@ -107,6 +108,9 @@ def test_torchrun_trains_a_run_and_rank_zero_writes_it(tiny_demo, tmp_path):
     assert run.predictions("couch").shape[0] == len(data.depth)
     assert not list(stage.parent.glob(".tmp-*")) and not list(stage.rglob(".views*"))
     assert proc.stdout.count("stages reused") == 1   # rank 0 alone reports the run
+    mono = run.path("couch", runs.mono_stage("all"))   # the data-parallel monolithic CNN
+    assert (mono / "stage.json").is_file() and run.monolithic("couch") is not None
+    assert not list(mono.parent.glob(".tmp-mono-*")) and not list(mono.rglob(".views*"))
 
 
 def _stage_rank(rank: int, world: int, port: int, root: str) -> None:

@@ -78,6 +78,7 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
         runs.save_hbeonet(out, net, {"class": data.class_name, "views": list(labels or [])},
                           predict(net, views))
     return {"train_views": int(len(tr)), "epochs": len(history["train_loss"]),
+            "steps": int(history["steps"]),
             "best_epoch": int(history["best_epoch"]),
             "best_dev_loss": float(history["best_dev_loss"]),
             **({"sensor_noise": cfg.hbeonet.sensor_noise,
