@@ -254,3 +254,48 @@ def test_sigterm_stops_training_run_and_keeps_its_finished_stages(demo_copy, tmp
     assert "python -m training.run --store" in text and "Traceback" not in text, text
     assert "plan: training.run --snapshot demo-v1" in out.read_text()
     assert list(stages.glob("beo-*/stage.json"))             # the finished stage is kept
+
+
+_REPEAT_RACE = r"""
+import os, signal, sys, threading, time
+from dataset.core import progress
+from dataset.core.cli import CtrlC
+strays = []
+signal.signal(signal.SIGINT, lambda s, f: strays.append(1))   # the handler before the command
+for i in range(int(sys.argv[1])):
+    progress.reset()
+    c = CtrlC(repeat_every=0.001)          # repeats every millisecond: the race, 1000x as often
+    c.install()
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+    except KeyboardInterrupt:
+        pass
+    end = time.perf_counter() + 0.001 + 0.0004 * (i % 5)
+    while time.perf_counter() < end:        # the command's cleanup, while the watcher repeats
+        try:
+            time.sleep(0.0002)
+        except KeyboardInterrupt:
+            pass
+    c.handled()
+    c.uninstall()
+    for t in threading.enumerate():
+        if t.name == "ctrl-c":
+            t.join()
+    time.sleep(0.001)
+print(len(strays))
+"""
+
+
+def test_no_repeated_sigint_reaches_the_handler_restored_after_the_command():
+    """The flake of test_sigterm_stops_training_run_and_keeps_its_finished_stages: the watcher's
+    wait for `handled` timed out just before the command handled the interruption, and its
+    SIGINT went out after `uninstall` had put Python's default handler back, so training.run
+    printed "interrupted (SIGTERM)", returned 143 and then died of that SIGINT (exit -2). The
+    repeat is now sent under a lock that `handled`/`uninstall` take, and waited for until it has
+    landed. With a 1 ms repeat, the old code let 13 of 3,000 repeats through on a loaded machine
+    (none on an idle one: the test can pass on old code, never fail on the new)."""
+    out = subprocess.run([sys.executable, "-c", _REPEAT_RACE, "1500"], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "0", f"{out.stdout.strip()} SIGINT repeat(s) after uninstall"

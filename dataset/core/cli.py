@@ -18,6 +18,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
@@ -141,6 +142,11 @@ class CtrlC:
         self._handled = threading.Event()
         self._read, self._write = socket.socketpair()
         self._write.setblocking(False)
+        # Held while a repeat is sent and until it has landed: `handled` and `uninstall` take
+        # it before changing the handlers, so no repeat reaches the handler restored after
+        # the command (Python's default one, which made a process that had reported "interrupted
+        # (SIGTERM)" and returned 143 die of that SIGINT instead: exit -2).
+        self._repeating = threading.Lock()
 
     def install(self) -> None:
         self._pid = os.getpid()
@@ -152,7 +158,7 @@ class CtrlC:
         threading.Thread(target=self._watch, daemon=True, name="ctrl-c").start()
 
     def uninstall(self) -> None:
-        self._handled.set()
+        self._quiet()
         signal.signal(signal.SIGINT, self._previous)
         signal.signal(signal.SIGTERM, self._previous_term)
         signal.set_wakeup_fd(self._previous_fd)
@@ -193,11 +199,42 @@ class CtrlC:
             progress.request_stop()
             if self._handled.wait(self.repeat_every):
                 break
-            os.kill(os.getpid(), signal.SIGINT)
+            with self._repeating:   # `handled` may have come since the wait timed out
+                if self._handled.is_set():
+                    break
+                os.kill(os.getpid(), signal.SIGINT)
+                self._landed(signal.SIGINT)
+
+    def _landed(self, signum: int, timeout: float = 0.25) -> None:
+        """Wait until the signal just sent has reached Python's handler (it writes the
+        signal's number to the wakeup fd after marking it pending): a signal still on its way
+        when the lock is let go could meet the handler restored after the command. Bounded by
+        ``timeout``: a SIGINT someone set to be ignored writes nothing."""
+        deadline = time.monotonic() + timeout
+        try:
+            while (left := deadline - time.monotonic()) > 0:
+                self._read.settimeout(left)
+                data = self._read.recv(64)
+                if not data or signum in data:   # landed, or uninstalled
+                    return
+        except OSError:   # timed out, or uninstalled
+            return
+        finally:
+            try:
+                self._read.settimeout(None)
+            except OSError:
+                pass
+
+    def _quiet(self) -> None:
+        """No more repeats from here on: the flag is set first (a repeat that lands now
+        raises nothing), then the lock waits out one being sent."""
+        self._handled.set()
+        with self._repeating:
+            pass
 
     def handled(self) -> None:
         """The command caught it: no more repeats, and a second Ctrl-C cannot cut the report."""
-        self._handled.set()
+        self._quiet()
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
