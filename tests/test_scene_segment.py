@@ -97,6 +97,43 @@ HOSTILE = {
 }
 
 
+# An L-shaped couch seen from above (a camera 3 m up, looking down 45 degrees): the low short leg
+# behind the long one is seen past the long leg's top edge, a depth jump no surface steps, so
+# the components split it off; 0.3 m further back it is another object.
+HIGH = {"height": 3.0, "pitch_deg": 45.0}
+LONG_LEG = synthetic.Box(0.0, 3.2, (2.0, 0.7, 0.4))
+SHORT_LEG = synthetic.Box(0.6, 4.0, (0.8, 0.5, 1.2))        # touches the long leg's back
+BEHIND = synthetic.Box(0.6, 4.3, (0.8, 0.5, 1.2))           # 0.3 m behind it
+
+
+def _kept(boxes, **kw):
+    depth, labels = _frame(boxes, **kw)
+    return [c for c in find_candidates(depth, CAM, "couch") if c.reason is None], labels
+
+
+def test_an_l_shaped_couch_split_by_its_self_occlusion_stays_one_candidate():
+    kept, labels = _kept([LONG_LEG, SHORT_LEG], **HIGH)
+    assert len(kept) == 1, [c.size_m for c in kept]
+    assert _iou(kept[0].mask, labels > 0) >= 0.9
+    assert kept[0].size_m[0] < 2.4                    # one couch's length, not two
+
+
+@pytest.mark.parametrize("boxes,camera", [
+    ([LONG_LEG, BEHIND], HIGH),                                  # one behind the other
+    ([synthetic.Box(-0.95, 3.4, (1.6, 0.8, 0.8)), synthetic.Box(0.95, 3.4, (1.6, 0.8, 0.8))],
+     HIGH),                                                      # side by side, seen from above
+    ([synthetic.Box(-0.95, 3.4, (1.6, 0.8, 0.8)), synthetic.Box(0.95, 3.4, (1.6, 0.8, 0.8))],
+     {}),                                                        # side by side
+    ([synthetic.Box(0.0, 3.6, (2.0, 0.8, 0.9)), synthetic.Box(0.2, 2.55, (0.9, 0.45, 0.6))],
+     HIGH),                                                      # a low table before a couch
+], ids=["behind", "side-by-side-high", "side-by-side", "table-in-front"])
+def test_two_couches_0_3_m_apart_stay_two_candidates(boxes, camera):
+    kept, labels = _kept(boxes, **camera)
+    assert len(kept) == 2, [c.size_m for c in kept]
+    for k in (1, 2):
+        assert max(_iou(c.mask, labels == k) for c in kept) >= 0.9, k
+
+
 @pytest.mark.parametrize("name", sorted(HOSTILE))
 def test_a_hostile_frame_gets_a_clear_refusal(name):
     frame, message = HOSTILE[name]

@@ -30,7 +30,20 @@ The steps, and why each is what it is:
    frame, 77 against 251 ms on KITTI): the default is the one that meets the query's budget.
    Sparse depth (LiDAR) is clustered on blocks as large as its row and column spacing
    (``evaluation.ground._gaps``), so a LiDAR row's neighbours are the next row's.
-4. **Size**: each cluster's extents (metres, along its principal axes, 2nd to 98th
+4. **Fragments** of one object are joined (``_merge_fragments``): a self-occlusion (a couch's
+   near arm or back hiding where it meets the seat or the other leg of an L-shaped couch)
+   leaves a part seen past a nearer part's edge, split from it by a depth jump that no surface
+   steps. A smaller cluster joins a larger one when (a) they lie within ``MERGE_GAP_SHARE`` of
+   the larger one's longest side of each other in 3-D (at least ``MIN_JUMP_M`` and three
+   sample spacings at their depth), (b) joining them lengthens that side by ``MERGE_GROWTH``
+   at most, inside the class's range, and (c) the smaller lies beyond the larger where they
+   are closest. A fragment lies within its object's span and behind the part hiding the
+   rest; two couches side by side make one far longer, and a table before a sofa (the Kinect
+   frame) is nearer than it. Measured on the demo couch run's 240 scene trials (layout seed
+   0): objects with a kept fragment 23 % -> 8 %, mean mask IoU 0.927 -> 0.963, no kept
+   cluster holding two objects before or after; the Kinect sofa's IoU 0.91 -> 0.90 (a
+   fragment of floor clutter joined it), the KITTI cars' unchanged.
+5. **Size**: each cluster's extents (metres, along its principal axes, 2nd to 98th
    percentile, largest first) are a partial view's, so the class's range (the schema's
    ``size_m``, or ``size_range``) is compared with the longest one; outside it the candidate is
    set aside with the reason.
@@ -67,6 +80,9 @@ NEAR_TOL = 4.0                 # a support's noise: up to this many tolerances o
 MAX_INCIDENCE_TAN = 4.0        # tan 76°: steeper surfaces than this look like depth jumps
 MIN_JUMP_M = 0.05              # depth steps under 5 cm never separate two objects
 LINK_M = 0.05                  # a link thinner than this joins no two objects (a cable, a pipe)
+MERGE_GAP_SHARE = 0.25         # fragments this close (times the host's longest side) may be one
+MERGE_GROWTH = 0.15            # ... when joining them lengthens the host's longest side this little
+MAX_MERGE_POINTS = 1_500       # points of each cluster its gap to another is measured on
 METHODS = ("components", "dbscan")
 
 
@@ -194,6 +210,7 @@ def find_candidates(depth_m: np.ndarray, intrinsics: Intrinsics | None, class_na
         labels = _components(z, off, cam)
     else:
         labels = _dbscan(z, off, cam, rng)
+    labels = _merge_fragments(z, labels, cam, (lo, hi), 4 * max_candidates, rng)
     return _candidates(z, labels, cam, s0, depth, (lo, hi), class_name, max_candidates, rng)
 
 
@@ -420,6 +437,98 @@ def _dbscan(z: np.ndarray, off: np.ndarray, cam: Intrinsics, rng: np.random.Gene
     out = np.zeros(z.shape, np.int64)
     out[r, c] = full
     return out
+
+
+def _merge_fragments(z: np.ndarray, labels: np.ndarray, cam: Intrinsics,
+                     size: tuple[float, float], max_clusters: int, rng: np.random.Generator,
+                     min_px: int = 3) -> np.ndarray:
+    """``labels`` with each fragment of an object relabelled as its host (the module's step 4).
+
+    The ``max_clusters`` largest clusters (of at least ``MIN_POINTS`` pixels and ``min_px``
+    rows and columns, as ``_candidates`` counts them) are visited largest first; each joins
+    the nearest group before it (a group: a host and the fragments it took) that lies within
+    ``MERGE_GAP_SHARE`` x the host's longest side of it in 3-D, at least ``MIN_JUMP_M`` or
+    three sample spacings at its depth, when it lies beyond the group where they are closest
+    and the group's longest side with it stays within (1 + ``MERGE_GROWTH``) x the host's own
+    and inside ``size``; otherwise it is a group of its own. Gaps are measured on at most
+    ``MAX_MERGE_POINTS`` points a cluster, so a frame of many clusters stays bounded."""
+    from scipy.spatial import cKDTree
+    counts = np.bincount(labels.ravel())
+    counts[0] = 0
+    big = np.flatnonzero(counts >= MIN_POINTS)
+    big = big[_thick(labels, big, min_px)]
+    order = [int(k) for k in big[np.argsort(-counts[big], kind="stable")]][:max_clusters]
+    if len(order) < 2:
+        return labels
+    flat = labels.ravel()
+    where = np.flatnonzero(np.isin(flat, order))
+    where = where[np.argsort(flat[where], kind="stable")]
+    srt = flat[where]
+    h, w = z.shape
+    gv, gh = _gaps(labels > 0)
+    f_min = min(cam.fx, cam.fy)
+    lo, hi = size
+    groups: list[dict] = []      # host label, members, points, trees, box, host's longest side
+    into: dict[int, int] = {}
+    for k in order:
+        pix = where[np.searchsorted(srt, k):np.searchsorted(srt, k, side="right")]
+        if len(pix) > MAX_SIZE_POINTS:
+            pix = rng.choice(pix, MAX_SIZE_POINTS, replace=False)
+        pts = _points(z, pix // w, pix % w, cam)
+        few = pts if len(pts) <= MAX_MERGE_POINTS else pts[rng.choice(len(pts), MAX_MERGE_POINTS,
+                                                                    replace=False)]
+        # a subsample's nearest neighbours are this far apart at most: the sampling's own gap
+        spacing = float(np.median(pts[:, 2])) * max(gv, gh, math.sqrt(len(pts) / len(few))) / f_min
+        best, best_gap = None, math.inf
+        for g in groups:
+            reach = max(MERGE_GAP_SHARE * g["side"], MIN_JUMP_M, 3 * spacing)
+            if np.any(few.min(axis=0) - g["box"][1] > reach) or \
+                    np.any(g["box"][0] - few.max(axis=0) > reach):
+                continue
+            gap, behind = _gap_behind(few, g["trees"], reach)
+            if behind and gap <= reach and gap < best_gap:
+                joined = _extents(np.vstack([g["points"], pts]))[0]
+                if joined <= (1 + MERGE_GROWTH) * g["side"] and lo <= joined <= hi:
+                    best, best_gap = g, gap
+        if best is None:
+            groups.append({"host": k, "points": pts, "trees": [cKDTree(few)],
+                           "box": (few.min(axis=0), few.max(axis=0)),
+                           "side": _extents(pts)[0]})
+            continue
+        into[k] = best["host"]
+        best["points"] = np.vstack([best["points"], pts])
+        if len(best["points"]) > MAX_SIZE_POINTS:
+            best["points"] = best["points"][rng.choice(len(best["points"]), MAX_SIZE_POINTS,
+                                                       replace=False)]
+        best["trees"].append(cKDTree(few))
+        best["box"] = (np.minimum(best["box"][0], few.min(axis=0)),
+                       np.maximum(best["box"][1], few.max(axis=0)))
+    if not into:
+        return labels
+    lut = np.arange(int(labels.max()) + 1)
+    for k, host in into.items():
+        lut[k] = host
+    return lut[labels]
+
+
+def _gap_behind(few: np.ndarray, trees: list, reach: float) -> tuple[float, bool]:
+    """(gap, behind): the 3-D gap (metres) from the points ``few`` to the nearest of the
+    group's points (``trees``: cKDTrees of its clusters' points; inf beyond ``reach``), and
+    whether ``few`` lies beyond the group where they are closest (its points deeper than the
+    group's nearest ones: a part seen past a nearer part of the same object, as a self-occlusion
+    leaves it; an object in front of another, a table before a sofa, lies nearer instead)."""
+    dist = np.full(len(few), np.inf)
+    dz = np.zeros(len(few))
+    for t in trees:
+        d, i = t.query(few, distance_upper_bound=reach)
+        hit = d < dist
+        dist[hit] = d[hit]
+        dz[hit] = few[hit, 2] - t.data[i[hit], 2]
+    gap = float(dist.min())
+    if not math.isfinite(gap):
+        return gap, False
+    close = dist <= gap + max(MIN_JUMP_M, 0.25 * (reach - gap))
+    return gap, bool(np.median(dz[close]) > 0)
 
 
 def _thick(labels: np.ndarray, ks: np.ndarray, min_px: int) -> np.ndarray:
