@@ -78,23 +78,33 @@ def test_latest_is_one_rule_for_trained_and_evaluated_runs():
         resolve([], "latest", "evaluated")
 
 
-def _hbeonet_fingerprint(root: Path) -> str:
+def _hbeonet_fingerprints(*roots: Path) -> list[str]:
     """The HBEONet stage's fingerprint for a fixed snapshot and the demo configuration, computed
-    by the code under ``root`` in a fresh interpreter (nothing cached)."""
+    by the code under each root in its own fresh interpreter (nothing cached); the interpreters
+    run side by side (each spends seconds importing torch)."""
     code = ("from dataset.core.fingerprint import fingerprint\n"
             "from training import config as C, run\n"
             "cfg = C.resolve('demo', {'snapshot': 'v1'})\n"
             "base = {'snapshot': {'version': 'v1'}, 'class': 'couch', 'seed': 0}\n"
             "print(fingerprint(run.hbeonet_inputs(cfg, base, run.stage_code(), 'beo-fp', None)))\n")
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    return out.stdout.strip()
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=root,
+                              env={**os.environ, "PYTHONPATH": str(root)}, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for root in roots]
+    outs = []
+    for proc in procs:
+        try:
+            out, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            for other in procs:
+                other.kill()
+            raise
+        assert proc.returncode == 0, err
+        outs.append(out.strip())
+    return outs
 
 
-def _copy_tree(tmp_path: Path) -> Path:
-    root = tmp_path / "repo"
+def _copy_tree(tmp_path: Path, name: str = "repo") -> Path:
+    root = tmp_path / name
     for pkg in ("dataset", "training"):
         shutil.copytree(REPO / pkg, root / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     return root
@@ -104,19 +114,19 @@ def test_changing_archs_changes_the_hbeonet_fingerprint(tmp_path):
     """Regression (issue 28.2): STAGE_CODE listed each stage's modules by hand and missed
     training/config.py, so a changed ARCHS["small"] trained a different network under the old
     fingerprint and a rerun silently reused the stale model."""
-    root = _copy_tree(tmp_path)
-    before = _hbeonet_fingerprint(root)
-    assert before == _hbeonet_fingerprint(root)          # deterministic
-    cfg = root / "training" / "config.py"
-    text = cfg.read_text()
+    same, narrow, comment = (_copy_tree(tmp_path, name) for name in ("repo", "narrow", "comment"))
+    before, again = _hbeonet_fingerprints(same, same)
+    assert before == again                               # deterministic
+    text = (same / "training" / "config.py").read_text()
     small = '"small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(256,))'
     assert small in text
-    cfg.write_text(text.replace(small, '"small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(128,))'))
-    changed = _hbeonet_fingerprint(root)
-    assert changed != before
+    (narrow / "training" / "config.py").write_text(
+        text.replace(small, '"small": dict(conv_widths=(16, 32, 64, 128), fc_sizes=(128,))'))
     # The code alone counts too: a comment in config.py (the network unchanged) is new code.
-    cfg.write_text(text + "\n# an edit\n")
-    assert _hbeonet_fingerprint(root) not in (before, changed)
+    (comment / "training" / "config.py").write_text(text + "\n# an edit\n")
+    changed, commented = _hbeonet_fingerprints(narrow, comment)
+    assert changed != before
+    assert commented not in (before, changed)
 
 
 def test_changing_archs_in_process_changes_the_resolved_network(monkeypatch):
