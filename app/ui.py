@@ -240,8 +240,19 @@ def pole_examples(store_, cls) -> None:
                 col.image(images[0], caption=f"{label} ({oid})", width=150)
 
 
-def mesh(store_, object_id: str, key: str, height: int = 360) -> None:
-    got = media.view_mesh(store_, object_id)
+def turntable_blob(store_, digest: str | None, width: int = 260) -> None:
+    """`turntable` for the render stored as blob `digest` (None: none rendered), its GIF
+    encoded once per process (`media.turntable_gif`)."""
+    if digest is None:
+        st.info("no turntable rendered for this object (run `python -m dataset render`)")
+        return
+    st.image(media.turntable_gif(store_, digest, width))
+
+
+def mesh(store_, object_id: str, key: str, height: int = 360, blob: str | None = None) -> None:
+    """The object's mesh as a plotly 3D view; `blob` (the mesh's blob, when the caller knows
+    it) spares a read of store.duckdb."""
+    got = media.decimated_blob(store_, blob) if blob else media.view_mesh(store_, object_id)
     if got is None:
         st.info("no mesh stored for this object")
         return

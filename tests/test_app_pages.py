@@ -114,7 +114,7 @@ def test_annotate_asks_the_schemas_questions_with_nothing_preselected(app_store)
     assert all(r.horizontal for r in at.radio)
     assert at.text_area[0].label == "Describe the object"
     assert "shape and its parts" in texts(at)
-    assert len(at.image) == 1  # the turntable GIF (the 3D view is a plotly chart)
+    assert len(at.image) == 1  # the turntable GIF (the 3D view, on request, is a plotly chart)
     # nobody else's work on the page: none of this object's stored sentences, no tables
     others = app_store.df("SELECT text FROM sentences WHERE object_id = ?", [a.object_id])["text"]
     page_text = texts(at)
@@ -149,6 +149,10 @@ def test_annotate_submit_stores_one_response_and_moves_on(app_store):
     assert "Stored — thank you." in [s.value for s in at.success]
     nxt = at.session_state["assignment"]
     assert nxt.object_id != a.object_id and nxt.token != a.token
+    # the answer is in the live store now and moves into store.duckdb soon (at once when the
+    # file is free, else from the background mover): wait for that move, then read it there
+    from app.services import annotation
+    annotation.flush(app_store)
     stored = app_store.df("SELECT attribute, value FROM ratings WHERE response_id = ?", [a.token])
     assert sorted(stored["attribute"]) == sorted(cls.attribute_names) and set(stored["value"]) == {5}
     assert app_store.df("SELECT text FROM sentences WHERE response_id = ?",
@@ -163,6 +167,7 @@ def test_annotate_submit_stores_one_response_and_moves_on(app_store):
     at.text_area[0].input(TEXT)
     at = click(at, "Submit")
     assert "That form was already stored once." in [s.value for s in at.success]
+    annotation.flush(app_store)
     assert app_store.df("SELECT count(*) AS n FROM sentences WHERE annotator_id = 'W1'")["n"][0] == 1
 
 

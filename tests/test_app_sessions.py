@@ -193,6 +193,9 @@ def test_skip_and_broken_reports_leave_the_queue_and_flag_for_curators(app_store
     annotation.skip_object(app_store, w, b, "broken", "the wheels are missing")
     c = annotation.new_assignment(app_store, w)
     assert c.object_id not in (a.object_id, b.object_id)
+    # reports land in the live store and move into store.duckdb (where curation reads them)
+    # at once when the file is free, else soon after from the background mover: wait for it
+    annotation.flush(app_store)
     flagged = curation.curation_queue(app_store, flag="flagged")
     assert b.object_id in set(flagged["object_id"]) and a.object_id not in set(flagged["object_id"])
     checks = curation.object_checks(app_store, b.object_id)
@@ -202,6 +205,7 @@ def test_skip_and_broken_reports_leave_the_queue_and_flag_for_curators(app_store
     v = signin.sign_in_annotator(app_store, "K2")
     annotation.skip_object(app_store, v, annotation.Assignment(b.object_id, b.class_name,
                                                                "app-" + "0" * 24, 0.0), "broken")
+    annotation.flush(app_store)
     checks = curation.object_checks(app_store, b.object_id)
     assert checks.loc[checks["check_name"] == annotation.BROKEN_CHECK, "score"].iloc[0] == 2
     curation.decide(app_store, CURATOR, [b.object_id], "accepted", "the mesh is fine")

@@ -120,6 +120,45 @@ def test_drafts_and_submissions_do_not_wait_for_a_held_writer_lock(app_store):
     assert live_store(app_store.root).pending() == (0, 0)
 
 
+def test_the_annotate_page_draws_the_next_object_while_the_writer_lock_is_held(app_store):
+    """The whole page, not just the services: signing-in checks, the turntable and the next
+    object come from the kept view and cached blobs, so a snapshot holding store.duckdb delays
+    none of it (before: the ban check and the turntable's and 3D view's reads waited up to
+    120 s for the file, and every annotator's next object with them)."""
+    from streamlit.testing.v1 import AppTest
+
+    from app import ui
+    w = services.sign_in_annotator(app_store, "P1")
+    s = sessions.start_session(app_store, w)
+    at = AppTest.from_file(str(REPO / "app" / "pages" / "1_Annotate.py"), default_timeout=60)
+    at.session_state[ui.PRINCIPAL], at.session_state[ui.SESSION] = w, s
+    at.run()
+    assert not at.exception, [e.value for e in at.exception]
+    with writer_lock_held(app_store, seconds=60):
+        t = time.perf_counter()
+        for _ in range(2):
+            a = at.session_state["assignment"]
+            for r, x in zip(at.radio, get_class(a.class_name).attributes):
+                r.set_value(x.labels[1])
+            at.text_area[0].input(TEXT)
+            next(b for b in at.button if b.label == "Submit").click()
+            at.run()
+            assert not at.exception, [e.value for e in at.exception]
+            assert "Stored — thank you." in [x.value for x in at.success]
+            nxt = at.session_state["assignment"]
+            assert nxt is not None and nxt.object_id != a.object_id
+            assert len(at.image) == 1      # the next object's turntable, drawn
+        elapsed = time.perf_counter() - t
+        assert elapsed < 20.0, f"the page waited {elapsed:.1f}s for store.duckdb's writer"
+        assert live_store(app_store.root).pending()[0] == 2
+        # the turnable 3D view, asked for, is drawn from the kept view's mesh blob too
+        next(x for x in at.toggle if x.label == "3D view you can turn").set_value(True)
+        at.run()
+        assert not at.exception and len(at.get("plotly_chart")) == 1
+    annotation.flush(app_store)
+    assert live_store(app_store.root).pending() == (0, 0)
+
+
 def test_the_queue_counts_answers_not_yet_moved_and_never_serves_one_twice(app_store):
     w = services.sign_in_annotator(app_store, "Q1")
     seen = set()

@@ -2,8 +2,10 @@
 
 The form is kept on the server as it is filled (`annotation.save_draft`), so a reload shows the
 same object with the same answers; the questions live in a fragment, so answering one does not
-redraw the views. Keys (see `ui.hotkeys`): 1-5 answer the highlighted question, ↑/↓ or Tab
-move, Enter submits.
+redraw the views. The page draws the next object from the app's kept view of store.duckdb
+(`liveview`) and cached blobs, so a snapshot or an import holding that file never delays it; the
+turnable 3D view is drawn only when the annotator asks for it. Keys (see `ui.hotkeys`): 1-5
+answer the highlighted question, ↑/↓ or Tab move, Enter submits.
 """
 import sys
 from pathlib import Path
@@ -13,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import streamlit as st  # noqa: E402
 
 from app import ui  # noqa: E402
-from app.services import annotation, completion, media  # noqa: E402
+from app.services import annotation, completion, liveview, media  # noqa: E402
 from dataset.core.credentials import SecretsError  # noqa: E402
 from dataset.core.schema import get_class  # noqa: E402
 
@@ -77,9 +79,17 @@ with views:
     st.write(f"This object is a **{a.class_name}**. Look at it from all sides, then answer the "
              f"questions about it.")
     st.markdown("**360° view**")
-    ui.turntable(media.turntable(store, a.object_id), width=420)
-    st.markdown("**3D view**")
-    ui.mesh(store, a.object_id, key=f"mesh-{a.token}", height=380)
+    shown = liveview.current(store, refresh=False)  # what to draw: no wait on store.duckdb
+    if a.object_id in shown.shaded:
+        ui.turntable_blob(store, shown.shaded[a.object_id], width=420)
+    else:  # rendered after the view was read: from store.duckdb, waiting if it must
+        ui.turntable(media.turntable(store, a.object_id), width=420)
+    # the turnable 3D view on request, and then for every object until turned off: drawing it
+    # is most of a browser's work per object (WebGL), and the turntable already shows all sides
+    if st.toggle("3D view you can turn", key="annotate_3d",
+                 help="drag to turn, scroll to zoom; stays on for the next objects"):
+        ui.mesh(store, a.object_id, key=f"mesh-{a.token}", height=380,
+                blob=shown.mesh_blobs.get(a.object_id))
     with st.expander(f"How to answer for a {a.class_name}", expanded=done == 0):
         st.markdown(guide)
         if st.toggle("Show examples of each scale's two ends", key="annotate_examples"):

@@ -60,6 +60,8 @@ class View:
     pending: list[tuple[str, str, str]]              # (response, who, object) live, not in duckdb
     settled: set[str] | None = None                  # redundancy: settled objects (when asked)
     skipped: dict[str, set[str]] = field(default_factory=dict)
+    shaded: dict[str, str] = field(default_factory=dict)     # object_id -> turntable blob
+    mesh_blobs: dict[str, str] = field(default_factory=dict)  # object_id -> current mesh blob
 
 
 _VIEWS: dict[str, View] = {}
@@ -105,6 +107,13 @@ def _read(store, con, signature: tuple, redundancy: bool, target: int) -> View:
     skipped: dict[str, set[str]] = {}
     for who, oid in con.execute("SELECT annotator_id, object_id FROM annotation_skips").fetchall():
         skipped.setdefault(who, set()).add(oid)
+    # what the page shows of an object (its turntable, its mesh), so that drawing the next
+    # object reads no table of store.duckdb either: blobs are files, read without its lock
+    shaded = dict(con.execute("SELECT r.object_id, r.blob FROM renders r JOIN objects o USING "
+                              "(object_id) WHERE r.kind = 'shaded' AND r.mesh_checksum = "
+                              "o.mesh_checksum").fetchall())
+    mesh_blobs = dict(con.execute("SELECT o.object_id, m.blob FROM objects o JOIN meshes m ON "
+                                  "m.checksum = o.mesh_checksum").fetchall())
     settled = None
     if redundancy:
         from app.services.queueing import settled_objects
@@ -112,7 +121,7 @@ def _read(store, con, signature: tuple, redundancy: bool, target: int) -> View:
         settled = set(settled_objects(con, open_)) if open_ else set()
     return View(signature, time.time(), cand, objects, counts, by_annotator, done, bans,
                 set(cand.loc[cand["gold"], "object_id"]), int(seq),
-                [u for u in unmoved if u[0] not in there], settled, skipped)
+                [u for u in unmoved if u[0] not in there], settled, skipped, shaded, mesh_blobs)
 
 
 def current(store, redundancy: bool = False, refresh: bool = True, target: int = 10) -> View:

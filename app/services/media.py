@@ -24,6 +24,16 @@ def _turntable_blob(store: Store, digest: str) -> np.ndarray:
     return load_npz(store.get_blob(digest, verify=True))["images"]
 
 
+@lru_cache(maxsize=64)
+def turntable_gif(store: Store, digest: str, width: int | None = None) -> bytes:
+    """The GIF of the turntable stored as blob `digest`, encoded once per process and width.
+
+    The Annotate page draws one per object for every annotator; encoding twelve frames took
+    about a tenth of the page's server time. A blob's name is its content's hash, so the
+    cached GIF can never be stale."""
+    return gif_bytes(_turntable_blob(store, digest), width=width)
+
+
 def gif_bytes(images: np.ndarray, ms_per_frame: int = 180, width: int | None = None) -> bytes:
     """An endlessly looping GIF of the turntable: the 360° view without any plugin."""
     import io
@@ -43,12 +53,19 @@ MAX_VIEW_FACES = 5000
 
 @lru_cache(maxsize=64)
 def _decimated(store: Store, checksum: str, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    from dataset.core.codec import unpack_mesh
     with store.read() as con:
         row = con.execute("SELECT blob FROM meshes WHERE checksum = ?", [checksum]).fetchall()
     if not row:
         raise KeyError(f"mesh {checksum} is not in the store")
-    v, f = unpack_mesh(store.get_blob(row[0][0], verify=True))
+    return decimated_blob(store, row[0][0], max_faces)
+
+
+@lru_cache(maxsize=64)
+def decimated_blob(store: Store, digest: str,
+                   max_faces: int = MAX_VIEW_FACES) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh stored as blob `digest`, decimated for the browser (see `decimate`)."""
+    from dataset.core.codec import unpack_mesh
+    v, f = unpack_mesh(store.get_blob(digest, verify=True))
     return decimate(v, f, max_faces)
 
 

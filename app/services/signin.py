@@ -178,13 +178,19 @@ def sign_in_curator(store: Store, name: str, password: str, client: str | Source
 
 
 def check_not_banned(store: Store, principal: Principal) -> None:
-    """PermissionError if an annotator was banned after signing in (every page checks)."""
+    """PermissionError if an annotator was banned after signing in (every page checks).
+
+    Read from the app's kept view of store.duckdb (`liveview.current`, re-read whenever the file
+    changed and is free), not from the file itself: every request of every annotator passes
+    here, and while a snapshot or an import holds store.duckdb a direct read waits for it. A ban
+    therefore takes effect on the first request after store.duckdb is free again; submissions
+    check the same view, so nothing a banned worker sends after that is stored."""
     if principal.is_curator:
         return
-    with store.read() as con:
-        if accounts.is_banned(con, principal.annotator_id):
-            raise PermissionError(f"worker {principal.annotator_id!r} has been banned from this "
-                                  f"project and can no longer annotate")
+    from app.services import liveview
+    if principal.annotator_id in liveview.current(store).bans:
+        raise PermissionError(f"worker {principal.annotator_id!r} has been banned from this "
+                              f"project and can no longer annotate")
 
 
 def check_curator(store: Store, principal: Principal | None) -> None:
