@@ -137,13 +137,14 @@ def test_27_2_unknown_snapshot_is_named(full_only):
 
 def test_27_2_a_partial_view_run_predicts_the_new_snapshots_views(full_only):
     """With an HBEONet, the new snapshot's views are HBEONet's own predictions (the stored ones
-    are the training snapshot's views), and the partial-view probe is scored."""
+    are the training snapshot's views), and the partial-view probe is scored. (Couches only:
+    what is checked is one class's; the other two would triple the training and scoring.)"""
     from evaluation.evaluate import snapshot_inputs
     from training.data import load_class
     from training.object.hbeonet import predict
     store, _, _ = full_only
     cfg = C.resolve("demo", {**FULL_ONLY, "snapshot": "demo-v2", "conditions": ["partial"],
-                             "hbeonet": {"max_epochs": 1}})
+                             "classes": ["couch"], "hbeonet": {"max_epochs": 1}})
     manifest = run.train(cfg, snapshot.load("demo-v2", store), log=lambda *a: None)
     r = open_run(store, manifest["run_id"])
     other = load_class(snapshot.load("real-v1", store), "couch")
@@ -154,6 +155,7 @@ def test_27_2_a_partial_view_run_predicts_the_new_snapshots_views(full_only):
     proc = run_cli("evaluation", "run", "--run", r.run_id, "--snapshot", "real-v1", store=store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = results.read(store, "metrics", f"real-v1@{r.run_id}")
+    assert set(m["class"]) == {"couch"}
     conds = set(m.loc[m["metric"] == "top1", "condition"])
     assert {"partial-view:real-probe", "partial-view:source=real"} <= conds, conds
     assert "partial-view:source=real" in set(m.loc[m["metric"] == "iou", "condition"])
