@@ -11,7 +11,9 @@ context per annotator, each signing in and rating ``--objects`` objects with the
 a loop runs ``python -m dataset snapshot create`` against the same store, as a curator cutting
 snapshots while a crowd works would.
 
-Per submission it times Enter -> "Stored — thank you." on the page (stored) and Enter -> the
+It also prints where the CPU went, per submission: the browsers, the app's server, the snapshot
+loop (the browsers share these 2 cores with the server, as the goal asks). Per submission it
+times Enter -> the response stored (its row in ``STORE/live.sqlite``) and Enter -> the
 next object ready (the progress line counts it and question 1 has the focus again). The
 baseline in the same run is one annotator alone, without the snapshot loop: the ratio says
 what the crowd and the snapshots cost on top of the browser's own work. The goal is the
@@ -34,9 +36,10 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from harness import REPO, Bench
+from harness import REPO, Bench, CpuByKind
 
 from app.launch import serve, stop as stop_process
+from dataset.core.live import live_path
 
 BUDGET_S = 5.0        # issue 38: median Enter -> next object ready, 8 annotators + snapshots
 CHROMIUM = Path("/usr/bin/chromium")
@@ -46,6 +49,8 @@ KEYS = "152341"       # one answer per question, as a keyboard user types them
 DESCRIPTION = "this {} has a long narrow body, wide flat parts on both sides and a rounded front"
 TIMEOUT_MS = 180_000  # one step under load; a stalled app fails the run rather than hanging it
 RADIO_FOCUSED = "() => document.activeElement && document.activeElement.type === 'radio'"
+POLL_MS = 50         # how often a wait looks at the page (see `_shows`)
+HAS_TEXT = "(t) => document.body.textContent.includes(t)"
 ANSWERED = """(i) => { const g = document.querySelectorAll('[role="radiogroup"]')[i];
     return !!g && g.querySelector('input:checked') !== null; }"""
 
@@ -99,15 +104,38 @@ async def _answer(page, i: int, key: str, tries: int = 3) -> None:
             await group.get_by_role("radio").nth(int(key) - 1).focus()
         await page.keyboard.press(key)
         try:
-            await page.wait_for_function(ANSWERED, arg=i, timeout=10_000)
+            await page.wait_for_function(ANSWERED, arg=i, timeout=10_000, polling=POLL_MS)
             return
         except Exception:  # playwright's TimeoutError: not answered yet, look again
             continue
     raise RuntimeError(f"question {i + 1} stayed unanswered after {tries} presses of {key!r}")
 
 
+async def _shows(page, text: str) -> None:
+    """Wait until the page holds ``text``, looking every `POLL_MS`.
+
+    Not Playwright's default for ``wait_for_function`` (every animation frame): with 8 pages
+    waiting at once, polling each at 60 Hz was the instrument's own load on these 2 cores, a
+    cost a real annotator's browser does not have. 50 ms is far below the 5 s being measured."""
+    await page.wait_for_function(HAS_TEXT, arg=text, polling=POLL_MS)
+
+
+async def _stored(live: Path, worker: str, n: int) -> None:
+    """Wait until ``worker`` has ``n`` responses in the store (``STORE/live.sqlite``, where a
+    submission is stored first), looking every `POLL_MS`. The page cannot tell: the previous
+    object's "Stored — thank you." is still on it when Enter is pressed."""
+    import sqlite3
+    con = sqlite3.connect(f"file:{live}?mode=ro", uri=True, timeout=30)
+    try:
+        while con.execute("SELECT count(*) FROM responses WHERE annotator_id = ?",
+                          [worker]).fetchone()[0] < n:
+            await asyncio.sleep(POLL_MS / 1000)
+    finally:
+        con.close()
+
+
 async def _annotator(browser, url: str, worker: str, n: int, target: int,
-                     stored: list[float], ready: list[float]) -> None:
+                     stored: list[float], ready: list[float], live: Path) -> None:
     """One worker: sign in, open Annotate, rate ``n`` objects with the keyboard."""
     from app.services.completion import progress_text
     from dataset.core.schema import class_names
@@ -122,7 +150,7 @@ async def _annotator(browser, url: str, worker: str, n: int, target: int,
         await page.get_by_role("link", name="Annotate", exact=True).click()
         await page.get_by_text("Describe the object").first.wait_for()
         for k in range(n):
-            await page.wait_for_function(RADIO_FOCUSED)
+            await page.wait_for_function(RADIO_FOCUSED, polling=POLL_MS)
             body = await page.inner_text("body")
             cls = next((c for c in class_names() if f"This object is a {c}." in body), None)
             if cls is None:   # the queue ran out for this worker: nothing more to time
@@ -135,11 +163,11 @@ async def _annotator(browser, url: str, worker: str, n: int, target: int,
             await page.keyboard.type(DESCRIPTION.format(cls))
             t0 = time.perf_counter()
             await page.keyboard.press("Enter")
-            await page.get_by_text("Stored — thank you.").first.wait_for()
+            await _stored(live, worker, k + 1)
             stored.append(time.perf_counter() - t0)
-            await page.get_by_text(progress_text(k + 1, target)).first.wait_for()
+            await _shows(page, progress_text(k + 1, target))
             if k + 1 < n:
-                await page.wait_for_function(RADIO_FOCUSED)
+                await page.wait_for_function(RADIO_FOCUSED, polling=POLL_MS)
             ready.append(time.perf_counter() - t0)
     except Exception:
         # what the page showed when a step timed out: the first thing to look at
@@ -156,7 +184,7 @@ async def _annotator(browser, url: str, worker: str, n: int, target: int,
         await ctx.close()
 
 
-async def _crowd(url: str, workers: list[str], n: int, target: int):
+async def _crowd(url: str, workers: list[str], n: int, target: int, live: Path):
     from playwright.async_api import async_playwright
     stored: list[float] = []
     ready: list[float] = []
@@ -164,7 +192,7 @@ async def _crowd(url: str, workers: list[str], n: int, target: int):
         browser = await p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS,
                                           headless=True)
         try:
-            await asyncio.gather(*(_annotator(browser, url, w, n, target, stored, ready)
+            await asyncio.gather(*(_annotator(browser, url, w, n, target, stored, ready, live)
                                    for w in workers))
         finally:
             await browser.close()
@@ -179,11 +207,26 @@ def measure(root: Path, work: Path, annotators: int, objects: int, prefix: str,
     target = DEFAULT_TARGET   # the Annotate page's, without ?target=
     workers = [f"{prefix}-{i}" for i in range(annotators)]
     with serve(root, work / f"streamlit-{prefix}.log") as url, \
-            snapshot_loop(root, snapshots) as made:
+            snapshot_loop(root, snapshots) as made, CpuByKind(process_kind) as cpu:
         t0 = time.perf_counter()
-        stored, ready = asyncio.run(_crowd(url, workers, objects, target))
+        stored, ready = asyncio.run(_crowd(url, workers, objects, target, live_path(root)))
         wall = time.perf_counter() - t0
-    return {"stored": stored, "ready": ready, "snapshots": len(made), "wall": wall}
+    return {"stored": stored, "ready": ready, "snapshots": len(made), "wall": wall,
+            "cpu": cpu.seconds()}
+
+
+def process_kind(cmdline: str) -> str:
+    """Where the CPU goes: the browsers, the app's server, the snapshot loop, the bench itself
+    (Chromium renames its processes, so an empty or unknown command line is a browser's)."""
+    if "streamlit" in cmdline:
+        return "app server"
+    if "snapshot create" in cmdline:
+        return "snapshot loop"
+    if "playwright" in cmdline or "/node" in cmdline:
+        return "playwright driver"
+    if "bench_annotation_browser" in cmdline:
+        return "bench"
+    return "browsers"
 
 
 def _p90(xs: list[float]) -> float:
@@ -242,6 +285,12 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{name:44s} {len(r['ready']):4d} {statistics.median(r['stored']):8.2f} / "
               f"{_p90(r['stored']):5.2f} {statistics.median(r['ready']):7.2f} / "
               f"{_p90(r['ready']):5.2f} {r['snapshots']:9d}")
+        cpu = r["cpu"]
+        print(f"{'':4s}CPU seconds per submission: " + ", ".join(
+            f"{k} {v / len(r['ready']):.2f}" for k, v in sorted(cpu.items(), key=lambda kv: -kv[1]))
+            + f" (wall {r['wall']:.0f} s, {sum(cpu.values()) / r['wall']:.2f} cores busy)")
+        bench.note(**{f"{name} CPU s per submission, {k}": v / len(r["ready"])
+                      for k, v in cpu.items()})
         bench.note(**{f"{name} stored median s": statistics.median(r["stored"]),
                       f"{name} stored p90 s": _p90(r["stored"]),
                       f"{name} next median s": statistics.median(r["ready"]),

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from harness import REPO, Bench
+from harness import REPO, Bench, descendants
 
 GOAL_IMAGES_PER_S = 20_000
 
@@ -137,15 +137,11 @@ def child(args) -> None:
 
 def _tree_rss(pid: int) -> int:
     """Resident bytes of ``pid`` and every descendant (from /proc)."""
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
+    total = 0
+    for p in descendants(pid):
         try:
             with open(f"/proc/{p}/status") as f:
                 total += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) << 10
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children") as f:
-                    todo += [int(c) for c in f.read().split()]
         except (OSError, StopIteration, ValueError):
             continue
     return total

@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -48,6 +50,71 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> list[float
         fn()
         out.append(time.perf_counter() - t)
     return out
+
+
+def descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it, from /proc (workers, servers, browsers are
+    processes; a process that ended meanwhile is left out)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo += [int(c) for c in f.read().split()]
+        except (OSError, ValueError):
+            continue
+        out.append(p)
+    return out
+
+
+class CpuByKind:
+    """CPU seconds of this process's tree while the block runs, summed by kind of process.
+
+    ``kind(cmdline)`` names a process from its command line (``/proc/PID/cmdline``, arguments
+    joined by spaces). The tree is sampled every ``every`` seconds and a process keeps its last
+    reading once it has ended, so short-lived children (one ``snapshot create`` after another)
+    count too, up to one interval of their last run."""
+
+    def __init__(self, kind: Callable[[str], str], every: float = 0.25):
+        self.kind, self.every = kind, every
+        self._last: dict[int, tuple[str, float]] = {}
+        self._stop = threading.Event()
+        self._tick = os.sysconf("SC_CLK_TCK")
+
+    def _sample(self) -> None:
+        for p in descendants(os.getpid()):
+            try:
+                with open(f"/proc/{p}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                with open(f"/proc/{p}/cmdline") as f:
+                    cmd = f.read().replace("\0", " ").strip()
+            except OSError:
+                continue
+            self._last[p] = (self.kind(cmd), (int(fields[11]) + int(fields[12])) / self._tick)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every):
+            self._sample()
+
+    def __enter__(self) -> "CpuByKind":
+        self._sample()
+        self._base = dict(self._last)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+
+    def seconds(self) -> dict[str, float]:
+        """CPU seconds by kind spent inside the block (what a process had before it, left out)."""
+        out: dict[str, float] = {}
+        for p, (k, s) in self._last.items():
+            out[k] = out.get(k, 0.0) + s - self._base.get(p, (k, 0.0))[1]
+        return out
 
 
 def median(values: list[float]) -> float:
