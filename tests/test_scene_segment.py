@@ -118,6 +118,16 @@ def test_an_l_shaped_couch_split_by_its_self_occlusion_stays_one_candidate():
     assert kept[0].size_m[0] < 2.4                    # one couch's length, not two
 
 
+def test_a_couch_cut_by_a_slit_stays_one_candidate():
+    """Its two halves 2 cm apart (a seam the floor shows through): the components part them,
+    the 3-D gap joins them (touching, step 4); a 0.3 m box 14 cm off their end is not joined."""
+    halves = [synthetic.Box(-0.51, 3.2, (1.0, 0.8, 0.9)), synthetic.Box(0.51, 3.2, (1.0, 0.8, 0.9))]
+    kept, labels = _kept(halves + [synthetic.Box(1.3, 3.2, (0.3, 0.3, 0.3))])
+    assert len(kept) == 1, [c.size_m for c in kept]
+    assert _iou(kept[0].mask, (labels == 1) | (labels == 2)) >= 0.9
+    assert 1.8 < kept[0].size_m[0] < 2.2
+
+
 @pytest.mark.parametrize("boxes,camera", [
     ([LONG_LEG, BEHIND], HIGH),                                  # one behind the other
     ([synthetic.Box(-0.95, 3.4, (1.6, 0.8, 0.8)), synthetic.Box(0.95, 3.4, (1.6, 0.8, 0.8))],

@@ -33,16 +33,19 @@ The steps, and why each is what it is:
 4. **Fragments** of one object are joined (``_merge_fragments``): a self-occlusion (a couch's
    near arm or back hiding where it meets the seat or the other leg of an L-shaped couch)
    leaves a part seen past a nearer part's edge, split from it by a depth jump that no surface
-   steps. A smaller cluster joins a larger one when (a) they lie within ``MERGE_GAP_SHARE`` of
-   the larger one's longest side of each other in 3-D (at least ``MIN_JUMP_M`` and three
-   sample spacings at their depth), (b) joining them lengthens that side by ``MERGE_GROWTH``
-   at most, inside the class's range, and (c) the smaller lies beyond the larger where they
-   are closest. A fragment lies within its object's span and behind the part hiding the
-   rest; two couches side by side make one far longer, and a table before a sofa (the Kinect
-   frame) is nearer than it. Measured on the demo couch run's 240 scene trials (layout seed
-   0): objects with a kept fragment 23 % -> 8 %, mean mask IoU 0.927 -> 0.963, no kept
-   cluster holding two objects before or after; the Kinect sofa's IoU 0.91 -> 0.90 (a
-   fragment of floor clutter joined it), the KITTI cars' unchanged.
+   steps. A smaller cluster joins a larger one that is a candidate by size (scraps make no
+   candidate) when the two together stay inside the class's range and either they touch (a
+   3-D gap the components' own join would bridge across two pixels: ``MAX_INCIDENCE_TAN`` x
+   2 px at their depth, at least ``MIN_JUMP_M``: pieces cut apart by removed floor noise or a
+   thin link), or (a) they lie within ``MERGE_GAP_SHARE`` of the larger one's longest side of
+   each other in 3-D, (b) joining them lengthens that side by ``MERGE_GROWTH`` at most and (c)
+   the smaller lies beyond the larger where they are closest. A fragment lies within its
+   object's span and behind the part hiding the rest; two couches side by side make one far
+   longer, and a table before a sofa (the Kinect frame) is nearer than it. Measured on the demo
+   couch run's 240 scene trials (layout seed 0): objects with a kept fragment 23 % -> 7 %,
+   mean mask IoU 0.927 -> 0.968, no kept cluster holding two objects after (none in 80 trials
+   before); 15 ms of CPU a 640 x 480 frame (of 145). The Kinect sofa's IoU 0.91 -> 0.90, the
+   KITTI cars' unchanged (``docs/studies/real-frames.md``).
 5. **Size**: each cluster's extents (metres, along its principal axes, 2nd to 98th
    percentile, largest first) are a partial view's, so the class's range (the schema's
    ``size_m``, or ``size_range``) is compared with the longest one; outside it the candidate is
@@ -446,12 +449,13 @@ def _merge_fragments(z: np.ndarray, labels: np.ndarray, cam: Intrinsics,
 
     The ``max_clusters`` largest clusters (of at least ``MIN_POINTS`` pixels and ``min_px``
     rows and columns, as ``_candidates`` counts them) are visited largest first; each joins
-    the nearest group before it (a group: a host and the fragments it took) that lies within
-    ``MERGE_GAP_SHARE`` x the host's longest side of it in 3-D, at least ``MIN_JUMP_M`` or
-    three sample spacings at its depth, when it lies beyond the group where they are closest
-    and the group's longest side with it stays within (1 + ``MERGE_GROWTH``) x the host's own
-    and inside ``size``; otherwise it is a group of its own. Gaps are measured on at most
-    ``MAX_MERGE_POINTS`` points a cluster, so a frame of many clusters stays bounded."""
+    the nearest group before it (a group: a host and the fragments it took) whose host's
+    longest side is inside ``size`` and whose longest side with it stays inside ``size``, when
+    it touches the group (the module's step 4) or lies within ``MERGE_GAP_SHARE`` x the host's
+    longest side of it in 3-D, beyond it where they are closest, lengthening the group to
+    (1 + ``MERGE_GROWTH``) x the host's own side at most; otherwise it is a group of its own.
+    Gaps are measured on at most ``MAX_MERGE_POINTS`` points a cluster, so a frame of many
+    clusters stays bounded."""
     from scipy.spatial import cKDTree
     counts = np.bincount(labels.ravel())
     counts[0] = 0
@@ -465,10 +469,9 @@ def _merge_fragments(z: np.ndarray, labels: np.ndarray, cam: Intrinsics,
     where = where[np.argsort(flat[where], kind="stable")]
     srt = flat[where]
     h, w = z.shape
-    gv, gh = _gaps(labels > 0)
     f_min = min(cam.fx, cam.fy)
     lo, hi = size
-    groups: list[dict] = []      # host label, members, points, trees, box, host's longest side
+    groups: list[dict] = []      # host label, points, trees, box, the host's longest side
     into: dict[int, int] = {}
     for k in order:
         pix = where[np.searchsorted(srt, k):np.searchsorted(srt, k, side="right")]
@@ -477,18 +480,22 @@ def _merge_fragments(z: np.ndarray, labels: np.ndarray, cam: Intrinsics,
         pts = _points(z, pix // w, pix % w, cam)
         few = pts if len(pts) <= MAX_MERGE_POINTS else pts[rng.choice(len(pts), MAX_MERGE_POINTS,
                                                                     replace=False)]
-        # a subsample's nearest neighbours are this far apart at most: the sampling's own gap
-        spacing = float(np.median(pts[:, 2])) * max(gv, gh, math.sqrt(len(pts) / len(few))) / f_min
+        z_mid = float(np.median(pts[:, 2]))
+        # touching: closer than the components' own join allows across two pixels
+        touch = max(MIN_JUMP_M, 2 * MAX_INCIDENCE_TAN * z_mid / f_min)
         best, best_gap = None, math.inf
         for g in groups:
-            reach = max(MERGE_GAP_SHARE * g["side"], MIN_JUMP_M, 3 * spacing)
+            if not lo <= g["side"] <= hi:   # fragments join a candidate; scraps make none
+                continue
+            reach = max(MERGE_GAP_SHARE * g["side"], touch)
             if np.any(few.min(axis=0) - g["box"][1] > reach) or \
                     np.any(g["box"][0] - few.max(axis=0) > reach):
                 continue
             gap, behind = _gap_behind(few, g["trees"], reach)
-            if behind and gap <= reach and gap < best_gap:
+            if gap < best_gap and (gap <= touch or (behind and gap <= reach)):
                 joined = _extents(np.vstack([g["points"], pts]))[0]
-                if joined <= (1 + MERGE_GROWTH) * g["side"] and lo <= joined <= hi:
+                if lo <= joined <= hi and (gap <= touch
+                                           or joined <= (1 + MERGE_GROWTH) * g["side"]):
                     best, best_gap = g, gap
         if best is None:
             groups.append({"host": k, "points": pts, "trees": [cKDTree(few)],
