@@ -28,13 +28,14 @@ def _age(store: Store, digests) -> None:
         os.utime(store.blob_path(d), (OLD, OLD))
 
 
-@pytest.fixture
-def rerendered(tiny_demo, tmp_path):
+@pytest.fixture(scope="module")
+def rerendered_template(tiny_demo, tmp_path_factory):
     """The tiny demo copied, its depth views rendered twice more with other settings: the
     first renders are referenced by snapshot demo-v1 only, the second by nothing, the third
-    by the live table; plus one stray blob of nothing."""
+    by the live table; plus one stray blob of nothing. Built once (two render jobs); each test
+    gets its own copy (``rerendered``), since gc deletes from it."""
     src, _ = tiny_demo
-    store = Store(tmp_path / "store")
+    store = Store(tmp_path_factory.mktemp("gc-template") / "store")
     shutil.copytree(src.root, store.root)
     first = _renders(store)
     run_cli("dataset", "render", "--views", "3", "--turntable", "0", store=store, check=True)
@@ -43,6 +44,15 @@ def rerendered(tiny_demo, tmp_path):
     third = _renders(store) - first - second
     stray = store.put_blob(b"nothing points at me")
     assert first and second and third and not (first & second) and not (second & third)
+    return store.root, first, second, third, stray
+
+
+@pytest.fixture
+def rerendered(rerendered_template, tmp_path):
+    """A private copy of ``rerendered_template``, every blob in it old enough to collect."""
+    root, first, second, third, stray = rerendered_template
+    store = Store(tmp_path / "store")
+    shutil.copytree(root, store.root)
     everything = [p.name for p in store.blobs_dir.glob("??/*")]
     _age(store, everything)
     return store, first, second, third, stray
