@@ -282,8 +282,7 @@ def _figure_examples(run, snap, cls: str, path, n: int = 3) -> bool:
         for c, (grid, title) in enumerate(((data.voxels[o], "true voxels"),
                                            (recon, "HBEONet back-projection"))):
             ax = fig.add_subplot(len(test), 4, 4 * r + 2 + c, projection="3d")
-            g = _pool(grid, 2)
-            ax.voxels(g, facecolors="tab:blue" if c == 0 else "tab:orange", edgecolor="none")
+            _draw_voxels(ax, _pool(grid, 2), "tab:blue" if c == 0 else "tab:orange")
             ax.view_init(elev=20, azim=-60)
             ax.set_axis_off()
             ax.set_title(title, fontsize=9)
@@ -299,6 +298,36 @@ def _figure_examples(run, snap, cls: str, path, n: int = 3) -> bool:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return True
+
+
+def _voxel_faces(grid: np.ndarray) -> np.ndarray:
+    """(F, 4, 3) corners of every face between a filled voxel and an empty one (or the grid's
+    edge), wound as ``Axes3D.voxels`` winds them (outward normals, so the shading matches)."""
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.intp)
+    filled = np.pad(np.asarray(grid, bool), 1)
+    inside = np.argwhere(filled) - 1                  # voxel indices in the unpadded grid
+    faces = []
+    permute = np.eye(3, dtype=np.intp)
+    for _ in range(3):                                # the YZ, ZX and XY orientations
+        axis = int(np.flatnonzero(permute[:, 2])[0])  # the axis the face is perpendicular to
+        step = np.eye(3, dtype=np.intp)[axis]
+        pos = square @ permute.T
+        for sign, corners, base in ((1, pos, step), (-1, pos[::-1], 0 * step)):
+            n = inside + 1 + sign * step
+            open_ = ~filled[n[:, 0], n[:, 1], n[:, 2]]
+            faces.append(inside[open_][:, None, :] + base + corners[None])
+        permute = np.roll(permute, 1, axis=0)
+    return np.concatenate(faces).astype(float)
+
+
+def _draw_voxels(ax, grid: np.ndarray, color: str) -> None:
+    """``ax.voxels(grid, facecolors=color, edgecolor="none")`` as one shaded collection of the
+    exposed faces: the same picture (each face depth-sorted on its own) in a fraction of the
+    time; ``Axes3D.voxels`` builds one collection per voxel, seconds per 16³ grid."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    ax.add_collection3d(Poly3DCollection(_voxel_faces(grid), facecolors=color, edgecolor="none",
+                                         shade=True))
+    ax.auto_scale_xyz(*([0, n] for n in grid.shape))
 
 
 def _pool(grid: np.ndarray, k: int) -> np.ndarray:

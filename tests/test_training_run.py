@@ -278,6 +278,40 @@ def test_report_with_figures_and_comparison(trained):
     assert "paper's Table II" in proc.stdout and "paper's Table I" in proc.stdout
 
 
+def test_example_voxels_are_drawn_with_the_faces_axes3d_voxels_draws():
+    """The report's voxel panels are one collection of exposed faces (``Axes3D.voxels`` makes
+    one collection per voxel and took seconds a panel): the same faces, wound the same way
+    (so shaded the same), and the same axis limits."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d import art3d, axes3d
+
+    from evaluation.report import _draw_voxels, _voxel_faces
+    grid = np.random.default_rng(0).random((7, 6, 5)) < 0.4
+    grid[1:5, 1:4, 1:4] = True
+    drawn = []
+
+    class Spy(art3d.Poly3DCollection):
+        def __init__(self, verts, *args, **kwargs):
+            drawn.extend(np.asarray(v, float).tolist() for v in verts)
+            super().__init__(verts, *args, **kwargs)
+
+    fig = plt.figure()
+    ref = fig.add_subplot(121, projection="3d")
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(axes3d.art3d, "Poly3DCollection", Spy)
+        ref.voxels(grid, facecolors="tab:blue", edgecolor="none")
+    ours = fig.add_subplot(122, projection="3d")
+    _draw_voxels(ours, grid, "tab:blue")
+    faces = sorted(map(str, _voxel_faces(grid).tolist()))
+    assert drawn and sorted(map(str, drawn)) == faces
+    assert [ref.get_xlim3d(), ref.get_ylim3d(), ref.get_zlim3d()] == \
+        [ours.get_xlim3d(), ours.get_ylim3d(), ours.get_zlim3d()]
+    assert len(ours.collections) == 1
+    plt.close(fig)
+
+
 def test_views_per_object_cap(tiny_demo):
     store, _ = tiny_demo
     data = load_class(snapshot.load("demo-v1", store), "couch")
