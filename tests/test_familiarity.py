@@ -289,7 +289,17 @@ def test_study_without_a_run_id_is_a_usage_error(tiny_run):
     assert proc.returncode != 0 and "--run: at least one run id" in proc.stderr
 
 
-def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
+@pytest.fixture(scope="module")
+def evaluated(tiny_run):
+    """``tiny_run`` after ``evaluate_run`` (once for the module: the Ground page lists only
+    evaluated runs, and the published rows are checked)."""
+    from evaluation.evaluate import evaluate_run
+    store, r = tiny_run
+    evaluate_run(store, r, log=lambda *a: None)
+    return tiny_run
+
+
+def test_ground_page_shows_the_warning(evaluated, couch, tmp_path):
     """The Ground page, in a real browser, on the tiny run published by the evaluation: a whole
     frame uploaded beside a test render gets the plain warning, naming the file."""
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -300,9 +310,7 @@ def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
     from playwright.sync_api import sync_playwright
 
     from app.services.common import open_store
-    from evaluation.evaluate import evaluate_run
-    store, r = tiny_run
-    evaluate_run(store, r, log=lambda *a: None)   # publishes results.runs: the page lists it
+    store, r = evaluated                          # results.runs published: the page lists it
     open_store(store.root)                        # the app's own tables
     test = couch.depth[couch.views_of("test")].astype(np.float32)
     np.save(tmp_path / "render.npy", test[0])
@@ -322,14 +330,12 @@ def test_ground_page_shows_the_warning(tiny_run, couch, tmp_path):
             browser.close()
 
 
-def test_evaluation_publishes_per_object_familiarity(tiny_run):
+def test_evaluation_publishes_per_object_familiarity(evaluated):
     """``evaluate_run`` adds 'partial-view' rows of model 'familiarity': the test objects' mean
     score and the share of them whose views are all under the dev threshold; and 'full-view'
     ones for their shapes' reconstruction."""
     from evaluation import results
-    from evaluation.evaluate import evaluate_run
-    store, r = tiny_run
-    evaluate_run(store, r, log=lambda *a: None)
+    store, r = evaluated
     m = results.read(store, "metrics", r.run_id)
     rows = m[(m["model"] == "familiarity") & (m["condition"] == "partial-view")].set_index("metric")
     n_test = len(load_class(r.snapshot(), "couch").objects_in("test"))
