@@ -51,6 +51,22 @@ def tiny_demo(tmp_path_factory):
     return store, result
 
 
+@pytest.fixture(scope="session")
+def ci_tiny_run(tiny_demo, tmp_path_factory):
+    """experiments/ci-tiny.toml trained and evaluated by the real CLI on a copy of the tiny demo,
+    once per session: the results pages (test_report_docs) and the studies that read a run
+    (test_annotation_queue_study) use it read-only; a study writes only to its --out/--docs."""
+    import shutil
+
+    from dataset.core.store import Store
+    src, _ = tiny_demo
+    store = Store(tmp_path_factory.mktemp("ci-run") / "store")
+    shutil.copytree(src.root, store.root)
+    run_cli("training.run", "--config", "experiments/ci-tiny.toml", store=store, check=True,
+            timeout=900)
+    return store
+
+
 APP_CURATOR, APP_PASSWORD, APP_VERSION = "alice", "correct-horse-battery", "app-v1"
 
 
