@@ -6,7 +6,6 @@ import argparse
 import json
 import re
 import shlex
-import shutil
 
 import numpy as np
 import pandas as pd
@@ -116,16 +115,12 @@ def test_a_run_scored_on_another_snapshot_names_both_commands():
 
 
 @pytest.fixture(scope="module")
-def ci_run(tiny_demo, tmp_path_factory):
-    """experiments/ci-tiny.toml trained and evaluated by the real CLI on a copy of the tiny demo."""
-    from dataset.core.store import Store
+def ci_run(ci_tiny_run):
+    """experiments/ci-tiny.toml trained and evaluated by the real CLI on a copy of the tiny demo
+    (conftest's session run), with its one run's row and its metrics."""
     from evaluation import results
-    src, _ = tiny_demo
-    store = Store(tmp_path_factory.mktemp("ci-run") / "store")
-    shutil.copytree(src.root, store.root)
-    run_cli("training.run", "--config", "experiments/ci-tiny.toml", store=store, check=True,
-            timeout=900)
-    return store, results.read(store, "runs").iloc[0], results.read(store, "metrics")
+    return (ci_tiny_run, results.read(ci_tiny_run, "runs").iloc[0],
+            results.read(ci_tiny_run, "metrics"))
 
 
 def test_pages_are_regenerated_from_a_real_tiny_run(ci_run, tmp_path):
