@@ -1,7 +1,6 @@
 """The annotation-queue study (evaluation.studies.annotation_queue) on a tiny full-view run."""
 from __future__ import annotations
 
-import shutil
 
 import numpy as np
 import pandas as pd
@@ -11,14 +10,13 @@ from conftest import run_cli
 
 
 @pytest.fixture(scope="module")
-def full_view_run(tiny_demo, tmp_path_factory):
-    from dataset.core.store import Store
-    src, _ = tiny_demo
-    store = Store(tmp_path_factory.mktemp("aq") / "store")
-    shutil.copytree(src.root, store.root)
-    run_cli("training.run", "--config", "experiments/ci-tiny.toml", "--conditions", "full",
-            "--classes", "couch", "--no-eval", store=store, check=True, timeout=900)
-    return store
+def full_view_run(ci_tiny_run):
+    """A store whose latest run has ci-tiny's full-view couch model: conftest's session run of
+    experiments/ci-tiny.toml (every condition and class; the studies read its couch stages and
+    retrain only in memory, so sharing it is read-only)."""
+    from training.runs import open_run
+    assert "joint-full-wordmean-cosine" in open_run(ci_tiny_run, "latest").stages("couch")
+    return ci_tiny_run
 
 
 def test_annotated_subset_drops_unannotated_objects_and_their_sentences(full_view_run):
