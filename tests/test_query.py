@@ -239,26 +239,29 @@ def test_27_4_shared_frames_go_through_the_cli(crafted_store):
     real = require_shared(SHARED / "real" / "depth")
     kitti, sofa = real / "kitti_000008", real / "kinect2_sofa"
     intrinsics = ["--fx", "721.5377", "--fy", "721.5377", "--cx", "609.5593", "--cy", "172.854"]
+    from concurrent.futures import ThreadPoolExecutor
     base = ["evaluation", "query", "--run", RUN[:6], "--class", "couch", "--text", "a car", "--json"]
     depth = str(kitti / "depth_lidar_mm.png")
-    proc = run_cli(*base, depth, depth, "--mask", str(kitti / "mask_car1_z7.9m.png"),
-                   "--mask", str(kitti / "mask_car3_z14.4m.png"), *intrinsics, store=crafted_store)
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    two_cars = [depth, depth, "--mask", str(kitti / "mask_car1_z7.9m.png"),
+                "--mask", str(kitti / "mask_car3_z14.4m.png"), *intrinsics]
+    queries = [base + two_cars,
+               base[:-1] + two_cars,                   # the same, as ranked lines
+               base + [depth, "--mask", str(kitti / "mask_car4_z33.2m.png"), *intrinsics],
+               base + [str(sofa / "depth.png"), "--mask", str(sofa / "mask.png")],
+               base + [str(sofa / "depth.png")]]       # the whole room
+    # independent read-only queries, each in its own interpreter: two at a time
+    with ThreadPoolExecutor(2) as pool:
+        masked, lines, sparse, sofa_masked, room = pool.map(
+            lambda args: run_cli(*args, store=crafted_store), queries)
+    assert masked.returncode == 0, masked.stderr
+    out = json.loads(masked.stdout)
     assert len(out["scores"]) == 2
     assert out["best_mask"] == str(kitti / ("mask_car1_z7.9m.png", "mask_car3_z14.4m.png")[out["best"]])
     # one frame, two masks: each ranked line names its mask, or the two would read alike
-    proc = run_cli(*base[:-1], depth, depth, "--mask", str(kitti / "mask_car1_z7.9m.png"),
-                   "--mask", str(kitti / "mask_car3_z14.4m.png"), *intrinsics, store=crafted_store)
-    assert proc.returncode == 0, proc.stderr
-    ranked = [line for line in proc.stdout.splitlines() if re.match(r"^[12]\. ", line)]
-    assert len(ranked) == 2 and {"car1" in ranked[0], "car1" in ranked[1]} == {True, False}, proc.stdout
+    assert lines.returncode == 0, lines.stderr
+    ranked = [line for line in lines.stdout.splitlines() if re.match(r"^[12]\. ", line)]
+    assert len(ranked) == 2 and {"car1" in ranked[0], "car1" in ranked[1]} == {True, False}, lines.stdout
     assert all(f"{depth} [mask " in line for line in ranked)
-    proc = run_cli(*base, depth, "--mask", str(kitti / "mask_car4_z33.2m.png"), *intrinsics,
-                   store=crafted_store)
-    assert proc.returncode == 2 and "depth too sparse to fill: 41 measured pixels" in proc.stderr
-    proc = run_cli(*base, str(sofa / "depth.png"), "--mask", str(sofa / "mask.png"),
-                   store=crafted_store)
-    assert proc.returncode == 0, proc.stderr
-    proc = run_cli(*base, str(sofa / "depth.png"), store=crafted_store)   # the whole room
-    assert proc.returncode == 0, proc.stderr
+    assert sparse.returncode == 2 and "depth too sparse to fill: 41 measured pixels" in sparse.stderr
+    assert sofa_masked.returncode == 0, sofa_masked.stderr
+    assert room.returncode == 0, room.stderr
