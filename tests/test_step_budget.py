@@ -50,3 +50,14 @@ def test_the_run_setting_has_one_default_a_range_and_enters_the_fingerprint():
     budget = hbeonet_inputs(cfg, base, code, "beo", None)
     assert plain != budget and budget["hbeonet"]["max_steps"] == 300
     assert asdict(C.resolve("demo").hbeonet)["max_steps"] == 0
+
+
+def test_the_progress_line_counts_the_epochs_the_budget_allows(capsys):
+    """The 20-view study run printed 'epoch 1/25 (4%) ... ETA 4h54m' and then stopped, its
+    274-step budget spent: the bar now counts the epochs the budget allows."""
+    depth, y = _data()   # 3 steps an epoch: a budget of 5 allows 2 of the 10 epochs
+    fit_hbeonet(HBEONetConfig(**{**SMALL, "progress": True}, max_epochs=10, max_steps=5),
+                depth, y, depth[:16], y[:16], log=None, desc="budget")
+    out = capsys.readouterr()
+    text = out.out + out.err
+    assert "epoch 1/2" in text and "/10" not in text, text

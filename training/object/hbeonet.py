@@ -270,7 +270,10 @@ def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
         best_state, bad_epochs = None, 0
 
         # One bar per fit on a terminal; plain lines at a bounded rate in a log file.
-        bar = Progress(c.max_epochs, desc, "epoch", enabled=c.progress and rank == 0)
+        # the epochs the fit can run: a step budget may end it sooner (and the bar's ETA with it)
+        epochs = c.max_epochs if not c.max_steps else \
+            min(c.max_epochs, math.ceil(c.max_steps / max(1, math.ceil(n / c.batch_size))))
+        bar = Progress(epochs, desc, "epoch", enabled=c.progress and rank == 0)
         history["steps"] = 0
         for epoch in range(c.max_epochs):
             t0 = time.perf_counter()
