@@ -27,7 +27,7 @@ def test_the_study_trains_both_runs_at_one_budget_and_writes_the_page(tmp_path):
     experiment = tmp_path / "tiny.toml"   # the study's file, shrunk: 3 steps, one joint epoch
     experiment.write_text(paper_views.EXPERIMENT.read_text()
                           .replace("max_steps = 274", "max_steps = 3")
-                          .replace("[joint]\n", "[joint]\nmax_epochs = 1\n"))
+                          .replace("max_epochs = 200", "max_epochs = 1"))
     docs = tmp_path / "docs"
     argv = ["--experiment", str(experiment), "--docs", str(docs)]
     assert paper_views.main(argv, store=store) == 0
