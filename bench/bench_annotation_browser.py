@@ -120,22 +120,50 @@ async def _shows(page, text: str) -> None:
     await page.wait_for_function(HAS_TEXT, arg=text, polling=POLL_MS)
 
 
-async def _stored(live: Path, worker: str, n: int) -> None:
-    """Wait until ``worker`` has ``n`` responses in the store (``STORE/live.sqlite``, where a
-    submission is stored first), looking every `POLL_MS`. The page cannot tell: the previous
-    object's "Stored — thank you." is still on it when Enter is pressed."""
+async def _stored(live: Path, worker: str, n: int, timeout: float) -> bool:
+    """Whether ``worker`` has ``n`` responses in the store (``STORE/live.sqlite``, where a
+    submission is stored first) within ``timeout`` seconds, looking every `POLL_MS`. The page
+    cannot tell: the previous object's "Stored — thank you." is still on it when Enter is
+    pressed."""
     import sqlite3
     con = sqlite3.connect(f"file:{live}?mode=ro", uri=True, timeout=30)
+    deadline = time.perf_counter() + timeout
     try:
         while con.execute("SELECT count(*) FROM responses WHERE annotator_id = ?",
                           [worker]).fetchone()[0] < n:
+            if time.perf_counter() > deadline:
+                return False
             await asyncio.sleep(POLL_MS / 1000)
+        return True
     finally:
         con.close()
 
 
+async def _submit(page, live: Path, worker: str, n: int, cls: str, refused: list[str]) -> None:
+    """Enter, then wait for the response to be stored. A submission the page refuses (a key
+    that landed while the form redrew, so the server never had that answer) is fixed as a
+    person fixes it: answer the questions the page names again and submit once more; each such
+    refusal is counted (`refused`), since it is a lost keystroke the crowd would meet too."""
+    from dataset.core.schema import get_class
+    await page.keyboard.press("Enter")
+    for attempt in range(3):
+        if await _stored(live, worker, n, TIMEOUT_MS / 1000 / 3):
+            return
+        body = await page.inner_text("body")
+        named = [i for i, a in enumerate(get_class(cls).attributes)
+                 if f"{a.question}: choose one of the five answers" in body]
+        refused.append(f"{worker} object {n}: not stored; the page named questions "
+                       f"{[i + 1 for i in named]}")
+        for i in named:
+            await page.get_by_role("radiogroup").nth(i).get_by_role("radio").nth(
+                int(KEYS[i]) - 1).check()
+        await page.get_by_role("button", name="Submit").click()
+    raise RuntimeError(f"{worker}: object {n} was not stored after 3 submissions")
+
+
 async def _annotator(browser, url: str, worker: str, n: int, target: int,
-                     stored: list[float], ready: list[float], live: Path) -> None:
+                     stored: list[float], ready: list[float], live: Path,
+                     refused: list[str]) -> None:
     """One worker: sign in, open Annotate, rate ``n`` objects with the keyboard."""
     from app.services.completion import progress_text
     from dataset.core.schema import class_names
@@ -162,8 +190,7 @@ async def _annotator(browser, url: str, worker: str, n: int, target: int,
             await box.press("End")
             await page.keyboard.type(DESCRIPTION.format(cls))
             t0 = time.perf_counter()
-            await page.keyboard.press("Enter")
-            await _stored(live, worker, k + 1)
+            await _submit(page, live, worker, k + 1, cls, refused)
             stored.append(time.perf_counter() - t0)
             await _shows(page, progress_text(k + 1, target))
             if k + 1 < n:
@@ -188,15 +215,17 @@ async def _crowd(url: str, workers: list[str], n: int, target: int, live: Path):
     from playwright.async_api import async_playwright
     stored: list[float] = []
     ready: list[float] = []
+    refused: list[str] = []
     async with async_playwright() as p:
         browser = await p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS,
                                           headless=True)
         try:
-            await asyncio.gather(*(_annotator(browser, url, w, n, target, stored, ready, live)
+            await asyncio.gather(*(_annotator(browser, url, w, n, target, stored, ready, live,
+                                              refused)
                                    for w in workers))
         finally:
             await browser.close()
-    return stored, ready
+    return stored, ready, refused
 
 
 def measure(root: Path, work: Path, annotators: int, objects: int, prefix: str,
@@ -209,24 +238,26 @@ def measure(root: Path, work: Path, annotators: int, objects: int, prefix: str,
     with serve(root, work / f"streamlit-{prefix}.log") as url, \
             snapshot_loop(root, snapshots) as made, CpuByKind(process_kind) as cpu:
         t0 = time.perf_counter()
-        stored, ready = asyncio.run(_crowd(url, workers, objects, target, live_path(root)))
+        stored, ready, refused = asyncio.run(_crowd(url, workers, objects, target,
+                                                    live_path(root)))
         wall = time.perf_counter() - t0
     return {"stored": stored, "ready": ready, "snapshots": len(made), "wall": wall,
-            "cpu": cpu.seconds()}
+            "cpu": cpu.seconds(), "refused": refused}
 
 
 def process_kind(cmdline: str) -> str:
     """Where the CPU goes: the browsers, the app's server, the snapshot loop, the bench itself
-    (Chromium renames its processes, so an empty or unknown command line is a browser's)."""
+    and Playwright's driver (Chromium renames some of its processes, so an empty command line
+    is a browser's; its profile folder is named after Playwright, so Chromium is asked first)."""
     if "streamlit" in cmdline:
         return "app server"
     if "snapshot create" in cmdline:
         return "snapshot loop"
-    if "playwright" in cmdline or "/node" in cmdline:
+    if "chrom" in cmdline or not cmdline:
+        return "browsers"
+    if "playwright" in cmdline:
         return "playwright driver"
-    if "bench_annotation_browser" in cmdline:
-        return "bench"
-    return "browsers"
+    return "bench"
 
 
 def _p90(xs: list[float]) -> float:
@@ -285,6 +316,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{name:44s} {len(r['ready']):4d} {statistics.median(r['stored']):8.2f} / "
               f"{_p90(r['stored']):5.2f} {statistics.median(r['ready']):7.2f} / "
               f"{_p90(r['ready']):5.2f} {r['snapshots']:9d}")
+        for line in r["refused"]:
+            print(f"{'':4s}refused submission: {line}")
         cpu = r["cpu"]
         print(f"{'':4s}CPU seconds per submission: " + ", ".join(
             f"{k} {v / len(r['ready']):.2f}" for k, v in sorted(cpu.items(), key=lambda kv: -kv[1]))
@@ -296,6 +329,7 @@ def main(argv: list[str] | None = None) -> None:
                       f"{name} next median s": statistics.median(r["ready"]),
                       f"{name} next p90 s": _p90(r["ready"]),
                       f"{name} submissions": len(r["ready"]),
+                      f"{name} refused submissions": len(r["refused"]),
                       f"{name} snapshots": r["snapshots"]})
     med = statistics.median(load["ready"])
     bench.compare("Enter -> next object, crowd", med, statistics.median(base["ready"]),
