@@ -61,3 +61,25 @@ def test_the_progress_line_counts_the_epochs_the_budget_allows(capsys):
     out = capsys.readouterr()
     text = out.out + out.err
     assert "epoch 1/2" in text and "/10" not in text, text
+
+
+def test_the_plan_counts_predicting_every_view_whatever_the_budget(tiny_demo, monkeypatch):
+    """The HBEONet stage predicts every stored view after its fit, however few it trains on; the
+    plan left that pass out, and a 600-view couch run planned at 7 min spent about 2 h in it."""
+    from dataset import snapshot as snapshots
+    from training import plan as P
+    store, _ = tiny_demo
+    snap = snapshots.load("demo-v1", store)
+    cfg = C.resolve("demo", flags={"hbeonet": {"max_steps": 1, "max_views": 2}})
+    rate = P.HBEONET_PREDICT_SECONDS_PER_IMAGE[cfg.hbeonet.arch]
+
+    def couch():
+        plan = P.plan_run(cfg, snap, store.root / "no-stages")
+        return next(s for s in plan.steps if s.name == "[couch]")
+
+    views = P._class_counts(snap, "couch")["views"]
+    with_pass = couch()
+    assert f"then predicting all {views:,} views" in with_pass.basis
+    monkeypatch.setitem(P.HBEONET_PREDICT_SECONDS_PER_IMAGE, cfg.hbeonet.arch, 0.0)
+    nets = 1 + ("frontal" in C.transfer_nets(cfg))
+    assert with_pass.seconds - couch().seconds == pytest.approx(nets * views * rate)

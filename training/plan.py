@@ -18,6 +18,12 @@ from training import config as C
 # default one's couches (40 objects, 64³). Seconds per depth image per epoch (train and dev):
 HBEONET_SECONDS_PER_IMAGE = {"small": 0.008, "paper": 0.032}   # the paper arch: issue 35's
                                                                # upper figure (32 s per 1,000)
+# After its fit the stage predicts the coefficients of *every* stored view of the class (the
+# later stages and the evaluation index them by view), whatever max_views or max_steps read:
+# bench/bench_hbeonet.py, 1.07 ms per image in batches of 256 on 2 idle cores (small arch),
+# the paper arch about 4x (its parameters, as NET_BYTES). Left out, a 600-view couch run
+# planned at 7 min spent about 2 h predicting its 750,000 views (issue 35.7, loaded machine).
+HBEONET_PREDICT_SECONDS_PER_IMAGE = {"small": 0.0011, "paper": 0.0044}
 MONO_SECONDS_PER_IMAGE = 0.012
 JOINT_SECONDS_PER_SENTENCE_EPOCH = 5e-5
 BEO_SECONDS_PER_CELL = 1e-6   # VBPCA, per training object and voxel cell (6.3 s: 32 couches at 64³)
@@ -79,6 +85,7 @@ def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
             steps_seen = min(steps_seen, cfg.hbeonet.max_steps * cfg.hbeonet.batch_size)
         seconds = (train * cells * BEO_SECONDS_PER_CELL
                    + nets * steps_seen * HBEONET_SECONDS_PER_IMAGE[arch]
+                   + nets * n["views"] * HBEONET_PREDICT_SECONDS_PER_IMAGE[arch]
                    + monos * cfg.monolithic.max_epochs * seen(cfg.monolithic.max_views)
                    * MONO_SECONDS_PER_IMAGE
                    + joints * cfg.joint.max_epochs * n["sentences"]
@@ -96,7 +103,8 @@ def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
             f"[{cls}]", n["objects"], images=n["views"], bytes=int(size), seconds=seconds,
             basis=f"{train} train / {dev} dev / {n['split']['test']} test objects, "
                   f"{nets} HBEONet(s) x {cfg.hbeonet.max_epochs} epochs over {images:,.0f} "
-                  f"views{budget}, {monos} monolithic, {joints} grounding models, BEO {k} components "
+                  f"views{budget}, then predicting all {n['views']:,} views, {monos} monolithic, "
+                  f"{joints} grounding models, BEO {k} components "
                   f"at {n['resolution']}³" + ("; stages stored by an earlier run with the same inputs "
                                                "are reused and cost less" if reused else ""),
             verb="to train on"))
