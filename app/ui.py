@@ -216,10 +216,13 @@ def plain(text: str) -> str:
     return _MARKDOWN_SPECIAL.sub(r"\\\1", " ".join(str(text).split()))
 
 
+NO_TURNTABLE = "no turntable rendered for this object (run `python -m dataset render`)"
+
+
 def turntable(images, caption: str | None = None, width: int = 260) -> None:
     """The shaded turntable as a looping GIF: the 360° view, turning by itself."""
     if images is None:
-        st.info("no turntable rendered for this object (run `python -m dataset render`)")
+        st.info(NO_TURNTABLE)
         return
     st.image(media.gif_bytes(images, width=width), caption=caption)
 
@@ -244,7 +247,7 @@ def turntable_blob(store_, digest: str | None, width: int = 260) -> None:
     """`turntable` for the render stored as blob `digest` (None: none rendered), its GIF
     encoded once per process (`media.turntable_gif`)."""
     if digest is None:
-        st.info("no turntable rendered for this object (run `python -m dataset render`)")
+        st.info(NO_TURNTABLE)
         return
     st.image(media.turntable_gif(store_, digest, width))
 
