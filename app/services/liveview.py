@@ -30,7 +30,8 @@ import pandas as pd
 from dataset.core.live import StoreBusy, live_store, without_waiting
 
 CANDIDATES_SQL = """
-SELECT o.object_id, o.class, o.object_id IN (SELECT object_id FROM gold_items) AS gold
+SELECT o.object_id, o.class, o.object_id IN (SELECT object_id FROM gold_items) AS gold,
+       r.blob AS shaded
 FROM objects o
 JOIN renders r ON r.object_id = o.object_id AND r.kind = 'shaded'
               AND r.mesh_checksum = o.mesh_checksum
@@ -49,7 +50,7 @@ class View:
     """One reading of store.duckdb (see the module doc)."""
     signature: tuple
     read_at: float                                   # time.time() of the reading
-    candidates: pd.DataFrame                         # object_id, class, gold (accepted, shaded)
+    candidates: pd.DataFrame                         # object_id, class, gold, shaded (blob)
     objects: dict[str, tuple[str, str, str]]         # object_id -> (class, status, checksum)
     counts: dict[str, int]                           # responses by object (banned left out)
     by_annotator: dict[str, int]                     # responses by annotator
@@ -109,9 +110,7 @@ def _read(store, con, signature: tuple, redundancy: bool, target: int) -> View:
         skipped.setdefault(who, set()).add(oid)
     # what the page shows of an object (its turntable, its mesh), so that drawing the next
     # object reads no table of store.duckdb either: blobs are files, read without its lock
-    shaded = dict(con.execute("SELECT r.object_id, r.blob FROM renders r JOIN objects o USING "
-                              "(object_id) WHERE r.kind = 'shaded' AND r.mesh_checksum = "
-                              "o.mesh_checksum").fetchall())
+    shaded = dict(zip(cand["object_id"], cand["shaded"]))
     mesh_blobs = dict(con.execute("SELECT o.object_id, m.blob FROM objects o JOIN meshes m ON "
                                   "m.checksum = o.mesh_checksum").fetchall())
     settled = None
