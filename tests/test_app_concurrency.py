@@ -14,6 +14,7 @@ import threading
 import time
 
 from app import services
+from app.services import annotation
 from conftest import REPO
 from dataset import snapshot
 from dataset.core.schema import get_class
@@ -81,6 +82,8 @@ def test_ten_sessions_store_200_annotations_while_snapshots_are_created(app_stor
         for t in threads:
             t.join(timeout=300)
         wall = time.time() - t_start
+        stuck = [k for k, t in enumerate(threads) if t.is_alive()]
+        assert not stuck, f"sessions {stuck} were still submitting after 300 s"
     finally:
         stop.touch()
         out, err = proc.communicate(timeout=120)
@@ -89,6 +92,9 @@ def test_ten_sessions_store_200_annotations_while_snapshots_are_created(app_stor
 
     snaps = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     assert snaps, "no snapshot was created during the run"
+    # stored means committed to the live store; the mover copies it into store.duckdb in the
+    # background, and under load it may still be behind when the last thread returns
+    annotation.flush(store)
     rows = store.df("SELECT annotator_id, count(*) AS n, count(DISTINCT object_id) AS objects "
                     "FROM sentences WHERE batch = 'app' GROUP BY 1 ORDER BY 1")
     assert rows["n"].tolist() == [SUBMITS] * SESSIONS  # all 200 stored, none twice
