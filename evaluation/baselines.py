@@ -15,15 +15,37 @@ import numpy as np
 EPS = 1e-6
 
 
-def nearest_neighbour(database: np.ndarray, queries: np.ndarray, batch: int = 512) -> np.ndarray:
-    """Index of the database row closest (Euclidean) to each query row."""
+def nearest_neighbour(database, queries: np.ndarray, batch: int = 512) -> np.ndarray:
+    """Index of the database row closest (Euclidean) to each query row (the first on a tie).
+
+    ``database`` is an array, or an iterable of arrays that are its rows in order: a streamed
+    database (``training.loader.stream_inputs``) is searched one chunk at a time, keeping only
+    each query's best distance so far, so memory stays bounded whatever its size. A 600-view
+    class's training views are 525,000 images (17 GB preprocessed); held whole, they killed the
+    evaluation for memory.
+    """
     import torch
-    db = torch.from_numpy(np.ascontiguousarray(database.reshape(len(database), -1),
-                                               dtype=np.float32))
-    q = np.ascontiguousarray(queries.reshape(len(queries), -1), dtype=np.float32)
-    out = [torch.cdist(torch.from_numpy(q[i:i + batch]), db).argmin(dim=1).numpy()
-           for i in range(0, len(q), batch)]
-    return np.concatenate(out) if out else np.zeros(0, np.int64)
+    if len(queries) == 0:
+        return np.zeros(0, np.int64)
+    q = torch.from_numpy(np.ascontiguousarray(queries.reshape(len(queries), -1), dtype=np.float32))
+    best = torch.full((len(q),), float("inf"))
+    where = torch.zeros(len(q), dtype=torch.int64)
+    chunks = [database] if isinstance(database, np.ndarray) else database
+    offset = 0
+    for chunk in chunks:
+        if len(chunk) == 0:
+            continue
+        db = torch.from_numpy(np.ascontiguousarray(chunk.reshape(len(chunk), -1),
+                                                   dtype=np.float32))
+        for i in range(0, len(q), batch):
+            d, j = torch.cdist(q[i:i + batch], db).min(dim=1)
+            better = d < best[i:i + batch]   # strictly: an earlier row keeps a tie
+            best[i:i + batch] = torch.where(better, d, best[i:i + batch])
+            where[i:i + batch] = torch.where(better, j + offset, where[i:i + batch])
+        offset += len(db)
+    if offset == 0:
+        raise ValueError("nearest_neighbour: the database is empty")
+    return where.numpy()
 
 
 def attribute_agreement(p_text: np.ndarray, p_objects: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from training.config import CONDITION_NAMES, FRONTAL, TRANSFER_TEST, VIEW_LABELS
 from training.data import HOLDOUT
 
 SPLITS = ("test", "dev", "train", HOLDOUT)   # what ``evaluate_run(split=...)`` may score
+NN_CHUNK = 2048   # training views per step of the nearest-neighbour search (~67 MB at 64²)
 
 
 def model_name(variant: str) -> str:
@@ -95,6 +96,7 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
     ``shape_ref``, each test object's shape familiarity: 'full-view' rows of model
     'familiarity'), HBEONet's and the nearest neighbour's IoU per condition."""
     from evaluation import familiarity
+    from training.loader import Preprocess, stream_inputs
     from training.object.preprocess import preprocess_depth
     cls = data.class_name
     test, train = data.objects_in(split), data.objects_in("train")
@@ -133,7 +135,10 @@ def object_metrics(out: Rows, data, beo, coeffs, nets: dict, cfg, log,
             continue
         truth = data.view_object[te]
         iou_hb = _iou_of(beo, nets[key][te], data.voxels[truth])
-        nn_object = data.view_object[tr][baselines.nearest_neighbour(prep(tr), prep(te))]
+        # streamed: the database is every training view (525,000 at 600 views per object)
+        database = stream_inputs(data.views(), Preprocess(hb.image_size, hb.margin,
+                                                          hb.depth_scale), tr, NN_CHUNK)
+        nn_object = data.view_object[tr][baselines.nearest_neighbour(database, prep(te))]
         iou_nn = metrics.voxel_iou(data.voxels[truth].reshape(len(te), -1),
                                    data.voxels[nn_object].reshape(len(te), -1))
         for model, v in (("hbeonet", iou_hb), ("nearest-neighbour", iou_nn)):

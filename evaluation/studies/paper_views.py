@@ -9,8 +9,9 @@ manifest's wall time per stage; the store's size on disk after each run; voxel I
 predictions and partial-view top-1 from the published results (``results.metrics``).
 
 A run's measurements are kept in ``STORE/studies/paper-views/<views>.json`` once it has ended,
-so a rerun measures only the runs still missing (``training.run`` would reuse the stages, and a
-reused stage's wall time and memory say nothing). ``--build-time FILE`` adds the build's own
+so a rerun measures only the runs still missing. A run whose stages were stored by an earlier
+attempt reuses them: its stage times are those recorded when they were built (marked "reused"),
+and its peak RSS is the evaluation's alone (marked so). ``--build-time FILE`` adds the build's own
 ``/usr/bin/time -v`` figures (``build-demo --preset paper --classes couch``).
 """
 from __future__ import annotations
@@ -76,9 +77,13 @@ def measure(store, label: str, flags: list[str], experiment: str, out: Path) -> 
     # a stage another run stored (the BEO subspace both runs share) cost this run nothing
     stages = {name: None if s["reused"] else s["seconds"]
               for name, s in manifest["classes"]["couch"].items()}
+    # what a reused stage took when it was built (by the other run, or an earlier attempt)
+    built = {name: s["seconds"] for name, s in manifest["classes"]["couch"].items()
+             if s["reused"]}
     infos = {name: s["info"] for name, s in manifest["classes"]["couch"].items()}
     figures = {"label": label, "flags": flags, "run_id": run_id, **time_figures(text),
                "train_wall_seconds": manifest["train_wall_seconds"], "stages": stages,
+               "stages_built": built,
                "hbeonet": infos.get("hbeonet", {}), "disk": _du(store.root)}
     (out / f"{label}.json").write_text(json.dumps(figures, indent=2))
     return figures
@@ -133,10 +138,12 @@ def page(store, out: Path, build_time: str | None, experiment: str) -> str:
             "training views": f"{hb.get('train_views', 0):,}",
             "steps": f"{hb.get('steps', cfg.hbeonet.max_steps):,}" if hb.get("steps")
             else f"{cfg.hbeonet.max_steps:,} (budget)",
-            "peak RSS": f"{f['peak_rss_gb']:.2f} GB",
+            "peak RSS": f"{f['peak_rss_gb']:.2f} GB" + (
+                " (evaluation only: every stage reused)"
+                if st and all(v is None for v in st.values()) else ""),
             "disk after": f["disk"],
-            "wall: beo": _mins(st.get("beo")),
-            "wall: hbeonet": _mins(st.get("hbeonet")),
+            "wall: beo": _mins(st.get("beo"), f.get("stages_built", {}).get("beo")),
+            "wall: hbeonet": _mins(st.get("hbeonet"), f.get("stages_built", {}).get("hbeonet")),
             "wall: joint": _mins(sum(v or 0 for k, v in st.items() if k.startswith("joint"))),
             "wall: eval + start": _mins(f["wall_seconds"] - f["train_wall_seconds"]),
             "wall: total": _mins(f["wall_seconds"]),
@@ -170,8 +177,11 @@ def page(store, out: Path, build_time: str | None, experiment: str) -> str:
     return "\n".join(parts) + "\n"
 
 
-def _mins(seconds) -> str:
-    return "reused" if seconds is None else f"{seconds / 60:.1f} min"
+def _mins(seconds, built=None) -> str:
+    """Minutes; a reused stage (``seconds`` None) says what its build took, where known."""
+    if seconds is None:
+        return "reused" if built is None else f"{built / 60:.1f} min (reused)"
+    return f"{seconds / 60:.1f} min"
 
 
 def _fmt(v) -> str:
