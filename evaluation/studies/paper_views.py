@@ -121,6 +121,21 @@ def _metric(store, run_id: str, condition: str, model: str, metric: str) -> floa
     return None if m.empty else float(m["value"].iloc[0])
 
 
+def _top1(store, run_id: str) -> str:
+    """Partial-view top-1 of the grounding model, in % with its 95% interval."""
+    from evaluation import results
+    m = results.read(store, "metrics", run_id)
+    if m is None or m.empty:
+        return ""
+    m = m[(m["class"] == "couch") & (m["condition"] == "partial-view")
+          & (m["model"] == "joint:wordmean:cosine") & (m["metric"] == "top1")
+          & m["attribute"].isna()]
+    if m.empty:
+        return ""
+    r = m.iloc[0]
+    return f"{100 * r['value']:.1f} [{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]"
+
+
 def page(store, out: Path, build_time: str | None, experiment: str) -> str:
     from training import config as C
     cfg = C.resolve("demo", C.load_toml(experiment))
@@ -132,7 +147,7 @@ def page(store, out: Path, build_time: str | None, experiment: str) -> str:
                          "peak RSS": "not run yet"})
             continue
         f = json.loads(path.read_text())
-        st, hb = f["stages"], f["hbeonet"]
+        st, hb, built = f["stages"], f["hbeonet"], f.get("stages_built", {})
         rows.append({
             "views/object": label,
             "training views": f"{hb.get('train_views', 0):,}",
@@ -142,14 +157,14 @@ def page(store, out: Path, build_time: str | None, experiment: str) -> str:
                 " (evaluation only: every stage reused)"
                 if st and all(v is None for v in st.values()) else ""),
             "disk after": f["disk"],
-            "wall: beo": _mins(st.get("beo"), f.get("stages_built", {}).get("beo")),
-            "wall: hbeonet": _mins(st.get("hbeonet"), f.get("stages_built", {}).get("hbeonet")),
-            "wall: joint": _mins(sum(v or 0 for k, v in st.items() if k.startswith("joint"))),
+            "wall: beo": _mins(st.get("beo"), built.get("beo")),
+            "wall: hbeonet": _mins(st.get("hbeonet"), built.get("hbeonet")),
+            "wall: joint": _joint_mins(st, built),
             "wall: eval + start": _mins(f["wall_seconds"] - f["train_wall_seconds"]),
-            "wall: total": _mins(f["wall_seconds"]),
+            "wall: total": _mins(f["wall_seconds"]) + (
+                f", and {_mins(sum(built.values()))} of reused stages" if built else ""),
             "voxel IoU": _fmt(_metric(store, f["run_id"], "partial-view", "hbeonet", "iou")),
-            "partial top-1": _fmt(_metric(store, f["run_id"], "partial-view",
-                                          "joint:wordmean:cosine", "top1")),
+            "partial top-1 % [95% CI]": _top1(store, f["run_id"]),
             "run": f["run_id"]})
     parts = [f"Experiment: `{Path(experiment).name}` ({cfg.hbeonet.max_steps:,} HBEONet steps "
              f"of {cfg.hbeonet.batch_size} images); each run: `python -m training.run --config "
@@ -175,6 +190,13 @@ def page(store, out: Path, build_time: str | None, experiment: str) -> str:
                       f"{b['peak_rss_gb']:.2f} GB, wall {_mins(b['wall_seconds'])}"
                       + (f"; `{steps[-1]}`" if steps else "") + "."]
     return "\n".join(parts) + "\n"
+
+
+def _joint_mins(stages: dict, built: dict) -> str:
+    names = [k for k in stages if k.startswith("joint")]
+    if names and all(stages[k] is None for k in names):
+        return _mins(None, sum(built[k] for k in names) if all(k in built for k in names) else None)
+    return _mins(sum(stages[k] or 0 for k in names))
 
 
 def _mins(seconds, built=None) -> str:
