@@ -393,3 +393,15 @@ def test_on_plane_takes_evenly_spaced_renders():
 def test_the_flag_rule_counts_a_nan_score_as_unfamiliar():
     """``unfamiliar``: above the threshold or not a number; at the threshold is familiar."""
     assert F.unfamiliar(np.array([1.0, 2.0, 3.0, np.nan]), 2.0).tolist() == [False, False, True, True]
+
+
+def test_study_scores_a_bounded_number_of_test_renders(tiny_run, monkeypatch, capsys):
+    """Regression: the study read every test render of the class at once (112,000 at 600 views
+    per couch, 7 GB); it now scores at most ``MAX_TEST``, evenly spaced over the objects."""
+    from evaluation.studies import familiarity as study
+    store, r = tiny_run
+    monkeypatch.setattr(study, "MAX_TEST", 5)
+    assert study.main(["--run", r.run_id, "--class", "couch"], store=store) == 0
+    out = capsys.readouterr().out
+    n = re.search(r"^\| test renders \(in distribution\)\s+\| (\d+)\s+\|", out, re.M)
+    assert n and int(n.group(1)) == 5, out[-3000:]

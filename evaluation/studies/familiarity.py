@@ -33,6 +33,8 @@ import pandas as pd
 from evaluation.studies.common import docs_folder, markdown, open_context, parser, print_table, top1
 
 MAX_SET = 256                # images per built set (bounds the time)
+MAX_TEST = 4096              # the class's test renders scored, evenly spaced (bounds memory: at
+                             # 600 views a couch class has 112,000, 7 GB as float32 at 128²)
 KITTI = dict(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854)   # ../shared/real/README.md
 
 
@@ -166,7 +168,7 @@ def study_run(args, store, run_id: str) -> tuple[str, list[str]]:
     cls, run = args.cls, ctx.run
     net = run.hbeonet(cls)
     ref = F.reference(run, cls, net)
-    test = ctx.data.depth[ctx.data.views_of("test")].astype(np.float32)
+    test = ctx.data.depth[F.spaced(ctx.data.views_of("test"), MAX_TEST)].astype(np.float32)
     if not len(test):
         raise ValueError(f"{cls}: no test renders in snapshot {run.snapshot_version}")
     snap = run.snapshot()
