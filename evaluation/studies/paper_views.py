@@ -111,28 +111,27 @@ def _du(root) -> str:
     return subprocess.run(["du", "-sh", str(root)], capture_output=True, text=True).stdout.split()[0]
 
 
-def _metric(store, run_id: str, condition: str, model: str, metric: str) -> float | None:
+def _metric_row(store, run_id: str, condition: str, model: str, metric: str):
+    """The run's couch row of ``metric`` (no attribute) in ``results.metrics``, or None."""
     from evaluation import results
     m = results.read(store, "metrics", run_id)
     if m is None or m.empty:
         return None
     m = m[(m["class"] == "couch") & (m["condition"] == condition) & (m["model"] == model)
           & (m["metric"] == metric) & m["attribute"].isna()]
-    return None if m.empty else float(m["value"].iloc[0])
+    return None if m.empty else m.iloc[0]
+
+
+def _metric(store, run_id: str, condition: str, model: str, metric: str) -> float | None:
+    r = _metric_row(store, run_id, condition, model, metric)
+    return None if r is None else float(r["value"])
 
 
 def _top1(store, run_id: str) -> str:
     """Partial-view top-1 of the grounding model, in % with its 95% interval."""
-    from evaluation import results
-    m = results.read(store, "metrics", run_id)
-    if m is None or m.empty:
+    r = _metric_row(store, run_id, "partial-view", "joint:wordmean:cosine", "top1")
+    if r is None:
         return ""
-    m = m[(m["class"] == "couch") & (m["condition"] == "partial-view")
-          & (m["model"] == "joint:wordmean:cosine") & (m["metric"] == "top1")
-          & m["attribute"].isna()]
-    if m.empty:
-        return ""
-    r = m.iloc[0]
     return f"{100 * r['value']:.1f} [{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]"
 
 
