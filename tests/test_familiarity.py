@@ -323,9 +323,13 @@ def test_ground_page_shows_the_warning(evaluated, couch, tmp_path):
             page.get_by_role("button", name="Rank").click()
             page.get_by_text("best match").wait_for()
             page.get_by_text(f"whole-frame.npy: {WARNING}").wait_for()
+            # the page is drawn element by element: wait for both ranked images' captions
+            # (regression: read after the first one, under load, it held one "familiarity")
+            page.wait_for_function(
+                "() => (document.body.innerText.match(/· familiarity/g) || []).length >= 2")
             body = page.inner_text("body")
             assert f"render.npy: {WARNING}" not in body
-            assert body.count("familiarity") >= 2
+            assert body.count("· familiarity") == 2 and body.count("familiarity") >= 3, body
         finally:
             browser.close()
 
