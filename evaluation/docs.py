@@ -160,14 +160,9 @@ def seeds_table(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
     """Top-1 per class and model: mean ± sample standard deviation over the study's seeds (a
     single run: its value and 95% interval), and the full-view -> view-transfer drop taken per
     seed. When two runs hold the same class at the same seed, the newer one counts."""
-    seed_of = {r["run_id"]: _seed(r) for r in study.runs}
-    newest = {r["run_id"]: i for i, r in enumerate(study.runs)}
-    m = metrics[(metrics["metric"] == "top1") & metrics["run_id"].isin(seed_of)].copy()
+    m = _per_seed(study, metrics[metrics["metric"] == "top1"])
     if m.empty:
         return pd.DataFrame()
-    m["seed"] = m["run_id"].map(seed_of)
-    m["order"] = m["run_id"].map(newest)
-    m = m.sort_values("order").drop_duplicates(["class", "condition", "model", "seed"], keep="last")
     rows = []
     for cls in sorted(m["class"].unique()):
         mc = m[m["class"] == cls]
@@ -184,6 +179,50 @@ def seeds_table(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
             row["full → transfer"] = _mean_sd(100 * drops.to_numpy(), signed=True)
             row["seeds"] = ", ".join(str(s) for s in sorted(mc[mc["model"] == model]["seed"].unique()))
             rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _per_seed(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
+    """The study's runs' rows of ``metrics`` with their run's ``seed``; when two runs hold the
+    same class, condition, model and metric at one seed, the newer run's row alone."""
+    seed_of = {r["run_id"]: _seed(r) for r in study.runs}
+    newest = {r["run_id"]: i for i, r in enumerate(study.runs)}
+    m = metrics[metrics["run_id"].isin(seed_of)].copy()
+    m["seed"] = m["run_id"].map(seed_of)
+    m["order"] = m["run_id"].map(newest)
+    return m.sort_values("order").drop_duplicates(["class", "condition", "model", "metric", "seed"],
+                                                  keep="last")
+
+
+def scene_seeds_table(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
+    """The scene condition over the study's seeds (issue 36's goal is stated over three): per
+    class and model, scene top-1 and the same model's per-image top-1 on the same trials (mean
+    ± sample sd over seeds), their difference taken per seed (mean ± sd, and the worst seed),
+    and the segmentation's recall and share of trials lost, per seed then averaged."""
+    from evaluation.scenes.protocol import SCENE
+    m = _per_seed(study, metrics[metrics["condition"] == SCENE])
+    if m.empty or "top1" not in set(m["metric"]):
+        return pd.DataFrame()
+    rows = []
+    for cls in sorted(m["class"].unique()):
+        mc = m[m["class"] == cls]
+        by = lambda model, metric: mc[(mc["model"] == model) & (mc["metric"] == metric)  # noqa: E731
+                                      ].set_index("seed")["value"]
+        recall, lost = by("segmentation", "recall"), by("segmentation", "lost_to_segmentation")
+        for model in report.model_order([x for x in dict.fromkeys(mc["model"])
+                                         if x != "segmentation"]):
+            scene, image = by(model, "top1"), by(model, "top1_per_image")
+            if scene.empty:
+                continue
+            diff = 100 * (scene - image).dropna()
+            rows.append({"class": cls, "model": model,
+                         "scene top-1": _mean_sd(100 * scene.to_numpy()),
+                         "per-image top-1, same trials": _mean_sd(100 * image.to_numpy()),
+                         "scene − image": _mean_sd(diff.to_numpy(), signed=True),
+                         "worst seed": f"{diff.min():+.1f}" if len(diff) else "",
+                         "segmentation recall": _mean_sd(100 * recall.to_numpy()),
+                         "trials lost to segmentation": _mean_sd(100 * lost.to_numpy()),
+                         "seeds": ", ".join(str(s) for s in sorted(scene.index))})
     return pd.DataFrame(rows)
 
 
@@ -246,6 +285,13 @@ def study_page(study: Study, metrics: pd.DataFrame, root: Path | None,
               "Mean ± sample standard deviation over the seeds' runs (one run: its value and "
               "95% Wilson interval); the drop is view-transfer minus full-view, per seed.", "",
               _md(seeds_table(study, metrics)), ""]
+    scenes = scene_seeds_table(study, metrics)
+    if not scenes.empty:
+        lines += ["## Scenes against single images (%), over seeds", "",
+                  "The three candidates of each partial-view trial in one segmented depth frame "
+                  "(`python -m evaluation run --scenes`) against the same model's per-image "
+                  "top-1 on the same trials; the difference is taken per seed.", "",
+                  _md(scenes), ""]
     for run in study.runs:
         m = metrics[metrics["run_id"] == run["run_id"]]
         lines += [f"## Run {run['run_id']} (seed {_seed(run)})", "",

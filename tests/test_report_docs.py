@@ -105,6 +105,41 @@ def test_seeds_table_means_spreads_and_per_seed_drops():
     assert t1.loc["joint:x", "full → transfer"] == "-5.0"
 
 
+def test_scene_seeds_table_pairs_scene_and_image_per_seed():
+    """Known answer: seeds 0 and 1, scene top-1 0.50/0.40 against per-image 0.52/0.46 on the
+    same trials -> scene 45.0 ± 7.1, image 49.0 ± 4.2, difference per seed -2 and -6 ->
+    -4.0 ± 2.8, worst -6.0; recall 1.00/0.98 -> 99.0 ± 1.4; an older run at seed 1 is ignored,
+    and the study page carries the table."""
+    runs = [_run("a", 0, "2026-01-01"), _run("b", 1, "2026-01-02"), _run("c", 1, "2026-01-03")]
+    rows = []
+
+    def row(run, model, metric, v):
+        rows.append({"run_id": run, "class": "couch", "condition": "scene", "model": model,
+                     "metric": metric, "attribute": None, "value": v, "ci_low": v - .05,
+                     "ci_high": v + .05, "n": 300})
+    for run, scene, image, recall, lost in (("a", .50, .52, 1.0, 0.0), ("b", .9, .1, .5, .5),
+                                            ("c", .40, .46, .98, .01)):
+        row(run, "joint:x", "top1", scene)
+        row(run, "joint:x", "top1_per_image", image)
+        row(run, "segmentation", "recall", recall)
+        row(run, "segmentation", "lost_to_segmentation", lost)
+    study = docs.Study("s", None, runs=[pd.Series(r) for r in runs])
+    t = docs.scene_seeds_table(study, pd.DataFrame(rows)).set_index("model")
+    assert list(t.index) == ["joint:x"]
+    assert t.loc["joint:x", "scene top-1"] == "45.0 ± 7.1"
+    assert t.loc["joint:x", "per-image top-1, same trials"] == "49.0 ± 4.2"
+    assert t.loc["joint:x", "scene − image"] == "-4.0 ± 2.8"
+    assert t.loc["joint:x", "worst seed"] == "-6.0"
+    assert t.loc["joint:x", "segmentation recall"] == "99.0 ± 1.4"
+    assert t.loc["joint:x", "trials lost to segmentation"] == "0.5 ± 0.7"
+    assert t.loc["joint:x", "seeds"] == "0, 1"
+    page = docs.study_page(study, pd.DataFrame(rows), None)
+    assert "## Scenes against single images (%), over seeds" in page
+    assert "| -4.0 ± 2.8 " in page
+    no_scene = pd.DataFrame([r for r in rows if r["model"] == "segmentation"])
+    assert docs.scene_seeds_table(study, no_scene).empty
+
+
 def test_a_run_scored_on_another_snapshot_names_both_commands():
     """'V@RUN' rows come from `evaluation run --run RUN --snapshot V` after the training."""
     run = pd.Series(_run("real-v1@r1", 0, "2026-01-01"))
