@@ -118,6 +118,28 @@ def test_preprocess_empty_image_names_index():
 
 # ---------------------------------------------------------------- network
 
+def test_predict_over_several_batches_is_the_network_on_each_image():
+    """Regression: predict on an array of more images than one batch returned only the first
+    batch's rows; the rest were np.empty's leftovers (NaN, 1e27, or numbers of an earlier
+    array), which made the evaluation's +mirror rows nondeterministic (92 % top-1 in one run,
+    53 % in another of the same trials). Each row must be the network's own output for that
+    image, for raw depth and for preprocessed inputs, and mirror_averaged must average each
+    image with its own mirror image."""
+    from training.object.hbeonet import mirror_averaged
+    model = HBEONet(HBEONetConfig(conv_widths=(4, 8), fc_sizes=(16,)), 5).eval()
+    depth = shapes(11, seed=3)
+    x = preprocess_depth(depth)
+    with torch.no_grad():
+        each = np.concatenate([model(torch.from_numpy(x[i:i + 1])).numpy() for i in range(11)])
+        mirror = np.concatenate([model(torch.from_numpy(preprocess_depth(d[..., ::-1].copy())))
+                                 .numpy() for d in depth])
+    for _ in range(3):   # garbage would differ from call to call; the rows never may
+        np.testing.assert_allclose(predict(model, depth, batch_size=4), each, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(predict(model, x, batch_size=3), each, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(mirror_averaged(model, depth, each, np.arange(11)),
+                                   (each + mirror) / 2, rtol=1e-5, atol=1e-6)
+
+
 def test_output_shape_on_real_size_image():
     k = 37
     model = HBEONet(HBEONetConfig(), k).eval()  # the default, full-size architecture

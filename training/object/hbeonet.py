@@ -616,15 +616,20 @@ def predict(model: HBEONet, images, batch_size: int = 256, rows: np.ndarray | No
             loader_workers(device)))
         chunks = ((x.pin_memory() if pin else x).to(device, non_blocking=True) for x in chunks)
     else:
-        x = _as_input(images if rows is None else np.asarray(images)[rows], model.config)
-        n = len(x)
-        chunks = (x[i:i + batch_size].to(device) for i in range(0, n, batch_size))
-    # filled in place: 2M views x 300 coefficients are 2.4 GB, once (not chunks + a copy)
+        inputs = _as_input(images if rows is None else np.asarray(images)[rows], model.config)
+        n = len(inputs)
+        chunks = (inputs[i:i + batch_size].to(device) for i in range(0, n, batch_size))
+    # filled in place: 2M views x 300 coefficients are 2.4 GB, once (not chunks + a copy). The
+    # array branch's generator reads ``inputs`` each time it is advanced: a loop variable of
+    # that name once rebound it to the first chunk, and every row past the first batch stayed
+    # unwritten (np.empty's leftovers: garbage, NaN, or an earlier array's numbers)
     out, at = np.empty((n, model.n_outputs), np.float32), 0
-    for x in chunks:
-        got = model(x).cpu().numpy()
+    for batch in chunks:
+        got = model(batch).cpu().numpy()
         out[at:at + len(got)] = got
         at += len(got)
+    if at != n:
+        raise RuntimeError(f"predict: {at} of {n} rows computed")
     model.train(was_training)
     return out
 
