@@ -213,7 +213,8 @@ def _query_scene(args, store) -> int:
         print(json.dumps({
             "best": r.best, "question": r.question, "warning": r.warning,
             "familiarity_threshold": r.familiarity_threshold, "text_attributes": r.text_attributes,
-            "candidates": [{"box": list(c.box), "size_m": list(c.size_m), "n_points": c.n_points,
+            "candidates": [{"box": list(c.box), "size_m": list(c.size_m),
+                            "longest_side_m": c.scale_m, "n_points": c.n_points,
                             "set_aside": c.reason, "score": r.scores[i],
                             "attributes": r.attributes[i], "familiarity": r.familiarity[i],
                             "unfamiliar": r.unfamiliar[i]}
@@ -228,7 +229,7 @@ def _query_scene(args, store) -> int:
         fam = "" if r.familiarity[i] is None else \
             f"  familiarity {r.familiarity[i]:.2f}{' UNFAMILIAR (set aside)' if r.unfamiliar[i] else ''}"
         print(f"{rank}. candidate {i} box {c.box} size {' x '.join(f'{v:.2f}' for v in c.size_m)}"
-              f" m  score {r.scores[i]:+.3f}{fam}  ({attrs})")
+              f" m (longest side {c.scale_m:.2f} m)  score {r.scores[i]:+.3f}{fam}  ({attrs})")
     aside = [i for i in range(len(r.candidates)) if i not in r.ranked]
     for i in aside[:5]:
         print(f"   set aside: candidate {i} box {r.candidates[i].box}: {r.candidates[i].reason}")

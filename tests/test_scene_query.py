@@ -31,10 +31,10 @@ def test_scene_scores_are_the_masked_single_image_queries(crafted_store, frame, 
     assert len(r.ranked) == 2 and r.best in r.ranked
     assert r.scores[r.best] == max(r.scores[i] for i in r.ranked)
     np.save(tmp_path / "frame.npy", depth)
-    for i in r.ranked:   # each candidate as `query FRAME --mask MASK --fx ...` would read it
+    for i in r.ranked:   # each as `query FRAME --mask MASK --size S --fx ...` would read it
         Image.fromarray(r.candidates[i].mask.astype(np.uint8) * 255).save(tmp_path / f"m{i}.png")
         img, mask = load_depth(tmp_path / "frame.npy", tmp_path / f"m{i}.png", fx=CAM.fx,
-                               fy=CAM.fy, cx=CAM.cx, cy=CAM.cy)
+                               size=r.candidates[i].scale_m, fy=CAM.fy, cx=CAM.cx, cy=CAM.cy)
         single = g.rank("the round couch", [img], [mask])
         assert single.scores[0] == pytest.approx(r.scores[i], abs=1e-5)
         assert single.attributes[0] == pytest.approx(r.attributes[i], abs=1e-5)

@@ -58,6 +58,46 @@ def test_size_filter_keeps_a_couch_and_sets_a_cup_aside():
     assert len(kept) == 1 and _iou(kept[0].mask, labels == 2) > 0.6
 
 
+@pytest.mark.parametrize("yaw", [0.0, 0.4, 0.8, 1.2])
+def test_a_candidate_is_sized_by_its_own_axes_whatever_its_yaw(yaw):
+    """Known answer: a 2.0 x 0.8 x 0.9 m couch-sized box on the floor, turned 0-69°, seen from
+    1.4 m up looking down 30°: ``scale_m`` (footprint on the floor plane and height above it)
+    reads its 2.0 m within 5 % at every yaw (1.96-2.06), where the box in camera axes
+    (``estimate_size``) reads 1.64 m at 69°, its foreshortened front; with no floor in view
+    it falls back to the principal-axes extent."""
+    from evaluation.ground import estimate_size
+    box = synthetic.Box(0.0, 3.4, (2.0, 0.8, 0.9), yaw)
+    depth, labels = _frame([box], height=1.4, pitch_deg=30.0)
+    kept = [c for c in find_candidates(depth, CAM, "couch") if c.reason is None]
+    assert len(kept) == 1 and _iou(kept[0].mask, labels == 1) > 0.9
+    c = kept[0]
+    assert c.scale_m == pytest.approx(2.0, rel=0.05), (yaw, c.scale_m)
+    camera_box = estimate_size(np.where(c.mask, depth, 0), CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    if yaw >= 1.0:   # turned away: the camera-axes box reads its foreshortened front
+        assert camera_box < 0.9 * 2.0, camera_box
+    no_floor, lab = _frame([box], height=1.4, pitch_deg=30.0, floor=False)
+    lone = find_candidates(no_floor, CAM, "couch")[0]
+    assert lone.scale_m == pytest.approx(lone.size_m[0])
+
+
+def test_own_size_uses_the_support_beneath_not_a_wall():
+    """The plane an object stands on, not any plane: a floor (normal up) under the points
+    and a wall (normal toward the camera) behind them; the wall is never its vertical."""
+    from evaluation.scenes.segment import own_size
+    rng = np.random.default_rng(0)
+    # camera coordinates: x right, y down, z ahead; the floor is y = 1.0 (1 m below the camera)
+    pts = np.column_stack([rng.uniform(-1.0, 1.0, 4000), rng.uniform(0.2, 1.0, 4000),
+                           rng.uniform(3.0, 3.5, 4000)])          # 2.0 wide, 0.8 tall, 0.5 deep
+    floor = (np.array([0.0, -1.0, 0.0]), 1.0)                     # -y + 1 = 0: y = 1, camera above
+    wall = (np.array([0.0, 0.0, -1.0]), 4.0)                      # z = 4 behind the object
+    assert own_size(pts, [wall, floor], 9.9) == pytest.approx(2.0, rel=0.03)
+    assert own_size(pts, [wall], 9.9) == 9.9                      # no floor: the fallback
+    table = (np.array([0.0, -1.0, 0.0]), 0.6)                     # y = 0.6: crosses the object
+    assert own_size(pts, [table], 9.9) == 9.9
+    lifted = pts - [0.0, 0.5, 0.0]                                # 0.5 m above the floor
+    assert own_size(lifted, [floor], 9.9) == pytest.approx(2.0, rel=0.03)
+
+
 def test_the_schema_states_each_class_size_range():
     for name in ("couch", "car", "airplane"):
         lo, hi = get_class(name).size_m

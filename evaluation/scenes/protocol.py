@@ -174,18 +174,17 @@ def match_clusters(cluster_masks: list[np.ndarray], object_masks: np.ndarray
     return np.where(top >= MATCH_IOU, best, -1), top
 
 
-def cluster_images(depth_m: np.ndarray, masks: list[np.ndarray], intrinsics) -> list[np.ndarray]:
-    """Each cluster as the query sees a masked metric file (``ground.load_depth``): its pixels
-    cut and filled, divided by its estimated longest side, in scene units; then cropped to its
+def cluster_images(depth_m: np.ndarray, candidates: list, intrinsics) -> list[np.ndarray]:
+    """Each kept candidate as the scene query makes it (``query.candidate_image``: its pixels
+    cut and filled, divided by its size in its own axes, in scene units); then cropped to its
     box, which leaves HBEONet's input as it was (``preprocess_depth`` crops to the object and
     reads everything around it as background) and makes ranking 6x cheaper."""
-    from evaluation.ground import estimate_size, fill_sparse, segment
-    fx, fy, cx, cy = intrinsics
+    from evaluation.scenes.query import candidate_image
+    from evaluation.scenes.segment import Intrinsics
+    intr = Intrinsics(*intrinsics)
     out = []
-    for i, m in enumerate(masks):
-        measured = segment(depth_m, m, i, fill="none")
-        obj = fill_sparse(depth_m, measured > 0, m, i)[0]
-        obj = obj / estimate_size(measured, fx, fy, cx, cy, f"cluster {i}")
+    for i, c in enumerate(candidates):
+        obj = candidate_image(depth_m, c.mask, intr, c.scale_m, where=f"cluster {i}")[0]
         rows, cols = np.flatnonzero(obj.any(axis=1)), np.flatnonzero(obj.any(axis=0))
         out.append(np.ascontiguousarray(obj[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]))
     return out
@@ -213,8 +212,8 @@ def segment_trial(response_id: str, candidates: list[str], class_name: str, mesh
                                 seed=plan.seed)
     except QueryError:   # nothing off the floor: every candidate is lost
         found = []
-    kept = [c.mask for c in found if c.reason is None]
-    match, iou = match_clusters(kept, scene.masks)
+    kept = [c for c in found if c.reason is None]
+    match, iou = match_clusters([c.mask for c in kept], scene.masks)
     images = cluster_images(scene.depth, kept, scene.intrinsics) if kept else []
     return Frame(match, iou, scene.occlusion, images, time.perf_counter() - t0)
 

@@ -4,9 +4,10 @@
     r.best, r.candidates[r.best].mask, r.scores, r.attributes, r.familiarity
 
 ``segment.find_candidates`` cuts the frame into candidates; each kept candidate then becomes
-exactly the image ``evaluation query FRAME --mask MASK`` would make of it (``candidate_image``:
-the frame in metres, the candidate's mask, filled, scaled by its estimated size, pixels made
-square), and ``Grounder.rank`` ranks them all in one call. So a candidate's score is the
+exactly the image ``evaluation query FRAME --mask MASK --size S`` would make of it
+(``candidate_image``: the frame in metres, the candidate's mask, filled, divided by its size S,
+its longest side in its own axes as the frame's support beneath it shows it,
+``segment.own_size``, pixels made square), and ``Grounder.rank`` ranks them all in one call. So a candidate's score is the
 masked single-image query's. Candidates that do not look like the class (familiarity above
 the run's threshold) are set aside with the familiarity warning: ``best`` is the best of the
 others, or None when every candidate is unfamiliar (a robot should then pick nothing).
@@ -99,7 +100,7 @@ def rank_scene(grounder, text: str | list[str], depth_m: np.ndarray,
     unreadable = []
     for i in kept:
         try:
-            img, m = candidate_image(depth, cands[i].mask, intr, fill=fill,
+            img, m = candidate_image(depth, cands[i].mask, intr, cands[i].scale_m, fill=fill,
                                      where=f"candidate {i} {cands[i].box}")
         except QueryError as exc:      # too sparse to fill: set aside with the reason
             cands[i].reason = str(exc)
