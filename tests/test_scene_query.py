@@ -3,6 +3,7 @@ path (the same scores), several phrases from one segmentation, and the CLI's --s
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -76,7 +77,8 @@ def test_cli_scene_prints_the_candidates_and_out_draws_the_frame(crafted_store, 
     assert "assuming a Kinect's field of view" in proc.stderr
     assert "2 candidates of a couch's size, 1 set aside" in proc.stdout
     assert "best: candidate" in proc.stdout and "outside a couch's" in proc.stdout
-    assert " m  score " in proc.stdout      # the size in metres and the score, per candidate
+    # the size in metres, the longest side the image is divided by, the score, per candidate
+    assert re.search(r" m \(longest side \d+\.\d\d m\)  score ", proc.stdout), proc.stdout
     with Image.open(out) as im:
         assert im.size == (320, 240) and im.format == "PNG"
     intr = ["--fx", str(CAM.fx), "--fy", str(CAM.fy), "--cx", str(CAM.cx), "--cy", str(CAM.cy)]
@@ -85,6 +87,7 @@ def test_cli_scene_prints_the_candidates_and_out_draws_the_frame(crafted_store, 
     got = json.loads(proc.stdout)
     assert got["best"] is not None and len(got["candidates"]) == 3
     assert sum(c["set_aside"] is not None for c in got["candidates"]) == 1
+    assert all(c["longest_side_m"] >= c["size_m"][0] * 0.5 > 0 for c in got["candidates"])
 
 
 @pytest.mark.parametrize("extra, message", [
