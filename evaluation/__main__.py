@@ -66,21 +66,29 @@ def _scene_plan(args):
     from evaluation.scenes.protocol import ScenePlan
     low, high = args.scene_occlusion
     with refusing():   # a share out of range: refused before any work, with the field named
-        config = SceneConfig(min_occlusion=low, max_occlusion=high)
+        config = SceneConfig(min_occlusion=low, max_occlusion=high, spacing=args.scene_spacing)
     return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed, noise=args.scene_noise,
                      config=config)
 
 
-def occlusion_range(text: str) -> tuple[float, float]:
-    """``--scene-occlusion LOW,HIGH`` as an argparse ``type=``: two shares 0..0.95, LOW <= HIGH."""
+def _pair(text: str, what: str, hi: float) -> tuple[float, float]:
     try:
         low, high = (float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LOW,HIGH (two shares, e.g. 0,0.2), got "
-                                         f"{text!r}") from None
-    if not (0.0 <= low <= high <= 0.95):
-        raise argparse.ArgumentTypeError(f"expected 0 <= LOW <= HIGH <= 0.95, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH ({what}), got {text!r}") from None
+    if not (0.0 <= low <= high <= hi):
+        raise argparse.ArgumentTypeError(f"expected 0 <= LOW <= HIGH <= {hi:g}, got {text!r}")
     return low, high
+
+
+def spacing_range(text: str) -> tuple[float, float]:
+    """``--scene-spacing LOW,HIGH`` as an argparse ``type=``: object sizes 0..10, LOW <= HIGH."""
+    return _pair(text, "centre-to-centre gaps in object sizes, e.g. 0.4,1.0", 10.0)
+
+
+def occlusion_range(text: str) -> tuple[float, float]:
+    """``--scene-occlusion LOW,HIGH`` as an argparse ``type=``: two shares 0..0.95, LOW <= HIGH."""
+    return _pair(text, "two shares, e.g. 0,0.2", 0.95)
 
 
 def _report(args) -> int:
@@ -301,6 +309,13 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["none", "kinect_v1", "kinect_v2", "realsense_d435"],
                    help="with --scenes: sensor noise over each frame (dataset.geometry.sensor; "
                         "default none)")
+    from dataset.geometry.scene import SceneConfig   # numpy only: the layout's one default
+    spacing = SceneConfig().spacing
+    s.add_argument("--scene-spacing", type=spacing_range, default=spacing,
+                   metavar="LOW,HIGH",
+                   help="with --scenes: neighbours' centres this many object sizes apart across "
+                        "the view (default %s,%s; closer, e.g. 0.4,1.0, for layouts that hide "
+                        "10-20%% of an object)" % spacing)
     s.add_argument("--scene-occlusion", type=occlusion_range, default=(0.0, 0.2),
                    metavar="LOW,HIGH",
                    help="with --scenes: a layout is redrawn until its most occluded object has "

@@ -247,10 +247,26 @@ def test_scene_options_of_the_run_command():
     assert _scene_plan(p.parse_args(["run", "--run", "r"])) is None
     plan = _scene_plan(p.parse_args(["run", "--run", "r", "--scenes", "--scene-trials", "0",
                                      "--scene-seed", "2", "--scene-occlusion", "0.1,0.2",
-                                     "--scene-noise", "kinect_v1"]))
+                                     "--scene-noise", "kinect_v1", "--scene-spacing", "0.4,1"]))
     assert (plan.max_trials, plan.seed, plan.noise) == (0, 2, "kinect_v1")
     assert (plan.config.min_occlusion, plan.config.max_occlusion) == (0.1, 0.2)
-    for bad in ("0.3,0.2", "0.2", "a,b", "0,1.5"):
+    assert plan.config.spacing == (0.4, 1.0)
+    from dataset.geometry.scene import SceneConfig
+    assert _scene_plan(p.parse_args(["run", "--run", "r", "--scenes"])).config == SceneConfig()
+    for flag, bad in [("--scene-occlusion", b) for b in ("0.3,0.2", "0.2", "a,b", "0,1.5")] + \
+            [("--scene-spacing", b) for b in ("1,0.5", "-1,1", "0.4", "0,11")]:
         with pytest.raises(SystemExit) as exit_:
-            p.parse_args(["run", "--run", "r", "--scenes", "--scene-occlusion", bad])
+            p.parse_args(["run", "--run", "r", "--scenes", flag, bad])
         assert exit_.value.code == 2
+
+
+def test_an_occlusion_no_layout_reaches_says_how_to_reach_it():
+    """Asking for 60-95 % occlusion of boxes 5-6 sizes apart: the refusal names the closest
+    layout and says to stand the objects closer."""
+    from dataset.geometry.scene import SceneConfig, render_scene
+    box = (np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) - 0.5,
+           np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]))
+    cfg = SceneConfig(min_occlusion=0.6, max_occlusion=0.95, spacing=(5.0, 6.0), max_attempts=3)
+    with pytest.raises(ValueError, match="stand them closer.*--scene-spacing"):
+        render_scene([box, box], 1.0, np.random.default_rng(0), cfg)

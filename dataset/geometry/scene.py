@@ -272,4 +272,8 @@ def render_scene(meshes: list[tuple[np.ndarray, np.ndarray]], size_m: float,
                          attempt)
     raise ValueError(f"no scene layout of {n} objects with occlusion in [{cfg.min_occlusion}, "
                      f"{cfg.max_occlusion}] inside the frame in {cfg.max_attempts} attempts "
-                     f"(closest: {best[1]})")
+                     f"(closest: {best[1]})" + (
+                         f"; objects {cfg.spacing[0]:g}-{cfg.spacing[1]:g} sizes apart seldom "
+                         f"hide each other: stand them closer (spacing, e.g. 0.4-1.0; "
+                         f"`evaluation run --scene-spacing 0.4,1.0`)"
+                         if cfg.min_occlusion > 0 else ""))
