@@ -66,7 +66,9 @@ def _scene_plan(args):
     from evaluation.scenes.protocol import ScenePlan
     low, high = args.scene_occlusion
     with refusing():   # a share out of range: refused before any work, with the field named
-        config = SceneConfig(min_occlusion=low, max_occlusion=high, spacing=args.scene_spacing)
+        config = (SceneConfig.occluding(low, high, args.scene_spacing) if low > 0 else
+                  SceneConfig(max_occlusion=high, **({"spacing": args.scene_spacing}
+                                                     if args.scene_spacing else {})))
     return ScenePlan(max_trials=args.scene_trials, seed=args.scene_seed, noise=args.scene_noise,
                      config=config)
 
@@ -309,17 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["none", "kinect_v1", "kinect_v2", "realsense_d435"],
                    help="with --scenes: sensor noise over each frame (dataset.geometry.sensor; "
                         "default none)")
-    from dataset.geometry.scene import SceneConfig   # numpy only: the layout's one default
-    spacing = SceneConfig().spacing
-    s.add_argument("--scene-spacing", type=spacing_range, default=spacing,
-                   metavar="LOW,HIGH",
+    s.add_argument("--scene-spacing", type=spacing_range, default=None, metavar="LOW,HIGH",
                    help="with --scenes: neighbours' centres this many object sizes apart across "
-                        "the view (default %s,%s; closer, e.g. 0.4,1.0, for layouts that hide "
-                        "10-20%% of an object)" % spacing)
+                        "the view (default: dataset.geometry.scene.SceneConfig's, or with an "
+                        "occlusion floor above 0 its staggered row's, SceneConfig.occluding)")
     s.add_argument("--scene-occlusion", type=occlusion_range, default=(0.0, 0.2),
                    metavar="LOW,HIGH",
                    help="with --scenes: a layout is redrawn until its most occluded object has "
-                        "LOW to HIGH of its silhouette hidden and none more (default 0,0.2)")
+                        "LOW to HIGH of its silhouette hidden and none more (default 0,0.2; "
+                        "with LOW above 0 the objects stand in a staggered row, closer)")
     s.set_defaults(func=_run)
     s = sub.add_parser("report", help="paper-style tables and a Markdown report with figures")
     s.add_argument("--run", default="latest", type=RUN_ID)

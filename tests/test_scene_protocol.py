@@ -250,14 +250,40 @@ def test_scene_options_of_the_run_command():
                                      "--scene-noise", "kinect_v1", "--scene-spacing", "0.4,1"]))
     assert (plan.max_trials, plan.seed, plan.noise) == (0, 2, "kinect_v1")
     assert (plan.config.min_occlusion, plan.config.max_occlusion) == (0.1, 0.2)
-    assert plan.config.spacing == (0.4, 1.0)
+    assert plan.config.spacing == (0.4, 1.0) and plan.config.stagger
     from dataset.geometry.scene import SceneConfig
     assert _scene_plan(p.parse_args(["run", "--run", "r", "--scenes"])).config == SceneConfig()
+    band = _scene_plan(p.parse_args(["run", "--run", "r", "--scenes", "--scene-occlusion",
+                                     "0.1,0.2"])).config
+    assert band == SceneConfig.occluding(0.1, 0.2) and band.stagger and band.spacing == (0.4, 0.9)
     for flag, bad in [("--scene-occlusion", b) for b in ("0.3,0.2", "0.2", "a,b", "0,1.5")] + \
             [("--scene-spacing", b) for b in ("1,0.5", "-1,1", "0.4", "0,11")]:
         with pytest.raises(SystemExit) as exit_:
             p.parse_args(["run", "--run", "r", "--scenes", flag, bad])
         assert exit_.value.code == 2
+
+
+def _box(w: float, d: float, h: float):
+    """A box mesh of longest side 1 standing in the canonical frame (x front, z up)."""
+    v = np.array([[x, y, z] for x in (-w / 2, w / 2) for y in (-d / 2, d / 2) for z in (0, h)])
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return v.astype(float), f
+
+
+def test_an_occlusion_band_is_drawn_in_a_staggered_row():
+    """Three couch-sized boxes asked to hide 10-20 % of one another: SceneConfig.occluding's
+    staggered row reaches it for every seed tried, and every object's share is within the
+    band's top; the default row asked the same runs out of draws (the benchmark's first
+    trial: closest 4 % in 200)."""
+    from dataset.geometry.scene import SceneConfig, render_scene
+    couch = _box(0.45, 1.0, 0.4)
+    for seed in range(4):
+        sc = render_scene([couch] * 3, 1.64, np.random.default_rng(seed),
+                          SceneConfig.occluding(0.1, 0.2))
+        assert 0.1 <= sc.occlusion.max() <= 0.2 and (sc.occlusion <= 0.2).all(), sc.occlusion
+        xs = sorted(p.x for p in sc.placements)
+        assert xs[-1] - xs[0] >= 0.7 * 1.64 * 0.9   # before and behind the row's line
 
 
 def test_an_occlusion_no_layout_reaches_says_how_to_reach_it():
@@ -268,5 +294,5 @@ def test_an_occlusion_no_layout_reaches_says_how_to_reach_it():
            np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]))
     cfg = SceneConfig(min_occlusion=0.6, max_occlusion=0.95, spacing=(5.0, 6.0), max_attempts=3)
-    with pytest.raises(ValueError, match="stand them closer.*--scene-spacing"):
+    with pytest.raises(ValueError, match="stand them closer .*--scene-spacing"):
         render_scene([box, box], 1.0, np.random.default_rng(0), cfg)

@@ -61,6 +61,7 @@ class SceneConfig:
     min_occlusion: float = 0.0
     min_visible_px: int = 400                      # each object's pixels in the frame, at least
     max_attempts: int = 200
+    stagger: bool = False      # neighbours alternately 0.35-0.6 sizes before and behind the row
 
     def __post_init__(self):
         for name, (lo, hi) in _RANGES.items():
@@ -79,6 +80,19 @@ class SceneConfig:
         if self.min_occlusion > self.max_occlusion:
             raise ValueError(f"SceneConfig.min_occlusion ({self.min_occlusion}) exceeds "
                              f"max_occlusion ({self.max_occlusion})")
+
+    @classmethod
+    def occluding(cls, low: float, high: float, spacing: tuple[float, float] | None = None
+                  ) -> "SceneConfig":
+        """The layout for a band of occlusion (the most occluded object hides ``low`` to
+        ``high`` of its silhouette): a staggered row, neighbours 0.4-0.9 sizes apart.
+
+        Why: objects in a row at the default spacing barely hide each other (15 frames of demo
+        couches: the most occluded object's share median 0.0 %, 75th percentile 0.1 %, none in
+        10-20 %), so a band above zero was never drawn in 200 attempts. Staggered and closer,
+        the median is 3.7 %, the 75th percentile 18 %, and 1 draw in 14 falls in 10-20 %."""
+        return cls(min_occlusion=low, max_occlusion=high, stagger=True,
+                   spacing=spacing if spacing is not None else (0.4, 0.9))
 
     @property
     def fov_deg(self) -> float:
@@ -191,9 +205,12 @@ def _draw(n: int, size_m: float, cfg: SceneConfig, rng: np.random.Generator
     across = np.concatenate([[0.0], np.cumsum(gaps)])
     across -= across.mean()
     slot = rng.permutation(n)        # which place in the row each object takes
+    side = float(rng.choice([-1.0, 1.0])) if cfg.stagger else 0.0
     places = []
     for i in range(n):
-        places.append(Placement(x=float(rng.uniform(-1, 1) * cfg.depth_jitter * size_m),
+        ahead = (side * (-1) ** int(slot[i]) * rng.uniform(0.35, 0.6) if cfg.stagger
+                 else rng.uniform(-1, 1) * cfg.depth_jitter)
+        places.append(Placement(x=float(ahead * size_m),
                                 y=float(across[slot[i]]), yaw_deg=float(rng.uniform(0, 360)),
                                 size_m=float(size_m * rng.uniform(1 - cfg.size_jitter,
                                                                   1 + cfg.size_jitter))))
@@ -273,7 +290,8 @@ def render_scene(meshes: list[tuple[np.ndarray, np.ndarray]], size_m: float,
     raise ValueError(f"no scene layout of {n} objects with occlusion in [{cfg.min_occlusion}, "
                      f"{cfg.max_occlusion}] inside the frame in {cfg.max_attempts} attempts "
                      f"(closest: {best[1]})" + (
-                         f"; objects {cfg.spacing[0]:g}-{cfg.spacing[1]:g} sizes apart seldom "
-                         f"hide each other: stand them closer (spacing, e.g. 0.4-1.0; "
-                         f"`evaluation run --scene-spacing 0.4,1.0`)"
+                         f"; objects {cfg.spacing[0]:g}-{cfg.spacing[1]:g} sizes apart"
+                         f"{' in a staggered row' if cfg.stagger else ''} seldom hide that much "
+                         f"of each other: stand them closer (`evaluation run --scene-spacing`) "
+                         f"or ask for less"
                          if cfg.min_occlusion > 0 else ""))
