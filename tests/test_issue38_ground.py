@@ -173,5 +173,6 @@ def test_ground_ranks_the_objects_of_one_scene_frame(browser, ground_server):  #
     body = page.inner_text("body")
     ranked = [line for line in body.splitlines() if re.match(r"^\d+\. candidate \d+", line)]
     assert ranked and sum("best match" in r for r in ranked) <= 1, ranked
+    assert all(re.search(r"\(longest side \d+\.\d\d m\)", r) for r in ranked), ranked
     assert page.locator('[data-testid="stImage"] img').count() >= 1   # the outlined frame
     page.context.close()

@@ -59,7 +59,8 @@ if source == "one scene frame":  # the frame's own objects are the candidates (i
             best = " — best match" if i == scene.best else ""
             aside = " (unfamiliar, set aside)" if scene.unfamiliar[i] else ""
             st.markdown(f"**{rank}. candidate {i}** box {c.box}, "
-                        f"{' x '.join(f'{v:.2f}' for v in c.size_m)} m, score "
+                        f"{' x '.join(f'{v:.2f}' for v in c.size_m)} m (longest side "
+                        f"{c.scale_m:.2f} m), score "
                         f"{scene.scores[i]:.3f}{aside}{best}")
             st.caption(", ".join(f"{a} {v:.2f}" for a, v in sorted(
                 scene.attributes[i].items(), key=lambda kv: -kv[1])))
