@@ -121,8 +121,8 @@ def test_preprocess_empty_image_names_index():
 def test_predict_over_several_batches_is_the_network_on_each_image():
     """Regression: predict on an array of more images than one batch returned only the first
     batch's rows; the rest were np.empty's leftovers (NaN, 1e27, or numbers of an earlier
-    array), which made the evaluation's +mirror rows nondeterministic (92 % top-1 in one run,
-    53 % in another of the same trials). Each row must be the network's own output for that
+    array), which made the evaluation's +mirror rows nondeterministic (53 % and then 92 %
+    top-1 on the same trials, in one process). Each row must be the network's own output for that
     image, for raw depth and for preprocessed inputs, and mirror_averaged must average each
     image with its own mirror image."""
     from training.object.hbeonet import mirror_averaged
