@@ -263,21 +263,13 @@ def test_scene_options_of_the_run_command():
         assert exit_.value.code == 2
 
 
-def _box(w: float, d: float, h: float):
-    """A box mesh of longest side 1 standing in the canonical frame (x front, z up)."""
-    v = np.array([[x, y, z] for x in (-w / 2, w / 2) for y in (-d / 2, d / 2) for z in (0, h)])
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-    return v.astype(float), f
-
-
 def test_an_occlusion_band_is_drawn_in_a_staggered_row():
     """Three couch-sized boxes asked to hide 10-20 % of one another: SceneConfig.occluding's
     staggered row reaches it for every seed tried, and every object's share is within the
     band's top; the default row asked the same runs out of draws (the benchmark's first
     trial: closest 4 % in 200)."""
     from dataset.geometry.scene import SceneConfig, render_scene
-    couch = _box(0.45, 1.0, 0.4)
+    couch = _box((0.45, 1.0, 0.4))
     for seed in range(4):
         sc = render_scene([couch] * 3, 1.64, np.random.default_rng(seed),
                           SceneConfig.occluding(0.1, 0.2))
@@ -290,9 +282,7 @@ def test_an_occlusion_no_layout_reaches_says_how_to_reach_it():
     """Asking for 60-95 % occlusion of boxes 5-6 sizes apart: the refusal names the closest
     layout and says to stand the objects closer."""
     from dataset.geometry.scene import SceneConfig, render_scene
-    box = (np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) - 0.5,
-           np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]))
+    box = _box()
     cfg = SceneConfig(min_occlusion=0.6, max_occlusion=0.95, spacing=(5.0, 6.0), max_attempts=3)
     with pytest.raises(ValueError, match="stand them closer .*--scene-spacing"):
         render_scene([box, box], 1.0, np.random.default_rng(0), cfg)
