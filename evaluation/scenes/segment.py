@@ -302,8 +302,8 @@ def own_size(pts: np.ndarray, planes, fallback: float) -> float:
 def _support_planes(z: np.ndarray, valid: np.ndarray, cam: Intrinsics, seed: int,
                     rng: np.random.Generator) -> tuple[np.ndarray, list[tuple[np.ndarray, float]]]:
     """(mask, planes): the pixels on or beyond support planes, and the planes (unit normal,
-    offset): RANSAC planes that run out of the
-    frame with (nearly) everything measured on the camera's side of them.
+    offset): RANSAC planes that run out of the frame with (nearly) everything measured on the
+    camera's side of them.
 
     A floor, a wall behind the objects or a table top under them bounds the scene: the camera
     and every object lie on one side, and it continues past the frame's edge (it is larger
