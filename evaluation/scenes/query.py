@@ -7,8 +7,8 @@
 exactly the image ``evaluation query FRAME --mask MASK --size S`` would make of it
 (``candidate_image``: the frame in metres, the candidate's mask, filled, divided by its size S,
 its longest side in its own axes as the frame's support beneath it shows it,
-``segment.own_size``, pixels made square), and ``Grounder.rank`` ranks them all in one call. So a candidate's score is the
-masked single-image query's. Candidates that do not look like the class (familiarity above
+``segment.own_size``, pixels made square), and ``Grounder.rank`` ranks them all in one call.
+So a candidate's score is the masked single-image query's. Candidates that do not look like the class (familiarity above
 the run's threshold) are set aside with the familiarity warning: ``best`` is the best of the
 others, or None when every candidate is unfamiliar (a robot should then pick nothing).
 Several phrases share one segmentation of the frame and one set of candidate images.
