@@ -73,6 +73,7 @@ def setting(default: Any, lo: float | None = None, hi: float | None = None, *,
 
 # Bounds shared by several sections, each far above any setting a run has used, and low enough
 # that the largest model or batch they allow still fits a workstation's memory.
+MAX_OCCLUSION = 0.5       # hbeonet.occlusion: past half of a view hidden, no shape is left
 MAX_EPOCHS = 100_000      # a run of more epochs takes weeks even on the demo's data
 MAX_LR = 1.0              # Adam moves a weight by about lr per step: above 1 a fit diverges
 LR_WHY = "Adam moves each weight by about lr per step; above 1 a fit diverges (1e300 overflows)"
@@ -217,6 +218,10 @@ class HBEONetConfig(Checked):
     # Train on depth corrupted like this sensor's (SENSOR_NOISE), fresh noise per epoch and batch
     # (``training.object.sensor``); "none": the clean renders.
     sensor_noise: str = "none"
+    # > 0: half the training views lose up to this share of their silhouette to a straight
+    # edge, as a nearer object hides part of a scene candidate (``training.object.occlusion``)
+    occlusion: float = setting(0.0, 0.0, MAX_OCCLUSION, why="past half of a view hidden, no "
+                                                              "shape is left")
     # system
     seed: int = setting(0, 0, MAX_SEED)
     device: str = "auto"  # "auto" -> cuda when available, else cpu
@@ -250,6 +255,7 @@ class ObjectNetConfig(Checked):
     # airplane over the plain loss; docs/results/); `--preset paper` sets 0.
     attribute_weight: float = setting(1.0, 0.0, MAX_LOSS_WEIGHT, why=LOSS_WEIGHT_WHY)
     sensor_noise: str = _same_as(HBEONetConfig, "sensor_noise")
+    occlusion: float = _same_as(HBEONetConfig, "occlusion")
 
     def __post_init__(self) -> None:
         super().__post_init__()

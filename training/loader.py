@@ -312,23 +312,31 @@ def stream_inputs(views: DepthViews, prep, rows: np.ndarray | None = None, batch
 
 @dataclass(frozen=True)
 class Preprocessing:
-    """How views become network inputs: ``training.object.preprocess`` settings and the sensor
-    noise (a name from ``training.object.sensor``, or "none")."""
+    """How views become network inputs: ``training.object.preprocess`` settings, the sensor
+    noise (a name from ``training.object.sensor``, or "none") and the occlusion
+    (``training.object.occlusion``: the largest share of a silhouette cut, 0 for none)."""
     size: int = 64
     margin: float = 0.05
     depth_scale: float = 0.5
     sensor_noise: str = "none"
     seed: int = 0
+    occlusion: float = 0.0
 
     @classmethod
     def of(cls, config) -> "Preprocessing":
         """Those settings of an ``HBEONetConfig`` (any object with its fields)."""
         return cls(config.image_size, config.margin, config.depth_scale,
-                   getattr(config, "sensor_noise", "none"), getattr(config, "seed", 0))
+                   getattr(config, "sensor_noise", "none"), getattr(config, "seed", 0),
+                   getattr(config, "occlusion", 0.0))
+
+    @property
+    def noisy(self) -> bool:
+        return self.sensor_noise != "none"
 
     @property
     def raw(self) -> bool:
-        return self.sensor_noise != "none"
+        """Whether batches are made from the raw views (changed per batch, then cropped)."""
+        return self.noisy or self.occlusion > 0
 
 
 class ViewCache:
@@ -337,7 +345,8 @@ class ViewCache:
 
     ``batch(positions, epoch, index)`` gives the (n, 2, S, S) float32 inputs (normalised crops;
     with sensor noise, the raw views corrupted with ``batch_rng(seed, epoch, index)`` and
-    preprocessed, as ``fit_hbeonet`` always drew them) and how many fell back to clean views.
+    preprocessed, as ``fit_hbeonet`` always drew them; with occlusion, some cut by
+    ``training.object.occlusion``) and how many fell back to clean views.
     The file is deleted by ``close`` (or when the object is collected)."""
 
     def __init__(self, views: DepthViews, rows: np.ndarray, prep: Preprocessing,
@@ -398,8 +407,13 @@ class ViewCache:
             from training.object.preprocess import normalise_crops
             return normalise_crops(rec["crop"], rec["median"], p.depth_scale), 0
         from training.object.sensor import batch_rng, noisy_inputs, sensor_params
-        return noisy_inputs(rec["depth"], rec["k"], sensor_params(p.sensor_noise),
-                            batch_rng(p.seed, epoch, index), p.size, p.margin, p.depth_scale)
+        rng = batch_rng(p.seed, epoch, index)
+        if not p.noisy:
+            from training.object.occlusion import occluded_inputs
+            return occluded_inputs(rec["depth"], p.occlusion, rng, p.size, p.margin,
+                                   p.depth_scale)
+        return noisy_inputs(rec["depth"], rec["k"], sensor_params(p.sensor_noise), rng,
+                            p.size, p.margin, p.depth_scale, p.occlusion)
 
     def close(self) -> None:
         if self._fd is not None and self._pid == os.getpid():
@@ -419,12 +433,13 @@ class _Recorder:
 
     def __init__(self, prep: Preprocessing, record: np.dtype, missing: str):
         self.prep, self.record, self.missing = prep, record, missing
-        self.needs_intrinsics = prep.raw
+        self.needs_intrinsics = prep.noisy   # the sensor model projects; a cut does not
 
     def __call__(self, depth: np.ndarray, intrinsics: np.ndarray | None = None) -> np.ndarray:
         out = np.empty(len(depth), self.record)
         if self.prep.raw:
-            out["depth"], out["k"] = depth, intrinsics
+            out["depth"] = depth
+            out["k"] = intrinsics if intrinsics is not None else np.nan
         else:
             from training.object.preprocess import crop_depth
             crops, out["median"] = crop_depth(depth, self.prep.size, self.prep.margin)

@@ -82,4 +82,5 @@ def fit_hbeonet_stage(cfg: C.RunConfig, data: ClassData, coeffs: np.ndarray,
             "best_epoch": int(history["best_epoch"]),
             "best_dev_loss": float(history["best_dev_loss"]),
             **({"sensor_noise": cfg.hbeonet.sensor_noise,
-                "sensor_fallbacks": int(history["sensor_fallbacks"])} if noisy else {})}
+                "sensor_fallbacks": int(history["sensor_fallbacks"])} if noisy else {}),
+            **({"occlusion": cfg.hbeonet.occlusion} if cfg.hbeonet.occlusion > 0 else {})}

@@ -210,7 +210,9 @@ def fit_hbeonet(config: HBEONetConfig, train_images, train_targets: np.ndarray,
     ``config.sensor_noise`` other than "none" trains on raw depth corrupted per batch like that
     sensor's (``training.object.sensor``: fresh noise per epoch and batch, seeded; dev views
     corrupted once); it needs raw (N, H, W) images and their (N, 3, 3) ``*_intrinsics`` (a
-    ``Selection`` reads them from its blobs).
+    ``Selection`` reads them from its blobs). ``config.occlusion`` > 0 cuts part of the
+    silhouette of half the views the same way (``training.object.occlusion``; raw images, no
+    intrinsics needed).
 
     Under ``torchrun`` (``torch.distributed`` initialised with more than one process) the
     model is wrapped in ``DistributedDataParallel`` and each rank trains on its share of every
@@ -489,24 +491,35 @@ def _dev_loss(model: HBEONet, source, z: "_Targets", batch_size: int, device) ->
 
 
 class _SensorInputs:
-    """Sensor-like inputs of one fit (``config.sensor_noise``): per batch for training, once for
-    dev; counts the images that fell back to their clean view."""
+    """Sensor-like or occluded inputs of one fit (``config.sensor_noise``,
+    ``config.occlusion``): made per batch for training, once for dev; counts the images that
+    fell back to their clean view."""
 
     def __init__(self, c: HBEONetConfig, device, images: np.ndarray, intrinsics, what="training"):
         from training.object.sensor import check_intrinsics, sensor_params
-        self.c, self.device, self.params, self.fallbacks = c, device, sensor_params(c.sensor_noise), 0
+        self.c, self.device, self.fallbacks = c, device, 0
+        self.noisy = c.sensor_noise != "none"
+        self.params = sensor_params(c.sensor_noise) if self.noisy else None
         self.images = np.asarray(images)
         if self.images.ndim != 3:
-            raise ValueError(f"hbeonet.sensor_noise {c.sensor_noise!r} corrupts raw depth: "
+            name = (f"hbeonet.sensor_noise {c.sensor_noise!r} corrupts" if self.noisy else
+                    f"hbeonet.occlusion {c.occlusion:g} cuts")
+            raise ValueError(f"{name} raw depth: "
                              f"{'train' if what == 'training' else what} images must be "
                              f"(N, H, W), got {self.images.shape}")
-        self.intrinsics = check_intrinsics(intrinsics, len(self.images), what)
+        self.intrinsics = check_intrinsics(intrinsics, len(self.images), what) if self.noisy \
+            else np.full((len(self.images), 3, 3), np.nan)
 
     def _make(self, images, intrinsics, rng) -> torch.Tensor:
-        from training.object.sensor import noisy_inputs
         c = self.c
-        x, fell = noisy_inputs(images, intrinsics, self.params, rng, c.image_size, c.margin,
-                               c.depth_scale)
+        if self.noisy:
+            from training.object.sensor import noisy_inputs
+            x, fell = noisy_inputs(images, intrinsics, self.params, rng, c.image_size, c.margin,
+                                   c.depth_scale, c.occlusion)
+        else:
+            from training.object.occlusion import occluded_inputs
+            x, fell = occluded_inputs(images, c.occlusion, rng, c.image_size, c.margin,
+                                      c.depth_scale)
         self.fallbacks += fell
         return torch.from_numpy(x).to(self.device)
 
@@ -520,7 +533,7 @@ class _SensorInputs:
         return inputs
 
     def dev(self) -> torch.Tensor:
-        """The dev views corrupted once (the same every epoch, so dev losses compare)."""
+        """The dev views changed once (the same every epoch, so dev losses compare)."""
         from training.object.sensor import DEV_EPOCH, batch_rng
         d, k = self.images, self.intrinsics
         step = 4 * self.c.batch_size
@@ -531,7 +544,8 @@ class _SensorInputs:
 
 def _sensor_inputs(c: HBEONetConfig, device, images, intrinsics, what="training"
                    ) -> _SensorInputs | None:
-    return None if c.sensor_noise == "none" else _SensorInputs(c, device, images, intrinsics, what)
+    changed = c.sensor_noise != "none" or c.occlusion > 0
+    return _SensorInputs(c, device, images, intrinsics, what) if changed else None
 
 
 def _train_epoch(step: nn.Module, opt, source, z: torch.Tensor, views, batches: list[np.ndarray],

@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from training.object.preprocess import preprocess_depth
-
 SCENE_SCALE_M = 1.0   # metres per scene unit (see the module docstring)
 MIN_PIXELS = 16       # fewer object pixels left than this (or than MIN_FRACTION): use the clean view
 MIN_FRACTION = 0.05
@@ -66,10 +64,13 @@ def check_intrinsics(intrinsics, n: int, what: str) -> np.ndarray:
 
 
 def noisy_inputs(depth: np.ndarray, intrinsics: np.ndarray, params, rng: np.random.Generator,
-                 size: int, margin: float, depth_scale: float) -> tuple[np.ndarray, int]:
+                 size: int, margin: float, depth_scale: float, occlusion: float = 0.0
+                 ) -> tuple[np.ndarray, int]:
     """(N, H, W) clean renders -> (preprocessed (N, 2, size, size) sensor-like inputs, the number
-    of images that fell back to their clean view)."""
+    of images that fell back to their clean view). ``occlusion`` > 0 also cuts part of the
+    silhouette of some (``training.object.occlusion``), after the noise, from the same stream."""
     from dataset.geometry.sensor import corrupt_depth, rough_mask
+    from training.object.occlusion import occlude, preprocess_or_whole
     clean = np.asarray(depth, dtype=np.float32)
     noisy, masks = corrupt_depth(clean, intrinsics, params, rng, return_masks=True)
     noisy = noisy * rough_mask(masks["object"], rng)
@@ -77,14 +78,8 @@ def noisy_inputs(depth: np.ndarray, intrinsics: np.ndarray, params, rng: np.rand
     need = np.maximum(MIN_PIXELS, MIN_FRACTION * (clean > 0).reshape(len(clean), -1).sum(axis=1))
     fallback = left < need
     noisy[fallback] = clean[fallback]
-    try:
-        return preprocess_depth(noisy, size, margin, depth_scale), int(fallback.sum())
-    except ValueError:  # one image's survivors too sparse to resample: that one goes clean
-        out = []
-        for i in range(len(noisy)):
-            try:
-                out.append(preprocess_depth(noisy[i], size, margin, depth_scale))
-            except ValueError:
-                out.append(preprocess_depth(clean[i], size, margin, depth_scale))
-                fallback[i] = True
-        return np.concatenate(out), int(fallback.sum())
+    if occlusion > 0:
+        noisy = occlude(noisy, occlusion, rng)
+    # one image's survivors too sparse to resample: that one goes clean
+    x, refused = preprocess_or_whole(noisy, clean, size, margin, depth_scale)
+    return x, int(fallback.sum()) + refused
