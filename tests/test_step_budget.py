@@ -83,3 +83,40 @@ def test_the_plan_counts_predicting_every_view_whatever_the_budget(tiny_demo, mo
     monkeypatch.setitem(P.HBEONET_PREDICT_SECONDS_PER_IMAGE, cfg.hbeonet.arch, 0.0)
     nets = 1 + ("frontal" in C.transfer_nets(cfg))
     assert with_pass.seconds - couch().seconds == pytest.approx(nets * views * rate)
+
+
+def test_the_plan_counts_the_raw_view_cache_of_sensor_noise_and_occlusion(tiny_demo, tmp_path):
+    """With sensor noise or occlusion a fit caches each raw render and its intrinsics, not the
+    crop; the plan counted the crop for every run and under-stated those runs' disk."""
+    from dataset import snapshot as snapshots
+    from training import plan as P
+    store, _ = tiny_demo
+    snap = snapshots.load("demo-v1", store)
+    shape = P._class_counts(snap, "couch")["image_shape"]
+    assert shape == tuple(snap.depth_views(snap.table("objects")["object_id"][0])["depth"].shape[1:])
+
+    def couch(flags):
+        cfg = C.resolve("demo", flags={"hbeonet": flags})
+        plan = P.plan_run(cfg, snap, store.root / "no-stages")
+        return cfg, next(s for s in plan.steps if s.name == "[couch]")
+
+    cfg, clean = couch({})
+    for flags in ({"occlusion": 0.2}, {"sensor_noise": "kinect_v1"}):
+        cfg_raw, raw = couch(flags)
+        net = cfg_raw.hbeonet.hbeonet(0)
+        images = P._class_counts(snap, "couch")
+        nets = 1 + ("frontal" in C.transfer_nets(cfg_raw))
+        seen = images["split_views"]["train"] + images["split_views"]["dev"]
+        per_view = P.cache_bytes_per_view(net, shape)
+        assert per_view == 2 * shape[0] * shape[1] + 36
+        assert raw.bytes - clean.bytes == pytest.approx(
+            nets * seen * (per_view - P.cache_bytes_per_view(net, shape, raw=False)), abs=nets)
+    # the per-view figure is the size of a record of the view cache the fit builds
+    from training.data import load_class
+    from training.loader import Preprocessing, ViewCache
+    views = load_class(snap, "couch").depth
+    for occlusion in (0.0, 0.2):
+        net = C.resolve("demo", flags={"hbeonet": {"occlusion": occlusion}}).hbeonet.hbeonet(0)
+        with ViewCache(views, np.arange(2), Preprocessing.of(net), tmp_path) as cache:
+            assert P.cache_bytes_per_view(net, shape) == cache.record.itemsize
+            assert cache.path.stat().st_size == 2 * cache.record.itemsize

@@ -51,10 +51,27 @@ def _class_counts(snap, cls: str) -> dict:
     sentences = snap.table("sentences")
     by_split = {s: sorted(splits[splits["split"] == s]["object_id"]) for s in ("train", "dev",
                                                                                "test")}
+    shape = (int(renders["height"].max()), int(renders["width"].max())) if len(renders) else (0, 0)
     return {"objects": len(ids), "views": sum(views.values()), "resolution": resolution,
+            "image_shape": shape,
             "split": {s: len(v) for s, v in by_split.items()},
             "split_views": {s: sum(views.get(o, 0) for o in v) for s, v in by_split.items()},
             "sentences": int(sentences["object_id"].isin(set(by_split["train"])).sum())}
+
+
+def cache_bytes_per_view(hbeonet: C.HBEONetConfig, image_shape: tuple[int, int],
+                         raw: bool | None = None) -> int:
+    """Bytes of one view in a fit's view cache (``training.loader.ViewCache``): a float16 crop
+    and its float32 median; or, when batches are made from the raw views (sensor noise or
+    occlusion: ``Preprocessing.raw``), the float16 render and its float32 intrinsics, which at
+    the renders' 128² is four times the crop (the plan counted the crop for both and
+    under-stated a sensor-noise or occlusion run's disk by that much)."""
+    if raw is None:
+        raw = hbeonet.sensor_noise != "none" or hbeonet.occlusion > 0
+    if raw:
+        h, w = image_shape
+        return 2 * h * w + 4 * 9
+    return 2 * hbeonet.image_size ** 2 + 4
 
 
 def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
@@ -93,10 +110,11 @@ def plan_run(cfg: C.RunConfig, snap, stages_dir: Path) -> planning.Plan:
         size = (cells * (k + 1) * BEO_BYTES_PER_CELL_COMPONENT
                 + nets * (NET_BYTES[arch] + n["views"] * (k + 1) * 4)   # + every view's prediction
                 + monos * MONO_BYTES + joints * JOINT_BYTES
-                # the fits' temporary view caches (training.loader.ViewCache: a float16 crop
-                # and its median per view), on disk while a fit runs
-                + (nets * images + monos * seen(cfg.monolithic.max_views))
-                * (2 * cfg.hbeonet.hbeonet(cfg.seed).image_size ** 2 + 4))
+                # the fits' temporary view caches, on disk while a fit runs
+                + nets * images * cache_bytes_per_view(cfg.hbeonet.hbeonet(cfg.seed),
+                                                       n["image_shape"])
+                + monos * seen(cfg.monolithic.max_views) * cache_bytes_per_view(
+                    cfg.hbeonet.hbeonet(cfg.seed), n["image_shape"], raw=False))
         reused = (stages_dir / cls).is_dir()
         budget = f" (at most {cfg.hbeonet.max_steps:,} steps)" if cfg.hbeonet.max_steps else ""
         steps.append(planning.Step(
