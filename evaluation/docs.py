@@ -195,34 +195,38 @@ def _per_seed(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
 
 
 def scene_seeds_table(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
-    """The scene condition over the study's seeds (issue 36's goal is stated over three): per
-    class and model, scene top-1 and the same model's per-image top-1 on the same trials (mean
-    ± sample sd over seeds), their difference taken per seed (mean ± sd, and the worst seed),
-    and the segmentation's recall and share of trials lost, per seed then averaged."""
-    from evaluation.scenes.protocol import SCENE
-    m = _per_seed(study, metrics[metrics["condition"] == SCENE])
+    """The scene conditions over the study's seeds (issue 36's goal is stated over three): per
+    class, layout (each scene condition, the default first) and model, scene top-1 and the same
+    model's per-image top-1 on the same trials (mean ± sample sd over seeds), their difference
+    taken per seed (mean ± sd, and the worst seed), and the segmentation's recall, share of
+    trials lost and the most occluded object's share per frame, per seed then averaged."""
+    from evaluation.scenes.protocol import is_scene, layout_label
+    m = _per_seed(study, metrics[metrics["condition"].map(lambda c: is_scene(str(c)))])
     if m.empty or "top1" not in set(m["metric"]):
         return pd.DataFrame()
     rows = []
     for cls in sorted(m["class"].unique()):
-        mc = m[m["class"] == cls]
-        by = lambda model, metric: mc[(mc["model"] == model) & (mc["metric"] == metric)  # noqa: E731
-                                      ].set_index("seed")["value"]
-        recall, lost = by("segmentation", "recall"), by("segmentation", "lost_to_segmentation")
-        for model in report.model_order([x for x in dict.fromkeys(mc["model"])
-                                         if x != "segmentation"]):
-            scene, image = by(model, "top1"), by(model, "top1_per_image")
-            if scene.empty:
-                continue
-            diff = 100 * (scene - image).dropna()
-            rows.append({"class": cls, "model": model,
-                         "scene top-1": _mean_sd(100 * scene.to_numpy()),
-                         "per-image top-1, same trials": _mean_sd(100 * image.to_numpy()),
-                         "scene − image": _mean_sd(diff.to_numpy(), signed=True),
-                         "worst seed": f"{diff.min():+.1f}" if len(diff) else "",
-                         "segmentation recall": _mean_sd(100 * recall.to_numpy()),
-                         "trials lost to segmentation": _mean_sd(100 * lost.to_numpy()),
-                         "seeds": ", ".join(str(s) for s in sorted(scene.index))})
+        for cond in sorted(m[m["class"] == cls]["condition"].unique(), key=lambda c: (":" in c, c)):
+            mc = m[(m["class"] == cls) & (m["condition"] == cond)]
+            by = lambda model, metric: mc[(mc["model"] == model) & (mc["metric"] == metric)  # noqa: E731,B023
+                                          ].set_index("seed")["value"]
+            recall, lost = by("segmentation", "recall"), by("segmentation", "lost_to_segmentation")
+            worst = by("segmentation", "occlusion_max")
+            for model in report.model_order([x for x in dict.fromkeys(mc["model"])
+                                             if x != "segmentation"]):
+                scene, image = by(model, "top1"), by(model, "top1_per_image")
+                if scene.empty:
+                    continue
+                diff = 100 * (scene - image).dropna()
+                rows.append({"class": cls, "layout": layout_label(cond), "model": model,
+                             "scene top-1": _mean_sd(100 * scene.to_numpy()),
+                             "per-image top-1, same trials": _mean_sd(100 * image.to_numpy()),
+                             "scene − image": _mean_sd(diff.to_numpy(), signed=True),
+                             "worst seed": f"{diff.min():+.1f}" if len(diff) else "",
+                             "segmentation recall": _mean_sd(100 * recall.to_numpy()),
+                             "trials lost to segmentation": _mean_sd(100 * lost.to_numpy()),
+                             "most occluded object": _mean_sd(100 * worst.to_numpy()),
+                             "seeds": ", ".join(str(s) for s in sorted(scene.index))})
     return pd.DataFrame(rows)
 
 
@@ -290,7 +294,11 @@ def study_page(study: Study, metrics: pd.DataFrame, root: Path | None,
         lines += ["## Scenes against single images (%), over seeds", "",
                   "The three candidates of each partial-view trial in one segmented depth frame "
                   "(`python -m evaluation run --scenes`) against the same model's per-image "
-                  "top-1 on the same trials; the difference is taken per seed.", "",
+                  "top-1 on the same trials; the difference is taken per seed. Layout "
+                  "\"default\" is `--scenes` alone; another names the settings it was run with "
+                  "(`--scene-occlusion`, `--scene-spacing`, `--scene-noise`, `--scene-seed`), and "
+                  "\"most occluded object\" is the share of its silhouette the others hide, "
+                  "per frame.", "",
                   _md(scenes), ""]
     for run in study.runs:
         m = metrics[metrics["run_id"] == run["run_id"]]

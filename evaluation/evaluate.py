@@ -600,6 +600,22 @@ def evaluation_id(run, snap, split: str = "test") -> str:
     return run.run_id if where == run.snapshot_version else f"{where}@{run.run_id}"
 
 
+def kept_scene_layouts(store, run_id: str, table: str, frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` (this evaluation's rows of a result table) with the run's published rows of
+    every scene condition it did not score appended: a run's tables are replaced whole, and an
+    evaluation without ``--scenes``, or of another layout, dropped the scene rows it did not
+    recompute (a layout costs minutes a seed; nothing stored may be lost). The run and its
+    snapshot are immutable, and each scene condition is scored whole with its own paired
+    per-image figure, so kept rows stay consistent."""
+    from evaluation.scenes.protocol import is_scene
+    before = results.read(store, table, run_id)
+    if before.empty or "condition" not in before.columns:
+        return frame
+    scored = set(frame["condition"]) if "condition" in frame.columns else set()
+    keep = before[before["condition"].map(lambda c: is_scene(str(c)) and c not in scored)]
+    return frame if keep.empty else pd.concat([frame, keep], ignore_index=True)
+
+
 def evaluate_run(store, run, snap=None, log=print, split: str = "test", scenes=None) -> dict:
     """Evaluate every class of a training run (a ``training.runs.Run``) on its snapshot (or
     ``snap``: any snapshot, nothing retrained, published as ``evaluation_id``), publish the
@@ -623,6 +639,8 @@ def evaluate_run(store, run, snap=None, log=print, split: str = "test", scenes=N
     metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)
     trials_frame = pd.concat(trials, ignore_index=True) if trials else pd.DataFrame()
     trials_frame.insert(0, "run_id", run_id)
+    metrics_frame, trials_frame = (kept_scene_layouts(store, run_id, t, f) for t, f in
+                                   (("metrics", metrics_frame), ("trials", trials_frame)))
     wall = manifest.get("train_wall_seconds", 0.0) + (time.perf_counter() - t0)
     runs = pd.DataFrame([{"run_id": run_id, "snapshot": snap.version,
                           "config": json.dumps(manifest["config"], default=str),

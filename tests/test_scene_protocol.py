@@ -193,6 +193,51 @@ def test_scene_condition_is_scored_beside_the_per_image_one(tiny_scene_run):
     assert (table["n (trials)"] == 2).all() and table["scene - image"].str.match(r"[+-]").all()
 
 
+def test_each_layout_keeps_its_own_rows_and_no_evaluation_drops_them(tiny_scene_run):
+    """A run's tables are replaced whole by each evaluation: a second layout
+    (``--scene-occlusion``) replaced the first one's scene rows, and an evaluation without
+    ``--scenes`` dropped them all. Now each layout is its own condition, and the rows of every
+    scene condition an evaluation does not score are kept; the one it scores is replaced."""
+    from dataclasses import replace
+
+    from dataset.geometry.scene import SceneConfig
+    from evaluation import report, results
+    from evaluation.evaluate import evaluate_run
+    from evaluation.scenes.protocol import is_scene, layout_label
+    store, r = tiny_scene_run
+    quiet = lambda *a: None  # noqa: E731
+    plain = ScenePlan(max_trials=2)
+    other = ScenePlan(max_trials=2, config=replace(SceneConfig(), spacing=(1.0, 1.4)))
+    assert plain.condition == SCENE and other.condition == "scene:spacing=1-1.4"
+    assert ScenePlan(config=SceneConfig.occluding(0.1, 0.2), noise="kinect_v1", seed=3).condition \
+        == "scene:min_occlusion=0.1,noise=kinect_v1,seed=3,spacing=0.4-0.9,stagger"
+    assert is_scene(other.condition) and not is_scene("partial-view")
+    assert layout_label(SCENE) == "default" and layout_label(other.condition) == "spacing=1-1.4"
+
+    def rows(table):
+        t = results.read(store, table, r.run_id)
+        return t[t["condition"].map(is_scene)]
+
+    evaluate_run(store, r, log=quiet, scenes=plain)
+    first = rows("metrics")
+    evaluate_run(store, r, log=quiet, scenes=other)
+    m, t = rows("metrics"), rows("trials")
+    assert set(m["condition"]) == {SCENE, other.condition}
+    pd.testing.assert_frame_equal(m[m["condition"] == SCENE].reset_index(drop=True),
+                                  first.reset_index(drop=True))      # the first layout kept
+    assert set(t["condition"]) == {SCENE, other.condition}
+    assert (t.groupby(["condition", "model"]).size() == 2).all()     # two trials each, once
+    evaluate_run(store, r, log=quiet)                                # no --scenes
+    pd.testing.assert_frame_equal(rows("metrics").sort_values(list(m.columns)).reset_index(drop=True),
+                                  m.sort_values(list(m.columns)).reset_index(drop=True))
+    assert len(rows("trials")) == len(t)
+    evaluate_run(store, r, log=quiet, scenes=plain)                  # the same layout again
+    again = rows("metrics")
+    assert len(again) == len(m) and not again.duplicated(["condition", "model", "metric"]).any()
+    table = report.scene_table(again)
+    assert list(dict.fromkeys(table["layout"])) == ["default", "spacing=1-1.4"]
+
+
 def test_sensor_noise_keeps_the_ground_truth_and_its_seed():
     """``ScenePlan(noise=...)``: the frame is a sensor's (noisy, holes), the masks are the
     rendered ones, the same description gets the same noise; the CLI offers the same presets."""

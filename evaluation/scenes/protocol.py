@@ -13,7 +13,9 @@ model rank the clusters (``Grounder.rank``).
 A rendered object is *found* when a kept cluster covers it with mask IoU >= ``MATCH_IOU`` (its
 best such cluster is its match). A trial is a hit when the top-ranked cluster is the target's
 match; a trial whose target is not found is *lost to segmentation* (a miss whatever the ranking).
-Rows, all under condition ``SCENE`` of ``results.metrics``:
+Rows, all under the plan's condition of ``results.metrics`` (``ScenePlan.condition``: ``SCENE``
+for the default layout, ``scene:<its settings>`` for another, so a run keeps one set of rows per
+layout):
 
 * per grounding model (the partial-view names, with ``+mirror``): ``top1``, ``top2`` (the
   scene query's answer: clusters that do not look like the class are set aside first, as
@@ -45,7 +47,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pandas as pd
@@ -85,6 +87,37 @@ class ScenePlan:
             raise ValueError(f"scene seed: expected a whole number >= 0, got {self.seed!r}")
         if self.noise not in NOISE:
             raise ValueError(f"scene noise: expected one of {NOISE}, got {self.noise!r}")
+
+    @property
+    def condition(self) -> str:
+        """The condition name its rows get in ``results.*``: ``SCENE`` for the default layout
+        without noise, else ``SCENE`` and every setting that differs from the default, derived
+        from the fields (``scene:max_occlusion=0.2,min_occlusion=0.1,spacing=0.4-0.9,stagger``),
+        so each layout of a run keeps its own rows and a page tells them apart. The number of
+        trials is not part of it: it draws a subset of the same trials."""
+        base, parts = SceneConfig(), []
+        for f in fields(SceneConfig):
+            v = getattr(self.config, f.name)
+            if v != getattr(base, f.name):
+                parts.append(f.name if v is True else
+                             f"{f.name}={'-'.join(f'{x:g}' for x in v)}" if isinstance(v, tuple)
+                             else f"{f.name}={v:g}" if isinstance(v, (int, float)) else
+                             f"{f.name}={v}")
+        if self.noise != "none":
+            parts.append(f"noise={self.noise}")
+        if self.seed:
+            parts.append(f"seed={self.seed}")
+        return SCENE + (":" + ",".join(sorted(parts)) if parts else "")
+
+
+def is_scene(condition: str) -> bool:
+    """Whether a ``results.*`` condition is a scene condition (``ScenePlan.condition``)."""
+    return condition == SCENE or condition.startswith(SCENE + ":")
+
+
+def layout_label(condition: str) -> str:
+    """How a page names a scene condition's layout: "default", or its settings."""
+    return condition[len(SCENE) + 1:] if condition.startswith(SCENE + ":") else "default"
 
 
 def nominal_size_m(class_name: str) -> float:
@@ -296,7 +329,7 @@ def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePla
     (the module's docstring lists them). Each frame is ranked by every model as soon as it is
     segmented, so memory does not grow with the trials."""
     from evaluation import metrics
-    cls = data.class_name
+    cls, cond = data.class_name, plan.condition
     trials = scene_trials(partial.trials, plan.max_trials, run.config.eval.seed)
     if trials.empty:
         log(f"[{cls}] scene: no partial-view trials; not scored")
@@ -327,27 +360,27 @@ def score_scenes(out, trial_rows: list, run, snap, data, partial, plan: ScenePla
     for metric, hits in (("recall", found.ravel()), ("target_recall", target_found),
                          ("lost_to_segmentation", ~target_found)):
         a = metrics.accuracy_with_ci(hits)
-        out.add(cls, SCENE, seg, metric, a["value"], a["n"], (a["ci_low"], a["ci_high"]))
+        out.add(cls, cond, seg, metric, a["value"], a["n"], (a["ci_low"], a["ci_high"]))
     for metric, v in (("mask_iou", iou.ravel()), ("occlusion", occ.ravel()),
                       ("occlusion_max", occ.max(axis=1)), ("clusters", clusters),
                       ("seconds", seconds)):
-        out.add(cls, SCENE, seg, metric, float(v.mean()), len(v))
+        out.add(cls, cond, seg, metric, float(v.mean()), len(v))
     per_image = _per_image_hits(trial_rows, partial.name, trials)
     for name, tally in tallies.items():
-        out.accuracy(cls, SCENE, name, {1: tally.hits["top1"], 2: tally.hits["top2"]})
+        out.accuracy(cls, cond, name, {1: tally.hits["top1"], 2: tally.hits["top2"]})
         a = metrics.accuracy_with_ci(tally.hits["top1_ranking_all"])
-        out.add(cls, SCENE, name, "top1_ranking_all", a["value"], a["n"],
+        out.add(cls, cond, name, "top1_ranking_all", a["value"], a["n"],
                 (a["ci_low"], a["ci_high"]))
         for metric, v in (("set_aside", tally.aside), ("target_set_aside", tally.target_aside)):
             if v:
-                out.add(cls, SCENE, name, metric, float(np.mean(v)), len(v))
-        out.add(cls, SCENE, name, "seconds", tally.seconds / n, n)
+                out.add(cls, cond, name, metric, float(np.mean(v)), len(v))
+        out.add(cls, cond, name, "seconds", tally.seconds / n, n)
         if name in per_image:
             a = metrics.accuracy_with_ci(per_image[name])
-            out.add(cls, SCENE, name, "top1_per_image", a["value"], a["n"],
+            out.add(cls, cond, name, "top1_per_image", a["value"], a["n"],
                     (a["ci_low"], a["ci_high"]))
         trial_rows.append(pd.DataFrame({
-            "class": cls, "condition": SCENE, "model": name,
+            "class": cls, "condition": cond, "model": name,
             "response_id": trials["response_id"].to_numpy(), "text": trials["text"].to_numpy(),
             "candidates": list(trials["candidates"]), "target_index": target,
             "scores": [list(map(float, s)) for s in tally.scores], "chosen": tally.chosen,
