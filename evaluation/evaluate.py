@@ -639,8 +639,6 @@ def evaluate_run(store, run, snap=None, log=print, split: str = "test", scenes=N
     metrics_frame = pd.DataFrame(rows, columns=results.METRIC_COLUMNS)
     trials_frame = pd.concat(trials, ignore_index=True) if trials else pd.DataFrame()
     trials_frame.insert(0, "run_id", run_id)
-    metrics_frame, trials_frame = (kept_scene_layouts(store, run_id, t, f) for t, f in
-                                   (("metrics", metrics_frame), ("trials", trials_frame)))
     wall = manifest.get("train_wall_seconds", 0.0) + (time.perf_counter() - t0)
     runs = pd.DataFrame([{"run_id": run_id, "snapshot": snap.version,
                           "config": json.dumps(manifest["config"], default=str),
@@ -650,7 +648,11 @@ def evaluate_run(store, run, snap=None, log=print, split: str = "test", scenes=N
                           "stages": json.dumps({c: {n: {"seconds": s["seconds"], "reused": s["reused"]}
                                                     for n, s in st.items()}
                                                 for c, st in manifest["classes"].items()})}])
-    with deferred_interrupt():  # all three tables or none: Ctrl-C waits for the last rename
+    # all three tables or none: Ctrl-C waits for the last rename; the run's other scene
+    # layouts are read and kept under the run's lock, so a concurrent evaluation's survive
+    with results.publishing(store, run_id), deferred_interrupt():
+        metrics_frame, trials_frame = (kept_scene_layouts(store, run_id, t, f) for t, f in
+                                       (("metrics", metrics_frame), ("trials", trials_frame)))
         results.write_all(store, run_id, {"metrics": metrics_frame, "trials": trials_frame,
                                           "runs": runs})
     log(f"evaluation: {time.perf_counter() - t0:.1f}s")

@@ -12,9 +12,12 @@ Writing a run's tables again (the same run evaluated twice) replaces its files a
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import re
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import pandas as pd
 
@@ -26,6 +29,26 @@ METRIC_COLUMNS = ["run_id", "class", "condition", "model", "metric", "attribute"
 def table_dir(store, table: str) -> Path:
     from training.runs import results_dir
     return results_dir(store, table)
+
+
+@contextmanager
+def publishing(store, run_id: str) -> Iterator[None]:
+    """Held while one evaluation reads a run's published rows and replaces them (an exclusive
+    ``flock`` on ``results/.<run_id>.lock``): two evaluations of one run (two scene layouts at
+    once) publish one after the other, so neither drops the rows the other just wrote."""
+    folder = table_dir(store, "runs")
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder.parent / f".{run_id}.lock"
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o600)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be opened as the run's results lock ({exc.strerror}: "
+                         f"a link or not a plain file?); remove it, it holds nothing") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)   # releases the lock
 
 
 def write(store, table: str, run_id: str, frame: pd.DataFrame) -> Path:

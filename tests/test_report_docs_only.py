@@ -120,3 +120,34 @@ def test_result_tables_are_published_all_or_none(tmp_path):
     assert leftovers == []
     with pytest.raises(ValueError, match="unknown result table"):
         results.write_all(store, "r1", {"nope": new})
+
+
+def test_one_run_is_published_by_one_evaluation_at_a_time(tmp_path):
+    """Two evaluations of one run (two scene layouts at once) each read the run's rows and
+    replace them; without a lock the later one dropped the other's new layout. The second
+    waits for the first; a link where the lock file goes is refused, not followed."""
+    import threading
+    import time
+    store = Store(tmp_path / "store")
+    entered = threading.Event()
+
+    def second():
+        with results.publishing(store, "r1"):
+            entered.set()
+
+    with results.publishing(store, "r1"):
+        t = threading.Thread(target=second)
+        t.start()
+        time.sleep(0.3)
+        assert not entered.is_set()
+        with results.publishing(store, "r2"):   # another run is not held up
+            pass
+    t.join(5)
+    assert entered.is_set()
+    lock = results.table_dir(store, "runs").parent / ".r3.lock"
+    (tmp_path / "elsewhere").write_text("x")
+    lock.symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(ValueError, match="results lock"):
+        with results.publishing(store, "r3"):
+            pass
+    assert (tmp_path / "elsewhere").read_text() == "x"
