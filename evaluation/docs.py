@@ -200,33 +200,28 @@ def scene_seeds_table(study: Study, metrics: pd.DataFrame) -> pd.DataFrame:
     model's per-image top-1 on the same trials (mean ± sample sd over seeds), their difference
     taken per seed (mean ± sd, and the worst seed), and the segmentation's recall, share of
     trials lost and the most occluded object's share per frame, per seed then averaged."""
-    from evaluation.scenes.protocol import is_scene, layout_label
-    m = _per_seed(study, metrics[metrics["condition"].map(lambda c: is_scene(str(c)))])
-    if m.empty or "top1" not in set(m["metric"]):
-        return pd.DataFrame()
+    from evaluation.scenes.protocol import layout_label, scene_groups
     rows = []
-    for cls in sorted(m["class"].unique()):
-        for cond in sorted(m[m["class"] == cls]["condition"].unique(), key=lambda c: (":" in c, c)):
-            mc = m[(m["class"] == cls) & (m["condition"] == cond)]
-            by = lambda model, metric: mc[(mc["model"] == model) & (mc["metric"] == metric)  # noqa: E731,B023
-                                          ].set_index("seed")["value"]
-            recall, lost = by("segmentation", "recall"), by("segmentation", "lost_to_segmentation")
-            worst = by("segmentation", "occlusion_max")
-            for model in report.model_order([x for x in dict.fromkeys(mc["model"])
-                                             if x != "segmentation"]):
-                scene, image = by(model, "top1"), by(model, "top1_per_image")
-                if scene.empty:
-                    continue
-                diff = 100 * (scene - image).dropna()
-                rows.append({"class": cls, "layout": layout_label(cond), "model": model,
-                             "scene top-1": _mean_sd(100 * scene.to_numpy()),
-                             "per-image top-1, same trials": _mean_sd(100 * image.to_numpy()),
-                             "scene − image": _mean_sd(diff.to_numpy(), signed=True),
-                             "worst seed": f"{diff.min():+.1f}" if len(diff) else "",
-                             "segmentation recall": _mean_sd(100 * recall.to_numpy()),
-                             "trials lost to segmentation": _mean_sd(100 * lost.to_numpy()),
-                             "most occluded object": _mean_sd(100 * worst.to_numpy()),
-                             "seeds": ", ".join(str(s) for s in sorted(scene.index))})
+    for cls, cond, mc in scene_groups(_per_seed(study, metrics)):
+        by = lambda model, metric: mc[(mc["model"] == model) & (mc["metric"] == metric)  # noqa: E731,B023
+                                      ].set_index("seed")["value"]
+        recall, lost = by("segmentation", "recall"), by("segmentation", "lost_to_segmentation")
+        worst = by("segmentation", "occlusion_max")
+        for model in report.model_order([x for x in dict.fromkeys(mc["model"])
+                                         if x != "segmentation"]):
+            scene, image = by(model, "top1"), by(model, "top1_per_image")
+            if scene.empty:
+                continue
+            diff = 100 * (scene - image).dropna()
+            rows.append({"class": cls, "layout": layout_label(cond), "model": model,
+                         "scene top-1": _mean_sd(100 * scene.to_numpy()),
+                         "per-image top-1, same trials": _mean_sd(100 * image.to_numpy()),
+                         "scene − image": _mean_sd(diff.to_numpy(), signed=True),
+                         "worst seed": f"{diff.min():+.1f}" if len(diff) else "",
+                         "segmentation recall": _mean_sd(100 * recall.to_numpy()),
+                         "trials lost to segmentation": _mean_sd(100 * lost.to_numpy()),
+                         "most occluded object": _mean_sd(100 * worst.to_numpy()),
+                         "seeds": ", ".join(str(s) for s in sorted(scene.index))})
     return pd.DataFrame(rows)
 
 

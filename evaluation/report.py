@@ -125,30 +125,25 @@ def scene_table(metrics: pd.DataFrame) -> pd.DataFrame:
     per scene condition, the default first) and grounding model, top-1 with the three
     candidates in one segmented frame beside the same model's per-image top-1 on the same
     trials, and the segmentation's recall and share of trials lost."""
-    from evaluation.scenes.protocol import is_scene, layout_label
-    m = metrics[metrics["condition"].map(lambda c: is_scene(str(c)))]
-    if m.empty or "top1" not in set(m["metric"]):
-        return pd.DataFrame()
+    from evaluation.scenes.protocol import layout_label, scene_groups
     rows = []
-    for cls in sorted(m["class"].unique()):
-        for cond in sorted(m[m["class"] == cls]["condition"].unique(), key=lambda c: (":" in c, c)):
-            mc = m[(m["class"] == cls) & (m["condition"] == cond)]
-            seg = mc[mc["model"] == "segmentation"].set_index("metric")
-            got = lambda k: 100 * float(seg.loc[k, "value"]) if k in seg.index else np.nan  # noqa: E731,B023
-            for model in model_order([x for x in dict.fromkeys(mc["model"]) if x != "segmentation"]):
-                mm = mc[mc["model"] == model].set_index("metric")
-                if "top1" not in mm.index:
-                    continue
-                image = mm.loc["top1_per_image"] if "top1_per_image" in mm.index else None
-                diff = "" if image is None else \
-                    f"{100 * (mm.loc['top1', 'value'] - image['value']):+.1f}"
-                rows.append({"class": cls, "layout": layout_label(cond), "model": model,
-                             "scene top-1": _pct(mm.loc["top1"]),
-                             "per-image top-1, same trials": _pct(image), "scene - image": diff,
-                             "segmentation recall": f"{got('recall'):.1f}",
-                             "trials lost to segmentation": f"{got('lost_to_segmentation'):.1f}",
-                             "mean occlusion": f"{got('occlusion'):.1f}",
-                             "n (trials)": int(mm.loc["top1", "n"])})
+    for cls, cond, mc in scene_groups(metrics):
+        seg = mc[mc["model"] == "segmentation"].set_index("metric")
+        got = lambda k: 100 * float(seg.loc[k, "value"]) if k in seg.index else np.nan  # noqa: E731,B023
+        for model in model_order([x for x in dict.fromkeys(mc["model"]) if x != "segmentation"]):
+            mm = mc[mc["model"] == model].set_index("metric")
+            if "top1" not in mm.index:
+                continue
+            image = mm.loc["top1_per_image"] if "top1_per_image" in mm.index else None
+            diff = "" if image is None else \
+                f"{100 * (mm.loc['top1', 'value'] - image['value']):+.1f}"
+            rows.append({"class": cls, "layout": layout_label(cond), "model": model,
+                         "scene top-1": _pct(mm.loc["top1"]),
+                         "per-image top-1, same trials": _pct(image), "scene - image": diff,
+                         "segmentation recall": f"{got('recall'):.1f}",
+                         "trials lost to segmentation": f"{got('lost_to_segmentation'):.1f}",
+                         "mean occlusion": f"{got('occlusion'):.1f}",
+                         "n (trials)": int(mm.loc["top1", "n"])})
     return pd.DataFrame(rows)
 
 

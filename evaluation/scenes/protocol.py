@@ -115,6 +115,16 @@ def is_scene(condition: str) -> bool:
     return condition == SCENE or condition.startswith(SCENE + ":")
 
 
+def scene_groups(metrics: pd.DataFrame):
+    """(class, condition, rows) of every scene condition in ``metrics``, per class the default
+    layout first, then the others by name: how the report and the pages walk them."""
+    m = metrics[metrics["condition"].map(lambda c: is_scene(str(c)))]
+    for cls in sorted(m["class"].unique()):
+        mc = m[m["class"] == cls]
+        for cond in sorted(mc["condition"].unique(), key=lambda c: (":" in c, c)):
+            yield cls, cond, mc[mc["condition"] == cond]
+
+
 def layout_label(condition: str) -> str:
     """How a page names a scene condition's layout: "default", or its settings."""
     return condition[len(SCENE) + 1:] if condition.startswith(SCENE + ":") else "default"
