@@ -92,7 +92,7 @@ class ScenePlan:
     def condition(self) -> str:
         """The condition name its rows get in ``results.*``: ``SCENE`` for the default layout
         without noise, else ``SCENE`` and every setting that differs from the default, derived
-        from the fields (``scene:max_occlusion=0.2,min_occlusion=0.1,spacing=0.4-0.9,stagger``),
+        from the fields (``scene:min_occlusion=0.1,spacing=0.4-0.9,stagger`` for an occlusion band),
         so each layout of a run keeps its own rows and a page tells them apart. The number of
         trials is not part of it: it draws a subset of the same trials."""
         base, parts = SceneConfig(), []
