@@ -33,6 +33,9 @@ from harness import REPO, Bench, descendants
 GOAL_IMAGES_PER_S = 20_000
 
 
+OCCLUSION = 0.25   # the occluded case: amt-proxy-scenes-couch-occlusion's setting
+
+
 def synthetic_views(objects: int, per_object: int, size: int = 128):
     """A ``DepthViews`` over synthetic depth renders, stored as real blobs (zstd ``.npz``) in
     memory: the decode path of a snapshot without a store."""
@@ -83,12 +86,14 @@ def network(quick: bool):
     return HBEONetConfig(**arch, device="cpu", max_epochs=1, progress=False, num_threads=1)
 
 
-def rates(args, views, rows, workers: int, tmp: Path) -> dict:
-    """(a) cache build, (b) an epoch of batches, (c) streamed preprocessing: images/s."""
+def rates(args, views, rows, workers: int, tmp: Path, occlusion: float = 0.0) -> dict:
+    """(a) cache build, (b) an epoch of batches, (c) streamed preprocessing: images/s.
+    ``occlusion`` > 0: the cache of an ``hbeonet.occlusion`` fit (raw views, each batch cut
+    and cropped), without (c)."""
     from training.loader import BatchLoader, Preprocess, Preprocessing, ViewCache, stream_inputs
     size = network(args.quick).image_size
     t, cpu = time.perf_counter(), time.process_time()
-    cache = ViewCache(views, rows, Preprocessing(size=size), tmp, workers)
+    cache = ViewCache(views, rows, Preprocessing(size=size, occlusion=occlusion), tmp, workers)
     build = len(rows) / (time.perf_counter() - t)
     build_cpu = len(rows) / (time.process_time() - cpu)
     try:
@@ -104,6 +109,8 @@ def rates(args, views, rows, workers: int, tmp: Path) -> dict:
         del loader
     finally:
         cache.close()
+    if occlusion:
+        return {"build": build, "epoch": epoch, "epoch_per_cpu_s": epoch_cpu}
     t = time.perf_counter()
     n = sum(len(x) for x in stream_inputs(views, Preprocess(size), rows, 256, workers))
     stream = n / (time.perf_counter() - t)
@@ -190,6 +197,16 @@ def main(argv: list[str] | None = None) -> None:
                       lower_is_better=False)
         bench.compare("decode + crop images/s, 2 workers", figures[2]["build"],
                       figures[0]["build"], "0 workers", unit="images/s", lower_is_better=False)
+        # an occlusion-trained fit (hbeonet.occlusion) cuts and crops every batch from the raw
+        # views: what that costs against the clean cache, in this process (no goal)
+        cut = rates(args, views, rows, 0, Path(tmp), OCCLUSION)
+        print(f"0 workers, hbeonet.occlusion {OCCLUSION:g}: epoch batches (read, cut, crop, "
+              f"normalise) {cut['epoch']:,.0f} images/s, {cut['epoch_per_cpu_s']:,.0f} per "
+              f"CPU-second")
+        bench.note(occluded=({k: round(v) for k, v in cut.items()}))
+        bench.compare("occluded epoch batches per CPU-second, 0 workers",
+                      cut["epoch_per_cpu_s"], figures[0]["epoch_per_cpu_s"],
+                      "the clean cache's", unit="images/s", lower_is_better=False)
         stream = measured_child(passed, "stream", Path(tmp))
         memory = measured_child(passed, "memory", Path(tmp))
     print(f"one HBEONet epoch on {stream['images']:,} views: streamed {stream['seconds']:.1f}s, "
