@@ -23,6 +23,7 @@ from conftest import APP_CURATOR, APP_PASSWORD, run_cli
 from dataset.core.accounts import Principal
 from test_app_gold_queue import answers_for, first_attribute, objects
 from test_app_pages import page
+from app.services import liveview
 from dataset.core.live import live_store
 
 TEXT = "a long couch with two thin square arms and three seat cushions"
@@ -165,6 +166,12 @@ def _shown(store, who: str, rate: float, monkeypatch) -> tuple[str, str]:
     with store.write() as con:
         con.execute("INSERT INTO annotation_skips SELECT ?, object_id, 'skip', '', now() FROM "
                     "objects WHERE class <> 'couch'", [who])
+    # Written straight into store.duckdb, past the app: the queue reads a kept view of it that
+    # is re-read only when that needs no wait (app.services.liveview), and the previous
+    # worker's submission had the background mover holding the file now and then, so the
+    # skips were sometimes not seen yet (a car served; flaky under load). Forgotten, the view
+    # is read again, waiting if it must.
+    liveview.forget(store)
     first = services.next_object(store, who, settings=QueueSettings("least-annotated", rate))
     assert first.class_name == "couch"
     r = services.submit_annotation(store, w, first, answers_for(first.class_name), TEXT)
